@@ -1,0 +1,1 @@
+//! The `anyd` command and HTTP service.
