@@ -1,1 +1,20 @@
-fn main() {}
+//! `anyd`: a thin binary over the `anyd-regions`, `anyd-pseudolabel` and `anyd` (service) libraries.
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+mod cli;
+
+fn main() -> ExitCode {
+    let args = cli::Cli::parse();
+    cli::init_tracing(args.verbose);
+    match cli::run(args) {
+        Ok(code) => code,
+        Err(err) => {
+            // `{:#}` prints the whole context chain on one line: "reading traces/a.gpx: line 12: ...".
+            eprintln!("anyd: error: {err:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -8,3 +8,18 @@
 //! [`map`] (the `anyd.regions/1` file, stable ids) → [`lookup`] → [`export`] (GeoJSON, PNG).
 
 pub mod map;
+
+use std::path::PathBuf;
+
+/// The embedded default data directory (`data/` of the anyd checkout), or `$ANYD_DATA` when set.
+///
+/// ```
+/// let dir = anyd_regions::default_data_dir();
+/// assert!(dir.ends_with("data") || std::env::var_os("ANYD_DATA").is_some());
+/// ```
+pub fn default_data_dir() -> PathBuf {
+    match std::env::var_os("ANYD_DATA") {
+        Some(dir) => PathBuf::from(dir),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("data"),
+    }
+}

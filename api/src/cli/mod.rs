@@ -1,0 +1,61 @@
+//! Command-line interface. Each subcommand lives in its own module with its own clap `Args`.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+pub mod demo;
+pub mod pseudolabel;
+pub mod regions;
+pub mod serve;
+
+/// anyd — geo-aware driving data: region maps from GPS traces, ensemble pseudo-labels, and an HTTP API.
+///
+/// Every command runs on the embedded default data in `data/` when given no inputs.
+#[derive(Debug, Parser)]
+#[command(name = "anyd", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    /// More log output (-v: debug, -vv: trace). RUST_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Build, inspect and query region maps from GPS traces.
+    #[command(subcommand)]
+    Regions(regions::RegionsCommand),
+    /// Pseudo-label frames and videos with a three-seed ONNX ensemble.
+    #[command(subcommand)]
+    Pseudolabel(pseudolabel::PseudolabelCommand),
+    /// Serve region lookups, waypoint predictions and region maps over HTTP.
+    Serve(serve::ServeArgs),
+    /// Run the whole pipeline on the embedded default data and print example queries.
+    Demo(demo::DemoArgs),
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Regions(cmd) => regions::run(cmd),
+        Command::Pseudolabel(cmd) => pseudolabel::run(cmd),
+        Command::Serve(args) => serve::run(args),
+        Command::Demo(args) => demo::run(args),
+    }
+}
+
+/// Logs go to stderr so that stdout stays machine-readable.
+pub fn init_tracing(verbose: u8) {
+    let default = match verbose {
+        0 => "info",
+        1 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}

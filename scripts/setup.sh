@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Installs everything anyd needs on a fresh machine, idempotently, from the package registries only:
+#   - Debian: ffmpeg (video decoding for `anyd pseudolabel`), chromium (the map page's browser test)
+#   - PyPI, into ./.venv: onnxruntime (its wheel ships libonnxruntime.so, which ort loads at run time),
+#     numpy/Pillow/scikit-learn/scipy (benchmark peers, test oracles), pytest; torch+onnx with --training.
+# Prints nothing else to stdout but `export` lines when sourced through `eval "$(scripts/setup.sh --env)"`.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+root=$(pwd)
+
+want_training=0
+only_env=0
+for a in "$@"; do
+  case "$a" in
+    --training) want_training=1 ;;
+    --env) only_env=1 ;;
+    *) echo "setup.sh: unknown option $a" >&2; exit 2 ;;
+  esac
+done
+
+log() { echo "setup: $*" >&2; }
+
+if [ "$only_env" = 0 ]; then
+  missing=()
+  command -v ffmpeg >/dev/null 2>&1 || missing+=(ffmpeg)
+  if [ "${#missing[@]}" -gt 0 ]; then
+    log "installing Debian packages: ${missing[*]}"
+    if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+    $SUDO apt-get update -qq >&2
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >&2
+  fi
+
+  if [ ! -x .venv/bin/python ]; then
+    log "creating .venv"
+    python3 -m venv .venv >&2
+  fi
+  stamp=.venv/.anyd-requirements
+  reqs=training/requirements-runtime.txt
+  if [ "$want_training" = 1 ]; then reqs="$reqs training/requirements-training.txt"; stamp=.venv/.anyd-requirements-training; fi
+  # shellcheck disable=SC2086
+  sum=$(cat $reqs | sha256sum | cut -c1-16)
+  if [ "$(cat "$stamp" 2>/dev/null)" != "$sum" ]; then
+    log "installing Python packages from $reqs"
+    # shellcheck disable=SC2086
+    .venv/bin/python -m pip install -q --disable-pip-version-check $(for r in $reqs; do printf -- '-r %s ' "$r"; done) >&2
+    echo "$sum" > "$stamp"
+  fi
+fi
+
+lib=$(ls "$root"/.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | head -n1 || true)
+if [ -z "$lib" ]; then
+  log "libonnxruntime.so not found under .venv: run scripts/setup.sh without --env first"
+  exit 1
+fi
+echo "export ORT_DYLIB_PATH=$lib"
+echo "export ANYD_PYTHON=$root/.venv/bin/python"
