@@ -7,7 +7,14 @@
 //! [`project`] (lat/lon → local metres) → [`cluster`] (per-city K-means) →
 //! [`map`] (the `anyd.regions/1` file, stable ids) → [`lookup`] → [`export`] (GeoJSON, PNG).
 
+pub mod cluster;
+pub mod export;
+pub mod fetch;
+pub mod ingest;
+pub mod lookup;
 pub mod map;
+pub mod project;
+pub mod sweep;
 
 use std::path::PathBuf;
 
