@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs everything anyd needs on a fresh machine, idempotently, from the package registries only:
-#   - Debian: ffmpeg (video decoding for `anyd pseudolabel`), chromium (the map page's browser test)
+#   - Debian: ffmpeg (video decoding for `anyd pseudolabel`); with --test also chromium (the map page's browser test)
 #   - PyPI, into ./.venv: onnxruntime (its wheel ships libonnxruntime.so, which ort loads at run time),
 #     numpy/Pillow/scikit-learn/scipy (benchmark peers, test oracles), pytest; torch+onnx with --training.
 # Prints nothing else to stdout but `export` lines when sourced through `eval "$(scripts/setup.sh --env)"`.
@@ -9,10 +9,12 @@ cd "$(dirname "$0")/.."
 root=$(pwd)
 
 want_training=0
+want_test=0
 only_env=0
 for a in "$@"; do
   case "$a" in
     --training) want_training=1 ;;
+    --test) want_test=1 ;;
     --env) only_env=1 ;;
     *) echo "setup.sh: unknown option $a" >&2; exit 2 ;;
   esac
@@ -23,6 +25,10 @@ log() { echo "setup: $*" >&2; }
 if [ "$only_env" = 0 ]; then
   missing=()
   command -v ffmpeg >/dev/null 2>&1 || missing+=(ffmpeg)
+  if [ "$want_test" = 1 ]; then
+    # The map page's browser test drives Debian's Chromium.
+    command -v chromium >/dev/null 2>&1 || missing+=(chromium)
+  fi
   if [ "${#missing[@]}" -gt 0 ]; then
     log "installing Debian packages: ${missing[*]}"
     if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi

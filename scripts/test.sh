@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The whole test suite, from a fresh clone: installs what the tests need (scripts/setup.sh), then runs
+# the Rust workspace's tests (unit, integration, end-to-end, doc tests) and the Python training tests.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh --training --test
+eval "$(bash scripts/setup.sh --env)"
+export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
+echo "== cargo test (workspace)"
+cargo test --workspace --locked
+echo "== pytest (training/)"
+(cd training && "$ANYD_PYTHON" -m pytest -q tests)
