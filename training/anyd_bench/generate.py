@@ -185,8 +185,8 @@ def _sha256(path: Path) -> str:
     return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def generate(cfg: Config, log=print) -> dict:
-    """Write the benchmark described by ``cfg``; returns the ``dataset.json`` object."""
+def _prepare(cfg: Config):
+    """Validate ``cfg`` and plan every city's drives; the one place that refuses bad requests."""
     table = load_cities(cfg.cities_file)
     try:
         cities = select(table, cfg.cities)
@@ -210,7 +210,51 @@ def generate(cfg: Config, log=print) -> dict:
             raise GenerateError(
                 f"split {s!r} would be empty: {cfg.frames} frames over {len(cities)} cities are too few "
                 f"(each split gets whole drives); ask for more --frames or a larger {s} fraction")
+    return cities, worlds, plans, fractions
 
+
+def _city_frames(w: CityWorld, plan, seed: int, trace: list | None = None):
+    """Yield ``(split, frame id, drive, frame)`` for a city's planned drives, in a fixed order."""
+    n_id = 0
+    for d_idx, (split, nf) in enumerate(plan):
+        drive = Drive(w, seed, d_idx)
+        pts = []
+        for fr in drive.run(nf, FRAME_EVERY, TRACE_EVERY, pts):
+            yield split, f"{w.city.code}-{n_id:06d}", drive, fr
+            n_id += 1
+        if trace is not None:
+            trace.append((f"{w.city.code}-drive-{d_idx:05d}", pts))
+
+
+def manifest_record(fid: str, w: CityWorld, fr: Frame) -> dict:
+    """The frame's manifest line (conventions: id, path, city, lat, lon, speed, command, timestamp)."""
+    code = w.city.code
+    lat, lon = w.city.to_latlon(*fr.xy)
+    return {"id": fid, "path": f"{code}/{fid}.jpg", "city": code, "lat": round(float(lat), 7),
+            "lon": round(float(lon), 7), "speed": round(fr.speed, 3), "command": fr.command,
+            "timestamp": round(fr.t, 1)}
+
+
+def simulate_labels(cfg: Config) -> dict:
+    """The frames' manifest and truth records per split, without rendering or writing anything
+    (fast: for tests and for checking label statistics).
+
+    >>> recs = simulate_labels(Config(out="", frames=200, seed=0, cities=["MIA"]))
+    >>> sorted(recs), len(recs["train"]["truth"]) == len(recs["train"]["manifest"])
+    (['pool', 'test', 'train', 'val'], True)
+    """
+    _, worlds, plans, fractions = _prepare(cfg)
+    out = {s: {"manifest": [], "truth": []} for s in fractions}
+    for w in worlds:
+        for split, fid, _, fr in _city_frames(w, plans[w.city.code], cfg.seed):
+            out[split]["manifest"].append(manifest_record(fid, w, fr))
+            out[split]["truth"].append(_truth(fid, w.city.code, fr))
+    return out
+
+
+def generate(cfg: Config, log=print) -> dict:
+    """Write the benchmark described by ``cfg``; returns the ``dataset.json`` object."""
+    cities, worlds, plans, fractions = _prepare(cfg)
     out = Path(cfg.out)
     cam = Camera()
     frames_dir = out / "frames" if cfg.sample else out
@@ -231,31 +275,25 @@ def generate(cfg: Config, log=print) -> dict:
     n_video_frames = 0
     max_size = max(w.rules.size for w in worlds)
 
+    last_drive = None
     for w in worlds:
         code, city = w.city.code, w.city
         renderer = Renderer(w, cam)
         tracks = []
-        n_id = 0
-        for d_idx, (split, nf) in enumerate(plans[code]):
-            drive = Drive(w, cfg.seed, d_idx)
-            rng = np.random.default_rng([cfg.seed, w.key, d_idx, 1])
-            pts = []
+        for split, fid, drive, fr in _city_frames(w, plans[code], cfg.seed, tracks):
             man, tru = writers[split]
-            base = frames_dir if cfg.sample else out / split
-            (base / code).mkdir(parents=True, exist_ok=True)
-            for fr in drive.run(nf, FRAME_EVERY, TRACE_EVERY, pts):
-                fid = f"{code}-{n_id:06d}"
-                n_id += 1
-                img = renderer.render(drive.area, fr, rng)
-                Image.fromarray(img).save(base / code / f"{fid}.jpg", quality=cfg.jpeg_quality)
-                lat, lon = city.to_latlon(*fr.xy)
-                man.write({"id": fid, "path": f"{code}/{fid}.jpg", "city": code, "lat": round(float(lat), 7),
-                           "lon": round(float(lon), 7), "speed": round(fr.speed, 3), "command": fr.command,
-                           "timestamp": round(fr.t, 1)})
-                tru.write(_truth(fid, code, fr))
-                counts[split][code] = counts[split].get(code, 0) + 1
-                commands[split][fr.command] += 1
-            tracks.append((f"{code}-drive-{d_idx:05d}", pts))
+            folder = (frames_dir if cfg.sample else out / split) / code
+            folder.mkdir(parents=True, exist_ok=True)
+            # one image-noise stream per drive, independent of the driver's choices
+            if drive is not last_drive:
+                rng = np.random.default_rng([cfg.seed, w.key, drive.index, 1])
+                last_drive = drive
+            img = renderer.render(drive.area, fr, rng)
+            Image.fromarray(img).save(folder / f"{fid}.jpg", quality=cfg.jpeg_quality)
+            man.write(manifest_record(fid, w, fr))
+            tru.write(_truth(fid, code, fr))
+            counts[split][code] = counts[split].get(code, 0) + 1
+            commands[split][fr.command] += 1
         for v in range(cfg.videos_per_city):
             vid = f"{code}-{v}"
             drive = Drive(w, cfg.seed, VIDEO_DRIVE_BASE + v)

@@ -153,10 +153,11 @@ class Renderer:
                     node = np.array([cx, cy])
                     state = area.light(i, j, a, fr.t)
                     if a == ego_dir:
-                        lamp = node + side * (hw + 0.8) * r + (hw + 0.5) * h
-                        z = {"red": (3.68, 3.95), "yellow": (3.37, 3.63), "green": (3.05, 3.32)}[state]
+                        # lamps are oversized on purpose: at 96x160 a real 30 cm lamp is sub-pixel at 30 m
+                        lamp = node + side * (hw + 0.8) * r + (hw + 0.2) * h
+                        z = {"red": (4.0, 4.6), "yellow": (3.3, 3.9), "green": (2.6, 3.2)}[state]
                         col = {"red": (255, 40, 30), "yellow": (255, 200, 40), "green": (60, 255, 110)}[state]
-                        dyn.append((lamp[0], lamp[1], 0.2, 0.2, z[0], z[1], col))
+                        dyn.append((lamp[0], lamp[1], 0.45, 0.45, z[0], z[1], col))
                     elif state != "green" and dist < 80.0:
                         # cross and oncoming traffic queues at its red (never in the ego's own lane)
                         n = zlib.crc32(f"q{area.key}:{i}:{j}:{a}:{int(fr.t // ar.light_cycle_s)}".encode()) % 3
@@ -251,7 +252,7 @@ def _poles(i, j, b, hw, side):
         h = DIRS[a]
         r = np.array([h[1], -h[0]])
         pole = np.array([i * b, j * b]) + side * (hw + 0.8) * r + (hw + 0.8) * h
-        g += [(pole[0], pole[1], 0.08, 0.08, 0.0, 3.9), (pole[0], pole[1], 0.22, 0.22, 3.0, 4.0)]
+        g += [(pole[0], pole[1], 0.1, 0.1, 0.0, 2.5), (pole[0], pole[1], 0.55, 0.55, 2.5, 4.7)]
         c += [(90, 90, 95), (35, 35, 38)]
     return np.array(g, float), np.array(c, float)
 

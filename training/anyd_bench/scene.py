@@ -30,7 +30,7 @@ from functools import lru_cache
 import numpy as np
 
 from . import COMMANDS, N_WAYPOINTS, WAYPOINT_STEP_S
-from .behaviour import B_MAX, V_TURN_ON_RED, AreaRules, CityRules, Manoeuvres, city_rules, speed_profile
+from .behaviour import B_COMFORT, B_MAX, V_TURN_ON_RED, AreaRules, CityRules, Manoeuvres, city_rules, speed_profile
 from .cities import City, owner
 
 DT = 0.1
@@ -40,6 +40,9 @@ DIRS = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])
 COMMAND_PROBS = {"left": 0.055, "forward": 0.86, "right": 0.085}
 """Driver's choice at an intersection; frames come out near 2:20:3 (forced turns at area edges included)."""
 YELLOW_S = 3.0
+STOP_GAP_M = 0.1
+"""The ego halts this far before the stop line: it has not passed it, so its command still refers
+to this intersection while it waits."""
 EPOCH = 1_700_000_000
 """Drive start times are counted from here (2023-11-14T22:13:20Z)."""
 
@@ -252,7 +255,7 @@ class Drive:
     """One drive: an area of the city, a start, and the driver's choices, all from (seed, city, index)."""
 
     def __init__(self, world: CityWorld, seed: int, index: int):
-        self.world = world
+        self.world, self.index = world, index
         self.rules = world.rules
         rng = np.random.default_rng([seed, world.key, index])
         # Areas by a golden-ratio sequence over the drive index: any run of consecutive drives
@@ -269,6 +272,9 @@ class Drive:
         self.route = Route(self.area, self.rules, rng, node, direction, back)
         self.s = 0.0
         self.v = 0.0 if rng.random() < 0.15 else float(rng.uniform(0.2, 1.1) * ar.speed_norm)
+        first = self.route.crossings[0]
+        if first.kind != "straight":  # the driver knew its turn: it is not going too fast to make it
+            self.v = min(self.v, math.sqrt(first.v_turn ** 2 + 2 * B_COMFORT * first.s_arc0))
         self.t = float(EPOCH + index * 600 + int(rng.integers(60)))  # whole seconds: GPX times stay exact
         self.rng = rng
 
@@ -288,7 +294,7 @@ class Drive:
             if kind == "near" and self.rules.turn_on_red and state == "red":
                 slow.append((c.s_stop, V_TURN_ON_RED))
             elif v * v / (2 * B_MAX) <= c.s_stop - s + 0.5:
-                stop = c.s_stop
+                stop = c.s_stop - STOP_GAP_M
             # else: too close to stop, the ego drives through (a yellow/red dilemma, as in real traffic)
         return turns, slow, stop, state
 
@@ -308,11 +314,23 @@ class Drive:
         cum = route.cum[i0] + np.concatenate([[0.0], np.cumsum(seg)])
         return pts, cum
 
+    def feasible(self, k: int, kind: str) -> bool:
+        """Whether the ego can still slow to the turn speed of ``kind`` at crossing k braking at B_MAX.
+        A command given too late for its turn is carried out like a missed exit: straight on."""
+        if kind == "straight":
+            return True
+        c = self.route.crossings[k]
+        m = self.area.geo.kinds[kind]
+        vt = m.v_turn(self.rules.lat_accel)
+        return self.v ** 2 <= vt ** 2 + 2 * B_MAX * max(0.0, c.s_stop + m.arc_start - self.s - 1.0)
+
     def plan(self, command: str) -> np.ndarray:
         """The ego-frame waypoints (5, 2) of the next 2.5 s if the command were ``command``."""
         route = self.route
         k = route.next_crossing(self.s)
         kind = self.rules.kind_of(command)
+        if not self.feasible(k, kind):
+            kind = "straight"
         turns, slow, stop, _ = self._constraints(k, kind, self.s, self.v, self.t)
         every = round(WAYPOINT_STEP_S / DT)
         S, _ = speed_profile(self.s, self.v, every * N_WAYPOINTS, DT, self.area.rules.speed_norm,
