@@ -1,0 +1,195 @@
+"""Train one model (AnyD or a baseline) on a benchmark directory.
+
+    python -m anyd_train.train --data .anyd/bench --regions data/regions.json \\
+        --model anyd --seed 0 --out .anyd/runs/anyd-s0
+
+Writes ``<out>/model.pt`` (checkpoint: config, weights, region vocabulary and map hash, seed,
+training-data hash, validation metrics), ``<out>/metrics.json`` and ``<out>/log.jsonl``.
+SGD with Nesterov momentum, linear warm-up then cosine decay; the epoch with the best balanced
+validation ADE is kept. Everything random derives from ``--seed``, so a rerun reproduces the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import metrics
+from .data import DataError, Split, load_split
+from .losses import LossConfig, total_loss
+from .model import KINDS, DrivingModel, ModelConfig, build_model, count_parameters
+from .regions import RegionMap, RegionMapError
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def batch_tensors(split: Split, idx: np.ndarray):
+    return (
+        torch.from_numpy(split.images[idx]).float().div_(255.0),
+        torch.from_numpy(split.speed[idx]),
+        torch.from_numpy(split.region[idx]),
+        torch.from_numpy(split.command[idx]),
+        torch.from_numpy(split.waypoints[idx]),
+    )
+
+
+@torch.no_grad()
+def predict(model: DrivingModel, split: Split, batch: int = 256) -> np.ndarray:
+    """[N,3,5,2] waypoints for every frame of ``split`` (eval mode)."""
+    model.eval()
+    out = []
+    for s in range(0, len(split), batch):
+        idx = np.arange(s, min(s + batch, len(split)))
+        image, speed, region, _, _ = batch_tensors(split, idx)
+        out.append(model(image, speed, region).waypoints.numpy())
+    return np.concatenate(out)
+
+
+def load_checkpoint(path: str | Path) -> tuple[DrivingModel, dict]:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    model = build_model(ModelConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    model.eval()
+    return model, ckpt
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m anyd_train.train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="benchmark directory with train/ and val/ splits")
+    p.add_argument("--regions", required=True, help="region map (regions.json) giving each frame's region index")
+    p.add_argument("--model", choices=KINDS, default="anyd")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run directory to write")
+    p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=0.02)
+    p.add_argument("--momentum", type=float, default=0.9)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--input-size", type=int, nargs=2, default=(64, 112), metavar=("H", "W"))
+    p.add_argument("--channels", type=int, default=ModelConfig.channels, help="C, channels of the backbone features")
+    p.add_argument("--max-train", type=int, default=0, help="use at most this many training frames (0: all); "
+                   "the subset is fixed (seed 0) so every model and seed sees the same frames")
+    p.add_argument("--supervise", choices=("all", "command"), default="all")
+    p.add_argument("--lambda-cmd", type=float, default=LossConfig.lambda_cmd)
+    p.add_argument("--lambda-geo", type=float, default=LossConfig.lambda_geo)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--cache", default=".anyd/cache", help="where decoded images are cached ('' for none)")
+    return p.parse_args(argv)
+
+
+def train(args: argparse.Namespace) -> dict:
+    torch.set_num_threads(args.threads)
+    seed_everything(args.seed)
+    out = Path(args.out)
+    region_map = RegionMap.load(args.regions)
+    size = tuple(args.input_size)
+    cache = args.cache or None
+    t0 = time.time()
+    train_split = load_split(args.data, "train", region_map, size, cache)
+    val_split = load_split(args.data, "val", region_map, size, cache)
+    print(f"loaded {len(train_split)} train / {len(val_split)} val frames in {time.time() - t0:.0f}s", file=sys.stderr)
+
+    train_idx = np.arange(len(train_split))
+    if args.max_train and args.max_train < len(train_idx):
+        train_idx = np.sort(np.random.default_rng(0).permutation(len(train_idx))[: args.max_train])
+
+    cfg = ModelConfig(kind=args.model, n_regions=len(region_map), input_size=size, channels=args.channels)
+    mean_wp = torch.from_numpy(train_split.waypoints[train_idx].mean(0))
+    model = build_model(cfg, mean_wp)
+    loss_cfg = LossConfig(lambda_cmd=args.lambda_cmd, lambda_geo=args.lambda_geo, supervise=args.supervise)
+    opt = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay)
+    steps_per_epoch = max(1, len(train_idx) // args.batch)
+    total = steps_per_epoch * args.epochs
+    warmup = max(1, min(steps_per_epoch // 2, total // 10))
+
+    def lr_at(step: int) -> float:
+        if step < warmup:
+            return args.lr * (step + 1) / warmup
+        return args.lr * 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
+
+    out.mkdir(parents=True, exist_ok=True)
+    log = (out / "log.jsonl").open("w")
+    rng = np.random.default_rng(args.seed)
+    best = None
+    step = 0
+    print(f"{cfg.architecture}: {count_parameters(model)} parameters, {steps_per_epoch} steps/epoch × {args.epochs}", file=sys.stderr)
+    for epoch in range(args.epochs):
+        model.train()
+        perm = rng.permutation(train_idx)
+        sums: dict[str, float] = {}
+        te = time.time()
+        for s in range(steps_per_epoch):
+            idx = np.sort(perm[s * args.batch : (s + 1) * args.batch])
+            image, speed, region, command, truth = batch_tensors(train_split, idx)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step)
+            loss, parts = total_loss(model(image, speed, region), truth, command, region, loss_cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            step += 1
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + v
+        train_parts = {k: v / steps_per_epoch for k, v in sums.items()}
+        val = metrics.summary(predict(model, val_split), val_split.waypoints, val_split.command, val_split.cities)
+        rec = {"epoch": epoch + 1, "seconds": round(time.time() - te, 1), "train": train_parts, "val_ade": val["ade"], "val_fde": val["fde"]}
+        log.write(json.dumps(rec) + "\n")
+        log.flush()
+        print(f"epoch {epoch + 1}/{args.epochs}: loss {train_parts['loss']:.3f} (bc {train_parts['bc']:.3f}) "
+              f"val ADE {val['ade']:.3f} FDE {val['fde']:.3f} [{rec['seconds']}s]", file=sys.stderr)
+        if best is None or val["ade"] < best[0]["ade"]:
+            best = (val, epoch + 1, {k: v.clone() for k, v in model.state_dict().items()})
+    log.close()
+
+    val, best_epoch, state = best
+    ckpt = {
+        "config": cfg.to_dict(),
+        "state_dict": state,
+        "vocabulary": region_map.vocabulary,
+        "region_map_hash": region_map.content_hash,
+        "seed": args.seed,
+        "train_data_sha256": train_split.sha256,
+        "train_frames": int(len(train_idx)),
+        "epoch": best_epoch,
+        "val": val,
+        "loss": asdict(loss_cfg),
+        "args": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
+        "seconds": round(time.time() - t0, 1),
+    }
+    torch.save(ckpt, out / "model.pt")
+    (out / "metrics.json").write_text(json.dumps({k: ckpt[k] for k in ("seed", "epoch", "val", "train_frames", "seconds", "train_data_sha256")}, indent=2))
+    print(f"saved {out / 'model.pt'} (best epoch {best_epoch}: val ADE {val['ade']:.3f} FDE {val['fde']:.3f}, {ckpt['seconds']}s)", file=sys.stderr)
+    return ckpt
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        train(args)
+    except (DataError, RegionMapError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

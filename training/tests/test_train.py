@@ -1,0 +1,143 @@
+"""A tiny training run on the synthetic set, and the trainer's refusals of bad inputs."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from anyd_train import synthetic  # noqa: E402
+from anyd_train.data import DataError, load_split  # noqa: E402
+from anyd_train.regions import RegionMap  # noqa: E402
+from anyd_train.train import load_checkpoint, main, parse_args, predict, train  # noqa: E402
+
+SIZE = ["32", "56"]
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    root = tmp_path_factory.mktemp("syn")
+    synthetic.write_region_map(root / "regions.json")
+    synthetic.write_benchmark(root / "bench", n_train=96, n_eval=32)
+    return root
+
+
+def run_args(bench, out, *extra):
+    return parse_args(["--data", str(bench / "bench"), "--regions", str(bench / "regions.json"), "--out", str(out),
+                       "--input-size", *SIZE, "--batch", "16", "--cache", "", *extra])
+
+
+def test_tiny_training_run_lowers_the_loss_and_beats_the_mean_trajectory(bench, tmp_path):
+    ckpt = train(run_args(bench, tmp_path / "run", "--model", "anyd", "--epochs", "6", "--lr", "0.02"))
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert len(log) == 6
+    assert log[-1]["train"]["bc"] < 0.6 * log[0]["train"]["bc"]
+    assert {"bc", "cmd_ct", "geo_ct", "loss"} <= set(log[0]["train"])
+
+    model, saved = load_checkpoint(tmp_path / "run")
+    assert saved["vocabulary"] == RegionMap.load(bench / "regions.json").vocabulary
+    val = load_split(bench / "bench", "val", RegionMap.load(bench / "regions.json"), (32, 56))
+    pred = predict(model, val)
+    truth = val.waypoints[np.arange(len(val)), val.command]
+    err = np.linalg.norm(pred[np.arange(len(val)), val.command] - truth, axis=-1).mean()
+    train_split = load_split(bench / "bench", "train", RegionMap.load(bench / "regions.json"), (32, 56))
+    mean = train_split.waypoints.mean(0)[val.command]
+    err_mean = np.linalg.norm(mean - truth, axis=-1).mean()
+    assert err < 0.8 * err_mean, (err, err_mean)
+    assert ckpt["val"]["ade"] == pytest.approx(min(r["val_ade"] for r in log))
+
+
+def test_same_seed_reproduces_the_run(bench, tmp_path):
+    a = train(run_args(bench, tmp_path / "a", "--model", "planner", "--epochs", "1", "--seed", "3"))
+    b = train(run_args(bench, tmp_path / "b", "--model", "planner", "--epochs", "1", "--seed", "3"))
+    assert a["val"]["ade"] == pytest.approx(b["val"]["ade"], abs=1e-5)
+
+
+def test_region_index_of_each_frame_comes_from_the_map(bench):
+    rmap = RegionMap.load(bench / "regions.json")
+    split = load_split(bench / "bench", "train", rmap, (32, 56))
+    manifest = [json.loads(line) for line in (bench / "bench" / "train" / "manifest.jsonl").read_text().splitlines()]
+    for rec, region in zip(manifest, split.region):
+        east = rec["lon"] > synthetic.CITIES[rec["city"]][1]
+        assert rmap.vocabulary[region] == f"{rec['city']}-{int(east)}"
+
+
+def _copy_split(bench, tmp_path, edit_manifest=None, edit_labels=None):
+    root = tmp_path / "bench"
+    for split in ("train", "val"):
+        src = bench / "bench" / split
+        dst = root / split
+        dst.mkdir(parents=True)
+        (dst / "AAA").symlink_to(src / "AAA")
+        (dst / "BBB").symlink_to(src / "BBB")
+        man = (src / "manifest.jsonl").read_text().splitlines()
+        lab = (src / "labels.jsonl").read_text().splitlines()
+        if split == "train":
+            man = edit_manifest(man) if edit_manifest else man
+            lab = edit_labels(lab) if edit_labels else lab
+        (dst / "manifest.jsonl").write_text("".join(line + "\n" for line in man))
+        (dst / "labels.jsonl").write_text("".join(line + "\n" for line in lab))
+    return root
+
+
+def _run_main(root, regions, tmp_path, capsys):
+    code = main(["--data", str(root), "--regions", str(regions), "--out", str(tmp_path / "out"),
+                 "--input-size", *SIZE, "--epochs", "1", "--cache", ""])
+    return code, capsys.readouterr().err
+
+
+def test_trainer_refuses_an_unknown_city(bench, tmp_path, capsys):
+    def rename(lines):
+        rec = json.loads(lines[2])
+        rec["city"] = "XYZ"
+        return lines[:2] + [json.dumps(rec)] + lines[3:]
+
+    root = _copy_split(bench, tmp_path, edit_manifest=rename)
+    code, err = _run_main(root, bench / "regions.json", tmp_path, capsys)
+    assert code == 2
+    assert "manifest.jsonl:3" in err and "city 'XYZ' is not in region map" in err and "AAA, BBB" in err
+
+
+def test_trainer_refuses_an_empty_split(bench, tmp_path, capsys):
+    root = _copy_split(bench, tmp_path, edit_manifest=lambda lines: [], edit_labels=lambda lines: [])
+    code, err = _run_main(root, bench / "regions.json", tmp_path, capsys)
+    assert code == 2 and "split 'train' is empty" in err
+
+
+def test_trainer_refuses_frames_without_labels(bench, tmp_path, capsys):
+    root = _copy_split(bench, tmp_path, edit_labels=lambda lines: lines[1:])
+    code, err = _run_main(root, bench / "regions.json", tmp_path, capsys)
+    assert code == 2 and "no label in" in err and "manifest.jsonl:1" in err
+
+
+def test_trainer_refuses_a_vocabulary_that_does_not_match_the_map(bench, tmp_path, capsys):
+    raw = json.loads((bench / "regions.json").read_text())
+    raw["vocabulary"] = raw["vocabulary"][:-1] + ["CCC-0"]
+    bad = tmp_path / "regions.json"
+    bad.write_text(json.dumps(raw))
+    code, err = _run_main(bench / "bench", bad, tmp_path, capsys)
+    assert code == 2
+    assert "region vocabulary does not match the map's regions" in err and "BBB-1" in err and "CCC-0" in err
+
+
+def test_trainer_refuses_a_map_of_another_schema(bench, tmp_path, capsys):
+    raw = json.loads((bench / "regions.json").read_text())
+    raw["schema"] = "anyd.regions/9"
+    bad = tmp_path / "regions.json"
+    bad.write_text(json.dumps(raw))
+    code, err = _run_main(bench / "bench", bad, tmp_path, capsys)
+    assert code == 2 and "schema is 'anyd.regions/9', expected 'anyd.regions/1'" in err
+
+
+def test_bad_waypoints_name_the_record(bench, tmp_path):
+    def truncate(lines):
+        rec = json.loads(lines[0])
+        rec["waypoints"]["left"] = rec["waypoints"]["left"][:4]
+        return [json.dumps(rec)] + lines[1:]
+
+    root = _copy_split(bench, tmp_path, edit_labels=truncate)
+    with pytest.raises(DataError, match=r"waypoints\['left'\] must be 5 finite"):
+        load_split(root, "train", RegionMap.load(bench / "regions.json"), (32, 56))

@@ -1,0 +1,127 @@
+"""The trainer's region-map reader: validation, nearest-centroid lookup with refinements, and
+agreement with `anyd regions lookup` on the committed map."""
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from anyd_train import synthetic  # noqa: E402
+from anyd_train.regions import RegionMap, RegionMapError, city_level_map  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture()
+def raw(tmp_path):
+    return synthetic.write_region_map(tmp_path / "regions.json")
+
+
+def test_nearest_centroid_in_the_city(raw):
+    m = RegionMap(raw)
+    lat, lon, _ = synthetic.CITIES["AAA"]
+    assert m.vocabulary[m.region_of("AAA", lat, lon - 0.01)] == "AAA-0"
+    assert m.vocabulary[m.region_of("AAA", lat, lon + 0.01)] == "AAA-1"
+    assert m.vocabulary[m.lookup(lat + 0.01, lon + 0.02)] == "AAA-1"
+    assert m.lookup(lat, lon + 1.0) is None  # outside every extent
+    assert m.lookup(float("nan"), lon) is None
+
+
+def test_unknown_position_uses_the_region_nearest_the_city_origin(raw):
+    raw["cities"][1]["regions"][1]["centroid"]["lon"] -= 0.02  # BBB-1 is now nearer the origin
+    m = RegionMap(raw)
+    assert m.vocabulary[m.region_of("BBB", None, None)] == "BBB-1"
+    assert m.city_region("BBB") == m.index["BBB-1"]
+
+
+def test_lookup_descends_into_refinements(raw):
+    lat, lon, _ = synthetic.CITIES["AAA"]
+    city = raw["cities"][0]
+    city["regions"] += [
+        {"id": "AAA-1.0", "parent": "AAA-1", "centroid": {"lat": lat + 0.01, "lon": lon + 0.025}, "points": 1},
+        {"id": "AAA-1.1", "parent": "AAA-1", "centroid": {"lat": lat - 0.01, "lon": lon + 0.025}, "points": 1},
+    ]
+    raw["vocabulary"] += ["AAA-1.0", "AAA-1.1"]
+    m = RegionMap(raw)
+    assert m.vocabulary[m.region_of("AAA", lat + 0.005, lon + 0.02)] == "AAA-1.0"
+    assert m.vocabulary[m.region_of("AAA", lat - 0.005, lon + 0.02)] == "AAA-1.1"
+    # a child that is nearer than its parent's sibling is only reachable through its parent
+    assert m.vocabulary[m.region_of("AAA", lat, lon - 0.02)] == "AAA-0"
+
+
+def test_retired_ids_keep_their_vocabulary_slot(raw):
+    raw["vocabulary"].append("AAA-2")
+    with pytest.raises(RegionMapError, match="neither a region nor retired: \\['AAA-2'\\]"):
+        RegionMap(raw)
+    raw["cities"][0]["retired"] = ["AAA-2"]
+    m = RegionMap(raw)
+    assert len(m) == 5 and m.index["AAA-2"] == 4
+
+
+def test_projection_is_the_conventions_equirectangular(raw):
+    city = RegionMap(raw).city("AAA")
+    x, y = city.project(city.origin_lat + 0.01, city.origin_lon + 0.01)
+    r = 6_371_008.8
+    assert y == pytest.approx(r * math.radians(0.01))
+    assert x == pytest.approx(r * math.radians(0.01) * math.cos(math.radians(city.origin_lat)))
+
+
+def test_checkpoint_vocabulary_mismatch_names_the_first_difference(raw):
+    m = RegionMap(raw, "regions.json")
+    with pytest.raises(RegionMapError, match=r"first difference at index 2: 'BBB-1' vs 'BBB-0'"):
+        m.check_vocabulary(["AAA-0", "AAA-1", "BBB-1", "BBB-0"], "checkpoint x")
+
+
+def test_city_level_map_has_one_region_per_city(raw):
+    cities = RegionMap(city_level_map(RegionMap(raw)))
+    assert cities.vocabulary == ["AAA-0", "BBB-0"]
+    lat, lon, _ = synthetic.CITIES["BBB"]
+    assert cities.region_of("BBB", lat, lon + 0.04) == 1
+
+
+def _anyd_binary():
+    for p in (REPO / "target" / "debug" / "anyd", REPO / "target" / "release" / "anyd"):
+        if p.is_file():
+            return p
+    return None
+
+
+def test_lookup_agrees_with_the_anyd_cli_on_the_committed_map():
+    map_path = REPO / "data" / "regions.json"
+    if not map_path.is_file():
+        pytest.skip("data/regions.json is not built yet (anyd regions build --out data/regions.json)")
+    exe = _anyd_binary()
+    if exe is None:
+        pytest.skip("the anyd binary is not built (cargo build -p anyd)")
+    m = RegionMap.load(map_path)
+    rng = np.random.default_rng(0)
+    points = []
+    for city in m.cities.values():
+        points += [(r.lat, r.lon) for r in city.regions]
+        points += [(rng.uniform(city.south, city.north), rng.uniform(city.west, city.east)) for _ in range(8)]
+    checked = 0
+    for lat, lon in points:
+        proc = subprocess.run([str(exe), "regions", "lookup", "--map", str(map_path), "--json", repr(lat), repr(lon)],
+                              capture_output=True, text=True, timeout=60)
+        if "not built yet" in proc.stderr:
+            pytest.skip(f"`anyd regions lookup` is not implemented in {exe}: {proc.stderr.strip()}")
+        mine = m.lookup(lat, lon)
+        if mine is None:
+            # outside every city: the CLI must not name a region either
+            assert proc.returncode != 0 or json.loads(proc.stdout).get("region") in (None, ""), proc.stdout
+            continue
+        assert proc.returncode == 0, f"anyd regions lookup {lat} {lon} failed: {proc.stderr}"
+        out = json.loads(proc.stdout)
+        theirs = out.get("region")
+        if isinstance(theirs, dict):
+            theirs = theirs.get("id")
+        assert theirs == m.vocabulary[mine], (lat, lon, out)
+        checked += 1
+    assert checked >= len(m.cities)
