@@ -7,6 +7,7 @@
 //! [`project`] (lat/lon → local metres) → [`cluster`] (per-city K-means) →
 //! [`map`] (the `anyd.regions/1` file, stable ids) → [`lookup`] → [`export`] (GeoJSON, PNG).
 
+pub mod city;
 pub mod cluster;
 pub mod export;
 pub mod fetch;
