@@ -1,0 +1,383 @@
+//! The ensemble on real ONNX models (tiny fixtures from tests/fixtures/make_models.py) run by a real
+//! ONNX Runtime, checked against values computed independently in numpy and by Python onnxruntime.
+
+mod common;
+
+use std::path::PathBuf;
+
+use anyd_pseudolabel::{BranchStats, Ensemble, FrameInput, ModelError};
+use common::*;
+
+fn check_stats(what: &str, got: &BranchStats, want: &serde_json::Value) {
+    let mean: Vec<f32> = got.mean.iter().flatten().copied().collect();
+    let want_mean: Vec<f64> = want["mean"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|p| p.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    assert_close(
+        &format!("{what} mean"),
+        &mean,
+        &serde_json::json!(want_mean),
+        1e-4,
+    );
+    assert_close(
+        &format!("{what} variance"),
+        &got.variance,
+        &want["variance"],
+        1e-4,
+    );
+    assert_close(
+        &format!("{what} score"),
+        &[got.score],
+        &serde_json::json!([want["score"]]),
+        1e-4,
+    );
+    assert_close(
+        &format!("{what} max"),
+        &[got.max_variance],
+        &serde_json::json!([want["max_variance"]]),
+        1e-4,
+    );
+}
+
+fn inputs(e: &serde_json::Value) -> Vec<FrameInput> {
+    let px = e["pixels"].as_array().unwrap();
+    (0..px.len())
+        .map(|i| FrameInput {
+            pixels: px[i]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap() as f32)
+                .collect(),
+            speed: e["speed"][i].as_f64().unwrap() as f32,
+            region: e["region"][i].as_i64().unwrap(),
+        })
+        .collect()
+}
+
+#[test]
+fn ensemble_statistics_match_numpy() {
+    let e = expected();
+    let ensemble = Ensemble::load(&seeds()).unwrap();
+    assert_eq!(ensemble.spec().branches, 3);
+    assert_eq!(ensemble.spec().input_size, (16, 24));
+    assert_eq!(
+        ensemble.spec().vocabulary,
+        ["MIA-0", "MIA-1", "PIT-0", "PIT-1"]
+    );
+    let stats = ensemble.predict(&inputs(&e)).unwrap();
+    assert_eq!(stats.len(), 6);
+    for (i, frame) in stats.iter().enumerate() {
+        for b in 0..3 {
+            check_stats(
+                &format!("frame {i} branch {b}"),
+                &frame.branches[b],
+                &e["stats"][i][b],
+            );
+        }
+        // Different seeds really disagree: the score is a real, non-zero variance.
+        assert!(frame.branches[1].score > 1e-3);
+    }
+}
+
+#[test]
+fn one_branch_models_run_all_three_commands() {
+    let e = expected();
+    let paths: Vec<PathBuf> = (0..3)
+        .map(|s| model(&format!("onebranch-seed{s}")))
+        .collect();
+    let ensemble = Ensemble::load(&paths).unwrap();
+    assert_eq!(ensemble.spec().branches, 1);
+    let stats = ensemble.predict(&inputs(&e)).unwrap();
+    for (i, frame) in stats.iter().enumerate() {
+        for b in 0..3 {
+            check_stats(
+                &format!("frame {i} branch {b}"),
+                &frame.branches[b],
+                &e["onebranch_stats"][i][b],
+            );
+        }
+        assert_ne!(
+            frame.branches[0].mean, frame.branches[2].mean,
+            "the command input must matter"
+        );
+    }
+}
+
+#[test]
+fn uniform_images_of_any_size_give_known_labels() {
+    let e = expected();
+    let ensemble = Ensemble::load(&seeds()).unwrap();
+    for case in e["uniform"].as_array().unwrap() {
+        let rgb: Vec<u8> = case["rgb"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as u8)
+            .collect();
+        for (w, h) in [(24, 16), (640, 360), (7, 5)] {
+            let img = image::RgbImage::from_pixel(w, h, image::Rgb([rgb[0], rgb[1], rgb[2]]));
+            let pixels = ensemble.preprocess(&image::DynamicImage::ImageRgb8(img));
+            let input = FrameInput {
+                pixels,
+                speed: case["speed"].as_f64().unwrap() as f32,
+                region: case["region"].as_i64().unwrap(),
+            };
+            let stats = ensemble.predict(&[input]).unwrap();
+            for b in 0..3 {
+                check_stats(
+                    &format!("{rgb:?} at {w}x{h} branch {b}"),
+                    &stats[0].branches[b],
+                    &case["stats"][b],
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn output_matches_python_onnxruntime() {
+    let e = expected();
+    let ensemble = Ensemble::load(&seeds()).unwrap();
+    // Real decoded images, not just the fixture tensors: a gradient and a noise pattern at odd sizes.
+    let mut frames = inputs(&e);
+    let grad = image::RgbImage::from_fn(97, 61, |x, y| {
+        image::Rgb([(x * 2) as u8, (y * 4) as u8, ((x + y) % 256) as u8])
+    });
+    frames.push(FrameInput {
+        pixels: ensemble.preprocess(&grad.into()),
+        speed: 4.0,
+        region: 3,
+    });
+    let (h, w) = ensemble.spec().input_size;
+    let dir = tempfile::tempdir().unwrap();
+    let pixels: Vec<u8> = frames
+        .iter()
+        .flat_map(|f| f.pixels.iter().flat_map(|v| v.to_le_bytes()))
+        .collect();
+    std::fs::write(dir.path().join("pixels.f32"), pixels).unwrap();
+    std::fs::write(
+        dir.path().join("speed.f32"),
+        frames
+            .iter()
+            .flat_map(|f| f.speed.to_le_bytes())
+            .collect::<Vec<u8>>(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("region.i64"),
+        frames
+            .iter()
+            .flat_map(|f| f.region.to_le_bytes())
+            .collect::<Vec<u8>>(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("shape.json"),
+        format!("[{}, 3, {h}, {w}]", frames.len()),
+    )
+    .unwrap();
+
+    for paths in [
+        seeds(),
+        (0..3)
+            .map(|s| model(&format!("onebranch-seed{s}")))
+            .collect::<Vec<_>>(),
+    ] {
+        let ensemble = Ensemble::load(&paths).unwrap();
+        let out = std::process::Command::new(python())
+            .arg(fixtures().join("ort_reference.py"))
+            .arg(dir.path())
+            .args(&paths)
+            .output()
+            .expect("running the Python reference (scripts/setup.sh makes .venv)");
+        assert!(
+            out.status.success(),
+            "python: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let reference: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let flat: Vec<f32> = frames
+            .iter()
+            .flat_map(|f| f.pixels.iter().copied())
+            .collect();
+        let speed: Vec<f32> = frames.iter().map(|f| f.speed).collect();
+        let region: Vec<i64> = frames.iter().map(|f| f.region).collect();
+        let ours = ensemble.member_outputs(&flat, &speed, &region).unwrap();
+        let mut max_diff = 0f64;
+        for (m, member) in ours.iter().enumerate() {
+            let theirs = reference["members"][m].as_array().unwrap();
+            assert_eq!(member.len(), theirs.len());
+            for (a, b) in member.iter().zip(theirs) {
+                max_diff = max_diff.max((*a as f64 - b.as_f64().unwrap()).abs());
+            }
+        }
+        assert!(
+            max_diff <= 1e-4,
+            "max abs diff vs Python onnxruntime: {max_diff} m"
+        );
+    }
+}
+
+fn load_err(names: &[&str]) -> String {
+    let paths: Vec<PathBuf> = names.iter().map(|n| model(n)).collect();
+    match Ensemble::load(&paths) {
+        Ok(_) => panic!("{names:?} should be refused"),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn mismatched_members_are_refused_with_the_model_and_the_difference() {
+    let msg = load_err(&["seed0", "seed1", "vocab-other"]);
+    assert!(
+        msg.contains("vocab-other.onnx")
+            && msg.contains("region vocabulary")
+            && msg.contains("SFO-0"),
+        "{msg}"
+    );
+    let msg = load_err(&["seed0", "vocab-longer", "seed2"]);
+    assert!(
+        msg.contains("vocab-longer.onnx") && msg.contains("5 region ids instead of 4"),
+        "{msg}"
+    );
+    let msg = load_err(&["seed0", "seed1", "size-other"]);
+    assert!(
+        msg.contains("size-other.onnx")
+            && msg.contains("input size")
+            && msg.contains("[20, 24] instead of [16, 24]"),
+        "{msg}"
+    );
+    let msg = load_err(&["seed0", "shape-other", "seed2"]);
+    assert!(
+        msg.contains("shape-other.onnx") && msg.contains("[N,3,4,2] instead of [N,3,5,2]"),
+        "{msg}"
+    );
+    let msg = load_err(&["seed0", "onebranch-seed1", "seed2"]);
+    assert!(
+        msg.contains("onebranch-seed1.onnx") && msg.contains("output shape"),
+        "{msg}"
+    );
+    let msg = load_err(&["seed0", "no-metadata"]);
+    assert!(
+        msg.contains("no-metadata.onnx")
+            && msg.contains("anyd.region_vocabulary")
+            && msg.contains("missing"),
+        "{msg}"
+    );
+    let msg = load_err(&["seed0", "not-a-model"]);
+    assert!(
+        msg.contains("not-a-model.onnx") && msg.contains("loading model"),
+        "{msg}"
+    );
+    let msg = load_err(&["seed0", "missing-file"]);
+    assert!(
+        msg.contains("missing-file.onnx") && msg.contains("reading model"),
+        "{msg}"
+    );
+    let msg = load_err(&["seed0", "seed0", "seed1"]);
+    assert!(msg.contains("same model"), "{msg}");
+    let msg = load_err(&["seed0"]);
+    assert!(msg.contains("at least two members"), "{msg}");
+    // A whole ensemble with the wrong waypoint count is refused too, not just a disagreeing member.
+    let err = Ensemble::load(&[model("shape-other"), model("shape-other")]);
+    assert!(err.is_err());
+}
+
+#[test]
+fn vocabulary_is_checked_against_the_region_map() {
+    let ensemble = Ensemble::load(&seeds()).unwrap();
+    ensemble
+        .check_vocabulary(&region_map("regions.json"))
+        .unwrap();
+    let err = ensemble
+        .check_vocabulary(&region_map("regions-other.json"))
+        .unwrap_err();
+    assert!(matches!(err, ModelError::Vocabulary { .. }));
+    let msg = err.to_string();
+    assert!(
+        msg.contains("seed0.onnx") && msg.contains("index 2 is \"PIT-0\" instead of \"MIA-2\""),
+        "{msg}"
+    );
+}
+
+#[test]
+fn directories_and_ensemble_files_name_the_same_members() {
+    let from_toml = Ensemble::from_toml(&models().join("ensemble.toml")).unwrap();
+    let from_dir = Ensemble::from_dir(&models()).unwrap();
+    let from_files = Ensemble::load(&seeds()).unwrap();
+    assert_eq!(
+        from_toml.spec().model_hashes(),
+        from_files.spec().model_hashes()
+    );
+    assert_eq!(
+        from_dir.spec().model_hashes(),
+        from_files.spec().model_hashes()
+    );
+    let hashes = from_files.spec().model_hashes();
+    assert!(hashes
+        .iter()
+        .all(|h| h.starts_with("sha256:") && h.len() == 71));
+    assert_ne!(hashes[0], hashes[1]);
+}
+
+#[test]
+fn bad_inputs_are_errors_not_panics() {
+    let ensemble = Ensemble::load(&seeds()).unwrap();
+    let n = ensemble.spec().pixels_per_frame();
+    let err = ensemble
+        .predict(&[FrameInput {
+            pixels: vec![0.0; n - 1],
+            speed: 1.0,
+            region: 0,
+        }])
+        .unwrap_err();
+    assert!(err.to_string().contains("pixel values"), "{err}");
+    let err = ensemble
+        .predict(&[FrameInput {
+            pixels: vec![0.0; n],
+            speed: 1.0,
+            region: 4,
+        }])
+        .unwrap_err();
+    assert!(err.to_string().contains("region index 4"), "{err}");
+    let err = ensemble
+        .predict(&[FrameInput {
+            pixels: vec![0.0; n],
+            speed: f32::NAN,
+            region: 0,
+        }])
+        .unwrap_err();
+    assert!(err.to_string().contains("speed"), "{err}");
+    assert!(ensemble.predict(&[]).unwrap().is_empty());
+}
+
+#[test]
+fn ensemble_is_shareable_across_threads() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<Ensemble>();
+    let ensemble = std::sync::Arc::new(Ensemble::load(&seeds()).unwrap());
+    let n = ensemble.spec().pixels_per_frame();
+    let handles: Vec<_> = (0..4)
+        .map(|i| {
+            let e = ensemble.clone();
+            std::thread::spawn(move || {
+                e.predict(&[FrameInput {
+                    pixels: vec![0.5; n],
+                    speed: i as f32,
+                    region: 1,
+                }])
+                .unwrap()
+            })
+        })
+        .collect();
+    let results: Vec<_> = handles.into_iter().map(|h| h.join().unwrap()).collect();
+    // Same image, different speeds: different labels, each computed without interference.
+    assert_ne!(
+        results[0][0].branches[1].mean,
+        results[3][0].branches[1].mean
+    );
+}
