@@ -1,0 +1,300 @@
+//! [`ServeConfig`]: every setting of `anyd serve`, from defaults, a TOML file, `ANYD_*` environment
+//! variables and flags (later ones win), and [`ConfigArgs`], the command line that mirrors it.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use clap::{Args, ValueEnum};
+use serde::{Deserialize, Serialize};
+
+/// Log line format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    /// Human-readable lines.
+    #[default]
+    Text,
+    /// One JSON object per line, for log collectors.
+    Json,
+}
+
+/// The service's whole configuration. Every field has a default, so `ServeConfig::default()`
+/// serves the embedded default data on 127.0.0.1:8080.
+///
+/// ```
+/// let config = anyd::server::ServeConfig::from_toml_str("listen = \"127.0.0.1:0\"\nmax_batch = 8").unwrap();
+/// assert_eq!(config.max_batch, 8);
+/// assert_eq!(config.max_image_bytes, 8 << 20);
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServeConfig {
+    /// Address to listen on.
+    pub listen: SocketAddr,
+    /// Region map (`regions.json`).
+    pub map: PathBuf,
+    /// Models: a directory holding `ensemble.toml`, an `ensemble.toml`, or `.onnx` member files.
+    pub models: Vec<PathBuf>,
+    /// ONNX Runtime shared library; `None` uses `ORT_DYLIB_PATH`.
+    pub ort_library: Option<PathBuf>,
+    /// Most frames in one ONNX Runtime call.
+    pub max_batch: usize,
+    /// How long the first frame of a batch waits for company, milliseconds.
+    pub max_wait_ms: u64,
+    /// Frames waiting for inference before new ones are refused with 503.
+    pub queue: usize,
+    /// Longest time one request may take, seconds.
+    pub request_timeout_s: f64,
+    /// Largest request body, bytes.
+    pub max_body_bytes: usize,
+    /// Largest decoded image, bytes (over it: 413).
+    pub max_image_bytes: usize,
+    /// Most points in one `POST /v1/regions/lookup`.
+    pub max_lookup_batch: usize,
+    /// Most frames in one `POST /v1/waypoints/batch`.
+    pub max_frames_per_request: usize,
+    /// A prediction passes the pseudo-label filter when its branch's largest per-waypoint
+    /// ensemble variance (m²) is at most this (the pseudo-labeller's `--max-variance`).
+    pub filter_max_variance: f32,
+    /// Bearer token for `/v1/admin/*`; without one the admin routes are off (404).
+    pub admin_token: Option<String>,
+    /// Tile URL template for the map page (e.g. `https://tile.example/{z}/{x}/{y}.png`); none: plain background.
+    pub tile_url: Option<String>,
+    /// Log line format.
+    pub log_format: LogFormat,
+    /// Adds `GET /bench/constant` (a constant answer: the benchmark's bare-axum peer).
+    pub bench_constant_route: bool,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        let data = anyd_regions::default_data_dir();
+        Self {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            map: data.join("regions.json"),
+            models: vec![data.join("models")],
+            ort_library: None,
+            max_batch: 32,
+            max_wait_ms: 2,
+            queue: 1024,
+            request_timeout_s: 30.0,
+            max_body_bytes: 32 << 20,
+            max_image_bytes: 8 << 20,
+            max_lookup_batch: 100_000,
+            max_frames_per_request: 64,
+            filter_max_variance: 0.5,
+            admin_token: None,
+            tile_url: None,
+            log_format: LogFormat::Text,
+            bench_constant_route: false,
+        }
+    }
+}
+
+/// A configuration that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("reading config file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config file {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config field `{field}`: {message}")]
+    Invalid {
+        field: &'static str,
+        message: String,
+    },
+}
+
+impl ServeConfig {
+    /// Parses a TOML document; absent fields keep their defaults, unknown ones are an error.
+    pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
+        let config: Self = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: PathBuf::from("<string>"),
+            message: e.to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reads a TOML file (see [`ServeConfig::from_toml_str`]).
+    pub fn from_toml_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        let config: Self = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks the ranges that the types cannot express.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |field, message: &str| {
+            Err(ConfigError::Invalid {
+                field,
+                message: message.to_owned(),
+            })
+        };
+        if self.max_batch == 0 {
+            return invalid("max_batch", "must be at least 1");
+        }
+        if self.queue == 0 {
+            return invalid("queue", "must be at least 1");
+        }
+        if !(self.request_timeout_s.is_finite() && self.request_timeout_s > 0.0) {
+            return invalid("request_timeout_s", "must be a positive number of seconds");
+        }
+        if self.max_lookup_batch == 0 {
+            return invalid("max_lookup_batch", "must be at least 1");
+        }
+        if self.max_frames_per_request == 0 {
+            return invalid("max_frames_per_request", "must be at least 1");
+        }
+        if self.max_image_bytes == 0 || self.max_body_bytes == 0 {
+            return invalid("max_body_bytes", "limits must be at least 1 byte");
+        }
+        if !(self.filter_max_variance.is_finite() && self.filter_max_variance >= 0.0) {
+            return invalid("filter_max_variance", "must be a finite number >= 0");
+        }
+        if self
+            .admin_token
+            .as_deref()
+            .is_some_and(|t| t.trim().is_empty())
+        {
+            return invalid(
+                "admin_token",
+                "must not be empty (leave it out to turn admin off)",
+            );
+        }
+        if self.models.is_empty() {
+            return invalid("models", "needs at least one path");
+        }
+        Ok(())
+    }
+}
+
+/// The command line of `anyd serve`: one flag per [`ServeConfig`] field, each also read from an
+/// `ANYD_*` environment variable. Precedence: flag > environment > `--config` file > default.
+#[derive(Debug, Clone, Default, Args)]
+pub struct ConfigArgs {
+    /// TOML file with any of the fields below (snake_case names, e.g. `max_batch = 16`).
+    #[arg(long, env = "ANYD_CONFIG", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Address to listen on [default: 127.0.0.1:8080].
+    #[arg(long, env = "ANYD_LISTEN", value_name = "ADDR")]
+    pub listen: Option<SocketAddr>,
+    /// Region map file (regions.json) [default: data/regions.json].
+    #[arg(long, env = "ANYD_MAP", value_name = "FILE")]
+    pub map: Option<PathBuf>,
+    /// Models: a directory with ensemble.toml, an ensemble.toml, or .onnx files (repeatable; comma-separated in the env) [default: data/models].
+    #[arg(long, env = "ANYD_MODELS", value_name = "PATH", value_delimiter = ',')]
+    pub models: Option<Vec<PathBuf>>,
+    /// ONNX Runtime shared library (libonnxruntime.so) [default: $ORT_DYLIB_PATH].
+    #[arg(long, env = "ANYD_ORT_LIBRARY", value_name = "FILE")]
+    pub ort_library: Option<PathBuf>,
+    /// Most frames in one ONNX Runtime call [default: 32].
+    #[arg(long, env = "ANYD_MAX_BATCH", value_name = "N")]
+    pub max_batch: Option<usize>,
+    /// Milliseconds the first frame of a batch waits for more frames [default: 2].
+    #[arg(long, env = "ANYD_MAX_WAIT_MS", value_name = "MS")]
+    pub max_wait_ms: Option<u64>,
+    /// Frames queued for inference before new requests get 503 [default: 1024].
+    #[arg(long, env = "ANYD_QUEUE", value_name = "N")]
+    pub queue: Option<usize>,
+    /// Longest time one request may take, seconds (then 503) [default: 30].
+    #[arg(long, env = "ANYD_REQUEST_TIMEOUT_S", value_name = "SECONDS")]
+    pub request_timeout_s: Option<f64>,
+    /// Largest request body in bytes (then 413) [default: 33554432].
+    #[arg(long, env = "ANYD_MAX_BODY_BYTES", value_name = "BYTES")]
+    pub max_body_bytes: Option<usize>,
+    /// Largest image in bytes (then 413) [default: 8388608].
+    #[arg(long, env = "ANYD_MAX_IMAGE_BYTES", value_name = "BYTES")]
+    pub max_image_bytes: Option<usize>,
+    /// Most points in one POST /v1/regions/lookup (then 413) [default: 100000].
+    #[arg(long, env = "ANYD_MAX_LOOKUP_BATCH", value_name = "N")]
+    pub max_lookup_batch: Option<usize>,
+    /// Most frames in one POST /v1/waypoints/batch (then 413) [default: 64].
+    #[arg(long, env = "ANYD_MAX_FRAMES_PER_REQUEST", value_name = "N")]
+    pub max_frames_per_request: Option<usize>,
+    /// Pseudo-label filter: a branch passes when its largest waypoint variance (m²) is at most this [default: 0.5].
+    #[arg(long, env = "ANYD_FILTER_MAX_VARIANCE", value_name = "M2")]
+    pub filter_max_variance: Option<f32>,
+    /// Bearer token for /v1/admin/* (reload); unset: admin routes are off.
+    #[arg(
+        long,
+        env = "ANYD_ADMIN_TOKEN",
+        value_name = "TOKEN",
+        hide_env_values = true
+    )]
+    pub admin_token: Option<String>,
+    /// Tile URL template for the map page, e.g. https://tile.example/{z}/{x}/{y}.png; unset: plain background.
+    #[arg(long, env = "ANYD_TILE_URL", value_name = "URL")]
+    pub tile_url: Option<String>,
+    /// Log format [default: text].
+    #[arg(long, env = "ANYD_LOG_FORMAT", value_name = "FORMAT")]
+    pub log_format: Option<LogFormat>,
+    /// Benchmark only: add GET /bench/constant, a route that answers a constant.
+    #[arg(long, hide = true)]
+    pub bench_constant_route: bool,
+}
+
+impl ConfigArgs {
+    /// Resolves the final configuration: defaults, then the `--config` file, then flags/env.
+    ///
+    /// ```
+    /// use clap::Parser;
+    /// #[derive(Parser)]
+    /// struct Cli {
+    ///     #[command(flatten)]
+    ///     config: anyd::server::ConfigArgs,
+    /// }
+    /// let cli = Cli::parse_from(["anyd", "--max-batch", "4", "--listen", "127.0.0.1:0"]);
+    /// let config = cli.config.resolve().unwrap();
+    /// assert_eq!(config.max_batch, 4);
+    /// assert_eq!(config.max_lookup_batch, 100_000);
+    /// ```
+    pub fn resolve(&self) -> Result<ServeConfig, ConfigError> {
+        let mut c = match &self.config {
+            Some(path) => ServeConfig::from_toml_file(path)?,
+            None => ServeConfig::default(),
+        };
+        macro_rules! over {
+            ($($field:ident),*) => {$(
+                if let Some(v) = &self.$field { c.$field = v.clone(); }
+            )*};
+        }
+        over!(
+            listen,
+            map,
+            models,
+            max_batch,
+            max_wait_ms,
+            queue,
+            request_timeout_s,
+            max_body_bytes,
+            max_image_bytes,
+            max_lookup_batch,
+            max_frames_per_request,
+            filter_max_variance,
+            log_format
+        );
+        if let Some(v) = &self.ort_library {
+            c.ort_library = Some(v.clone());
+        }
+        if let Some(v) = &self.admin_token {
+            c.admin_token = Some(v.clone());
+        }
+        if let Some(v) = &self.tile_url {
+            c.tile_url = Some(v.clone());
+        }
+        c.bench_constant_route |= self.bench_constant_route;
+        c.validate()?;
+        Ok(c)
+    }
+}

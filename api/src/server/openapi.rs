@@ -1,0 +1,245 @@
+//! The OpenAPI 3.1 document served at `/openapi.json`, built in code next to the handlers it
+//! describes (`api/tests/openapi.rs` requests every path and method it lists and checks the
+//! answers' status codes and content types against it).
+
+use serde_json::{json, Value};
+
+use super::config::ServeConfig;
+
+fn problem(description: &str) -> Value {
+    json!({
+        "description": description,
+        "content": { "application/problem+json": { "schema": { "$ref": "#/components/schemas/Problem" } } }
+    })
+}
+
+fn ok_json(description: &str, schema: Value) -> Value {
+    json!({ "description": description, "content": { "application/json": { "schema": schema } } })
+}
+
+fn num_param(name: &str, description: &str, required: bool, min: f64, max: f64) -> Value {
+    json!({
+        "name": name, "in": "query", "required": required, "description": description,
+        "schema": { "type": "number", "minimum": min, "maximum": max }
+    })
+}
+
+/// The document for a configuration (limits and the admin route depend on it).
+///
+/// ```
+/// let doc = anyd::server::openapi_document(&anyd::server::ServeConfig::default());
+/// assert_eq!(doc["openapi"], "3.1.0");
+/// assert!(doc["paths"]["/v1/region"]["get"].is_object());
+/// // Without an admin token the admin routes are off, and not documented.
+/// assert!(doc["paths"].get("/v1/admin/reload").is_none());
+/// ```
+pub fn openapi_document(config: &ServeConfig) -> Value {
+    let within = num_param(
+        "within_m",
+        "Outside every city, use the nearest city whose extent is within this many metres.",
+        false,
+        0.0,
+        20_037_508.0,
+    );
+    let frame_props = json!({
+        "image": { "type": "string", "contentEncoding": "base64", "description": format!("JPEG or PNG bytes, base64; at most {} bytes decoded.", config.max_image_bytes) },
+        "speed": { "type": "number", "minimum": 0, "maximum": 100, "description": "Ego speed, m/s." },
+        "command": { "type": "string", "enum": ["left", "forward", "right"] },
+        "lat": { "type": "number", "minimum": -90, "maximum": 90 },
+        "lon": { "type": "number", "minimum": -180, "maximum": 180 },
+        "within_m": { "type": "number", "minimum": 0 },
+        "region": { "type": "string", "description": "Region id (e.g. MIA-1) instead of lat/lon." }
+    });
+    let mut paths = json!({
+        "/healthz": { "get": {
+            "summary": "Liveness", "operationId": "healthz",
+            "responses": { "200": ok_json("The process answers.", json!({"type": "object", "properties": {"status": {"const": "ok"}}})) }
+        }},
+        "/readyz": { "get": {
+            "summary": "Readiness: map and models loaded", "operationId": "readyz",
+            "responses": {
+                "200": ok_json("Map and models are loaded.", json!({"$ref": "#/components/schemas/Readiness"})),
+                "503": ok_json("Something is missing; `map.error` / `models.error` say what.", json!({"$ref": "#/components/schemas/Readiness"}))
+            }
+        }},
+        "/metrics": { "get": {
+            "summary": "Prometheus metrics", "operationId": "metrics",
+            "responses": { "200": { "description": "Text exposition format 0.0.4.", "content": { "text/plain": { "schema": { "type": "string" } } } } }
+        }},
+        "/openapi.json": { "get": {
+            "summary": "This document", "operationId": "openapi",
+            "responses": { "200": ok_json("OpenAPI 3.1.", json!({"type": "object"})) }
+        }},
+        "/": { "get": {
+            "summary": "Map page", "operationId": "page",
+            "responses": { "200": { "description": "The HTML map page.", "content": { "text/html": { "schema": { "type": "string" } } } } }
+        }},
+        "/assets/{file}": { "get": {
+            "summary": "Map page assets", "operationId": "asset",
+            "parameters": [{ "name": "file", "in": "path", "required": true, "schema": { "type": "string", "enum": ["app.js", "style.css", "leaflet.js", "leaflet.css", "config.json"] } }],
+            "responses": {
+                "200": { "description": "The asset.", "content": { "text/javascript": {"schema": {"type": "string"}}, "text/css": {"schema": {"type": "string"}}, "application/json": {"schema": {"type": "object"}} } },
+                "404": problem("No such asset.")
+            }
+        }},
+        "/v1/region": { "get": {
+            "summary": "Region of a point", "operationId": "region",
+            "parameters": [
+                num_param("lat", "Latitude, degrees.", true, -90.0, 90.0),
+                num_param("lon", "Longitude, degrees.", true, -180.0, 180.0),
+                within
+            ],
+            "responses": {
+                "200": ok_json("The point's region.", json!({"$ref": "#/components/schemas/RegionOfPoint"})),
+                "400": problem("lat/lon missing, not numbers, NaN or out of range; within_m invalid."),
+                "404": problem("The point is outside every city (and none is within within_m)."),
+                "503": problem("No region map is loaded.")
+            }
+        }},
+        "/v1/regions": { "get": {
+            "summary": "The region map: cities, K, region ids, vocabulary, version", "operationId": "regions",
+            "responses": {
+                "200": ok_json("The map.", json!({"$ref": "#/components/schemas/RegionMapSummary"})),
+                "503": problem("No region map is loaded.")
+            }
+        }},
+        "/v1/regions/lookup": { "post": {
+            "summary": "Region of many points, answers in input order", "operationId": "lookupBatch",
+            "parameters": [ num_param("within_m", "As for /v1/region.", false, 0.0, 20_037_508.0) ],
+            "requestBody": { "required": true, "content": { "application/json": { "schema": { "oneOf": [
+                { "type": "array", "maxItems": config.max_lookup_batch, "items": { "type": "object", "required": ["lat", "lon"], "properties": {
+                    "lat": {"type": "number", "minimum": -90, "maximum": 90}, "lon": {"type": "number", "minimum": -180, "maximum": 180} } } },
+                { "type": "object", "description": "GeoJSON FeatureCollection of Point features (coordinates [lon, lat]).", "required": ["type", "features"],
+                  "properties": { "type": {"const": "FeatureCollection"}, "features": {"type": "array", "maxItems": config.max_lookup_batch} } }
+            ] } } } },
+            "responses": {
+                "200": ok_json("One result per point; null outside every city.", json!({"type": "object", "required": ["map_version", "count", "results"], "properties": {
+                    "map_version": {"type": "string"}, "count": {"type": "integer"},
+                    "results": {"type": "array", "items": {"oneOf": [{"$ref": "#/components/schemas/RegionAnswer"}, {"type": "null"}]}} }})),
+                "400": problem("Body is not JSON, or a point's coordinates are out of range."),
+                "413": problem(&format!("More than {} points, or a body over {} bytes.", config.max_lookup_batch, config.max_body_bytes)),
+                "415": problem("Content-Type is not application/json."),
+                "422": problem("The body has the wrong shape; the title names the element."),
+                "503": problem("No region map is loaded.")
+            }
+        }},
+        "/v1/regions/{city}.geojson": { "get": {
+            "summary": "A city's region cells and centroids, GeoJSON (RFC 7946)", "operationId": "cityGeojson",
+            "parameters": [{ "name": "city", "in": "path", "required": true, "description": "City code, e.g. MIA.", "schema": { "type": "string" } }],
+            "responses": {
+                "200": { "description": "FeatureCollection: one Polygon per region cell and one Point per centroid; properties region, region_index, city.", "content": { "application/geo+json": { "schema": { "type": "object" } } } },
+                "404": problem("Unknown city code."),
+                "503": problem("No region map is loaded.")
+            }
+        }},
+        "/v1/waypoints": { "post": {
+            "summary": "Predict waypoints for one frame", "operationId": "waypoints",
+            "requestBody": { "required": true, "content": {
+                "application/json": { "schema": { "type": "object", "required": ["image", "speed"], "properties": frame_props } },
+                "multipart/form-data": { "schema": { "type": "object", "required": ["image", "speed"], "properties": {
+                    "image": {"type": "string", "contentMediaType": "application/octet-stream"},
+                    "speed": {"type": "number"}, "command": {"type": "string"}, "lat": {"type": "number"}, "lon": {"type": "number"},
+                    "within_m": {"type": "number"}, "region": {"type": "string"} } } }
+            } },
+            "responses": {
+                "200": ok_json("Ensemble statistics per command branch.", json!({"$ref": "#/components/schemas/Prediction"})),
+                "400": problem("Body is not JSON / not readable multipart; coordinates out of range."),
+                "413": problem(&format!("Image over {} bytes or body over {} bytes.", config.max_image_bytes, config.max_body_bytes)),
+                "415": problem("Content-Type is neither application/json nor multipart/form-data."),
+                "422": problem("A field is missing or invalid: image not a JPEG/PNG, unknown region id, point outside every city, ..."),
+                "500": problem("The model call failed."),
+                "503": problem("No models or map are loaded, or the inference queue is full.")
+            }
+        }},
+        "/v1/waypoints/batch": { "post": {
+            "summary": "Predict waypoints for several frames, answers in order", "operationId": "waypointsBatch",
+            "requestBody": { "required": true, "content": { "application/json": { "schema": { "type": "object", "required": ["frames"], "properties": {
+                "frames": { "type": "array", "minItems": 1, "maxItems": config.max_frames_per_request, "items": { "type": "object", "required": ["image", "speed"], "properties": frame_props } } } } } } },
+            "responses": {
+                "200": ok_json("One result per frame.", json!({"type": "object", "required": ["results", "models", "map_version", "filter_max_variance"], "properties": {
+                    "results": {"type": "array", "items": {"$ref": "#/components/schemas/FrameResult"}},
+                    "models": {"$ref": "#/components/schemas/Models"}, "map_version": {"type": "string"}, "filter_max_variance": {"type": "number"} }})),
+                "400": problem("Body is not JSON; coordinates out of range."),
+                "413": problem(&format!("More than {} frames, an image too large, or the body too large.", config.max_frames_per_request)),
+                "415": problem("Content-Type is not application/json."),
+                "422": problem("A frame is invalid; the title names it (frames[i].field)."),
+                "500": problem("The model call failed."),
+                "503": problem("No models or map are loaded, or the inference queue is full.")
+            }
+        }}
+    });
+    if config.admin_token.is_some() {
+        paths["/v1/admin/reload"] = json!({ "post": {
+            "summary": "Reload the region map and models from their configured paths, atomically", "operationId": "reload",
+            "security": [{ "bearer": [] }],
+            "responses": {
+                "200": ok_json("The new generation is serving.", json!({"type": "object", "properties": {
+                    "generation": {"type": "integer"}, "map_version": {"type": ["string", "null"]},
+                    "models": {"type": ["array", "null"], "items": {"type": "string"}}, "models_error": {"type": ["string", "null"]} }})),
+                "401": problem("Missing or wrong bearer token."),
+                "409": problem("The new map or models were refused; the old ones keep serving.")
+            }
+        }});
+    }
+    let branch = json!({"type": "object", "required": ["waypoints", "variance", "score", "max_variance", "passes_filter"], "properties": {
+        "waypoints": {"type": "array", "minItems": 5, "maxItems": 5, "description": "Ensemble mean [x, y], metres, ego frame (x right, y forward), at 0.5, 1.0, ..., 2.5 s.",
+            "items": {"type": "array", "minItems": 2, "maxItems": 2, "items": {"type": "number"}}},
+        "variance": {"type": "array", "minItems": 5, "maxItems": 5, "items": {"type": "number"}, "description": "Ensemble variance per waypoint, m²."},
+        "score": {"type": "number", "description": "Confidence score."},
+        "max_variance": {"type": "number"},
+        "passes_filter": {"type": "boolean", "description": "max_variance <= filter_max_variance."} }});
+    let frame_result = json!({"type": "object", "required": ["region", "branches", "passes_filter"], "properties": {
+        "region": {"type": "object", "properties": {"id": {"type": "string"}, "index": {"type": "integer"}, "city": {"type": "string"},
+            "source": {"type": "string", "enum": ["lookup", "nearest_city", "request"]}, "distance_m": {"type": ["number", "null"]}}},
+        "command": {"type": ["string", "null"], "enum": ["left", "forward", "right", null]},
+        "branches": {"type": "object", "required": ["left", "forward", "right"], "properties": {"left": branch, "forward": branch, "right": branch}},
+        "passes_filter": {"type": "boolean", "description": "The command's branch passes the pseudo-label filter; without a command, all three pass."} }});
+    let mut prediction = frame_result.clone();
+    prediction["properties"]["models"] = json!({"$ref": "#/components/schemas/Models"});
+    prediction["properties"]["map_version"] = json!({"type": "string"});
+    prediction["properties"]["filter_max_variance"] = json!({"type": "number"});
+    let region_answer = json!({"type": "object", "required": ["city", "region", "region_index", "distance_m", "fallback"], "properties": {
+        "city": {"type": "string"}, "region": {"type": "string"}, "region_index": {"type": "integer", "minimum": 0},
+        "distance_m": {"type": "number", "minimum": 0}, "fallback": {"type": "boolean"} }});
+    let mut region_of_point = region_answer.clone();
+    for (k, v) in [
+        ("lat", json!({"type": "number"})),
+        ("lon", json!({"type": "number"})),
+        ("city_name", json!({"type": "string"})),
+        ("map_version", json!({"type": "string"})),
+    ] {
+        region_of_point["properties"][k] = v;
+    }
+    json!({
+        "openapi": "3.1.0",
+        "info": {
+            "title": "anyd",
+            "version": env!("CARGO_PKG_VERSION"),
+            "description": "Geo-aware driving: region lookups over a K-means region map, and waypoint predictions of a three-seed ONNX ensemble (AnyD). Errors are RFC 9457 application/problem+json."
+        },
+        "paths": paths,
+        "components": {
+            "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer" } },
+            "schemas": {
+                "Problem": { "type": "object", "required": ["type", "title", "status"], "properties": {
+                    "type": {"type": "string"}, "title": {"type": "string"}, "status": {"type": "integer"},
+                    "detail": {"type": "string"}, "instance": {"type": "string", "description": "urn:anyd:request:<x-request-id>"} } },
+                "RegionAnswer": region_answer,
+                "RegionOfPoint": region_of_point,
+                "RegionMapSummary": { "type": "object", "required": ["version", "vocabulary", "cities"], "properties": {
+                    "version": {"type": "string"}, "schema": {"type": "string"}, "generator": {"type": "string"},
+                    "vocabulary": {"type": "array", "items": {"type": "string"}},
+                    "cities": {"type": "array", "items": {"type": "object", "properties": {
+                        "code": {"type": "string"}, "name": {"type": "string"}, "k": {"type": "integer"}, "geojson": {"type": "string"},
+                        "regions": {"type": "array", "items": {"type": "object", "properties": {"id": {"type": "string"}, "index": {"type": "integer"}}}} }}} } },
+                "Models": { "type": "object", "properties": {
+                    "members": {"type": "array", "items": {"type": "object", "properties": {"file": {"type": "string"}, "sha256": {"type": "string"}}}},
+                    "input_size": {"type": "array", "items": {"type": "integer"}} } },
+                "FrameResult": frame_result,
+                "Prediction": prediction,
+                "Readiness": { "type": "object", "required": ["ready", "map", "models"], "properties": {
+                    "ready": {"type": "boolean"}, "generation": {"type": "integer"}, "map": {"type": "object"}, "models": {"type": "object"} } }
+            }
+        }
+    })
+}

@@ -1,0 +1,191 @@
+//! [`ApiError`]: the one error type of the service, answered as RFC 9457 `application/problem+json`.
+//!
+//! Axum's own rejections are plain text, so the extractors in [`crate::server::extract`] and a
+//! last-resort middleware ([`problem_guard`]) turn every error answer into a problem document.
+
+use axum::extract::Request;
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+
+/// The media type of every error answer.
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+tokio::task_local! {
+    /// The id of the request being answered, so that problems can name it as `instance`.
+    pub(crate) static REQUEST_ID: String;
+}
+
+/// An error answer: HTTP status, a stable `type` slug, a title naming what was wrong, and detail.
+///
+/// ```
+/// use anyd::server::ApiError;
+/// let e = ApiError::bad_request("invalid-coordinate", "lat is outside [-90, 90]", "lat = 91");
+/// assert_eq!(e.status.as_u16(), 400);
+/// assert_eq!(e.problem_type(), "/problems/invalid-coordinate");
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct ApiError {
+    pub status: StatusCode,
+    /// Short kebab-case slug; the problem's `type` is `/problems/<kind>`.
+    pub kind: &'static str,
+    pub title: String,
+    pub detail: String,
+}
+
+/// The RFC 9457 body.
+#[derive(Debug, Serialize)]
+struct Problem<'a> {
+    #[serde(rename = "type")]
+    kind: String,
+    title: &'a str,
+    status: u16,
+    detail: &'a str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    instance: Option<String>,
+}
+
+impl ApiError {
+    pub fn new(
+        status: StatusCode,
+        kind: &'static str,
+        title: impl Into<String>,
+        detail: impl Into<String>,
+    ) -> Self {
+        Self {
+            status,
+            kind,
+            title: title.into(),
+            detail: detail.into(),
+        }
+    }
+    pub fn bad_request(
+        kind: &'static str,
+        title: impl Into<String>,
+        detail: impl Into<String>,
+    ) -> Self {
+        Self::new(StatusCode::BAD_REQUEST, kind, title, detail)
+    }
+    pub fn unprocessable(
+        kind: &'static str,
+        title: impl Into<String>,
+        detail: impl Into<String>,
+    ) -> Self {
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, kind, title, detail)
+    }
+    pub fn not_found(
+        kind: &'static str,
+        title: impl Into<String>,
+        detail: impl Into<String>,
+    ) -> Self {
+        Self::new(StatusCode::NOT_FOUND, kind, title, detail)
+    }
+    pub fn too_large(
+        kind: &'static str,
+        title: impl Into<String>,
+        detail: impl Into<String>,
+    ) -> Self {
+        Self::new(StatusCode::PAYLOAD_TOO_LARGE, kind, title, detail)
+    }
+    pub fn unavailable(
+        kind: &'static str,
+        title: impl Into<String>,
+        detail: impl Into<String>,
+    ) -> Self {
+        Self::new(StatusCode::SERVICE_UNAVAILABLE, kind, title, detail)
+    }
+    pub fn internal(detail: impl Into<String>) -> Self {
+        Self::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal",
+            "Internal server error",
+            detail,
+        )
+    }
+
+    /// The problem's `type` URI reference.
+    pub fn problem_type(&self) -> String {
+        format!("/problems/{}", self.kind)
+    }
+
+    /// A generic problem for a bare status code (used when a layer answered without a body).
+    pub fn from_status(status: StatusCode) -> Self {
+        let (kind, title) = match status {
+            StatusCode::NOT_FOUND => ("not-found", "No such resource"),
+            StatusCode::METHOD_NOT_ALLOWED => {
+                ("method-not-allowed", "Method not allowed on this path")
+            }
+            StatusCode::PAYLOAD_TOO_LARGE => ("body-too-large", "Request body too large"),
+            StatusCode::REQUEST_TIMEOUT => ("timeout", "Request timed out"),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE => {
+                ("unsupported-media-type", "Unsupported content type")
+            }
+            s if s.is_server_error() => ("internal", "Internal server error"),
+            _ => ("bad-request", "Bad request"),
+        };
+        Self::new(status, kind, title, status.canonical_reason().unwrap_or(""))
+    }
+}
+
+impl std::fmt::Display for ApiError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} {}: {}",
+            self.status.as_u16(),
+            self.title,
+            self.detail
+        )
+    }
+}
+
+impl std::error::Error for ApiError {}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let instance = REQUEST_ID
+            .try_with(|id| format!("urn:anyd:request:{id}"))
+            .ok();
+        let body = Problem {
+            kind: self.problem_type(),
+            title: &self.title,
+            status: self.status.as_u16(),
+            detail: &self.detail,
+            instance,
+        };
+        let bytes = serde_json::to_vec(&body).unwrap_or_else(|_| b"{}".to_vec());
+        let mut response = (self.status, bytes).into_response();
+        response
+            .headers_mut()
+            .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        response
+    }
+}
+
+/// Marks an error-status answer that is deliberately not a problem document (`/readyz`'s report).
+#[derive(Debug, Clone, Copy)]
+pub struct NotAProblem;
+
+/// Last resort: any error answer that is not already a problem document (a 405 from the router, a
+/// layer's bare status) becomes one, so clients only ever see one error format.
+pub async fn problem_guard(request: Request, next: Next) -> Response {
+    let response = next.run(request).await;
+    let status = response.status();
+    if !(status.is_client_error() || status.is_server_error()) {
+        return response;
+    }
+    let is_problem = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(PROBLEM_JSON.as_bytes()));
+    if is_problem || response.extensions().get::<NotAProblem>().is_some() {
+        return response;
+    }
+    let allow = response.headers().get(header::ALLOW).cloned();
+    let mut replaced = ApiError::from_status(status).into_response();
+    if let Some(allow) = allow {
+        replaced.headers_mut().insert(header::ALLOW, allow);
+    }
+    replaced
+}

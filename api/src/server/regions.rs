@@ -1,0 +1,366 @@
+//! Region routes: point lookup, batch lookup, the map's cities, and a city's cells as GeoJSON.
+
+use std::sync::Arc;
+
+use anyd_regions::lookup::RegionHit;
+use axum::extract::State;
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use super::extract::{check_lat_lon, ApiJson, ApiPath, ApiQuery};
+use super::problem::ApiError;
+use super::state::{AppState, MapState};
+
+/// Largest accepted `within_m`: half the Earth's circumference.
+const MAX_WITHIN_M: f64 = 20_037_508.0;
+
+/// The map of the current generation, or 503 naming why there is none.
+pub fn current_map(state: &AppState) -> Result<Arc<MapState>, ApiError> {
+    state
+        .loaded()
+        .map
+        .clone()
+        .map_err(|cause| ApiError::unavailable("map-not-loaded", "No region map is loaded", cause))
+}
+
+/// One lookup answer.
+#[derive(Debug, Clone, Serialize)]
+pub struct RegionAnswer {
+    /// City code, e.g. `MIA`.
+    pub city: String,
+    /// Region id, e.g. `MIA-1`.
+    pub region: String,
+    /// Index of the region in the map's vocabulary (the model's region input).
+    pub region_index: usize,
+    /// Distance to the region's centroid, metres.
+    pub distance_m: f64,
+    /// True when the point is outside every city and the nearest city within `within_m` was used.
+    pub fallback: bool,
+}
+
+impl RegionAnswer {
+    pub fn new(map: &MapState, hit: &RegionHit) -> Self {
+        Self {
+            city: map.index.city_code(hit).to_string(),
+            region: map.index.region_id(hit).to_string(),
+            region_index: hit.region,
+            // Centimetres are far below GPS error; fewer digits keep answers short and stable.
+            distance_m: (hit.distance_m * 100.0).round() / 100.0,
+            fallback: hit.fallback,
+        }
+    }
+}
+
+fn check_within(within_m: Option<f64>) -> Result<Option<f64>, ApiError> {
+    match within_m {
+        Some(w) if !(w.is_finite() && (0.0..=MAX_WITHIN_M).contains(&w)) => {
+            Err(ApiError::bad_request(
+                "invalid-within",
+                format!("within_m must be a distance in metres in [0, {MAX_WITHIN_M}]"),
+                format!("within_m = {w}"),
+            ))
+        }
+        w => Ok(w),
+    }
+}
+
+fn look(map: &MapState, lat: f64, lon: f64, within_m: Option<f64>) -> Option<RegionHit> {
+    match within_m {
+        Some(w) => map.index.lookup_within(lat, lon, w),
+        None => map.index.lookup(lat, lon),
+    }
+}
+
+#[derive(Debug, Deserialize)]
+pub struct PointQuery {
+    lat: f64,
+    lon: f64,
+    within_m: Option<f64>,
+}
+
+/// `GET /v1/region?lat=&lon=[&within_m=]`
+pub async fn region(
+    State(state): State<Arc<AppState>>,
+    ApiQuery(q): ApiQuery<PointQuery>,
+) -> Result<Response, ApiError> {
+    check_lat_lon(q.lat, q.lon, "")?;
+    let within = check_within(q.within_m)?;
+    let map = current_map(&state)?;
+    let hit = look(&map, q.lat, q.lon, within);
+    state.metrics.observe_lookups(1, u64::from(hit.is_none()));
+    let Some(hit) = hit else {
+        let detail = match within {
+            Some(w) => format!(
+                "no city of map {} contains ({}, {}) or lies within {w} m of it",
+                map.map().content_hash,
+                q.lat,
+                q.lon
+            ),
+            None => format!(
+                "no city of map {} contains ({}, {}); add within_m=METRES for the nearest city",
+                map.map().content_hash,
+                q.lat,
+                q.lon
+            ),
+        };
+        return Err(ApiError::not_found(
+            "outside-cities",
+            "Point is outside every city of the region map",
+            detail,
+        ));
+    };
+    let answer = RegionAnswer::new(&map, &hit);
+    let city_name = &map.map().cities[hit.city].name;
+    Ok(Json(json!({
+        "lat": q.lat,
+        "lon": q.lon,
+        "city": answer.city,
+        "city_name": city_name,
+        "region": answer.region,
+        "region_index": answer.region_index,
+        "distance_m": answer.distance_m,
+        "fallback": answer.fallback,
+        "map_version": map.map().content_hash,
+    }))
+    .into_response())
+}
+
+#[derive(Debug, Deserialize)]
+pub struct BatchQuery {
+    within_m: Option<f64>,
+}
+
+/// Reads the points of a batch body: a JSON array of `{"lat", "lon"}` objects, or a GeoJSON
+/// FeatureCollection of Points (`coordinates: [lon, lat]`). Errors name the offending element.
+pub fn parse_points(body: &Value, max: usize) -> Result<Vec<(f64, f64)>, ApiError> {
+    let shape_error = || {
+        ApiError::unprocessable(
+            "invalid-body",
+            "Body must be a JSON array of {lat, lon} points or a GeoJSON FeatureCollection of Points",
+            "got neither an array nor an object with \"type\": \"FeatureCollection\"",
+        )
+    };
+    let too_large = |n: usize| {
+        ApiError::too_large(
+            "batch-too-large",
+            "Batch too large",
+            format!("{n} points; at most {max} per request"),
+        )
+    };
+    let number = |v: Option<&Value>, what: String| -> Result<f64, ApiError> {
+        v.and_then(Value::as_f64).ok_or_else(|| {
+            ApiError::unprocessable(
+                "invalid-point",
+                format!("{what} is missing or not a number"),
+                format!(
+                    "{what} = {}",
+                    v.map_or("(missing)".to_string(), |v| truncate(&v.to_string()))
+                ),
+            )
+        })
+    };
+    let mut points = Vec::new();
+    match body {
+        Value::Array(items) => {
+            if items.len() > max {
+                return Err(too_large(items.len()));
+            }
+            points.reserve(items.len());
+            for (i, item) in items.iter().enumerate() {
+                if !item.is_object() {
+                    return Err(ApiError::unprocessable(
+                        "invalid-point",
+                        format!("points[{i}] is not an object with lat and lon"),
+                        format!("points[{i}] = {}", truncate(&item.to_string())),
+                    ));
+                }
+                let lat = number(item.get("lat"), format!("points[{i}].lat"))?;
+                let lon = number(item.get("lon"), format!("points[{i}].lon"))?;
+                check_lat_lon(lat, lon, &format!("points[{i}]."))?;
+                points.push((lat, lon));
+            }
+        }
+        Value::Object(obj)
+            if obj.get("type").and_then(Value::as_str) == Some("FeatureCollection") =>
+        {
+            let features = obj
+                .get("features")
+                .and_then(Value::as_array)
+                .ok_or_else(|| {
+                    ApiError::unprocessable(
+                        "invalid-body",
+                        "FeatureCollection has no features array",
+                        "expected \"features\": [...]",
+                    )
+                })?;
+            if features.len() > max {
+                return Err(too_large(features.len()));
+            }
+            points.reserve(features.len());
+            for (i, f) in features.iter().enumerate() {
+                let geometry = f.get("geometry");
+                if geometry.and_then(|g| g.get("type")).and_then(Value::as_str) != Some("Point") {
+                    return Err(ApiError::unprocessable(
+                        "invalid-point",
+                        format!("features[{i}] is not a Point feature"),
+                        "every feature needs \"geometry\": {\"type\": \"Point\", \"coordinates\": [lon, lat]}",
+                    ));
+                }
+                let coords = geometry
+                    .and_then(|g| g.get("coordinates"))
+                    .and_then(Value::as_array);
+                let lon = number(
+                    coords.and_then(|c| c.first()),
+                    format!("features[{i}].geometry.coordinates[0]"),
+                )?;
+                let lat = number(
+                    coords.and_then(|c| c.get(1)),
+                    format!("features[{i}].geometry.coordinates[1]"),
+                )?;
+                check_lat_lon(lat, lon, &format!("features[{i}]."))?;
+                points.push((lat, lon));
+            }
+        }
+        _ => return Err(shape_error()),
+    }
+    Ok(points)
+}
+
+fn truncate(s: &str) -> String {
+    if s.len() <= 80 {
+        s.to_string()
+    } else {
+        let mut end = 80;
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        format!("{}…", &s[..end])
+    }
+}
+
+/// `POST /v1/regions/lookup[?within_m=]`: answers in input order; `null` outside every city.
+pub async fn lookup_batch(
+    State(state): State<Arc<AppState>>,
+    ApiQuery(q): ApiQuery<BatchQuery>,
+    ApiJson(body): ApiJson<Value>,
+) -> Result<Response, ApiError> {
+    let within = check_within(q.within_m)?;
+    let map = current_map(&state)?;
+    let max = state.config.max_lookup_batch;
+    let metrics = state.metrics.clone();
+    // Up to 100k points: parsing and looking up is CPU work, kept off the async workers.
+    let body = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+        let points = parse_points(&body, max)?;
+        drop(body);
+        let mut misses = 0;
+        let results: Vec<Option<RegionAnswer>> = points
+            .iter()
+            .map(|&(lat, lon)| {
+                let hit = look(&map, lat, lon, within);
+                misses += u64::from(hit.is_none());
+                hit.map(|h| RegionAnswer::new(&map, &h))
+            })
+            .collect();
+        metrics.observe_lookups(points.len() as u64, misses);
+        serde_json::to_vec(&json!({
+            "map_version": map.map().content_hash,
+            "count": results.len(),
+            "results": results,
+        }))
+        .map_err(|e| ApiError::internal(e.to_string()))
+    })
+    .await
+    .map_err(|e| ApiError::internal(format!("lookup task failed: {e}")))??;
+    Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response())
+}
+
+/// `GET /v1/regions`: the map's cities, their regions and the vocabulary.
+pub async fn regions(State(state): State<Arc<AppState>>) -> Result<Json<Value>, ApiError> {
+    let map = current_map(&state)?;
+    let m = map.map();
+    let cities: Vec<Value> = m
+        .cities
+        .iter()
+        .map(|c| {
+            json!({
+                "code": c.code,
+                "name": c.name,
+                "k": c.k,
+                "extent": c.extent,
+                "origin": c.origin,
+                "geojson": format!("/v1/regions/{}.geojson", c.code),
+                "regions": c.regions.iter().map(|r| json!({
+                    "id": r.id,
+                    "index": m.region_index(&r.id),
+                    "parent": r.parent,
+                    "centroid": r.centroid,
+                    "points": r.points,
+                })).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    Ok(Json(json!({
+        "version": m.content_hash,
+        "schema": m.schema,
+        "generator": m.generator,
+        "vocabulary": m.vocabulary,
+        "cities": cities,
+    })))
+}
+
+/// `GET /v1/regions/{city}.geojson`: the city's region cells and centroids (RFC 7946).
+///
+/// The city code is only ever compared with the codes of the loaded map: it never reaches the
+/// file system.
+pub async fn city_geojson(
+    State(state): State<Arc<AppState>>,
+    ApiPath(file): ApiPath<String>,
+) -> Result<Response, ApiError> {
+    let Some(code) = file.strip_suffix(".geojson") else {
+        return Err(ApiError::not_found(
+            "not-found",
+            "No such resource",
+            format!(
+                "/v1/regions/{} : city maps are /v1/regions/<CITY>.geojson",
+                truncate(&file)
+            ),
+        ));
+    };
+    let map = current_map(&state)?;
+    let m = map.map();
+    let Some(city) = m.city(code) else {
+        let codes: Vec<&str> = m.cities.iter().map(|c| c.code.as_str()).collect();
+        return Err(ApiError::not_found(
+            "unknown-city",
+            "Unknown city code",
+            format!(
+                "{:?} is not a city of map {}; cities: {}",
+                truncate(code),
+                m.content_hash,
+                codes.join(", ")
+            ),
+        ));
+    };
+    let geojson = centroids_geojson(m, city);
+    let body = serde_json::to_vec(&geojson).map_err(|e| ApiError::internal(e.to_string()))?;
+    Ok(([(header::CONTENT_TYPE, "application/geo+json")], body).into_response())
+}
+
+/// The city's region centroids as Point features (until the regions crate exports cells).
+fn centroids_geojson(m: &anyd_regions::map::RegionMap, city: &anyd_regions::map::City) -> Value {
+    let features: Vec<Value> = city
+        .regions
+        .iter()
+        .map(|r| {
+            json!({
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": [r.centroid.lon, r.centroid.lat]},
+                "properties": {"kind": "centroid", "city": city.code, "region": r.id, "region_index": m.region_index(&r.id)},
+            })
+        })
+        .collect();
+    json!({"type": "FeatureCollection", "features": features})
+}

@@ -1,0 +1,160 @@
+//! What the service serves: the region map and the model ensemble, loaded together into one
+//! [`Loaded`] value that a reload swaps atomically ([`AppState::reload`]).
+
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::SystemTime;
+
+use anyd_regions::lookup::RegionIndex;
+use anyd_regions::map::RegionMap;
+use arc_swap::ArcSwap;
+use serde::Serialize;
+
+use super::config::ServeConfig;
+use super::metrics::Metrics;
+use super::models::Models;
+
+/// A region map with its lookup index.
+#[derive(Debug)]
+pub struct MapState {
+    pub index: RegionIndex,
+}
+
+impl MapState {
+    pub fn map(&self) -> &RegionMap {
+        self.index.map()
+    }
+}
+
+/// One consistent generation of map and models. Requests take an `Arc` of it at their start, so a
+/// request is answered by one generation even when a reload happens meanwhile.
+#[derive(Debug)]
+pub struct Loaded {
+    /// The map, or why it is not loaded.
+    pub map: Result<Arc<MapState>, String>,
+    /// The ensemble, or why it is not loaded.
+    pub models: Result<Arc<Models>, String>,
+    /// Counts reloads; 1 for the first load.
+    pub generation: u64,
+    pub loaded_at: SystemTime,
+}
+
+/// The answer of a reload.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReloadReport {
+    pub generation: u64,
+    pub map_version: Option<String>,
+    pub models: Option<Vec<String>>,
+    pub models_error: Option<String>,
+}
+
+/// State shared by every handler.
+#[derive(Debug)]
+pub struct AppState {
+    pub config: ServeConfig,
+    pub metrics: Arc<Metrics>,
+    loaded: ArcSwap<Loaded>,
+    /// Serialises reloads, so two reloads never race to install their generation.
+    reloading: tokio::sync::Mutex<()>,
+}
+
+/// Loads the map of `config`, naming the file in the error.
+pub fn load_map(config: &ServeConfig) -> Result<Arc<MapState>, String> {
+    let map = RegionMap::load(&config.map).map_err(|e| e.to_string())?;
+    Ok(Arc::new(MapState {
+        index: RegionIndex::new(&map),
+    }))
+}
+
+impl AppState {
+    /// Loads map and models. A missing map or missing models do not stop the service: the
+    /// routes that need them answer 503 naming the cause, and `/readyz` reports it.
+    pub fn load(config: ServeConfig, metrics: Arc<Metrics>) -> Self {
+        let map = load_map(&config);
+        let models = match &map {
+            Ok(m) => Models::load(&config, m.map(), metrics.clone()).map(Arc::new),
+            Err(_) => {
+                Err("no region map is loaded, so the models cannot be checked against it".into())
+            }
+        };
+        if let Err(e) = &map {
+            tracing::warn!(error = %e, "region map not loaded");
+        }
+        if let Err(e) = &models {
+            tracing::warn!(error = %e, "models not loaded: /v1/waypoints answers 503");
+        }
+        Self::with_loaded(config, metrics, map, models)
+    }
+
+    /// A state from already loaded parts (tests, `anyd demo`).
+    pub fn with_loaded(
+        config: ServeConfig,
+        metrics: Arc<Metrics>,
+        map: Result<Arc<MapState>, String>,
+        models: Result<Arc<Models>, String>,
+    ) -> Self {
+        Self {
+            config,
+            metrics,
+            loaded: ArcSwap::from_pointee(Loaded {
+                map,
+                models,
+                generation: 1,
+                loaded_at: SystemTime::now(),
+            }),
+            reloading: tokio::sync::Mutex::new(()),
+        }
+    }
+
+    /// The current generation.
+    pub fn loaded(&self) -> Arc<Loaded> {
+        self.loaded.load_full()
+    }
+
+    /// Loads the configured map and models again and swaps them in, all or nothing. A map that
+    /// does not load, or models that do not load or do not match the new map, are refused and
+    /// the old generation keeps serving. (Models that were missing before may stay missing.)
+    pub async fn reload(self: &Arc<Self>) -> Result<ReloadReport, String> {
+        let _one_at_a_time = self.reloading.lock().await;
+        let state = self.clone();
+        // Loading reads files and builds ONNX sessions: keep it off the async workers.
+        let result = tokio::task::spawn_blocking(move || state.load_next())
+            .await
+            .map_err(|e| format!("the reload task failed: {e}"))?;
+        match &result {
+            Ok(report) => {
+                self.metrics.reloads_ok.fetch_add(1, Relaxed);
+                tracing::info!(generation = report.generation, map_version = ?report.map_version, "reloaded");
+            }
+            Err(e) => {
+                self.metrics.reloads_failed.fetch_add(1, Relaxed);
+                tracing::warn!(error = %e, "reload refused; the old map and models keep serving");
+            }
+        }
+        result
+    }
+
+    fn load_next(&self) -> Result<ReloadReport, String> {
+        let old = self.loaded();
+        let map = load_map(&self.config).map_err(|e| format!("new region map refused: {e}"))?;
+        let models = match Models::load(&self.config, map.map(), self.metrics.clone()) {
+            Ok(m) => Ok(Arc::new(m)),
+            Err(e) if old.models.is_ok() => return Err(format!("new models refused: {e}")),
+            Err(e) => Err(e),
+        };
+        let next = Loaded {
+            map: Ok(map),
+            models,
+            generation: old.generation + 1,
+            loaded_at: SystemTime::now(),
+        };
+        let report = ReloadReport {
+            generation: next.generation,
+            map_version: next.map.as_ref().ok().map(|m| m.map().content_hash.clone()),
+            models: next.models.as_ref().ok().map(|m| m.member_hashes()),
+            models_error: next.models.as_ref().err().cloned(),
+        };
+        self.loaded.store(Arc::new(next));
+        Ok(report)
+    }
+}

@@ -1,0 +1,110 @@
+//! Shared helpers of the `anyd serve` tests (included with `#[path]`; also built as its own,
+//! empty, test target by Cargo's auto-discovery).
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use anyd::server::{RunningServer, ServeConfig};
+use anyd_regions::map::RegionMap;
+use serde_json::Value;
+
+/// Writes the regions crate's two-region Miami example map into `dir`.
+pub fn example_map(dir: &Path) -> PathBuf {
+    let path = dir.join("regions.json");
+    RegionMap::example()
+        .save(&path)
+        .expect("writing the example map");
+    path
+}
+
+/// A config on a free loopback port over `map`, with models from `models` (may not exist).
+pub fn config(map: PathBuf, models: PathBuf) -> ServeConfig {
+    ServeConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        map,
+        models: vec![models],
+        ..ServeConfig::default()
+    }
+}
+
+pub async fn start(config: ServeConfig) -> RunningServer {
+    anyd::server::spawn(config).await.expect("server starts")
+}
+
+pub fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .pool_max_idle_per_host(64)
+        .build()
+        .unwrap()
+}
+
+/// An answer read whole: status, content type, body as JSON (Null if not JSON), headers.
+pub struct Answer {
+    pub status: u16,
+    pub content_type: String,
+    pub json: Value,
+    pub text: String,
+    pub headers: reqwest::header::HeaderMap,
+}
+
+pub async fn read(response: reqwest::Response) -> Answer {
+    let status = response.status().as_u16();
+    let headers = response.headers().clone();
+    let content_type = headers
+        .get("content-type")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    let text = response.text().await.unwrap_or_default();
+    let json = serde_json::from_str(&text).unwrap_or(Value::Null);
+    Answer {
+        status,
+        content_type,
+        json,
+        text,
+        headers,
+    }
+}
+
+pub async fn get(url: &str) -> Answer {
+    read(client().get(url).send().await.expect("request sent")).await
+}
+
+pub async fn post_json(url: &str, body: &Value) -> Answer {
+    let bytes = serde_json::to_vec(body).unwrap();
+    read(
+        client()
+            .post(url)
+            .header("content-type", "application/json")
+            .body(bytes)
+            .send()
+            .await
+            .expect("request sent"),
+    )
+    .await
+}
+
+/// Asserts an RFC 9457 problem with this status, and returns its title.
+pub fn assert_problem(a: &Answer, status: u16) -> String {
+    assert_eq!(a.status, status, "unexpected status; body: {}", a.text);
+    assert_eq!(
+        a.content_type, "application/problem+json",
+        "body: {}",
+        a.text
+    );
+    assert_eq!(a.json["status"], status, "body: {}", a.text);
+    assert!(a.json["type"]
+        .as_str()
+        .is_some_and(|t| t.starts_with("/problems/")));
+    let title = a.json["title"]
+        .as_str()
+        .expect("problem has a title")
+        .to_string();
+    assert!(!title.is_empty());
+    title
+}
+
+/// The pseudo-labeller's tiny test ensemble, when present.
+pub fn fixture_models() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pseudolabel/tests/fixtures/models")
+}

@@ -1,0 +1,99 @@
+// The map page of `anyd serve`: draws a city's region cells and centroids from the API, and looks
+// up the region of any clicked point. Plain JS over Leaflet; everything comes from this server.
+'use strict';
+
+(async function main() {
+  const $ = (id) => document.getElementById(id);
+  const getJson = async (url) => {
+    const r = await fetch(url);
+    const body = await r.json();
+    if (!r.ok) throw Object.assign(new Error(body.title || r.statusText), { problem: body });
+    return body;
+  };
+
+  const config = await getJson('/assets/config.json');
+  const map = L.map('map', { zoomSnap: 0.25, preferCanvas: false });
+  window.anydMap = map; // for the browser test and for poking at the page from devtools
+  if (config.tile_url) {
+    L.tileLayer(config.tile_url, { maxZoom: 19, attribution: config.tile_attribution || '' }).addTo(map);
+  }
+
+  // Distinct hues by vocabulary index: neighbouring indices get far-apart colours.
+  const colour = (index) => `hsl(${(index * 137.508) % 360}, 65%, 55%)`;
+
+  const regions = await getJson('/v1/regions');
+  $('version').textContent = `map ${regions.version.slice(0, 19)}…`;
+  const select = $('city');
+  for (const c of regions.cities) select.add(new Option(`${c.code} — ${c.name}`, c.code));
+
+  let layer = null;
+  async function showCity(code) {
+    const city = regions.cities.find((c) => c.code === code) || regions.cities[0];
+    if (!city) return;
+    select.value = city.code;
+    document.body.dataset.city = '';
+    const cells = await getJson(`/v1/regions/${encodeURIComponent(city.code)}.geojson`);
+    if (layer) layer.remove();
+    layer = L.geoJSON(cells, {
+      style: (f) => {
+        const p = f.properties || {};
+        return { className: `anyd-cell anyd-region-${p.region}`, color: '#1d2733', weight: 1,
+                 fillColor: colour(p.region_index ?? 0), fillOpacity: 0.45 };
+      },
+      pointToLayer: (f, latlng) => L.circleMarker(latlng, {
+        className: `anyd-centroid anyd-region-${f.properties.region}`, radius: 5, color: '#1d2733',
+        weight: 1.5, fillColor: '#fff', fillOpacity: 1,
+      }),
+      // Clicks on cells must reach the map, so that every click is a lookup.
+      interactive: false,
+    }).addTo(map);
+    const e = city.extent;
+    map.fitBounds([[e.south, e.west], [e.north, e.east]]);
+    const legend = $('legend');
+    legend.replaceChildren(...city.regions.map((r) => {
+      const li = document.createElement('li');
+      const sw = document.createElement('span');
+      sw.className = 'swatch';
+      sw.style.background = colour(r.index);
+      li.append(sw, `${r.id} (${r.points} points)`);
+      return li;
+    }));
+    history.replaceState(null, '', `#${city.code}`);
+    document.body.dataset.city = city.code; // "drawn" marker for the browser test
+  }
+
+  select.addEventListener('change', () => showCity(select.value));
+
+  let marker = null;
+  map.on('click', async (ev) => {
+    const { lat, lng } = ev.latlng.wrap();
+    if (marker) marker.remove();
+    marker = L.circleMarker([lat, lng], { radius: 4, color: '#a3262a', interactive: false }).addTo(map);
+    const problem = $('problem');
+    const answer = $('answer');
+    $('panel').dataset.state = 'loading';
+    try {
+      const r = await getJson(`/v1/region?lat=${lat.toFixed(7)}&lon=${lng.toFixed(7)}`);
+      $('region-id').textContent = r.region;
+      $('region-index').textContent = r.region_index;
+      $('region-city').textContent = `${r.city} (${r.city_name})`;
+      $('region-distance').textContent = `${Math.round(r.distance_m)} m`;
+      $('region-point').textContent = `${lat.toFixed(5)}, ${lng.toFixed(5)}`;
+      answer.hidden = false;
+      problem.hidden = true;
+      $('panel').dataset.state = 'found';
+    } catch (err) {
+      answer.hidden = true;
+      problem.hidden = false;
+      problem.textContent = err.problem ? `${err.problem.title}: ${err.problem.detail}` : String(err);
+      $('panel').dataset.state = 'problem';
+    }
+  });
+
+  await showCity(decodeURIComponent(location.hash.slice(1)));
+})().catch((err) => {
+  // A failure is shown on the page, and logged (the browser test fails on console errors).
+  console.error('anyd map page:', err);
+  const p = document.getElementById('problem');
+  if (p) { p.hidden = false; p.textContent = String(err.message || err); }
+});
