@@ -5,7 +5,7 @@ Run from ``training/``::
     python -m anyd_bench.generate --out /tmp/bench --frames 30000 --seed 0
     python -m anyd_bench.generate --sample          # the small sample committed under data/
 
-Layout of ``--out`` (the ``--sample`` layout is described in ``write_sample``)::
+Layout of ``--out`` (``--sample`` writes ``frames/``, ``videos/`` and ``traces/`` of the same kind into ``data/``)::
 
     train/ val/ test/   manifest.jsonl, labels.jsonl, <CITY>/<id>.jpg
     pool/               manifest.jsonl, <CITY>/<id>.jpg   (no labels here)
@@ -63,7 +63,7 @@ class GenerateError(ValueError):
 
 @dataclass
 class Config:
-    """What to generate; the CLI mirrors it one flag per field."""
+    """What to generate; the CLI flags mirror its fields (``--sample`` also sets the sample's defaults)."""
 
     out: str
     frames: int = 30_000
