@@ -317,12 +317,12 @@ class Drive:
     def feasible(self, k: int, kind: str) -> bool:
         """Whether the ego can still slow to the turn speed of ``kind`` at crossing k braking at B_MAX.
         A command given too late for its turn is carried out like a missed exit: straight on."""
-        if kind == "straight":
-            return True
         c = self.route.crossings[k]
+        if kind == "straight" or kind == c.kind:  # the driver's own command: planned since far away
+            return True
         m = self.area.geo.kinds[kind]
-        vt = m.v_turn(self.rules.lat_accel)
-        return self.v ** 2 <= vt ** 2 + 2 * B_MAX * max(0.0, c.s_stop + m.arc_start - self.s - 1.0)
+        vt = m.v_turn(self.rules.lat_accel) + 0.3
+        return self.v ** 2 <= vt ** 2 + 2 * B_MAX * max(0.0, c.s_stop + m.arc_start - self.s)
 
     def plan(self, command: str) -> np.ndarray:
         """The ego-frame waypoints (5, 2) of the next 2.5 s if the command were ``command``."""

@@ -26,6 +26,32 @@ from anyd_bench.scene import EPOCH, CityWorld, Drive  # noqa: E402
 DATA = Path(__file__).resolve().parents[2] / "data"
 
 
+def test_doc_examples():
+    import doctest
+    import importlib
+
+    for name in ("cities", "behaviour", "scene", "render", "traces", "generate"):
+        mod = importlib.import_module(f"anyd_bench.{name}")
+        result = doctest.testmod(mod)
+        assert result.attempted > 0 and result.failed == 0, name
+
+
+def test_executed_turns_are_never_replaced_by_straight():
+    table = load_cities()
+    world = CityWorld(table["DTW"], table)
+    turned = 0
+    for i in range(40):
+        d = Drive(world, 0, i)
+        for _ in range(300):
+            k = d.route.next_crossing(d.s)
+            c = d.route.crossings[k]
+            if c.kind != "straight":
+                assert d.feasible(k, c.kind)
+                turned += 1
+            d.step()
+    assert turned > 100
+
+
 def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
