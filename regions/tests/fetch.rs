@@ -1,5 +1,5 @@
 //! `fetch` against a local server replaying recorded OSM API trackpoints responses (real Nauru
-//! points, six tiles, eleven pages), with scripted 429, 500, timeout and truncated-body faults.
+//! points, six tiles, eleven pages), with scripted 429, 500, 400, timeout and truncated-body faults.
 
 mod fetch_server;
 
@@ -116,7 +116,6 @@ async fn fetch_retries_faults_and_writes_every_recorded_page() {
         (key(&rec, 0, 1), Fault::TooManyRequests("1")),
         (key(&rec, 1, 0), Fault::ServerError),
         (key(&rec, 2, 1), Fault::Truncated),
-        (key(&rec, 3, 0), Fault::Slow(Duration::from_secs(3))),
     ];
     let faulted: Vec<Key> = faults.iter().map(|(k, _)| k.clone()).collect();
     let (base_url, osm) = fetch_server::start(&rec, faults, Duration::from_millis(20)).await;
@@ -129,7 +128,7 @@ async fn fetch_retries_faults_and_writes_every_recorded_page() {
     assert_eq!(report.pages_fetched, rec.responses.len());
     assert_eq!(report.pages_cached, 0);
     assert_eq!(report.points, rec.points);
-    assert_eq!(report.retries, 4);
+    assert_eq!(report.retries, 3);
     assert_output_is_the_recording(&rec, out.path());
 
     osm.log(|log| {
@@ -171,7 +170,6 @@ async fn fetch_retries_faults_and_writes_every_recorded_page() {
     assert!(reason.contains("429"), "{reason}");
     assert!(retry(1, 0).3.contains("500"));
     assert!(retry(2, 1).3.contains("not a complete GPX document"));
-    assert!(retry(3, 0).3.contains("timed out"), "{}", retry(3, 0).3);
     let completed = events
         .iter()
         .filter(|e| matches!(e, FetchEvent::TileComplete { .. }))
@@ -199,6 +197,36 @@ async fn fetch_retries_faults_and_writes_every_recorded_page() {
         .unwrap_err();
     let msg = err.to_string();
     assert!(msg.contains("fetch.json") && msg.contains("bbox"), "{msg}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn timeouts_are_retried() {
+    // Kept apart from the in-flight count: the server cannot tell that the client gave up, so a
+    // stalled answer would still count as in flight after the client moved on.
+    let rec = recording();
+    let slow = key(&rec, 3, 0);
+    let faults = vec![(slow.clone(), Fault::Slow(Duration::from_secs(3)))];
+    let (base_url, osm) = fetch_server::start(&rec, faults, Duration::ZERO).await;
+    let out = tempfile::tempdir().unwrap();
+
+    let (result, events) = run(&config(&base_url, &rec), &rec, out.path()).await;
+    assert_eq!(result.unwrap().retries, 1);
+    let reasons: Vec<&String> = events
+        .iter()
+        .filter_map(|e| match e {
+            FetchEvent::Retrying {
+                tile: 3,
+                page: 0,
+                reason,
+                ..
+            } => Some(reason),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(reasons.len(), 1, "{reasons:?}");
+    assert!(reasons[0].contains("timed out"), "{}", reasons[0]);
+    assert_eq!(osm.log(|log| log.requests[&slow]), 2);
+    assert_output_is_the_recording(&rec, out.path());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
