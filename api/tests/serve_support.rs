@@ -108,3 +108,19 @@ pub fn assert_problem(a: &Answer, status: u16) -> String {
 pub fn fixture_models() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pseudolabel/tests/fixtures/models")
 }
+
+/// The pseudo-labeller's fixture directory (map + tiny three-seed ensemble).
+pub fn fixtures_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pseudolabel/tests/fixtures")
+}
+
+/// The fixture region map (vocabulary of the fixture models), sealed into `dir`: the fixture
+/// file records a placeholder content hash, which `RegionMap::load` rightly refuses.
+pub fn fixture_map(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(fixtures_dir().join("regions.json")).unwrap();
+    let mut map: RegionMap = serde_json::from_str(&text).unwrap();
+    map.seal();
+    let path = dir.join("regions.json");
+    map.save(&path).unwrap();
+    path
+}

@@ -53,8 +53,8 @@ pub struct ServeConfig {
     pub max_lookup_batch: usize,
     /// Most frames in one `POST /v1/waypoints/batch`.
     pub max_frames_per_request: usize,
-    /// A prediction passes the pseudo-label filter when its branch's largest per-waypoint
-    /// ensemble variance (m²) is at most this (the pseudo-labeller's `--max-variance`).
+    /// A branch's prediction passes the pseudo-label filter when its score (the ensemble variance
+    /// averaged over the waypoints, m²) is at most this: the pseudo-labeller's `--max-variance`.
     pub filter_max_variance: f32,
     /// Bearer token for `/v1/admin/*`; without one the admin routes are off (404).
     pub admin_token: Option<String>,
@@ -222,7 +222,7 @@ pub struct ConfigArgs {
     /// Most frames in one POST /v1/waypoints/batch (then 413) [default: 64].
     #[arg(long, env = "ANYD_MAX_FRAMES_PER_REQUEST", value_name = "N")]
     pub max_frames_per_request: Option<usize>,
-    /// Pseudo-label filter: a branch passes when its largest waypoint variance (m²) is at most this [default: 0.5].
+    /// Pseudo-label filter (the pseudo-labeller's --max-variance): a branch passes when its score, the mean waypoint variance in m², is at most this [default: 0.5].
     #[arg(long, env = "ANYD_FILTER_MAX_VARIANCE", value_name = "M2")]
     pub filter_max_variance: Option<f32>,
     /// Bearer token for /v1/admin/* (reload); unset: admin routes are off.

@@ -1,10 +1,10 @@
 //! The model ensemble as the service uses it: loaded from the configured paths, checked against
 //! the region map, and fed through a [`Batcher`] thread.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
+use anyd_pseudolabel::{Ensemble, LoadOptions};
 use anyd_regions::map::RegionMap;
 use image::DynamicImage;
 use serde::Serialize;
@@ -16,35 +16,7 @@ use super::metrics::Metrics;
 /// Command branches in model order.
 pub const COMMANDS: [&str; 3] = ["left", "forward", "right"];
 
-/// One frame ready for the ensemble.
-#[derive(Debug, Clone)]
-pub struct FrameIn {
-    /// Preprocessed pixels, `3 × H × W`, RGB in [0, 1].
-    pub pixels: Vec<f32>,
-    /// m/s.
-    pub speed: f32,
-    /// Vocabulary index of the region.
-    pub region: i64,
-}
-
-/// Ensemble statistics of one command branch.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct BranchOut {
-    /// Mean waypoints over the members, metres, ego frame (x right, y forward).
-    pub mean: [[f32; 2]; 5],
-    /// Variance over the members per waypoint (m², x and y summed).
-    pub variance: [f32; 5],
-    /// Confidence score (higher is more confident).
-    pub score: f32,
-    /// Largest of `variance`: what the pseudo-label filter compares.
-    pub max_variance: f32,
-}
-
-/// Ensemble statistics of one frame: all three branches, order left, forward, right.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct FrameOut {
-    pub branches: [BranchOut; 3],
-}
+pub use anyd_pseudolabel::{BranchStats, FrameInput, FrameStats};
 
 /// One member model file.
 #[derive(Debug, Clone, Serialize)]
@@ -74,7 +46,7 @@ type Preprocess = dyn Fn(&DynamicImage) -> Vec<f32> + Send + Sync;
 pub struct Models {
     pub info: ModelsInfo,
     preprocess: Arc<Preprocess>,
-    pub batcher: Batcher<FrameIn, FrameOut>,
+    pub batcher: Batcher<FrameInput, FrameStats>,
 }
 
 impl std::fmt::Debug for Models {
@@ -100,9 +72,43 @@ impl Models {
         map: &RegionMap,
         metrics: Arc<Metrics>,
     ) -> Result<Self, String> {
-        let paths = resolve_model_paths(&config.models)?;
-        let _ = (map, metrics, paths);
-        Err("the anyd-pseudolabel ensemble API is not available in this build yet".to_string())
+        for p in &config.models {
+            if !p.exists() {
+                return Err(format!("model path {} does not exist", p.display()));
+            }
+        }
+        anyd_pseudolabel::runtime::init().map_err(|e| e.to_string())?;
+        let ensemble =
+            Ensemble::open(&config.models, &LoadOptions::default()).map_err(|e| e.to_string())?;
+        ensemble.check_vocabulary(map).map_err(|e| e.to_string())?;
+        let spec = ensemble.spec();
+        let info = ModelsInfo {
+            members: spec
+                .members
+                .iter()
+                .map(|m| MemberVersion {
+                    file: m
+                        .path
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default(),
+                    sha256: m.sha256.clone(),
+                    seed: m.seed.clone(),
+                    architecture: m.architecture.clone(),
+                })
+                .collect(),
+            input_size: [spec.input_size.0, spec.input_size.1],
+            region_map_hash: spec.members.first().and_then(|m| m.region_map_hash.clone()),
+        };
+        let ensemble = Arc::new(ensemble);
+        let for_preprocess = ensemble.clone();
+        Self::from_parts(
+            info,
+            Arc::new(move |image: &DynamicImage| for_preprocess.preprocess(image)),
+            move |frames: Vec<FrameInput>| ensemble.predict(&frames).map_err(|e| e.to_string()),
+            config,
+            metrics,
+        )
     }
 
     /// Wraps an already loaded predictor (used by [`Models::load`]).
@@ -114,7 +120,7 @@ impl Models {
         metrics: Arc<Metrics>,
     ) -> Result<Self, String>
     where
-        F: Fn(Vec<FrameIn>) -> Result<Vec<FrameOut>, String> + Send + 'static,
+        F: Fn(Vec<FrameInput>) -> Result<Vec<FrameStats>, String> + Send + 'static,
     {
         let batcher = Batcher::spawn(
             "ensemble",
@@ -131,26 +137,4 @@ impl Models {
             batcher,
         })
     }
-}
-
-/// Expands the configured model paths: a directory means its `ensemble.toml`.
-fn resolve_model_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
-    let mut out = Vec::new();
-    for p in paths {
-        if p.is_dir() {
-            let toml = p.join("ensemble.toml");
-            if !toml.is_file() {
-                return Err(format!(
-                    "model directory {} has no ensemble.toml",
-                    p.display()
-                ));
-            }
-            out.push(toml);
-        } else if p.is_file() {
-            out.push(p.clone());
-        } else {
-            return Err(format!("model path {} does not exist", p.display()));
-        }
-    }
-    Ok(out)
 }

@@ -185,9 +185,9 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         "waypoints": {"type": "array", "minItems": 5, "maxItems": 5, "description": "Ensemble mean [x, y], metres, ego frame (x right, y forward), at 0.5, 1.0, ..., 2.5 s.",
             "items": {"type": "array", "minItems": 2, "maxItems": 2, "items": {"type": "number"}}},
         "variance": {"type": "array", "minItems": 5, "maxItems": 5, "items": {"type": "number"}, "description": "Ensemble variance per waypoint, m²."},
-        "score": {"type": "number", "description": "Confidence score."},
+        "score": {"type": "number", "description": "The paper's confidence score: variance averaged over the waypoints, m² (lower = more confident)."},
         "max_variance": {"type": "number"},
-        "passes_filter": {"type": "boolean", "description": "max_variance <= filter_max_variance."} }});
+        "passes_filter": {"type": "boolean", "description": "score <= filter_max_variance (the pseudo-labeller's --max-variance filter)."} }});
     let frame_result = json!({"type": "object", "required": ["region", "branches", "passes_filter"], "properties": {
         "region": {"type": "object", "properties": {"id": {"type": "string"}, "index": {"type": "integer"}, "city": {"type": "string"},
             "source": {"type": "string", "enum": ["lookup", "nearest_city", "request"]}, "distance_m": {"type": ["number", "null"]}}},

@@ -16,7 +16,7 @@ use serde_json::{json, Value};
 
 use super::batcher::BatchError;
 use super::extract::{check_lat_lon, ApiJson};
-use super::models::{BranchOut, FrameIn, FrameOut, Models, COMMANDS};
+use super::models::{BranchStats, FrameInput, FrameStats, Models, COMMANDS};
 use super::problem::ApiError;
 use super::state::{AppState, MapState};
 
@@ -316,18 +316,18 @@ fn decode_and_preprocess(
     Ok(models.preprocess(&img))
 }
 
-fn branch_json(b: &BranchOut, max_variance: f32) -> Value {
+fn branch_json(b: &BranchStats, max_variance: f32) -> Value {
     json!({
         "waypoints": b.mean,
         "variance": b.variance,
         "score": b.score,
         "max_variance": b.max_variance,
-        "passes_filter": b.max_variance <= max_variance,
+        "passes_filter": b.score <= max_variance,
     })
 }
 
 fn answer_json(
-    out: &FrameOut,
+    out: &FrameStats,
     used: &UsedRegion,
     command: Option<usize>,
     max_variance: f32,
@@ -338,8 +338,8 @@ fn answer_json(
     }
     // With a command, the label would be that branch; without, every branch must pass.
     let passes = match command {
-        Some(c) => out.branches[c].max_variance <= max_variance,
-        None => out.branches.iter().all(|b| b.max_variance <= max_variance),
+        Some(c) => out.branches[c].score <= max_variance,
+        None => out.branches.iter().all(|b| b.score <= max_variance),
     };
     json!({
         "region": {"id": used.id, "index": used.index, "city": used.city, "source": used.source, "distance_m": used.distance_m},
@@ -398,7 +398,7 @@ async fn predict(
     for ((px, f), u) in pixels.into_iter().zip(&frames).zip(&used) {
         let rx = models
             .batcher
-            .enqueue(FrameIn {
+            .enqueue(FrameInput {
                 pixels: px,
                 speed: f.speed,
                 region: u.index as i64,
