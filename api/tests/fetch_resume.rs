@@ -170,7 +170,7 @@ async fn bad_bboxes_are_clear_errors() {
     let (ok, stderr) = anyd(&["regions", "fetch", "--city", "XXX", "--out", out]).await;
     assert!(!ok);
     assert!(
-        stderr.contains("\"XXX\" is not in") && stderr.contains("NRU"),
+        stderr.contains("unknown city code \"XXX\"") && stderr.contains("NRU"),
         "{stderr}"
     );
 }
@@ -185,8 +185,15 @@ async fn default_bbox_is_the_city_extent() {
     let cities = out.path().join("cities.toml");
     std::fs::write(
         &cities,
-        "[[city]]\ncode = \"NRU\"\nname = \"Nauru\"\n\
-         extent = { west = 166.9, south = -0.564, east = 166.97, north = -0.492 }\n",
+        r#"
+            [[city]]
+            code = "NRU"
+            name = "Nauru"
+            country = "NR"
+            driving_side = "left"
+            center = { lat = -0.55085, lon = 166.9252 }
+            extent = { west = 166.9, south = -0.564, east = 166.97, north = -0.492 }
+        "#,
     )
     .unwrap();
     let (ok, stderr) = anyd(&[

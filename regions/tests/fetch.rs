@@ -375,3 +375,21 @@ fn pages_keep_timed_traces_and_anonymous_points_with_their_segments() {
 fn fetch_points(gpx: &gpx::Gpx) -> usize {
     anyd_regions::fetch::page_points(gpx)
 }
+
+#[test]
+fn ingest_reads_every_page_as_fetched() {
+    // The contract with `regions build`: the pages written by fetch are what ingest reads.
+    let rec = recording();
+    for r in &rec.responses {
+        let file = anyd_regions::ingest::read_gpx(&r.body, Path::new(&r.file)).unwrap();
+        assert_eq!(file.read as usize, r.points, "{}", r.file);
+        assert_eq!(file.invalid, 0, "{}", r.file);
+        let segments: usize = parse_page(&r.body)
+            .unwrap()
+            .tracks
+            .iter()
+            .map(|t| t.segments.iter().filter(|s| !s.points.is_empty()).count())
+            .sum();
+        assert_eq!(file.segments.len(), segments, "{}", r.file);
+    }
+}

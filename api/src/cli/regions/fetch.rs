@@ -4,11 +4,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
+use anyd_regions::city::CityTable;
 use anyd_regions::fetch::{self, FetchConfig, FetchEvent, FetchProgress};
 use anyd_regions::map::Extent;
 use anyhow::Context;
 use clap::Args;
-use serde::Deserialize;
 
 /// Arguments of `anyd regions fetch`; `--help` spells out the OSM rules it follows.
 #[derive(Debug, Args)]
@@ -159,47 +159,15 @@ fn print_progress(p: &FetchProgress) {
     }
 }
 
-/// The city table rows this command needs. Read here because `anyd-regions` has no city table
-/// parser yet; other fields are ignored.
-#[derive(Debug, Deserialize)]
-struct CityTable {
-    city: Vec<CityRow>,
-}
-
-#[derive(Debug, Deserialize)]
-struct CityRow {
-    code: String,
-    extent: Extent,
-}
-
 /// The city's code as the table spells it, and its extent.
 fn city_extent(args: &FetchArgs) -> anyhow::Result<(String, Extent)> {
     let path = args
         .cities
         .clone()
         .unwrap_or_else(|| anyd_regions::default_data_dir().join("cities.toml"));
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "no --bbox given and the city table {} cannot be read",
-            path.display()
-        )
-    })?;
-    let table: CityTable =
-        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    let row = table
-        .city
-        .iter()
-        .find(|c| c.code.eq_ignore_ascii_case(&args.city))
-        .with_context(|| {
-            let codes: Vec<&str> = table.city.iter().map(|c| c.code.as_str()).collect();
-            format!(
-                "city {:?} is not in {} (known: {}); give --bbox W,S,E,N",
-                args.city,
-                path.display(),
-                codes.join(", ")
-            )
-        })?;
-    fetch::check_bbox(&row.extent)
-        .with_context(|| format!("extent of {} in {}", row.code, path.display()))?;
-    Ok((row.code.clone(), row.extent))
+    let table = CityTable::load(&path).context("no --bbox given, so the city table is needed")?;
+    let city = table
+        .require(&args.city.to_ascii_uppercase(), &path.display().to_string())
+        .context("give --bbox W,S,E,N for a place outside the city table")?;
+    Ok((city.code.clone(), city.extent))
 }
