@@ -11,7 +11,8 @@ shows weakly or not at all:
   one, so left-hand cities get wide right turns; radii also differ per city;
 - neighbourhood speed norms (a slow downtown, a medium residential area, a fast arterial
   "highway" area per city) and per-city acceleration: after a stop, or from any current speed,
-  the ego accelerates toward the norm of the neighbourhood it is in.
+  the ego accelerates toward the norm of the neighbourhood it is in, gently downtown and briskly
+  on the arterials.
 
 Geometry is written once for right-hand traffic in an intersection-local frame (entering heading
 +y, intersection centre at the origin, x to the right) and mirrored (x → −x, left ↔ right) for
@@ -51,6 +52,7 @@ class AreaRules:
 
     name: str
     speed_norm: float  # m/s the ego drives at on open road
+    accel_factor: float  # times the city's acceleration: gentle downtown, brisk on the arterials
     block_m: float  # street grid spacing
     lane_w: float  # one lane per direction
     shoulder_m: float  # parking lane / shoulder between lane edge and kerb
@@ -103,9 +105,9 @@ class CityRules:
 
 def _areas(down: float, res: float, hwy: float) -> tuple:
     return (
-        AreaRules("downtown", down, 80.0, 3.2, 2.0, 40.0, 6.0, 0.45, 500.0, 0.0),
-        AreaRules("residential", res, 120.0, 3.4, 2.0, 50.0, 3.0, 0.35, 800.0, 4500.0),
-        AreaRules("highway", hwy, 300.0, 3.6, 2.5, 60.0, 0.0, 0.20, 1500.0, 7000.0),
+        AreaRules("downtown", down, 0.7, 80.0, 3.2, 2.0, 40.0, 6.0, 0.45, 500.0, 0.0),
+        AreaRules("residential", res, 1.0, 120.0, 3.4, 2.0, 50.0, 3.0, 0.35, 800.0, 4500.0),
+        AreaRules("highway", hwy, 1.4, 300.0, 3.6, 2.5, 60.0, 0.0, 0.20, 1500.0, 7000.0),
     )
 
 

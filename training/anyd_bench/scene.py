@@ -278,6 +278,10 @@ class Drive:
         self.t = float(EPOCH + index * 600 + int(rng.integers(60)))  # whole seconds: GPX times stay exact
         self.rng = rng
 
+    @property
+    def accel(self) -> float:
+        return self.rules.accel * self.area.rules.accel_factor
+
     def _constraints(self, k: int, kind: str, s: float, v: float, t: float):
         route, area = self.route, self.area
         turns, slow, stop = [], [], None
@@ -294,7 +298,9 @@ class Drive:
             if kind == "near" and self.rules.turn_on_red and state == "red":
                 slow.append((c.s_stop, V_TURN_ON_RED))
             elif v * v / (2 * B_MAX) <= c.s_stop - s + 0.5:
-                stop = c.s_stop - STOP_GAP_M
+                # halt just before the line; already inside that gap (e.g. rolling up to a turn on
+                # red that has just turned yellow): halt at the line itself
+                stop = c.s_stop - STOP_GAP_M if s < c.s_stop - STOP_GAP_M else c.s_stop - 1e-3
             # else: too close to stop, the ego drives through (a yellow/red dilemma, as in real traffic)
         return turns, slow, stop, state
 
@@ -334,7 +340,7 @@ class Drive:
         turns, slow, stop, _ = self._constraints(k, kind, self.s, self.v, self.t)
         every = round(WAYPOINT_STEP_S / DT)
         S, _ = speed_profile(self.s, self.v, every * N_WAYPOINTS, DT, self.area.rules.speed_norm,
-                             self.rules.accel, turns, slow, stop)
+                             self.accel, turns, slow, stop)
         S = S[every - 1::every]
         pts, cum = self._path(k, kind)
         px = np.interp(S, cum, pts[:, 0])
@@ -350,7 +356,7 @@ class Drive:
         k = route.next_crossing(self.s)
         c = route.crossings[k]
         turns, slow, stop, _ = self._constraints(k, c.kind, self.s, self.v, self.t)
-        S, V = speed_profile(self.s, self.v, 1, DT, self.area.rules.speed_norm, self.rules.accel, turns, slow, stop)
+        S, V = speed_profile(self.s, self.v, 1, DT, self.area.rules.speed_norm, self.accel, turns, slow, stop)
         self.s, self.v, self.t = float(S[0]), float(V[0]), self.t + DT
 
     def frame(self) -> Frame:
