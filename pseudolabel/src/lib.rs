@@ -6,11 +6,22 @@
 //!
 //! The modules follow the data's path:
 //! [`runtime`] (find and load ONNX Runtime) → [`model`] / [`ensemble`] (metadata, checks, inference,
-//! statistics).
+//! statistics) → [`frames`] (manifests, directory trees, videos → the work order, decoded tensors) →
+//! [`pipeline`] (chunked, resumable, sharded batch job) → [`filter`] → [`write`] (JSONL chunks,
+//! journal, summary, histogram) → [`eval`] (ADE/FDE, risk–coverage); [`shard`] splits jobs and
+//! [`pipeline::merge`] joins them.
 
 pub mod ensemble;
+pub mod eval;
+pub mod filter;
+pub mod frames;
 pub mod model;
+pub mod pipeline;
 pub mod runtime;
+pub mod shard;
+pub mod write;
 
 pub use ensemble::{BranchStats, Ensemble, FrameInput, FrameStats, LoadOptions};
+pub use filter::Filter;
 pub use model::{MemberInfo, ModelError, ModelSpec, Normalization};
+pub use pipeline::{merge, run, PipelineError, Progress, RunConfig, RunReport, Summary};

@@ -1,0 +1,63 @@
+//! `anyd pseudolabel eval`: pseudo-labels of a run directory against held-back truth.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+
+/// ADE/FDE (metres) of the kept labels against ground truth, overall and per city, and the
+/// risk–coverage table over kept and rejected labels.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Ground truth (truth.jsonl format: id, city, waypoints per command).
+    #[arg(long, value_name = "TRUTH.jsonl")]
+    pub labels: PathBuf,
+    /// The --out directory of `anyd pseudolabel run` or `merge`.
+    #[arg(value_name = "OUT")]
+    pub out: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
+    let report = anyd_pseudolabel::eval::evaluate(&args.out, &args.labels).with_context(|| {
+        format!(
+            "evaluating {} against {}",
+            args.out.display(),
+            args.labels.display()
+        )
+    })?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    let m = &report.overall;
+    println!(
+        "kept labels: {}  ADE {:.4} m  FDE {:.4} m",
+        m.labels, m.ade, m.fde
+    );
+    println!(
+        "all labels:  {}  ADE {:.4} m  FDE {:.4} m",
+        report.all_labels.labels, report.all_labels.ade, report.all_labels.fde
+    );
+    for (city, m) in &report.per_city {
+        println!(
+            "  {city:<6} {:>7}  ADE {:.4} m  FDE {:.4} m",
+            m.labels, m.ade, m.fde
+        );
+    }
+    if report.without_truth > 0 {
+        println!(
+            "{} labels have no truth and were not scored",
+            report.without_truth
+        );
+    }
+    println!("risk–coverage (all labels):");
+    print!(
+        "{}",
+        anyd_pseudolabel::eval::format_table(&report.risk_coverage)
+    );
+    Ok(ExitCode::SUCCESS)
+}

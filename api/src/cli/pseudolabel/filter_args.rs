@@ -1,0 +1,110 @@
+//! The filter flags shared by `run` and `merge`.
+
+use std::path::PathBuf;
+
+use anyd_pseudolabel::Filter;
+use clap::{Args, ValueEnum};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum KeepScope {
+    /// One fraction over all labels.
+    Global,
+    /// The fraction within each city (every city contributes labels).
+    City,
+}
+
+#[derive(Debug, Args)]
+pub struct FilterArgs {
+    /// Keep labels whose score (mean per-waypoint variance across the models, m²) is at most V.
+    #[arg(long, value_name = "V", conflicts_with_all = ["keep", "calibrate"])]
+    pub max_variance: Option<f32>,
+    /// Keep the lowest-variance fraction of labels (0..1) [default filter: --keep 0.5].
+    #[arg(long, value_name = "FRACTION", conflicts_with = "calibrate")]
+    pub keep: Option<f64>,
+    /// With --keep: the fraction applies over all labels or within each city.
+    #[arg(
+        long,
+        value_enum,
+        value_name = "SCOPE",
+        default_value = "global",
+        requires = "keep"
+    )]
+    pub per: KeepScope,
+    /// Truth file (truth.jsonl format) of frames that are also in the inputs: pick the largest
+    /// variance threshold whose kept labels among them have ADE <= --target-ade; prints the
+    /// risk–coverage table.
+    #[arg(long, value_name = "LABELLED.jsonl", requires = "target_ade")]
+    pub calibrate: Option<PathBuf>,
+    /// Target ADE in metres for --calibrate.
+    #[arg(long, value_name = "M", requires = "calibrate")]
+    pub target_ade: Option<f64>,
+}
+
+impl FilterArgs {
+    pub fn filter(&self) -> anyhow::Result<Filter> {
+        Ok(
+            match (
+                self.max_variance,
+                self.keep,
+                &self.calibrate,
+                self.target_ade,
+            ) {
+                (Some(v), _, _, _) => {
+                    if !(v.is_finite() && v >= 0.0) {
+                        anyhow::bail!("invalid --max-variance {v}: must be a variance in m², >= 0");
+                    }
+                    Filter::MaxVariance(v)
+                }
+                (_, Some(f), _, _) => {
+                    if !(0.0..=1.0).contains(&f) {
+                        anyhow::bail!("invalid --keep {f}: must be a fraction between 0 and 1");
+                    }
+                    Filter::Keep {
+                        fraction: f,
+                        per_city: self.per == KeepScope::City,
+                    }
+                }
+                (_, _, Some(path), Some(a)) => {
+                    if !(a.is_finite() && a > 0.0) {
+                        anyhow::bail!(
+                            "invalid --target-ade {a}: must be a distance in metres, > 0"
+                        );
+                    }
+                    Filter::Calibrate {
+                        labelled: path.clone(),
+                        target_ade: a,
+                    }
+                }
+                _ => Filter::default(),
+            },
+        )
+    }
+}
+
+/// Prints what the filter did (stderr: stdout stays for machine-readable output).
+pub fn report(summary: &anyd_pseudolabel::Summary) {
+    if let Some(cal) = &summary.calibration {
+        if let Ok(rows) = serde_json::from_value::<Vec<anyd_pseudolabel::eval::RiskRow>>(
+            cal["risk_coverage"].clone(),
+        ) {
+            eprintln!("risk–coverage on {} calibration labels:", cal["labels"]);
+            eprint!("{}", anyd_pseudolabel::eval::format_table(&rows));
+        }
+        match summary.threshold {
+            Some(t) => eprintln!("calibrated threshold: {t} m²"),
+            None => eprintln!("no threshold reaches the target ADE: nothing kept"),
+        }
+    }
+    eprintln!(
+        "{} frames, {} labels: {} kept, {} rejected, {} failed (threshold {})",
+        summary.frames,
+        summary.labels,
+        summary.kept,
+        summary.rejected,
+        summary.failed,
+        summary
+            .threshold
+            .map(|t| format!("{t} m²"))
+            .unwrap_or_else(|| "per city".into())
+    );
+}

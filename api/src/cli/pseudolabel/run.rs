@@ -1,0 +1,154 @@
+//! `anyd pseudolabel run`: every flag is a field of [`anyd_pseudolabel::RunConfig`].
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyd_pseudolabel::frames::Source;
+use anyd_pseudolabel::shard::Shard;
+use anyd_pseudolabel::{Progress, RunConfig};
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+
+use super::filter_args::{self, FilterArgs};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ProgressArg {
+    /// A progress bar on a terminal, periodic log lines otherwise.
+    Auto,
+    /// Periodic log lines.
+    Log,
+    /// Nothing.
+    Quiet,
+}
+
+/// Label frames and videos with a three-seed ONNX ensemble and keep the confident labels.
+///
+/// With only --out it runs on the embedded default: the models in data/models, the sample frames
+/// and videos in data/, and data/regions.json. Killed at any moment and run again with the same
+/// arguments, it resumes and finishes with the same output as an uninterrupted run.
+///
+/// Writes to --out: labels.jsonl (kept, one per frame and command), rejected.jsonl, failed.jsonl,
+/// summary.json, histogram.png, and the run's chunks/ + journal.jsonl.
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Output directory (created; an existing one is resumed).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Model file (repeat for each member), or one directory / ensemble.toml [default: <data>/models].
+    #[arg(long = "model", value_name = "PATH")]
+    pub models: Vec<PathBuf>,
+    /// Frame/video manifest, JSONL or CSV (path, city, optional id, lat, lon, speed, command,
+    /// timestamp; videos: video, fps, per-frame lat/lon/speed arrays). Repeatable.
+    #[arg(long = "manifest", value_name = "PATH")]
+    pub manifests: Vec<PathBuf>,
+    /// Directory tree of images/videos, the city taken from a path component. Repeatable.
+    #[arg(long = "frames-dir", value_name = "DIR")]
+    pub frames_dirs: Vec<PathBuf>,
+    /// Which directory level below --frames-dir names the city (0 = DIR/<CITY>/...).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub city_component: usize,
+    /// Region map the models were trained on [default: <data>/regions.json].
+    #[arg(long, value_name = "PATH")]
+    pub regions: Option<PathBuf>,
+    #[command(flatten)]
+    pub filter: FilterArgs,
+    /// Frames per inference batch.
+    #[arg(long, value_name = "N", default_value_t = 32)]
+    pub batch_size: usize,
+    /// Frames per chunk, the unit of resumption (changing it starts a new run).
+    #[arg(long, value_name = "N", default_value_t = 256)]
+    pub chunk_size: usize,
+    /// Decode/resize threads [default: number of CPUs].
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
+    /// ONNX Runtime intra-op threads per model [default: ONNX Runtime's choice].
+    #[arg(long, value_name = "N")]
+    pub ort_threads: Option<usize>,
+    /// Speed (m/s) for frames without one; their labels say speed_imputed.
+    #[arg(long, value_name = "M/S", default_value_t = 8.0)]
+    pub default_speed: f32,
+    /// Video frames sampled per second (2 = the 0.5 s waypoint step).
+    #[arg(long, value_name = "FPS", default_value_t = 2.0)]
+    pub sample_rate: f64,
+    /// The ffmpeg program used for videos (ffprobe is found next to it).
+    #[arg(
+        long,
+        value_name = "PATH",
+        env = "ANYD_FFMPEG",
+        default_value = "ffmpeg"
+    )]
+    pub ffmpeg: PathBuf,
+    /// This job's shard I/N (frames by a stable hash of their id) [default: from
+    /// JOB_COMPLETION_INDEX/JOB_COMPLETIONS (Kubernetes Indexed Job) or
+    /// SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT, else 0/1].
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<Shard>,
+    /// Progress display.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub progress: ProgressArg,
+}
+
+pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
+    let mut config = RunConfig::with_defaults(args.out.clone());
+    if !args.models.is_empty() {
+        config.models = args.models.clone();
+    }
+    if !args.manifests.is_empty() || !args.frames_dirs.is_empty() {
+        config.sources = args
+            .manifests
+            .iter()
+            .cloned()
+            .map(Source::Manifest)
+            .collect();
+        config
+            .sources
+            .extend(args.frames_dirs.iter().map(|d| Source::Dir {
+                root: d.clone(),
+                city_component: args.city_component,
+            }));
+    }
+    if let Some(r) = &args.regions {
+        config.region_map = r.clone();
+    }
+    config.filter = args.filter.filter()?;
+    config.batch_size = args.batch_size;
+    config.chunk_size = args.chunk_size;
+    if let Some(t) = args.threads {
+        config.decode_threads = t;
+    }
+    config.ort_threads = args.ort_threads;
+    config.default_speed = args.default_speed;
+    if !(args.sample_rate.is_finite() && args.sample_rate > 0.0) {
+        anyhow::bail!(
+            "invalid --sample-rate {}: must be frames per second, > 0",
+            args.sample_rate
+        );
+    }
+    config.video.sample_rate = args.sample_rate;
+    config.video.ffmpeg = args.ffmpeg.clone();
+    config.shard = match args.shard {
+        Some(s) => s,
+        None => Shard::from_env()
+            .map_err(anyhow::Error::msg)
+            .context("shard from the environment")?
+            .unwrap_or_default(),
+    };
+    config.progress = match args.progress {
+        ProgressArg::Auto => Progress::Auto,
+        ProgressArg::Log => Progress::Log,
+        ProgressArg::Quiet => Progress::Quiet,
+    };
+    let report = anyd_pseudolabel::run(&config)
+        .with_context(|| format!("pseudolabel run into {}", config.out.display()))?;
+    filter_args::report(&report.summary);
+    eprintln!(
+        "{:.1} frames/s this invocation; outputs in {}",
+        report.summary.throughput.frames_per_s,
+        report.out.display()
+    );
+    Ok(if report.partial() {
+        ExitCode::from(super::EXIT_PARTIAL)
+    } else {
+        ExitCode::SUCCESS
+    })
+}

@@ -1,0 +1,280 @@
+//! Scoring pseudo-labels against held-back ground truth: ADE/FDE and the risk–coverage table.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::{COMMANDS, WAYPOINTS};
+use crate::write::{read_jsonl, LabelRecord, WriteError};
+
+/// Waypoints of one path: `[x, y]` metres at 0.5, 1.0, …, 2.5 s.
+pub type Path5 = [[f32; 2]; WAYPOINTS];
+
+/// Ground truth for one frame: a path per command (left, forward, right).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TruthEntry {
+    pub city: Option<String>,
+    pub paths: [Path5; 3],
+}
+
+#[derive(Deserialize)]
+struct TruthLine {
+    id: String,
+    city: Option<String>,
+    waypoints: HashMap<String, Vec<[f32; 2]>>,
+}
+
+/// Reads a truth file (`{"id", "city", "waypoints": {"left": [[x,y]×5], "forward": …, "right": …}}`).
+pub fn load_truth(path: &Path) -> Result<HashMap<String, TruthEntry>, WriteError> {
+    let mut out = HashMap::new();
+    let mut line = 0usize;
+    read_jsonl::<TruthLine>(path, |t| {
+        line += 1;
+        let mut paths = [[[0f32; 2]; WAYPOINTS]; 3];
+        for (c, name) in COMMANDS.iter().enumerate() {
+            let wp = t.waypoints.get(*name).ok_or_else(|| WriteError::Parse {
+                path: path.to_path_buf(),
+                line,
+                problem: format!("frame {}: no `{name}` waypoints", t.id),
+            })?;
+            if wp.len() != WAYPOINTS {
+                return Err(WriteError::Parse {
+                    path: path.to_path_buf(),
+                    line,
+                    problem: format!(
+                        "frame {}: `{name}` has {} waypoints, expected {WAYPOINTS}",
+                        t.id,
+                        wp.len()
+                    ),
+                });
+            }
+            paths[c].copy_from_slice(wp);
+        }
+        if out
+            .insert(
+                t.id.clone(),
+                TruthEntry {
+                    city: t.city,
+                    paths,
+                },
+            )
+            .is_some()
+        {
+            return Err(WriteError::Parse {
+                path: path.to_path_buf(),
+                line,
+                problem: format!("frame {} appears twice", t.id),
+            });
+        }
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// Average and final displacement error (metres) of a predicted path.
+///
+/// ```
+/// let pred = [[0.0, 1.0], [0.0, 2.0], [0.0, 3.0], [0.0, 4.0], [0.0, 5.0]];
+/// let truth = [[0.0, 1.0], [0.0, 2.0], [0.0, 3.0], [0.0, 4.0], [3.0, 9.0]];
+/// let (ade, fde) = anyd_pseudolabel::eval::ade_fde(&pred, &truth);
+/// assert_eq!(fde, 5.0);
+/// assert_eq!(ade, 1.0);
+/// ```
+pub fn ade_fde(pred: &Path5, truth: &Path5) -> (f64, f64) {
+    let d: Vec<f64> = pred
+        .iter()
+        .zip(truth)
+        .map(|(p, t)| {
+            ((p[0] as f64 - t[0] as f64).powi(2) + (p[1] as f64 - t[1] as f64).powi(2)).sqrt()
+        })
+        .collect();
+    (d.iter().sum::<f64>() / WAYPOINTS as f64, d[WAYPOINTS - 1])
+}
+
+/// Error of a set of labels.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Metrics {
+    /// Labels scored (frame, command pairs with truth).
+    pub labels: usize,
+    pub ade: f64,
+    pub fde: f64,
+}
+
+/// One row of the risk–coverage table: keeping labels with score ≤ `threshold`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RiskRow {
+    pub threshold: f32,
+    /// Fraction of the scored labels kept.
+    pub coverage: f64,
+    pub kept: usize,
+    pub ade: f64,
+    pub fde: f64,
+}
+
+/// A scored label: `(score, ade, fde)`.
+pub type Scored = (f32, f64, f64);
+
+/// Sorts by score and returns the cumulative error after each label (ties are kept together: a
+/// threshold keeps every label with that score).
+pub fn cumulative(points: &mut [Scored]) -> Vec<RiskRow> {
+    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let n = points.len();
+    let (mut sa, mut sf) = (0f64, 0f64);
+    let mut rows = Vec::new();
+    for (i, p) in points.iter().enumerate() {
+        sa += p.1;
+        sf += p.2;
+        if i + 1 < n && points[i + 1].0 == p.0 {
+            continue;
+        }
+        let k = i + 1;
+        rows.push(RiskRow {
+            threshold: p.0,
+            coverage: k as f64 / n as f64,
+            kept: k,
+            ade: sa / k as f64,
+            fde: sf / k as f64,
+        });
+    }
+    rows
+}
+
+/// The risk–coverage table at coverages 10 %, 20 %, …, 100 % (the first threshold reaching each).
+///
+/// ```
+/// use anyd_pseudolabel::eval::risk_coverage;
+/// let mut pts: Vec<(f32, f64, f64)> = (1..=10).map(|i| (i as f32, i as f64, 2.0 * i as f64)).collect();
+/// let table = risk_coverage(&mut pts);
+/// assert_eq!(table.len(), 10);
+/// assert_eq!(table[0].kept, 1);
+/// assert_eq!(table[9].ade, 5.5); // all ten kept: mean of 1..=10
+/// ```
+pub fn risk_coverage(points: &mut [Scored]) -> Vec<RiskRow> {
+    let rows = cumulative(points);
+    let mut out = Vec::new();
+    for decile in 1..=10 {
+        let want = decile as f64 / 10.0;
+        if let Some(r) = rows.iter().find(|r| r.coverage + 1e-12 >= want) {
+            if out.last() != Some(r) {
+                out.push(*r);
+            }
+        }
+    }
+    out
+}
+
+/// The largest threshold whose kept labels have mean ADE ≤ `target` (None if no threshold does).
+pub fn calibrate(points: &mut [Scored], target: f64) -> Option<RiskRow> {
+    cumulative(points)
+        .into_iter()
+        .filter(|r| r.ade <= target)
+        .max_by(|a, b| a.threshold.total_cmp(&b.threshold))
+}
+
+/// Prints a risk–coverage table as aligned text.
+pub fn format_table(rows: &[RiskRow]) -> String {
+    let mut s = format!(
+        "{:>12} {:>9} {:>8} {:>9} {:>9}\n",
+        "threshold", "coverage", "kept", "ADE (m)", "FDE (m)"
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "{:>12.6} {:>8.1}% {:>8} {:>9.4} {:>9.4}\n",
+            r.threshold,
+            r.coverage * 100.0,
+            r.kept,
+            r.ade,
+            r.fde
+        ));
+    }
+    s
+}
+
+/// `anyd pseudolabel eval`: kept labels against truth, overall and per city, and the risk–coverage
+/// table over kept and rejected labels together.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub labels: PathBuf,
+    pub truth: PathBuf,
+    /// Kept labels (frame, command) scored against truth.
+    pub overall: Metrics,
+    pub per_city: BTreeMap<String, Metrics>,
+    /// Over every label with truth, kept or rejected.
+    pub all_labels: Metrics,
+    pub risk_coverage: Vec<RiskRow>,
+    /// Labels whose frame is not in the truth file.
+    pub without_truth: usize,
+}
+
+/// Evaluates a run directory (its `labels.jsonl` and `rejected.jsonl`) against a truth file.
+pub fn evaluate(out_dir: &Path, truth_path: &Path) -> Result<EvalReport, WriteError> {
+    let truth = load_truth(truth_path)?;
+    let labels = out_dir.join("labels.jsonl");
+    if !labels.is_file() {
+        return Err(WriteError::Invalid(format!(
+            "{} has no labels.jsonl: is it the --out of a finished `anyd pseudolabel run`?",
+            out_dir.display()
+        )));
+    }
+    let mut kept: Vec<(String, f64, f64)> = Vec::new();
+    let mut points: Vec<Scored> = Vec::new();
+    let mut without_truth = 0usize;
+    let mut score = |r: LabelRecord, is_kept: bool| {
+        let c = COMMANDS.iter().position(|c| *c == r.command);
+        match (truth.get(&r.id), c) {
+            (Some(t), Some(c)) => {
+                let (a, f) = ade_fde(&r.waypoints, &t.paths[c]);
+                points.push((r.score, a, f));
+                if is_kept {
+                    kept.push((r.city, a, f));
+                }
+            }
+            _ => without_truth += 1,
+        }
+    };
+    read_jsonl::<LabelRecord>(&labels, |r| {
+        score(r, true);
+        Ok(())
+    })?;
+    let rejected = out_dir.join("rejected.jsonl");
+    if rejected.is_file() {
+        read_jsonl::<LabelRecord>(&rejected, |r| {
+            score(r, false);
+            Ok(())
+        })?;
+    }
+    let metrics = |rows: &mut dyn Iterator<Item = (f64, f64)>| {
+        let (mut n, mut a, mut f) = (0usize, 0f64, 0f64);
+        for (x, y) in rows {
+            n += 1;
+            a += x;
+            f += y;
+        }
+        Metrics {
+            labels: n,
+            ade: if n > 0 { a / n as f64 } else { f64::NAN },
+            fde: if n > 0 { f / n as f64 } else { f64::NAN },
+        }
+    };
+    let overall = metrics(&mut kept.iter().map(|k| (k.1, k.2)));
+    let mut per_city = BTreeMap::new();
+    let cities: std::collections::BTreeSet<&String> = kept.iter().map(|k| &k.0).collect();
+    for c in cities {
+        per_city.insert(
+            c.clone(),
+            metrics(&mut kept.iter().filter(|k| &k.0 == c).map(|k| (k.1, k.2))),
+        );
+    }
+    let all_labels = metrics(&mut points.iter().map(|p| (p.1, p.2)));
+    let risk_coverage = risk_coverage(&mut points);
+    Ok(EvalReport {
+        labels,
+        truth: truth_path.to_path_buf(),
+        overall,
+        per_city,
+        all_labels,
+        risk_coverage,
+        without_truth,
+    })
+}

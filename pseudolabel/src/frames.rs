@@ -1,0 +1,618 @@
+//! Frame sources → the deterministic work order → decoded, resized tensors.
+//!
+//! The work order is the manifest order with each video expanded to its sampled source frames
+//! (`video#frame_index`); it is what makes chunks, resumption and sharding reproducible.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+
+use serde::Deserialize;
+
+/// Problems reading sources (job-level; per-frame problems become failed records instead).
+#[derive(Debug, thiserror::Error)]
+pub enum FramesError {
+    #[error("reading {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}: {problem}")]
+    Manifest {
+        path: PathBuf,
+        line: usize,
+        problem: String,
+    },
+    #[error("{0}")]
+    Source(String),
+    #[error(
+        "{what} needs the system ffmpeg, but `{program}` could not be run ({problem}); install ffmpeg (scripts/setup.sh does) or set ANYD_FFMPEG"
+    )]
+    Ffmpeg {
+        what: String,
+        program: String,
+        problem: String,
+    },
+}
+
+/// Where frames come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Source {
+    /// A JSONL or CSV manifest (by extension); paths relative to the manifest's directory.
+    Manifest(PathBuf),
+    /// A directory tree of images/videos; the city is the path component at `city_component`
+    /// (0 = first directory below `root`).
+    Dir {
+        root: PathBuf,
+        city_component: usize,
+    },
+}
+
+/// How videos are sampled and decoded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoOptions {
+    /// Frames per second to sample (2 = the 0.5 s waypoint step).
+    pub sample_rate: f64,
+    /// The ffmpeg program (ffprobe is looked up next to it).
+    pub ffmpeg: PathBuf,
+}
+
+impl Default for VideoOptions {
+    fn default() -> Self {
+        let ffmpeg = std::env::var_os("ANYD_FFMPEG")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from("ffmpeg"));
+        VideoOptions {
+            sample_rate: 2.0,
+            ffmpeg,
+        }
+    }
+}
+
+/// A video of the work order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Video {
+    pub id: String,
+    pub path: PathBuf,
+    /// The path as written in the source (recorded in outputs).
+    pub source: String,
+    pub fps: f64,
+    pub lat: Option<Vec<Option<f64>>>,
+    pub lon: Option<Vec<Option<f64>>>,
+    pub speed: Option<Vec<Option<f64>>>,
+}
+
+/// What to decode for one work item.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameKind {
+    Image {
+        path: PathBuf,
+    },
+    /// Source frame `index` of a video.
+    VideoFrame {
+        video: Arc<Video>,
+        index: usize,
+    },
+    /// Known to be unusable before decoding (e.g. a video ffprobe cannot read).
+    Broken {
+        reason: String,
+    },
+}
+
+/// One unit of the work order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WorkItem {
+    /// Position in the whole (unsharded) work order.
+    pub seq: usize,
+    /// Unique, stable id (`MIA-000123`, `MIA-0#35`).
+    pub id: String,
+    /// The input as written in the source (`MIA/MIA-000123.jpg`, `MIA-0.mp4#35`).
+    pub source: String,
+    pub city: String,
+    pub lat: Option<f64>,
+    pub lon: Option<f64>,
+    pub speed: Option<f64>,
+    pub command: Option<String>,
+    pub timestamp: Option<f64>,
+    pub kind: FrameKind,
+}
+
+/// One manifest line (JSONL object or CSV row).
+#[derive(Debug, Clone, Default, Deserialize)]
+struct Entry {
+    id: Option<String>,
+    video: Option<String>,
+    path: Option<String>,
+    city: Option<String>,
+    #[serde(default, deserialize_with = "scalar_or_list")]
+    lat: Option<Series>,
+    #[serde(default, deserialize_with = "scalar_or_list")]
+    lon: Option<Series>,
+    #[serde(default, deserialize_with = "scalar_or_list")]
+    speed: Option<Series>,
+    command: Option<String>,
+    timestamp: Option<f64>,
+    fps: Option<f64>,
+}
+
+/// A per-frame value, or a per-source-frame array for videos.
+#[derive(Debug, Clone, PartialEq)]
+enum Series {
+    One(f64),
+    Many(Vec<Option<f64>>),
+}
+
+fn scalar_or_list<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Series>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        One(f64),
+        Many(Vec<Option<f64>>),
+        Text(String),
+    }
+    Ok(match Option::<Raw>::deserialize(d)? {
+        None => None,
+        Some(Raw::One(v)) => Some(Series::One(v)),
+        Some(Raw::Many(v)) => Some(Series::Many(v)),
+        // CSV cells arrive as text; an empty cell means "not given".
+        Some(Raw::Text(s)) if s.trim().is_empty() => None,
+        Some(Raw::Text(s)) => {
+            Some(Series::One(s.trim().parse().map_err(|_| {
+                serde::de::Error::custom(format!("{s:?} is not a number"))
+            })?))
+        }
+    })
+}
+
+const IMAGE_EXTS: [&str; 3] = ["jpg", "jpeg", "png"];
+const VIDEO_EXTS: [&str; 3] = ["mp4", "mkv", "webm"];
+
+fn ext_of(path: &str) -> String {
+    Path::new(path)
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase()
+}
+
+/// Expands sources into the work order. Videos are probed (frame count, fps) here, so a missing
+/// ffmpeg is reported before any frame is processed; an unreadable video becomes one broken item.
+pub fn work_order(sources: &[Source], video: &VideoOptions) -> Result<Vec<WorkItem>, FramesError> {
+    let mut out = Vec::new();
+    let mut checked_ffmpeg = false;
+    for source in sources {
+        let entries = match source {
+            Source::Manifest(path) => read_manifest(path)?,
+            Source::Dir {
+                root,
+                city_component,
+            } => walk_dir(root, *city_component)?,
+        };
+        for (base, origin, line, e) in entries {
+            let path = e.path.clone().ok_or_else(|| FramesError::Manifest {
+                path: origin.clone(),
+                line,
+                problem: "has no `path`".into(),
+            })?;
+            let city =
+                e.city
+                    .clone()
+                    .filter(|c| !c.is_empty())
+                    .ok_or_else(|| FramesError::Manifest {
+                        path: origin.clone(),
+                        line,
+                        problem: format!("{path}: has no `city`"),
+                    })?;
+            let ext = ext_of(&path);
+            let is_video = e.video.is_some() || VIDEO_EXTS.contains(&ext.as_str());
+            if !is_video && !IMAGE_EXTS.contains(&ext.as_str()) {
+                return Err(FramesError::Manifest {
+                    path: origin.clone(),
+                    line,
+                    problem: format!(
+                        "{path}: unsupported file type (images: JPEG/PNG, videos: MP4/MKV/WebM)"
+                    ),
+                });
+            }
+            let full = base.join(&path);
+            if !is_video {
+                let one = |s: &Option<Series>| match s {
+                    Some(Series::One(v)) => Some(*v),
+                    _ => None,
+                };
+                out.push(WorkItem {
+                    seq: out.len(),
+                    id: e.id.clone().unwrap_or_else(|| path.clone()),
+                    source: path.clone(),
+                    city,
+                    lat: one(&e.lat),
+                    lon: one(&e.lon),
+                    speed: one(&e.speed),
+                    command: e.command.clone(),
+                    timestamp: e.timestamp,
+                    kind: FrameKind::Image { path: full },
+                });
+                continue;
+            }
+            if !checked_ffmpeg {
+                check_ffmpeg(video, &origin)?;
+                checked_ffmpeg = true;
+            }
+            let id = e
+                .video
+                .clone()
+                .or(e.id.clone())
+                .unwrap_or_else(|| path.clone());
+            let series = |s: &Option<Series>| match s {
+                Some(Series::Many(v)) => Some(v.clone()),
+                _ => None,
+            };
+            match probe(&full, video) {
+                Err(reason) => out.push(WorkItem {
+                    seq: out.len(),
+                    id: id.clone(),
+                    source: path.clone(),
+                    city,
+                    lat: None,
+                    lon: None,
+                    speed: None,
+                    command: None,
+                    timestamp: None,
+                    kind: FrameKind::Broken { reason },
+                }),
+                Ok((count, probed_fps)) => {
+                    let fps = e.fps.unwrap_or(probed_fps);
+                    let v = Arc::new(Video {
+                        id: id.clone(),
+                        path: full.clone(),
+                        source: path.clone(),
+                        fps,
+                        lat: series(&e.lat),
+                        lon: series(&e.lon),
+                        speed: series(&e.speed),
+                    });
+                    for index in sample_indices(count, fps, video.sample_rate) {
+                        let at = |s: &Option<Vec<Option<f64>>>| {
+                            s.as_ref().and_then(|v| v.get(index).copied().flatten())
+                        };
+                        out.push(WorkItem {
+                            seq: out.len(),
+                            id: format!("{id}#{index}"),
+                            source: format!("{path}#{index}"),
+                            city: city.clone(),
+                            lat: at(&v.lat),
+                            lon: at(&v.lon),
+                            speed: at(&v.speed),
+                            command: e.command.clone(),
+                            timestamp: e.timestamp.map(|t| t + index as f64 / fps),
+                            kind: FrameKind::VideoFrame {
+                                video: v.clone(),
+                                index,
+                            },
+                        });
+                    }
+                }
+            }
+        }
+    }
+    let mut seen = HashMap::with_capacity(out.len());
+    for (i, item) in out.iter().enumerate() {
+        if let Some(first) = seen.insert(item.id.as_str(), i) {
+            return Err(FramesError::Source(format!(
+                "frame id {:?} appears twice in the work order (items {first} and {i}); ids must be unique",
+                item.id
+            )));
+        }
+    }
+    Ok(out)
+}
+
+/// Source frame indices sampled at `rate` frames/s from a `fps` video of `count` frames: the frame
+/// nearest each multiple of `1/rate` seconds (0, 5, 10, … for 10 fps at 2/s).
+///
+/// ```
+/// use anyd_pseudolabel::frames::sample_indices;
+/// assert_eq!(sample_indices(12, 10.0, 2.0), vec![0, 5, 10]);
+/// // 25 fps at 10 frames/s: 0 s, 0.1 s, 0.2 s → frames 0, 2 (2.5 floored), 5.
+/// assert_eq!(sample_indices(6, 25.0, 10.0), vec![0, 2, 5]);
+/// ```
+pub fn sample_indices(count: usize, fps: f64, rate: f64) -> Vec<usize> {
+    if count == 0 || fps.is_nan() || rate.is_nan() || fps <= 0.0 || rate <= 0.0 {
+        return Vec::new();
+    }
+    let step = fps / rate;
+    let mut out = Vec::new();
+    let mut k = 0usize;
+    loop {
+        // Floor of k·step (plus a tolerance for float error): deterministic and never past the end.
+        let idx = (k as f64 * step + 1e-9).floor() as usize;
+        if idx >= count {
+            break;
+        }
+        if out.last() != Some(&idx) {
+            out.push(idx);
+        }
+        k += 1;
+    }
+    out
+}
+
+type RawEntry = (PathBuf, PathBuf, usize, Entry);
+
+fn read_manifest(path: &Path) -> Result<Vec<RawEntry>, FramesError> {
+    let base = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+    let file = std::fs::File::open(path).map_err(|source| FramesError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut out = Vec::new();
+    if ext_of(&path.to_string_lossy()) == "csv" {
+        let mut reader = csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_reader(file);
+        for (i, row) in reader.deserialize::<Entry>().enumerate() {
+            let entry = row.map_err(|e| FramesError::Manifest {
+                path: path.to_path_buf(),
+                line: i + 2,
+                problem: e.to_string(),
+            })?;
+            out.push((base.clone(), path.to_path_buf(), i + 2, entry));
+        }
+    } else {
+        for (i, line) in BufReader::new(file).lines().enumerate() {
+            let line = line.map_err(|source| FramesError::Read {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            if line.trim().is_empty() {
+                continue;
+            }
+            let entry: Entry = serde_json::from_str(&line).map_err(|e| FramesError::Manifest {
+                path: path.to_path_buf(),
+                line: i + 1,
+                problem: format!("not a manifest JSON object: {e}"),
+            })?;
+            out.push((base.clone(), path.to_path_buf(), i + 1, entry));
+        }
+    }
+    Ok(out)
+}
+
+fn walk_dir(root: &Path, city_component: usize) -> Result<Vec<RawEntry>, FramesError> {
+    let mut files = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        let entries = std::fs::read_dir(&dir).map_err(|source| FramesError::Read {
+            path: dir.clone(),
+            source,
+        })?;
+        for e in entries {
+            let p = e
+                .map_err(|source| FramesError::Read {
+                    path: dir.clone(),
+                    source,
+                })?
+                .path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let ext = ext_of(&p.to_string_lossy());
+                if IMAGE_EXTS.contains(&ext.as_str()) || VIDEO_EXTS.contains(&ext.as_str()) {
+                    files.push(p);
+                }
+            }
+        }
+    }
+    // Sorted, so the work order does not depend on the file system's listing order.
+    files.sort();
+    let mut out = Vec::with_capacity(files.len());
+    for (i, p) in files.into_iter().enumerate() {
+        let rel = p.strip_prefix(root).unwrap_or(&p);
+        let parts: Vec<String> = rel
+            .components()
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .collect();
+        // The last component is the file itself, never a city.
+        if city_component + 1 >= parts.len() {
+            return Err(FramesError::Source(format!(
+                "{}: no directory at path component {city_component} to take the city from",
+                p.display()
+            )));
+        }
+        let rel_str = parts.join("/");
+        let id = match rel_str.rsplit_once('.') {
+            Some((stem, _)) => stem.to_string(),
+            None => rel_str.clone(),
+        };
+        let entry = Entry {
+            id: Some(id),
+            path: Some(rel_str),
+            city: Some(parts[city_component].clone()),
+            ..Entry::default()
+        };
+        out.push((root.to_path_buf(), root.to_path_buf(), i + 1, entry));
+    }
+    Ok(out)
+}
+
+fn ffprobe_of(ffmpeg: &Path) -> PathBuf {
+    match ffmpeg.file_name().and_then(|n| n.to_str()) {
+        Some(name) if name.contains("ffmpeg") => {
+            ffmpeg.with_file_name(name.replace("ffmpeg", "ffprobe"))
+        }
+        _ => PathBuf::from("ffprobe"),
+    }
+}
+
+fn check_ffmpeg(video: &VideoOptions, origin: &Path) -> Result<(), FramesError> {
+    for program in [video.ffmpeg.clone(), ffprobe_of(&video.ffmpeg)] {
+        let status = Command::new(&program)
+            .arg("-version")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
+        match status {
+            Ok(s) if s.success() => {}
+            Ok(s) => {
+                return Err(FramesError::Ffmpeg {
+                    what: format!("the videos in {}", origin.display()),
+                    program: program.display().to_string(),
+                    problem: format!("`-version` exited with {s}"),
+                })
+            }
+            Err(e) => {
+                return Err(FramesError::Ffmpeg {
+                    what: format!("the videos in {}", origin.display()),
+                    program: program.display().to_string(),
+                    problem: e.to_string(),
+                })
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `(frame count, fps)` of a video's first video stream.
+fn probe(path: &Path, video: &VideoOptions) -> Result<(usize, f64), String> {
+    if !path.is_file() {
+        return Err(format!("video {} does not exist", path.display()));
+    }
+    let out = Command::new(ffprobe_of(&video.ffmpeg))
+        .args(["-v", "error", "-select_streams", "v:0", "-count_packets"])
+        .args([
+            "-show_entries",
+            "stream=nb_read_packets,r_frame_rate",
+            "-of",
+            "default=noprint_wrappers=1",
+        ])
+        .arg(path)
+        .output()
+        .map_err(|e| format!("running ffprobe on {}: {e}", path.display()))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut count = None;
+    let mut fps = None;
+    for line in text.lines() {
+        if let Some(v) = line.strip_prefix("nb_read_packets=") {
+            count = v.trim().parse::<usize>().ok();
+        } else if let Some(v) = line.strip_prefix("r_frame_rate=") {
+            fps = match v.trim().split_once('/') {
+                Some((a, b)) => a
+                    .parse::<f64>()
+                    .ok()
+                    .zip(b.parse::<f64>().ok())
+                    .map(|(a, b)| a / b),
+                None => v.trim().parse().ok(),
+            };
+        }
+    }
+    match (out.status.success(), count, fps) {
+        (true, Some(c), Some(f)) if c > 0 && f.is_finite() && f > 0.0 => Ok((c, f)),
+        _ => {
+            let err = String::from_utf8_lossy(&out.stderr);
+            let err = err
+                .lines()
+                .last()
+                .unwrap_or("no video stream")
+                .trim()
+                .to_string();
+            Err(format!("unreadable video {}: {err}", path.display()))
+        }
+    }
+}
+
+/// Decodes and resizes one image file to `(h, w)`, CHW floats in [0, 1].
+pub fn load_image(path: &Path, size: (usize, usize)) -> Result<Vec<f32>, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    let image =
+        image::load_from_memory(&bytes).map_err(|e| format!("decoding {}: {e}", path.display()))?;
+    Ok(crate::ensemble::preprocess(&image, size))
+}
+
+/// Decodes the given source frames of a video (ascending indices), scaled to `(h, w)` by ffmpeg.
+/// Returns one result per index: frames the stream ends before are errors.
+pub fn decode_video(
+    video: &Video,
+    indices: &[usize],
+    (h, w): (usize, usize),
+    ffmpeg: &Path,
+) -> Vec<Result<Vec<f32>, String>> {
+    let fail = |msg: String| indices.iter().map(|_| Err(msg.clone())).collect::<Vec<_>>();
+    if indices.is_empty() {
+        return Vec::new();
+    }
+    let (first, last) = (indices[0], *indices.last().unwrap());
+    let step = if indices.len() > 1 {
+        indices[1] - indices[0]
+    } else {
+        1
+    };
+    let progression = step > 0 && indices.windows(2).all(|p| p[1] - p[0] == step);
+    let select = if progression {
+        format!("between(n\\,{first}\\,{last})*not(mod(n-{first}\\,{step}))")
+    } else {
+        indices
+            .iter()
+            .map(|i| format!("eq(n\\,{i})"))
+            .collect::<Vec<_>>()
+            .join("+")
+    };
+    let filter = format!("select='{select}',scale={w}:{h}:flags=bilinear");
+    let child = Command::new(ffmpeg)
+        .args(["-v", "error", "-nostdin", "-i"])
+        .arg(&video.path)
+        .args([
+            "-vf",
+            &filter,
+            "-fps_mode",
+            "passthrough",
+            "-frames:v",
+            &indices.len().to_string(),
+        ])
+        .args(["-pix_fmt", "rgb24", "-f", "rawvideo", "-"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn();
+    let mut child = match child {
+        Ok(c) => c,
+        Err(e) => {
+            return fail(format!(
+                "running {} on {}: {e}",
+                ffmpeg.display(),
+                video.path.display()
+            ))
+        }
+    };
+    let mut stdout = child.stdout.take().expect("piped");
+    let frame_bytes = h * w * 3;
+    let mut results = Vec::with_capacity(indices.len());
+    let mut buf = vec![0u8; frame_bytes];
+    for &index in indices {
+        match stdout.read_exact(&mut buf) {
+            Ok(()) => results.push(Ok(crate::ensemble::rgb8_to_chw(&buf, (h, w)))),
+            Err(_) => results.push(Err(format!(
+                "video {} ended before source frame {index}",
+                video.path.display()
+            ))),
+        }
+    }
+    drop(stdout);
+    let mut stderr = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        let _ = e.read_to_string(&mut stderr);
+    }
+    let _ = child.wait();
+    if let Some(last_err) = stderr
+        .lines()
+        .last()
+        .filter(|_| results.iter().any(|r| r.is_err()))
+    {
+        for r in results.iter_mut() {
+            if let Err(msg) = r {
+                msg.push_str(&format!(" (ffmpeg: {})", last_err.trim()));
+            }
+        }
+    }
+    results
+}

@@ -1,0 +1,454 @@
+//! The batch job end to end on real files, real ffmpeg and a real ONNX Runtime.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyd_pseudolabel::frames::Source;
+use anyd_pseudolabel::write::{FailedRecord, LabelRecord};
+use anyd_pseudolabel::{Ensemble, Filter, FrameInput, Progress, RunConfig};
+use common::*;
+
+fn config(dir: &Path, manifest: &Path, out: &str) -> RunConfig {
+    let mut c = RunConfig::with_defaults(dir.join(out));
+    c.models = vec![models().join("ensemble.toml")];
+    c.sources = vec![Source::Manifest(manifest.to_path_buf())];
+    c.region_map = dir.join("regions.json");
+    c.batch_size = 4;
+    c.chunk_size = 8;
+    c.decode_threads = 2;
+    c.ort_threads = Some(1);
+    c.progress = Progress::Quiet;
+    c
+}
+
+fn read<T: for<'de> serde::Deserialize<'de>>(path: &Path) -> Vec<T> {
+    let mut out = Vec::new();
+    anyd_pseudolabel::write::read_jsonl(path, |r| {
+        out.push(r);
+        Ok(())
+    })
+    .unwrap();
+    out
+}
+
+fn all_labels(out: &Path) -> Vec<LabelRecord> {
+    let mut v: Vec<LabelRecord> = read(&out.join("labels.jsonl"));
+    v.extend(read::<LabelRecord>(&out.join("rejected.jsonl")));
+    let cmd = |c: &str| {
+        ["left", "forward", "right"]
+            .iter()
+            .position(|x| *x == c)
+            .unwrap()
+    };
+    v.sort_by_key(|r| (r.seq, cmd(&r.command)));
+    v
+}
+
+fn setup() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    sealed_map_file(dir.path(), "regions.json");
+    let manifest = write_dataset(&dir.path().join("data"));
+    (dir, manifest)
+}
+
+#[test]
+fn run_labels_frames_and_videos_and_records_failures() {
+    let (dir, manifest) = setup();
+    let c = config(dir.path(), &manifest, "out");
+    let report = anyd_pseudolabel::run(&c).unwrap();
+    assert!(report.partial());
+    let s = &report.summary;
+    assert_eq!(s.frames, DATASET_LABELLED);
+    assert_eq!(s.labels, 3 * DATASET_LABELLED);
+    assert_eq!(s.failed, DATASET_FAILED);
+    assert_eq!(s.kept + s.rejected, s.labels);
+
+    let failed: Vec<FailedRecord> = read(&c.out.join("failed.jsonl"));
+    let reasons: HashMap<&str, &str> = failed
+        .iter()
+        .map(|f| (f.id.as_str(), f.reason.as_str()))
+        .collect();
+    assert!(reasons["corrupt"].contains("decoding"), "{reasons:?}");
+    assert!(reasons["missing"].contains("missing.png"), "{reasons:?}");
+    assert!(
+        reasons["elsewhere"].contains("\"XXX\" is not in the region map"),
+        "{reasons:?}"
+    );
+    assert!(
+        reasons["MIA-broken"].contains("unreadable video"),
+        "{reasons:?}"
+    );
+
+    let labels = all_labels(&c.out);
+    // Every labelled frame has exactly three records, one per command, in order.
+    let mut per_frame: HashMap<&str, Vec<&str>> = HashMap::new();
+    for r in &labels {
+        per_frame.entry(&r.id).or_default().push(&r.command);
+        assert_eq!(r.models, report.summary.models);
+    }
+    assert_eq!(per_frame.len(), DATASET_LABELLED);
+    assert!(per_frame
+        .values()
+        .all(|c| c == &["left", "forward", "right"]));
+
+    // Uniform frames: labels equal the values numpy computed for those colours, speeds, regions.
+    let e = expected();
+    for (k, case) in e["uniform"].as_array().unwrap().iter().enumerate() {
+        let recs: Vec<&LabelRecord> = labels
+            .iter()
+            .filter(|r| r.id == format!("uniform-{k}"))
+            .collect();
+        assert_eq!(recs.len(), 3);
+        for (b, r) in recs.iter().enumerate() {
+            assert_eq!(r.region_source, "gps");
+            assert_eq!(r.region_index as i64, case["region"].as_i64().unwrap());
+            assert!(!r.speed_imputed);
+            let want = &case["stats"][b];
+            let mean: Vec<f32> = r.waypoints.iter().flatten().copied().collect();
+            let want_mean: Vec<f64> = want["mean"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|p| p.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+                .collect();
+            assert_close("mean", &mean, &serde_json::json!(want_mean), 1e-4);
+            assert_close("variance", &r.variance, &want["variance"], 1e-4);
+            assert_close(
+                "score",
+                &[r.score],
+                &serde_json::json!([want["score"]]),
+                1e-4,
+            );
+        }
+    }
+
+    // Patterned JPEGs: what the pipeline wrote equals preprocess + predict on the decoded file.
+    let ensemble = Ensemble::load(&seeds()).unwrap();
+    let index = anyd_regions::lookup::RegionIndex::new(
+        &anyd_regions::map::RegionMap::load(&c.region_map).unwrap(),
+    );
+    for k in [0usize, 1, 4, 7] {
+        let city = if k % 2 == 0 { "MIA" } else { "PIT" };
+        let id = format!("{city}-{k:06}");
+        let r: Vec<&LabelRecord> = labels.iter().filter(|r| r.id == id).collect();
+        let img = image::open(
+            manifest
+                .parent()
+                .unwrap()
+                .join(format!("{city}/frame-{k:03}.jpg")),
+        )
+        .unwrap();
+        let (want_source, want_region) = if k % 3 == 0 {
+            ("city", index.city_region(city).unwrap().region)
+        } else {
+            let (lat, lon) = if city == "MIA" {
+                (25.76, -80.18)
+            } else {
+                (40.43, -79.98)
+            };
+            ("gps", index.lookup(lat, lon).unwrap().region)
+        };
+        assert_eq!(r[0].region_source, want_source, "{id}");
+        assert_eq!(r[0].region_index, want_region, "{id}");
+        assert_eq!(r[0].speed_imputed, k % 4 == 0, "{id}");
+        let speed = if k % 4 == 0 { 8.0 } else { k as f32 * 0.7 };
+        assert_eq!(r[0].speed, speed);
+        let stats = ensemble
+            .predict(&[FrameInput {
+                pixels: ensemble.preprocess(&img),
+                speed,
+                region: want_region as i64,
+            }])
+            .unwrap();
+        for (b, (rec, want)) in r.iter().zip(&stats[0].branches).enumerate() {
+            assert_eq!(rec.waypoints, want.mean, "{id} branch {b}");
+            assert_eq!(rec.score, want.score, "{id} branch {b}");
+        }
+    }
+
+    // The video: sampled at 2 frames/s from 10 fps, ids video#frame_index, per-frame speed.
+    let video: Vec<&LabelRecord> = labels
+        .iter()
+        .filter(|r| r.id.starts_with("PIT-drive#") && r.command == "forward")
+        .collect();
+    let ids: Vec<&str> = video.iter().map(|r| r.id.as_str()).collect();
+    assert_eq!(
+        ids,
+        [
+            "PIT-drive#0",
+            "PIT-drive#5",
+            "PIT-drive#10",
+            "PIT-drive#15",
+            "PIT-drive#20"
+        ]
+    );
+    assert_eq!(video[2].speed, 6.0);
+    assert_eq!(video[2].source, "PIT/drive.mp4#10");
+    assert_eq!(video[0].region_source, "city");
+    // Different frames of the test pattern give different labels.
+    assert_ne!(video[0].waypoints, video[1].waypoints);
+
+    // Summary and histogram.
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(c.out.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["cities"]["MIA"]["failed"], 3);
+    assert_eq!(summary["cities"]["PIT"]["frames"], 1 + 10 + 5);
+    assert!(summary["score_quantiles"]["p50"].as_f64().unwrap() > 0.0);
+    let png = image::open(c.out.join("histogram.png")).unwrap();
+    assert!(png.height() >= 2 * 80);
+}
+
+#[test]
+fn each_filter_mode_keeps_what_it_says() {
+    let (dir, manifest) = setup();
+    let mut c = config(dir.path(), &manifest, "absolute");
+    let median = anyd_pseudolabel::run(&c).unwrap().summary.score_quantiles["p50"] as f32;
+    // An absolute threshold: kept labels at or below it, rejected above.
+    c.filter = Filter::MaxVariance(median);
+    let s = anyd_pseudolabel::run(&c).unwrap().summary;
+    let kept: Vec<LabelRecord> = read(&c.out.join("labels.jsonl"));
+    let rejected: Vec<LabelRecord> = read(&c.out.join("rejected.jsonl"));
+    assert!(!kept.is_empty() && !rejected.is_empty());
+    assert!(kept.iter().all(|r| r.score <= median) && rejected.iter().all(|r| r.score > median));
+    assert_eq!(s.threshold, Some(median));
+    let all_scores: Vec<f32> = all_labels(&c.out).iter().map(|r| r.score).collect();
+
+    // Re-finalising the same run directory with another filter reuses the chunks.
+    let mut c2 = c.clone();
+    c2.filter = Filter::Keep {
+        fraction: 0.25,
+        per_city: false,
+    };
+    let s = anyd_pseudolabel::run(&c2).unwrap().summary;
+    assert_eq!(
+        s.throughput.resumed_chunks,
+        s.throughput.resumed_chunks.max(1)
+    );
+    let kept: Vec<LabelRecord> = read(&c.out.join("labels.jsonl"));
+    let n = all_scores.len();
+    assert_eq!(kept.len(), (0.25 * n as f64).round() as usize);
+    let mut sorted = all_scores.clone();
+    sorted.sort_by(|a, b| a.total_cmp(b));
+    let max_kept = kept.iter().map(|r| r.score).fold(0f32, f32::max);
+    assert_eq!(max_kept, sorted[kept.len() - 1]);
+
+    // Per city: each city keeps its own lowest half.
+    c2.filter = Filter::Keep {
+        fraction: 0.5,
+        per_city: true,
+    };
+    anyd_pseudolabel::run(&c2).unwrap();
+    let kept: Vec<LabelRecord> = read(&c.out.join("labels.jsonl"));
+    let labels = all_labels(&c.out);
+    for city in ["MIA", "PIT"] {
+        let mut scores: Vec<f32> = labels
+            .iter()
+            .filter(|r| r.city == city)
+            .map(|r| r.score)
+            .collect();
+        scores.sort_by(|a, b| a.total_cmp(b));
+        let k = (0.5 * scores.len() as f64).round() as usize;
+        let city_kept: Vec<f32> = kept
+            .iter()
+            .filter(|r| r.city == city)
+            .map(|r| r.score)
+            .collect();
+        assert_eq!(city_kept.len(), k, "{city}");
+        assert!(city_kept.iter().all(|s| *s <= scores[k - 1]), "{city}");
+    }
+
+    // Calibration: truth for the patterned frames = the forward label shifted by a per-frame amount,
+    // so ADE grows with the frame index; the chosen threshold is the largest with ADE <= target.
+    let truth_path = dir.path().join("labelled.jsonl");
+    let mut truth = String::new();
+    let mut offsets: HashMap<String, f64> = HashMap::new();
+    for (i, r) in labels
+        .iter()
+        .filter(|r| r.command == "forward" && r.id.contains("-0000"))
+        .enumerate()
+    {
+        let off = 0.1 * i as f64;
+        offsets.insert(r.id.clone(), off);
+        let path: Vec<[f64; 2]> = r
+            .waypoints
+            .iter()
+            .map(|p| [p[0] as f64 + off, p[1] as f64])
+            .collect();
+        let far: Vec<[f64; 2]> = r
+            .waypoints
+            .iter()
+            .map(|p| [p[0] as f64 + 100.0, p[1] as f64])
+            .collect();
+        truth.push_str(
+            &serde_json::json!({"id": r.id, "city": r.city, "command": "forward",
+            "waypoints": {"left": far, "forward": path, "right": far}})
+            .to_string(),
+        );
+        truth.push('\n');
+    }
+    std::fs::write(&truth_path, truth).unwrap();
+    c2.filter = Filter::Calibrate {
+        labelled: truth_path.clone(),
+        target_ade: 5.0,
+    };
+    let s = anyd_pseudolabel::run(&c2).unwrap().summary;
+    let t = s.threshold.expect("a threshold reaches ADE 5 m");
+    // Independent check: among labelled records, cumulative ADE by score.
+    let truth_map = anyd_pseudolabel::eval::load_truth(&truth_path).unwrap();
+    let mut pts: Vec<(f32, f64)> = labels
+        .iter()
+        .filter_map(|r| {
+            let tr = truth_map.get(&r.id)?;
+            let c = ["left", "forward", "right"]
+                .iter()
+                .position(|c| *c == r.command)
+                .unwrap();
+            Some((
+                r.score,
+                anyd_pseudolabel::eval::ade_fde(&r.waypoints, &tr.paths[c]).0,
+            ))
+        })
+        .collect();
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let ade_at = |thr: f32| {
+        let kept: Vec<f64> = pts.iter().filter(|p| p.0 <= thr).map(|p| p.1).collect();
+        kept.iter().sum::<f64>() / kept.len() as f64
+    };
+    assert!(ade_at(t) <= 5.0);
+    for p in pts.iter().filter(|p| p.0 > t) {
+        assert!(
+            ade_at(p.0) > 5.0,
+            "threshold {} would also meet the target",
+            p.0
+        );
+    }
+    let kept: Vec<LabelRecord> = read(&c.out.join("labels.jsonl"));
+    assert!(kept.iter().all(|r| r.score <= t));
+    assert!(s.calibration.is_some());
+}
+
+#[test]
+fn shards_merged_equal_an_unsharded_run() {
+    let (dir, manifest) = setup();
+    let whole = config(dir.path(), &manifest, "whole");
+    anyd_pseudolabel::run(&whole).unwrap();
+    let mut shard_dirs = Vec::new();
+    for i in 0..3 {
+        let mut c = config(dir.path(), &manifest, &format!("shard{i}"));
+        c.shard = anyd_pseudolabel::shard::Shard::new(i, 3).unwrap();
+        let r = anyd_pseudolabel::run(&c).unwrap();
+        assert!(r.summary.frames < DATASET_LABELLED);
+        shard_dirs.push(c.out);
+    }
+    // Incomplete shard sets are refused.
+    let err = anyd_pseudolabel::merge(
+        &shard_dirs[..2],
+        &dir.path().join("bad"),
+        &Filter::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("shard 2/3 is missing"), "{err}");
+    let err = anyd_pseudolabel::merge(
+        &[
+            shard_dirs[0].clone(),
+            shard_dirs[0].clone(),
+            shard_dirs[1].clone(),
+        ],
+        &dir.path().join("bad"),
+        &Filter::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("appears twice"), "{err}");
+
+    let merged = dir.path().join("merged");
+    let s = anyd_pseudolabel::merge(&shard_dirs, &merged, &Filter::default()).unwrap();
+    assert_eq!(s.frames, DATASET_LABELLED);
+    for f in [
+        "labels.jsonl",
+        "rejected.jsonl",
+        "failed.jsonl",
+        "histogram.png",
+    ] {
+        assert_eq!(
+            std::fs::read(whole.out.join(f)).unwrap(),
+            std::fs::read(merged.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+
+    // A shard that lost a chunk is refused as unfinished.
+    std::fs::remove_file(shard_dirs[1].join("chunks/000000.jsonl")).unwrap();
+    let err = anyd_pseudolabel::merge(&shard_dirs, &dir.path().join("bad2"), &Filter::default())
+        .unwrap_err();
+    assert!(err.to_string().contains("unfinished"), "{err}");
+}
+
+#[test]
+fn mismatched_models_are_refused_before_any_frame_is_read() {
+    let dir = tempfile::tempdir().unwrap();
+    sealed_map_file(dir.path(), "regions.json");
+    sealed_map_file(dir.path(), "regions-other.json");
+    // The manifest names files that do not exist: an error about frames would mean they were read.
+    let manifest = dir.path().join("m.jsonl");
+    std::fs::write(&manifest, "{\"path\": \"nope.jpg\", \"city\": \"MIA\"}\n").unwrap();
+    let mut c = config(dir.path(), &manifest, "out");
+    c.models = vec![model("seed0"), model("seed1"), model("vocab-other")];
+    let err = anyd_pseudolabel::run(&c).unwrap_err().to_string();
+    assert!(
+        err.contains("vocab-other.onnx") && err.contains("region vocabulary"),
+        "{err}"
+    );
+    c.models = vec![models()];
+    c.region_map = dir.path().join("regions-other.json");
+    let err = anyd_pseudolabel::run(&c).unwrap_err().to_string();
+    assert!(err.contains("does not match the region map"), "{err}");
+    assert!(!c.out.join("run.json").exists());
+}
+
+#[test]
+fn directory_sources_take_the_city_from_the_path_and_csv_manifests_work() {
+    let (dir, manifest) = setup();
+    let data = manifest.parent().unwrap();
+    std::fs::remove_file(data.join("MIA/corrupt.jpg")).unwrap();
+    std::fs::remove_file(data.join("MIA/broken.mp4")).unwrap();
+    let mut c = config(dir.path(), &manifest, "tree");
+    c.sources = vec![Source::Dir {
+        root: data.to_path_buf(),
+        city_component: 0,
+    }];
+    let s = anyd_pseudolabel::run(&c).unwrap().summary;
+    assert_eq!(s.failed, 0);
+    // 3 uniform + 20 patterned + elsewhere.png (city MIA from the path) + 5 video frames.
+    assert_eq!(s.frames, 29);
+    let labels = all_labels(&c.out);
+    assert!(labels
+        .iter()
+        .any(|r| r.id == "PIT/drive#20" && r.city == "PIT"));
+    assert!(labels
+        .iter()
+        .all(|r| r.speed_imputed && r.region_source == "city"));
+
+    let csv = dir.path().join("m.csv");
+    std::fs::write(&csv, format!("path,city,lat,lon,speed\n{0}/MIA/uniform-0.png,MIA,25.79,-80.19,6.0\n{0}/PIT/frame-001.jpg,PIT,,,\n", data.display())).unwrap();
+    let mut c = config(dir.path(), &csv, "csv");
+    c.sources = vec![Source::Manifest(csv)];
+    let s = anyd_pseudolabel::run(&c).unwrap().summary;
+    assert_eq!((s.frames, s.failed), (2, 0));
+    let labels = all_labels(&c.out);
+    assert_eq!(labels[0].region_source, "gps");
+    assert!(labels[3].speed_imputed);
+}
+
+#[test]
+fn changed_arguments_are_refused_on_resume() {
+    let (dir, manifest) = setup();
+    let c = config(dir.path(), &manifest, "out");
+    anyd_pseudolabel::run(&c).unwrap();
+    let mut c2 = c.clone();
+    c2.chunk_size = 5;
+    let err = anyd_pseudolabel::run(&c2).unwrap_err().to_string();
+    assert!(err.contains("chunk_size"), "{err}");
+}
