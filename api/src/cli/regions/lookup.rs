@@ -35,7 +35,7 @@ pub struct LookupArgs {
 
 pub fn run(args: LookupArgs) -> anyhow::Result<ExitCode> {
     if let Some(m) = args.within_m {
-        if !(m >= 0.0) {
+        if m.is_nan() || m < 0.0 {
             bail!("invalid --within-m {m}: must be a distance in metres, >= 0");
         }
     }
