@@ -209,6 +209,17 @@ async fn the_map_cities_and_geojson_are_served_and_names_never_reach_files() {
         .collect();
     assert_eq!(centroids.len(), 2);
     // RFC 7946 order: [lon, lat].
+    let cells: Vec<&Value> = features
+        .iter()
+        .filter(|f| f["geometry"]["type"] == "Polygon")
+        .collect();
+    assert_eq!(cells.len(), 2, "one cell per region");
+    let mut cell_regions: Vec<&str> = cells
+        .iter()
+        .map(|f| f["properties"]["region"].as_str().unwrap())
+        .collect();
+    cell_regions.sort();
+    assert_eq!(cell_regions, ["MIA-0", "MIA-1"]);
     let c0 = centroids
         .iter()
         .find(|f| f["properties"]["region"] == "MIA-0")

@@ -331,7 +331,7 @@ pub async fn city_geojson(
     };
     let map = current_map(&state)?;
     let m = map.map();
-    let Some(city) = m.city(code) else {
+    let Some(city) = map.index.city_index(code) else {
         let codes: Vec<&str> = m.cities.iter().map(|c| c.code.as_str()).collect();
         return Err(ApiError::not_found(
             "unknown-city",
@@ -344,23 +344,14 @@ pub async fn city_geojson(
             ),
         ));
     };
-    let geojson = centroids_geojson(m, city);
+    // Cells and centroids only: the trace points are not part of the served map.
+    let geojson = anyd_regions::export::geojson::geojson_of(
+        &map.index,
+        city,
+        None,
+        anyd_regions::export::GeoJsonOptions::default(),
+    )
+    .map_err(|e| ApiError::internal(format!("exporting {code}: {e}")))?;
     let body = serde_json::to_vec(&geojson).map_err(|e| ApiError::internal(e.to_string()))?;
     Ok(([(header::CONTENT_TYPE, "application/geo+json")], body).into_response())
-}
-
-/// The city's region centroids as Point features (until the regions crate exports cells).
-fn centroids_geojson(m: &anyd_regions::map::RegionMap, city: &anyd_regions::map::City) -> Value {
-    let features: Vec<Value> = city
-        .regions
-        .iter()
-        .map(|r| {
-            json!({
-                "type": "Feature",
-                "geometry": {"type": "Point", "coordinates": [r.centroid.lon, r.centroid.lat]},
-                "properties": {"kind": "centroid", "city": city.code, "region": r.id, "region_index": m.region_index(&r.id)},
-            })
-        })
-        .collect();
-    json!({"type": "FeatureCollection", "features": features})
 }

@@ -35,26 +35,32 @@
     const cells = await getJson(`/v1/regions/${encodeURIComponent(city.code)}.geojson`);
     if (layer) layer.remove();
     layer = L.geoJSON(cells, {
+      // GeoJSON applies `style` to every vector layer, centroid markers included.
       style: (f) => {
         const p = f.properties || {};
+        if (p.kind === 'centroid') {
+          return { className: `anyd-centroid anyd-region-${p.region}`, radius: 5, color: '#1d2733',
+                   weight: 1.5, fillColor: '#fff', fillOpacity: 1 };
+        }
         return { className: `anyd-cell anyd-region-${p.region}`, color: '#1d2733', weight: 1,
-                 fillColor: colour(p.region_index ?? 0), fillOpacity: 0.45 };
+                 fillColor: p.colour || colour(p.index ?? 0), fillOpacity: 0.45 };
       },
-      pointToLayer: (f, latlng) => L.circleMarker(latlng, {
-        className: `anyd-centroid anyd-region-${f.properties.region}`, radius: 5, color: '#1d2733',
-        weight: 1.5, fillColor: '#fff', fillOpacity: 1,
-      }),
+      // Only cells and centroids are drawn (trace points, if a map carries them, are not).
+      filter: (f) => ['cell', 'centroid'].includes((f.properties || {}).kind),
+      pointToLayer: (f, latlng) => L.circleMarker(latlng, { radius: 5 }),
       // Clicks on cells must reach the map, so that every click is a lookup.
       interactive: false,
     }).addTo(map);
     const e = city.extent;
     map.fitBounds([[e.south, e.west], [e.north, e.east]]);
     const legend = $('legend');
+    const cellColour = new Map(cells.features.filter((f) => f.properties.kind === 'cell')
+      .map((f) => [f.properties.region, f.properties.colour]));
     legend.replaceChildren(...city.regions.map((r) => {
       const li = document.createElement('li');
       const sw = document.createElement('span');
       sw.className = 'swatch';
-      sw.style.background = colour(r.index);
+      sw.style.background = cellColour.get(r.id) || colour(r.index);
       li.append(sw, `${r.id} (${r.points} points)`);
       return li;
     }));
