@@ -242,16 +242,21 @@ impl Ensemble {
                 ),
             });
         }
-        for m in &self.spec.members {
-            if let Some(h) = &m.region_map_hash {
-                if h != &map.content_hash {
-                    tracing::warn!(
-                        model = %m.path.display(),
-                        "model was trained against region map {h}, using {} (same vocabulary)",
-                        map.content_hash
-                    );
-                }
-            }
+        let others: Vec<&str> = self
+            .spec
+            .members
+            .iter()
+            .filter_map(|m| m.region_map_hash.as_deref())
+            .filter(|h| *h != map.content_hash)
+            .collect();
+        if let Some(h) = others.first() {
+            // Same vocabulary, so region indices mean the same; the centroids may have moved.
+            tracing::warn!(
+                "{} of {} models were trained against region map {h}, using {} (same vocabulary)",
+                others.len(),
+                self.spec.members.len(),
+                map.content_hash
+            );
         }
         Ok(())
     }
@@ -548,6 +553,17 @@ pub fn resolve_member_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>, ModelErro
     match paths {
         [one] if one.is_dir() => member_paths_in_dir(one),
         [one] if one.extension().is_some_and(|e| e == "toml") => member_paths_in_toml(one),
-        _ => Ok(paths.to_vec()),
+        _ => {
+            if let Some(p) = paths
+                .iter()
+                .find(|p| p.is_dir() || p.extension().is_some_and(|e| e == "toml"))
+            {
+                return Err(ModelError::Ensemble {
+                    source_desc: p.display().to_string(),
+                    problem: "a directory or ensemble file must be the only --model; otherwise list the .onnx files".into(),
+                });
+            }
+            Ok(paths.to_vec())
+        }
     }
 }

@@ -118,7 +118,11 @@ fn load() -> Result<(PathBuf, Environment), RuntimeError> {
                     .with_name("anyd-pseudolabel")
                     .with_telemetry(false)
                     .build()
-                    .map(|env| (path.clone(), env))
+                    .map(|env| {
+                        // ONNX Runtime's own info logs (session options, devices) are noise in batch jobs.
+                        env.set_log_level(ort::logging::LogLevel::Warning);
+                        (path.clone(), env)
+                    })
                     .map_err(|e| RuntimeError {
                         problem: format!("creating the environment: {e}"),
                         tried: tried.clone(),
