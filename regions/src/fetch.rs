@@ -1012,7 +1012,8 @@ async fn work(shared: &Shared, tx: &mpsc::UnboundedSender<FetchEvent>) -> Result
             }
             let result = fetch_page(shared, &tile, page, tx).await;
             let (body, points, attempts) = match result {
-                Ok(ok) => ok,
+                Ok(Some(ok)) => ok,
+                Ok(None) => return Ok(()), // stopped by another worker's error
                 Err(e) => {
                     shared.stop.store(true, Ordering::SeqCst);
                     return Err(e);
@@ -1053,13 +1054,14 @@ enum Failure {
     Fatal(FetchError),
 }
 
-/// Requests one page until it arrives as valid GPX or the retries run out.
+/// Requests one page until it arrives as valid GPX or the retries run out; `None` when the
+/// fetch was stopped while this page waited for a retry.
 async fn fetch_page(
     shared: &Shared,
     tile: &Tile,
     page: u32,
     tx: &mpsc::UnboundedSender<FetchEvent>,
-) -> Result<(Vec<u8>, usize, u32), FetchError> {
+) -> Result<Option<(Vec<u8>, usize, u32)>, FetchError> {
     let config = &shared.config;
     let url = tile.url(&config.base_url, page);
     let mut attempt = 0u32;
@@ -1083,7 +1085,7 @@ async fn fetch_page(
                             page_size: config.page_size,
                         });
                     }
-                    return Ok((body, points, attempt));
+                    return Ok(Some((body, points, attempt)));
                 }
                 Err(e) => Failure::Retry {
                     reason: e.to_string(),
@@ -1129,6 +1131,10 @@ async fn fetch_page(
             reason,
         });
         tokio::time::sleep(delay).await;
+        // The fetch is failing anyway: do not keep retrying a page nobody will wait for.
+        if shared.stop.load(Ordering::SeqCst) {
+            return Ok(None);
+        }
     }
 }
 
