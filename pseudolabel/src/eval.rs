@@ -15,6 +15,8 @@ pub type Path5 = [[f32; 2]; WAYPOINTS];
 #[derive(Debug, Clone, PartialEq)]
 pub struct TruthEntry {
     pub city: Option<String>,
+    /// The command the frame was driven with (index into left, forward, right), when given.
+    pub command: Option<usize>,
     pub paths: [Path5; 3],
 }
 
@@ -22,6 +24,7 @@ pub struct TruthEntry {
 struct TruthLine {
     id: String,
     city: Option<String>,
+    command: Option<String>,
     waypoints: HashMap<String, Vec<[f32; 2]>>,
 }
 
@@ -51,16 +54,30 @@ pub fn load_truth(path: &Path) -> Result<HashMap<String, TruthEntry>, WriteError
             }
             paths[c].copy_from_slice(wp);
         }
-        if out
-            .insert(
-                t.id.clone(),
-                TruthEntry {
-                    city: t.city,
-                    paths,
-                },
-            )
-            .is_some()
-        {
+        let command = match &t.command {
+            None => None,
+            Some(c) => {
+                Some(
+                    COMMANDS
+                        .iter()
+                        .position(|x| x == c)
+                        .ok_or_else(|| WriteError::Parse {
+                            path: path.to_path_buf(),
+                            line,
+                            problem: format!(
+                                "frame {}: command {c:?} is not one of {COMMANDS:?}",
+                                t.id
+                            ),
+                        })?,
+                )
+            }
+        };
+        let entry = TruthEntry {
+            city: t.city,
+            command,
+            paths,
+        };
+        if out.insert(t.id.clone(), entry).is_some() {
             return Err(WriteError::Parse {
                 path: path.to_path_buf(),
                 line,
@@ -205,6 +222,94 @@ pub struct EvalReport {
     pub risk_coverage: Vec<RiskRow>,
     /// Labels whose frame is not in the truth file.
     pub without_truth: usize,
+    /// On each frame's commanded branch (the truth's `command`), over kept and rejected labels:
+    /// the training code's evaluation (`anyd_train.metrics`), balanced over cities.
+    pub commanded: Option<Commanded>,
+    /// The same over kept labels only.
+    pub commanded_kept: Option<Commanded>,
+}
+
+/// ADE/FDE on the commanded branch, as `anyd_train.metrics.summary_commanded` and
+/// `risk_coverage` compute them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Commanded {
+    pub frames: usize,
+    /// Mean of the per-city means (large cities do not dominate).
+    pub ade: f64,
+    pub fde: f64,
+    /// Plain mean over frames.
+    pub ade_mean: f64,
+    pub cities: BTreeMap<String, Metrics>,
+    /// Keeping the lowest-variance 10 %, 25 %, 50 %, 75 %, 100 % of frames.
+    pub risk_coverage: Vec<CoverageRow>,
+}
+
+/// One row of the commanded-branch risk–coverage table.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CoverageRow {
+    pub coverage: f64,
+    pub frames: usize,
+    pub ade: f64,
+    pub max_variance: f32,
+}
+
+/// Coverages of the training code's risk–coverage table.
+pub const COVERAGES: [f64; 5] = [0.10, 0.25, 0.50, 0.75, 1.00];
+
+/// `(seq, city, score, ade, fde)` of one frame's commanded label.
+type CommandedLabel = (usize, String, f32, f64, f64);
+
+fn commanded(mut labels: Vec<CommandedLabel>) -> Option<Commanded> {
+    if labels.is_empty() {
+        return None;
+    }
+    let mut by_city: BTreeMap<String, (usize, f64, f64)> = BTreeMap::new();
+    for (_, city, _, a, f) in &labels {
+        let e = by_city.entry(city.clone()).or_default();
+        e.0 += 1;
+        e.1 += a;
+        e.2 += f;
+    }
+    let cities: BTreeMap<String, Metrics> = by_city
+        .into_iter()
+        .map(|(c, (n, a, f))| {
+            (
+                c,
+                Metrics {
+                    labels: n,
+                    ade: a / n as f64,
+                    fde: f / n as f64,
+                },
+            )
+        })
+        .collect();
+    let balanced =
+        |g: fn(&Metrics) -> f64| cities.values().map(g).sum::<f64>() / cities.len() as f64;
+    let n = labels.len();
+    // Lowest variance first, ties by work order (numpy's stable argsort over the split order).
+    labels.sort_by(|a, b| a.2.total_cmp(&b.2).then(a.0.cmp(&b.0)));
+    let risk_coverage = COVERAGES
+        .iter()
+        .map(|&c| {
+            // Python's round() rounds half to even.
+            let k = ((c * n as f64).round_ties_even() as usize).clamp(1, n);
+            let ade = labels[..k].iter().map(|l| l.3).sum::<f64>() / k as f64;
+            CoverageRow {
+                coverage: c,
+                frames: k,
+                ade,
+                max_variance: labels[k - 1].2,
+            }
+        })
+        .collect();
+    Some(Commanded {
+        frames: n,
+        ade: balanced(|m| m.ade),
+        fde: balanced(|m| m.fde),
+        ade_mean: labels.iter().map(|l| l.3).sum::<f64>() / n as f64,
+        cities,
+        risk_coverage,
+    })
 }
 
 /// Evaluates a run directory (its `labels.jsonl` and `rejected.jsonl`) against a truth file.
@@ -220,12 +325,21 @@ pub fn evaluate(out_dir: &Path, truth_path: &Path) -> Result<EvalReport, WriteEr
     let mut kept: Vec<(String, f64, f64)> = Vec::new();
     let mut points: Vec<Scored> = Vec::new();
     let mut without_truth = 0usize;
+    let mut cmd_all: Vec<CommandedLabel> = Vec::new();
+    let mut cmd_kept: Vec<CommandedLabel> = Vec::new();
     let mut score = |r: LabelRecord, is_kept: bool| {
         let c = COMMANDS.iter().position(|c| *c == r.command);
         match (truth.get(&r.id), c) {
             (Some(t), Some(c)) => {
                 let (a, f) = ade_fde(&r.waypoints, &t.paths[c]);
                 points.push((r.score, a, f));
+                if t.command == Some(c) {
+                    let city = t.city.clone().unwrap_or_else(|| r.city.clone());
+                    cmd_all.push((r.seq, city.clone(), r.score, a, f));
+                    if is_kept {
+                        cmd_kept.push((r.seq, city, r.score, a, f));
+                    }
+                }
                 if is_kept {
                     kept.push((r.city, a, f));
                 }
@@ -276,5 +390,7 @@ pub fn evaluate(out_dir: &Path, truth_path: &Path) -> Result<EvalReport, WriteEr
         all_labels,
         risk_coverage,
         without_truth,
+        commanded: commanded(cmd_all),
+        commanded_kept: commanded(cmd_kept),
     })
 }

@@ -54,7 +54,26 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
             report.without_truth
         );
     }
-    println!("risk–coverage (all labels):");
+    for (title, c) in [
+        ("commanded branch, kept and rejected", &report.commanded),
+        ("commanded branch, kept", &report.commanded_kept),
+    ] {
+        let Some(c) = c else { continue };
+        println!(
+            "{title}: {} frames, balanced ADE {:.4} m FDE {:.4} m (plain mean ADE {:.4} m)",
+            c.frames, c.ade, c.fde, c.ade_mean
+        );
+        for row in &c.risk_coverage {
+            println!(
+                "  keep {:>5.1}%  {:>7} frames  ADE {:.4} m  max variance {:.6} m²",
+                row.coverage * 100.0,
+                row.frames,
+                row.ade,
+                row.max_variance
+            );
+        }
+    }
+    println!("risk–coverage (all labels, every command):");
     print!(
         "{}",
         anyd_pseudolabel::eval::format_table(&report.risk_coverage)
