@@ -199,7 +199,10 @@ def _prepare(cfg: Config):
         for name in SPLITS:
             if fractions.get(name, 0.0) <= 0.0:
                 raise GenerateError(f"split {name!r} would be empty: its fraction is {fractions.get(name, 0.0)}")
-    worlds = [CityWorld(c, table) for c in cities]
+    try:
+        worlds = [CityWorld(c, table) for c in cities]
+    except ValueError as err:  # a city too small for its neighbourhoods
+        raise GenerateError(str(err)) from None
     budgets = _largest_remainder([w.rules.size for w in worlds], cfg.frames, cfg.min_frames_per_city)
     plans = {}
     for w, n in zip(worlds, budgets):
