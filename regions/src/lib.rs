@@ -4,13 +4,18 @@
 //!
 //! The modules follow the data's path:
 //! [`fetch`] (OSM API trackpoints) → [`ingest`] (GPX/CSV → validated points) →
-//! [`project`] (lat/lon → local metres) → [`cluster`] (per-city K-means) →
-//! [`map`] (the `anyd.regions/1` file, stable ids) → [`lookup`] → [`export`] (GeoJSON, PNG).
+//! [`project`] (lat/lon → local metres) → [`features`] (position, traffic patterns) →
+//! [`cluster`] (per-city K-means) → [`map`] (the `anyd.regions/1` file), with [`build`]
+//! running the whole path per city of the [`city`] table (stable ids via [`hungarian`]
+//! matching) and [`sweep`] comparing K values → [`lookup`] → [`export`] (GeoJSON, PNG).
 
+pub mod build;
 pub mod city;
 pub mod cluster;
 pub mod export;
+pub mod features;
 pub mod fetch;
+pub mod hungarian;
 pub mod ingest;
 pub mod lookup;
 pub mod map;
@@ -28,6 +33,8 @@ use std::path::PathBuf;
 pub fn default_data_dir() -> PathBuf {
     match std::env::var_os("ANYD_DATA") {
         Some(dir) => PathBuf::from(dir),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("data"),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join("data"),
     }
 }
