@@ -298,3 +298,60 @@ impl ConfigArgs {
         Ok(c)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        config: ConfigArgs,
+    }
+
+    #[test]
+    fn flags_beat_environment_beats_file_beats_defaults() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("serve.toml");
+        std::fs::write(&file, "max_batch = 3\nmax_wait_ms = 7\nqueue = 99\n").unwrap();
+        // The only test that sets ANYD_* variables, so no other test can see them.
+        std::env::set_var("ANYD_MAX_WAIT_MS", "9");
+        std::env::set_var("ANYD_MAX_BATCH", "4");
+        let cli = Cli::parse_from([
+            "anyd",
+            "--config",
+            file.to_str().unwrap(),
+            "--max-batch",
+            "5",
+        ]);
+        std::env::remove_var("ANYD_MAX_WAIT_MS");
+        std::env::remove_var("ANYD_MAX_BATCH");
+        let c = cli.config.resolve().unwrap();
+        assert_eq!(c.max_batch, 5, "flag");
+        assert_eq!(c.max_wait_ms, 9, "environment");
+        assert_eq!(c.queue, 99, "file");
+        assert_eq!(c.max_image_bytes, 8 << 20, "default");
+    }
+
+    #[test]
+    fn bad_files_and_values_are_errors_naming_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("serve.toml");
+        std::fs::write(&file, "max_bacth = 3\n").unwrap();
+        let e = ServeConfig::from_toml_file(&file).unwrap_err().to_string();
+        assert!(e.contains("serve.toml") && e.contains("max_bacth"), "{e}");
+        let e = ServeConfig::from_toml_str("max_batch = 0")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "config field `max_batch`: must be at least 1");
+        let e = ServeConfig::from_toml_str("admin_token = \" \"")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("admin_token"), "{e}");
+        let e = ServeConfig::from_toml_file(&dir.path().join("absent.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("absent.toml"), "{e}");
+    }
+}

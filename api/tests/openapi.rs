@@ -1,0 +1,201 @@
+//! `/openapi.json` matches the handlers: every documented path and method is requested (valid and
+//! invalid inputs) and each answer's status and content type must be among the documented ones;
+//! every route the router has is documented.
+
+#[path = "serve_support.rs"]
+mod support;
+
+use base64::Engine as _;
+use serde_json::{json, Value};
+use support::*;
+
+/// Requests to send for one documented operation: (concrete path, content type, body).
+fn samples(
+    path: &str,
+    method: &str,
+    frame: &Value,
+) -> Vec<(String, Option<&'static str>, Vec<u8>)> {
+    let j = |v: Value| (Some("application/json"), serde_json::to_vec(&v).unwrap());
+    let mut out: Vec<(String, Option<&'static str>, Vec<u8>)> = Vec::new();
+    let mut add =
+        |p: &str, (ct, body): (Option<&'static str>, Vec<u8>)| out.push((p.to_string(), ct, body));
+    match (path, method) {
+        ("/v1/region", "get") => {
+            for q in [
+                "lat=25.76&lon=-80.19",
+                "lat=0&lon=0",
+                "lat=91&lon=0",
+                "lat=x",
+                "lat=25.6&lon=-80.19&within_m=50000",
+            ] {
+                add(&format!("/v1/region?{q}"), (None, vec![]));
+            }
+        }
+        ("/assets/{file}", "get") => {
+            for f in [
+                "app.js",
+                "style.css",
+                "leaflet.js",
+                "leaflet.css",
+                "config.json",
+                "nope.txt",
+            ] {
+                add(&format!("/assets/{f}"), (None, vec![]));
+            }
+        }
+        ("/v1/regions/{city}.geojson", "get") => {
+            add("/v1/regions/MIA.geojson", (None, vec![]));
+            add("/v1/regions/XXX.geojson", (None, vec![]));
+        }
+        ("/v1/regions/lookup", "post") => {
+            add(
+                path,
+                j(json!([{"lat": 25.76, "lon": -80.19}, {"lat": 0, "lon": 0}])),
+            );
+            add(
+                path,
+                j(json!({"type": "FeatureCollection", "features": []})),
+            );
+            add(path, j(json!([{"lat": 95, "lon": 0}])));
+            add(path, j(json!({"nope": 1})));
+            add(path, j(Value::Array(vec![json!({"lat": 0, "lon": 0}); 11])));
+            add(path, (Some("text/plain"), b"[]".to_vec()));
+            add(path, (Some("application/json"), b"[{".to_vec()));
+        }
+        ("/v1/waypoints", "post") => {
+            add(path, j(frame.clone()));
+            let mut bad = frame.clone();
+            bad["region"] = json!("NOPE-1");
+            bad.as_object_mut().unwrap().remove("lat");
+            bad.as_object_mut().unwrap().remove("lon");
+            add(path, j(bad));
+            add(
+                path,
+                j(json!({"image": "AAAA", "speed": 1, "lat": 95, "lon": 0})),
+            );
+            add(path, (Some("image/png"), vec![1, 2, 3]));
+            add(path, (Some("application/json"), b"{".to_vec()));
+        }
+        ("/v1/waypoints/batch", "post") => {
+            add(path, j(json!({"frames": [frame, frame]})));
+            add(path, j(json!({"frames": vec![frame.clone(); 5]})));
+            add(path, j(json!({"frames": []})));
+            add(
+                path,
+                j(json!({"frames": [{"image": "AAAA", "speed": 1, "lat": 95, "lon": 0}]})),
+            );
+            add(path, (Some("text/plain"), b"{}".to_vec()));
+            add(path, (Some("application/json"), b"nope".to_vec()));
+        }
+        ("/v1/admin/reload", "post") => {
+            add(path, (None, vec![]));
+        }
+        (p, _) => add(p, (None, vec![])),
+    }
+    out
+}
+
+fn media_matches(documented: &str, got: &str) -> bool {
+    let got = got.split(';').next().unwrap_or("").trim();
+    documented == got
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_documented_operation_answers_as_documented() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(fixture_map(dir.path()), fixtures_dir().join("models"));
+    cfg.admin_token = Some("doc-token".into());
+    cfg.max_lookup_batch = 10;
+    cfg.max_frames_per_request = 4;
+    let server = start(cfg).await;
+    let base = format!("http://{}", server.addr);
+    let doc = get(&format!("{base}/openapi.json")).await;
+    assert_eq!(doc.status, 200);
+    assert_eq!(doc.json["openapi"], "3.1.0");
+
+    let img = image::RgbImage::from_fn(32, 24, |x, y| image::Rgb([x as u8 * 8, y as u8 * 10, 40]));
+    let mut png = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageRgb8(img)
+        .write_to(&mut png, image::ImageFormat::Png)
+        .unwrap();
+    let frame = json!({"image": base64::engine::general_purpose::STANDARD.encode(png.into_inner()), "speed": 3.0, "lat": 25.76, "lon": -80.19});
+
+    let paths = doc.json["paths"].as_object().unwrap();
+    let mut checked = 0;
+    let mut statuses_seen = std::collections::BTreeSet::new();
+    for (path, ops) in paths {
+        for (method, op) in ops.as_object().unwrap() {
+            let responses = op["responses"].as_object().unwrap();
+            for (concrete, ct, body) in samples(path, method, &frame) {
+                let m = reqwest::Method::from_bytes(method.to_uppercase().as_bytes()).unwrap();
+                let mut r = client().request(m, format!("{base}{concrete}")).body(body);
+                if let Some(ct) = ct {
+                    r = r.header("content-type", ct);
+                }
+                let a = read(r.send().await.unwrap()).await;
+                let status = a.status.to_string();
+                let documented = responses.get(&status).unwrap_or_else(|| {
+                    panic!(
+                        "{method} {concrete} answered {status}, documented: {:?}; body {}",
+                        responses.keys().collect::<Vec<_>>(),
+                        a.text
+                    )
+                });
+                let types: Vec<&String> = documented["content"]
+                    .as_object()
+                    .map(|c| c.keys().collect())
+                    .unwrap_or_default();
+                assert!(
+                    types.iter().any(|t| media_matches(t, &a.content_type)),
+                    "{method} {concrete} {status}: content type {:?} not among {types:?}",
+                    a.content_type
+                );
+                statuses_seen.insert((path.clone(), status));
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 30, "only {checked} requests checked");
+    // The documented successes were all reached.
+    for (path, ops) in paths {
+        for (_, op) in ops.as_object().unwrap() {
+            if op["responses"].get("200").is_some() && path != "/v1/admin/reload" {
+                assert!(
+                    statuses_seen.contains(&(path.clone(), "200".to_string())),
+                    "{path}: 200 never reached"
+                );
+            }
+        }
+    }
+    // Every route of the router is documented (the geojson route under its public spelling).
+    for route in anyd::server::ROUTES {
+        let documented = match *route {
+            "/v1/regions/{file}" => "/v1/regions/{city}.geojson",
+            r => r,
+        };
+        assert!(
+            paths.contains_key(documented),
+            "route {route} is not in /openapi.json"
+        );
+    }
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_an_admin_token_the_admin_route_is_neither_served_nor_documented() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(config(example_map(dir.path()), dir.path().join("none"))).await;
+    let base = format!("http://{}", server.addr);
+    let doc = get(&format!("{base}/openapi.json")).await;
+    assert!(doc.json["paths"].get("/v1/admin/reload").is_none());
+    let a = read(
+        client()
+            .post(format!("{base}/v1/admin/reload"))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_problem(&a, 404);
+    server.shutdown().await.unwrap();
+}
