@@ -1,12 +1,139 @@
-//! `anyd regions build`
+//! `anyd regions build`: cluster traces per city into a versioned region map.
 
+use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::Args;
+use anyd_regions::build::{build, BuildOptions, IdChange, Refine};
+use anyd_regions::city::CityTable;
+use anyd_regions::map::{Features, RegionMap};
+use anyhow::Context;
+use clap::{Args, ValueEnum};
 
+/// What K-means clusters per point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FeaturesArg {
+    /// Projected position only.
+    Position,
+    /// Position plus speed and heading from timestamped tracks, scaled (the paper's "traffic
+    /// patterns"); untimed points are clustered by position.
+    Traffic,
+}
+
+impl From<FeaturesArg> for Features {
+    fn from(f: FeaturesArg) -> Self {
+        match f {
+            FeaturesArg::Position => Features::Position,
+            FeaturesArg::Traffic => Features::Traffic,
+        }
+    }
+}
+
+/// Cluster GPS traces per city into a region map (regions.json, schema anyd.regions/1).
+///
+/// With only --out, builds the embedded default map from the data directory. The same traces,
+/// flags and seed always give a byte-identical file.
 #[derive(Debug, Args)]
-pub struct BuildArgs {}
+pub struct BuildArgs {
+    /// City table (TOML, [[city]] entries). [default: <data>/cities.toml]
+    #[arg(long, value_name = "FILE")]
+    pub cities: Option<PathBuf>,
+    /// Traces directory: one subdirectory per city code with *.gpx / *.csv files
+    /// (what `anyd regions fetch --out DIR` writes). [default: <data>/traces]
+    #[arg(long, value_name = "DIR")]
+    pub traces: Option<PathBuf>,
+    /// Only these cities (comma-separated codes). Default: every city with a trace directory.
+    #[arg(long, value_name = "CODES", value_delimiter = ',')]
+    pub city: Option<Vec<String>>,
+    /// Regions (clusters) per city.
+    #[arg(long, default_value_t = 3)]
+    pub k: usize,
+    /// Random seed of the k-means++ initialisation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// K-means runs from different seeds; the lowest inertia wins.
+    #[arg(long, default_value_t = 4)]
+    pub runs: usize,
+    /// Per-point features to cluster.
+    #[arg(long, value_enum, default_value_t = FeaturesArg::Position)]
+    pub features: FeaturesArg,
+    /// Previous map: keep its ids (matched by centroid distance) and vocabulary order, so
+    /// models trained on it stay valid.
+    #[arg(long, value_name = "FILE")]
+    pub previous: Option<PathBuf>,
+    /// Split a region again, e.g. --refine MIA-1 (children MIA-1.0 …); ID:K sets its own K.
+    /// Repeatable.
+    #[arg(long, value_name = "ID[:K]")]
+    pub refine: Vec<String>,
+    /// K for --refine entries without :K.
+    #[arg(long, default_value_t = 3)]
+    pub refine_k: usize,
+    /// Where to write the map (atomically).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+}
 
-pub fn run(_args: BuildArgs) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`anyd regions build` is not built yet")
+pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
+    let data = anyd_regions::default_data_dir();
+    let cities_path = args.cities.unwrap_or_else(|| data.join("cities.toml"));
+    let traces = args.traces.unwrap_or_else(|| data.join("traces"));
+    let table = CityTable::load(&cities_path)?;
+    let previous = match &args.previous {
+        Some(p) => Some(RegionMap::load(p)?),
+        None => None,
+    };
+    let refine = args
+        .refine
+        .iter()
+        .map(|r| match r.rsplit_once(':') {
+            Some((id, k)) => Ok(Refine {
+                id: id.to_string(),
+                k: k.parse()
+                    .with_context(|| format!("--refine {r}: K {k:?} is not a number"))?,
+            }),
+            None => Ok(Refine {
+                id: r.clone(),
+                k: args.refine_k,
+            }),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let opts = BuildOptions {
+        k: args.k,
+        seed: args.seed,
+        n_runs: args.runs,
+        features: args.features.into(),
+        cities: args.city,
+        refine,
+    };
+    let out = build(&table, &traces, &opts, previous.as_ref())?;
+    let hash = out.map.save(&args.out)?;
+
+    for city in out
+        .map
+        .cities
+        .iter()
+        .filter(|c| out.built.contains(&c.code))
+    {
+        let p = city.points;
+        println!(
+            "{:<5} points used {:>8}  outside {:>7}  invalid {:>6}  k {:>2}  inertia {:.4e} m²",
+            city.code, p.used, p.outside, p.invalid, city.k, city.inertia
+        );
+    }
+    if previous.is_some() {
+        for change in &out.changes {
+            match change {
+                IdChange::Moved { id, metres } => {
+                    println!("  kept    {id:<12} moved {metres:.0} m")
+                }
+                IdChange::New { id } => println!("  new     {id}"),
+                IdChange::Retired { id } => println!("  retired {id} (kept in the vocabulary)"),
+            }
+        }
+    }
+    println!(
+        "wrote {} ({} regions in the vocabulary, {hash})",
+        args.out.display(),
+        out.map.vocabulary.len()
+    );
+    Ok(ExitCode::SUCCESS)
 }

@@ -1,12 +1,62 @@
-//! `anyd regions sweep`
+//! `anyd regions sweep`: compare K values per city.
 
+use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyd_regions::city::CityTable;
+use anyd_regions::sweep::{format_table, sweep, SweepOptions};
 use clap::Args;
 
-#[derive(Debug, Args)]
-pub struct SweepArgs {}
+use super::build::FeaturesArg;
 
-pub fn run(_args: SweepArgs) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`anyd regions sweep` is not built yet")
+/// Cluster each city for several K and print inertia, silhouette (on a fixed-seed sample) and
+/// cluster sizes, to choose K (the paper compared K = 1, 3, 10).
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    /// City table. [default: <data>/cities.toml]
+    #[arg(long, value_name = "FILE")]
+    pub cities: Option<PathBuf>,
+    /// Traces directory (one subdirectory per city code). [default: <data>/traces]
+    #[arg(long, value_name = "DIR")]
+    pub traces: Option<PathBuf>,
+    /// Only these cities (comma-separated codes).
+    #[arg(long, value_name = "CODES", value_delimiter = ',')]
+    pub city: Option<Vec<String>>,
+    /// K values to compare (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,3,5,10")]
+    pub k: Vec<usize>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// K-means runs per K; the lowest inertia wins.
+    #[arg(long, default_value_t = 4)]
+    pub runs: usize,
+    #[arg(long, value_enum, default_value_t = FeaturesArg::Position)]
+    pub features: FeaturesArg,
+    /// Points sampled for the silhouette (its cost grows with the square).
+    #[arg(long, default_value_t = 2000)]
+    pub silhouette_sample: usize,
+    /// Print JSON (an array of rows) instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
+    let data = anyd_regions::default_data_dir();
+    let table = CityTable::load(&args.cities.unwrap_or_else(|| data.join("cities.toml")))?;
+    let traces = args.traces.unwrap_or_else(|| data.join("traces"));
+    let opts = SweepOptions {
+        ks: args.k,
+        seed: args.seed,
+        n_runs: args.runs,
+        features: args.features.into(),
+        cities: args.city,
+        silhouette_sample: args.silhouette_sample,
+    };
+    let rows = sweep(&table, &traces, &opts)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        print!("{}", format_table(&rows));
+    }
+    Ok(ExitCode::SUCCESS)
 }
