@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,7 +185,7 @@ def _load_images(paths, ids, size, sha, split, cache_dir) -> np.ndarray:
         arr[i] = _decode(p, size, f"frame {fid!r}")
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_suffix(".tmp.npy")
+        tmp = cache.with_suffix(f".{os.getpid()}.tmp.npy")  # runs may fill the cache side by side
         np.save(tmp, arr)
         tmp.replace(cache)
     return arr

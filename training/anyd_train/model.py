@@ -39,9 +39,9 @@ class ModelConfig:
 
     kind: str = "anyd"
     n_regions: int = 1
-    input_size: tuple[int, int] = (64, 112)
+    input_size: tuple[int, int] = (48, 80)
     backbone: str = "small-cnn"
-    channels: int = 32  # C: channels of the backbone's features F
+    channels: int = 16  # C: channels of the backbone's features F (small: the transformer has C+1 tokens)
     d_model: int = 128  # d: width of the transformer tokens
     heads: int = 3  # H
     mlp_hidden: int = 128
@@ -73,7 +73,7 @@ def conv_bn(cin: int, cout: int, k: int, stride: int) -> nn.Sequential:
 
 
 class SmallCNN(nn.Module):
-    """Backbone φ: four stride-2 stages, so a 64×112 frame gives F of C×4×7. Sized so that three
+    """Backbone φ: four stride-2 stages, so a 48×80 frame gives F of C×3×5. Sized so that three
     models label a batch of 32 frames in a fraction of a second on two CPU cores."""
 
     def __init__(self, channels: int):

@@ -159,18 +159,15 @@ class RegionMap:
 
     def lookup(self, lat: float, lon: float) -> int | None:
         """Region of a point given only its position: ``None`` outside every city's extent.
-        Where extents overlap, the city with the nearest top-level centroid wins."""
+        Where extents overlap (PAO's holds MTV's centre), the city with the nearest origin wins."""
         if not (math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90 or abs(lon) > 180:
             return None
         best: tuple[float, City] | None = None
         for city in self.cities.values():
-            if not city.contains(lat, lon):
-                continue
-            x, y = city.project(lat, lon)
-            top = [r for r in city.regions if r.parent is None]
-            d = min((city.project(r.lat, r.lon)[0] - x) ** 2 + (city.project(r.lat, r.lon)[1] - y) ** 2 for r in top)
-            if best is None or d < best[0]:
-                best = (d, city)
+            if city.contains(lat, lon):
+                x, y = city.project(lat, lon)
+                if best is None or x * x + y * y < best[0]:
+                    best = (x * x + y * y, city)
         return None if best is None else self._descend(best[1], lat, lon)
 
     def check_vocabulary(self, vocabulary: list[str], what: str) -> None:
@@ -206,3 +203,86 @@ def city_level_map(base: RegionMap) -> dict:
 
     body["content_hash"] = "sha256:" + hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
     return body
+
+
+def read_gpx_points(path: str | Path) -> list[tuple[float, float]]:
+    """(lat, lon) of every ``<trkpt>`` of a GPX file."""
+    import xml.etree.ElementTree as ET
+
+    pts = []
+    for el in ET.parse(path).iter():
+        if el.tag.endswith("trkpt"):
+            pts.append((float(el.get("lat")), float(el.get("lon"))))
+    return pts
+
+
+def kmeans_map(traces_dir: str | Path, cities_toml: str | Path, k: int, seed: int = 0) -> dict:
+    """A K-means region map (schema ``anyd.regions/1``) over ``<traces_dir>/<CITY>/*.gpx``, cities
+    in the order of ``cities_toml``: the stand-in for ``anyd regions build`` when the Rust CLI is
+    not available. Clusters positions in the city's projection, as the conventions define it; ids
+    ``<CITY>-<i>`` with clusters ordered west to east so the numbering does not depend on K-means'
+    initialisation. Its ``content_hash`` is not the Rust canonical hash."""
+    import hashlib
+    import tomllib
+
+    import numpy as np
+    from sklearn.cluster import KMeans
+
+    table = tomllib.loads(Path(cities_toml).read_text())["city"]
+    cities, vocab = [], []
+    for c in table:
+        files = sorted((Path(traces_dir) / c["code"]).glob("*.gpx"))
+        pts = [p for f in files for p in read_gpx_points(f)]
+        e = c["extent"]
+        pts = [p for p in pts if e["south"] <= p[0] <= e["north"] and e["west"] <= p[1] <= e["east"]]
+        if not pts:
+            continue
+        city = City(c["code"], c["center"]["lat"], c["center"]["lon"], e["west"], e["south"], e["east"], e["north"], ())
+        xy = np.array([city.project(lat, lon) for lat, lon in pts])
+        kk = min(k, len(xy))
+        km = KMeans(kk, n_init=10, random_state=seed).fit(xy)
+        order = np.argsort(km.cluster_centers_[:, 0])
+        regions = []
+        for i, j in enumerate(order):
+            x, y = km.cluster_centers_[j]
+            lat = city.origin_lat + math.degrees(y / EARTH_RADIUS_M)
+            lon = city.origin_lon + math.degrees(x / (EARTH_RADIUS_M * math.cos(math.radians(city.origin_lat))))
+            rid = f"{c['code']}-{i}"
+            vocab.append(rid)
+            regions.append({"id": rid, "centroid": {"lat": round(lat, 7), "lon": round(lon, 7)}, "points": int((km.labels_ == j).sum())})
+        cities.append({"code": c["code"], "name": c.get("name", c["code"]), "extent": e, "origin": c["center"], "k": kk,
+                       "regions": regions})
+    body = {"schema": SCHEMA, "generator": "anyd_train.regions.kmeans_map", "config": {"seed": seed, "k": k},
+            "cities": cities, "vocabulary": vocab}
+    body["content_hash"] = "sha256:" + hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+    return body
+
+
+def main(argv=None) -> int:
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m anyd_train.regions", description="Region maps for training when `anyd regions build` is unavailable.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build", help="K-means map over GPX traces")
+    b.add_argument("--traces", default="data/traces")
+    b.add_argument("--cities", default="data/cities.toml")
+    b.add_argument("--k", type=int, default=3)
+    b.add_argument("--out", required=True)
+    c = sub.add_parser("city-level", help="one region per city of an existing map")
+    c.add_argument("--from", dest="base", required=True)
+    c.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    try:
+        body = kmeans_map(args.traces, args.cities, args.k) if args.cmd == "build" else city_level_map(RegionMap.load(args.base))
+    except (RegionMapError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(body, indent=2) + "\n")
+    print(f"wrote {args.out}: {len(body['cities'])} cities, {len(body['vocabulary'])} regions", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -78,12 +78,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--model", choices=KINDS, default="anyd")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run directory to write")
-    p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=0.02)
     p.add_argument("--momentum", type=float, default=0.9)
     p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--input-size", type=int, nargs=2, default=(64, 112), metavar=("H", "W"))
+    p.add_argument("--input-size", type=int, nargs=2, default=(48, 80), metavar=("H", "W"),
+                   help="model input (frames are resized on load; the benchmark renders 96×160, so half)")
     p.add_argument("--channels", type=int, default=ModelConfig.channels, help="C, channels of the backbone features")
     p.add_argument("--max-train", type=int, default=0, help="use at most this many training frames (0: all); "
                    "the subset is fixed (seed 0) so every model and seed sees the same frames")

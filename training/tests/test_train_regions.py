@@ -106,22 +106,19 @@ def test_lookup_agrees_with_the_anyd_cli_on_the_committed_map():
     for city in m.cities.values():
         points += [(r.lat, r.lon) for r in city.regions]
         points += [(rng.uniform(city.south, city.north), rng.uniform(city.west, city.east)) for _ in range(8)]
+    # one process for all points: `-` reads lat,lon lines from stdin, one JSON answer per line
+    proc = subprocess.run([str(exe), "regions", "lookup", "--map", str(map_path), "--json", "-"],
+                          input="".join(f"{lat!r},{lon!r}\n" for lat, lon in points), capture_output=True, text=True, timeout=120)
+    if "not built yet" in proc.stderr:
+        pytest.skip(f"`anyd regions lookup` is not implemented in {exe}: {proc.stderr.strip()}")
+    answers = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(answers) == len(points), proc.stderr
     checked = 0
-    for lat, lon in points:
-        proc = subprocess.run([str(exe), "regions", "lookup", "--map", str(map_path), "--json", repr(lat), repr(lon)],
-                              capture_output=True, text=True, timeout=60)
-        if "not built yet" in proc.stderr:
-            pytest.skip(f"`anyd regions lookup` is not implemented in {exe}: {proc.stderr.strip()}")
+    for (lat, lon), out in zip(points, answers):
         mine = m.lookup(lat, lon)
         if mine is None:
-            # outside every city: the CLI must not name a region either
-            assert proc.returncode != 0 or json.loads(proc.stdout).get("region") in (None, ""), proc.stdout
+            assert out.get("region") is None, (lat, lon, out)
             continue
-        assert proc.returncode == 0, f"anyd regions lookup {lat} {lon} failed: {proc.stderr}"
-        out = json.loads(proc.stdout)
-        theirs = out.get("region")
-        if isinstance(theirs, dict):
-            theirs = theirs.get("id")
-        assert theirs == m.vocabulary[mine], (lat, lon, out)
+        assert (out["region"], out["index"]) == (m.vocabulary[mine], mine), (lat, lon, out)
         checked += 1
     assert checked >= len(m.cities)
