@@ -1,0 +1,117 @@
+//! The `anyd serve` binary: `--help` documents every config field; the process serves, reloads on
+//! SIGHUP, and exits cleanly on SIGTERM.
+
+#[path = "serve_support.rs"]
+mod support;
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use support::*;
+
+const BIN: &str = env!("CARGO_BIN_EXE_anyd");
+
+#[test]
+fn help_documents_every_config_field() {
+    let out = Command::new(BIN)
+        .args(["serve", "--help"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let help = String::from_utf8(out.stdout).unwrap();
+    let fields = serde_json::to_value(anyd::server::ServeConfig::default()).unwrap();
+    for field in fields.as_object().unwrap().keys() {
+        if field == "bench_constant_route" {
+            continue; // benchmark-only, hidden on purpose
+        }
+        let flag = format!("--{}", field.replace('_', "-"));
+        assert!(
+            help.contains(&flag),
+            "`anyd serve --help` does not document {flag}:\n{help}"
+        );
+        let env = format!("ANYD_{}", field.to_uppercase());
+        assert!(
+            help.contains(&env),
+            "`anyd serve --help` does not name {env}"
+        );
+    }
+    assert!(help.contains("--config"));
+}
+
+fn signal(pid: u32, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(ok.success());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_binary_serves_reloads_on_sighup_and_stops_on_sigterm() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = fixture_map(dir.path());
+    let mut child = Command::new(BIN)
+        .args(["serve", "--listen", "127.0.0.1:0", "--log-format", "json"])
+        .arg("--map")
+        .arg(&map)
+        .arg("--models")
+        .arg(fixtures_dir().join("models"))
+        .env("RUST_LOG", "info")
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    // The first log line with the bound address (JSON logs: one object per line).
+    let mut addr = None;
+    let mut seen = Vec::new();
+    while addr.is_none() {
+        let line = rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("server logs its address");
+        if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
+            if v["fields"]["message"] == "anyd serving" {
+                addr = v["fields"]["addr"].as_str().map(str::to_string);
+            }
+        }
+        seen.push(line);
+    }
+    let base = format!("http://{}", addr.unwrap());
+    let ready = get(&format!("{base}/readyz")).await;
+    assert_eq!(ready.status, 200, "{}", ready.text);
+    assert_eq!(ready.json["generation"], 1);
+
+    signal(child.id(), "-HUP");
+    let mut generation = 1;
+    for _ in 0..100 {
+        generation = get(&format!("{base}/readyz")).await.json["generation"]
+            .as_u64()
+            .unwrap();
+        if generation == 2 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(generation, 2, "SIGHUP did not reload");
+
+    signal(child.id(), "-TERM");
+    let mut status = None;
+    for _ in 0..100 {
+        if let Some(s) = child.try_wait().unwrap() {
+            status = Some(s);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let status = status.expect("anyd serve exits after SIGTERM");
+    assert!(status.success(), "exit status {status}");
+}
