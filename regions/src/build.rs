@@ -360,6 +360,15 @@ pub fn build(
     };
     codes.sort_by_key(|c| table.position(c));
     codes.dedup();
+    for r in &opts.refine {
+        let code = r.id.split('-').next().unwrap_or("");
+        if !codes.iter().any(|c| c == code) {
+            return Err(BuildError::Refine {
+                id: r.id.clone(),
+                problem: format!("its city {code:?} is not among the cities built"),
+            });
+        }
+    }
     if codes.is_empty() {
         return Err(BuildError::NoCities {
             dir: traces_dir.display().to_string(),
