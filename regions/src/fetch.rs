@@ -153,8 +153,8 @@ impl FetchConfig {
                 self.tile_size_deg
             ));
         }
-        if (self.tile_size_deg * SCALE).round() < 1.0 {
-            return bad("tile size is below the API's 1e-7° precision");
+        if (self.tile_size_deg * SCALE).round() < 2.0 {
+            return bad("tile size must span at least two steps of the API's 1e-7° precision");
         }
         if self.page_size == 0 {
             return bad("page size must be at least 1");
@@ -272,9 +272,9 @@ pub struct Tile {
     pub index: usize,
     /// `tile-<index>`, the prefix of the tile's page files.
     pub name: String,
-    /// The tile's corners, on the API's 1e-7° lattice.
+    /// The tile's corners, half-way between values of the API's 1e-7° lattice.
     pub bbox: Extent,
-    /// `bbox` as sent in the request: `left,bottom,right,top` with 7 decimals.
+    /// `bbox` as sent in the request: `left,bottom,right,top` with 8 decimals.
     pub bbox_param: String,
 }
 
@@ -297,7 +297,7 @@ impl Tile {
     /// let tiles = plan_tiles(&Extent { west: 0.0, south: 0.0, east: 0.1, north: 0.1 }, 0.5).unwrap();
     /// assert_eq!(
     ///     tiles[0].url("https://api.openstreetmap.org/", 2),
-    ///     "https://api.openstreetmap.org/api/0.6/trackpoints?bbox=0.0000000,0.0000000,0.1000000,0.1000000&page=2"
+    ///     "https://api.openstreetmap.org/api/0.6/trackpoints?bbox=-0.00000005,-0.00000005,0.10000005,0.10000005&page=2"
     /// );
     /// ```
     pub fn url(&self, base_url: &str, page: u32) -> String {
@@ -312,21 +312,24 @@ impl Tile {
 /// Splits `bbox` into tiles of at most `tile_size_deg` per side, so each request's area stays
 /// within [`MAX_REQUEST_AREA_DEG2`].
 ///
-/// Tiles are planned on the API's integer lattice of 1e-7°: the bbox is widened outward to it and
-/// cut into inclusive, non-overlapping column and row ranges. The API's bbox test is inclusive
-/// and its points lie on that lattice, so every point of the bbox falls into exactly one tile —
-/// none lost on an edge, none returned twice by neighbours. Each tile holds at most
-/// `tile_size_deg × 1e7` lattice values per side, so its width is strictly below
-/// `tile_size_deg`. Order is row-major from the south-west; names are `tile-<index>`.
+/// The API stores points as integers of 1e-7° and selects them with an inclusive `BETWEEN` on the
+/// request's corners times 1e7, computed in floating point, so a corner that is itself a lattice
+/// value may land a hair on either side of it. Tiles therefore take whole columns and rows of the
+/// lattice (the bbox widened outward to it) and put their edges half-way between lattice values
+/// (8 decimals ending in 5): every stored point is strictly inside exactly one tile, none lost on
+/// a shared edge, none returned by both neighbours. A tile spans at most `tile_size_deg × 1e7 − 1`
+/// lattice values a side, so it is strictly narrower than `tile_size_deg` and its area stays
+/// below the limit through the server's float arithmetic. Order is row-major from the
+/// south-west; names are `tile-<index>`.
 ///
 /// ```
 /// use anyd_regions::{fetch::plan_tiles, map::Extent};
 /// let tiles = plan_tiles(&Extent { west: 10.0, south: 50.0, east: 11.2, north: 50.3 }, 0.5).unwrap();
 /// assert_eq!(tiles.len(), 3); // three columns, one row
-/// assert_eq!(tiles[0].bbox_param, "10.0000000,50.0000000,10.3999999,50.3000000");
-/// assert_eq!(tiles[1].bbox.west, 10.4);
+/// assert_eq!(tiles[0].bbox_param, "9.99999995,49.99999995,10.39999995,50.30000005");
+/// assert_eq!(tiles[1].bbox.west, 10.39999995);
 /// for t in &tiles {
-///     assert!((t.bbox.east - t.bbox.west) * (t.bbox.north - t.bbox.south) <= 0.25);
+///     assert!((t.bbox.east - t.bbox.west) * (t.bbox.north - t.bbox.south) < 0.25);
 /// }
 /// ```
 pub fn plan_tiles(bbox: &Extent, tile_size_deg: f64) -> Result<Vec<Tile>, FetchError> {
@@ -336,36 +339,48 @@ pub fn plan_tiles(bbox: &Extent, tile_size_deg: f64) -> Result<Vec<Tile>, FetchE
         ..FetchConfig::default()
     }
     .validate()?;
-    let side = (tile_size_deg * SCALE).round() as i64;
+    let per_tile = (tile_size_deg * SCALE).round() as i64 - 1;
     let cols = spans(
         to_lattice(bbox.west, Round::Down),
         to_lattice(bbox.east, Round::Up),
-        side,
+        per_tile,
     );
     let rows = spans(
         to_lattice(bbox.south, Round::Down),
         to_lattice(bbox.north, Round::Up),
-        side,
+        per_tile,
     );
     let mut tiles = Vec::with_capacity(cols.len() * rows.len());
     for &(south, north) in &rows {
         for &(west, east) in &cols {
             let index = tiles.len();
+            // Edges in 1e-8 degrees, half a lattice step outside the tile's first and last value,
+            // clamped to the globe (the API rejects corners beyond it).
+            let edges = [
+                (west * 10 - 5).max(-180 * E8),
+                (south * 10 - 5).max(-90 * E8),
+                (east * 10 + 5).min(180 * E8),
+                (north * 10 + 5).min(90 * E8),
+            ];
+            let deg = edges.map(|e| e as f64 / E8 as f64);
             tiles.push(Tile {
                 index,
                 name: format!("tile-{index}"),
                 bbox: Extent {
-                    west: west as f64 / SCALE,
-                    south: south as f64 / SCALE,
-                    east: east as f64 / SCALE,
-                    north: north as f64 / SCALE,
+                    west: deg[0],
+                    south: deg[1],
+                    east: deg[2],
+                    north: deg[3],
                 },
-                bbox_param: [west, south, east, north].map(lattice_decimal).join(","),
+                bbox_param: edges.map(e8_decimal).join(","),
             });
         }
     }
     Ok(tiles)
 }
+
+/// Units of 1e-8 degrees per degree: tile edges lie on this finer grid.
+const E8: i64 = 100_000_000;
 
 #[derive(Clone, Copy)]
 enum Round {
@@ -395,11 +410,11 @@ fn spans(lo: i64, hi: i64, side: i64) -> Vec<(i64, i64)> {
     (0..n).map(|i| (start(i), start(i + 1) - 1)).collect()
 }
 
-/// A lattice value as the decimal the API parses: exact, 7 decimals, no float formatting.
-fn lattice_decimal(units: i64) -> String {
-    let sign = if units < 0 { "-" } else { "" };
-    let u = units.unsigned_abs();
-    format!("{sign}{}.{:07}", u / 10_000_000, u % 10_000_000)
+/// A value in 1e-8 degrees as the decimal sent to the API: exact, 8 decimals, no float formatting.
+fn e8_decimal(v: i64) -> String {
+    let sign = if v < 0 { "-" } else { "" };
+    let u = v.unsigned_abs();
+    format!("{sign}{}.{:08}", u / E8 as u64, u % E8 as u64)
 }
 
 /// Why a page body is not a usable trackpoints response.
@@ -1263,52 +1278,89 @@ mod tests {
         }
     }
 
-    fn lattice(tile: &Tile) -> [i64; 4] {
-        let b = tile.bbox;
-        [b.west, b.south, b.east, b.north].map(|v| (v * SCALE).round() as i64)
+    /// The request's corners as the API reads them: floats of the decimal text.
+    fn corners(tile: &Tile) -> [f64; 4] {
+        let v: Vec<f64> = tile
+            .bbox_param
+            .split(',')
+            .map(|c| c.parse().unwrap())
+            .collect();
+        [v[0], v[1], v[2], v[3]]
+    }
+
+    /// Whether the API returns the stored point (`lat_u`, `lon_u` in 1e-7°) for this tile: an
+    /// inclusive BETWEEN on the corners times 1e7, in floating point, as `OSM.sql_for_area` does.
+    fn selects(tile: &Tile, lon_u: i64, lat_u: i64) -> bool {
+        let [w, s, e, n] = corners(tile).map(|c| c * SCALE);
+        (s..=n).contains(&(lat_u as f64)) && (w..=e).contains(&(lon_u as f64))
     }
 
     #[test]
-    fn tiles_partition_the_lattice_within_the_area_limit() {
+    fn every_stored_point_is_selected_by_exactly_one_tile() {
         for (bbox, side) in [
             (extent(-80.32, 25.65, -80.05, 25.86), 0.5),
             (extent(-1.0, -1.0, 1.0, 1.0), 0.5),
             (extent(166.9, -0.56, 166.98, -0.44), 0.045),
-            (extent(10.0, 50.0, 10.0000003, 50.0000002), 0.0000001),
+            (extent(10.0, 50.0, 10.0000009, 50.0000005), 0.0000003),
+            (extent(-180.0, -90.0, -179.9, -89.9), 0.05),
         ] {
             let tiles = plan_tiles(&bbox, side).unwrap();
             let w = to_lattice(bbox.west, Round::Down);
             let e = to_lattice(bbox.east, Round::Up);
             let s = to_lattice(bbox.south, Round::Down);
             let n = to_lattice(bbox.north, Round::Up);
-            let mut covered = 0i128;
             for (i, t) in tiles.iter().enumerate() {
                 assert_eq!(t.index, i);
                 assert_eq!(t.name, format!("tile-{i}"));
-                let [tw, ts, te, tn] = lattice(t);
-                assert!(tw <= te && ts <= tn, "{t:?}");
-                assert!(
-                    tw >= w && te <= e && ts >= s && tn <= n,
-                    "{t:?} outside {bbox:?}"
+                let [cw, cs, ce, cn] = corners(t);
+                assert_eq!(
+                    [cw, cs, ce, cn],
+                    [t.bbox.west, t.bbox.south, t.bbox.east, t.bbox.north]
                 );
-                let area = (t.bbox.east - t.bbox.west) * (t.bbox.north - t.bbox.south);
-                assert!(area <= MAX_REQUEST_AREA_DEG2, "{t:?}: {area}");
-                assert!(t.bbox.east - t.bbox.west < side && t.bbox.north - t.bbox.south < side);
-                covered += i128::from(te - tw + 1) * i128::from(tn - ts + 1);
+                let area = (ce - cw) * (cn - cs);
+                assert!(area < MAX_REQUEST_AREA_DEG2, "{t:?}: {area}");
+                assert!(ce - cw < side && cn - cs < side, "{t:?} wider than {side}");
+                assert!((-180.0..=180.0).contains(&cw) && (-90.0..=90.0).contains(&cs));
             }
-            // Disjoint (checked pairwise) and summing to the whole lattice box: an exact partition.
-            for a in &tiles {
-                for b in &tiles {
-                    if a.index < b.index {
-                        let ([aw, as_, ae, an], [bw, bs, be, bn]) = (lattice(a), lattice(b));
-                        assert!(
-                            ae < bw || be < aw || an < bs || bn < as_,
-                            "{a:?} overlaps {b:?}"
-                        );
-                    }
+            // Every lattice column and row boundary of the plan, and one step beyond each: the
+            // points there are where a float-rounded edge would lose or double a point.
+            let probes = |lo: i64, hi: i64, edges: Vec<f64>| {
+                let mut v: Vec<i64> = vec![lo - 1, lo, hi, hi + 1];
+                for edge in edges {
+                    let u = (edge * SCALE).round() as i64;
+                    v.extend([u - 2, u - 1, u, u + 1, u + 2]);
+                }
+                v.sort();
+                v.dedup();
+                v
+            };
+            let lons = probes(
+                w,
+                e,
+                tiles
+                    .iter()
+                    .flat_map(|t| [t.bbox.west, t.bbox.east])
+                    .collect(),
+            );
+            let lats = probes(
+                s,
+                n,
+                tiles
+                    .iter()
+                    .flat_map(|t| [t.bbox.south, t.bbox.north])
+                    .collect(),
+            );
+            for &lon in &lons {
+                for &lat in &lats {
+                    let hits = tiles.iter().filter(|t| selects(t, lon, lat)).count();
+                    let inside = (w..=e).contains(&lon) && (s..=n).contains(&lat);
+                    assert_eq!(
+                        hits,
+                        usize::from(inside),
+                        "point ({lon}, {lat}) in {hits} tiles"
+                    );
                 }
             }
-            assert_eq!(covered, i128::from(e - w + 1) * i128::from(n - s + 1));
         }
     }
 
@@ -1323,17 +1375,23 @@ mod tests {
                 .map(|t| t.bbox_param.as_str())
                 .collect::<Vec<_>>(),
             [
-                "10.0000000,50.0000000,10.3999999,50.3000000",
-                "10.4000000,50.0000000,10.7999999,50.3000000",
-                "10.8000000,50.0000000,11.2000000,50.3000000",
+                "9.99999995,49.99999995,10.39999995,50.30000005",
+                "10.39999995,49.99999995,10.79999995,50.30000005",
+                "10.79999995,49.99999995,11.20000005,50.30000005",
             ]
         );
-        // A box that fits is one request, unchanged.
+        // A box that fits is one request, widened by half a lattice step.
         let one = plan_tiles(&extent(-80.32, 25.65, -80.05, 25.86), 0.5).unwrap();
         assert_eq!(one.len(), 1);
         assert_eq!(
             one[0].bbox_param,
-            "-80.3200000,25.6500000,-80.0500000,25.8600000"
+            "-80.32000005,25.64999995,-80.04999995,25.86000005"
+        );
+        // At the edge of the globe the corners are clamped to it.
+        let corner = plan_tiles(&extent(-180.0, -90.0, -179.9, -89.9), 0.5).unwrap();
+        assert_eq!(
+            corner[0].bbox_param,
+            "-180.00000000,-90.00000000,-179.89999995,-89.89999995"
         );
     }
 
