@@ -210,7 +210,7 @@ async fn default_bbox_is_the_city_extent() {
     ])
     .await;
     assert!(!ok);
-    let tile = "bbox=166.9000000,-0.5640000,166.9700000,-0.4920000&page=0";
+    let tile = "bbox=166.89999995,-0.56400005,166.97000005,-0.49199995&page=0";
     assert!(
         stderr.contains(tile) && stderr.contains("HTTP 404"),
         "{stderr}"

@@ -61,7 +61,8 @@ progress on stderr.
 
 OpenStreetMap API rules it follows (GET /api/0.6/trackpoints?bbox=left,bottom,right,top&page=N):
   - a request covers at most 0.25 square degrees: larger boxes are split into tiles of at most
-    --tile-size degrees a side, on the API's 1e-7 degree grid, so no point falls into two tiles;
+    --tile-size degrees a side, with edges half-way between the API's 1e-7 degree grid values, so
+    every point falls into exactly one tile;
   - pages start at 0 and hold at most 5000 points; a tile ends at a page with fewer;
   - every request names anyd and its version in its User-Agent;
   - at most 2 requests in flight (--max-in-flight), started at most --rate per second;
