@@ -127,7 +127,6 @@ pub fn router(state: Arc<AppState>) -> Router {
                 ApiError::internal("the handler panicked; this is a bug").into_response()
             },
         ))
-        .layer(middleware::from_fn(problem::problem_guard))
         .layer(middleware::from_fn_with_state(state.clone(), observe))
         .with_state(state.clone());
     if state.config.bench_constant_route {
@@ -169,12 +168,16 @@ async fn observe(State(state): State<Arc<AppState>>, request: Request, next: Nex
         .get::<MatchedPath>()
         .map(|m| m.as_str().to_owned());
     let method = request.method().clone();
-    let span = tracing::info_span!("request", id = %id, method = %method, route = route.as_deref().unwrap_or("unmatched"));
+    let route_label = route.as_deref().unwrap_or("unmatched");
+    // A debug span: handler events carry the request id when debugging, and the common case (info
+    // level) pays nothing for it; the one line per request below names the request itself.
+    let span = tracing::debug_span!("request", id = %id, method = %method, route = route_label);
     let timeout = Duration::from_secs_f64(state.config.request_timeout_s);
     let mut response = problem::REQUEST_ID
         .scope(id.clone(), async move {
             match tokio::time::timeout(timeout, next.run(request)).await {
-                Ok(response) => response,
+                // Inside the request-id scope, so that problems made here name the request.
+                Ok(response) => problem::ensure_problem(response),
                 Err(_) => ApiError::unavailable(
                     "timeout",
                     "Request timed out",
@@ -186,7 +189,7 @@ async fn observe(State(state): State<Arc<AppState>>, request: Request, next: Nex
                 .into_response(),
             }
         })
-        .instrument(span.clone())
+        .instrument(span)
         .await;
     if let Ok(v) = HeaderValue::from_str(&id) {
         response
@@ -201,12 +204,13 @@ async fn observe(State(state): State<Arc<AppState>>, request: Request, next: Nex
         elapsed,
     );
     let ms = elapsed.as_secs_f64() * 1e3;
+    let code = status.as_u16();
     if status.is_server_error() {
-        tracing::warn!(parent: &span, status = status.as_u16(), ms, "answered");
+        tracing::warn!(%id, %method, route = route_label, status = code, ms, "answered");
     } else if status.is_client_error() {
-        tracing::info!(parent: &span, status = status.as_u16(), ms, "answered");
+        tracing::info!(%id, %method, route = route_label, status = code, ms, "answered");
     } else {
-        tracing::debug!(parent: &span, status = status.as_u16(), ms, "answered");
+        tracing::debug!(%id, %method, route = route_label, status = code, ms, "answered");
     }
     response
 }

@@ -1,11 +1,9 @@
 //! [`ApiError`]: the one error type of the service, answered as RFC 9457 `application/problem+json`.
 //!
 //! Axum's own rejections are plain text, so the extractors in [`crate::server::extract`] and a
-//! last-resort middleware ([`problem_guard`]) turn every error answer into a problem document.
+//! last resort in the request middleware ([`ensure_problem`]) turn every error answer into a problem document.
 
-use axum::extract::Request;
 use axum::http::{header, HeaderValue, StatusCode};
-use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
@@ -169,8 +167,7 @@ pub struct NotAProblem;
 
 /// Last resort: any error answer that is not already a problem document (a 405 from the router, a
 /// layer's bare status) becomes one, so clients only ever see one error format.
-pub async fn problem_guard(request: Request, next: Next) -> Response {
-    let response = next.run(request).await;
+pub fn ensure_problem(response: Response) -> Response {
     let status = response.status();
     if !(status.is_client_error() || status.is_server_error()) {
         return response;

@@ -112,19 +112,31 @@ pub async fn region(
             detail,
         ));
     };
-    let answer = RegionAnswer::new(&map, &hit);
-    let city_name = &map.map().cities[hit.city].name;
-    Ok(Json(json!({
-        "lat": q.lat,
-        "lon": q.lon,
-        "city": answer.city,
-        "city_name": city_name,
-        "region": answer.region,
-        "region_index": answer.region_index,
-        "distance_m": answer.distance_m,
-        "fallback": answer.fallback,
-        "map_version": map.map().content_hash,
-    }))
+    // Borrowed fields and no intermediate `Value`: this is the hot route.
+    #[derive(Serialize)]
+    struct PointAnswer<'a> {
+        lat: f64,
+        lon: f64,
+        city: &'a str,
+        city_name: &'a str,
+        region: &'a str,
+        region_index: usize,
+        distance_m: f64,
+        fallback: bool,
+        map_version: &'a str,
+    }
+    let m = map.map();
+    Ok(Json(PointAnswer {
+        lat: q.lat,
+        lon: q.lon,
+        city: map.index.city_code(&hit),
+        city_name: &m.cities[hit.city].name,
+        region: map.index.region_id(&hit),
+        region_index: hit.region,
+        distance_m: (hit.distance_m * 100.0).round() / 100.0,
+        fallback: hit.fallback,
+        map_version: &m.content_hash,
+    })
     .into_response())
 }
 
