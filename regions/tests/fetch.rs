@@ -101,12 +101,17 @@ fn assert_output_is_the_recording(rec: &Recording, out: &Path) {
 
 #[test]
 fn plan_matches_the_recorded_requests() {
-    let rec = recording();
-    let tiles = plan_tiles(&bbox(&rec), rec.tile_size_deg).unwrap();
-    let params: Vec<String> = tiles.iter().map(|t| t.bbox_param.clone()).collect();
-    assert_eq!(params, rec.tile_bboxes());
-    assert!(rec.tile_bboxes().len() >= 2);
-    assert!(rec.responses.iter().any(|r| r.page >= 2));
+    for name in ["nauru", "nauru-5000"] {
+        let rec = Recording::load(&fetch_server::recording_dir(
+            env!("CARGO_MANIFEST_DIR"),
+            name,
+        ));
+        let tiles = plan_tiles(&bbox(&rec), rec.tile_size_deg).unwrap();
+        let params: Vec<String> = tiles.iter().map(|t| t.bbox_param.clone()).collect();
+        assert_eq!(params, rec.tile_bboxes(), "{name}");
+        assert!(rec.tile_bboxes().len() >= 2, "{name}");
+        assert!(rec.responses.iter().any(|r| r.page >= 1), "{name}");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -392,4 +397,40 @@ fn ingest_reads_every_page_as_fetched() {
             .sum();
         assert_eq!(file.segments.len(), segments, "{}", r.file);
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn default_page_size_reads_full_5000_point_pages() {
+    // The API's real page size, and a 503 whose Retry-After is an HTTP date already past.
+    let rec = Recording::load(&fetch_server::recording_dir(
+        env!("CARGO_MANIFEST_DIR"),
+        "nauru-5000",
+    ));
+    assert_eq!(rec.page_size, anyd_regions::fetch::MAX_PAGE_POINTS);
+    assert!(rec.responses.iter().any(|r| r.points == rec.page_size));
+    let past = "Sun, 06 Nov 1994 08:49:37 GMT";
+    let faults = vec![(key(&rec, 1, 0), Fault::Unavailable(past.to_string()))];
+    let (base_url, osm) = fetch_server::start(&rec, faults, Duration::ZERO).await;
+    let config = FetchConfig {
+        base_url,
+        requests_per_second: 100.0,
+        tile_size_deg: rec.tile_size_deg,
+        ..FetchConfig::default()
+    };
+    assert_eq!(config.page_size, rec.page_size);
+    let out = tempfile::tempdir().unwrap();
+
+    let (result, events) = run(&config, &rec, out.path()).await;
+    let report = result.unwrap();
+    assert_eq!(
+        (report.tiles, report.pages_fetched, report.retries),
+        (2, 3, 1)
+    );
+    let delay = events.iter().find_map(|e| match e {
+        FetchEvent::Retrying { delay, reason, .. } if reason.contains("503") => Some(*delay),
+        _ => None,
+    });
+    assert_eq!(delay, Some(Duration::ZERO), "{events:?}");
+    assert_output_is_the_recording(&rec, out.path());
+    osm.log(|log| assert_eq!(log.order.len(), 4));
 }

@@ -18,15 +18,20 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
 
-/// Where the recorded responses live, from a crate's manifest dir.
+/// Where the recorded responses live (1000-point pages), from a crate's manifest dir.
 pub fn fixture_dir(manifest_dir: &str) -> PathBuf {
+    recording_dir(manifest_dir, "nauru")
+}
+
+/// A named recording of `tests/fixtures/osm/` (`nauru`, `nauru-5000`).
+pub fn recording_dir(manifest_dir: &str, name: &str) -> PathBuf {
     let here = Path::new(manifest_dir);
     let regions = if here.join("tests/fixtures/osm").is_dir() {
         here.to_path_buf()
     } else {
         here.join("../regions")
     };
-    regions.join("tests/fixtures/osm/nauru")
+    regions.join("tests/fixtures/osm").join(name)
 }
 
 /// One recorded response: the key of a request and the page it returns.
@@ -113,6 +118,8 @@ pub enum Fault {
     Status(u16, &'static str),
     /// The recorded page, but only after this long (past a client's timeout).
     Slow(Duration),
+    /// 503 with this `Retry-After` (an HTTP date, say).
+    Unavailable(String),
 }
 
 pub type Key = (String, u32);
@@ -265,6 +272,12 @@ async fn trackpoints(
         Some(Fault::Status(status, message)) => {
             text(StatusCode::from_u16(status).unwrap(), message)
         }
+        Some(Fault::Unavailable(retry_after)) => (
+            StatusCode::SERVICE_UNAVAILABLE,
+            [(header::RETRY_AFTER, retry_after)],
+            "Database offline for maintenance",
+        )
+            .into_response(),
         Some(Fault::Slow(wait)) => {
             tokio::time::sleep(wait).await;
             gpx(body.clone())
