@@ -33,8 +33,12 @@ use std::path::PathBuf;
 pub fn default_data_dir() -> PathBuf {
     match std::env::var_os("ANYD_DATA") {
         Some(dir) => PathBuf::from(dir),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("..")
-            .join("data"),
+        None => {
+            let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("..")
+                .join("data");
+            // Canonical when it exists, so messages show `/repo/data/...`, not `/repo/regions/../data`.
+            dir.canonicalize().unwrap_or(dir)
+        }
     }
 }
