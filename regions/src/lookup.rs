@@ -22,9 +22,14 @@
 //!    (`parent: Some(..)`), descend: nearest among its children, recursively; the deepest wins.
 //!
 //! Everything is precomputed in [`RegionIndex::new`]: extents as flat degree arrays, projection
-//! constants, centroids as flat metre arrays with each node's children contiguous. A lookup is a
-//! scan of the city extents plus a scan of one city's K centroids per level, with no allocation —
-//! a linear scan beats a tree for the ~10 cities × ~10 regions of a real map.
+//! constants, centroids as flat metre arrays with each node's children contiguous, and per city a
+//! grid over the extent (up to 128 × 128 cells) labelled with the leaf region when the whole grid
+//! cell lies in that region's cell. A lookup is then a branch-free scan of the city extents, one
+//! grid read and one distance; only points in grid cells that straddle a region border fall back
+//! to the exact scan of the K centroids per level. The grid answer is the scan's answer: a cell is
+//! labelled only if its four corners descend to the same leaf with every competing centroid at
+//! least [`GRID_MARGIN_M2`] farther (in squared metres) — the difference of two squared distances
+//! is linear in the point, so its minimum over a rectangle is at a corner, and regions are convex.
 
 use std::collections::HashMap;
 
@@ -72,7 +77,32 @@ struct CityIndex {
     n_top: u32,
     /// Vocabulary indices of all this city's lookup-able regions, in map order.
     regions: Vec<usize>,
+    grid: Grid,
 }
+
+/// Leaf region (layout index) of each cell of a grid over the city extent, or [`Grid::MIXED`].
+#[derive(Debug, Clone, Default)]
+struct Grid {
+    west: f64,
+    south: f64,
+    /// Grid cells per degree of longitude / latitude.
+    per_deg_lon: f64,
+    per_deg_lat: f64,
+    nx: usize,
+    ny: usize,
+    /// Row-major, `ny × nx`.
+    leaf: Vec<u16>,
+}
+
+impl Grid {
+    const MIXED: u16 = u16::MAX;
+    /// Cells along the longer side of the extent (in metres).
+    const MAX_CELLS: usize = 128;
+}
+
+/// How much farther (squared metres) every competing centroid must be at a grid cell's corners
+/// for the cell to be labelled: far above the rounding of squared distances (~1e-6 m² at 100 km).
+pub const GRID_MARGIN_M2: f64 = 1.0;
 
 /// Metres per degree of latitude (R·π/180).
 const M_PER_DEG_LAT: f64 = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
@@ -112,16 +142,117 @@ impl CityIndex {
             return None;
         }
         let (x, y) = self.project(lat, lon);
+        let leaf = match self.grid_leaf(lat, lon) {
+            Some(leaf) => leaf,
+            None => self.descend_leaf(x, y),
+        };
+        let node = self.nodes[leaf];
+        let (dx, dy) = (x - self.xs[leaf], y - self.ys[leaf]);
+        Some((node.vocab, (dx * dx + dy * dy).sqrt()))
+    }
+
+    /// The grid's label for a point, if its grid cell lies in one region (`None` outside the grid).
+    #[inline]
+    fn grid_leaf(&self, lat: f64, lon: f64) -> Option<usize> {
+        let g = &self.grid;
+        let fx = (lon - g.west) * g.per_deg_lon;
+        let fy = (lat - g.south) * g.per_deg_lat;
+        // Also false for NaN; the east/north edges themselves take the exact path.
+        if !(fx >= 0.0 && fy >= 0.0 && fx < g.nx as f64 && fy < g.ny as f64) {
+            return None;
+        }
+        let leaf = *g.leaf.get(fy as usize * g.nx + fx as usize)?;
+        (leaf != Grid::MIXED).then_some(leaf as usize)
+    }
+
+    /// Exact descent: leaf layout index of the nearest centroid per level.
+    #[inline]
+    fn descend_leaf(&self, x: f64, y: f64) -> usize {
         let (mut start, mut len) = (0usize, self.n_top as usize);
         loop {
-            let (i, d2) = self.nearest(x, y, start, len);
+            let (i, _) = self.nearest(x, y, start, len);
             let node = self.nodes[i];
             if node.n_children == 0 {
-                return Some((node.vocab, d2.sqrt()));
+                return i;
             }
             start = node.first_child as usize;
             len = node.n_children as usize;
         }
+    }
+
+    /// Exact descent with its margin: (leaf layout index, smallest gap between the best and second-best squared
+    /// distance over the levels — infinite where a level has one region).
+    #[inline]
+    fn descend(&self, x: f64, y: f64) -> (usize, f64) {
+        let (mut start, mut len) = (0usize, self.n_top as usize);
+        let mut gap = f64::INFINITY;
+        loop {
+            let (i, d2) = self.nearest(x, y, start, len);
+            if len > 1 {
+                let second = (start..start + len)
+                    .filter(|&j| j != i)
+                    .map(|j| (x - self.xs[j]).powi(2) + (y - self.ys[j]).powi(2))
+                    .fold(f64::INFINITY, f64::min);
+                gap = gap.min(second - d2);
+            }
+            let node = self.nodes[i];
+            if node.n_children == 0 {
+                return (i, gap);
+            }
+            start = node.first_child as usize;
+            len = node.n_children as usize;
+        }
+    }
+
+    /// Label the grid over `extent` (`[w, s, e, n]`, finite, non-empty).
+    fn build_grid(&mut self, e: [f64; 4]) {
+        if self.n_top == 0 || self.nodes.len() >= Grid::MIXED as usize {
+            return;
+        }
+        let (w_m, h_m) = (
+            (e[2] - e[0]) * self.m_per_deg_lon.abs(),
+            (e[3] - e[1]) * M_PER_DEG_LAT,
+        );
+        if !(w_m > 0.0 && h_m > 0.0) {
+            return;
+        }
+        let longer = w_m.max(h_m);
+        let nx =
+            ((w_m / longer * Grid::MAX_CELLS as f64).ceil() as usize).clamp(1, Grid::MAX_CELLS);
+        let ny =
+            ((h_m / longer * Grid::MAX_CELLS as f64).ceil() as usize).clamp(1, Grid::MAX_CELLS);
+        // Corner (i, j) of the grid, descended exactly.
+        let corner = |i: usize, j: usize| {
+            let lon = e[0] + (e[2] - e[0]) * i as f64 / nx as f64;
+            let lat = e[1] + (e[3] - e[1]) * j as f64 / ny as f64;
+            let (x, y) = self.project(lat, lon);
+            self.descend(x, y)
+        };
+        let corners: Vec<(usize, f64)> = (0..=ny)
+            .flat_map(|j| (0..=nx).map(move |i| (i, j)))
+            .map(|(i, j)| corner(i, j))
+            .collect();
+        let at = |i: usize, j: usize| corners[j * (nx + 1) + i];
+        let mut leaf = vec![Grid::MIXED; nx * ny];
+        for j in 0..ny {
+            for i in 0..nx {
+                let c = [at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1)];
+                let same = c.iter().all(|&(l, _)| l == c[0].0);
+                let clear = c.iter().all(|&(_, gap)| gap > GRID_MARGIN_M2);
+                if same && clear {
+                    leaf[j * nx + i] = c[0].0 as u16;
+                }
+            }
+        }
+        self.grid = Grid {
+            west: e[0],
+            south: e[1],
+            per_deg_lon: nx as f64 / (e[2] - e[0]),
+            per_deg_lat: ny as f64 / (e[3] - e[1]),
+            nx,
+            ny,
+            leaf,
+        };
     }
 }
 
@@ -147,8 +278,12 @@ impl CityIndex {
 #[derive(Debug, Clone)]
 pub struct RegionIndex {
     map: RegionMap,
-    /// City extents as `[west, south, east, north]`, for the city scan.
-    extents: Vec<[f64; 4]>,
+    /// City extents (degrees), one array per side for a branch-free scan. A city that can never
+    /// match (bad extent, no usable region) has an empty rectangle: west = +inf, east = -inf.
+    west: Vec<f64>,
+    south: Vec<f64>,
+    east: Vec<f64>,
+    north: Vec<f64>,
     cities: Vec<CityIndex>,
     vocab_index: HashMap<String, usize>,
     city_by_code: HashMap<String, usize>,
@@ -172,37 +307,41 @@ impl RegionIndex {
             // First city wins for a duplicated code, as in the city scan.
             city_by_code.entry(city.code.clone()).or_insert(i);
         }
-        let extents = map
-            .cities
-            .iter()
-            .map(|c| {
-                let e = c.extent;
-                let ok = [e.west, e.south, e.east, e.north]
-                    .iter()
-                    .all(|v| v.is_finite())
-                    && e.west <= e.east
-                    && e.south <= e.north;
-                if ok {
-                    [e.west, e.south, e.east, e.north]
-                } else {
-                    // An empty rectangle: no point is inside it.
-                    [
-                        f64::INFINITY,
-                        f64::INFINITY,
-                        f64::NEG_INFINITY,
-                        f64::NEG_INFINITY,
-                    ]
-                }
-            })
-            .collect();
-        let cities = map
-            .cities
-            .iter()
-            .map(|c| build_city(c, &vocab_index))
-            .collect();
+        const EMPTY: [f64; 4] = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        let mut cities = Vec::with_capacity(map.cities.len());
+        let (mut west, mut south, mut east, mut north) = (vec![], vec![], vec![], vec![]);
+        for c in &map.cities {
+            let e = c.extent;
+            let ok = [e.west, e.south, e.east, e.north]
+                .iter()
+                .all(|v| v.is_finite())
+                && e.west <= e.east
+                && e.south <= e.north;
+            let mut city = build_city(c, &vocab_index);
+            let ext = if ok && city.n_top > 0 {
+                let ext = [e.west, e.south, e.east, e.north];
+                city.build_grid(ext);
+                ext
+            } else {
+                EMPTY
+            };
+            west.push(ext[0]);
+            south.push(ext[1]);
+            east.push(ext[2]);
+            north.push(ext[3]);
+            cities.push(city);
+        }
         Self {
             map: map.clone(),
-            extents,
+            west,
+            south,
+            east,
+            north,
             cities,
             vocab_index,
             city_by_code,
@@ -273,12 +412,14 @@ impl RegionIndex {
             return Some(hit);
         }
         let mut best: Option<(usize, f64)> = None;
-        for (i, e) in self.extents.iter().enumerate() {
-            // Invalid extents are stored empty (west > east); `clamp` needs min <= max.
-            if self.cities[i].n_top == 0 || e[0] > e[2] || e[1] > e[3] {
+        for i in 0..self.cities.len() {
+            let e = [self.west[i], self.south[i], self.east[i], self.north[i]];
+            // Cities that can never match have an empty extent (west > east); `clamp` needs
+            // min <= max anyway.
+            if e[0] > e[2] || e[1] > e[3] {
                 continue;
             }
-            let d = distance_to_extent_m(lat, lon, e);
+            let d = distance_to_extent_m(lat, lon, &e);
             if d <= within_m && best.is_none_or(|(_, bd)| d < bd) {
                 best = Some((i, d));
             }
@@ -329,18 +470,39 @@ impl RegionIndex {
     /// Index of the city containing a (valid) point; nearest origin among overlapping ones.
     #[inline]
     fn containing_city(&self, lat: f64, lon: f64) -> Option<usize> {
+        let n = self.cities.len();
+        let (w, s, e, no) = (
+            &self.west[..n],
+            &self.south[..n],
+            &self.east[..n],
+            &self.north[..n],
+        );
         let mut found: Option<usize> = None;
-        let mut found_d2 = f64::INFINITY;
-        for (i, e) in self.extents.iter().enumerate() {
-            if lon >= e[0] && lat >= e[1] && lon <= e[2] && lat <= e[3] {
-                let c = &self.cities[i];
-                if c.n_top == 0 {
+        let mut found_d2 = f64::NAN; // computed only when a second city contains the point
+        for start in (0..n).step_by(64) {
+            let end = (start + 64).min(n);
+            // Branch-free: a bit per city of this chunk (random points defeat branch prediction).
+            let mut mask = 0u64;
+            for i in start..end {
+                let inside = (lon >= w[i]) & (lat >= s[i]) & (lon <= e[i]) & (lat <= no[i]);
+                mask |= (inside as u64) << (i - start);
+            }
+            while mask != 0 {
+                let i = start + mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let Some(f) = found else {
+                    found = Some(i);
                     continue;
+                };
+                let origin_d2 = |c: usize| {
+                    let (x, y) = self.cities[c].project(lat, lon);
+                    x * x + y * y
+                };
+                if found_d2.is_nan() {
+                    found_d2 = origin_d2(f);
                 }
-                // Cheap test first: only overlapping extents need the origin distance.
-                let (x, y) = c.project(lat, lon);
-                let d2 = x * x + y * y;
-                if found.is_none() || d2 < found_d2 {
+                let d2 = origin_d2(i);
+                if d2 < found_d2 {
                     found = Some(i);
                     found_d2 = d2;
                 }
@@ -420,6 +582,7 @@ fn build_city(city: &crate::map::City, vocab_index: &HashMap<String, usize>) -> 
         nodes: Vec::new(),
         n_top: 0,
         regions: Vec::new(),
+        grid: Grid::default(),
     };
     if !(lat0.is_finite() && lon0.is_finite()) {
         return index;
@@ -469,6 +632,72 @@ fn build_city(city: &crate::map::City, vocab_index: &HashMap<String, usize>) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::map::{LatLon, Region};
+    use rand::{Rng, SeedableRng};
+
+    /// The grid fast path answers exactly what the exact descent answers, and labels most cells.
+    #[test]
+    fn grid_agrees_with_the_exact_descent() {
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(4);
+        let mut map = RegionMap::example();
+        let e = map.cities[0].extent;
+        let point = |rng: &mut rand_xoshiro::Xoshiro256PlusPlus| LatLon {
+            lat: rng.gen_range(e.south..e.north),
+            lon: rng.gen_range(e.west..e.east),
+        };
+        let mut regions: Vec<Region> = (0..10)
+            .map(|i| Region {
+                id: format!("MIA-{i}"),
+                parent: None,
+                centroid: point(&mut rng),
+                points: 1,
+            })
+            .collect();
+        for j in 0..3 {
+            regions.push(Region {
+                id: format!("MIA-4.{j}"),
+                parent: Some("MIA-4".into()),
+                centroid: point(&mut rng),
+                points: 1,
+            });
+        }
+        map.vocabulary = regions.iter().map(|r| r.id.clone()).collect();
+        map.cities[0].regions = regions;
+        let index = RegionIndex::new(&map);
+        let city = &index.cities[0];
+        let labelled = city.grid.leaf.iter().filter(|&&l| l != Grid::MIXED).count();
+        assert!(
+            labelled * 10 > city.grid.leaf.len() * 8,
+            "{labelled} of {}",
+            city.grid.leaf.len()
+        );
+        let mut via_grid = 0;
+        for _ in 0..200_000 {
+            let p = point(&mut rng);
+            let (x, y) = city.project(p.lat, p.lon);
+            let exact = city.descend_leaf(x, y);
+            if let Some(leaf) = city.grid_leaf(p.lat, p.lon) {
+                assert_eq!(leaf, exact, "{p:?}");
+                via_grid += 1;
+            }
+            assert_eq!(
+                index.lookup(p.lat, p.lon).unwrap().region,
+                city.nodes[exact].vocab
+            );
+        }
+        assert!(via_grid > 150_000, "{via_grid}");
+        // Corners and edges of the extent, where the grid index is clamped or absent.
+        for (lat, lon) in [
+            (e.south, e.west),
+            (e.north, e.east),
+            (e.north, e.west),
+            (e.south, e.east),
+        ] {
+            let (x, y) = city.project(lat, lon);
+            let exact = city.nodes[city.descend_leaf(x, y)].vocab;
+            assert_eq!(index.lookup(lat, lon).unwrap().region, exact);
+        }
+    }
 
     #[test]
     fn haversine_one_degree_of_latitude() {

@@ -24,7 +24,7 @@ fn table_map(k: usize, refine: bool, seed: u64) -> RegionMap {
     let template = RegionMap::example().cities.remove(0);
     for entry in &table.cities {
         let e = entry.extent;
-        let mut point = |rng: &mut Xoshiro256PlusPlus| LatLon {
+        let point = |rng: &mut Xoshiro256PlusPlus| LatLon {
             lat: rng.gen_range(e.south..e.north),
             lon: rng.gen_range(e.west..e.east),
         };

@@ -331,15 +331,25 @@ fn any_f64() -> impl Strategy<Value = f64> {
     ]
 }
 
+/// One index for all proptest cases: building it (grids included) per case would dominate.
+fn proptest_index() -> &'static RegionIndex {
+    static INDEX: std::sync::OnceLock<RegionIndex> = std::sync::OnceLock::new();
+    INDEX.get_or_init(|| {
+        let mut mia = miami();
+        mia.regions
+            .push(region("MIA-1.0", Some("MIA-1"), 25.8, -80.25));
+        mia.regions
+            .push(region("MIA-1.1", Some("MIA-1"), 25.7, -80.25));
+        RegionIndex::new(&map_of(vec![mia, washington()]))
+    })
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(4000))]
+    #![proptest_config(ProptestConfig::with_cases(10_000))]
 
     #[test]
     fn lookup_never_panics_on_any_f64(lat in any_f64(), lon in any_f64(), r in any_f64()) {
-        let mut mia = miami();
-        mia.regions.push(region("MIA-1.0", Some("MIA-1"), 25.8, -80.25));
-        mia.regions.push(region("MIA-1.1", Some("MIA-1"), 25.7, -80.25));
-        let index = RegionIndex::new(&map_of(vec![mia, washington()]));
+        let index = proptest_index();
         let valid = (-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon);
         let hit = index.lookup(lat, lon);
         let near = index.lookup_within(lat, lon, r);
@@ -358,5 +368,6 @@ proptest! {
         }
         let _ = index.lookup_in_city(0, lat, lon);
         let _ = index.lookup_in_city(usize::MAX, lat, lon);
+        let _ = index.lookup_many(&[(lat, lon), (lon, lat)]);
     }
 }
