@@ -12,6 +12,106 @@ fn help_lists_every_command() {
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
     for cmd in ["regions", "pseudolabel", "serve", "demo"] {
-        assert!(text.contains(cmd), "`anyd --help` does not mention {cmd}:\n{text}");
+        assert!(
+            text.contains(cmd),
+            "`anyd --help` does not mention {cmd}:\n{text}"
+        );
     }
+}
+
+/// The README's main job, as `scripts/demo.sh` runs it (without serving forever): every stage
+/// must produce its output, and the stages must agree with each other.
+#[test]
+fn demo_runs_the_whole_pipeline_on_the_embedded_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = anyd()
+        .args(["demo", "--no-serve", "--listen", "127.0.0.1:0", "--out"])
+        .arg(dir.path())
+        .output()
+        .expect("run anyd demo");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "anyd demo failed ({:?})\nstdout:\n{stdout}\nstderr:\n{stderr}",
+        out.status
+    );
+
+    // 1. The region map is the embedded default, rebuilt byte for byte.
+    let built = std::fs::read(dir.path().join("regions.json")).unwrap();
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data");
+    let committed = std::fs::read(data.join("regions.json")).unwrap();
+    assert!(
+        built == committed,
+        "the demo's region map differs from data/regions.json: rebuild it with \
+         `anyd regions build --out data/regions.json`"
+    );
+    assert!(
+        stdout.contains("no region: (0, 0) is outside every city"),
+        "{stdout}"
+    );
+
+    // 2. Every sample frame and sampled video frame was labelled, none failed.
+    let summary: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("pseudolabels/summary.json")).unwrap(),
+    )
+    .unwrap();
+    let frames = summary["frames"].as_u64().unwrap();
+    let manifest = std::fs::read_to_string(data.join("frames/manifest.jsonl")).unwrap();
+    assert!(
+        frames > manifest.lines().count() as u64,
+        "videos were not sampled: {summary}"
+    );
+    assert_eq!(summary["failed"], 0, "{summary}");
+    assert_eq!(summary["labels"].as_u64().unwrap(), 3 * frames, "{summary}");
+    let kept = std::fs::read_to_string(dir.path().join("pseudolabels/labels.jsonl")).unwrap();
+    assert_eq!(
+        kept.lines().count() as u64,
+        summary["kept"].as_u64().unwrap()
+    );
+
+    // 3. The API answered both example queries; its region agrees with the CLI lookup above it.
+    let lookup_line = stdout
+        .lines()
+        .find(|l| l.starts_with("city MIA"))
+        .expect("a CLI lookup in Miami");
+    let answers: Vec<serde_json::Value> = json_blocks(&stdout);
+    assert_eq!(answers.len(), 2, "expected two JSON answers:\n{stdout}");
+    let region = answers[0]["region"].as_str().unwrap();
+    assert!(
+        lookup_line.contains(&format!("region {region} ")),
+        "{lookup_line} vs {region}"
+    );
+    for branch in ["left", "forward", "right"] {
+        let wp = &answers[1]["branches"][branch]["waypoints"];
+        assert_eq!(wp.as_array().map(Vec::len), Some(5), "{branch}: {wp}");
+    }
+    // At the sample frame's speed the forward branch drives forward, not backwards or sideways.
+    let last = &answers[1]["branches"]["forward"]["waypoints"][4];
+    assert!(
+        last[1].as_f64().unwrap() > 5.0,
+        "forward branch ends at {last}"
+    );
+}
+
+/// The pretty-printed JSON documents in the demo's output, in order.
+fn json_blocks(stdout: &str) -> Vec<serde_json::Value> {
+    let mut blocks = Vec::new();
+    let mut current: Option<String> = None;
+    for line in stdout.lines() {
+        match (&mut current, line) {
+            (None, "{") => current = Some(String::from("{\n")),
+            (Some(buf), "}") => {
+                buf.push('}');
+                blocks.push(serde_json::from_str(buf).expect("a JSON block"));
+                current = None;
+            }
+            (Some(buf), _) => {
+                buf.push_str(line);
+                buf.push('\n');
+            }
+            (None, _) => {}
+        }
+    }
+    blocks
 }
