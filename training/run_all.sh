@@ -17,7 +17,7 @@ OUT=${OUT:-.anyd}
 BENCH=${BENCH:-$OUT/bench}
 RUNS=${RUNS:-$OUT/runs}
 FRAMES=${FRAMES:-30000}
-EPOCHS=${EPOCHS:-2}
+EPOCHS=${EPOCHS:-3}
 REGIONS=${REGIONS:-data/regions.json}
 CITY_REGIONS=$OUT/regions-city.json
 TRAIN_FLAGS=(--epochs "$EPOCHS" --threads 1 --cache "$OUT/cache" ${TRAIN_EXTRA:-})
@@ -47,9 +47,9 @@ train() { # name model regions seed
     2> >(tee "$RUNS/$1.log" >&2)
 }
 mkdir -p "$RUNS"
-( train anyd-s0 anyd "$REGIONS" 0; train anyd-s1 anyd "$REGIONS" 1; train anyd-city-s0 anyd "$CITY_REGIONS" 0 ) &
+( train anyd-s0 anyd "$REGIONS" 0; train anyd-s1 anyd "$REGIONS" 1; train planner-s0 planner "$REGIONS" 0 ) &
 qa=$!
-( train planner-s0 planner "$REGIONS" 0; train concat-s0 concat "$REGIONS" 0; train anyd-s2 anyd "$REGIONS" 2 ) &
+( train anyd-s2 anyd "$REGIONS" 2; train anyd-city-s0 anyd "$CITY_REGIONS" 0; train concat-s0 concat "$REGIONS" 0 ) &
 qb=$!
 wait $qa
 wait $qb

@@ -78,10 +78,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--model", choices=KINDS, default="anyd")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run directory to write")
-    p.add_argument("--epochs", type=int, default=2)
+    p.add_argument("--epochs", type=int, default=3)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=0.02)
     p.add_argument("--momentum", type=float, default=0.9)
+    p.add_argument("--geo-lr-scale", type=float, default=0.1, help="learning-rate factor of the geo transformer")
+    p.add_argument("--clip", type=float, default=10.0, help="gradient-norm clip, per parameter group")
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--input-size", type=int, nargs=2, default=(48, 80), metavar=("H", "W"),
                    help="model input (frames are resized on load; the benchmark renders 96×160, so half)")
@@ -116,7 +118,17 @@ def train(args: argparse.Namespace) -> dict:
     mean_wp = torch.from_numpy(train_split.waypoints[train_idx].mean(0))
     model = build_model(cfg, mean_wp)
     loss_cfg = LossConfig(lambda_cmd=args.lambda_cmd, lambda_geo=args.lambda_geo, supervise=args.supervise)
-    opt = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay)
+    # One parameter group per top-level module (backbone, geo, embedding, planner). The geo
+    # transformer's output gates every channel of F, so at the planner's step size it jolts the
+    # whole network: it gets a smaller learning rate, and each group is clipped on its own so its
+    # large gradients do not shrink everyone else's steps (both measured: bc 10.5 vs 11.2 after
+    # 120 steps on the benchmark).
+    groups: dict[str, list] = {}
+    for name, param in model.named_parameters():
+        groups.setdefault(name.split(".")[0], []).append(param)
+    scale = {"geo": args.geo_lr_scale}
+    opt = torch.optim.SGD([{"params": ps, "name": g, "scale": scale.get(g, 1.0)} for g, ps in groups.items()],
+                          lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay)
     steps_per_epoch = max(1, len(train_idx) // args.batch)
     total = steps_per_epoch * args.epochs
     warmup = max(1, min(steps_per_epoch // 2, total // 10))
@@ -141,11 +153,12 @@ def train(args: argparse.Namespace) -> dict:
             idx = np.sort(perm[s * args.batch : (s + 1) * args.batch])
             image, speed, region, command, truth = batch_tensors(train_split, idx)
             for g in opt.param_groups:
-                g["lr"] = lr_at(step)
+                g["lr"] = lr_at(step) * g["scale"]
             loss, parts = total_loss(model(image, speed, region), truth, command, region, loss_cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            for ps in groups.values():
+                torch.nn.utils.clip_grad_norm_(ps, args.clip)
             opt.step()
             step += 1
             for k, v in parts.items():
