@@ -381,3 +381,11 @@ fn ensemble_is_shareable_across_threads() {
         results[3][0].branches[1].mean
     );
 }
+
+#[test]
+fn fixture_region_maps_are_valid_sealed_maps() {
+    for name in ["regions.json", "regions-other.json"] {
+        let map = anyd_regions::map::RegionMap::load(&fixtures().join(name)).unwrap();
+        assert_eq!(map.cities.len(), 2, "{name}");
+    }
+}

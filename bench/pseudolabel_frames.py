@@ -1,0 +1,41 @@
+#!/usr/bin/env python3
+"""Builds the pseudo-labelling benchmark's frames: N JPEGs made by repeating and resizing the sample
+frames in data/frames (or a given directory with the same layout), plus a manifest.jsonl.
+
+usage: pseudolabel_frames.py SRC_DIR OUT_DIR N [CITY,CITY...]   (only frames of these cities)
+"""
+import json
+import os
+import sys
+
+from PIL import Image
+
+
+def main():
+    src, out, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    entries = [json.loads(l) for l in open(os.path.join(src, "manifest.jsonl")) if l.strip()]
+    if len(sys.argv) > 4:
+        keep = set(sys.argv[4].split(","))
+        entries = [e for e in entries if e["city"] in keep]
+    if not entries:
+        sys.exit(f"{src}/manifest.jsonl lists no frames")
+    scales = [1.0, 2.0, 4.0, 0.75]  # sizes from 120x72 to 640x384: the resize is part of the work
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "manifest.jsonl"), "w") as m:
+        for i in range(n):
+            e = entries[i % len(entries)]
+            s = scales[(i // len(entries)) % len(scales)]
+            with Image.open(os.path.join(src, e["path"])) as im:
+                im = im.convert("RGB")
+                if s != 1.0:
+                    im = im.resize((int(im.width * s), int(im.height * s)), Image.BILINEAR)
+                rel = f"{e['city']}/bench-{i:06d}.jpg"
+                os.makedirs(os.path.join(out, e["city"]), exist_ok=True)
+                im.save(os.path.join(out, rel), quality=90)
+            rec = {k: v for k, v in e.items() if k in ("city", "lat", "lon", "speed", "command", "timestamp")}
+            rec.update({"id": f"bench-{i:06d}", "path": rel})
+            m.write(json.dumps(rec) + "\n")
+
+
+if __name__ == "__main__":
+    main()

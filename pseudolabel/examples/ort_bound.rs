@@ -1,0 +1,70 @@
+//! The benchmark's upper bound: the ensemble run by ONNX Runtime on pre-built tensors (no reading,
+//! decoding, resizing or writing) at a given batch size. Prints one JSON line.
+//!
+//! ```text
+//! cargo run --release -p anyd-pseudolabel --example ort_bound -- \
+//!     --model data/models --frames 2000 --batch-size 32 --ort-threads 2
+//! ```
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyd_pseudolabel::{Ensemble, LoadOptions};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let mut models = Vec::new();
+    let (mut frames, mut batch, mut threads) = (2000usize, 32usize, None);
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = || args.next().ok_or_else(|| format!("{a} needs a value"));
+        match a.as_str() {
+            "--model" => models.push(PathBuf::from(value()?)),
+            "--frames" => frames = value()?.parse()?,
+            "--batch-size" => batch = value()?.parse()?,
+            "--ort-threads" => threads = Some(value()?.parse()?),
+            other => return Err(format!("unknown argument {other}").into()),
+        }
+    }
+    if models.is_empty() {
+        models.push(anyd_regions::default_data_dir().join("models"));
+    }
+    let ensemble = Ensemble::open(
+        &models,
+        &LoadOptions {
+            intra_threads: threads,
+        },
+    )?;
+    let per = ensemble.spec().pixels_per_frame();
+    let g = ensemble.spec().vocabulary.len() as i64;
+    // Deterministic pseudo-random pixels, built before the clock starts.
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let pixels: Vec<f32> = (0..batch * per).map(|_| next()).collect();
+    let speed: Vec<f32> = (0..batch).map(|i| (i % 20) as f32).collect();
+    let region: Vec<i64> = (0..batch as i64).map(|i| i % g).collect();
+    ensemble.predict_batch(&pixels, &speed, &region)?; // warm-up
+    let start = Instant::now();
+    let mut done = 0usize;
+    let mut checksum = 0f64;
+    while done < frames {
+        let n = batch.min(frames - done);
+        let stats = ensemble.predict_batch(&pixels[..n * per], &speed[..n], &region[..n])?;
+        checksum += stats
+            .iter()
+            .map(|s| s.branches[1].score as f64)
+            .sum::<f64>();
+        done += n;
+    }
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "{}",
+        serde_json::json!({"frames": done, "seconds": secs, "frames_per_s": done as f64 / secs,
+            "batch_size": batch, "ort_threads": threads, "checksum": checksum})
+    );
+    Ok(())
+}
