@@ -17,7 +17,7 @@
 //!    city whose origin is nearest the point wins (ties: the earlier city in the map), so the answer
 //!    never depends on anything but the map and the point.
 //! 2. **Region**: the nearest top-level centroid in that city's local metric projection
-//!    (x = R·Δlon·cos(lat0), y = R·Δlat about [`City::origin`](crate::map::City::origin)), i.e. the
+//!    ([`LocalProjection`]: x = R·Δlon·cos(lat0), y = R·Δlat about the city origin), i.e. the
 //!    Voronoi cell that [`export`](crate::export) draws. If that region has refinements
 //!    (`parent: Some(..)`), descend: nearest among its children, recursively; the deepest wins.
 //!
@@ -35,10 +35,10 @@ use std::collections::HashMap;
 
 use serde::Serialize;
 
-use crate::map::RegionMap;
+use crate::map::{LatLon, RegionMap};
 
-/// Mean Earth radius (IUGG), metres: the radius of the local projection and of haversine distances.
-pub const EARTH_RADIUS_M: f64 = 6_371_008.8;
+pub use crate::project::EARTH_RADIUS_M;
+use crate::project::{haversine_m, LocalProjection};
 
 /// Result of a lookup.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -66,9 +66,10 @@ struct Node {
 /// Precomputed lookup data of one city.
 #[derive(Debug, Clone)]
 struct CityIndex {
-    lat0: f64,
-    lon0: f64,
-    /// Metres per degree of longitude at `lat0` (R·cos(lat0)·π/180).
+    /// The city's projection: the same one `export` and the K-means build use, so lookups,
+    /// drawn cells and clusters agree to the bit.
+    proj: LocalProjection,
+    /// Metres per degree of longitude at the origin (only sizes the grid).
     m_per_deg_lon: f64,
     /// Centroid x/y in metres, in layout order; the top-level regions are `0 .. n_top`.
     xs: Vec<f64>,
@@ -110,10 +111,7 @@ const M_PER_DEG_LAT: f64 = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
 impl CityIndex {
     #[inline]
     fn project(&self, lat: f64, lon: f64) -> (f64, f64) {
-        (
-            (lon - self.lon0) * self.m_per_deg_lon,
-            (lat - self.lat0) * M_PER_DEG_LAT,
-        )
+        self.proj.to_xy(lat, lon)
     }
 
     /// Index (in layout order) of the nearest node among `start .. start + len`; `len > 0`.
@@ -521,23 +519,17 @@ fn valid_lat_lon(lat: f64, lon: f64) -> bool {
 /// Great-circle distance (m) from a point to the nearest point of an extent `[w, s, e, n]`, taken
 /// as the point clamped into the rectangle (exact enough for city-sized rectangles).
 fn distance_to_extent_m(lat: f64, lon: f64, e: &[f64; 4]) -> f64 {
-    haversine_m(lat, lon, lat.clamp(e[1], e[3]), lon.clamp(e[0], e[2]))
-}
-
-/// Haversine distance in metres on a sphere of radius [`EARTH_RADIUS_M`].
-fn haversine_m(lat1: f64, lon1: f64, lat2: f64, lon2: f64) -> f64 {
-    let (p1, p2) = (lat1.to_radians(), lat2.to_radians());
-    let dp = p2 - p1;
-    let dl = (lon2 - lon1).to_radians();
-    let a = (dp / 2.0).sin().powi(2) + p1.cos() * p2.cos() * (dl / 2.0).sin().powi(2);
-    2.0 * EARTH_RADIUS_M * a.sqrt().min(1.0).asin()
+    let nearest = LatLon {
+        lat: lat.clamp(e[1], e[3]),
+        lon: lon.clamp(e[0], e[2]),
+    };
+    haversine_m(LatLon { lat, lon }, nearest)
 }
 
 /// Lay out one city's regions as a tree with contiguous siblings (breadth-first).
 fn build_city(city: &crate::map::City, vocab_index: &HashMap<String, usize>) -> CityIndex {
     let lat0 = city.origin.lat;
     let lon0 = city.origin.lon;
-    // Same operation order as `project::LocalProjection`, so both give bit-identical metres.
     let m_per_deg_lon = M_PER_DEG_LAT * lat0.to_radians().cos();
 
     // Regions that can be returned: id in the vocabulary, finite centroid.
@@ -574,8 +566,7 @@ fn build_city(city: &crate::map::City, vocab_index: &HashMap<String, usize>) -> 
     }
 
     let mut index = CityIndex {
-        lat0,
-        lon0,
+        proj: LocalProjection::new(city.origin),
         m_per_deg_lon,
         xs: Vec::new(),
         ys: Vec::new(),
@@ -632,7 +623,7 @@ fn build_city(city: &crate::map::City, vocab_index: &HashMap<String, usize>) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::map::{LatLon, Region};
+    use crate::map::Region;
     use rand::{Rng, SeedableRng};
 
     /// The grid fast path answers exactly what the exact descent answers, and labels most cells.
@@ -700,8 +691,10 @@ mod tests {
     }
 
     #[test]
-    fn haversine_one_degree_of_latitude() {
-        let d = haversine_m(0.0, 0.0, 1.0, 0.0);
+    fn distance_to_an_extent_is_zero_inside_and_grows_outside() {
+        let e = [-80.5, 25.5, -80.0, 26.0];
+        assert_eq!(distance_to_extent_m(25.7, -80.2, &e), 0.0);
+        let d = distance_to_extent_m(27.0, -80.2, &e); // 1° north
         assert!((d - M_PER_DEG_LAT).abs() < 1e-6, "{d}");
     }
 
