@@ -26,7 +26,8 @@ log() { echo "run_all: $*" >&2; }
 # 1. Benchmark (pure function of the seed; skipped if already there).
 if [ ! -f "$BENCH/dataset.json" ]; then
   log "generating $FRAMES frames into $BENCH"
-  (cd training && "../$PY" -m anyd_bench.generate --out "../$BENCH" --frames "$FRAMES" --seed 0 --videos-per-city 0)
+  bench_abs=$(realpath -m "$BENCH")
+  (cd training && "../$PY" -m anyd_bench.generate --out "$bench_abs" --frames "$FRAMES" --seed 0 --videos-per-city 0)
 fi
 
 # 2. Region maps: K-means neighbourhoods (the committed default map) and city level (K=1).
