@@ -480,20 +480,39 @@ pub fn preprocess(image: &image::DynamicImage, (height, width): (usize, usize)) 
         image::DynamicImage::ImageRgb8(rgb) => std::borrow::Cow::Borrowed(rgb),
         other => std::borrow::Cow::Owned(other.to_rgb8()),
     };
-    let resized;
-    let rgb: &image::RgbImage = if rgb.width() as usize == width && rgb.height() as usize == height
-    {
-        &rgb
-    } else {
-        resized = image::imageops::resize(
-            &*rgb,
-            width as u32,
-            height as u32,
-            image::imageops::FilterType::Triangle,
-        );
-        &resized
+    if rgb.width() as usize == width && rgb.height() as usize == height {
+        return rgb8_to_chw(rgb.as_raw(), (height, width));
+    }
+    match resize_rgb8(
+        rgb.as_raw(),
+        (rgb.width(), rgb.height()),
+        (width as u32, height as u32),
+    ) {
+        Some(bytes) => rgb8_to_chw(&bytes, (height, width)),
+        None => {
+            // Unreachable for valid buffers; the image crate's resize is the slow, safe fallback.
+            let resized = image::imageops::resize(
+                &*rgb,
+                width as u32,
+                height as u32,
+                image::imageops::FilterType::Triangle,
+            );
+            rgb8_to_chw(resized.as_raw(), (height, width))
+        }
+    }
+}
+
+/// Bilinear (antialiased for downscaling, like Pillow's `BILINEAR`) SIMD resize of RGB8 pixels.
+fn resize_rgb8(src: &[u8], (sw, sh): (u32, u32), (dw, dh): (u32, u32)) -> Option<Vec<u8>> {
+    use fast_image_resize::{
+        images::Image, images::ImageRef, FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer,
     };
-    rgb8_to_chw(rgb.as_raw(), (height, width))
+    let src = ImageRef::new(sw, sh, src, PixelType::U8x3).ok()?;
+    let mut dst = Image::new(dw, dh, PixelType::U8x3);
+    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
+    // A resizer per call: it only caches buffers, and preprocessing runs on many threads.
+    Resizer::new().resize(&src, &mut dst, &options).ok()?;
+    Some(dst.into_vec())
 }
 
 /// Interleaved RGB8 bytes (`H·W·3`, already at the model size) to CHW floats in [0, 1].
