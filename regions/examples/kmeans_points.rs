@@ -11,7 +11,7 @@
 
 use std::time::Instant;
 
-use anyd_regions::cluster::{Clusterer, GridKMeans, WeightedPoints};
+use anyd_regions::cluster::{Clusterer, GridKMeans, Seeding, WeightedPoints};
 use anyd_regions::map::LatLon;
 use anyd_regions::project::LocalProjection;
 
@@ -24,16 +24,27 @@ fn peak_rss_mib() -> Option<f64> {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
-    let path = args
-        .next()
-        .ok_or("usage: kmeans_points POINTS.f64 [--k K] [--runs N] [--seed S]")?;
+    let path = args.next().ok_or(
+        "usage: kmeans_points POINTS.f64 [--k K] [--runs N] [--seed S] [--sample N] [--grid N]",
+    )?;
     let (mut k, mut runs, mut seed) = (10usize, 4usize, 0u64);
+    let mut clusterer = GridKMeans::default();
     while let Some(flag) = args.next() {
         let value = args.next().ok_or(format!("{flag} needs a value"))?;
         match flag.as_str() {
             "--k" => k = value.parse()?,
             "--runs" => runs = value.parse()?,
             "--seed" => seed = value.parse()?,
+            "--sample" => clusterer.sample = value.parse()?,
+            "--grid" => clusterer.grid = value.parse()?,
+            "--seed-iter" => clusterer.seed_max_iter = value.parse()?,
+            "--seeding" => {
+                clusterer.seeding = match value.as_str() {
+                    "greedy" => Seeding::GreedyPlusPlus,
+                    "linfa" => Seeding::LinfaSample,
+                    other => return Err(format!("--seeding {other}: greedy or linfa").into()),
+                }
+            }
             other => return Err(format!("unknown flag {other}").into()),
         }
     }
@@ -69,10 +80,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     drop(latlon);
     let points = WeightedPoints::new(2, xy)?;
     let read_s = start.elapsed().as_secs_f64();
-    let clusterer = GridKMeans {
-        n_runs: runs,
-        ..GridKMeans::default()
-    };
+    clusterer.n_runs = runs;
     let fit = clusterer.fit(&points, k, seed)?;
     let seconds = start.elapsed().as_secs_f64();
     println!(

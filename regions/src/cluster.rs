@@ -3,16 +3,15 @@
 //! The default, [`GridKMeans`], gets the same answer as plain Lloyd K-means on every point, at
 //! a fraction of the cost, in three stages:
 //!
-//! 1. **Seeding** with linfa-clustering: k-means++ and `n_runs` full runs (best inertia wins)
-//!    on a fixed-seed uniform sample of the points (50,000 by default). A uniform sample has
-//!    the points' density, so linfa's unweighted K-means is the right objective on it.
-//! 2. **Coreset Lloyd**: 2-D points are snapped to a fine grid over their bounding box (1024
-//!    cells along the longer side); each non-empty cell becomes one point at the mean of its
-//!    points, weighted by their count. Lloyd iterations on these weighted cells are our own code,
-//!    because linfa 0.8's Lloyd step ignores sample weights. Snapping moves a point by at most
-//!    one cell diagonal, and the cell size is checked against the data's spread (the cells'
-//!    quantisation variance, `cell²/6` per point, must be below 1e-4 of the points' variance,
-//!    else the raw points are used).
+//! 1. **Coreset**: 2-D points are snapped to a fine grid over their bounding box (512 cells
+//!    along the longer side); each non-empty cell becomes one point at the mean of its points,
+//!    weighted by their count. Snapping moves a point by at most one cell diagonal, and the cell
+//!    size is checked against the data's spread (the cells' quantisation variance, `cell²/6`
+//!    per point, must be below 1e-4 of the points' variance, else the raw points are used).
+//! 2. **Runs**, `n_runs` times with fixed-seed streams: seeding ([`Seeding`]: greedy weighted
+//!    k-means++ on the coreset by default, or linfa-clustering's k-means++ on a uniform sample),
+//!    then weighted Lloyd iterations on the coreset until converged. These are our own code,
+//!    because linfa 0.8's Lloyd step ignores sample weights. The lowest coreset inertia wins.
 //! 3. **Polish**: Lloyd iterations on the raw points until the centroids stop moving, so the
 //!    result is a fixed point of plain K-means on the raw data; then one assignment pass gives
 //!    labels, cluster sizes and the inertia *of the raw points* (never of the coreset).
@@ -192,14 +191,19 @@ fn check_k(points: &WeightedPoints, k: usize) -> Result<(), ClusterError> {
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct GridKMeans {
+    /// How each run picks its initial centres.
+    pub seeding: Seeding,
     /// Seeding runs (k-means++ + Lloyd on the sample); the lowest inertia wins.
     pub n_runs: usize,
-    /// Size of the seeding sample.
+    /// Size of the seeding sample ([`Seeding::LinfaSample`]).
     pub sample: usize,
     /// Grid cells along the longer side of the bounding box.
     pub grid: usize,
     /// Coreset is only built for at least this many points (below it, raw points are cheap).
     pub coreset_min: usize,
+    /// Maximum Lloyd iterations of each seeding run ([`Seeding::LinfaSample`]). The seeding only has to find the
+    /// right basin; the coreset and raw stages converge it.
+    pub seed_max_iter: usize,
     /// Maximum Lloyd iterations per stage.
     pub max_iter: usize,
     /// Convergence: stop when the squared centroid shift, summed over clusters, is below
@@ -210,14 +214,29 @@ pub struct GridKMeans {
 impl Default for GridKMeans {
     fn default() -> Self {
         Self {
+            seeding: Seeding::GreedyPlusPlus,
             n_runs: 4,
-            sample: 50_000,
-            grid: 1024,
+            sample: 10_000,
+            grid: 512,
             coreset_min: 100_000,
+            seed_max_iter: 20,
             max_iter: 300,
             tol: 1e-4,
         }
     }
+}
+
+/// Initial centres of one [`GridKMeans`] run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Seeding {
+    /// Greedy weighted k-means++ on the coreset (scikit-learn's default initialisation, with
+    /// `2 + ln k` candidates per centre). Weighted, so the coreset's counts are honoured.
+    #[default]
+    GreedyPlusPlus,
+    /// linfa-clustering's k-means++ and up to `seed_max_iter` Lloyd steps on a uniform sample of
+    /// `sample` points. Plain k-means++ lands in worse local minima more often (one candidate
+    /// per centre), and linfa's per-point overhead makes it the slower choice.
+    LinfaSample,
 }
 
 /// Accumulated sums of one chunk of an assignment pass.
@@ -456,6 +475,85 @@ fn finish(
     }
 }
 
+/// Greedy weighted k-means++ (Arthur & Vassilvitskii, with scikit-learn's `2 + ln k` local
+/// trials per centre): each new centre is the best of a few candidates drawn with probability
+/// ∝ weight × squared distance to the nearest chosen centre.
+fn greedy_kmeans_pp(points: &WeightedPoints, k: usize, rng: &mut Xoshiro256Plus) -> Vec<f64> {
+    use rand::Rng;
+    let (n, dim) = (points.len(), points.dim);
+    let dist2 = |i: usize, c: &[f64]| -> f64 {
+        points
+            .point(i)
+            .iter()
+            .zip(c)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum()
+    };
+    // Index whose cumulative mass first exceeds `target` (linear scan: k·trials scans per run).
+    let draw = |mass: &[f64], total: f64, rng: &mut Xoshiro256Plus| -> usize {
+        let target = rng.gen::<f64>() * total;
+        let mut acc = 0.0;
+        for (i, m) in mass.iter().enumerate() {
+            acc += m;
+            if acc > target {
+                return i;
+            }
+        }
+        n - 1
+    };
+    let trials = 2 + (k as f64).ln() as usize;
+    let weights: Vec<f64> = (0..n).map(|i| points.weight(i)).collect();
+    let total_w: f64 = weights.iter().sum();
+    let first = draw(&weights, total_w, rng);
+    let mut centroids = points.point(first).to_vec();
+    let mut closest: Vec<f64> = (0..n).map(|i| dist2(i, points.point(first))).collect();
+    let mut mass: Vec<f64> = (0..n).map(|i| weights[i] * closest[i]).collect();
+    for _ in 1..k {
+        let pot: f64 = mass.iter().sum();
+        if pot <= 0.0 {
+            // Every point sits on a centre: any point will do for the rest.
+            centroids.extend_from_slice(points.point(0));
+            continue;
+        }
+        let mut best: Option<(f64, usize)> = None;
+        for _ in 0..trials {
+            let cand = draw(&mass, pot, rng);
+            let c = points.point(cand);
+            // Potential if `cand` were chosen, summed per chunk in chunk order (deterministic).
+            let new_pot: f64 = closest
+                .par_chunks(CHUNK)
+                .enumerate()
+                .map(|(ci, chunk)| {
+                    let mut sum = 0.0;
+                    for (j, &d) in chunk.iter().enumerate() {
+                        let i = ci * CHUNK + j;
+                        sum += weights[i] * d.min(dist2(i, c));
+                    }
+                    sum
+                })
+                .collect::<Vec<f64>>()
+                .iter()
+                .sum();
+            if best.as_ref().is_none_or(|(b, _)| new_pot < *b) {
+                best = Some((new_pot, cand));
+            }
+        }
+        let (_, cand) = best.expect("at least one trial");
+        let c = points.point(cand);
+        closest
+            .par_iter_mut()
+            .zip(mass.par_iter_mut())
+            .enumerate()
+            .for_each(|(i, (d, m))| {
+                *d = d.min(dist2(i, c));
+                *m = weights[i] * *d;
+            });
+        centroids.extend_from_slice(c);
+    }
+    debug_assert_eq!(centroids.len(), k * dim);
+    centroids
+}
+
 impl GridKMeans {
     /// linfa k-means++ with `n_runs` on a fixed-seed sample of the points.
     fn seed_centroids(
@@ -492,10 +590,10 @@ impl GridKMeans {
         let dataset = DatasetBase::new(view, ());
         let model = KMeans::params_with_rng(k, Xoshiro256Plus::seed_from_u64(derive_seed(seed, 2)))
             .init_method(KMeansInit::KMeansPlusPlus)
-            .n_runs(self.n_runs.max(1))
-            .max_n_iterations(self.max_iter as u64)
+            .n_runs(1)
+            .max_n_iterations(self.seed_max_iter.max(1) as u64)
             // linfa's tolerance is an absolute centroid shift; scale it to the data.
-            .tolerance(1e-4 * var_per_dim.sqrt().max(1e-12))
+            .tolerance(1e-3 * var_per_dim.sqrt().max(1e-12))
             .fit(&dataset)
             .map_err(|e| ClusterError::Linfa(e.to_string()))?;
         Ok(model.centroids().iter().copied().collect())
@@ -512,17 +610,37 @@ impl Clusterer for GridKMeans {
         check_k(points, k)?;
         let var = mean_variance(points);
         let shift_tol = self.tol * var;
-        let mut centroids = self.seed_centroids(points, k, seed, var)?;
+        let coreset = if points.dim == 2 && points.len() >= self.coreset_min {
+            grid_coreset(points, self.grid, var)
+        } else {
+            None
+        };
+        // Each run: its own sample and k-means++ seeding, then Lloyd to convergence on the
+        // coreset (or the raw points when there is none); the lowest inertia wins.
+        let stage = coreset.as_ref().unwrap_or(points);
         let mut iterations = 0;
-        let mut coreset_len = points.len();
-        if points.dim == 2 && points.len() >= self.coreset_min {
-            if let Some(coreset) = grid_coreset(points, self.grid, var) {
-                coreset_len = coreset.len();
-                iterations += lloyd(&coreset, &mut centroids, k, self.max_iter, shift_tol);
+        let mut best: Option<(f64, Vec<f64>)> = None;
+        for run in 0..self.n_runs.max(1) {
+            let run_seed = derive_seed(seed, 16 + run as u64);
+            let mut centroids = match self.seeding {
+                Seeding::GreedyPlusPlus => {
+                    let mut rng = Xoshiro256Plus::seed_from_u64(run_seed);
+                    greedy_kmeans_pp(stage, k, &mut rng)
+                }
+                Seeding::LinfaSample => self.seed_centroids(points, k, run_seed, var)?,
+            };
+            iterations += lloyd(stage, &mut centroids, k, self.max_iter, shift_tol);
+            let inertia = assign(stage, &centroids, k, None).inertia;
+            // Strictly lower wins, so ties keep the earlier run: deterministic.
+            if best.as_ref().is_none_or(|(b, _)| inertia < *b) {
+                best = Some((inertia, centroids));
             }
         }
-        iterations += lloyd(points, &mut centroids, k, self.max_iter, shift_tol);
-        Ok(finish(points, centroids, k, iterations, coreset_len))
+        let (_, mut centroids) = best.expect("at least one run");
+        if coreset.is_some() {
+            iterations += lloyd(points, &mut centroids, k, self.max_iter, shift_tol);
+        }
+        Ok(finish(points, centroids, k, iterations, stage.len()))
     }
 }
 
@@ -641,7 +759,7 @@ pub fn silhouette_sampled(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::Rng;
     use rand_distr_free::normal;
@@ -657,7 +775,7 @@ mod tests {
     }
 
     /// A city-like mixture: `blobs` Gaussian hot spots (σ 300–2000 m) in a 40 km square.
-    pub(crate) fn mixture(n: usize, blobs: usize, seed: u64) -> WeightedPoints {
+    pub fn mixture(n: usize, blobs: usize, seed: u64) -> WeightedPoints {
         let mut rng = Xoshiro256Plus::seed_from_u64(seed);
         let centres: Vec<(f64, f64, f64)> = (0..blobs)
             .map(|_| {
@@ -706,6 +824,15 @@ mod tests {
             reference.inertia
         );
         assert_eq!(ours.sizes.iter().sum::<f64>(), 40_000.0);
+        // The linfa-seeded variant runs the same stages to a valid clustering.
+        let linfa_seeded = GridKMeans {
+            seeding: Seeding::LinfaSample,
+            ..small()
+        }
+        .fit(&points, 10, 0)
+        .unwrap();
+        assert_eq!(linfa_seeded.sizes.iter().sum::<f64>(), 40_000.0);
+        assert!(linfa_seeded.inertia >= reference.inertia * 0.99);
         assert_eq!(ours.labels.len(), 40_000);
     }
 
@@ -733,6 +860,16 @@ mod tests {
         let c = GridKMeans::default().fit(&points, 1, 0).unwrap();
         assert!((c.centroids[0] - 1.0).abs() < 1e-12, "{:?}", c.centroids);
         assert!((c.inertia - (3.0 * 1.0 + 9.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn fewer_distinct_points_than_k_still_terminates() {
+        // Five copies of two places, K = 3: one cluster must stay empty or duplicate.
+        let xy = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0, 5.0, 5.0].to_vec();
+        let points = WeightedPoints::new(2, xy).unwrap();
+        let c = GridKMeans::default().fit(&points, 3, 0).unwrap();
+        assert_eq!(c.inertia, 0.0);
+        assert_eq!(c.sizes.iter().sum::<f64>(), 5.0);
     }
 
     #[test]
