@@ -51,6 +51,11 @@ if [ "$only_env" = 0 ]; then
     .venv/bin/python -m pip install -q --disable-pip-version-check $(for r in $reqs; do printf -- '-r %s ' "$r"; done) >&2
     echo "$sum" > "$stamp"
   fi
+  if [ "$want_test" = 1 ] && [ ! -f api/web/node_modules/playwright-core/package.json ]; then
+    # playwright-core drives the system Chromium in the map page test (it downloads no browser).
+    log "installing the map page's test packages (npm ci in api/web)"
+    npm ci --prefix api/web --no-audit --no-fund >&2
+  fi
 fi
 
 lib=$(ls "$root"/.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | head -n1 || true)

@@ -37,16 +37,21 @@ pub enum Command {
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    // `serve` picks its log format from its configuration, so it sets up logging itself.
+    if !matches!(cli.command, Command::Serve(_)) {
+        init_tracing(cli.verbose, false);
+    }
     match cli.command {
         Command::Regions(cmd) => regions::run(cmd),
         Command::Pseudolabel(cmd) => pseudolabel::run(cmd),
-        Command::Serve(args) => serve::run(args),
+        Command::Serve(args) => serve::run(args, cli.verbose),
         Command::Demo(args) => demo::run(args),
     }
 }
 
-/// Logs go to stderr so that stdout stays machine-readable.
-pub fn init_tracing(verbose: u8) {
+/// Logs go to stderr so that stdout stays machine-readable; `json` gives one JSON object a line.
+/// A second call (the demo runs other commands in-process) keeps the first subscriber.
+pub fn init_tracing(verbose: u8, json: bool) {
     let default = match verbose {
         0 => "info",
         1 => "debug",
@@ -54,8 +59,12 @@ pub fn init_tracing(verbose: u8) {
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt()
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .try_init();
+        .with_writer(std::io::stderr);
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
 }

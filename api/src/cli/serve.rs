@@ -20,40 +20,20 @@ pub struct ServeArgs {
     pub config: ConfigArgs,
 }
 
-pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
+pub fn run(args: ServeArgs, verbose: u8) -> anyhow::Result<ExitCode> {
     let config = args.config.resolve().context("anyd serve")?;
+    super::init_tracing(verbose, config.log_format == LogFormat::Json);
     if let Some(lib) = &config.ort_library {
         // The pseudo-labeller loads ONNX Runtime from ORT_DYLIB_PATH; set it before any thread starts.
         std::env::set_var("ORT_DYLIB_PATH", lib);
     }
-    let mut builder = tokio::runtime::Builder::new_multi_thread();
-    builder.enable_all().thread_name("anyd-serve");
-    let json_logs = (config.log_format == LogFormat::Json).then(json_dispatch);
-    if let Some(dispatch) = json_logs.clone() {
-        // The global subscriber (text) is set before subcommands run; JSON logs are made the
-        // default of every runtime thread instead.
-        builder.on_thread_start(move || {
-            std::mem::forget(tracing::dispatcher::set_default(&dispatch));
-        });
-    }
-    let runtime = builder.build().context("starting the async runtime")?;
-    let serve = anyd::server::serve(config, anyd::server::shutdown_signal());
-    let result = match json_logs {
-        Some(dispatch) => tracing::dispatcher::with_default(&dispatch, || runtime.block_on(serve)),
-        None => runtime.block_on(serve),
-    };
-    result.context("anyd serve")?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("anyd-serve")
+        .build()
+        .context("starting the async runtime")?;
+    runtime
+        .block_on(anyd::server::serve(config, anyd::server::shutdown_signal()))
+        .context("anyd serve")?;
     Ok(ExitCode::SUCCESS)
-}
-
-fn json_dispatch() -> tracing::Dispatch {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing::Dispatch::new(
-        tracing_subscriber::fmt()
-            .json()
-            .with_env_filter(filter)
-            .with_writer(std::io::stderr)
-            .finish(),
-    )
 }
