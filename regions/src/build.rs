@@ -132,6 +132,9 @@ struct CityClusters {
     refined: Vec<(String, Vec<u32>)>,
 }
 
+/// Members per cluster, centroids, position inertia (m²).
+type Subclusters = (Vec<Vec<u32>>, Vec<LatLon>, f64);
+
 /// Clusters `members` (indices into the points) into `k` clusters; returns clusters in
 /// canonical order with their members and mean-position centroids.
 #[allow(clippy::too_many_arguments)]
@@ -144,7 +147,7 @@ fn cluster_subset(
     opts: &BuildOptions,
     projection: &LocalProjection,
     seed: u64,
-) -> Result<(Vec<Vec<u32>>, Vec<LatLon>, f64), BuildError> {
+) -> Result<Subclusters, BuildError> {
     let subset = match members {
         None => features.clone(),
         Some(m) => {
@@ -505,7 +508,7 @@ pub fn build(
                 }
             }
         }
-        cc.city.retired.sort_by(|a, b| id_key(a).cmp(&id_key(b)));
+        cc.city.retired.sort_by_key(|a| id_key(a));
     }
 
     let mut vocabulary: Vec<String> = previous.map(|p| p.vocabulary.clone()).unwrap_or_default();

@@ -50,7 +50,7 @@ pub struct WeightedPoints {
 impl WeightedPoints {
     /// Unit-weight points; `coords.len()` must be a multiple of `dim` and every value finite.
     pub fn new(dim: usize, coords: Vec<f64>) -> Result<Self, ClusterError> {
-        if dim == 0 || coords.len() % dim != 0 {
+        if dim == 0 || !coords.len().is_multiple_of(dim) {
             return Err(ClusterError::BadInput(format!(
                 "{} coordinates do not make whole {dim}-dimensional points",
                 coords.len()
