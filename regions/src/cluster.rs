@@ -649,9 +649,9 @@ impl Clusterer for GridKMeans {
 ///
 /// ```
 /// use anyd_regions::cluster::{Clusterer, LinfaKMeans, WeightedPoints};
-/// let points = WeightedPoints::new(2, vec![0.0, 0.0, 0.0, 1.0, 10.0, 0.0, 10.0, 1.0]).unwrap();
+/// let points = WeightedPoints::new(2, vec![0.0, 0.0, 0.0, 1.0, 1e4, 0.0, 1e4, 1.0]).unwrap();
 /// let c = LinfaKMeans::default().fit(&points, 2, 0).unwrap();
-/// assert!((c.inertia - 1.0).abs() < 1e-9);
+/// assert!((c.inertia - 1.0).abs() < 1e-6); // linfa stops at a 1e-4 centroid shift
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinfaKMeans {
