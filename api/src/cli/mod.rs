@@ -52,9 +52,10 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 /// Logs go to stderr so that stdout stays machine-readable; `json` gives one JSON object a line.
 /// A second call (the demo runs other commands in-process) keeps the first subscriber.
 pub fn init_tracing(verbose: u8, json: bool) {
+    // ONNX Runtime's own info lines (session set-up, providers) are noise on every run.
     let default = match verbose {
-        0 => "info",
-        1 => "debug",
+        0 => "info,ort=warn",
+        1 => "debug,ort=info",
         _ => "trace",
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
