@@ -123,8 +123,14 @@ fn first_sample_frame(data: &Path) -> anyhow::Result<SampleFrame> {
     let rel = v["path"]
         .as_str()
         .with_context(|| format!("{}: frame without `path`", manifest.display()))?;
+    let path = data.join("frames").join(rel);
+    // Shown in a curl line the user can paste: relative to where they are when possible.
+    let path = std::env::current_dir()
+        .ok()
+        .and_then(|cwd| path.strip_prefix(cwd).ok().map(Path::to_path_buf))
+        .unwrap_or(path);
     Ok(SampleFrame {
-        path: data.join("frames").join(rel),
+        path,
         lat: field("lat")?,
         lon: field("lon")?,
         speed: field("speed")?,
