@@ -351,18 +351,7 @@ pub fn build(
             problem: "K must be at least 1, got 0".into(),
         });
     }
-    let known: Vec<&str> = table.cities.iter().map(|c| c.code.as_str()).collect();
-    let mut codes: Vec<String> = match &opts.cities {
-        Some(list) => {
-            for code in list {
-                table.require(code, "given")?;
-            }
-            list.clone()
-        }
-        None => city_dirs(traces_dir, &known)?,
-    };
-    codes.sort_by_key(|c| table.position(c));
-    codes.dedup();
+    let codes = select_cities(table, traces_dir, opts.cities.as_deref())?;
     for r in &opts.refine {
         let code = r.id.split('-').next().unwrap_or("");
         if !codes.iter().any(|c| c == code) {
@@ -635,4 +624,26 @@ fn members_of(cc: &CityClusters, ids: &[String], id: &str) -> Option<Vec<u32>> {
             .find(|(i, _)| i == id)
             .map(|(_, m)| m.clone())
     })
+}
+
+/// The cities a build or sweep covers, in city-table order: the `given` codes (each must be in
+/// the table), else every city with a trace directory under `traces_dir`.
+pub(crate) fn select_cities(
+    table: &CityTable,
+    traces_dir: &Path,
+    given: Option<&[String]>,
+) -> Result<Vec<String>, BuildError> {
+    let known: Vec<&str> = table.cities.iter().map(|c| c.code.as_str()).collect();
+    let mut codes: Vec<String> = match given {
+        Some(list) => {
+            for code in list {
+                table.require(code, "given")?;
+            }
+            list.to_vec()
+        }
+        None => city_dirs(traces_dir, &known)?,
+    };
+    codes.sort_by_key(|c| table.position(c));
+    codes.dedup();
+    Ok(codes)
 }

@@ -6,11 +6,11 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::build::BuildError;
+use crate::build::{select_cities, BuildError};
 use crate::city::CityTable;
 use crate::cluster::{silhouette_sampled, Clusterer, GridKMeans};
 use crate::features::{feature_points, positions};
-use crate::ingest::{city_dirs, read_city};
+use crate::ingest::read_city;
 use crate::map::Features;
 use crate::project::LocalProjection;
 
@@ -77,18 +77,7 @@ pub fn sweep(
     if opts.ks.contains(&0) {
         return Err(BuildError::ZeroK);
     }
-    let known: Vec<&str> = table.cities.iter().map(|c| c.code.as_str()).collect();
-    let mut codes = match &opts.cities {
-        Some(list) => {
-            for code in list {
-                table.require(code, "given")?;
-            }
-            list.clone()
-        }
-        None => city_dirs(traces_dir, &known)?,
-    };
-    codes.sort_by_key(|c| table.position(c));
-    codes.dedup();
+    let codes = select_cities(table, traces_dir, opts.cities.as_deref())?;
     let per_city: Vec<Vec<SweepRow>> = codes
         .par_iter()
         .map(|code| -> Result<Vec<SweepRow>, BuildError> {
