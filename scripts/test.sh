@@ -3,7 +3,7 @@
 # the Rust workspace's tests (unit, integration, end-to-end, doc tests) and the Python training tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh --training --test
+bash scripts/setup.sh --training --test >/dev/null
 eval "$(bash scripts/setup.sh --env)"
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 echo "== cargo test (workspace)"
