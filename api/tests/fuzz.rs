@@ -2,7 +2,6 @@
 //! multipart, wrong content types, odd paths): every answer is a 4xx problem document or a
 //! success, never a 5xx, never a dropped connection.
 
-#[path = "serve_support.rs"]
 mod support;
 
 use std::path::PathBuf;

@@ -1,6 +1,5 @@
 //! The HTTP contract of `anyd serve`: a real server on a loopback port, real requests.
 
-#[path = "serve_support.rs"]
 mod support;
 
 use serde_json::{json, Value};

@@ -2,7 +2,6 @@
 //! `/v1/waypoints` at once for a few seconds. No valid request may fail, the server must keep
 //! answering, and memory must stay bounded. (The full 30 s / 60 s runs are `bench/serve.sh`.)
 
-#[path = "serve_support.rs"]
 mod support;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

@@ -2,7 +2,6 @@
 //! invalid inputs) and each answer's status and content type must be among the documented ones;
 //! every route the router has is documented.
 
-#[path = "serve_support.rs"]
 mod support;
 
 use base64::Engine as _;

@@ -3,7 +3,6 @@
 //! Needs `node`, `/usr/bin/chromium` and `api/web/node_modules` (installed here with `npm ci` from
 //! the lock file when missing); `scripts/setup.sh --test` installs the first two.
 
-#[path = "serve_support.rs"]
 mod support;
 
 use std::path::PathBuf;

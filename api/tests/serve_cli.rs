@@ -1,7 +1,6 @@
 //! The `anyd serve` binary: `--help` documents every config field; the process serves, reloads on
 //! SIGHUP, and exits cleanly on SIGTERM.
 
-#[path = "serve_support.rs"]
 mod support;
 
 use std::io::{BufRead, BufReader};

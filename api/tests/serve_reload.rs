@@ -1,7 +1,6 @@
 //! Hot reload: admin token checks, a bad new map or ensemble refused while the old keeps
 //! serving, and no request failing while map and models are swapped under load.
 
-#[path = "serve_support.rs"]
 mod support;
 
 use std::path::{Path, PathBuf};
@@ -12,17 +11,13 @@ use base64::Engine as _;
 use serde_json::json;
 use support::*;
 
-fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pseudolabel/tests/fixtures")
-}
-
 /// Copies the fixture map and ensemble into `dir`, so the test can change them.
 fn workspace(dir: &Path) -> (PathBuf, PathBuf) {
     let map = fixture_map(dir);
     let models = dir.join("models");
     std::fs::create_dir(&models).unwrap();
     for f in ["ensemble.toml", "seed0.onnx", "seed1.onnx", "seed2.onnx"] {
-        std::fs::copy(fixtures().join("models").join(f), models.join(f)).unwrap();
+        std::fs::copy(fixture_models().join(f), models.join(f)).unwrap();
     }
     (map, models)
 }
@@ -96,7 +91,7 @@ async fn admin_needs_the_token_and_bad_files_are_refused() {
     );
     // Models for another vocabulary are refused as well.
     std::fs::copy(
-        fixtures().join("models/vocab-other.onnx"),
+        fixtures_dir().join("models/vocab-other.onnx"),
         models.join("seed1.onnx"),
     )
     .unwrap();
@@ -107,7 +102,7 @@ async fn admin_needs_the_token_and_bad_files_are_refused() {
 
     // A different valid map swaps in (and the unchanged-vocabulary models stay valid).
     std::fs::copy(
-        fixtures().join("models/seed1.onnx"),
+        fixtures_dir().join("models/seed1.onnx"),
         models.join("seed1.onnx"),
     )
     .unwrap();

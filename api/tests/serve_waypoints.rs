@@ -1,22 +1,15 @@
 //! `POST /v1/waypoints[/batch]` on the pseudo-labeller's tiny fixture ensemble, through a real
 //! server and a real ONNX Runtime; answers are checked against the ensemble called directly.
 
-#[path = "serve_support.rs"]
 mod support;
-
-use std::path::PathBuf;
 
 use anyd_pseudolabel::{Ensemble, FrameInput};
 use base64::Engine as _;
 use serde_json::{json, Value};
 use support::*;
 
-fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pseudolabel/tests/fixtures")
-}
-
 fn fixture_config(dir: &std::path::Path) -> anyd::server::ServeConfig {
-    let mut c = config(fixture_map(dir), fixtures().join("models"));
+    let mut c = config(fixture_map(dir), fixture_models());
     c.max_image_bytes = 64 * 1024;
     c.max_frames_per_request = 4;
     c.max_wait_ms = 20;
@@ -42,7 +35,7 @@ fn b64(bytes: &[u8]) -> String {
 /// What the ensemble says for an image, called directly (the oracle).
 fn direct(bytes: &[u8], speed: f32, region: i64) -> anyd_pseudolabel::FrameStats {
     anyd_pseudolabel::runtime::init().expect("ONNX Runtime (scripts/setup.sh)");
-    let e = Ensemble::from_toml(&fixtures().join("models/ensemble.toml")).unwrap();
+    let e = Ensemble::from_toml(&fixtures_dir().join("models/ensemble.toml")).unwrap();
     let img = image::load_from_memory(bytes).unwrap();
     let pixels = e.preprocess(&img);
     e.predict(&[FrameInput {
@@ -380,7 +373,7 @@ async fn bad_frames_are_problems_naming_the_field() {
 async fn models_for_another_map_are_refused_and_say_why() {
     let dir = tempfile::tempdir().unwrap();
     // The regions crate's example map has vocabulary [MIA-0, MIA-1]; the fixtures have four ids.
-    let server = start(config(example_map(dir.path()), fixtures().join("models"))).await;
+    let server = start(config(example_map(dir.path()), fixture_models())).await;
     let a = get(&format!("http://{}/readyz", server.addr)).await;
     assert_eq!(a.status, 503);
     assert_eq!(a.json["map"]["loaded"], true);

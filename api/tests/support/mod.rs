@@ -1,5 +1,5 @@
-//! Shared helpers of the `anyd serve` tests (included with `#[path]`; also built as its own,
-//! empty, test target by Cargo's auto-discovery).
+//! Shared helpers of the `anyd serve` tests (`mod support;` in each test file; a subdirectory,
+//! so Cargo does not build it as a test target of its own).
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
@@ -106,7 +106,7 @@ pub fn assert_problem(a: &Answer, status: u16) -> String {
 
 /// The pseudo-labeller's tiny test ensemble, when present.
 pub fn fixture_models() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pseudolabel/tests/fixtures/models")
+    fixtures_dir().join("models")
 }
 
 /// The pseudo-labeller's fixture directory (map + tiny three-seed ensemble).
