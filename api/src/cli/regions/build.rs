@@ -28,12 +28,9 @@ impl From<FeaturesArg> for Features {
     }
 }
 
-/// Cluster GPS traces per city into a region map (regions.json, schema anyd.regions/1).
-///
-/// With only --out, builds the embedded default map from the data directory. The same traces,
-/// flags and seed always give a byte-identical file.
+/// Where a build or sweep reads its cities and traces (shared by both commands).
 #[derive(Debug, Args)]
-pub struct BuildArgs {
+pub struct TraceInputArgs {
     /// City table (TOML, [[city]] entries). [default: <data>/cities.toml]
     #[arg(long, value_name = "FILE")]
     pub cities: Option<PathBuf>,
@@ -44,6 +41,29 @@ pub struct BuildArgs {
     /// Only these cities (comma-separated codes). Default: every city with a trace directory.
     #[arg(long, value_name = "CODES", value_delimiter = ',')]
     pub city: Option<Vec<String>>,
+}
+
+impl TraceInputArgs {
+    /// The city table and traces directory, defaulting to the embedded data.
+    pub fn load(&self) -> anyhow::Result<(CityTable, PathBuf)> {
+        let data = anyd_regions::default_data_dir();
+        let cities = self
+            .cities
+            .clone()
+            .unwrap_or_else(|| data.join("cities.toml"));
+        let traces = self.traces.clone().unwrap_or_else(|| data.join("traces"));
+        Ok((CityTable::load(&cities)?, traces))
+    }
+}
+
+/// Cluster GPS traces per city into a region map (regions.json, schema anyd.regions/1).
+///
+/// With only --out, builds the embedded default map from the data directory. The same traces,
+/// flags and seed always give a byte-identical file.
+#[derive(Debug, Args)]
+pub struct BuildArgs {
+    #[command(flatten)]
+    pub input: TraceInputArgs,
     /// Regions (clusters) per city.
     #[arg(long, default_value_t = 3)]
     pub k: usize,
@@ -73,10 +93,7 @@ pub struct BuildArgs {
 }
 
 pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
-    let data = anyd_regions::default_data_dir();
-    let cities_path = args.cities.unwrap_or_else(|| data.join("cities.toml"));
-    let traces = args.traces.unwrap_or_else(|| data.join("traces"));
-    let table = CityTable::load(&cities_path)?;
+    let (table, traces) = args.input.load()?;
     let previous = match &args.previous {
         Some(p) => Some(RegionMap::load(p)?),
         None => None,
@@ -101,7 +118,7 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         seed: args.seed,
         n_runs: args.runs,
         features: args.features.into(),
-        cities: args.city,
+        cities: args.input.city,
         refine,
     };
     let out = build(&table, &traces, &opts, previous.as_ref())?;

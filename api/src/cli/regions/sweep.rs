@@ -1,27 +1,18 @@
 //! `anyd regions sweep`: compare K values per city.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyd_regions::city::CityTable;
 use anyd_regions::sweep::{format_table, sweep, SweepOptions};
 use clap::Args;
 
-use super::build::FeaturesArg;
+use super::build::{FeaturesArg, TraceInputArgs};
 
 /// Cluster each city for several K and print inertia, silhouette (on a fixed-seed sample) and
 /// cluster sizes, to choose K (the paper compared K = 1, 3, 10).
 #[derive(Debug, Args)]
 pub struct SweepArgs {
-    /// City table. [default: <data>/cities.toml]
-    #[arg(long, value_name = "FILE")]
-    pub cities: Option<PathBuf>,
-    /// Traces directory (one subdirectory per city code). [default: <data>/traces]
-    #[arg(long, value_name = "DIR")]
-    pub traces: Option<PathBuf>,
-    /// Only these cities (comma-separated codes).
-    #[arg(long, value_name = "CODES", value_delimiter = ',')]
-    pub city: Option<Vec<String>>,
+    #[command(flatten)]
+    pub input: TraceInputArgs,
     /// K values to compare (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "1,3,5,10")]
     pub k: Vec<usize>,
@@ -41,15 +32,13 @@ pub struct SweepArgs {
 }
 
 pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
-    let data = anyd_regions::default_data_dir();
-    let table = CityTable::load(&args.cities.unwrap_or_else(|| data.join("cities.toml")))?;
-    let traces = args.traces.unwrap_or_else(|| data.join("traces"));
+    let (table, traces) = args.input.load()?;
     let opts = SweepOptions {
         ks: args.k,
         seed: args.seed,
         n_runs: args.runs,
         features: args.features.into(),
-        cities: args.city,
+        cities: args.input.city,
         silhouette_sample: args.silhouette_sample,
     };
     let rows = sweep(&table, &traces, &opts)?;
