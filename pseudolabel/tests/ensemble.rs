@@ -10,12 +10,7 @@ use common::*;
 
 fn check_stats(what: &str, got: &BranchStats, want: &serde_json::Value) {
     let mean: Vec<f32> = got.mean.iter().flatten().copied().collect();
-    let want_mean: Vec<f64> = want["mean"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|p| p.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
-        .collect();
+    let want_mean: Vec<f64> = flatten_points(&want["mean"]);
     assert_close(
         &format!("{what} mean"),
         &mean,

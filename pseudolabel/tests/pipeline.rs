@@ -107,12 +107,7 @@ fn run_labels_frames_and_videos_and_records_failures() {
             assert!(!r.speed_imputed);
             let want = &case["stats"][b];
             let mean: Vec<f32> = r.waypoints.iter().flatten().copied().collect();
-            let want_mean: Vec<f64> = want["mean"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .flat_map(|p| p.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
-                .collect();
+            let want_mean: Vec<f64> = flatten_points(&want["mean"]);
             assert_close("mean", &mean, &serde_json::json!(want_mean), 1e-4);
             assert_close("variance", &r.variance, &want["variance"], 1e-4);
             assert_close(

@@ -159,3 +159,13 @@ pub fn write_dataset(dir: &std::path::Path) -> PathBuf {
 pub const DATASET_LABELLED: usize = 28;
 /// Inputs of [`write_dataset`] that fail (corrupt, missing, unknown city, corrupt video).
 pub const DATASET_FAILED: usize = 4;
+
+/// `[[x, y], …]` from the numpy reference as one flat list `[x0, y0, x1, y1, …]`.
+pub fn flatten_points(points: &serde_json::Value) -> Vec<f64> {
+    points
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|p| p.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect()
+}
