@@ -11,6 +11,15 @@ Each ``--run NAME=DIR`` is evaluated with the region map it was trained with (re
 checkpoint; ``NAME=DIR@MAP`` overrides it) and refused if the map's vocabulary differs.
 ``--ensemble`` takes the exported ONNX ensemble (``ensemble.toml``, run in onnxruntime, checked
 against ``--regions``) or a comma-separated list of run directories.
+
+Frames outside the labelled splits (the benchmark's unlabelled ``pool``, the sample in
+``data/frames``) are evaluated from a manifest and a truth file instead of ``--data/--split``:
+
+    python -m anyd_train.evaluate --manifest .anyd/bench/pool/manifest.jsonl \
+        --truth .anyd/bench/pool_truth.jsonl --ensemble data/models/ensemble.toml --json pool.json
+
+The ONNX ensemble path needs only onnxruntime, numpy, PIL and scipy: torch is imported only for
+``--run`` and run-directory ensembles.
 """
 
 from __future__ import annotations
@@ -22,15 +31,67 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from . import COMMANDS, metrics
-from .data import DataError, Split, load_split
+from .data import DataError, Split, _load_images, command_index, load_split, parse_waypoints, read_jsonl
 from .regions import RegionMap, RegionMapError
-from .train import load_checkpoint, predict
+
+
+def load_manifest(
+    manifest: str | Path, truth: str | Path, region_map: RegionMap, size, cache_dir: str | Path | None = None
+) -> Split:
+    """Frames of a pseudo-labelling manifest (``path`` relative to the manifest's directory, ``city``,
+    ``lat``/``lon``, ``speed``, ``command``) joined by id with a truth file (``truth.jsonl``: ``id``,
+    ``city``, ``command``, ``waypoints`` per command), in manifest order — the frames and order
+    ``anyd pseudolabel run`` labels them in. Images are decoded with PIL as for training
+    (``data._decode``); every manifest frame must have truth, and the truth no extra frames."""
+    manifest, truth = Path(manifest), Path(truth)
+    records, labels = read_jsonl(manifest), read_jsonl(truth)
+    if not records:
+        raise DataError(f"{manifest} lists no frames")
+    by_id: dict[str, dict] = {}
+    for rec in labels:
+        if rec["id"] in by_id:
+            raise DataError(f"{truth}: frame {rec['id']!r} appears twice")
+        by_id[rec["id"]] = rec
+    ids, cities, cmds, speeds, regions, wps, paths = [], [], [], [], [], [], []
+    for n, rec in enumerate(records, 1):
+        where = f"{manifest}:{n} (id {rec['id']!r})"
+        lab = by_id.get(rec["id"])
+        if lab is None:
+            raise DataError(f"{where}: no truth in {truth}")
+        city = rec.get("city") or lab.get("city")
+        if not city or "path" not in rec:
+            raise DataError(f"{where}: needs \"city\" and \"path\"")
+        speed = rec.get("speed")
+        if not isinstance(speed, (int, float)):
+            raise DataError(f"{where}: \"speed\" must be a number, got {speed!r}")
+        try:
+            regions.append(region_map.region_of(city, rec.get("lat"), rec.get("lon")))
+        except RegionMapError as err:
+            raise DataError(f"{where}: {err}") from None
+        ids.append(rec["id"])
+        cities.append(city)
+        cmds.append(command_index(lab.get("command", rec.get("command")), where))
+        speeds.append(float(speed))
+        wps.append(parse_waypoints(lab, f"{truth} (id {rec['id']!r})"))
+        paths.append(manifest.parent / rec["path"])
+    if len(by_id) != len(ids):
+        extra = sorted(set(by_id) - set(ids))[:5]
+        raise DataError(f"{truth}: {len(by_id) - len(ids)} frames are not in {manifest}, e.g. {extra}")
+    import hashlib
+
+    sha = hashlib.sha256(manifest.read_bytes() + truth.read_bytes()).hexdigest()
+    images = _load_images(paths, ids, tuple(size), sha, manifest.parent.name, cache_dir)
+    return Split(
+        manifest.parent.name, ids, cities, images, np.asarray(cmds, np.int64), np.asarray(speeds, np.float32),
+        np.asarray(regions, np.int64), np.stack(wps), sha,
+    )
 
 
 def _split(args, region_map: RegionMap, size) -> Split:
+    if args.manifest:
+        return load_manifest(args.manifest, args.truth, region_map, size, args.cache or None)
     return load_split(args.data, args.split, region_map, tuple(size), args.cache or None)
 
 
@@ -39,6 +100,8 @@ def evaluate_run(spec: str, args) -> tuple[str, dict, np.ndarray, Split]:
     if not rest:
         raise ValueError(f"--run {spec!r}: expected NAME=RUN_DIR[@REGIONS_JSON]")
     run, _, map_path = rest.partition("@")
+    from .train import load_checkpoint, predict  # torch: only for PyTorch checkpoints
+
     model, ckpt = load_checkpoint(run)
     map_path = map_path or ckpt["args"]["regions"]
     region_map = RegionMap.load(map_path)
@@ -80,6 +143,8 @@ def ensemble_members(spec: str, args) -> tuple[np.ndarray, Split]:
                 out.append(sess.run(["waypoints"], feed)[0])
             preds.append(np.concatenate(out))
         return np.stack(preds), split
+    from .train import load_checkpoint, predict
+
     preds, split = [], None
     for run in spec.split(","):
         model, ckpt = load_checkpoint(run)
@@ -137,15 +202,24 @@ def format_confidence(conf: dict) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m anyd_train.evaluate", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True)
+    p.add_argument("--data", help="benchmark directory (with --split)")
     p.add_argument("--split", default="test")
+    p.add_argument("--manifest", help="instead of --data/--split: a manifest.jsonl of frames (e.g. the pool)")
+    p.add_argument("--truth", help="with --manifest: their truth.jsonl")
     p.add_argument("--run", action="append", default=[], metavar="NAME=RUN_DIR[@REGIONS]")
     p.add_argument("--ensemble", help="ensemble.toml (ONNX, onnxruntime) or RUN,RUN,RUN")
     p.add_argument("--regions", default="data/regions.json", help="region map for the ONNX ensemble")
     p.add_argument("--cache", default=".anyd/cache")
     p.add_argument("--json", help="also write all numbers here")
     args = p.parse_args(argv)
-    torch.set_num_threads(2)
+    if bool(args.manifest) != bool(args.truth):
+        p.error("--manifest and --truth go together")
+    if not (args.manifest or args.data):
+        p.error("give --data (with --split) or --manifest with --truth")
+    if args.run or (args.ensemble and not args.ensemble.endswith(".toml")):
+        import torch
+
+        torch.set_num_threads(2)
     try:
         results, report = {}, {"split": args.split}
         n = 0
