@@ -73,6 +73,7 @@ def metadata(ckpt: dict, region_map: RegionMap) -> dict[str, str]:
         "anyd.val_ade": f"{ckpt['val']['ade']:.4f}",
         "anyd.val_fde": f"{ckpt['val']['fde']:.4f}",
         "anyd.architecture": ModelConfig.from_dict(cfg).architecture,
+        "anyd.backbone": cfg.get("backbone", "small-cnn"),
     }
 
 

@@ -25,12 +25,14 @@ from torch import nn
 from torch.nn import functional as F
 
 from . import COMMANDS, N_WAYPOINTS
+from .mobilenet import MobileNetV2Backbone
 
 # ImageNet statistics: the normalisation happens inside the model (inputs are RGB in [0, 1]).
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
 SPEED_SCALE = 10.0  # m/s → order 1 for the planner's speed plane
 KINDS = ("anyd", "concat", "planner")
+BACKBONES = ("small-cnn", "mobilenet_v2")
 
 
 @dataclass
@@ -40,13 +42,14 @@ class ModelConfig:
     kind: str = "anyd"
     n_regions: int = 1
     input_size: tuple[int, int] = (48, 80)
-    backbone: str = "small-cnn"
+    backbone: str = "small-cnn"  # or "mobilenet_v2" (ImageNet-pretrained, projected to C)
     channels: int = 16  # C: channels of the backbone's features F (small: the transformer has C+1 tokens)
     d_model: int = 128  # d: width of the transformer tokens
     heads: int = 3  # H
     mlp_hidden: int = 128
     planner_channels: int = 64
     branch_hidden: int = 128
+    gate_init_std: float = 1e-3  # std of the geo readout's initial weights (bias 1: the gate starts at ≈ 1)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -88,9 +91,13 @@ class SmallCNN(nn.Module):
 
 
 def build_backbone(cfg: ModelConfig) -> nn.Module:
+    """The backbone φ named by ``cfg.backbone``, randomly initialised (``mobilenet_v2``: call
+    ``load_imagenet_weights()`` on it for the ImageNet weights)."""
     if cfg.backbone == "small-cnn":
         return SmallCNN(cfg.channels)
-    raise ValueError(f"unknown backbone {cfg.backbone!r} (available: small-cnn)")
+    if cfg.backbone == "mobilenet_v2":
+        return MobileNetV2Backbone(cfg.channels)
+    raise ValueError(f"unknown backbone {cfg.backbone!r} (available: {', '.join(BACKBONES)})")
 
 
 class GeoTransformer(nn.Module):
@@ -105,7 +112,7 @@ class GeoTransformer(nn.Module):
     modulate F channel-wise: F_g = Σ_h α̂_h ẑ_{h,2:C+1} ⊗ F.
     """
 
-    def __init__(self, channels: int, n_regions: int, d: int, heads: int, mlp_hidden: int):
+    def __init__(self, channels: int, n_regions: int, d: int, heads: int, mlp_hidden: int, gate_init_std: float = 1e-3):
         super().__init__()
         self.heads, self.d = heads, d
         self.embedding = nn.Embedding(n_regions, channels)  # E ∈ R^{G×C}
@@ -122,9 +129,10 @@ class GeoTransformer(nn.Module):
         self.ln_mlp = nn.LayerNorm(d)
         self.mlp = nn.Sequential(nn.Linear(d, mlp_hidden), nn.GELU(), nn.Linear(mlp_hidden, d))
         self.readout = nn.Linear(d, 1)
-        # Start as the identity modulation (every channel × 1, heads equal) so training begins
-        # from the plain planner and learns the regional deviations.
-        nn.init.normal_(self.readout.weight, std=1e-3)
+        # Start near the identity modulation (every channel × 1, heads equal) so training begins
+        # from the plain planner and learns the regional deviations. The weights' std sets how
+        # much gradient reaches the region path (E, FC(e), the queries) at the start: ∝ the weights.
+        nn.init.normal_(self.readout.weight, std=gate_init_std)
         nn.init.ones_(self.readout.bias)
 
     def tokens(self, values: torch.Tensor) -> torch.Tensor:
@@ -194,7 +202,7 @@ class DrivingModel(nn.Module):
         with torch.no_grad():
             spatial = tuple(self.backbone(torch.zeros(1, 3, *cfg.input_size)).shape[2:])
         c = cfg.channels
-        self.geo = GeoTransformer(c, cfg.n_regions, cfg.d_model, cfg.heads, cfg.mlp_hidden) if cfg.kind == "anyd" else None
+        self.geo = GeoTransformer(c, cfg.n_regions, cfg.d_model, cfg.heads, cfg.mlp_hidden, cfg.gate_init_std) if cfg.kind == "anyd" else None
         self.embedding = nn.Embedding(cfg.n_regions, c) if cfg.kind == "concat" else None
         self.planner = Planner(2 * c if cfg.kind == "concat" else c, spatial, cfg)
 
@@ -220,4 +228,4 @@ def count_parameters(m: nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
 
 
-__all__ = ["ModelConfig", "DrivingModel", "GeoTransformer", "Planner", "SmallCNN", "Output", "build_model", "KINDS"]
+__all__ = ["ModelConfig", "DrivingModel", "GeoTransformer", "Planner", "SmallCNN", "Output", "build_model", "KINDS", "BACKBONES"]

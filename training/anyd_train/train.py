@@ -26,7 +26,8 @@ import torch
 from . import metrics
 from .data import DataError, Split, load_split
 from .losses import LossConfig, total_loss
-from .model import KINDS, DrivingModel, ModelConfig, build_model, count_parameters
+from .mobilenet import MobileNetWeightsError, imagenet_weights_path
+from .model import BACKBONES, KINDS, DrivingModel, ModelConfig, build_model, count_parameters
 from .regions import RegionMap, RegionMapError
 
 
@@ -76,6 +77,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--data", required=True, help="benchmark directory with train/ and val/ splits")
     p.add_argument("--regions", required=True, help="region map (regions.json) giving each frame's region index")
     p.add_argument("--model", choices=KINDS, default="anyd")
+    p.add_argument("--backbone", choices=BACKBONES, default=ModelConfig.backbone,
+                   help="φ: the small CNN, or MobileNetV2 features[:14] (ImageNet weights) + 1×1 conv to C")
+    p.add_argument("--no-pretrained", action="store_true", help="mobilenet_v2 from random weights instead of ImageNet's")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run directory to write")
     p.add_argument("--epochs", type=int, default=3)
@@ -83,10 +87,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=0.02)
     p.add_argument("--momentum", type=float, default=0.9)
     p.add_argument("--geo-lr-scale", type=float, default=0.1, help="learning-rate factor of the geo transformer")
+    p.add_argument("--embedding-lr-scale", type=float, default=None,
+                   help="learning-rate factor of the region embedding E (default: that of its module)")
     p.add_argument("--clip", type=float, default=10.0, help="gradient-norm clip, per parameter group")
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--input-size", type=int, nargs=2, default=(48, 80), metavar=("H", "W"),
                    help="model input (frames are resized on load; the benchmark renders 96×160, so half)")
+    p.add_argument("--gate-init-std", type=float, default=ModelConfig.gate_init_std,
+                   help="std of the geo transformer's readout weights at init (the gate starts at 1 ± this)")
     p.add_argument("--channels", type=int, default=ModelConfig.channels, help="C, channels of the backbone features")
     p.add_argument("--max-train", type=int, default=0, help="use at most this many training frames (0: all); "
                    "the subset is fixed (seed 0) so every model and seed sees the same frames")
@@ -103,6 +111,8 @@ def train(args: argparse.Namespace) -> dict:
     seed_everything(args.seed)
     out = Path(args.out)
     region_map = RegionMap.load(args.regions)
+    if args.backbone == "mobilenet_v2" and not args.no_pretrained:
+        imagenet_weights_path()  # a missing weights package fails before minutes of data loading
     size = tuple(args.input_size)
     cache = args.cache or None
     t0 = time.time()
@@ -114,19 +124,27 @@ def train(args: argparse.Namespace) -> dict:
     if args.max_train and args.max_train < len(train_idx):
         train_idx = np.sort(np.random.default_rng(0).permutation(len(train_idx))[: args.max_train])
 
-    cfg = ModelConfig(kind=args.model, n_regions=len(region_map), input_size=size, channels=args.channels)
+    cfg = ModelConfig(kind=args.model, n_regions=len(region_map), input_size=size, channels=args.channels, backbone=args.backbone,
+                      gate_init_std=args.gate_init_std)
     mean_wp = torch.from_numpy(train_split.waypoints[train_idx].mean(0))
     model = build_model(cfg, mean_wp)
+    if cfg.backbone == "mobilenet_v2" and not args.no_pretrained:
+        model.backbone.load_imagenet_weights()
     loss_cfg = LossConfig(lambda_cmd=args.lambda_cmd, lambda_geo=args.lambda_geo, supervise=args.supervise)
     # One parameter group per top-level module (backbone, geo, embedding, planner). The geo
     # transformer's output gates every channel of F, so at the planner's step size it jolts the
     # whole network: it gets a smaller learning rate, and each group is clipped on its own so its
     # large gradients do not shrink everyone else's steps (both measured: bc 10.5 vs 11.2 after
     # 120 steps on the benchmark).
+    # The region embedding gets its own group (``--embedding-lr-scale``): inside the geo transformer
+    # its gradient passes through the near-identity readout, so it is tiny at the start.
     groups: dict[str, list] = {}
     for name, param in model.named_parameters():
-        groups.setdefault(name.split(".")[0], []).append(param)
-    scale = {"geo": args.geo_lr_scale}
+        group = "geo.embedding" if name.startswith("geo.embedding.") else name.split(".")[0]
+        groups.setdefault(group, []).append(param)
+    scale = {"geo": args.geo_lr_scale, "geo.embedding": args.geo_lr_scale}
+    if args.embedding_lr_scale is not None:
+        scale["geo.embedding"] = scale["embedding"] = args.embedding_lr_scale
     opt = torch.optim.SGD([{"params": ps, "name": g, "scale": scale.get(g, 1.0)} for g, ps in groups.items()],
                           lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay)
     steps_per_epoch = max(1, len(train_idx) // args.batch)
@@ -199,7 +217,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         train(args)
-    except (DataError, RegionMapError) as err:
+    except (DataError, RegionMapError, MobileNetWeightsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0
