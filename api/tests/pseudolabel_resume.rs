@@ -108,6 +108,8 @@ fn outputs(out: &Path) -> Vec<(String, Vec<u8>)> {
         "rejected.jsonl",
         "failed.jsonl",
         "histogram.png",
+        "labels.parquet",
+        "rejected.parquet",
     ]
     .iter()
     .map(|f| (f.to_string(), std::fs::read(out.join(f)).unwrap()))

@@ -807,6 +807,23 @@ fn finalise(
     labels.finish()?;
     rejected.finish()?;
     failed.finish()?;
+    // Columnar copies, streamed from the finished JSONL: same rows, same order, same bytes on resume.
+    let mut footer = write::parquet::FooterMetadata {
+        subset: String::new(),
+        filter: serde_json::to_string(filter).expect("filters serialise"),
+        threshold: decision.threshold,
+        city_thresholds: decision.city_thresholds.clone(),
+        region_map_hash: manifest.region_map_hash.clone(),
+        models: manifest.models.clone(),
+    };
+    for (name, subset) in [("labels", "kept"), ("rejected", "rejected")] {
+        footer.subset = subset.into();
+        write::parquet::jsonl_to_parquet(
+            &out.join(format!("{name}.jsonl")),
+            &out.join(format!("{name}.parquet")),
+            &footer,
+        )?;
+    }
 
     let quantiles = |mut v: Vec<f32>| {
         v.sort_by(|a, b| a.total_cmp(b));

@@ -1,4 +1,5 @@
-//! Output records and crash-safe files: atomic writes, the chunk journal, summary and histogram.
+//! Output records and crash-safe files: atomic writes, the chunk journal, summary and histogram;
+//! [`parquet`] writes the columnar copies of the label files.
 //!
 //! Every file is written to a temporary name in the same directory, fsynced and renamed, so a
 //! reader (or a resumed run) sees either the whole file or none of it.
@@ -11,6 +12,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::model::WAYPOINTS;
+
+pub mod parquet;
 
 /// Errors writing or reading a run's files.
 #[derive(Debug, thiserror::Error)]
@@ -28,6 +31,11 @@ pub enum WriteError {
     },
     #[error("{0}")]
     Invalid(String),
+    #[error("writing Parquet {path}: {source}")]
+    Parquet {
+        path: PathBuf,
+        source: ::parquet::errors::ParquetError,
+    },
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> WriteError + '_ {

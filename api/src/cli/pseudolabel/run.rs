@@ -28,7 +28,9 @@ pub enum ProgressArg {
 /// arguments, it resumes and finishes with the same output as an uninterrupted run.
 ///
 /// Writes to --out: labels.jsonl (kept, one per frame and command), rejected.jsonl, failed.jsonl,
-/// summary.json, histogram.png, and the run's chunks/ + journal.jsonl.
+/// labels.parquet and rejected.parquet (the same rows as the JSONL, in the same order, as flat typed
+/// columns with x0..x4/y0..y4 waypoints), summary.json, histogram.png, and the run's chunks/ +
+/// journal.jsonl.
 #[derive(Debug, Args)]
 pub struct RunArgs {
     /// Output directory (created; an existing one is resumed).
