@@ -1,0 +1,267 @@
+//! labels.parquet / rejected.parquet from real runs (real frames, ffmpeg, ONNX Runtime): the rows
+//! equal the JSONL records, read back through the parquet crate's row API and through pyarrow;
+//! merge writes the same bytes as an unsharded run.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyd_pseudolabel::frames::Source;
+use anyd_pseudolabel::{Filter, Progress, RunConfig};
+use common::*;
+use parquet::basic::{LogicalType, Repetition, Type as PhysicalType};
+use parquet::file::reader::{FileReader, SerializedFileReader};
+use parquet::record::Field;
+use serde_json::Value;
+
+fn config(dir: &Path, manifest: &Path, out: &str) -> RunConfig {
+    let mut c = RunConfig::with_defaults(dir.join(out));
+    c.models = vec![models().join("ensemble.toml")];
+    c.sources = vec![Source::Manifest(manifest.to_path_buf())];
+    c.region_map = dir.join("regions.json");
+    c.batch_size = 4;
+    c.chunk_size = 8;
+    c.decode_threads = 2;
+    c.progress = Progress::Quiet;
+    c
+}
+
+fn setup() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    sealed_map_file(dir.path(), "regions.json");
+    let manifest = write_dataset(&dir.path().join("data"));
+    (dir, manifest)
+}
+
+fn jsonl(path: &Path) -> Vec<Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .filter(|l| !l.is_empty())
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// The JSONL value a Parquet column holds: the field of the same name, or one coordinate of the
+/// waypoints (`x3` = waypoints[3][0]) or of the variance (`var2`); null when the record omits it.
+fn json_for_column<'a>(record: &'a Value, column: &str) -> &'a Value {
+    let index = |prefix: &str| column.strip_prefix(prefix)?.parse::<usize>().ok();
+    if let Some(i) = index("var") {
+        return &record["variance"][i];
+    }
+    if let Some(i) = index("x") {
+        return &record["waypoints"][i][0];
+    }
+    if let Some(i) = index("y") {
+        return &record["waypoints"][i][1];
+    }
+    record.get(column).unwrap_or(&Value::Null)
+}
+
+/// Whether a Parquet value is the JSONL value (floats: the f32 the JSONL text parses to, exactly).
+fn same(field: &Field, json: &Value) -> bool {
+    match (field, json) {
+        (Field::Null, Value::Null) => true,
+        (Field::Bool(b), Value::Bool(j)) => b == j,
+        (Field::Int(v), j) => j.as_i64() == Some(*v as i64),
+        (Field::Long(v), j) => j.as_i64() == Some(*v),
+        (Field::Float(v), j) => j.as_f64().map(|j| j as f32) == Some(*v),
+        (Field::Double(v), j) => j.as_f64() == Some(*v),
+        (Field::Str(s), Value::String(j)) => s == j,
+        (Field::ListInternal(list), Value::Array(items)) => {
+            list.elements().len() == items.len()
+                && list.elements().iter().zip(items).all(|(f, j)| same(f, j))
+        }
+        _ => false,
+    }
+}
+
+/// Asserts the Parquet file's rows are the JSONL file's records, one to one and in order.
+fn assert_rows_equal_jsonl(parquet: &Path, jsonl_path: &Path) -> usize {
+    let records = jsonl(jsonl_path);
+    let reader = SerializedFileReader::new(std::fs::File::open(parquet).unwrap()).unwrap();
+    assert_eq!(
+        reader.metadata().file_metadata().num_rows() as usize,
+        records.len(),
+        "{}",
+        parquet.display()
+    );
+    let mut n = 0;
+    for (i, (row, record)) in reader.get_row_iter(None).unwrap().zip(&records).enumerate() {
+        let row = row.unwrap();
+        let mut columns = 0;
+        for (name, field) in row.get_column_iter() {
+            let want = json_for_column(record, name);
+            assert!(
+                same(field, want),
+                "{} row {i} ({}): column {name} is {field:?}, JSONL has {want}",
+                parquet.display(),
+                record["id"]
+            );
+            columns += 1;
+        }
+        assert_eq!(columns, 30);
+        n += 1;
+    }
+    assert_eq!(n, records.len());
+    n
+}
+
+fn footer(parquet: &Path) -> HashMap<String, String> {
+    let reader = SerializedFileReader::new(std::fs::File::open(parquet).unwrap()).unwrap();
+    reader
+        .metadata()
+        .file_metadata()
+        .key_value_metadata()
+        .unwrap()
+        .iter()
+        .map(|kv| (kv.key.clone(), kv.value.clone().unwrap_or_default()))
+        .collect()
+}
+
+#[test]
+fn run_writes_parquet_rows_equal_to_the_jsonl_with_typed_columns_and_footer() {
+    let (dir, manifest) = setup();
+    let c = config(dir.path(), &manifest, "out");
+    let report = anyd_pseudolabel::run(&c).unwrap();
+    let s = &report.summary;
+
+    let kept = assert_rows_equal_jsonl(&c.out.join("labels.parquet"), &c.out.join("labels.jsonl"));
+    let rejected = assert_rows_equal_jsonl(
+        &c.out.join("rejected.parquet"),
+        &c.out.join("rejected.jsonl"),
+    );
+    assert_eq!((kept, rejected), (s.kept, s.rejected));
+    assert!(kept > 0 && rejected > 0);
+    assert!(!c.out.join("labels.parquet.tmp").exists());
+
+    // Types a dataframe reader maps to int64 / int32 / string / float32 / bool / float64 / list.
+    let reader =
+        SerializedFileReader::new(std::fs::File::open(c.out.join("labels.parquet")).unwrap())
+            .unwrap();
+    let schema = reader.metadata().file_metadata().schema_descr();
+    let column = |name: &str| {
+        (0..schema.num_columns())
+            .map(|i| schema.column(i))
+            .find(|col| col.path().parts()[0] == name)
+            .unwrap_or_else(|| panic!("no column {name}"))
+    };
+    assert_eq!(column("seq").physical_type(), PhysicalType::INT64);
+    assert_eq!(column("region_index").physical_type(), PhysicalType::INT32);
+    assert_eq!(column("x4").physical_type(), PhysicalType::FLOAT);
+    assert_eq!(column("var0").physical_type(), PhysicalType::FLOAT);
+    assert_eq!(
+        column("speed_imputed").physical_type(),
+        PhysicalType::BOOLEAN
+    );
+    assert_eq!(column("timestamp").physical_type(), PhysicalType::DOUBLE);
+    for name in ["id", "city", "command", "recorded_command", "models"] {
+        assert_eq!(
+            column(name).logical_type_ref(),
+            Some(&LogicalType::String),
+            "{name}"
+        );
+    }
+    assert_eq!(
+        column("timestamp")
+            .self_type()
+            .get_basic_info()
+            .repetition(),
+        Repetition::OPTIONAL
+    );
+    assert_eq!(
+        column("speed").self_type().get_basic_info().repetition(),
+        Repetition::REQUIRED
+    );
+    assert_eq!(column("models").max_rep_level(), 1);
+    // No writer clock or random id: created_by names the library version only.
+    assert_eq!(
+        reader.metadata().file_metadata().created_by(),
+        Some(concat!("parquet-rs version ", "60.2.0"))
+    );
+
+    // The footer says what produced the rows.
+    let kv = footer(&c.out.join("labels.parquet"));
+    assert_eq!(kv["anyd.schema"], "anyd.pseudolabel-labels/1");
+    assert_eq!(kv["anyd.subset"], "kept");
+    assert_eq!(kv["anyd.region_map_hash"], s.region_map_hash);
+    let models: Vec<String> = serde_json::from_str(&kv["anyd.models"]).unwrap();
+    assert_eq!(models, s.models);
+    let threshold: Option<f32> = serde_json::from_str(&kv["anyd.threshold"]).unwrap();
+    assert_eq!(threshold, s.threshold);
+    let filter: Filter = serde_json::from_str(&kv["anyd.filter"]).unwrap();
+    assert_eq!(filter, s.filter);
+    assert_eq!(
+        footer(&c.out.join("rejected.parquet"))["anyd.subset"],
+        "rejected"
+    );
+
+    // Finalising again from the same chunks (a resumed run's last step) gives the same bytes.
+    let first = std::fs::read(c.out.join("labels.parquet")).unwrap();
+    anyd_pseudolabel::run(&c).unwrap();
+    assert_eq!(std::fs::read(c.out.join("labels.parquet")).unwrap(), first);
+}
+
+#[test]
+fn merge_writes_the_parquet_an_unsharded_run_writes() {
+    let (dir, manifest) = setup();
+    let filter = Filter::Keep {
+        fraction: 0.4,
+        per_city: false,
+    };
+    let mut whole = config(dir.path(), &manifest, "whole");
+    whole.filter = filter.clone();
+    anyd_pseudolabel::run(&whole).unwrap();
+    let mut shards = Vec::new();
+    for i in 0..2 {
+        let mut c = config(dir.path(), &manifest, &format!("shard{i}"));
+        c.filter = filter.clone();
+        c.shard = anyd_pseudolabel::shard::Shard::new(i, 2).unwrap();
+        anyd_pseudolabel::run(&c).unwrap();
+        // Each shard's own output is consistent too.
+        assert_rows_equal_jsonl(&c.out.join("labels.parquet"), &c.out.join("labels.jsonl"));
+        shards.push(c.out);
+    }
+    let merged = dir.path().join("merged");
+    let summary = anyd_pseudolabel::merge(&shards, &merged, &filter).unwrap();
+    for f in ["labels.parquet", "rejected.parquet"] {
+        assert_eq!(
+            std::fs::read(whole.out.join(f)).unwrap(),
+            std::fs::read(merged.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    assert_rows_equal_jsonl(&merged.join("labels.parquet"), &merged.join("labels.jsonl"));
+    let threshold: Option<f32> =
+        serde_json::from_str(&footer(&merged.join("labels.parquet"))["anyd.threshold"]).unwrap();
+    assert_eq!(threshold, summary.threshold);
+    assert!(threshold.is_some());
+}
+
+#[test]
+fn pyarrow_reads_the_same_rows_and_types() {
+    let (dir, manifest) = setup();
+    let c = config(dir.path(), &manifest, "out");
+    let report = anyd_pseudolabel::run(&c).unwrap();
+    let out = std::process::Command::new(python())
+        .arg(fixtures().join("parquet_check.py"))
+        .arg(&c.out)
+        .output()
+        .expect("running python (scripts/setup.sh makes .venv with pyarrow)");
+    assert!(
+        out.status.success(),
+        "pyarrow check: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let seen: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(seen["labels"]["rows"], report.summary.kept);
+    assert_eq!(seen["rejected"]["rows"], report.summary.rejected);
+    assert_eq!(seen["labels"]["row_groups"], 1);
+    assert_eq!(seen["labels"]["metadata"]["anyd.subset"], "kept");
+    assert_eq!(
+        seen["labels"]["metadata"]["anyd.region_map_hash"],
+        report.summary.region_map_hash
+    );
+}
