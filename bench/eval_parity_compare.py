@@ -13,36 +13,44 @@ k = round-half-even(coverage · N)) with their ADE and largest kept variance. Th
 all-branch numbers (`overall`, `per_city`, `risk_coverage`) have no Python counterpart and are not
 compared. Frame counts must be equal exactly.
 
-Prints one row per number and the largest absolute difference (metres; m² for variances).
+Distances (metres) are compared by absolute difference; the variances (m²: each risk–coverage
+row's largest kept variance, where the issue's "1e-3 m" has no meaning) by relative difference,
+both against the one tolerance. Prints one row per number and the largest difference of each kind.
 """
 import json
 import sys
 
 
 def rows(rust: dict, py: dict):
+    """(name, rust value, python value, kind): kind is "exact", "m" (metres) or "rel" (m²)."""
     r, p = rust["commanded"], py["confidence"]
     pe = p["ensemble"]
-    yield "frames", r["frames"], p["frames"], True
-    yield "ADE balanced over cities", r["ade"], pe["ade"], False
-    yield "FDE balanced over cities", r["fde"], pe["fde"], False
-    yield "ADE mean over frames", r["ade_mean"], p["ade_all"], False
-    cities = sorted(set(r["cities"]) | set(pe["cities"]))
-    for c in cities:
+    yield "frames", r["frames"], p["frames"], "exact"
+    yield "ADE balanced over cities", r["ade"], pe["ade"], "m"
+    yield "FDE balanced over cities", r["fde"], pe["fde"], "m"
+    yield "ADE mean over frames", r["ade_mean"], p["ade_all"], "m"
+    for c in sorted(set(r["cities"]) | set(pe["cities"])):
         rc, pc = r["cities"].get(c), pe["cities"].get(c)
         if rc is None or pc is None:
-            yield f"{c} present", rc is not None, pc is not None, True
+            yield f"{c} present", rc is not None, pc is not None, "exact"
             continue
-        yield f"{c} frames", rc["labels"], pc["frames"], True
-        yield f"{c} ADE", rc["ade"], pc["ade"], False
-        yield f"{c} FDE", rc["fde"], pc["fde"], False
+        yield f"{c} frames", rc["labels"], pc["frames"], "exact"
+        yield f"{c} ADE", rc["ade"], pc["ade"], "m"
+        yield f"{c} FDE", rc["fde"], pc["fde"], "m"
     if len(r["risk_coverage"]) != len(p["risk_coverage"]):
-        yield "risk-coverage rows", len(r["risk_coverage"]), len(p["risk_coverage"]), True
+        yield "risk-coverage rows", len(r["risk_coverage"]), len(p["risk_coverage"]), "exact"
     for rr, pr in zip(r["risk_coverage"], p["risk_coverage"]):
         k = f"keep {rr['coverage'] * 100:.0f}%"
-        yield f"{k} coverage", rr["coverage"], pr["coverage"], True
-        yield f"{k} frames", rr["frames"], pr["frames"], True
-        yield f"{k} ADE", rr["ade"], pr["ade"], False
-        yield f"{k} max variance (m²)", rr["max_variance"], pr["max_variance"], False
+        yield f"{k} coverage", rr["coverage"], pr["coverage"], "exact"
+        yield f"{k} frames", rr["frames"], pr["frames"], "exact"
+        yield f"{k} ADE", rr["ade"], pr["ade"], "m"
+        yield f"{k} max variance (m²)", rr["max_variance"], pr["max_variance"], "rel"
+
+
+def difference(a: float, b: float, kind: str) -> float:
+    """Absolute for distances, relative for variances."""
+    d = abs(float(a) - float(b))
+    return d / max(abs(float(b)), 1e-12) if kind == "rel" else d
 
 
 def main() -> int:
@@ -53,22 +61,24 @@ def main() -> int:
     if rust.get("commanded") is None:
         print(f"{sys.argv[1]}: no commanded-branch numbers (does the truth file give each frame's command?)")
         return 1
-    worst, worst_name, exact_bad = 0.0, "", []
-    print(f"{'':<28} {'rust':>12} {'python':>12} {'|diff|':>10}")
-    for name, a, b, exact in rows(rust, py):
-        if exact:
+    worst = {"m": (0.0, "-"), "rel": (0.0, "-")}
+    exact_bad = []
+    print(f"{'':<28} {'rust':>12} {'python':>12} {'diff':>14}")
+    for name, a, b, kind in rows(rust, py):
+        if kind == "exact":
             ok = a == b
-            print(f"{name:<28} {a!s:>12} {b!s:>12} {'' if ok else 'DIFFERS':>10}")
+            print(f"{name:<28} {a!s:>12} {b!s:>12} {'' if ok else 'DIFFERS':>14}")
             if not ok:
                 exact_bad.append(name)
             continue
-        d = abs(float(a) - float(b))
-        if d > worst:
-            worst, worst_name = d, name
-        print(f"{name:<28} {a:>12.6f} {b:>12.6f} {d:>10.2e}")
-    verdict = "ok" if worst <= tol and not exact_bad else "FAIL"
-    print(f"{label}max |rust - python| = {worst:.3e} ({worst_name}); tolerance {tol:g}: {verdict}"
-          + (f"; counts differ: {', '.join(exact_bad)}" if exact_bad else ""))
+        d = difference(a, b, kind)
+        if d > worst[kind][0]:
+            worst[kind] = (d, name)
+        print(f"{name:<28} {a:>12.6f} {b:>12.6f} {d:>10.2e} {'m' if kind == 'm' else 'rel'}")
+    (dm, nm), (dv, nv) = worst["m"], worst["rel"]
+    verdict = "ok" if dm <= tol and dv <= tol and not exact_bad else "FAIL"
+    print(f"{label}max |rust - python| = {dm:.2e} m ({nm}), variances {dv:.2e} relative ({nv}); "
+          f"tolerance {tol:g}: {verdict}" + (f"; counts differ: {', '.join(exact_bad)}" if exact_bad else ""))
     return 0 if verdict == "ok" else 1
 
 

@@ -86,11 +86,12 @@ def test_same_pixels_agree_on_every_number(tmp_path):
     rows = list(_compare_module().rows(rust, py))
     assert rust["commanded"]["frames"] == 330
     assert len(rust["commanded"]["cities"]) == 11
-    for name, a, b, exact in rows:
-        if exact:
+    compare = _compare_module()
+    for name, a, b, kind in rows:
+        if kind == "exact":
             assert a == b, name
         else:
-            assert abs(a - b) <= 1e-4, f"{name}: rust {a} python {b}"
+            assert compare.difference(a, b, kind) <= 1e-4, f"{name}: rust {a} python {b}"
 
 
 def test_jpeg_frames_agree_in_counts_and_within_decoder_noise(tmp_path):
@@ -98,8 +99,8 @@ def test_jpeg_frames_agree_in_counts_and_within_decoder_noise(tmp_path):
     # differ by decoder/resampler rounding (see pseudolabel/README.md, "Scale and parity"), so only
     # the counts must be equal and the overall errors close; the pool-sized check is eval_parity.sh.
     rust, py = _both(SAMPLE / "manifest.jsonl", SAMPLE / "truth.jsonl", tmp_path)
-    for name, a, b, exact in _compare_module().rows(rust, py):
-        if exact:
+    for name, a, b, kind in _compare_module().rows(rust, py):
+        if kind == "exact":
             assert a == b, name
     assert abs(rust["commanded"]["ade"] - py["confidence"]["ensemble"]["ade"]) < 5e-3
     assert abs(rust["commanded"]["ade_mean"] - py["confidence"]["ade_all"]) < 5e-3
