@@ -190,6 +190,11 @@ fn run_writes_parquet_rows_equal_to_the_jsonl_with_typed_columns_and_footer() {
     assert_eq!(models, s.models);
     let threshold: Option<f32> = serde_json::from_str(&kv["anyd.threshold"]).unwrap();
     assert_eq!(threshold, s.threshold);
+    // The same text as summary.json's threshold (an f32's shortest form).
+    assert_eq!(
+        kv["anyd.threshold"],
+        serde_json::to_string(&s.threshold).unwrap()
+    );
     let filter: Filter = serde_json::from_str(&kv["anyd.filter"]).unwrap();
     assert_eq!(filter, s.filter);
     assert_eq!(

@@ -97,26 +97,29 @@ impl FooterMetadata {
     ///
     /// ```
     /// use anyd_pseudolabel::write::parquet::FooterMetadata;
-    /// let m = FooterMetadata { subset: "kept".into(), threshold: Some(0.25), ..Default::default() };
+    /// let m = FooterMetadata { subset: "kept".into(), threshold: Some(0.1), ..Default::default() };
     /// let kv = m.key_values();
     /// assert_eq!(kv[0], ("anyd.schema".to_string(), "anyd.pseudolabel-labels/1".to_string()));
-    /// assert!(kv.contains(&("anyd.threshold".to_string(), "0.25".to_string())));
+    /// assert!(kv.contains(&("anyd.threshold".to_string(), "0.1".to_string())));
     /// ```
     pub fn key_values(&self) -> Vec<(String, String)> {
-        let json = |v: serde_json::Value| v.to_string();
-        let thresholds: serde_json::Map<String, serde_json::Value> = self
+        // serde_json writes an f32 as its shortest text (0.1, not 0.10000000149011612), as summary.json does.
+        fn json<T: serde::Serialize + ?Sized>(v: &T) -> String {
+            serde_json::to_string(v).expect("footer values serialise")
+        }
+        let thresholds: std::collections::BTreeMap<&str, Option<f32>> = self
             .city_thresholds
             .iter()
-            .map(|(c, t)| (c.clone(), serde_json::json!(t)))
+            .map(|(c, t)| (c.as_str(), *t))
             .collect();
         [
             ("anyd.schema", FILE_SCHEMA.to_string()),
             ("anyd.subset", self.subset.clone()),
             ("anyd.filter", self.filter.clone()),
-            ("anyd.threshold", json(serde_json::json!(self.threshold))),
-            ("anyd.city_thresholds", json(thresholds.into())),
+            ("anyd.threshold", json(&self.threshold)),
+            ("anyd.city_thresholds", json(&thresholds)),
             ("anyd.region_map_hash", self.region_map_hash.clone()),
-            ("anyd.models", json(serde_json::json!(self.models))),
+            ("anyd.models", json(&self.models)),
             (
                 "anyd.waypoints",
                 "x0..x4, y0..y4: ensemble mean, metres, ego frame (x right, y forward), every 0.5 s; \
