@@ -322,7 +322,9 @@ pub fn evaluate(out_dir: &Path, truth_path: &Path) -> Result<EvalReport, WriteEr
             out_dir.display()
         )));
     }
-    let mut kept: Vec<(String, f64, f64)> = Vec::new();
+    // Kept labels are summed per city as they stream by (no per-label copy of the city name).
+    let mut kept: BTreeMap<String, (usize, f64, f64)> = BTreeMap::new();
+    let mut kept_all = (0usize, 0f64, 0f64);
     let mut points: Vec<Scored> = Vec::new();
     let mut without_truth = 0usize;
     let mut cmd_all: Vec<CommandedLabel> = Vec::new();
@@ -341,7 +343,11 @@ pub fn evaluate(out_dir: &Path, truth_path: &Path) -> Result<EvalReport, WriteEr
                     }
                 }
                 if is_kept {
-                    kept.push((r.city, a, f));
+                    let e = kept.entry(r.city).or_default();
+                    e.0 += 1;
+                    e.1 += a;
+                    e.2 += f;
+                    kept_all = (kept_all.0 + 1, kept_all.1 + a, kept_all.2 + f);
                 }
             }
             _ => without_truth += 1,
@@ -358,29 +364,21 @@ pub fn evaluate(out_dir: &Path, truth_path: &Path) -> Result<EvalReport, WriteEr
             Ok(())
         })?;
     }
-    let metrics = |rows: &mut dyn Iterator<Item = (f64, f64)>| {
-        let (mut n, mut a, mut f) = (0usize, 0f64, 0f64);
-        for (x, y) in rows {
-            n += 1;
-            a += x;
-            f += y;
-        }
-        Metrics {
-            labels: n,
-            ade: if n > 0 { a / n as f64 } else { f64::NAN },
-            fde: if n > 0 { f / n as f64 } else { f64::NAN },
-        }
+    let metrics = |(n, a, f): (usize, f64, f64)| Metrics {
+        labels: n,
+        ade: if n > 0 { a / n as f64 } else { f64::NAN },
+        fde: if n > 0 { f / n as f64 } else { f64::NAN },
     };
-    let overall = metrics(&mut kept.iter().map(|k| (k.1, k.2)));
-    let mut per_city = BTreeMap::new();
-    let cities: std::collections::BTreeSet<&String> = kept.iter().map(|k| &k.0).collect();
-    for c in cities {
-        per_city.insert(
-            c.clone(),
-            metrics(&mut kept.iter().filter(|k| &k.0 == c).map(|k| (k.1, k.2))),
-        );
-    }
-    let all_labels = metrics(&mut points.iter().map(|p| (p.1, p.2)));
+    let overall = metrics(kept_all);
+    let per_city = kept
+        .iter()
+        .map(|(c, &sums)| (c.clone(), metrics(sums)))
+        .collect();
+    let all_labels = metrics(
+        points
+            .iter()
+            .fold((0, 0.0, 0.0), |s, p| (s.0 + 1, s.1 + p.1, s.2 + p.2)),
+    );
     let risk_coverage = risk_coverage(&mut points);
     Ok(EvalReport {
         labels,
