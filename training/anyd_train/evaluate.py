@@ -221,7 +221,7 @@ def main(argv=None) -> int:
 
         torch.set_num_threads(2)
     try:
-        results, report = {}, {"split": args.split}
+        results, report = {}, {"split": args.manifest or args.split}
         n = 0
         for spec in args.run:
             name, summ, _, split = evaluate_run(spec, args)
