@@ -8,7 +8,10 @@
 #     errors, and the server's RSS at start and end.
 # Uses data/regions.json + data/models/ (the defaults of `anyd serve`) when both exist, else the
 # pseudo-labeller's tiny fixture ensemble. Needs wrk (apt-get install -y wrk).
-# Env: SECONDS_EACH (default 10), ROUNDS (3), SOAK_S (60), PORT (18080), OUT (target/bench-serve).
+# wrk shares the server's cores, so requests/s move with whatever else runs: on a shared machine,
+# bench/serve_callgrind.sh counts instructions per request of the same two routes instead.
+# Env: SECONDS_EACH (default 10), ROUNDS (3), SOAK_S (60), PORT (18080), OUT (target/bench-serve),
+# PARTS (default "region waypoints soak": which of 1, 2, 3 to run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 root=$PWD
@@ -55,12 +58,17 @@ curl -sf "$base/v1/region?lat=$lat&lon=$lon" >/dev/null
 
 # Alternate the two, ROUNDS times: a shared machine's load changes over seconds, and alternating
 # exposes both to the same conditions. The report takes the median round of each.
+parts=" ${PARTS:-region waypoints soak} "
 rounds=${ROUNDS:-3}
+if [[ $parts == *" region "* ]]; then
 echo "== wrk: constant and /v1/region alternately, ${rounds} x ${each} s each, 64 connections" >&2
 for r in $(seq 1 "$rounds"); do
   wrk -t2 -c64 -d"${each}s" --latency "$base/bench/constant" >"$out/constant-$r.wrk"
   wrk -t2 -c64 -d"${each}s" --latency "$base/v1/region?lat=$lat&lon=$lon" >"$out/region-$r.wrk"
 done
+fi
+
+if [[ $parts == *" waypoints "* ]]; then
 
 echo "== wrk: /v1/waypoints at 1, 8, 32 clients" >&2
 for c in 1 8 32; do
@@ -75,6 +83,9 @@ for i in $(seq -f "%06g" 1 $n); do ln -sf "$(realpath "$jpeg")" "$out/frames/$ci
   >"$out/peer.log" 2>&1 || { echo "serve.sh: peer run failed:" >&2; tail -5 "$out/peer.log" >&2; }
 grep -oE '[0-9.]+ frames/s' "$out/peer.log" | tail -n1 | cut -d' ' -f1 >"$out/peer.txt" || rm -f "$out/peer.txt"
 [ -s "$out/peer.txt" ] || rm -f "$out/peer.txt"
+fi
+
+if [[ $parts == *" soak "* ]]; then
 
 echo "== soak: ${soak} s, 256 connections on /v1/region + 32 on /v1/waypoints" >&2
 rss() { awk '/VmRSS/ {print $2}' "/proc/$server/status"; }
@@ -85,6 +96,7 @@ ANYD_BENCH_BODY=$out/frame.json wrk -t1 -c32 -d"${soak}s" --latency -s bench/ser
 wait $w1
 rss_end=$(rss)
 echo "$rss_start $rss_end $soak" >"$out/rss.txt"
+fi
 kill -0 $server || { echo "serve.sh: the server died" >&2; exit 1; }
 
 "$python" bench/serve_report.py "$out"

@@ -30,21 +30,22 @@ def parse(path):
 def main(d):
     res = {}
     rounds = sorted(glob.glob(f"{d}/constant-*.wrk"))
-    consts = [parse(p) for p in rounds]
-    regions = [parse(p.replace("constant-", "region-")) for p in rounds]
-    ratios = [r["rps"] / c["rps"] for c, r in zip(consts, regions)]
-    print(f"== GET /v1/region vs a bare axum route returning a constant (64 connections, {len(rounds)} alternating rounds)")
-    for i, (c, r) in enumerate(zip(consts, regions)):
-        print(f"  round {i + 1}: constant {c['rps']:9.0f} req/s, /v1/region {r['rps']:9.0f} req/s, ratio {ratios[i]:.3f}")
-    median = lambda xs: sorted(xs)[len(xs) // 2]
-    m = sorted(range(len(ratios)), key=lambda i: ratios[i])[len(ratios) // 2]
-    const, region = consts[m], regions[m]
-    res["constant"], res["region"], res["region_ratios"] = const, region, ratios
-    for name, r in (("bare constant route", const), ("GET /v1/region", region)):
-        print(f"  median round, {name:20s} {r['rps']:9.0f} req/s  p50 {r['p50_ms']:7.3f} ms  p99 {r['p99_ms']:7.3f} ms")
-    errors = sum(x["non2xx"] + x["socket_errors"] for x in consts + regions)
-    res["region_ratio"] = median(ratios)
-    print(f"  ratio /v1/region / constant (median): {median(ratios):.3f}  (target >= 0.8); errors in all rounds: {errors}")
+    if rounds:  # PARTS without "region" leaves none
+        consts = [parse(p) for p in rounds]
+        regions = [parse(p.replace("constant-", "region-")) for p in rounds]
+        ratios = [r["rps"] / c["rps"] for c, r in zip(consts, regions)]
+        print(f"== GET /v1/region vs a bare axum route returning a constant (64 connections, {len(rounds)} alternating rounds)")
+        for i, (c, r) in enumerate(zip(consts, regions)):
+            print(f"  round {i + 1}: constant {c['rps']:9.0f} req/s, /v1/region {r['rps']:9.0f} req/s, ratio {ratios[i]:.3f}")
+        median = lambda xs: sorted(xs)[len(xs) // 2]
+        m = sorted(range(len(ratios)), key=lambda i: ratios[i])[len(ratios) // 2]
+        const, region = consts[m], regions[m]
+        res["constant"], res["region"], res["region_ratios"] = const, region, ratios
+        for name, r in (("bare constant route", const), ("GET /v1/region", region)):
+            print(f"  median round, {name:20s} {r['rps']:9.0f} req/s  p50 {r['p50_ms']:7.3f} ms  p99 {r['p99_ms']:7.3f} ms")
+        errors = sum(x["non2xx"] + x["socket_errors"] for x in consts + regions)
+        res["region_ratio"] = median(ratios)
+        print(f"  ratio /v1/region / constant (median): {median(ratios):.3f}  (target >= 0.8); errors in all rounds: {errors}")
 
     peer = None
     if os.path.exists(f"{d}/peer.txt"):

@@ -138,3 +138,94 @@ pub fn check_lat_lon(lat: f64, lon: f64, prefix: &str) -> Result<(), ApiError> {
     }
     Ok(())
 }
+
+/// The query of `GET /v1/region`: `lat`, `lon` and an optional `within_m`, all numbers.
+///
+/// Parsed by hand rather than by [`ApiQuery`] (serde_urlencoded through serde_path_to_error): this
+/// is the hot route, and the generic path allocated the name of every key it read. Same rules:
+/// `&`-separated `key=value` pairs, `+` and `%XX` decoded, unknown keys ignored, a key given twice
+/// refused, numbers as Rust's `f64` parser reads them (so `NaN` parses, and is refused by
+/// [`check_lat_lon`]).
+///
+/// ```
+/// use anyd::server::extract::PointQuery;
+/// let q = PointQuery::parse(Some("lat=25.76&lon=-80.19&x=1")).unwrap();
+/// assert_eq!((q.lat, q.lon, q.within_m), (25.76, -80.19, None));
+/// assert_eq!(PointQuery::parse(Some("lat=1&lon=%2D2&within_m=5e3")).unwrap().within_m, Some(5000.0));
+/// let e = PointQuery::parse(Some("lat=abc&lon=1")).unwrap_err();
+/// assert_eq!((e.status.as_u16(), e.title.as_str()), (400, "Invalid query parameters"));
+/// assert!(e.detail.contains("lat"), "{}", e.detail);
+/// assert!(PointQuery::parse(None).unwrap_err().detail.contains("missing field `lat`"));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointQuery {
+    pub lat: f64,
+    pub lon: f64,
+    pub within_m: Option<f64>,
+}
+
+impl PointQuery {
+    /// Reads the query string (without the `?`; `None` when the URL has none).
+    pub fn parse(query: Option<&str>) -> Result<Self, ApiError> {
+        let invalid = |detail: String| {
+            ApiError::bad_request(
+                "invalid-query",
+                "Invalid query parameters",
+                format!("Failed to deserialize query string: {detail}"),
+            )
+        };
+        let (mut lat, mut lon, mut within_m) = (None, None, None);
+        for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
+            let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
+            let key = form_decoded(key);
+            let slot = match &*key {
+                "lat" => &mut lat,
+                "lon" => &mut lon,
+                "within_m" => &mut within_m,
+                _ => continue,
+            };
+            if slot.is_some() {
+                return Err(invalid(format!("duplicate field `{key}`")));
+            }
+            let number = form_decoded(value)
+                .parse::<f64>()
+                .map_err(|e| invalid(format!("{key}: {e}")))?;
+            *slot = Some(number);
+        }
+        let lat = lat.ok_or_else(|| invalid("missing field `lat`".into()))?;
+        let lon = lon.ok_or_else(|| invalid("missing field `lon`".into()))?;
+        Ok(Self { lat, lon, within_m })
+    }
+}
+
+/// One `application/x-www-form-urlencoded` component decoded: `+` is a space, `%XX` a byte
+/// (invalid UTF-8 replaced, as the `form_urlencoded` crate does). Borrowed when there is nothing
+/// to decode, the common case.
+fn form_decoded(raw: &str) -> std::borrow::Cow<'_, str> {
+    if !raw.bytes().any(|b| b == b'+' || b == b'%') {
+        return std::borrow::Cow::Borrowed(raw);
+    }
+    let hex = |b: u8| (b as char).to_digit(16).map(|d| d as u8);
+    let bytes = raw.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        match bytes[i] {
+            b'+' => out.push(b' '),
+            b'%' => match (
+                bytes.get(i + 1).and_then(|&b| hex(b)),
+                bytes.get(i + 2).and_then(|&b| hex(b)),
+            ) {
+                (Some(hi), Some(lo)) => {
+                    out.push(hi << 4 | lo);
+                    i += 2;
+                }
+                // A `%` without two hex digits stays as it is.
+                _ => out.push(b'%'),
+            },
+            b => out.push(b),
+        }
+        i += 1;
+    }
+    std::borrow::Cow::Owned(String::from_utf8_lossy(&out).into_owned())
+}

@@ -1,7 +1,8 @@
 //! Prometheus counters and histograms, written as the text exposition format at `GET /metrics`.
 //!
 //! Lock-free on the request path: the set of routes is fixed when the router is built, so every
-//! series is an atomic in a map that is only read afterwards.
+//! series is an atomic in a table that is only read afterwards, and the request middleware names a
+//! route by its position in that table ([`Metrics::observe_route`]): no string lookup per request.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -102,7 +103,10 @@ impl RouteSeries {
 /// ```
 #[derive(Debug)]
 pub struct Metrics {
-    routes: BTreeMap<String, RouteSeries>,
+    /// In the order given to [`Metrics::new`]: a route's position is its index.
+    routes: Vec<(String, RouteSeries)>,
+    /// Route template → index into `routes`.
+    route_index: BTreeMap<String, usize>,
     /// Requests that matched no route.
     unmatched: RouteSeries,
     pub inference_batch_size: Histogram,
@@ -123,11 +127,18 @@ impl Metrics {
         I: IntoIterator<Item = S>,
         S: Into<String>,
     {
+        let routes: Vec<(String, RouteSeries)> = routes
+            .into_iter()
+            .map(|r| (r.into(), RouteSeries::new()))
+            .collect();
+        let route_index = routes
+            .iter()
+            .enumerate()
+            .map(|(i, (r, _))| (r.clone(), i))
+            .collect();
         Self {
-            routes: routes
-                .into_iter()
-                .map(|r| (r.into(), RouteSeries::new()))
-                .collect(),
+            routes,
+            route_index,
             unmatched: RouteSeries::new(),
             inference_batch_size: Histogram::new(BATCH_BUCKETS),
             inference_seconds: Histogram::new(LATENCY_BUCKETS),
@@ -143,7 +154,26 @@ impl Metrics {
 
     /// Counts one answered request of `route` (a template, or anything else for unmatched ones).
     pub fn observe_request(&self, route: &str, status: u16, elapsed: Duration) {
-        let series = self.routes.get(route).unwrap_or(&self.unmatched);
+        self.observe_route(self.route_index(route), status, elapsed);
+    }
+
+    /// The index of a route template, for [`Metrics::observe_route`]; `None` if it is not one.
+    ///
+    /// ```
+    /// let m = anyd::server::Metrics::new(["/healthz", "/v1/region"]);
+    /// assert_eq!(m.route_index("/v1/region"), Some(1));
+    /// assert_eq!(m.route_index("/nope"), None);
+    /// ```
+    pub fn route_index(&self, route: &str) -> Option<usize> {
+        self.route_index.get(route).copied()
+    }
+
+    /// As [`Metrics::observe_request`], with the route already resolved to its index (`None`:
+    /// unmatched). This is the request path's form.
+    pub fn observe_route(&self, route: Option<usize>, status: u16, elapsed: Duration) {
+        let series = route
+            .and_then(|i| self.routes.get(i))
+            .map_or(&self.unmatched, |(_, s)| s);
         match STATUSES.iter().position(|s| *s == status) {
             Some(i) => series.by_status[i].fetch_add(1, Relaxed),
             None => series.other_status.fetch_add(1, Relaxed),
@@ -154,7 +184,10 @@ impl Metrics {
     /// Counts region lookups (`points`) of which `misses` were outside every city.
     pub fn observe_lookups(&self, points: u64, misses: u64) {
         self.lookups.fetch_add(points, Relaxed);
-        self.lookup_misses.fetch_add(misses, Relaxed);
+        // Shared between the cores: skip the write that would add nothing.
+        if misses > 0 {
+            self.lookup_misses.fetch_add(misses, Relaxed);
+        }
     }
 
     /// The Prometheus text exposition.
@@ -162,10 +195,11 @@ impl Metrics {
         let mut out = String::with_capacity(16 * 1024);
         out.push_str("# HELP anyd_http_requests_total HTTP requests answered, by route template and status.\n");
         out.push_str("# TYPE anyd_http_requests_total counter\n");
+        // Sorted by template, as before the table was indexed: stable output for readers.
         let all = self
-            .routes
+            .route_index
             .iter()
-            .map(|(r, s)| (r.as_str(), s))
+            .map(|(r, &i)| (r.as_str(), &self.routes[i].1))
             .chain(std::iter::once(("unmatched", &self.unmatched)));
         for (route, series) in all.clone() {
             for (status, n) in STATUSES.iter().zip(&series.by_status) {

@@ -12,7 +12,71 @@ pub const PROBLEM_JSON: &str = "application/problem+json";
 
 tokio::task_local! {
     /// The id of the request being answered, so that problems can name it as `instance`.
-    pub(crate) static REQUEST_ID: String;
+    pub(crate) static REQUEST_ID: RequestId;
+}
+
+/// A request id held inline: set for every request, so it must cost no allocation.
+#[derive(Clone, Copy)]
+pub(crate) struct RequestId {
+    len: u8,
+    bytes: [u8; RequestId::MAX_LEN],
+}
+
+impl RequestId {
+    /// The longest id accepted from a client.
+    pub(crate) const MAX_LEN: usize = 64;
+
+    /// The id when `given` is a plain id (1 to 64 of `[A-Za-z0-9-_.:]`), else `None`.
+    pub(crate) fn plain(given: &[u8]) -> Option<Self> {
+        let plain = |c: &u8| c.is_ascii_alphanumeric() || b"-_.:".contains(c);
+        if given.is_empty() || given.len() > Self::MAX_LEN || !given.iter().all(plain) {
+            return None;
+        }
+        let mut id = Self {
+            len: given.len() as u8,
+            bytes: [0; Self::MAX_LEN],
+        };
+        id.bytes[..given.len()].copy_from_slice(given);
+        Some(id)
+    }
+
+    /// `{prefix:08x}-{n:x}`: a per-process prefix and a counter, in lowercase hex.
+    pub(crate) fn fresh(prefix: u32, n: u64) -> Self {
+        let mut id = Self {
+            len: 0,
+            bytes: [0; Self::MAX_LEN],
+        };
+        id.push_hex(u64::from(prefix), 8);
+        id.bytes[id.len as usize] = b'-';
+        id.len += 1;
+        id.push_hex(n, 1);
+        id
+    }
+
+    /// Appends `value` in lowercase hex, zero-padded to `min_digits` (at most 16 + 1 + 16 bytes
+    /// in all, well within `MAX_LEN`).
+    fn push_hex(&mut self, value: u64, min_digits: u32) {
+        let digits = (64 - value.leading_zeros()).div_ceil(4).max(min_digits);
+        for d in (0..digits).rev() {
+            self.bytes[self.len as usize] = b"0123456789abcdef"[(value >> (4 * d)) as usize & 0xf];
+            self.len += 1;
+        }
+    }
+
+    pub(crate) fn as_bytes(&self) -> &[u8] {
+        &self.bytes[..self.len as usize]
+    }
+
+    pub(crate) fn as_str(&self) -> &str {
+        // Only ever built from ASCII (checked in `plain`, hex digits in `fresh`).
+        std::str::from_utf8(self.as_bytes()).unwrap_or("")
+    }
+}
+
+impl std::fmt::Display for RequestId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// An error answer: HTTP status, a stable `type` slug, a title naming what was wrong, and detail.
@@ -143,7 +207,7 @@ impl std::error::Error for ApiError {}
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let instance = REQUEST_ID
-            .try_with(|id| format!("urn:anyd:request:{id}"))
+            .try_with(|id| format!("urn:anyd:request:{}", id.as_str()))
             .ok();
         let body = Problem {
             kind: self.problem_type(),

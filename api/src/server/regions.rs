@@ -3,14 +3,15 @@
 use std::sync::Arc;
 
 use anyd_regions::lookup::RegionHit;
-use axum::extract::State;
-use axum::http::header;
+use axum::body::Body;
+use axum::extract::{Request, State};
+use axum::http::{header, HeaderValue};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-use super::extract::{check_lat_lon, ApiJson, ApiPath, ApiQuery};
+use super::extract::{check_lat_lon, ApiJson, ApiPath, ApiQuery, PointQuery};
 use super::problem::ApiError;
 use super::state::{AppState, MapState};
 
@@ -74,22 +75,24 @@ fn look(map: &MapState, lat: f64, lon: f64, within_m: Option<f64>) -> Option<Reg
     }
 }
 
-#[derive(Debug, Deserialize)]
-pub struct PointQuery {
-    lat: f64,
-    lon: f64,
-    within_m: Option<f64>,
-}
-
 /// `GET /v1/region?lat=&lon=[&within_m=]`
+///
+/// The hot route, so it avoids per-request work that the others allow themselves: the query is
+/// parsed by hand ([`PointQuery::parse`]), the map is borrowed rather than reference-counted, and
+/// the answer is written from JSON prepared when the map was loaded ([`MapState::new`]), with only
+/// the numbers formatted per request.
 pub async fn region(
     State(state): State<Arc<AppState>>,
-    ApiQuery(q): ApiQuery<PointQuery>,
+    request: Request,
 ) -> Result<Response, ApiError> {
+    let q = PointQuery::parse(request.uri().query())?;
     check_lat_lon(q.lat, q.lon, "")?;
     let within = check_within(q.within_m)?;
-    let map = current_map(&state)?;
-    let hit = look(&map, q.lat, q.lon, within);
+    let loaded = state.current();
+    let map = loaded.map.as_ref().map_err(|cause| {
+        ApiError::unavailable("map-not-loaded", "No region map is loaded", cause.clone())
+    })?;
+    let hit = look(map, q.lat, q.lon, within);
     state.metrics.observe_lookups(1, u64::from(hit.is_none()));
     let Some(hit) = hit else {
         let detail = match within {
@@ -112,32 +115,75 @@ pub async fn region(
             detail,
         ));
     };
-    // Borrowed fields and no intermediate `Value`: this is the hot route.
-    #[derive(Serialize)]
-    struct PointAnswer<'a> {
-        lat: f64,
-        lon: f64,
-        city: &'a str,
-        city_name: &'a str,
-        region: &'a str,
-        region_index: usize,
-        distance_m: f64,
-        fallback: bool,
-        map_version: &'a str,
+    let body = point_answer_json(map, q.lat, q.lon, &hit);
+    let mut response = Response::new(Body::from(body));
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
+    Ok(response)
+}
+
+/// The body of a `GET /v1/region` answer:
+/// `{"lat","lon","city","city_name","region","region_index","distance_m","fallback","map_version"}`,
+/// byte for byte what serde_json writes for [`PointAnswer`] (a test checks that).
+pub fn point_answer_json(map: &MapState, lat: f64, lon: f64, hit: &RegionHit) -> Vec<u8> {
+    // Centimetres are far below GPS error; fewer digits keep answers short and stable.
+    let distance_m = (hit.distance_m * 100.0).round() / 100.0;
+    let Some(region) = map.region_json(hit.city, hit.region) else {
+        // A hit the prepared parts do not cover (none in a valid map): the plain way.
+        return serde_json::to_vec(&PointAnswer::new(map, lat, lon, hit)).unwrap_or_default();
+    };
+    let tail = map.map_version_json();
+    let mut out = Vec::with_capacity(64 + region.len() + tail.len());
+    let number = |out: &mut Vec<u8>, x: f64| {
+        // Finite here (checked coordinates, a distance); serde_json writes no error for an f64.
+        let _ = serde_json::to_writer(&mut *out, &x);
+    };
+    out.extend_from_slice(b"{\"lat\":");
+    number(&mut out, lat);
+    out.extend_from_slice(b",\"lon\":");
+    number(&mut out, lon);
+    out.extend_from_slice(region.as_bytes());
+    number(&mut out, distance_m);
+    out.extend_from_slice(if hit.fallback {
+        b",\"fallback\":true"
+    } else {
+        b",\"fallback\":false"
+    });
+    out.extend_from_slice(tail.as_bytes());
+    out
+}
+
+/// A `GET /v1/region` answer, as a struct: the reference for [`point_answer_json`].
+#[derive(Debug, Serialize)]
+pub struct PointAnswer<'a> {
+    pub lat: f64,
+    pub lon: f64,
+    pub city: &'a str,
+    pub city_name: &'a str,
+    pub region: &'a str,
+    pub region_index: usize,
+    pub distance_m: f64,
+    pub fallback: bool,
+    pub map_version: &'a str,
+}
+
+impl<'a> PointAnswer<'a> {
+    pub fn new(map: &'a MapState, lat: f64, lon: f64, hit: &RegionHit) -> Self {
+        let m = map.map();
+        Self {
+            lat,
+            lon,
+            city: map.index.city_code(hit),
+            city_name: &m.cities[hit.city].name,
+            region: map.index.region_id(hit),
+            region_index: hit.region,
+            distance_m: (hit.distance_m * 100.0).round() / 100.0,
+            fallback: hit.fallback,
+            map_version: &m.content_hash,
+        }
     }
-    let m = map.map();
-    Ok(Json(PointAnswer {
-        lat: q.lat,
-        lon: q.lon,
-        city: map.index.city_code(&hit),
-        city_name: &m.cities[hit.city].name,
-        region: map.index.region_id(&hit),
-        region_index: hit.region,
-        distance_m: (hit.distance_m * 100.0).round() / 100.0,
-        fallback: hit.fallback,
-        map_version: &m.content_hash,
-    })
-    .into_response())
 }
 
 #[derive(Debug, Deserialize)]
@@ -366,4 +412,45 @@ pub async fn city_geojson(
     .map_err(|e| ApiError::internal(format!("exporting {code}: {e}")))?;
     let body = serde_json::to_vec(&geojson).map_err(|e| ApiError::internal(e.to_string()))?;
     Ok(([(header::CONTENT_TYPE, "application/geo+json")], body).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The prepared answer is the serde answer, byte for byte, for every region of the embedded
+    /// map, with and without fallback, for awkward numbers.
+    #[test]
+    fn prepared_point_answers_match_serde() {
+        let dir = anyd_regions::default_data_dir();
+        let map = anyd_regions::map::RegionMap::load(&dir.join("regions.json")).unwrap();
+        let state = MapState::new(anyd_regions::lookup::RegionIndex::new(&map));
+        let mut checked = 0;
+        for (c, city) in map.cities.iter().enumerate() {
+            for region in &city.regions {
+                let r = map.region_index(&region.id).unwrap();
+                for (lat, lon, d, fallback) in [
+                    (25.7617, -80.1918, 1413.8449, false),
+                    (-0.0, 1e-7, 0.0, true),
+                    (89.999999999, -179.5, 123456789.125, false),
+                ] {
+                    let hit = RegionHit {
+                        city: c,
+                        region: r,
+                        distance_m: d,
+                        fallback,
+                    };
+                    let prepared = point_answer_json(&state, lat, lon, &hit);
+                    let reference =
+                        serde_json::to_vec(&PointAnswer::new(&state, lat, lon, &hit)).unwrap();
+                    assert_eq!(
+                        String::from_utf8(prepared).unwrap(),
+                        String::from_utf8(reference).unwrap()
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked >= 3 * map.vocabulary.len(), "{checked}");
+    }
 }

@@ -18,11 +18,80 @@ use super::models::Models;
 #[derive(Debug)]
 pub struct MapState {
     pub index: RegionIndex,
+    /// Per region index: the parts of a `GET /v1/region` answer that only depend on the region,
+    /// already JSON (see [`RegionJson`]).
+    region_json: Vec<Option<RegionJson>>,
+    /// `,"map_version":"…"}`: the answer's end.
+    map_version_json: Box<str>,
+}
+
+/// The JSON of one region's fixed fields, written once per map instead of once per request:
+/// `,"city":"…","city_name":"…","region":"…","region_index":N,"distance_m":`.
+#[derive(Debug)]
+pub struct RegionJson {
+    /// Index into `RegionMap::cities` of the city this region belongs to.
+    pub city: usize,
+    pub json: Box<str>,
 }
 
 impl MapState {
+    /// Indexes `map` and writes the fixed JSON parts of its point answers.
+    ///
+    /// ```
+    /// let dir = anyd_regions::default_data_dir();
+    /// let map = anyd_regions::map::RegionMap::load(&dir.join("regions.json")).unwrap();
+    /// let state = anyd::server::state::MapState::new(anyd_regions::lookup::RegionIndex::new(&map));
+    /// let hit = state.index.lookup(25.7617, -80.1918).unwrap();
+    /// let part = state.region_json(hit.city, hit.region).unwrap();
+    /// assert!(part.starts_with(",\"city\":\"MIA\",\"city_name\":\"Miami\""), "{part}");
+    /// ```
+    pub fn new(index: RegionIndex) -> Self {
+        let map = index.map();
+        let mut region_json: Vec<Option<RegionJson>> =
+            (0..map.vocabulary.len()).map(|_| None).collect();
+        let quoted = |s: &str| serde_json::to_string(s).unwrap_or_else(|_| "\"\"".into());
+        for (c, city) in map.cities.iter().enumerate() {
+            for region in &city.regions {
+                let Some(i) = map.region_index(&region.id) else {
+                    continue;
+                };
+                let json = format!(
+                    ",\"city\":{},\"city_name\":{},\"region\":{},\"region_index\":{i},\"distance_m\":",
+                    quoted(&city.code),
+                    quoted(&city.name),
+                    quoted(&map.vocabulary[i]),
+                );
+                if let Some(slot) = region_json.get_mut(i) {
+                    *slot = Some(RegionJson {
+                        city: c,
+                        json: json.into(),
+                    });
+                }
+            }
+        }
+        let map_version_json = format!(",\"map_version\":{}}}", quoted(&map.content_hash)).into();
+        Self {
+            index,
+            region_json,
+            map_version_json,
+        }
+    }
+
     pub fn map(&self) -> &RegionMap {
         self.index.map()
+    }
+
+    /// The fixed JSON of region `region` (a vocabulary index) of city `city`, if it is one.
+    pub fn region_json(&self, city: usize, region: usize) -> Option<&str> {
+        match self.region_json.get(region) {
+            Some(Some(part)) if part.city == city => Some(&part.json),
+            _ => None,
+        }
+    }
+
+    /// `,"map_version":"…"}`.
+    pub fn map_version_json(&self) -> &str {
+        &self.map_version_json
     }
 }
 
@@ -61,9 +130,7 @@ pub struct AppState {
 /// Loads the map of `config`, naming the file in the error.
 pub fn load_map(config: &ServeConfig) -> Result<Arc<MapState>, String> {
     let map = RegionMap::load(&config.map).map_err(|e| e.to_string())?;
-    Ok(Arc::new(MapState {
-        index: RegionIndex::new(&map),
-    }))
+    Ok(Arc::new(MapState::new(RegionIndex::new(&map))))
 }
 
 impl AppState {
@@ -109,6 +176,13 @@ impl AppState {
     /// The current generation.
     pub fn loaded(&self) -> Arc<Loaded> {
         self.loaded.load_full()
+    }
+
+    /// The current generation, borrowed: cheaper than [`AppState::loaded`] (no reference count
+    /// touched, which two cores serving the hot route would fight over), for a handler that uses
+    /// it without awaiting.
+    pub fn current(&self) -> arc_swap::Guard<Arc<Loaded>> {
+        self.loaded.load()
     }
 
     /// Loads the configured map and models again and swaps them in, all or nothing. A map that
