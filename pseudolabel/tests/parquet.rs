@@ -270,3 +270,81 @@ fn pyarrow_reads_the_same_rows_and_types() {
         report.summary.region_map_hash
     );
 }
+
+/// Peak resident memory of this process so far (Linux), MiB.
+fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+/// A million labels (≈ 450 MB of JSONL) stream through in 16 row groups with bounded memory. Run it
+/// alone, so the peak is this test's: `cargo test -p anyd-pseudolabel --test parquet -- --ignored`.
+#[test]
+#[ignore = "writes ≈ 0.5 GB of temporary files; run explicitly"]
+fn a_million_labels_stream_through_row_groups_in_bounded_memory() {
+    use anyd_pseudolabel::write::parquet::{jsonl_to_parquet, ROW_GROUP_ROWS};
+    use anyd_pseudolabel::write::{AtomicFile, LabelRecord};
+    const ROWS: usize = 1_000_000;
+    let dir = tempfile::tempdir().unwrap();
+    let jsonl_path = dir.path().join("labels.jsonl");
+    let mut out = AtomicFile::create(&jsonl_path).unwrap();
+    let models: Vec<String> = (0..3).map(|m| format!("sha256:{:064x}", m + 1)).collect();
+    for seq in 0..ROWS {
+        let f = (seq % 9973) as f32 * 1e-3;
+        out.line(&LabelRecord {
+            seq: seq / 3,
+            id: format!("MIA-{:07}", seq / 3),
+            source: format!("MIA/MIA-{:07}.jpg", seq / 3),
+            city: "MIA".into(),
+            region: "MIA-2".into(),
+            region_index: 2,
+            region_source: "gps".into(),
+            command: ["left", "forward", "right"][seq % 3].into(),
+            recorded_command: None,
+            speed: 8.0 + f,
+            speed_imputed: false,
+            timestamp: Some(1.7e9 + seq as f64 * 0.5),
+            waypoints: std::array::from_fn(|i| [f * i as f32, 3.0 * (i + 1) as f32 + f]),
+            variance: std::array::from_fn(|i| f * 1e-2 * (i + 1) as f32),
+            score: f * 3e-2,
+            max_variance: f * 5e-2,
+            models: models.clone(),
+        })
+        .unwrap();
+    }
+    out.finish().unwrap();
+    let before = peak_rss_mib().unwrap_or(0.0);
+    let started = std::time::Instant::now();
+    let parquet_path = dir.path().join("labels.parquet");
+    let rows = jsonl_to_parquet(&jsonl_path, &parquet_path, &Default::default()).unwrap();
+    let seconds = started.elapsed().as_secs_f64();
+    let peak = peak_rss_mib().unwrap_or(0.0);
+    assert_eq!(rows, ROWS);
+    let reader = SerializedFileReader::new(std::fs::File::open(&parquet_path).unwrap()).unwrap();
+    assert_eq!(reader.metadata().file_metadata().num_rows() as usize, ROWS);
+    assert_eq!(reader.num_row_groups(), ROWS.div_ceil(ROW_GROUP_ROWS));
+    // The last row is the last record.
+    let last = reader.get_row_group(reader.num_row_groups() - 1).unwrap();
+    let last_row = last.get_row_iter(None).unwrap().last().unwrap().unwrap();
+    assert_eq!(
+        parquet::record::RowAccessor::get_string(&last_row, 1).unwrap(),
+        &format!("MIA-{:07}", (ROWS - 1) / 3)
+    );
+    let (jsonl_mb, parquet_mb) = (
+        std::fs::metadata(&jsonl_path).unwrap().len() as f64 / 1e6,
+        std::fs::metadata(&parquet_path).unwrap().len() as f64 / 1e6,
+    );
+    println!(
+        "{ROWS} labels: {jsonl_mb:.0} MB JSONL -> {parquet_mb:.1} MB Parquet in {seconds:.1} s \
+         ({:.0} rows/s); peak RSS {before:.0} MiB before, {peak:.0} MiB after",
+        ROWS as f64 / seconds
+    );
+    // One row group of strings and floats is ~tens of MiB; the whole file would be ~1 GiB.
+    assert!(
+        peak - before < 256.0,
+        "peak RSS grew by {:.0} MiB",
+        peak - before
+    );
+}
