@@ -106,6 +106,9 @@ async fn every_documented_operation_answers_as_documented() {
     cfg.admin_token = Some("doc-token".into());
     cfg.max_lookup_batch = 10;
     cfg.max_frames_per_request = 4;
+    // Not the default ONNX Runtime threading: the waypoint answers below show the ensemble
+    // loads and runs with it.
+    cfg.ort_intra_threads = 2;
     let server = start(cfg).await;
     let base = format!("http://{}", server.addr);
     let doc = get(&format!("{base}/openapi.json")).await;
@@ -196,5 +199,52 @@ async fn without_an_admin_token_the_admin_route_is_neither_served_nor_documented
     )
     .await;
     assert_problem(&a, 404);
+    server.shutdown().await.unwrap();
+}
+
+/// The one answer that is not a problem document: a request hyper cannot parse (here a bare
+/// `GARBAGE` request line) never reaches axum, so hyper itself writes `400 Bad Request` with an
+/// empty body and closes the connection (hyper 1 has no hook for that answer; see README, API
+/// limits). What matters is that nothing else breaks: the server keeps serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_malformed_request_line_gets_hypers_bare_400_and_the_server_keeps_serving() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(config(example_map(dir.path()), dir.path().join("none"))).await;
+    for garbage in [
+        &b"GARBAGE\r\n\r\n"[..],
+        b"GET /v1/region HTTP/9.9\r\n\r\n",
+        b"\x00\x01\x02\xff\r\n\r\n",
+    ] {
+        let mut tcp = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+        tcp.write_all(garbage).await.unwrap();
+        let mut answer = Vec::new();
+        // hyper closes the connection after its answer, so reading to the end terminates.
+        tokio::time::timeout(
+            std::time::Duration::from_secs(10),
+            tcp.read_to_end(&mut answer),
+        )
+        .await
+        .expect("the server closes the connection")
+        .unwrap();
+        let text = String::from_utf8_lossy(&answer);
+        assert!(
+            text.starts_with("HTTP/1.1 400 Bad Request\r\n"),
+            "{garbage:?} → {text:?}"
+        );
+        let (head, body) = text.split_once("\r\n\r\n").expect("a complete head");
+        assert!(body.is_empty(), "hyper's answer has no body: {text:?}");
+        assert!(
+            !head.to_ascii_lowercase().contains("content-type"),
+            "{text:?}"
+        );
+    }
+    // Still serving, with problem documents for everything axum sees.
+    let a = get(&format!("http://{}/v1/region?lat=95&lon=0", server.addr)).await;
+    assert_problem(&a, 400);
+    assert_eq!(
+        get(&format!("http://{}/healthz", server.addr)).await.status,
+        200
+    );
     server.shutdown().await.unwrap();
 }

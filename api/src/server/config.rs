@@ -43,6 +43,10 @@ pub struct ServeConfig {
     pub max_wait_ms: u64,
     /// Frames waiting for inference before new ones are refused with 503.
     pub queue: usize,
+    /// ONNX Runtime intra-op threads per ensemble member; 0 lets ONNX Runtime choose (one per
+    /// core). One keeps the members from competing with the request and image-decoding threads
+    /// on a small machine.
+    pub ort_intra_threads: usize,
     /// Longest time one request may take, seconds.
     pub request_timeout_s: f64,
     /// Largest request body, bytes.
@@ -77,6 +81,7 @@ impl Default for ServeConfig {
             max_batch: 32,
             max_wait_ms: 2,
             queue: 1024,
+            ort_intra_threads: 1,
             request_timeout_s: 30.0,
             max_body_bytes: 32 << 20,
             max_image_bytes: 8 << 20,
@@ -109,6 +114,21 @@ pub enum ConfigError {
 }
 
 impl ServeConfig {
+    /// The ONNX Runtime session settings of the ensemble, from the `ort_*` fields.
+    ///
+    /// ```
+    /// let config = anyd::server::ServeConfig::from_toml_str("ort_intra_threads = 0").unwrap();
+    /// assert_eq!(config.ensemble_options().intra_threads, None); // ONNX Runtime's choice
+    /// ```
+    // The update keeps the pseudo-labeller's defaults for any setting this config does not name.
+    #[allow(clippy::needless_update)]
+    pub fn ensemble_options(&self) -> anyd_pseudolabel::LoadOptions {
+        anyd_pseudolabel::LoadOptions {
+            intra_threads: (self.ort_intra_threads > 0).then_some(self.ort_intra_threads),
+            ..anyd_pseudolabel::LoadOptions::default()
+        }
+    }
+
     /// Parses a TOML document; absent fields keep their defaults, unknown ones are an error.
     pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
         let config: Self = toml::from_str(text).map_err(|e| ConfigError::Parse {
@@ -207,6 +227,9 @@ pub struct ConfigArgs {
     /// Frames queued for inference before new requests get 503 [default: 1024].
     #[arg(long, env = "ANYD_QUEUE", value_name = "N")]
     pub queue: Option<usize>,
+    /// ONNX Runtime intra-op threads per ensemble member; 0: ONNX Runtime's choice, one per core [default: 1].
+    #[arg(long, env = "ANYD_ORT_INTRA_THREADS", value_name = "N")]
+    pub ort_intra_threads: Option<usize>,
     /// Longest time one request may take, seconds (then 503) [default: 30].
     #[arg(long, env = "ANYD_REQUEST_TIMEOUT_S", value_name = "SECONDS")]
     pub request_timeout_s: Option<f64>,
@@ -276,6 +299,7 @@ impl ConfigArgs {
             max_batch,
             max_wait_ms,
             queue,
+            ort_intra_threads,
             request_timeout_s,
             max_body_bytes,
             max_image_bytes,
@@ -332,6 +356,40 @@ mod tests {
         assert_eq!(c.max_wait_ms, 9, "environment");
         assert_eq!(c.queue, 99, "file");
         assert_eq!(c.max_image_bytes, 8 << 20, "default");
+
+        // The ONNX Runtime settings from each source in turn (parsing happens in `parse_from`,
+        // so each variable is set only around it).
+        assert_eq!(c.ort_intra_threads, 1, "default");
+        assert_eq!(c.ensemble_options().intra_threads, Some(1));
+        std::fs::write(&file, "ort_intra_threads = 3\n").unwrap();
+        let from_file = Cli::parse_from(["anyd", "--config", file.to_str().unwrap()]);
+        assert_eq!(
+            from_file.config.resolve().unwrap().ort_intra_threads,
+            3,
+            "file"
+        );
+        std::env::set_var("ANYD_ORT_INTRA_THREADS", "2");
+        let from_env = Cli::parse_from(["anyd", "--config", file.to_str().unwrap()]);
+        let from_flag = Cli::parse_from([
+            "anyd",
+            "--config",
+            file.to_str().unwrap(),
+            "--ort-intra-threads",
+            "0",
+        ]);
+        std::env::remove_var("ANYD_ORT_INTRA_THREADS");
+        assert_eq!(
+            from_env.config.resolve().unwrap().ort_intra_threads,
+            2,
+            "environment"
+        );
+        let c = from_flag.config.resolve().unwrap();
+        assert_eq!(c.ort_intra_threads, 0, "flag");
+        assert_eq!(
+            c.ensemble_options().intra_threads,
+            None,
+            "0: ONNX Runtime's choice"
+        );
     }
 
     #[test]

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyd_pseudolabel::{Ensemble, LoadOptions};
+use anyd_pseudolabel::Ensemble;
 use anyd_regions::map::RegionMap;
 use image::DynamicImage;
 use serde::Serialize;
@@ -78,8 +78,8 @@ impl Models {
             }
         }
         anyd_pseudolabel::runtime::init().map_err(|e| e.to_string())?;
-        let ensemble =
-            Ensemble::open(&config.models, &LoadOptions::default()).map_err(|e| e.to_string())?;
+        let ensemble = Ensemble::open(&config.models, &config.ensemble_options())
+            .map_err(|e| e.to_string())?;
         ensemble.check_vocabulary(map).map_err(|e| e.to_string())?;
         let spec = ensemble.spec();
         let info = ModelsInfo {

@@ -24,6 +24,15 @@ fn num_param(name: &str, description: &str, required: bool, min: f64, max: f64) 
     })
 }
 
+/// A real 16×12 PNG (sky over grass), base64: the documented examples must be requests that
+/// succeed, so that schema-driven testers (`api/tests/schemathesis.rs`) reach the 200 answers
+/// and check them against their schemas.
+const EXAMPLE_PNG_BASE64: &str = "iVBORw0KGgoAAAANSUhEUgAAABAAAAAMCAIAAADkharWAAAAHklEQVR42mOsWHCHgRTAxEAiGA4aWB7dSBgNJUIAAP7QBCjtktKLAAAAAElFTkSuQmCC";
+
+/// A point in Miami (a city of the embedded default map and of the test fixture map).
+const EXAMPLE_LAT: f64 = 25.76;
+const EXAMPLE_LON: f64 = -80.19;
+
 /// The document for a configuration (limits and the admin route depend on it).
 ///
 /// ```
@@ -41,15 +50,41 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         0.0,
         20_037_508.0,
     );
+    let mut lat = num_param("lat", "Latitude, degrees.", true, -90.0, 90.0);
+    lat["example"] = json!(EXAMPLE_LAT);
+    let mut lon = num_param("lon", "Longitude, degrees.", true, -180.0, 180.0);
+    lon["example"] = json!(EXAMPLE_LON);
     let frame_props = json!({
-        "image": { "type": "string", "contentEncoding": "base64", "description": format!("JPEG or PNG bytes, base64; at most {} bytes decoded.", config.max_image_bytes) },
+        "image": { "type": "string", "minLength": 1, "contentEncoding": "base64", "description": format!("JPEG or PNG bytes, base64 (a data: URL prefix is accepted); at most {} bytes decoded.", config.max_image_bytes) },
         "speed": { "type": "number", "minimum": 0, "maximum": 100, "description": "Ego speed, m/s." },
-        "command": { "type": "string", "enum": ["left", "forward", "right"] },
-        "lat": { "type": "number", "minimum": -90, "maximum": 90 },
-        "lon": { "type": "number", "minimum": -180, "maximum": 180 },
-        "within_m": { "type": "number", "minimum": 0 },
-        "region": { "type": "string", "description": "Region id (e.g. MIA-1) instead of lat/lon." }
+        // The optional fields take null for "not given", as serde's `Option` reads them.
+        "command": { "type": ["string", "null"], "enum": ["left", "forward", "right", null] },
+        "lat": { "type": ["number", "null"], "minimum": -90, "maximum": 90 },
+        "lon": { "type": ["number", "null"], "minimum": -180, "maximum": 180 },
+        "within_m": { "type": ["number", "null"], "minimum": 0 },
+        "region": { "type": ["string", "null"], "description": "Region id (e.g. MIA-1) instead of lat/lon." }
     });
+    // The handlers refuse unknown fields (a typo must not silently drop a setting).
+    let frame = json!({ "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": frame_props });
+    let example_frame = json!({ "image": EXAMPLE_PNG_BASE64, "speed": 5.0, "command": "forward", "lat": EXAMPLE_LAT, "lon": EXAMPLE_LON });
+    // Its own `json!`: one literal for every path would pass the macro's recursion limit.
+    let lookup_body = json!({ "required": true, "content": { "application/json": {
+        "schema": { "oneOf": [
+            { "type": "array", "maxItems": config.max_lookup_batch, "items": { "type": "object", "required": ["lat", "lon"], "properties": {
+                "lat": {"type": "number", "minimum": -90, "maximum": 90}, "lon": {"type": "number", "minimum": -180, "maximum": 180} } } },
+            { "type": "object", "description": "GeoJSON FeatureCollection of Point features (coordinates [lon, lat]).", "required": ["type", "features"],
+              "properties": { "type": {"const": "FeatureCollection"}, "features": {"type": "array", "maxItems": config.max_lookup_batch, "items": {
+                  "type": "object", "required": ["geometry"], "properties": { "geometry": { "type": "object", "required": ["type", "coordinates"], "properties": {
+                      "type": {"const": "Point"},
+                      "coordinates": {"type": "array", "minItems": 2, "prefixItems": [
+                          {"type": "number", "minimum": -180, "maximum": 180}, {"type": "number", "minimum": -90, "maximum": 90}]} } } } } } } }
+        ] },
+        "examples": {
+            "points": { "value": [{"lat": EXAMPLE_LAT, "lon": EXAMPLE_LON}, {"lat": 0.0, "lon": 0.0}] },
+            "geojson": { "value": {"type": "FeatureCollection", "features": [
+                {"type": "Feature", "properties": {}, "geometry": {"type": "Point", "coordinates": [EXAMPLE_LON, EXAMPLE_LAT]}}]} }
+        }
+    } } });
     let mut paths = json!({
         "/healthz": { "get": {
             "summary": "Liveness", "operationId": "healthz",
@@ -76,7 +111,7 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         }},
         "/assets/{file}": { "get": {
             "summary": "Map page assets", "operationId": "asset",
-            "parameters": [{ "name": "file", "in": "path", "required": true, "schema": { "type": "string", "enum": ["app.js", "style.css", "leaflet.js", "leaflet.css", "config.json"] } }],
+            "parameters": [{ "name": "file", "in": "path", "required": true, "example": "app.js", "schema": { "type": "string", "enum": ["app.js", "style.css", "leaflet.js", "leaflet.css", "config.json"] } }],
             "responses": {
                 "200": { "description": "The asset.", "content": { "text/javascript": {"schema": {"type": "string"}}, "text/css": {"schema": {"type": "string"}}, "application/json": {"schema": {"type": "object"}} } },
                 "404": problem("No such asset.")
@@ -84,11 +119,7 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         }},
         "/v1/region": { "get": {
             "summary": "Region of a point", "operationId": "region",
-            "parameters": [
-                num_param("lat", "Latitude, degrees.", true, -90.0, 90.0),
-                num_param("lon", "Longitude, degrees.", true, -180.0, 180.0),
-                within
-            ],
+            "parameters": [lat, lon, within],
             "responses": {
                 "200": ok_json("The point's region.", json!({"$ref": "#/components/schemas/RegionOfPoint"})),
                 "400": problem("lat/lon missing, not numbers, NaN or out of range; within_m invalid."),
@@ -106,12 +137,7 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         "/v1/regions/lookup": { "post": {
             "summary": "Region of many points, answers in input order", "operationId": "lookupBatch",
             "parameters": [ num_param("within_m", "As for /v1/region.", false, 0.0, 20_037_508.0) ],
-            "requestBody": { "required": true, "content": { "application/json": { "schema": { "oneOf": [
-                { "type": "array", "maxItems": config.max_lookup_batch, "items": { "type": "object", "required": ["lat", "lon"], "properties": {
-                    "lat": {"type": "number", "minimum": -90, "maximum": 90}, "lon": {"type": "number", "minimum": -180, "maximum": 180} } } },
-                { "type": "object", "description": "GeoJSON FeatureCollection of Point features (coordinates [lon, lat]).", "required": ["type", "features"],
-                  "properties": { "type": {"const": "FeatureCollection"}, "features": {"type": "array", "maxItems": config.max_lookup_batch} } }
-            ] } } } },
+            "requestBody": lookup_body,
             "responses": {
                 "200": ok_json("One result per point; null outside every city.", json!({"type": "object", "required": ["map_version", "count", "results"], "properties": {
                     "map_version": {"type": "string"}, "count": {"type": "integer"},
@@ -125,7 +151,7 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         }},
         "/v1/regions/{city}.geojson": { "get": {
             "summary": "A city's region cells and centroids, GeoJSON (RFC 7946)", "operationId": "cityGeojson",
-            "parameters": [{ "name": "city", "in": "path", "required": true, "description": "City code, e.g. MIA.", "schema": { "type": "string" } }],
+            "parameters": [{ "name": "city", "in": "path", "required": true, "description": "City code, e.g. MIA.", "example": "MIA", "schema": { "type": "string" } }],
             "responses": {
                 "200": { "description": "FeatureCollection: one Polygon per region cell and one Point per centroid; properties region, region_index, city.", "content": { "application/geo+json": { "schema": { "type": "object" } } } },
                 "404": problem("Unknown city code."),
@@ -135,11 +161,12 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         "/v1/waypoints": { "post": {
             "summary": "Predict waypoints for one frame", "operationId": "waypoints",
             "requestBody": { "required": true, "content": {
-                "application/json": { "schema": { "type": "object", "required": ["image", "speed"], "properties": frame_props } },
-                "multipart/form-data": { "schema": { "type": "object", "required": ["image", "speed"], "properties": {
-                    "image": {"type": "string", "contentMediaType": "application/octet-stream"},
-                    "speed": {"type": "number"}, "command": {"type": "string"}, "lat": {"type": "number"}, "lon": {"type": "number"},
-                    "within_m": {"type": "number"}, "region": {"type": "string"} } } }
+                "application/json": { "schema": frame, "example": example_frame },
+                "multipart/form-data": { "schema": { "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": {
+                    "image": {"type": "string", "minLength": 1, "contentMediaType": "application/octet-stream", "description": "The JPEG or PNG file."},
+                    "speed": {"type": "number", "minimum": 0, "maximum": 100}, "command": {"type": "string", "enum": ["left", "forward", "right"]},
+                    "lat": {"type": "number", "minimum": -90, "maximum": 90}, "lon": {"type": "number", "minimum": -180, "maximum": 180},
+                    "within_m": {"type": "number", "minimum": 0}, "region": {"type": "string", "maxLength": 256} } } }
             } },
             "responses": {
                 "200": ok_json("Ensemble statistics per command branch.", json!({"$ref": "#/components/schemas/Prediction"})),
@@ -153,8 +180,11 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         }},
         "/v1/waypoints/batch": { "post": {
             "summary": "Predict waypoints for several frames, answers in order", "operationId": "waypointsBatch",
-            "requestBody": { "required": true, "content": { "application/json": { "schema": { "type": "object", "required": ["frames"], "properties": {
-                "frames": { "type": "array", "minItems": 1, "maxItems": config.max_frames_per_request, "items": { "type": "object", "required": ["image", "speed"], "properties": frame_props } } } } } } },
+            "requestBody": { "required": true, "content": { "application/json": {
+                "schema": { "type": "object", "required": ["frames"], "additionalProperties": false, "properties": {
+                    "frames": { "type": "array", "minItems": 1, "maxItems": config.max_frames_per_request, "items": frame } } },
+                "example": { "frames": [example_frame, { "image": EXAMPLE_PNG_BASE64, "speed": 0.0, "region": "MIA-1" }] }
+            } } },
             "responses": {
                 "200": ok_json("One result per frame.", json!({"type": "object", "required": ["results", "models", "map_version", "filter_max_variance"], "properties": {
                     "results": {"type": "array", "items": {"$ref": "#/components/schemas/FrameResult"}},

@@ -124,3 +124,91 @@ pub fn fixture_map(dir: &Path) -> PathBuf {
     map.save(&path).unwrap();
     path
 }
+
+/// A real `anyd serve` process (the test target's `CARGO_BIN_EXE_anyd`), on a free loopback port.
+/// Killed on drop, so a failed assertion leaves no server behind.
+pub struct ServeProcess {
+    pub child: std::process::Child,
+    /// `http://127.0.0.1:PORT`
+    pub base: String,
+    /// Log lines after the address line, for failure messages.
+    pub logs: std::sync::mpsc::Receiver<String>,
+}
+
+impl ServeProcess {
+    /// Starts `anyd serve --listen 127.0.0.1:0 --log-format json` plus `args`, and waits for the
+    /// log line that names the bound address.
+    pub fn start(args: &[std::ffi::OsString]) -> Self {
+        use std::io::{BufRead, BufReader};
+        use std::process::{Command, Stdio};
+        let mut child = Command::new(env!("CARGO_BIN_EXE_anyd"))
+            .args(["serve", "--listen", "127.0.0.1:0", "--log-format", "json"])
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("starting anyd serve");
+        let stderr = child.stderr.take().unwrap();
+        let (tx, logs) = std::sync::mpsc::channel::<String>();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut seen = Vec::new();
+        loop {
+            let Ok(line) = logs.recv_timeout(std::time::Duration::from_secs(60)) else {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("anyd serve never logged its address; logs: {seen:?}");
+            };
+            if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                if v["fields"]["message"] == "anyd serving" {
+                    let addr = v["fields"]["addr"]
+                        .as_str()
+                        .expect("addr field")
+                        .to_string();
+                    return Self {
+                        child,
+                        base: format!("http://{addr}"),
+                        logs,
+                    };
+                }
+            }
+            seen.push(line);
+        }
+    }
+
+    /// The process's resident memory (`VmRSS` of /proc/PID/status), KiB.
+    pub fn rss_kib(&self) -> u64 {
+        rss_kib_of(self.child.id())
+    }
+
+    /// Whether the process is still running.
+    pub fn alive(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+}
+
+impl Drop for ServeProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// `VmRSS` of a process, KiB (0 when unreadable).
+pub fn rss_kib_of(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmRSS:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        })
+        .unwrap_or(0)
+}

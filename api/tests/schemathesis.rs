@@ -1,0 +1,187 @@
+//! Schemathesis (PyPI, pinned in `training/requirements-runtime.txt`, installed by
+//! `scripts/setup.sh`) against the real server's `/openapi.json`: it generates valid and invalid
+//! requests for every documented operation from the document alone, and checks that no answer
+//! is a 5xx and that every answer's status code, content type and body conform to the document.
+//! Since every error status is documented as `application/problem+json` with the `Problem`
+//! schema, the conformance checks also hold every error to the problem format.
+//!
+//! The run is bounded (`--max-examples` per operation, a fixed seed, two workers) so that it
+//! takes well under a minute on two cores.
+
+mod support;
+
+use std::path::PathBuf;
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use support::*;
+
+/// The `schemathesis` command of the repository's virtualenv: next to `$ANYD_PYTHON` when set
+/// (as `scripts/setup.sh --env` exports it), else `.venv/bin/schemathesis`.
+fn schemathesis_bin() -> PathBuf {
+    let python = match std::env::var_os("ANYD_PYTHON") {
+        Some(p) => PathBuf::from(p),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"),
+    };
+    python
+        .parent()
+        .map(|bin| bin.join("schemathesis"))
+        .unwrap_or_else(|| PathBuf::from("schemathesis"))
+}
+
+/// The checks every answer must pass: no 5xx (`not_a_server_error`); status code, content type,
+/// headers and body among those documented (the `*_conformance` checks); a request that breaks
+/// the schema is refused with a 4xx (`negative_data_rejection`); a method a path does not have
+/// gets 405 with an `Allow` header (`unsupported_method`, `allow_header_conformance`); the admin
+/// route refuses requests without the token (`ignored_auth`).
+///
+/// Left out: `positive_data_acceptance`, which expects every schema-valid request to succeed. A
+/// schema cannot say "a decodable JPEG" or "a point inside a city", so generated images and
+/// points are rightly refused with 422/404; the documented examples (real PNG, a point in Miami)
+/// are what reaches the successful answers, checked below through `/metrics`.
+const CHECKS: &str = "not_a_server_error,status_code_conformance,content_type_conformance,\
+response_headers_conformance,response_schema_conformance,negative_data_rejection,\
+missing_required_header,unsupported_method,allow_header_conformance,ignored_auth";
+
+/// Schemathesis configuration: a batch over its documented `maxItems` is refused with 413
+/// (Content Too Large), which is the right answer, so it counts as a rejection.
+const CONFIG: &str = "[checks.negative_data_rejection]
+expected-statuses = [400, 401, 403, 404, 405, 406, 409, 413, 415, 422, 428, 429]
+";
+
+/// `anyd_http_requests_total` per (route, status) from the Prometheus text.
+fn request_counts(metrics: &str) -> Vec<(String, u16, u64)> {
+    metrics
+        .lines()
+        .filter_map(|l| l.strip_prefix("anyd_http_requests_total{"))
+        .filter_map(|l| {
+            let (labels, value) = l.split_once("} ")?;
+            let label = |name: &str| {
+                labels
+                    .split(',')
+                    .find_map(|kv| kv.strip_prefix(&format!("{name}=\"")))
+                    .map(|v| v.trim_end_matches('"').to_string())
+            };
+            Some((
+                label("route")?,
+                label("status")?.parse().ok()?,
+                value.trim().parse().ok()?,
+            ))
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn schemathesis_finds_no_server_error_and_no_answer_off_the_schema() {
+    let bin = schemathesis_bin();
+    assert!(
+        bin.is_file(),
+        "schemathesis is not installed at {}: run scripts/setup.sh (training/requirements-runtime.txt \
+         pins it), or set ANYD_PYTHON to a virtualenv's python that has it",
+        bin.display()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let token = "schemathesis-token";
+    let mut cfg = config(fixture_map(dir.path()), fixture_models());
+    // With a token the admin route is mounted and documented, so it is tested too (schemathesis
+    // sends the token as the bearer scheme's credential, and also tries requests without it).
+    cfg.admin_token = Some(token.into());
+    // Small limits, so that generated bodies can reach the 413 answers.
+    cfg.max_lookup_batch = 20;
+    cfg.max_frames_per_request = 4;
+    let server = start(cfg).await;
+    let base = format!("http://{}", server.addr);
+
+    let started = Instant::now();
+    let report = dir.path().join("report");
+    let st_config = dir.path().join("schemathesis.toml");
+    std::fs::write(&st_config, CONFIG).unwrap();
+    let mut command = tokio::process::Command::new(&bin);
+    command
+        .arg("--config-file")
+        .arg(&st_config)
+        .arg("run")
+        .arg(format!("{base}/openapi.json"))
+        .args(["--checks", CHECKS])
+        .args(["--max-examples", "60"])
+        .args(["--seed", "20231105"])
+        // One worker: with several, CPython 3.11's `ast` module (which Hypothesis uses to describe
+        // strategies) can fail with "AST constructor recursion depth mismatch" when two threads
+        // parse at once, a tool error that is no finding about the API.
+        .args(["--workers", "1"])
+        .args(["--phases", "examples,coverage,fuzzing"])
+        .args(["--request-timeout", "20"])
+        .args(["--header", &format!("Authorization: Bearer {token}")])
+        .args(["--generation-database", "none"])
+        .arg("--no-color")
+        .arg("--report-dir")
+        .arg(&report)
+        .current_dir(dir.path())
+        .stdin(Stdio::null())
+        .kill_on_drop(true);
+    let run = tokio::time::timeout(Duration::from_secs(300), command.output())
+        .await
+        .expect("schemathesis finished within 300 s")
+        .unwrap_or_else(|e| panic!("running {}: {e}", bin.display()));
+    let elapsed = started.elapsed();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    eprintln!("schemathesis ran {:.1} s", elapsed.as_secs_f64());
+    assert!(
+        run.status.success(),
+        "schemathesis found problems (exit {}):\n{stdout}\n{stderr}",
+        run.status
+    );
+    // Guard against a run that tested nothing (e.g. a schema it could not load) yet exited 0.
+    let summary = stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("Operations:"))
+        .unwrap_or("");
+    // Schemathesis leaves out the operation that serves the document it was given.
+    let operations = doc_operations(&base).await - 1;
+    assert!(
+        summary.contains(&format!("{operations} selected / {operations} total")),
+        "schemathesis did not select all {operations} documented operations: {summary:?}\n{stdout}"
+    );
+    assert!(
+        stdout.contains(&format!("Tested: {operations}")),
+        "schemathesis did not test all {operations} documented operations:\n{stdout}"
+    );
+
+    // What the server saw: hundreds of requests at least, successes on the main routes (so their 200
+    // bodies were checked against the schema), and not one 5xx.
+    let counts = request_counts(&get(&format!("{base}/metrics")).await.text);
+    let total: u64 = counts.iter().map(|c| c.2).sum();
+    assert!(total >= 500, "only {total} requests reached the server");
+    let server_errors: Vec<_> = counts.iter().filter(|c| c.1 >= 500 && c.2 > 0).collect();
+    assert!(server_errors.is_empty(), "5xx answers: {server_errors:?}");
+    for route in [
+        "/v1/region",
+        "/v1/regions/lookup",
+        "/v1/waypoints",
+        "/v1/waypoints/batch",
+    ] {
+        assert!(
+            counts
+                .iter()
+                .any(|(r, s, n)| r == route && *s == 200 && *n > 0),
+            "{route} never answered 200 under schemathesis: {counts:?}"
+        );
+    }
+
+    // The server is still alive and ready after thousands of odd requests.
+    assert_eq!(get(&format!("{base}/healthz")).await.status, 200);
+    assert_eq!(get(&format!("{base}/readyz")).await.status, 200);
+    server.shutdown().await.unwrap();
+}
+
+/// How many operations (path + method) the served document lists.
+async fn doc_operations(base: &str) -> usize {
+    let doc = get(&format!("{base}/openapi.json")).await.json;
+    doc["paths"]
+        .as_object()
+        .expect("the document has paths")
+        .values()
+        .map(|ops| ops.as_object().map_or(0, |o| o.len()))
+        .sum()
+}
