@@ -19,9 +19,10 @@ const REGION_CONNECTIONS: usize = 256;
 const WAYPOINT_CLIENTS: usize = 32;
 const LOAD: Duration = Duration::from_secs(30);
 /// Largest allowed RSS growth from mid-run to the end, KiB. After the first seconds the server's
-/// memory (connection buffers, allocator pools, batches) is at its working size; a leak of even
-/// 100 bytes per request over the second half (hundreds of thousands of requests) exceeds this.
-const MAX_SECOND_HALF_GROWTH_KIB: u64 = 24 * 1024;
+/// memory (connection buffers, allocator pools, batches) is at its working size: measured growth
+/// over the second half is under 1 MiB. Even a debug build on a loaded two-core machine answers
+/// some 70 000 requests in that half, so a leak of about 250 bytes per request breaks the bound.
+const MAX_SECOND_HALF_GROWTH_KIB: u64 = 16 * 1024;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn thirty_seconds_of_256_plus_32_connections_lose_no_valid_request() {
