@@ -18,9 +18,12 @@
 #   resize  both read full-size PNGs decoded by PIL: same decoded pixels, each side's own resize
 #   jpeg    both read the original JPEGs: each side's own decoder and resize (the issue's claim,
 #           TOL, default 1e-3)
+#   rust-pixels  python reads the exact pixels the jpeg stage's Rust run fed its models (dumped by
+#           `--example preprocess_dump`), compared with that Rust run (TOL_SAME): when this agrees
+#           and jpeg does not, the whole jpeg difference is preprocessing (decoder + resize)
 # Exit status 1 when any stage exceeds its tolerance (every stage is still run and printed).
 # Env: MODELS (default data/models), REGIONS (default data/regions.json), TOL, TOL_SAME, ANYD_BIN
-#      (a built binary instead of building target/release/anyd), THREADS.
+#      and PREPROCESS_DUMP (built binaries instead of building them in target/release), THREADS.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MANIFEST=${1:-.anyd/bench/pool/manifest.jsonl}
@@ -42,6 +45,12 @@ else
   echo "eval_parity: building (release)" >&2
   cargo build --release -q -p anyd >&2
   bin=target/release/anyd
+fi
+if [ -n "${PREPROCESS_DUMP:-}" ]; then
+  dump=$PREPROCESS_DUMP
+else
+  cargo build --release -q -p anyd-pseudolabel --example preprocess_dump >&2
+  dump=target/release/examples/preprocess_dump
 fi
 name=$(basename "$(dirname "$MANIFEST")")
 work=.anyd/eval-parity/$name
@@ -75,6 +84,15 @@ stage() {  # stage NAME MANIFEST TOLERANCE
 stage pixels "$work/pixels-frames/manifest.jsonl" "$TOL_SAME"
 stage resize "$work/resize-frames/manifest.jsonl" "$TOL"
 stage jpeg "$MANIFEST" "$TOL"
+
+echo "eval_parity: stage rust-pixels: python on the Rust pipeline's own model inputs" >&2
+"$dump" "$MANIFEST" "$work/rust-pixels-frames" "$size"
+PYTHONPATH=training${PYTHONPATH:+:$PYTHONPATH} "$PY" -m anyd_train.evaluate --manifest "$work/rust-pixels-frames/manifest.jsonl" \
+  --truth "$TRUTH" --ensemble "$MODELS/ensemble.toml" --regions "$REGIONS" --cache "" --json "$work/rust-pixels-python.json" > /dev/null
+echo "== stage rust-pixels (the jpeg stage's Rust run vs Python on its pixels; tolerance $TOL_SAME)"
+"$PY" bench/eval_parity_compare.py "$work/jpeg-rust.json" "$work/rust-pixels-python.json" "$TOL_SAME" "rust-pixels: " \
+  | tee "$work/rust-pixels-compare.txt" || status=1
+echo
 echo "summary ($name, $(grep -c . "$MANIFEST") frames, models $MODELS):"
-tail -qn1 "$work"/pixels-compare.txt "$work"/resize-compare.txt "$work"/jpeg-compare.txt
+tail -qn1 "$work"/pixels-compare.txt "$work"/resize-compare.txt "$work"/jpeg-compare.txt "$work"/rust-pixels-compare.txt
 exit $status
