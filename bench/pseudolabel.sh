@@ -3,11 +3,18 @@
 #   rust   `anyd pseudolabel run` (release): read + decode + resize + 3-model ensemble + write
 #   bound  the same ensemble run by ort on pre-built tensors of the same batch size (no I/O)
 #   python bench/pseudolabel_py.py: PIL + numpy + onnxruntime doing the same work
-# Prints frames/s and the ratios rust/bound (target >= 0.8) and rust/python (target >= 2).
+# Prints frames/s, the ratios rust/bound (target >= 0.8) and rust/python (target >= 2), and the
+# ONNX Runtime settings each contender used. The bound gets the same ONNX Runtime flags as the
+# pipeline (ORT_FLAGS, default: none = the pipeline's defaults), so it measures the models as the
+# pipeline runs them. The Python peer is a straightforward onnxruntime user: default SessionOptions
+# except intra_op_num_threads = the CPU count (what onnxruntime picks anyway), members in turn.
 #
 #   bench/pseudolabel.sh [N_FRAMES=2000] [BATCH=32]
 # Env: MODELS (dir with ensemble.toml; default data/models, else the test fixtures),
-#      REGIONS (default data/regions.json with data/models), THREADS (decode), ORT_THREADS.
+#      REGIONS (default data/regions.json with data/models), THREADS (decode threads; default: the
+#      pipeline's own default), ORT_FLAGS (extra `anyd pseudolabel run` ONNX Runtime flags for rust
+#      and bound, e.g. "--sequential-members --ort-threads 2 --ort-spinning" = onnxruntime's defaults),
+#      PY_THREADS (the Python peer's intra_op_num_threads; default: the CPU count).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 N=${1:-2000}
@@ -15,8 +22,9 @@ BATCH=${2:-32}
 eval "$(scripts/setup.sh --env)"
 PY=${ANYD_PYTHON:-.venv/bin/python}
 CPUS=$(nproc)
-THREADS=${THREADS:-$CPUS}
-ORT_THREADS=${ORT_THREADS:-$CPUS}
+THREADS=${THREADS:-}
+ORT_FLAGS=${ORT_FLAGS:-}
+PY_THREADS=${PY_THREADS:-$CPUS}
 work=.anyd/bench-pseudolabel
 mkdir -p "$work"
 
@@ -50,22 +58,23 @@ cat "$frames"/*/*.jpg > /dev/null
 
 rm -rf "$work/out"
 "$bin" pseudolabel run --out "$work/out" --model "$MODELS" --manifest "$frames/manifest.jsonl" \
-  --regions "$REGIONS" --batch-size "$BATCH" --threads "$THREADS" --ort-threads "$ORT_THREADS" \
-  --progress quiet 2> "$work/rust.log" || { rc=$?; [ $rc = 3 ] || { cat "$work/rust.log" >&2; exit $rc; }; }
+  --regions "$REGIONS" --batch-size "$BATCH" ${THREADS:+--threads "$THREADS"} $ORT_FLAGS \
+  --progress log 2> "$work/rust.log" || { rc=$?; [ $rc = 3 ] || { cat "$work/rust.log" >&2; exit $rc; }; }
 rust=$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["throughput"]["frames_per_s"])' "$work/out/summary.json")
+# The pipeline logs the settings it ran with ("ONNX Runtime: ..., decode threads N").
+rust_ort=$(grep -o 'ONNX Runtime: .*' "$work/rust.log" | head -1 | sed 's/\x1b\[[0-9;]*m//g')
 
-bound=$(target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" --ort-threads "$ORT_THREADS" \
-  | "$PY" -c 'import json,sys; print(json.load(sys.stdin)["frames_per_s"])')
-
+target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" $ORT_FLAGS > "$work/bound.json"
 python=$("$PY" bench/pseudolabel_py.py --manifest "$frames/manifest.jsonl" --ensemble "$MODELS/ensemble.toml" \
-  --regions "$REGIONS" --out "$work/python-labels.jsonl" --batch-size "$BATCH" --threads "$ORT_THREADS" \
-  | "$PY" -c 'import json,sys; print(json.load(sys.stdin)["frames_per_s"])')
+  --regions "$REGIONS" --out "$work/python-labels.jsonl" --batch-size "$BATCH" --threads "$PY_THREADS")
 
-"$PY" - "$rust" "$bound" "$python" <<PYEOF
-import sys
-rust, bound, python = map(float, sys.argv[1:4])
-print(f"frames: $N  batch: $BATCH  decode threads: $THREADS  ort intra-op threads: $ORT_THREADS  cpus: $CPUS  models: $MODELS")
-print(f"rust end-to-end   {rust:10.1f} frames/s")
-print(f"ort bound         {bound:10.1f} frames/s   rust/bound  = {rust / bound:.2f}  (target >= 0.8)")
-print(f"python pipeline   {python:10.1f} frames/s   rust/python = {rust / python:.2f}  (target >= 2)")
+"$PY" - "$rust" "$work/bound.json" "$python" "$rust_ort" <<PYEOF
+import json, sys
+rust = float(sys.argv[1])
+bound = json.load(open(sys.argv[2]))
+python = json.loads(sys.argv[3])
+print(f"frames: $N  batch: $BATCH  cpus: $CPUS  models: $MODELS  load: $(cut -d' ' -f1-3 /proc/loadavg)")
+print(f"rust end-to-end   {rust:10.1f} frames/s   {sys.argv[4]}")
+print(f"ort bound         {bound['frames_per_s']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s']:.2f}  (target >= 0.8)   ONNX Runtime: {bound['ort']}")
+print(f"python pipeline   {python['frames_per_s']:10.1f} frames/s   rust/python = {rust / python['frames_per_s']:.2f}  (target >= 2)     onnxruntime: {python['ort']}")
 PYEOF

@@ -104,7 +104,16 @@ def main():
                     }) + "\n")
             frames += n
     secs = time.perf_counter() - start
-    print(json.dumps({"frames": frames, "seconds": secs, "frames_per_s": frames / secs, "batch_size": a.batch_size, "threads": a.threads}))
+    # What onnxruntime ran with (reported, not tuned: spinning and the graph level are its defaults).
+    so = sessions[0].get_session_options()
+    try:
+        spin = so.get_session_config_entry("session.intra_op.allow_spinning")
+    except Exception:  # not set: onnxruntime's default, spinning on
+        spin = "on (default)"
+    setting = (f"members in turn, intra-op threads {so.intra_op_num_threads}, spinning {spin}, "
+               f"graph optimisation {so.graph_optimization_level.name}, execution mode {so.execution_mode.name}")
+    print(json.dumps({"frames": frames, "seconds": secs, "frames_per_s": frames / secs, "batch_size": a.batch_size,
+                      "threads": a.threads, "ort": setting}))
 
 
 if __name__ == "__main__":

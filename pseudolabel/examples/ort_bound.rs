@@ -1,19 +1,25 @@
 //! The benchmark's upper bound: the ensemble run by ONNX Runtime on pre-built tensors (no reading,
 //! decoding, resizing or writing) at a given batch size. Prints one JSON line.
 //!
+//! The ONNX Runtime flags are those of `anyd pseudolabel run`, with the same defaults
+//! ([`EnsembleOptions::default`]), so the bound runs the models exactly as the pipeline does.
+//!
 //! ```text
 //! cargo run --release -p anyd-pseudolabel --example ort_bound -- \
-//!     --model data/models --frames 2000 --batch-size 32 --ort-threads 2
+//!     --model data/models --frames 2000 --batch-size 32 \
+//!     [--ort-threads N] [--sequential-members] [--ort-spinning] [--graph-optimization all]
 //! ```
 
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyd_pseudolabel::{Ensemble, LoadOptions};
+use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
+use anyd_pseudolabel::Ensemble;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut models = Vec::new();
     let (mut frames, mut batch, mut threads) = (2000usize, 32usize, None);
+    let (mut sequential, mut spinning, mut optimization) = (false, false, GraphOptimization::All);
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = || args.next().ok_or_else(|| format!("{a} needs a value"));
@@ -22,18 +28,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "--frames" => frames = value()?.parse()?,
             "--batch-size" => batch = value()?.parse()?,
             "--ort-threads" => threads = Some(value()?.parse()?),
+            "--sequential-members" => sequential = true,
+            "--ort-spinning" => spinning = true,
+            "--graph-optimization" => optimization = value()?.parse()?,
             other => return Err(format!("unknown argument {other}").into()),
         }
     }
     if models.is_empty() {
         models.push(anyd_regions::default_data_dir().join("models"));
     }
-    let ensemble = Ensemble::open(
-        &models,
-        &LoadOptions {
-            intra_threads: threads,
+    // As `anyd pseudolabel run` maps its flags.
+    let options = EnsembleOptions {
+        parallel_members: !sequential,
+        intra_op_spinning: spinning,
+        optimization,
+        intra_threads: match (threads, sequential) {
+            (Some(n), _) => Some(n),
+            (None, false) => Some(1),
+            (None, true) => None,
         },
-    )?;
+    };
+    let ensemble = Ensemble::open(&models, &options)?;
     let per = ensemble.spec().pixels_per_frame();
     let g = ensemble.spec().vocabulary.len() as i64;
     // Deterministic pseudo-random pixels, built before the clock starts.
@@ -64,7 +79,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "{}",
         serde_json::json!({"frames": done, "seconds": secs, "frames_per_s": done as f64 / secs,
-            "batch_size": batch, "ort_threads": threads, "checksum": checksum})
+            "batch_size": batch, "ort": options.describe(), "checksum": checksum})
     );
     Ok(())
 }

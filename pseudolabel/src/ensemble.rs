@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use anyd_regions::map::RegionMap;
+use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
@@ -43,11 +44,139 @@ pub struct FrameStats {
     pub branches: [BranchStats; 3],
 }
 
-/// Session settings.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct LoadOptions {
-    /// ONNX Runtime intra-op threads per member; `None` leaves ONNX Runtime's default (all cores).
+/// How ONNX Runtime runs the members: threads, spinning, member concurrency, graph optimisation.
+///
+/// The defaults are the fastest measured settings for the pseudo-labelling job on a small CPU
+/// machine (see `pseudolabel/README.md`, "Performance"): the members run side by side, each on one
+/// intra-op thread, and ONNX Runtime's worker threads block instead of spinning, so they leave the
+/// cores to the decode threads. `anyd pseudolabel run` and `anyd serve` build their ensembles from
+/// this struct.
+///
+/// ```
+/// use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
+/// let defaults = EnsembleOptions::default();
+/// assert!(defaults.parallel_members && !defaults.intra_op_spinning);
+/// assert_eq!(defaults.intra_threads, Some(1));
+/// // The settings ONNX Runtime itself would pick (one member at a time on every core, spinning):
+/// let ort = EnsembleOptions::ort_defaults();
+/// assert_eq!((ort.intra_threads, ort.parallel_members), (None, false));
+/// assert_eq!(ort.optimization, GraphOptimization::All);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnsembleOptions {
+    /// ONNX Runtime intra-op threads per member; `None` leaves ONNX Runtime's default (one per core).
     pub intra_threads: Option<usize>,
+    /// Whether idle intra-op workers spin (busy-wait) before sleeping. Spinning shaves wake-up
+    /// latency when ONNX Runtime has the cores to itself; next to decode threads it burns their CPU.
+    pub intra_op_spinning: bool,
+    /// Run the members at the same time, one thread each, instead of one after another. Small
+    /// convolutions scale badly across intra-op threads; separate members scale well.
+    pub parallel_members: bool,
+    /// Graph optimisation level of each session.
+    pub optimization: GraphOptimization,
+}
+
+impl Default for EnsembleOptions {
+    fn default() -> Self {
+        EnsembleOptions {
+            intra_threads: Some(1),
+            intra_op_spinning: false,
+            parallel_members: true,
+            optimization: GraphOptimization::All,
+        }
+    }
+}
+
+impl EnsembleOptions {
+    /// ONNX Runtime's own defaults: members in turn, each on all cores with spinning workers (what a
+    /// straightforward onnxruntime user gets).
+    pub fn ort_defaults() -> Self {
+        EnsembleOptions {
+            intra_threads: None,
+            intra_op_spinning: true,
+            parallel_members: false,
+            optimization: GraphOptimization::All,
+        }
+    }
+
+    /// One line for logs and benchmark output, e.g.
+    /// `members in parallel, intra-op threads 1, spinning off, graph optimisation all`.
+    pub fn describe(&self) -> String {
+        format!(
+            "members {}, intra-op threads {}, spinning {}, graph optimisation {}",
+            if self.parallel_members {
+                "in parallel"
+            } else {
+                "in turn"
+            },
+            self.intra_threads
+                .map_or("default (one per core)".to_string(), |n| n.to_string()),
+            if self.intra_op_spinning { "on" } else { "off" },
+            self.optimization.name()
+        )
+    }
+}
+
+/// Earlier name of [`EnsembleOptions`].
+pub type LoadOptions = EnsembleOptions;
+
+/// ONNX Runtime graph optimisation levels (`GraphOptimizationLevel`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GraphOptimization {
+    /// No graph rewrites.
+    Disable,
+    /// Constant folding, redundant-node removal, simple fusions.
+    Basic,
+    /// Plus complex fusions (GEMM/attention/GELU…).
+    Extended,
+    /// Plus memory-layout optimisations (NCHWc).
+    Layout,
+    /// Everything (ONNX Runtime's default).
+    All,
+}
+
+impl GraphOptimization {
+    /// The lowercase name used in configuration files and flags.
+    pub fn name(self) -> &'static str {
+        match self {
+            GraphOptimization::Disable => "disable",
+            GraphOptimization::Basic => "basic",
+            GraphOptimization::Extended => "extended",
+            GraphOptimization::Layout => "layout",
+            GraphOptimization::All => "all",
+        }
+    }
+
+    fn ort(self) -> GraphOptimizationLevel {
+        match self {
+            GraphOptimization::Disable => GraphOptimizationLevel::Disable,
+            GraphOptimization::Basic => GraphOptimizationLevel::Level1,
+            GraphOptimization::Extended => GraphOptimizationLevel::Level2,
+            GraphOptimization::Layout => GraphOptimizationLevel::Level3,
+            GraphOptimization::All => GraphOptimizationLevel::All,
+        }
+    }
+}
+
+impl std::str::FromStr for GraphOptimization {
+    type Err = String;
+
+    /// ```
+    /// use anyd_pseudolabel::ensemble::GraphOptimization;
+    /// assert_eq!("extended".parse::<GraphOptimization>(), Ok(GraphOptimization::Extended));
+    /// assert!("fast".parse::<GraphOptimization>().unwrap_err().contains("disable, basic"));
+    /// ```
+    fn from_str(s: &str) -> Result<Self, String> {
+        use GraphOptimization::*;
+        [Disable, Basic, Extended, Layout, All]
+            .into_iter()
+            .find(|g| g.name() == s)
+            .ok_or_else(|| {
+                format!("unknown graph optimisation level {s:?} (disable, basic, extended, layout, all)")
+            })
+    }
 }
 
 /// The ensemble file format (`ensemble.toml`): member paths relative to the file.
@@ -85,6 +214,7 @@ pub struct Ensemble {
     spec: ModelSpec,
     members: Vec<Member>,
     has_command_input: bool,
+    options: EnsembleOptions,
 }
 
 impl std::fmt::Debug for Ensemble {
@@ -93,6 +223,19 @@ impl std::fmt::Debug for Ensemble {
             .field("spec", &self.spec)
             .finish_non_exhaustive()
     }
+}
+
+fn session_builder(
+    env: &ort::environment::Environment,
+    options: &EnsembleOptions,
+) -> ort::Result<ort::session::builder::SessionBuilder> {
+    let mut builder = Session::builder(env)?
+        .with_optimization_level(options.optimization.ort())?
+        .with_intra_op_spinning(options.intra_op_spinning)?;
+    if let Some(n) = options.intra_threads {
+        builder = builder.with_intra_threads(n)?;
+    }
+    Ok(builder)
 }
 
 fn ort_err(path: &Path, e: impl std::fmt::Display) -> ModelError {
@@ -105,11 +248,11 @@ fn ort_err(path: &Path, e: impl std::fmt::Display) -> ModelError {
 impl Ensemble {
     /// Loads the given model files as one ensemble (at least two members).
     pub fn load(paths: &[PathBuf]) -> Result<Ensemble, ModelError> {
-        Self::load_with(paths, &LoadOptions::default())
+        Self::load_with(paths, &EnsembleOptions::default())
     }
 
     /// [`Ensemble::load`] with session settings.
-    pub fn load_with(paths: &[PathBuf], options: &LoadOptions) -> Result<Ensemble, ModelError> {
+    pub fn load_with(paths: &[PathBuf], options: &EnsembleOptions) -> Result<Ensemble, ModelError> {
         let desc = || {
             paths
                 .iter()
@@ -145,13 +288,8 @@ impl Ensemble {
                     ),
                 });
             }
-            let mut builder = Session::builder(env).map_err(|e| ort_err(path, e))?;
-            if let Some(n) = options.intra_threads {
-                builder = builder
-                    .with_intra_threads(n)
-                    .map_err(|e| ort_err(path, e))?;
-            }
-            let session = builder
+            let session = session_builder(env, options)
+                .map_err(|e| ort_err(path, e))?
                 .commit_from_memory(&bytes)
                 .map_err(|e| ort_err(path, e))?;
             let spec = model::read_spec(&session, path, sha256)?;
@@ -197,31 +335,32 @@ impl Ensemble {
             spec,
             members,
             has_command_input,
+            options: *options,
         })
     }
 
     /// Loads a directory: its `ensemble.toml` when present, else every `*.onnx` file in name order.
     pub fn from_dir(dir: &Path) -> Result<Ensemble, ModelError> {
-        Self::from_dir_with(dir, &LoadOptions::default())
+        Self::from_dir_with(dir, &EnsembleOptions::default())
     }
 
     /// [`Ensemble::from_dir`] with session settings.
-    pub fn from_dir_with(dir: &Path, options: &LoadOptions) -> Result<Ensemble, ModelError> {
+    pub fn from_dir_with(dir: &Path, options: &EnsembleOptions) -> Result<Ensemble, ModelError> {
         Self::load_with(&member_paths_in_dir(dir)?, options)
     }
 
     /// Loads an ensemble file: `members = ["a.onnx", "b.onnx", "c.onnx"]`, paths relative to the file.
     pub fn from_toml(file: &Path) -> Result<Ensemble, ModelError> {
-        Self::from_toml_with(file, &LoadOptions::default())
+        Self::from_toml_with(file, &EnsembleOptions::default())
     }
 
     /// [`Ensemble::from_toml`] with session settings.
-    pub fn from_toml_with(file: &Path, options: &LoadOptions) -> Result<Ensemble, ModelError> {
+    pub fn from_toml_with(file: &Path, options: &EnsembleOptions) -> Result<Ensemble, ModelError> {
         Self::load_with(&member_paths_in_toml(file)?, options)
     }
 
     /// Loads from what a user named: one directory, one `.toml` file, or several model files.
-    pub fn open(paths: &[PathBuf], options: &LoadOptions) -> Result<Ensemble, ModelError> {
+    pub fn open(paths: &[PathBuf], options: &EnsembleOptions) -> Result<Ensemble, ModelError> {
         Self::load_with(&resolve_member_paths(paths)?, options)
     }
 
@@ -332,56 +471,106 @@ impl Ensemble {
         if n == 0 {
             return Ok(vec![Vec::new(); self.members.len()]);
         }
+        let batch = Batch {
+            pixels,
+            speed,
+            region,
+            n,
+        };
+        if self.options.parallel_members {
+            // One scoped thread per member (the calling thread takes the last): a thread start costs
+            // microseconds, a batch tens of milliseconds, so a persistent pool would buy nothing.
+            std::thread::scope(|scope| {
+                let (last, rest) = self.members.split_last().expect("at least two members");
+                let handles: Vec<_> = rest
+                    .iter()
+                    .map(|m| scope.spawn(move || self.member_output(m, &batch)))
+                    .collect();
+                let last = self.member_output(last, &batch);
+                let mut out: Vec<Result<Vec<f32>, ModelError>> = handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                    .collect();
+                out.push(last);
+                out.into_iter().collect()
+            })
+        } else {
+            self.members
+                .iter()
+                .map(|m| self.member_output(m, &batch))
+                .collect()
+        }
+    }
+
+    /// The options the members' sessions were built with.
+    pub fn options(&self) -> &EnsembleOptions {
+        &self.options
+    }
+
+    /// One member's waypoints for a checked batch, `N·3·5·2`.
+    fn member_output(&self, member: &Member, batch: &Batch<'_>) -> Result<Vec<f32>, ModelError> {
+        let Batch {
+            pixels,
+            speed,
+            region,
+            n,
+        } = *batch;
+        let (h, w) = self.spec.input_size;
         let per_branch = WAYPOINTS * 2;
-        let mut out = Vec::with_capacity(self.members.len());
-        for member in &self.members {
-            let mut session = member.session.lock().unwrap_or_else(|p| p.into_inner());
-            let mut flat = vec![0f32; n * 3 * per_branch];
-            // Three-branch models ignore the command; one-branch models run once per command.
-            let commands: &[usize] = if self.spec.branches == 3 {
-                &[1]
+        let mut session = member.session.lock().unwrap_or_else(|p| p.into_inner());
+        let mut flat = vec![0f32; n * 3 * per_branch];
+        // Three-branch models ignore the command; one-branch models run once per command.
+        let commands: &[usize] = if self.spec.branches == 3 {
+            &[1]
+        } else {
+            &[0, 1, 2]
+        };
+        for &c in commands {
+            let mut command = vec![0f32; n * 3];
+            for row in command.chunks_mut(3) {
+                row[c] = 1.0;
+            }
+            let values = run_member(
+                &mut session,
+                &member.path,
+                pixels,
+                (n, h, w),
+                &command,
+                speed,
+                region,
+                self.has_command_input,
+            )?;
+            let expect = n * per_branch * self.spec.branches;
+            if values.len() != expect {
+                return Err(ModelError::Run {
+                    path: member.path.clone(),
+                    message: format!(
+                        "returned {} waypoint values, expected {expect}",
+                        values.len()
+                    ),
+                });
+            }
+            if self.spec.branches == 3 {
+                flat.copy_from_slice(&values);
             } else {
-                &[0, 1, 2]
-            };
-            for &c in commands {
-                let mut command = vec![0f32; n * 3];
-                for row in command.chunks_mut(3) {
-                    row[c] = 1.0;
-                }
-                let values = run_member(
-                    &mut session,
-                    &member.path,
-                    pixels,
-                    (n, h, w),
-                    &command,
-                    speed,
-                    region,
-                    self.has_command_input,
-                )?;
-                let expect = n * per_branch * self.spec.branches;
-                if values.len() != expect {
-                    return Err(ModelError::Run {
-                        path: member.path.clone(),
-                        message: format!(
-                            "returned {} waypoint values, expected {expect}",
-                            values.len()
-                        ),
-                    });
-                }
-                if self.spec.branches == 3 {
-                    flat.copy_from_slice(&values);
-                } else {
-                    for i in 0..n {
-                        let dst = (i * 3 + c) * per_branch;
-                        flat[dst..dst + per_branch]
-                            .copy_from_slice(&values[i * per_branch..(i + 1) * per_branch]);
-                    }
+                for i in 0..n {
+                    let dst = (i * 3 + c) * per_branch;
+                    flat[dst..dst + per_branch]
+                        .copy_from_slice(&values[i * per_branch..(i + 1) * per_branch]);
                 }
             }
-            out.push(flat);
         }
-        Ok(out)
+        Ok(flat)
     }
+}
+
+/// A validated batch, borrowed by every member.
+#[derive(Clone, Copy)]
+struct Batch<'a> {
+    pixels: &'a [f32],
+    speed: &'a [f32],
+    region: &'a [i64],
+    n: usize,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -584,5 +773,86 @@ pub fn resolve_member_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>, ModelErro
             }
             Ok(paths.to_vec())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fixture() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/models/ensemble.toml")
+    }
+
+    #[test]
+    fn every_setting_computes_the_same_waypoints() {
+        if runtime::init().is_err() {
+            eprintln!("skipped: ONNX Runtime is not installed (scripts/setup.sh)");
+            return;
+        }
+        let reference =
+            Ensemble::from_toml_with(&fixture(), &EnsembleOptions::ort_defaults()).unwrap();
+        let per = reference.spec().pixels_per_frame();
+        let g = reference.spec().vocabulary.len() as i64;
+        let n = 7;
+        let pixels: Vec<f32> = (0..n * per).map(|i| (i % 251) as f32 / 250.0).collect();
+        let speed: Vec<f32> = (0..n).map(|i| i as f32 * 1.5).collect();
+        let region: Vec<i64> = (0..n as i64).map(|i| i % g).collect();
+        let want = reference.member_outputs(&pixels, &speed, &region).unwrap();
+        for options in [
+            EnsembleOptions::default(),
+            EnsembleOptions {
+                intra_threads: Some(2),
+                ..EnsembleOptions::default()
+            },
+            EnsembleOptions {
+                optimization: GraphOptimization::Disable,
+                ..EnsembleOptions::default()
+            },
+        ] {
+            let e = Ensemble::from_toml_with(&fixture(), &options).unwrap();
+            assert_eq!(e.options(), &options);
+            let got = e.member_outputs(&pixels, &speed, &region).unwrap();
+            assert_eq!(got.len(), want.len(), "{options:?}");
+            // Members keep their order, and their numbers up to float reassociation.
+            for (g, w) in got.iter().zip(&want) {
+                let diff = g
+                    .iter()
+                    .zip(w)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
+                assert!(diff <= 1e-5, "{}: differs by {diff}", options.describe());
+            }
+        }
+    }
+
+    #[test]
+    fn a_bad_batch_is_refused_with_parallel_members() {
+        if runtime::init().is_err() {
+            return;
+        }
+        let e = Ensemble::from_toml(&fixture()).unwrap();
+        assert!(e.options().parallel_members);
+        let per = e.spec().pixels_per_frame();
+        let err = e
+            .member_outputs(&vec![0.5; 2 * per], &[1.0, f32::NAN], &[0, 0])
+            .unwrap_err();
+        assert!(err.to_string().contains("frame 1"), "{err}");
+    }
+
+    #[test]
+    fn options_read_from_toml_with_defaults_for_missing_fields() {
+        let o: EnsembleOptions =
+            toml::from_str("parallel_members = false\noptimization = \"basic\"").unwrap();
+        assert_eq!(
+            o,
+            EnsembleOptions {
+                parallel_members: false,
+                optimization: GraphOptimization::Basic,
+                ..EnsembleOptions::default()
+            }
+        );
+        let err = toml::from_str::<EnsembleOptions>("spin = true").unwrap_err();
+        assert!(err.to_string().contains("spin"), "{err}");
     }
 }

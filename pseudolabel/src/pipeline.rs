@@ -19,7 +19,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::ensemble::{Ensemble, LoadOptions};
+use crate::ensemble::{Ensemble, EnsembleOptions};
 use crate::eval::{self, Scored};
 use crate::filter::{self, Filter};
 use crate::frames::{self, FrameKind, Source, VideoOptions, WorkItem};
@@ -72,8 +72,8 @@ pub struct RunConfig {
     pub chunk_size: usize,
     /// Decode/resize threads.
     pub decode_threads: usize,
-    /// ONNX Runtime intra-op threads per model (None: ONNX Runtime's default).
-    pub ort_threads: Option<usize>,
+    /// How ONNX Runtime runs the members (threads, spinning, members side by side).
+    pub ensemble: EnsembleOptions,
     /// Speed (m/s) used when a frame has none; such labels say `speed_imputed`.
     pub default_speed: f32,
     pub video: VideoOptions,
@@ -105,7 +105,7 @@ impl RunConfig {
             decode_threads: std::thread::available_parallelism()
                 .map(|n| n.get())
                 .unwrap_or(2),
-            ort_threads: None,
+            ensemble: EnsembleOptions::default(),
             default_speed: 8.0,
             video: VideoOptions::default(),
             shard: Shard::default(),
@@ -201,19 +201,21 @@ pub fn load_models(config: &RunConfig) -> Result<(RegionMap, Ensemble), Pipeline
         path: config.region_map.clone(),
         problem: e.to_string(),
     })?;
-    let options = LoadOptions {
-        intra_threads: config.ort_threads,
-    };
-    let ensemble = Ensemble::open(&config.models, &options)?;
+    let ensemble = Ensemble::open(&config.models, &config.ensemble)?;
     ensemble.check_vocabulary(&map)?;
     Ok((map, ensemble))
 }
 
 /// Runs (or resumes) a pseudo-labelling job and writes its outputs to `config.out`.
 pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
-    if config.batch_size == 0 || config.chunk_size == 0 || config.decode_threads == 0 {
+    if config.batch_size == 0
+        || config.chunk_size == 0
+        || config.decode_threads == 0
+        || config.ensemble.intra_threads == Some(0)
+    {
         return Err(PipelineError::Config(
-            "batch size, chunk size and decode threads must be at least 1".into(),
+            "batch size, chunk size, decode threads and ONNX Runtime threads must be at least 1"
+                .into(),
         ));
     }
     if !config.default_speed.is_finite() {
@@ -224,6 +226,12 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     }
     let started = Instant::now();
     let (map, ensemble) = load_models(config)?;
+    tracing::info!(
+        "ONNX Runtime: {}; batch size {}, decode threads {}",
+        ensemble.options().describe(),
+        config.batch_size,
+        config.decode_threads
+    );
     let all = frames::work_order(&config.sources, &config.video)?;
     let total_items = all.len();
     let mut ids = Sha256::new();

@@ -18,7 +18,7 @@ fn config(dir: &Path, manifest: &Path, out: &str) -> RunConfig {
     c.batch_size = 4;
     c.chunk_size = 8;
     c.decode_threads = 2;
-    c.ort_threads = Some(1);
+    c.ensemble.intra_threads = Some(1);
     c.progress = Progress::Quiet;
     c
 }
