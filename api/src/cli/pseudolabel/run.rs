@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
 use anyd_pseudolabel::frames::Source;
 use anyd_pseudolabel::shard::Shard;
 use anyd_pseudolabel::{Progress, RunConfig};
@@ -63,9 +64,20 @@ pub struct RunArgs {
     /// Decode/resize threads [default: number of CPUs].
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
-    /// ONNX Runtime intra-op threads per model [default: ONNX Runtime's choice].
+    /// ONNX Runtime intra-op threads per model [default: 1 when the members run side by side, else
+    /// ONNX Runtime's choice (one per CPU)].
     #[arg(long, value_name = "N")]
     pub ort_threads: Option<usize>,
+    /// Run the ensemble members one after another instead of side by side (one thread each).
+    #[arg(long)]
+    pub sequential_members: bool,
+    /// Let idle ONNX Runtime intra-op threads spin before sleeping (faster wake-up, but the spinning
+    /// takes CPU from the decode threads; only matters with --ort-threads > 1).
+    #[arg(long)]
+    pub ort_spinning: bool,
+    /// ONNX Runtime graph optimisation: disable, basic, extended, layout or all.
+    #[arg(long, value_name = "LEVEL", default_value = "all")]
+    pub graph_optimization: GraphOptimization,
     /// Speed (m/s) for frames without one; their labels say speed_imputed.
     #[arg(long, value_name = "M/S", default_value_t = 8.0)]
     pub default_speed: f32,
@@ -118,7 +130,16 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     if let Some(t) = args.threads {
         config.decode_threads = t;
     }
-    config.ort_threads = args.ort_threads;
+    config.ensemble = EnsembleOptions {
+        parallel_members: !args.sequential_members,
+        intra_op_spinning: args.ort_spinning,
+        optimization: args.graph_optimization,
+        intra_threads: match (args.ort_threads, args.sequential_members) {
+            (Some(n), _) => Some(n),
+            (None, false) => Some(1),
+            (None, true) => None,
+        },
+    };
     config.default_speed = args.default_speed;
     if !(args.sample_rate.is_finite() && args.sample_rate > 0.0) {
         anyhow::bail!(
