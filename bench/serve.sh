@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Benchmark of `anyd serve` on loopback with wrk, every peer measured in the same run:
 #  1. GET /v1/region vs a bare axum route returning a constant (hidden --bench-constant-route),
-#     64 connections: requests/s, p50/p99 latency, errors, ratio (target >= 0.8).
+#     64 connections: requests/s, p50/p99 latency, errors, ratio (target >= 0.8), and the
+#     server's CPU time per request of each route (less load-sensitive than requests/s).
 #  2. POST /v1/waypoints (one JPEG per request) at 1, 8 and 32 clients: frames/s and p99, against
 #     `anyd pseudolabel run` on the same models and the same JPEG (batch throughput; target >= 0.7).
 #  3. Soak: 256 connections on /v1/region + 32 on /v1/waypoints for $SOAK_S s (default 60):
@@ -62,9 +63,18 @@ parts=" ${PARTS:-region waypoints soak} "
 rounds=${ROUNDS:-3}
 if [[ $parts == *" region "* ]]; then
 echo "== wrk: constant and /v1/region alternately, ${rounds} x ${each} s each, 64 connections" >&2
+# Also the server's CPU time (user + system, /proc) per request of each run: it moves far less
+# with the machine's load than requests/s do.
+ticks() { awk '{print $14 + $15}' "/proc/$server/stat"; }
+getconf CLK_TCK >"$out/clk_tck"
 for r in $(seq 1 "$rounds"); do
+  t0=$(ticks)
   wrk -t2 -c64 -d"${each}s" --latency "$base/bench/constant" >"$out/constant-$r.wrk"
+  t1=$(ticks)
   wrk -t2 -c64 -d"${each}s" --latency "$base/v1/region?lat=$lat&lon=$lon" >"$out/region-$r.wrk"
+  t2=$(ticks)
+  echo $((t1 - t0)) >"$out/constant-$r.cpu"
+  echo $((t2 - t1)) >"$out/region-$r.cpu"
 done
 fi
 

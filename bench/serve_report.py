@@ -46,6 +46,15 @@ def main(d):
         errors = sum(x["non2xx"] + x["socket_errors"] for x in consts + regions)
         res["region_ratio"] = median(ratios)
         print(f"  ratio /v1/region / constant (median): {median(ratios):.3f}  (target >= 0.8); errors in all rounds: {errors}")
+        if os.path.exists(f"{d}/clk_tck"):
+            tck = float(open(f"{d}/clk_tck").read())
+            for name, runs in (("bare constant route", consts), ("GET /v1/region", regions)):
+                kind = "constant" if runs is consts else "region"
+                us = [float(open(f"{d}/{kind}-{i + 1}.cpu").read()) / tck / max(x["requests"], 1) * 1e6
+                      for i, x in enumerate(runs) if os.path.exists(f"{d}/{kind}-{i + 1}.cpu")]
+                if us:
+                    res[f"{kind}_server_cpu_us"] = us
+                    print(f"  server CPU per request, {name:20s} median {median(us):6.2f} us  (rounds: {', '.join(f'{u:.2f}' for u in us)})")
 
     peer = None
     if os.path.exists(f"{d}/peer.txt"):
