@@ -13,7 +13,8 @@ use super::filter_args::{self, FilterArgs};
 /// duplicated. The filter applies over all shards (a --keep fraction is global, not per shard).
 #[derive(Debug, Args)]
 pub struct MergeArgs {
-    /// Output directory for the merged labels.jsonl, rejected.jsonl, failed.jsonl, summary.json, histogram.png.
+    /// Output directory for the merged labels.jsonl + labels.parquet, rejected.jsonl + rejected.parquet,
+    /// failed.jsonl, summary.json and histogram.png.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// The shards' --out directories.
