@@ -4,6 +4,7 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
 use clap::{Args, ValueEnum};
 use serde::{Deserialize, Serialize};
 
@@ -47,6 +48,13 @@ pub struct ServeConfig {
     /// core). One keeps the members from competing with the request and image-decoding threads
     /// on a small machine.
     pub ort_intra_threads: usize,
+    /// Whether idle ONNX Runtime workers busy-wait before sleeping: lower latency when ONNX
+    /// Runtime has the cores to itself, CPU taken from request handling when it has not.
+    pub ort_intra_op_spinning: bool,
+    /// Run the ensemble members side by side (one after another when false).
+    pub ort_parallel_members: bool,
+    /// ONNX Runtime graph optimisation level: disable, basic, extended, layout or all.
+    pub ort_optimization: GraphOptimization,
     /// Longest time one request may take, seconds.
     pub request_timeout_s: f64,
     /// Largest request body, bytes.
@@ -73,6 +81,9 @@ pub struct ServeConfig {
 impl Default for ServeConfig {
     fn default() -> Self {
         let data = anyd_regions::default_data_dir();
+        // The pseudo-labeller's measured defaults (one thread per member, members side by side,
+        // no spinning) suit a server on a small machine too: decoding needs the other cores.
+        let ort = EnsembleOptions::default();
         Self {
             listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
             map: data.join("regions.json"),
@@ -81,7 +92,10 @@ impl Default for ServeConfig {
             max_batch: 32,
             max_wait_ms: 2,
             queue: 1024,
-            ort_intra_threads: 1,
+            ort_intra_threads: ort.intra_threads.unwrap_or(0),
+            ort_intra_op_spinning: ort.intra_op_spinning,
+            ort_parallel_members: ort.parallel_members,
+            ort_optimization: ort.optimization,
             request_timeout_s: 30.0,
             max_body_bytes: 32 << 20,
             max_image_bytes: 8 << 20,
@@ -122,10 +136,13 @@ impl ServeConfig {
     /// ```
     // The update keeps the pseudo-labeller's defaults for any setting this config does not name.
     #[allow(clippy::needless_update)]
-    pub fn ensemble_options(&self) -> anyd_pseudolabel::LoadOptions {
-        anyd_pseudolabel::LoadOptions {
+    pub fn ensemble_options(&self) -> EnsembleOptions {
+        EnsembleOptions {
             intra_threads: (self.ort_intra_threads > 0).then_some(self.ort_intra_threads),
-            ..anyd_pseudolabel::LoadOptions::default()
+            intra_op_spinning: self.ort_intra_op_spinning,
+            parallel_members: self.ort_parallel_members,
+            optimization: self.ort_optimization,
+            ..EnsembleOptions::default()
         }
     }
 
@@ -230,6 +247,15 @@ pub struct ConfigArgs {
     /// ONNX Runtime intra-op threads per ensemble member; 0: ONNX Runtime's choice, one per core [default: 1].
     #[arg(long, env = "ANYD_ORT_INTRA_THREADS", value_name = "N")]
     pub ort_intra_threads: Option<usize>,
+    /// Let idle ONNX Runtime workers busy-wait before sleeping (true/false): lower latency on an otherwise idle machine, CPU taken from request handling on a busy one [default: false].
+    #[arg(long, env = "ANYD_ORT_INTRA_OP_SPINNING", value_name = "BOOL")]
+    pub ort_intra_op_spinning: Option<bool>,
+    /// Run the ensemble members side by side (true) or one after another (false) [default: true].
+    #[arg(long, env = "ANYD_ORT_PARALLEL_MEMBERS", value_name = "BOOL")]
+    pub ort_parallel_members: Option<bool>,
+    /// ONNX Runtime graph optimisation level: disable, basic, extended, layout, all [default: all].
+    #[arg(long, env = "ANYD_ORT_OPTIMIZATION", value_name = "LEVEL")]
+    pub ort_optimization: Option<GraphOptimization>,
     /// Longest time one request may take, seconds (then 503) [default: 30].
     #[arg(long, env = "ANYD_REQUEST_TIMEOUT_S", value_name = "SECONDS")]
     pub request_timeout_s: Option<f64>,
@@ -300,6 +326,9 @@ impl ConfigArgs {
             max_wait_ms,
             queue,
             ort_intra_threads,
+            ort_intra_op_spinning,
+            ort_parallel_members,
+            ort_optimization,
             request_timeout_s,
             max_body_bytes,
             max_image_bytes,
@@ -360,15 +389,19 @@ mod tests {
         // The ONNX Runtime settings from each source in turn (parsing happens in `parse_from`,
         // so each variable is set only around it).
         assert_eq!(c.ort_intra_threads, 1, "default");
-        assert_eq!(c.ensemble_options().intra_threads, Some(1));
-        std::fs::write(&file, "ort_intra_threads = 3\n").unwrap();
+        assert_eq!(c.ensemble_options(), EnsembleOptions::default(), "default");
+        std::fs::write(
+            &file,
+            "ort_intra_threads = 3\nort_parallel_members = false\nort_optimization = \"basic\"\n",
+        )
+        .unwrap();
         let from_file = Cli::parse_from(["anyd", "--config", file.to_str().unwrap()]);
-        assert_eq!(
-            from_file.config.resolve().unwrap().ort_intra_threads,
-            3,
-            "file"
-        );
+        let c = from_file.config.resolve().unwrap();
+        assert_eq!(c.ort_intra_threads, 3, "file");
+        assert!(!c.ort_parallel_members, "file");
+        assert_eq!(c.ort_optimization, GraphOptimization::Basic, "file");
         std::env::set_var("ANYD_ORT_INTRA_THREADS", "2");
+        std::env::set_var("ANYD_ORT_OPTIMIZATION", "extended");
         let from_env = Cli::parse_from(["anyd", "--config", file.to_str().unwrap()]);
         let from_flag = Cli::parse_from([
             "anyd",
@@ -376,19 +409,29 @@ mod tests {
             file.to_str().unwrap(),
             "--ort-intra-threads",
             "0",
+            "--ort-intra-op-spinning",
+            "true",
         ]);
         std::env::remove_var("ANYD_ORT_INTRA_THREADS");
+        std::env::remove_var("ANYD_ORT_OPTIMIZATION");
+        let c = from_env.config.resolve().unwrap();
+        assert_eq!(c.ort_intra_threads, 2, "environment");
         assert_eq!(
-            from_env.config.resolve().unwrap().ort_intra_threads,
-            2,
+            c.ort_optimization,
+            GraphOptimization::Extended,
             "environment"
         );
-        let c = from_flag.config.resolve().unwrap();
-        assert_eq!(c.ort_intra_threads, 0, "flag");
+        let options = from_flag.config.resolve().unwrap().ensemble_options();
+        assert_eq!(options.intra_threads, None, "flag 0: ONNX Runtime's choice");
+        assert!(options.intra_op_spinning, "flag");
+        assert!(
+            !options.parallel_members,
+            "file, under flag and environment"
+        );
         assert_eq!(
-            c.ensemble_options().intra_threads,
-            None,
-            "0: ONNX Runtime's choice"
+            options.optimization,
+            GraphOptimization::Extended,
+            "environment"
         );
     }
 

@@ -78,8 +78,9 @@ impl Models {
             }
         }
         anyd_pseudolabel::runtime::init().map_err(|e| e.to_string())?;
-        let ensemble = Ensemble::open(&config.models, &config.ensemble_options())
-            .map_err(|e| e.to_string())?;
+        let options = config.ensemble_options();
+        let ensemble = Ensemble::open(&config.models, &options).map_err(|e| e.to_string())?;
+        tracing::info!(ort = %options.describe(), "ensemble loaded");
         ensemble.check_vocabulary(map).map_err(|e| e.to_string())?;
         let spec = ensemble.spec();
         let info = ModelsInfo {
