@@ -46,15 +46,16 @@ pub struct ServeConfig {
     pub queue: usize,
     /// ONNX Runtime intra-op threads per ensemble member; 0 lets ONNX Runtime choose (one per
     /// core). One keeps the members from competing with the request and image-decoding threads
-    /// on a small machine.
-    pub ort_intra_threads: usize,
+    /// on a small machine. (The names of the `ort_*`/members settings are those of
+    /// `anyd pseudolabel run`'s flags.)
+    pub ort_threads: usize,
+    /// Run the ensemble members one after another instead of side by side.
+    pub sequential_members: bool,
     /// Whether idle ONNX Runtime workers busy-wait before sleeping: lower latency when ONNX
     /// Runtime has the cores to itself, CPU taken from request handling when it has not.
-    pub ort_intra_op_spinning: bool,
-    /// Run the ensemble members side by side (one after another when false).
-    pub ort_parallel_members: bool,
+    pub ort_spinning: bool,
     /// ONNX Runtime graph optimisation level: disable, basic, extended, layout or all.
-    pub ort_optimization: GraphOptimization,
+    pub graph_optimization: GraphOptimization,
     /// Longest time one request may take, seconds.
     pub request_timeout_s: f64,
     /// Largest request body, bytes.
@@ -92,10 +93,10 @@ impl Default for ServeConfig {
             max_batch: 32,
             max_wait_ms: 2,
             queue: 1024,
-            ort_intra_threads: ort.intra_threads.unwrap_or(0),
-            ort_intra_op_spinning: ort.intra_op_spinning,
-            ort_parallel_members: ort.parallel_members,
-            ort_optimization: ort.optimization,
+            ort_threads: ort.intra_threads.unwrap_or(0),
+            sequential_members: !ort.parallel_members,
+            ort_spinning: ort.intra_op_spinning,
+            graph_optimization: ort.optimization,
             request_timeout_s: 30.0,
             max_body_bytes: 32 << 20,
             max_image_bytes: 8 << 20,
@@ -131,17 +132,17 @@ impl ServeConfig {
     /// The ONNX Runtime session settings of the ensemble, from the `ort_*` fields.
     ///
     /// ```
-    /// let config = anyd::server::ServeConfig::from_toml_str("ort_intra_threads = 0").unwrap();
+    /// let config = anyd::server::ServeConfig::from_toml_str("ort_threads = 0").unwrap();
     /// assert_eq!(config.ensemble_options().intra_threads, None); // ONNX Runtime's choice
     /// ```
     // The update keeps the pseudo-labeller's defaults for any setting this config does not name.
     #[allow(clippy::needless_update)]
     pub fn ensemble_options(&self) -> EnsembleOptions {
         EnsembleOptions {
-            intra_threads: (self.ort_intra_threads > 0).then_some(self.ort_intra_threads),
-            intra_op_spinning: self.ort_intra_op_spinning,
-            parallel_members: self.ort_parallel_members,
-            optimization: self.ort_optimization,
+            intra_threads: (self.ort_threads > 0).then_some(self.ort_threads),
+            intra_op_spinning: self.ort_spinning,
+            parallel_members: !self.sequential_members,
+            optimization: self.graph_optimization,
             ..EnsembleOptions::default()
         }
     }
@@ -245,17 +246,17 @@ pub struct ConfigArgs {
     #[arg(long, env = "ANYD_QUEUE", value_name = "N")]
     pub queue: Option<usize>,
     /// ONNX Runtime intra-op threads per ensemble member; 0: ONNX Runtime's choice, one per core [default: 1].
-    #[arg(long, env = "ANYD_ORT_INTRA_THREADS", value_name = "N")]
-    pub ort_intra_threads: Option<usize>,
-    /// Let idle ONNX Runtime workers busy-wait before sleeping (true/false): lower latency on an otherwise idle machine, CPU taken from request handling on a busy one [default: false].
-    #[arg(long, env = "ANYD_ORT_INTRA_OP_SPINNING", value_name = "BOOL")]
-    pub ort_intra_op_spinning: Option<bool>,
-    /// Run the ensemble members side by side (true) or one after another (false) [default: true].
-    #[arg(long, env = "ANYD_ORT_PARALLEL_MEMBERS", value_name = "BOOL")]
-    pub ort_parallel_members: Option<bool>,
+    #[arg(long, env = "ANYD_ORT_THREADS", value_name = "N")]
+    pub ort_threads: Option<usize>,
+    /// Run the ensemble members one after another instead of side by side (--sequential-members, or =true/=false) [default: false].
+    #[arg(long, env = "ANYD_SEQUENTIAL_MEMBERS", value_name = "BOOL", num_args = 0..=1, require_equals = true, default_missing_value = "true")]
+    pub sequential_members: Option<bool>,
+    /// Let idle ONNX Runtime workers spin before sleeping: faster wake-up on an idle machine, CPU taken from request handling on a busy one (--ort-spinning, or =true/=false) [default: false].
+    #[arg(long, env = "ANYD_ORT_SPINNING", value_name = "BOOL", num_args = 0..=1, require_equals = true, default_missing_value = "true")]
+    pub ort_spinning: Option<bool>,
     /// ONNX Runtime graph optimisation level: disable, basic, extended, layout, all [default: all].
-    #[arg(long, env = "ANYD_ORT_OPTIMIZATION", value_name = "LEVEL")]
-    pub ort_optimization: Option<GraphOptimization>,
+    #[arg(long, env = "ANYD_GRAPH_OPTIMIZATION", value_name = "LEVEL")]
+    pub graph_optimization: Option<GraphOptimization>,
     /// Longest time one request may take, seconds (then 503) [default: 30].
     #[arg(long, env = "ANYD_REQUEST_TIMEOUT_S", value_name = "SECONDS")]
     pub request_timeout_s: Option<f64>,
@@ -325,10 +326,10 @@ impl ConfigArgs {
             max_batch,
             max_wait_ms,
             queue,
-            ort_intra_threads,
-            ort_intra_op_spinning,
-            ort_parallel_members,
-            ort_optimization,
+            ort_threads,
+            sequential_members,
+            ort_spinning,
+            graph_optimization,
             request_timeout_s,
             max_body_bytes,
             max_image_bytes,
@@ -388,46 +389,44 @@ mod tests {
 
         // The ONNX Runtime settings from each source in turn (parsing happens in `parse_from`,
         // so each variable is set only around it).
-        assert_eq!(c.ort_intra_threads, 1, "default");
+        assert_eq!(c.ort_threads, 1, "default");
         assert_eq!(c.ensemble_options(), EnsembleOptions::default(), "default");
         std::fs::write(
             &file,
-            "ort_intra_threads = 3\nort_parallel_members = false\nort_optimization = \"basic\"\n",
+            "ort_threads = 3\nsequential_members = true\ngraph_optimization = \"basic\"\n",
         )
         .unwrap();
         let from_file = Cli::parse_from(["anyd", "--config", file.to_str().unwrap()]);
         let c = from_file.config.resolve().unwrap();
-        assert_eq!(c.ort_intra_threads, 3, "file");
-        assert!(!c.ort_parallel_members, "file");
-        assert_eq!(c.ort_optimization, GraphOptimization::Basic, "file");
-        std::env::set_var("ANYD_ORT_INTRA_THREADS", "2");
-        std::env::set_var("ANYD_ORT_OPTIMIZATION", "extended");
+        assert_eq!(c.ort_threads, 3, "file");
+        assert!(c.sequential_members, "file");
+        assert_eq!(c.graph_optimization, GraphOptimization::Basic, "file");
+        std::env::set_var("ANYD_ORT_THREADS", "2");
+        std::env::set_var("ANYD_GRAPH_OPTIMIZATION", "extended");
         let from_env = Cli::parse_from(["anyd", "--config", file.to_str().unwrap()]);
         let from_flag = Cli::parse_from([
             "anyd",
             "--config",
             file.to_str().unwrap(),
-            "--ort-intra-threads",
+            "--ort-threads",
             "0",
-            "--ort-intra-op-spinning",
-            "true",
+            "--ort-spinning",
+            "--sequential-members=false",
         ]);
-        std::env::remove_var("ANYD_ORT_INTRA_THREADS");
-        std::env::remove_var("ANYD_ORT_OPTIMIZATION");
+        std::env::remove_var("ANYD_ORT_THREADS");
+        std::env::remove_var("ANYD_GRAPH_OPTIMIZATION");
         let c = from_env.config.resolve().unwrap();
-        assert_eq!(c.ort_intra_threads, 2, "environment");
+        assert_eq!(c.ort_threads, 2, "environment");
         assert_eq!(
-            c.ort_optimization,
+            c.graph_optimization,
             GraphOptimization::Extended,
             "environment"
         );
+        assert!(c.sequential_members, "file, under the environment");
         let options = from_flag.config.resolve().unwrap().ensemble_options();
         assert_eq!(options.intra_threads, None, "flag 0: ONNX Runtime's choice");
-        assert!(options.intra_op_spinning, "flag");
-        assert!(
-            !options.parallel_members,
-            "file, under flag and environment"
-        );
+        assert!(options.intra_op_spinning, "bare flag: true");
+        assert!(options.parallel_members, "flag =false over the file's true");
         assert_eq!(
             options.optimization,
             GraphOptimization::Extended,
