@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Installs everything anyd needs on a fresh machine, idempotently, from the package registries only:
-#   - Debian: ffmpeg (video decoding for `anyd pseudolabel`); with --test also chromium (the map page's browser test)
+#   - Debian: ffmpeg (video decoding for `anyd pseudolabel`); cmake + nasm (the turbojpeg crate builds
+#     libjpeg-turbo 3.x, Pillow's JPEG decoder, from its bundled source: Debian's 2.1.5 lacks the
+#     tj3 API it binds); with --test also chromium (the map page's browser test)
 #   - PyPI, into ./.venv: onnxruntime (its wheel ships libonnxruntime.so, which ort loads at run time),
 #     numpy/Pillow/scikit-learn/scipy (benchmark peers, test oracles), pytest; torch+onnx with --training.
 # Prints nothing else to stdout but `export` lines when sourced through `eval "$(scripts/setup.sh --env)"`.
@@ -25,6 +27,8 @@ log() { echo "setup: $*" >&2; }
 if [ "$only_env" = 0 ]; then
   missing=()
   command -v ffmpeg >/dev/null 2>&1 || missing+=(ffmpeg)
+  command -v cmake >/dev/null 2>&1 || missing+=(cmake)
+  command -v nasm >/dev/null 2>&1 || missing+=(nasm)
   if [ "$want_test" = 1 ]; then
     # The map page's browser test drives Debian's Chromium.
     command -v chromium >/dev/null 2>&1 || missing+=(chromium)

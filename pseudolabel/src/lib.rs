@@ -6,7 +6,8 @@
 //!
 //! The modules follow the data's path:
 //! [`runtime`] (find and load ONNX Runtime) → [`model`] / [`ensemble`] (metadata, checks, inference,
-//! statistics) → [`frames`] (manifests, directory trees, videos → the work order, decoded tensors) →
+//! statistics) → [`frames`] (manifests, directory trees, videos → the work order, decoded tensors;
+//! [`pixels`]: PIL-exact decoding and resizing) →
 //! [`pipeline`] (chunked, resumable, sharded batch job) → [`filter`] → [`write`] (JSONL chunks,
 //! journal, summary, histogram) → [`eval`] (ADE/FDE, risk–coverage); [`shard`] splits jobs and
 //! [`pipeline::merge`] joins them.
@@ -17,6 +18,7 @@ pub mod filter;
 pub mod frames;
 pub mod model;
 pub mod pipeline;
+pub mod pixels;
 pub mod runtime;
 pub mod shard;
 pub mod write;

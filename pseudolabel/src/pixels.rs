@@ -1,0 +1,395 @@
+//! Pillow-exact pixels: JPEG/PNG decoding and bilinear resizing that reproduce, byte for byte,
+//! what the training code feeds its models (`anyd_train.data`:
+//! `Image.open(p).convert("RGB").resize((w, h), Image.BILINEAR)`).
+//!
+//! Why not the image crate's decoder and a SIMD resizer: the models were trained on PIL's pixels,
+//! and the ensemble's variance amplifies small input differences. The image crate's JPEG decoder
+//! differs from PIL's libjpeg-turbo by up to 4 levels on 12 % of values, and a generic bilinear
+//! resize differs from Pillow's fixed-point one by ±1 on 17 %; together they moved the issue's
+//! evaluation by up to 3.6e-3 m (`bench/eval_parity.sh`). Here:
+//!
+//! - **JPEG** goes through libjpeg-turbo (the `turbojpeg` crate, built from its bundled 3.1 source)
+//!   with TurboJPEG's defaults, which are PIL's: accurate integer IDCT (ISLOW) and fancy
+//!   (triangle) chroma upsampling. Grayscale JPEGs are expanded to RGB by libjpeg, as PIL's
+//!   `convert("RGB")` does (R = G = B = Y). CMYK/YCCK JPEGs are not PIL-exact: they fall back to
+//!   the image crate.
+//! - **PNG** (and any other format the image crate reads) stays on the image crate: PNG is
+//!   lossless, so 8-bit PNGs decode to the same bytes anywhere.
+//! - **Resize** is Pillow's resampling algorithm, reimplemented: a separable convolution, the
+//!   horizontal pass first into a `u8` intermediate, then the vertical pass, with 22-bit
+//!   fixed-point weights (see [`resize_bilinear`]).
+
+use image::RgbImage;
+use std::cell::RefCell;
+
+/// Why a picture could not be turned into pixels.
+#[derive(Debug, thiserror::Error)]
+pub enum PixelError {
+    /// The bytes are not a JPEG, nor anything else the image crate can read.
+    #[error("not a decodable JPEG or PNG: {0}")]
+    NotAnImage(String),
+    /// libjpeg-turbo refused the JPEG (corrupt or truncated data, unsupported coding).
+    #[error("corrupt JPEG: {0}")]
+    Jpeg(String),
+    /// The picture is larger than the caller allows (checked from the header, before decoding).
+    #[error("image is {width}×{height}, larger than the {max_side} px per side allowed")]
+    TooLarge {
+        /// Width in the header.
+        width: usize,
+        /// Height in the header.
+        height: usize,
+        /// The limit.
+        max_side: usize,
+    },
+}
+
+/// JPEG's SOI marker followed by the first marker's 0xFF.
+const JPEG_MAGIC: &[u8] = &[0xFF, 0xD8, 0xFF];
+
+/// Decodes a JPEG or PNG to 8-bit RGB exactly as PIL's `Image.open(p).convert("RGB")` does.
+///
+/// ```
+/// let mut png = Vec::new();
+/// image::RgbImage::from_pixel(3, 2, image::Rgb([10, 20, 30]))
+///     .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+/// let rgb = anyd_pseudolabel::pixels::decode(&png)?;
+/// assert_eq!((rgb.width(), rgb.height()), (3, 2));
+/// assert_eq!(rgb.get_pixel(2, 1).0, [10, 20, 30]);
+/// assert!(anyd_pseudolabel::pixels::decode(b"not a picture").is_err());
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub fn decode(bytes: &[u8]) -> Result<RgbImage, PixelError> {
+    decode_within(bytes, usize::MAX)
+}
+
+/// [`decode`], refusing pictures wider or taller than `max_side` pixels before allocating them.
+///
+/// ```
+/// let mut png = Vec::new();
+/// image::RgbImage::new(300, 20)
+///     .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+/// let err = anyd_pseudolabel::pixels::decode_within(&png, 256).unwrap_err();
+/// assert!(err.to_string().contains("300×20"), "{err}");
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub fn decode_within(bytes: &[u8], max_side: usize) -> Result<RgbImage, PixelError> {
+    if bytes.starts_with(JPEG_MAGIC) {
+        if let Some(rgb) = decode_jpeg(bytes, max_side)? {
+            return Ok(rgb);
+        }
+    }
+    decode_other(bytes, max_side)
+}
+
+thread_local! {
+    // One TurboJPEG handle per thread: creating one allocates libjpeg's state, and preprocessing
+    // runs on a pool of threads, each decoding many frames.
+    static DECOMPRESSOR: RefCell<Option<turbojpeg::Decompressor>> = const { RefCell::new(None) };
+}
+
+/// libjpeg-turbo decoding; `Ok(None)` for JPEGs whose colour space PIL converts itself (CMYK).
+fn decode_jpeg(bytes: &[u8], max_side: usize) -> Result<Option<RgbImage>, PixelError> {
+    let jpeg = |e: turbojpeg::Error| PixelError::Jpeg(e.to_string());
+    DECOMPRESSOR.with(|cell| {
+        let mut slot = cell.borrow_mut();
+        let decompressor = match slot.as_mut() {
+            Some(d) => d,
+            None => slot.insert(turbojpeg::Decompressor::new().map_err(jpeg)?),
+        };
+        let header = decompressor.read_header(bytes).map_err(jpeg)?;
+        if matches!(
+            header.colorspace,
+            turbojpeg::Colorspace::CMYK | turbojpeg::Colorspace::YCCK
+        ) {
+            return Ok(None);
+        }
+        let (width, height) = (header.width, header.height);
+        if width > max_side || height > max_side {
+            return Err(PixelError::TooLarge {
+                width,
+                height,
+                max_side,
+            });
+        }
+        let mut pixels = vec![0u8; 3 * width * height];
+        let image = turbojpeg::Image {
+            pixels: pixels.as_mut_slice(),
+            width,
+            pitch: 3 * width,
+            height,
+            format: turbojpeg::PixelFormat::RGB,
+        };
+        decompressor.decompress(bytes, image).map_err(jpeg)?;
+        let too_big = || PixelError::Jpeg(format!("{width}×{height} does not fit in u32"));
+        let (w, h) = (
+            u32::try_from(width).map_err(|_| too_big())?,
+            u32::try_from(height).map_err(|_| too_big())?,
+        );
+        Ok(Some(RgbImage::from_raw(w, h, pixels).expect("3·w·h bytes")))
+    })
+}
+
+/// PNG and the rest through the image crate (lossless formats decode identically anywhere).
+fn decode_other(bytes: &[u8], max_side: usize) -> Result<RgbImage, PixelError> {
+    let not_image = |e: image::ImageError| PixelError::NotAnImage(e.to_string());
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| PixelError::NotAnImage(e.to_string()))?;
+    if reader.format().is_none() {
+        return Err(PixelError::NotAnImage(
+            "the bytes are not a known image format".into(),
+        ));
+    }
+    let decoder = reader.into_decoder().map_err(not_image)?;
+    let (width, height) = image::ImageDecoder::dimensions(&decoder);
+    if width as usize > max_side || height as usize > max_side {
+        return Err(PixelError::TooLarge {
+            width: width as usize,
+            height: height as usize,
+            max_side,
+        });
+    }
+    Ok(image::DynamicImage::from_decoder(decoder)
+        .map_err(not_image)?
+        .into_rgb8())
+}
+
+/// Pillow's fixed-point precision for 8-bit images: 32 bits, less 8 for the value and 2 spare
+/// (negative lobes of other filters), so a sum of weighted `u8`s cannot overflow an `i32`.
+const PRECISION_BITS: u32 = 32 - 8 - 2;
+
+/// The bilinear (triangle) filter, Pillow's `BILINEAR`: support 1 source pixel at scale 1.
+fn triangle(x: f64) -> f64 {
+    let x = x.abs();
+    if x < 1.0 {
+        1.0 - x
+    } else {
+        0.0
+    }
+}
+const TRIANGLE_SUPPORT: f64 = 1.0;
+
+/// For one axis, the first source index, the tap count and the fixed-point weights of each
+/// output index; taps are `ksize` apart in `weights`.
+struct Taps {
+    first: Vec<usize>,
+    count: Vec<usize>,
+    weights: Vec<i32>,
+    ksize: usize,
+}
+
+impl Taps {
+    /// Pillow's coefficients for resampling `in_size` samples to `out_size` (whole-image box).
+    fn bilinear(in_size: usize, out_size: usize) -> Taps {
+        let scale = in_size as f64 / out_size as f64;
+        // Shrinking widens the filter to cover every source pixel (antialiasing); enlarging keeps
+        // it at one source pixel.
+        let filter_scale = scale.max(1.0);
+        let support = TRIANGLE_SUPPORT * filter_scale;
+        let ksize = support.ceil() as usize * 2 + 1;
+        let mut first = Vec::with_capacity(out_size);
+        let mut count = Vec::with_capacity(out_size);
+        let mut weights = vec![0i32; out_size * ksize];
+        let mut k = vec![0f64; ksize];
+        for (o, row) in weights.chunks_exact_mut(ksize).enumerate() {
+            let center = (o as f64 + 0.5) * scale;
+            // Truncation toward zero, then clipping, as Pillow's `(int)` casts do.
+            let lo = ((center - support + 0.5) as i64).max(0) as usize;
+            let hi = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
+            let n = hi.saturating_sub(lo);
+            let mut total = 0.0;
+            for (x, w) in k.iter_mut().take(n).enumerate() {
+                *w = triangle(((x + lo) as f64 - center + 0.5) / filter_scale);
+                total += *w;
+            }
+            for (x, w) in k.iter().take(n).enumerate() {
+                let w = if total != 0.0 { w / total } else { *w };
+                let fixed = w * (1u32 << PRECISION_BITS) as f64;
+                // Round half away from zero, as `(int)(0.5 + w)` / `(int)(-0.5 + w)` do.
+                row[x] = if fixed < 0.0 {
+                    (fixed - 0.5) as i32
+                } else {
+                    (fixed + 0.5) as i32
+                };
+            }
+            first.push(lo);
+            count.push(n);
+        }
+        Taps {
+            first,
+            count,
+            weights,
+            ksize,
+        }
+    }
+
+    fn weights(&self, o: usize) -> &[i32] {
+        &self.weights[o * self.ksize..o * self.ksize + self.count[o]]
+    }
+}
+
+/// A fixed-point sum back to a byte: drop the fraction (the sum started at one half, so this
+/// rounds), clip to 0..=255.
+fn to_u8(sum: i32) -> u8 {
+    (sum >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// Resizes RGB8 pixels to `width`×`height` exactly as Pillow's
+/// `Image.resize((width, height), Image.BILINEAR)` does (Pillow 13, the training code's).
+///
+/// Pillow's algorithm: per axis, output pixel `i` is centred at `(i + 0.5)·scale` in the source
+/// (`scale = in/out`); the triangle filter's support is 1 source pixel, widened to `scale` when
+/// shrinking; taps span `[center − support, center + support)` clipped to the image; weights are
+/// normalised to sum 1 and turned into integers with 22 fractional bits; each sum starts at one
+/// half so the final shift rounds, and is clipped to a byte. The two passes go through a `u8`
+/// intermediate, so their order changes the result: rows (horizontal) first, unless the height
+/// shrinks by more than twice as many pixels as the width does (`h − H > 2·(w − W)`), then
+/// columns first — Pillow 13's rule (python-pillow/Pillow#9549), found and checked here
+/// empirically on 1,490 random size pairs where the two orders differ. An axis whose size does
+/// not change is not filtered at all.
+///
+/// ```
+/// use anyd_pseudolabel::pixels::resize_bilinear;
+/// // A 4×1 ramp 0, 10, 20, 30 halved: the filter, widened to 2 source pixels, weighs pixels 0, 1
+/// // and 2 by 0.75, 0.75 and 0.25 for the first output: 12.5 / 1.75 = 7.1 (PIL gives 7 and 23).
+/// let ramp = image::RgbImage::from_fn(4, 1, |x, _| image::Rgb([x as u8 * 10, 0, 255]));
+/// let half = resize_bilinear(&ramp, 2, 1);
+/// assert_eq!(half.get_pixel(0, 0).0, [7, 0, 255]);
+/// assert_eq!(half.get_pixel(1, 0).0, [23, 0, 255]);
+/// // Same size: the pixels come back unchanged.
+/// assert_eq!(resize_bilinear(&ramp, 4, 1), ramp);
+/// ```
+///
+/// # Panics
+/// If `width` or `height` is zero while the source is not empty (Pillow refuses those too).
+pub fn resize_bilinear(src: &RgbImage, width: u32, height: u32) -> RgbImage {
+    let (sw, sh) = (src.width() as usize, src.height() as usize);
+    let (dw, dh) = (width as usize, height as usize);
+    assert!(
+        (dw > 0 && dh > 0) || sw * sh == 0,
+        "resize_bilinear: target {width}×{height} is empty"
+    );
+    if sw * sh == 0 || dw * dh == 0 {
+        return RgbImage::new(width, height);
+    }
+    let horizontal = (sw != dw).then(|| Taps::bilinear(sw, dw));
+    let vertical = (sh != dh).then(|| Taps::bilinear(sh, dh));
+    let src = src.as_raw();
+    let out = match (&horizontal, &vertical) {
+        (None, None) => src.clone(),
+        (Some(h), None) => filter_rows(src, sw, 0..sh, h),
+        (None, Some(v)) => filter_columns(src, sw, 0, v),
+        (Some(h), Some(v)) if dh < sh && (sh - dh) as i64 > 2 * (sw as i64 - dw as i64) => {
+            filter_rows(&filter_columns(src, sw, 0, v), sw, 0..dh, h)
+        }
+        (Some(h), Some(v)) => {
+            // Only the source rows the vertical pass reads are filtered horizontally.
+            let (first, last) = (v.first[0], v.first[dh - 1] + v.count[dh - 1]);
+            filter_columns(&filter_rows(src, sw, first..last, h), dw, first, v)
+        }
+    };
+    RgbImage::from_raw(width, height, out).expect("3·w·h bytes")
+}
+
+/// The horizontal pass over `rows` of an RGB8 image `width` pixels wide.
+fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &Taps) -> Vec<u8> {
+    let out_width = h.first.len();
+    let mut out = vec![0u8; rows.len() * out_width * 3];
+    for (y, out_row) in rows.zip(out.chunks_exact_mut(out_width * 3)) {
+        let in_row = &src[y * width * 3..(y + 1) * width * 3];
+        for (x, px) in out_row.chunks_exact_mut(3).enumerate() {
+            let mut sum = [1i32 << (PRECISION_BITS - 1); 3];
+            let taps = &in_row[h.first[x] * 3..];
+            for (w, s) in h.weights(x).iter().zip(taps.chunks_exact(3)) {
+                sum[0] += s[0] as i32 * w;
+                sum[1] += s[1] as i32 * w;
+                sum[2] += s[2] as i32 * w;
+            }
+            px.copy_from_slice(&[to_u8(sum[0]), to_u8(sum[1]), to_u8(sum[2])]);
+        }
+    }
+    out
+}
+
+/// The vertical pass over an RGB8 image `width` pixels wide whose first row is source row
+/// `first_row` (the horizontal pass may have kept only the rows this pass reads).
+fn filter_columns(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
+    let stride = width * 3;
+    let mut out = vec![0u8; v.first.len() * stride];
+    for (y, out_row) in out.chunks_exact_mut(stride).enumerate() {
+        let top = v.first[y] - first_row;
+        let weights = v.weights(y);
+        for (i, px) in out_row.iter_mut().enumerate() {
+            let mut sum = 1i32 << (PRECISION_BITS - 1);
+            for (k, w) in weights.iter().enumerate() {
+                sum += src[(top + k) * stride + i] as i32 * w;
+            }
+            *px = to_u8(sum);
+        }
+    }
+    out
+}
+
+/// The model input of a decoded picture: resized to `(height, width)` with [`resize_bilinear`]
+/// (not at all when it already has that size, like the training code), then CHW floats in [0, 1]
+/// (`value / 255`).
+///
+/// ```
+/// let img = image::RgbImage::from_pixel(40, 30, image::Rgb([255, 0, 51]));
+/// let px = anyd_pseudolabel::pixels::model_input(&img, (2, 3));
+/// assert_eq!(px.len(), 3 * 2 * 3);
+/// assert_eq!(&px[..6], &[1.0; 6]); // the red plane
+/// assert!((px[12] - 0.2).abs() < 1e-6); // the blue plane
+/// ```
+pub fn model_input(image: &RgbImage, (height, width): (usize, usize)) -> Vec<f32> {
+    if image.width() as usize == width && image.height() as usize == height {
+        return crate::ensemble::rgb8_to_chw(image.as_raw(), (height, width));
+    }
+    let resized = resize_bilinear(image, width as u32, height as u32);
+    crate::ensemble::rgb8_to_chw(resized.as_raw(), (height, width))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_sum_to_one_in_fixed_point() {
+        for (i, o) in [(160, 80), (97, 48), (20, 48), (640, 80), (3, 1), (1, 5)] {
+            let t = Taps::bilinear(i, o);
+            for x in 0..o {
+                let sum: i64 = t.weights(x).iter().map(|&w| w as i64).sum();
+                // Each weight is rounded on its own: the sum is 2^22 within one unit per tap.
+                let slack = t.count[x] as i64;
+                assert!(
+                    (sum - (1 << PRECISION_BITS)).abs() <= slack,
+                    "{i}->{o} at {x}: {sum}"
+                );
+                assert!(t.first[x] + t.count[x] <= i);
+            }
+        }
+    }
+
+    #[test]
+    fn a_flat_image_stays_flat_at_any_size() {
+        let flat = RgbImage::from_pixel(37, 23, image::Rgb([0, 128, 255]));
+        for (w, h) in [(80, 48), (5, 3), (37, 50), (1, 1)] {
+            let out = resize_bilinear(&flat, w, h);
+            assert!(out.pixels().all(|p| p.0 == [0, 128, 255]), "{w}×{h}");
+        }
+    }
+
+    #[test]
+    fn a_truncated_jpeg_is_an_error_not_a_partial_picture() {
+        let mut jpeg = Vec::new();
+        let img = RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 4, y as u8 * 5, 99]));
+        img.write_to(
+            &mut std::io::Cursor::new(&mut jpeg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        assert_eq!(decode(&jpeg).unwrap().dimensions(), (64, 48));
+        let err = decode(&jpeg[..jpeg.len() / 2]).unwrap_err();
+        assert!(matches!(err, PixelError::Jpeg(_)), "{err}");
+    }
+}

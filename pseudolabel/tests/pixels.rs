@@ -1,0 +1,266 @@
+//! `pixels` against Pillow itself: decoding and bilinear resizing must give PIL's bytes exactly
+//! (the training code's preprocessing, `anyd_train.data._decode`), on every sample frame, on random
+//! PNGs of odd sizes, and on JPEGs PIL encodes with every chroma subsampling, progressive and
+//! grayscale. PIL's results come back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use anyd_pseudolabel::pixels::{decode, model_input, resize_bilinear};
+use common::{fixtures, python};
+use image::RgbImage;
+
+/// Target sizes (width×height): the models' 80×48, a shrink by a non-integer factor with odd
+/// sizes, and an enlargement of most sources.
+const SIZES: [(u32, u32); 3] = [(80, 48), (31, 17), (200, 120)];
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn jpegs_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let p = entry.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|e| e == "jpg" || e == "jpeg") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Random-noise RGB PNGs (the hardest case for rounding: no two neighbours alike).
+fn random_pngs(dir: &Path) -> Vec<PathBuf> {
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 24) as u8
+    };
+    // (height, width), as in the issue: 97×161 and 480×640 shrink to 48×80, 20×30 enlarges.
+    [
+        (97, 161),
+        (161, 97),
+        (480, 640),
+        (20, 30),
+        (48, 80),
+        (7, 3),
+        (1, 1),
+    ]
+    .iter()
+    .map(|&(h, w)| {
+        let img = RgbImage::from_fn(w, h, |_, _| image::Rgb([next(), next(), next()]));
+        let p = dir.join(format!("noise-{h}x{w}.png"));
+        img.save(&p).unwrap();
+        p
+    })
+    .collect()
+}
+
+struct PilCase {
+    src: PathBuf,
+    decoded: RgbImage,
+    resized: Vec<((u32, u32), RgbImage)>,
+}
+
+/// Runs PIL on `sources` (plus the JPEGs the script encodes itself), each resized to [`SIZES`]
+/// and to its own extra sizes.
+fn pil(work: &Path, sources: &[(PathBuf, Vec<(u32, u32)>)]) -> Vec<PilCase> {
+    let list: String = sources
+        .iter()
+        .map(|(p, own)| {
+            let own: Vec<String> = own.iter().map(|(w, h)| format!("{w}x{h}")).collect();
+            format!("{}\t{}\n", p.display(), own.join(" "))
+        })
+        .collect();
+    std::fs::write(work.join("sources.txt"), list).unwrap();
+    let out = std::process::Command::new(python())
+        .arg(fixtures().join("pil_pixels.py"))
+        .arg(work)
+        .args(SIZES.iter().map(|(w, h)| format!("{w}x{h}")))
+        .output()
+        .expect("running PIL (scripts/setup.sh makes .venv)");
+    assert!(
+        out.status.success(),
+        "pil_pixels.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let listing: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let load = |p: &serde_json::Value| image::open(p.as_str().unwrap()).unwrap().into_rgb8();
+    listing
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|case| PilCase {
+            src: PathBuf::from(case["src"].as_str().unwrap()),
+            decoded: load(&case["decoded"]),
+            resized: case["resized"]
+                .as_object()
+                .unwrap()
+                .iter()
+                .map(|(size, path)| {
+                    let (w, h) = size.split_once('x').unwrap();
+                    ((w.parse().unwrap(), h.parse().unwrap()), load(path))
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+/// Sources with no sizes of their own.
+fn plain(paths: Vec<PathBuf>) -> Vec<(PathBuf, Vec<(u32, u32)>)> {
+    paths.into_iter().map(|p| (p, Vec::new())).collect()
+}
+
+/// Count of differing bytes and the largest difference, for a failure message worth reading.
+fn diff(a: &RgbImage, b: &RgbImage) -> String {
+    if a.dimensions() != b.dimensions() {
+        return format!("sizes {:?} vs {:?}", a.dimensions(), b.dimensions());
+    }
+    let (n, max) = a
+        .as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .filter(|(x, y)| x != y)
+        .fold((0, 0), |(n, m), (x, y)| (n + 1, m.max(x.abs_diff(*y))));
+    format!("{n} of {} bytes differ, by up to {max}", a.as_raw().len())
+}
+
+fn check(cases: &[PilCase]) -> usize {
+    let mut failures = Vec::new();
+    let mut compared = 0;
+    for case in cases {
+        let bytes = std::fs::read(&case.src).unwrap();
+        let ours = decode(&bytes).unwrap_or_else(|e| panic!("{}: {e}", case.src.display()));
+        if ours != case.decoded {
+            failures.push(format!(
+                "{} decoded: {}",
+                case.src.display(),
+                diff(&ours, &case.decoded)
+            ));
+        }
+        // Resize PIL's own decode, so a decoder difference cannot hide or fake a resize one.
+        for ((w, h), want) in &case.resized {
+            let got = resize_bilinear(&case.decoded, *w, *h);
+            compared += 1;
+            if &got != want {
+                failures.push(format!(
+                    "{} resized to {w}×{h}: {}",
+                    case.src.display(),
+                    diff(&got, want)
+                ));
+            }
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "{} of {} cases differ from PIL:\n{}",
+        failures.len(),
+        cases.len(),
+        failures.join("\n")
+    );
+    compared
+}
+
+#[test]
+fn decoding_and_resizing_equal_pil_byte_for_byte() {
+    let work = tempfile::tempdir().unwrap();
+    let mut sources = plain(jpegs_under(&repo().join("data/frames")));
+    let sample_frames = sources.len();
+    assert!(
+        sample_frames >= 300,
+        "data/frames has {sample_frames} JPEGs"
+    );
+    sources.extend(plain(random_pngs(work.path())));
+    let cases = pil(work.path(), &sources);
+    // The script adds its own JPEGs: 7 sizes × 5 codings.
+    assert_eq!(cases.len(), sources.len() + 35);
+    let compared = check(&cases);
+    assert_eq!(compared, cases.len() * SIZES.len());
+}
+
+/// The order of the two passes matters (the intermediate is rounded to bytes) and Pillow picks it
+/// by the sizes: random noise pictures, each resized to many random sizes, including the ties of
+/// the rule (`h − H = 2·(w − W)`), upscaling on one axis and shrinking on the other.
+#[test]
+fn both_pass_orders_equal_pil_on_random_sizes() {
+    let work = tempfile::tempdir().unwrap();
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move |n: u32| {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % n as u64) as u32
+    };
+    let mut sources = Vec::new();
+    for i in 0..12 {
+        let (w, h) = (2 + next(250), 2 + next(250));
+        let img = RgbImage::from_fn(w, h, |_, _| {
+            image::Rgb([next(256) as u8, next(256) as u8, next(256) as u8])
+        });
+        let p = work.path().join(format!("noise-{i}.png"));
+        img.save(&p).unwrap();
+        let mut sizes: Vec<(u32, u32)> = (0..12).map(|_| (1 + next(300), 1 + next(300))).collect();
+        // Ties: the height shrinks by exactly twice the width's shrink (rows first), and by one
+        // pixel more (columns first).
+        let dw = 1 + next(w.min(h / 2).max(2) - 1).min(w - 1);
+        if h > 2 * dw + 1 {
+            sizes.push((w - dw, h - 2 * dw));
+            sizes.push((w - dw, h - 2 * dw - 1));
+        }
+        sizes.retain(|s| !SIZES.contains(s));
+        sizes.sort();
+        sizes.dedup();
+        sources.push((p, sizes));
+    }
+    let wanted: usize = sources.iter().map(|(_, s)| s.len() + SIZES.len()).sum();
+    let cases = pil(work.path(), &sources);
+    let mine = &cases[..sources.len()];
+    assert_eq!(check(mine), wanted);
+}
+
+#[test]
+fn model_input_is_pil_pixels_over_255() {
+    let work = tempfile::tempdir().unwrap();
+    let frame = jpegs_under(&repo().join("data/frames")).remove(0);
+    let case = pil(work.path(), &plain(vec![frame.clone()])).remove(0);
+    let rgb = decode(&std::fs::read(&frame).unwrap()).unwrap();
+    let input = model_input(&rgb, (48, 80));
+    let want = case
+        .resized
+        .iter()
+        .find(|(size, _)| *size == (80, 48))
+        .unwrap();
+    let plane = 48 * 80;
+    assert_eq!(input.len(), 3 * plane);
+    for (i, px) in want.1.pixels().enumerate() {
+        for c in 0..3 {
+            assert_eq!(
+                input[c * plane + i],
+                px.0[c] as f32 / 255.0,
+                "pixel {i} channel {c}"
+            );
+        }
+    }
+}
+
+/// The benchmark's unlabelled pool (6,176 JPEGs, made by `anyd_bench.generate`; not committed):
+/// `cargo test -p anyd-pseudolabel --test pixels -- --ignored`.
+#[test]
+#[ignore = "needs the benchmark pool in .anyd/bench/pool"]
+fn the_benchmark_pool_equals_pil() {
+    let pool = repo().join(".anyd/bench/pool");
+    let sources = jpegs_under(&pool);
+    assert!(!sources.is_empty(), "no JPEGs under {}", pool.display());
+    let work = tempfile::tempdir().unwrap();
+    let cases = pil(work.path(), &plain(sources));
+    check(&cases);
+}
