@@ -655,7 +655,8 @@ pub fn statistics(outputs: &[Vec<f32>], n: usize) -> Vec<FrameStats> {
         .collect()
 }
 
-/// Resizes to `(height, width)` (bilinear) and returns CHW RGB floats in [0, 1].
+/// Resizes to `(height, width)` exactly as the training code's PIL does (bilinear,
+/// [`crate::pixels::resize_bilinear`]) and returns CHW RGB floats in [0, 1].
 ///
 /// ```
 /// let img = image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(40, 30, image::Rgb([255, 0, 51])));
@@ -664,44 +665,11 @@ pub fn statistics(outputs: &[Vec<f32>], n: usize) -> Vec<FrameStats> {
 /// assert_eq!(&px[..6], &[1.0; 6]); // the red plane
 /// assert!((px[12] - 0.2).abs() < 1e-6); // the blue plane
 /// ```
-pub fn preprocess(image: &image::DynamicImage, (height, width): (usize, usize)) -> Vec<f32> {
-    let rgb = match image {
-        image::DynamicImage::ImageRgb8(rgb) => std::borrow::Cow::Borrowed(rgb),
-        other => std::borrow::Cow::Owned(other.to_rgb8()),
-    };
-    if rgb.width() as usize == width && rgb.height() as usize == height {
-        return rgb8_to_chw(rgb.as_raw(), (height, width));
+pub fn preprocess(image: &image::DynamicImage, size: (usize, usize)) -> Vec<f32> {
+    match image {
+        image::DynamicImage::ImageRgb8(rgb) => crate::pixels::model_input(rgb, size),
+        other => crate::pixels::model_input(&other.to_rgb8(), size),
     }
-    match resize_rgb8(
-        rgb.as_raw(),
-        (rgb.width(), rgb.height()),
-        (width as u32, height as u32),
-    ) {
-        Some(bytes) => rgb8_to_chw(&bytes, (height, width)),
-        None => {
-            // Unreachable for valid buffers; the image crate's resize is the slow, safe fallback.
-            let resized = image::imageops::resize(
-                &*rgb,
-                width as u32,
-                height as u32,
-                image::imageops::FilterType::Triangle,
-            );
-            rgb8_to_chw(resized.as_raw(), (height, width))
-        }
-    }
-}
-
-/// Bilinear (antialiased for downscaling, like Pillow's `BILINEAR`) SIMD resize of RGB8 pixels.
-fn resize_rgb8(src: &[u8], (sw, sh): (u32, u32), (dw, dh): (u32, u32)) -> Option<Vec<u8>> {
-    use fast_image_resize::{
-        images::Image, images::ImageRef, FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer,
-    };
-    let src = ImageRef::new(sw, sh, src, PixelType::U8x3).ok()?;
-    let mut dst = Image::new(dw, dh, PixelType::U8x3);
-    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
-    // A resizer per call: it only caches buffers, and preprocessing runs on many threads.
-    Resizer::new().resize(&src, &mut dst, &options).ok()?;
-    Some(dst.into_vec())
 }
 
 /// Interleaved RGB8 bytes (`H·W·3`, already at the model size) to CHW floats in [0, 1].

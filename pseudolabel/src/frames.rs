@@ -522,12 +522,13 @@ fn probe(path: &Path, video: &VideoOptions) -> Result<(usize, f64), String> {
     }
 }
 
-/// Decodes and resizes one image file to `(h, w)`, CHW floats in [0, 1].
+/// Decodes and resizes one image file to `(h, w)` as the training code's PIL does
+/// ([`crate::pixels`]), CHW floats in [0, 1].
 pub fn load_image(path: &Path, size: (usize, usize)) -> Result<Vec<f32>, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-    let image =
-        image::load_from_memory(&bytes).map_err(|e| format!("decoding {}: {e}", path.display()))?;
-    Ok(crate::ensemble::preprocess(&image, size))
+    let rgb =
+        crate::pixels::decode(&bytes).map_err(|e| format!("decoding {}: {e}", path.display()))?;
+    Ok(crate::pixels::model_input(&rgb, size))
 }
 
 /// Decodes the given source frames of a video (ascending indices), scaled to `(h, w)` by ffmpeg.

@@ -128,13 +128,15 @@ fn run_labels_frames_and_videos_and_records_failures() {
         let city = if k % 2 == 0 { "MIA" } else { "PIT" };
         let id = format!("{city}-{k:06}");
         let r: Vec<&LabelRecord> = labels.iter().filter(|r| r.id == id).collect();
-        let img = image::open(
+        // Decoded as the pipeline does (libjpeg-turbo, PIL's decoder), not by the image crate.
+        let jpeg = std::fs::read(
             manifest
                 .parent()
                 .unwrap()
                 .join(format!("{city}/frame-{k:03}.jpg")),
         )
         .unwrap();
+        let img = image::DynamicImage::ImageRgb8(anyd_pseudolabel::pixels::decode(&jpeg).unwrap());
         let (want_source, want_region) = if k % 3 == 0 {
             ("city", index.city_region(city).unwrap().region)
         } else {
