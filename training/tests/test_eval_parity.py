@@ -94,13 +94,18 @@ def test_same_pixels_agree_on_every_number(tmp_path):
             assert compare.difference(a, b, kind) <= 1e-4, f"{name}: rust {a} python {b}"
 
 
-def test_jpeg_frames_agree_in_counts_and_within_decoder_noise(tmp_path):
-    # Each side decodes and resizes the JPEGs itself (image + fast_image_resize vs PIL): the labels
-    # differ by decoder/resampler rounding (see pseudolabel/README.md, "Scale and parity"), so only
-    # the counts must be equal and the overall errors close; the pool-sized check is eval_parity.sh.
+def test_jpeg_frames_agree_on_every_number(tmp_path):
+    # Each side decodes and resizes the JPEGs itself: the Rust pipeline with libjpeg-turbo and its
+    # reimplementation of Pillow's bilinear resize (anyd_pseudolabel::pixels), Python with PIL. The
+    # pixels are then the same bytes, so every number must agree as closely as with shared pixels
+    # (the issue asks for 1e-3 m; a one-level pixel difference costs ~2e-3 m on the pool, see
+    # pseudolabel/README.md "Scale and parity"); the pool-sized check is bench/eval_parity.sh.
     rust, py = _both(SAMPLE / "manifest.jsonl", SAMPLE / "truth.jsonl", tmp_path)
-    for name, a, b, kind in _compare_module().rows(rust, py):
+    compare = _compare_module()
+    rows = list(compare.rows(rust, py))
+    assert rust["commanded"]["frames"] == 330
+    for name, a, b, kind in rows:
         if kind == "exact":
             assert a == b, name
-    assert abs(rust["commanded"]["ade"] - py["confidence"]["ensemble"]["ade"]) < 5e-3
-    assert abs(rust["commanded"]["ade_mean"] - py["confidence"]["ade_all"]) < 5e-3
+        else:
+            assert compare.difference(a, b, kind) <= 1e-4, f"{name}: rust {a} python {b}"
