@@ -316,15 +316,20 @@ fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &Taps)
 fn filter_columns(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
     let stride = width * 3;
     let mut out = vec![0u8; v.first.len() * stride];
+    // Whole rows at a time (weight × source row added into a row of sums): the compiler
+    // vectorises these loops, where a per-byte walk down a column does not.
+    let mut sums = vec![0i32; stride];
     for (y, out_row) in out.chunks_exact_mut(stride).enumerate() {
+        sums.fill(1 << (PRECISION_BITS - 1));
         let top = v.first[y] - first_row;
-        let weights = v.weights(y);
-        for (i, px) in out_row.iter_mut().enumerate() {
-            let mut sum = 1i32 << (PRECISION_BITS - 1);
-            for (k, w) in weights.iter().enumerate() {
-                sum += src[(top + k) * stride + i] as i32 * w;
+        for (k, &w) in v.weights(y).iter().enumerate() {
+            let row = &src[(top + k) * stride..(top + k + 1) * stride];
+            for (s, &p) in sums.iter_mut().zip(row) {
+                *s += p as i32 * w;
             }
-            *px = to_u8(sum);
+        }
+        for (px, &s) in out_row.iter_mut().zip(&sums) {
+            *px = to_u8(s);
         }
     }
     out
