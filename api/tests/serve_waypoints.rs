@@ -36,7 +36,8 @@ fn b64(bytes: &[u8]) -> String {
 fn direct(bytes: &[u8], speed: f32, region: i64) -> anyd_pseudolabel::FrameStats {
     anyd_pseudolabel::runtime::init().expect("ONNX Runtime (scripts/setup.sh)");
     let e = Ensemble::from_toml(&fixtures_dir().join("models/ensemble.toml")).unwrap();
-    let img = image::load_from_memory(bytes).unwrap();
+    // The pseudo-labeller's own decoder: the server must give the models the same pixels.
+    let img = image::DynamicImage::ImageRgb8(anyd_pseudolabel::pixels::decode(bytes).unwrap());
     let pixels = e.preprocess(&img);
     e.predict(&[FrameInput {
         pixels,

@@ -23,7 +23,9 @@ pub mod runtime;
 pub mod shard;
 pub mod write;
 
-pub use ensemble::{BranchStats, Ensemble, FrameInput, FrameStats, LoadOptions};
+pub use ensemble::{
+    BranchStats, Ensemble, EnsembleOptions, FrameInput, FrameStats, GraphOptimization, LoadOptions,
+};
 pub use filter::Filter;
 pub use model::{MemberInfo, ModelError, ModelSpec, Normalization};
 pub use pipeline::{merge, run, PipelineError, Progress, RunConfig, RunReport, Summary};

@@ -295,7 +295,7 @@ fn decode_and_preprocess(
             detail,
         )
     };
-    let mut reader = image::ImageReader::new(Cursor::new(bytes))
+    let reader = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| not_image(e.to_string()))?;
     match reader.format() {
@@ -307,13 +307,11 @@ fn decode_and_preprocess(
         }
         None => return Err(not_image("the bytes are not a known image format".into())),
     }
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_IMAGE_SIDE);
-    limits.max_image_height = Some(MAX_IMAGE_SIDE);
-    limits.max_alloc = Some(256 << 20);
-    reader.limits(limits);
-    let img = reader.decode().map_err(|e| not_image(e.to_string()))?;
-    Ok(models.preprocess(&img))
+    // The pseudo-labeller's decoder (libjpeg-turbo for JPEG), so a frame served here gets the
+    // same pixels as in `anyd pseudolabel run` and in training (PIL), byte for byte.
+    let rgb = anyd_pseudolabel::pixels::decode_within(bytes, MAX_IMAGE_SIDE as usize)
+        .map_err(|e| not_image(e.to_string()))?;
+    Ok(models.preprocess(&image::DynamicImage::ImageRgb8(rgb)))
 }
 
 fn branch_json(b: &BranchStats, max_variance: f32) -> Value {
