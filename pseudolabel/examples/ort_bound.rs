@@ -16,6 +16,9 @@ use std::time::Instant;
 use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
 use anyd_pseudolabel::Ensemble;
 
+#[path = "support/synthetic.rs"]
+mod synthetic;
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut models = Vec::new();
     let (mut frames, mut batch, mut threads) = (2000usize, 32usize, None);
@@ -49,19 +52,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         },
     };
     let ensemble = Ensemble::open(&models, &options)?;
+    let (pixels, speed, region) = synthetic::inputs(ensemble.spec(), batch);
     let per = ensemble.spec().pixels_per_frame();
-    let g = ensemble.spec().vocabulary.len() as i64;
-    // Deterministic pseudo-random pixels, built before the clock starts.
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let mut next = || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 40) as f32 / (1u64 << 24) as f32
-    };
-    let pixels: Vec<f32> = (0..batch * per).map(|_| next()).collect();
-    let speed: Vec<f32> = (0..batch).map(|i| (i % 20) as f32).collect();
-    let region: Vec<i64> = (0..batch as i64).map(|i| i % g).collect();
     ensemble.predict_batch(&pixels, &speed, &region)?; // warm-up
     let start = Instant::now();
     let mut done = 0usize;

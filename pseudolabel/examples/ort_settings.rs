@@ -14,6 +14,9 @@ use std::time::Instant;
 use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
 use anyd_pseudolabel::Ensemble;
 
+#[path = "support/synthetic.rs"]
+mod synthetic;
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut models = Vec::new();
     let (mut frames, mut rounds, mut batches) = (640usize, 5usize, vec![32usize, 64, 128]);
@@ -82,20 +85,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .map(|(_, o)| Ensemble::open(&models, o))
         .collect::<Result<Vec<_>, _>>()?;
     let spec = ensembles[0].spec();
-    let per = spec.pixels_per_frame();
-    let g = spec.vocabulary.len() as i64;
     let max_batch = *batches.iter().max().unwrap_or(&32);
-    // Deterministic pseudo-random pixels, built before any clock starts.
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let mut next = || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 40) as f32 / (1u64 << 24) as f32
-    };
-    let pixels: Vec<f32> = (0..max_batch * per).map(|_| next()).collect();
-    let speed: Vec<f32> = (0..max_batch).map(|i| (i % 20) as f32).collect();
-    let region: Vec<i64> = (0..max_batch as i64).map(|i| i % g).collect();
+    let (pixels, speed, region) = synthetic::inputs(spec, max_batch);
+    let per = spec.pixels_per_frame();
     for e in &ensembles {
         e.predict_batch(&pixels, &speed, &region)?; // warm-up
     }

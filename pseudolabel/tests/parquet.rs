@@ -7,25 +7,12 @@ mod common;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyd_pseudolabel::frames::Source;
-use anyd_pseudolabel::{Filter, Progress, RunConfig};
+use anyd_pseudolabel::Filter;
 use common::*;
 use parquet::basic::{LogicalType, Repetition, Type as PhysicalType};
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use parquet::record::Field;
 use serde_json::Value;
-
-fn config(dir: &Path, manifest: &Path, out: &str) -> RunConfig {
-    let mut c = RunConfig::with_defaults(dir.join(out));
-    c.models = vec![models().join("ensemble.toml")];
-    c.sources = vec![Source::Manifest(manifest.to_path_buf())];
-    c.region_map = dir.join("regions.json");
-    c.batch_size = 4;
-    c.chunk_size = 8;
-    c.decode_threads = 2;
-    c.progress = Progress::Quiet;
-    c
-}
 
 fn setup() -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
@@ -123,7 +110,7 @@ fn footer(parquet: &Path) -> HashMap<String, String> {
 #[test]
 fn run_writes_parquet_rows_equal_to_the_jsonl_with_typed_columns_and_footer() {
     let (dir, manifest) = setup();
-    let c = config(dir.path(), &manifest, "out");
+    let c = small_run(dir.path(), &manifest, "out");
     let report = anyd_pseudolabel::run(&c).unwrap();
     let s = &report.summary;
 
@@ -215,12 +202,12 @@ fn merge_writes_the_parquet_an_unsharded_run_writes() {
         fraction: 0.4,
         per_city: false,
     };
-    let mut whole = config(dir.path(), &manifest, "whole");
+    let mut whole = small_run(dir.path(), &manifest, "whole");
     whole.filter = filter.clone();
     anyd_pseudolabel::run(&whole).unwrap();
     let mut shards = Vec::new();
     for i in 0..2 {
-        let mut c = config(dir.path(), &manifest, &format!("shard{i}"));
+        let mut c = small_run(dir.path(), &manifest, &format!("shard{i}"));
         c.filter = filter.clone();
         c.shard = anyd_pseudolabel::shard::Shard::new(i, 2).unwrap();
         anyd_pseudolabel::run(&c).unwrap();
@@ -247,7 +234,7 @@ fn merge_writes_the_parquet_an_unsharded_run_writes() {
 #[test]
 fn pyarrow_reads_the_same_rows_and_types() {
     let (dir, manifest) = setup();
-    let c = config(dir.path(), &manifest, "out");
+    let c = small_run(dir.path(), &manifest, "out");
     let report = anyd_pseudolabel::run(&c).unwrap();
     let out = std::process::Command::new(python())
         .arg(fixtures().join("parquet_check.py"))

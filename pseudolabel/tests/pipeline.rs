@@ -7,21 +7,8 @@ use std::path::{Path, PathBuf};
 
 use anyd_pseudolabel::frames::Source;
 use anyd_pseudolabel::write::{FailedRecord, LabelRecord};
-use anyd_pseudolabel::{Ensemble, Filter, FrameInput, Progress, RunConfig};
+use anyd_pseudolabel::{Ensemble, Filter, FrameInput};
 use common::*;
-
-fn config(dir: &Path, manifest: &Path, out: &str) -> RunConfig {
-    let mut c = RunConfig::with_defaults(dir.join(out));
-    c.models = vec![models().join("ensemble.toml")];
-    c.sources = vec![Source::Manifest(manifest.to_path_buf())];
-    c.region_map = dir.join("regions.json");
-    c.batch_size = 4;
-    c.chunk_size = 8;
-    c.decode_threads = 2;
-    c.ensemble.intra_threads = Some(1);
-    c.progress = Progress::Quiet;
-    c
-}
 
 fn read<T: for<'de> serde::Deserialize<'de>>(path: &Path) -> Vec<T> {
     let mut out = Vec::new();
@@ -56,7 +43,7 @@ fn setup() -> (tempfile::TempDir, PathBuf) {
 #[test]
 fn run_labels_frames_and_videos_and_records_failures() {
     let (dir, manifest) = setup();
-    let c = config(dir.path(), &manifest, "out");
+    let c = small_run(dir.path(), &manifest, "out");
     let report = anyd_pseudolabel::run(&c).unwrap();
     assert!(report.partial());
     let s = &report.summary;
@@ -201,7 +188,7 @@ fn run_labels_frames_and_videos_and_records_failures() {
 #[test]
 fn each_filter_mode_keeps_what_it_says() {
     let (dir, manifest) = setup();
-    let mut c = config(dir.path(), &manifest, "absolute");
+    let mut c = small_run(dir.path(), &manifest, "absolute");
     let median = anyd_pseudolabel::run(&c).unwrap().summary.score_quantiles["p50"] as f32;
     // An absolute threshold: kept labels at or below it, rejected above.
     c.filter = Filter::MaxVariance(median);
@@ -330,11 +317,11 @@ fn each_filter_mode_keeps_what_it_says() {
 #[test]
 fn shards_merged_equal_an_unsharded_run() {
     let (dir, manifest) = setup();
-    let whole = config(dir.path(), &manifest, "whole");
+    let whole = small_run(dir.path(), &manifest, "whole");
     anyd_pseudolabel::run(&whole).unwrap();
     let mut shard_dirs = Vec::new();
     for i in 0..3 {
-        let mut c = config(dir.path(), &manifest, &format!("shard{i}"));
+        let mut c = small_run(dir.path(), &manifest, &format!("shard{i}"));
         c.shard = anyd_pseudolabel::shard::Shard::new(i, 3).unwrap();
         let r = anyd_pseudolabel::run(&c).unwrap();
         assert!(r.summary.frames < DATASET_LABELLED);
@@ -391,7 +378,7 @@ fn mismatched_models_are_refused_before_any_frame_is_read() {
     // The manifest names files that do not exist: an error about frames would mean they were read.
     let manifest = dir.path().join("m.jsonl");
     std::fs::write(&manifest, "{\"path\": \"nope.jpg\", \"city\": \"MIA\"}\n").unwrap();
-    let mut c = config(dir.path(), &manifest, "out");
+    let mut c = small_run(dir.path(), &manifest, "out");
     c.models = vec![model("seed0"), model("seed1"), model("vocab-other")];
     let err = anyd_pseudolabel::run(&c).unwrap_err().to_string();
     assert!(
@@ -411,7 +398,7 @@ fn directory_sources_take_the_city_from_the_path_and_csv_manifests_work() {
     let data = manifest.parent().unwrap();
     std::fs::remove_file(data.join("MIA/corrupt.jpg")).unwrap();
     std::fs::remove_file(data.join("MIA/broken.mp4")).unwrap();
-    let mut c = config(dir.path(), &manifest, "tree");
+    let mut c = small_run(dir.path(), &manifest, "tree");
     c.sources = vec![Source::Dir {
         root: data.to_path_buf(),
         city_component: 0,
@@ -430,7 +417,7 @@ fn directory_sources_take_the_city_from_the_path_and_csv_manifests_work() {
 
     let csv = dir.path().join("m.csv");
     std::fs::write(&csv, format!("path,city,lat,lon,speed\n{0}/MIA/uniform-0.png,MIA,25.79,-80.19,6.0\n{0}/PIT/frame-001.jpg,PIT,,,\n", data.display())).unwrap();
-    let mut c = config(dir.path(), &csv, "csv");
+    let mut c = small_run(dir.path(), &csv, "csv");
     c.sources = vec![Source::Manifest(csv)];
     let s = anyd_pseudolabel::run(&c).unwrap().summary;
     assert_eq!((s.frames, s.failed), (2, 0));
@@ -442,7 +429,7 @@ fn directory_sources_take_the_city_from_the_path_and_csv_manifests_work() {
 #[test]
 fn changed_arguments_are_refused_on_resume() {
     let (dir, manifest) = setup();
-    let c = config(dir.path(), &manifest, "out");
+    let c = small_run(dir.path(), &manifest, "out");
     anyd_pseudolabel::run(&c).unwrap();
     let mut c2 = c.clone();
     c2.chunk_size = 5;

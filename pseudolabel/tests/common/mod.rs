@@ -169,3 +169,24 @@ pub fn flatten_points(points: &serde_json::Value) -> Vec<f64> {
         .flat_map(|p| p.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
         .collect()
 }
+
+/// A small, quiet run of the fixture ensemble over `manifest`, writing to `dir/out` with the
+/// sealed fixture map `dir/regions.json` (see [`sealed_map_file`]): batches of 4, chunks of 8.
+pub fn small_run(
+    dir: &std::path::Path,
+    manifest: &std::path::Path,
+    out: &str,
+) -> anyd_pseudolabel::RunConfig {
+    let mut c = anyd_pseudolabel::RunConfig::with_defaults(dir.join(out));
+    c.models = vec![models().join("ensemble.toml")];
+    c.sources = vec![anyd_pseudolabel::frames::Source::Manifest(
+        manifest.to_path_buf(),
+    )];
+    c.region_map = dir.join("regions.json");
+    c.batch_size = 4;
+    c.chunk_size = 8;
+    c.decode_threads = 2;
+    c.ensemble.intra_threads = Some(1);
+    c.progress = anyd_pseudolabel::Progress::Quiet;
+    c
+}
