@@ -11,14 +11,20 @@ import sys
 from PIL import Image
 
 
-def main():
-    src, out, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+def sample_entries(src, cities=None):
+    """The entries of SRC/manifest.jsonl, only those of `cities` (a "CITY,CITY" string) if given."""
     entries = [json.loads(l) for l in open(os.path.join(src, "manifest.jsonl")) if l.strip()]
-    if len(sys.argv) > 4:
-        keep = set(sys.argv[4].split(","))
+    if cities:
+        keep = set(cities.split(","))
         entries = [e for e in entries if e["city"] in keep]
     if not entries:
         sys.exit(f"{src}/manifest.jsonl lists no frames")
+    return entries
+
+
+def main():
+    src, out, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    entries = sample_entries(src, sys.argv[4] if len(sys.argv) > 4 else None)
     scales = [1.0, 2.0, 4.0, 0.75]  # sizes from 120x72 to 640x384: the resize is part of the work
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "manifest.jsonl"), "w") as m:

@@ -14,15 +14,12 @@ import json
 import os
 import sys
 
+from pseudolabel_frames import sample_entries  # same folder: on sys.path when run as a script
+
 
 def main():
     src, out, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-    entries = [json.loads(l) for l in open(os.path.join(src, "manifest.jsonl")) if l.strip()]
-    if len(sys.argv) > 4:
-        keep = set(sys.argv[4].split(","))
-        entries = [e for e in entries if e["city"] in keep]
-    if not entries:
-        sys.exit(f"{src}/manifest.jsonl lists no frames")
+    entries = sample_entries(src, sys.argv[4] if len(sys.argv) > 4 else None)
     base = os.path.dirname(os.path.abspath(out))
     rel_src = os.path.relpath(os.path.abspath(src), base)
     fields = ("city", "lat", "lon", "speed", "command", "timestamp")
