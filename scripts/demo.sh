@@ -6,4 +6,4 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 eval "$(bash scripts/setup.sh --env)"
 cargo build --release --locked -p anyd
-exec target/release/anyd demo "$@"
+exec "${CARGO_TARGET_DIR:-target}/release/anyd" demo "$@"
