@@ -20,7 +20,6 @@
 //!   fixed-point weights (see [`resize_bilinear`]).
 
 use image::RgbImage;
-use std::cell::RefCell;
 
 /// Why a picture could not be turned into pixels.
 #[derive(Debug, thiserror::Error)]
@@ -81,22 +80,24 @@ pub fn decode_within(bytes: &[u8], max_side: usize) -> Result<RgbImage, PixelErr
     decode_other(bytes, max_side)
 }
 
-thread_local! {
-    // One TurboJPEG handle per thread: creating one allocates libjpeg's state, and preprocessing
-    // runs on a pool of threads, each decoding many frames.
-    static DECOMPRESSOR: RefCell<Option<turbojpeg::Decompressor>> = const { RefCell::new(None) };
-}
-
 /// libjpeg-turbo decoding; `Ok(None)` for JPEGs whose colour space PIL converts itself (CMYK).
+///
+/// A fresh handle per image (≈ 0.35 µs against ≈ 110 µs for a 160×96 decode): a reused handle
+/// keeps the previous image's quantisation tables, so an abbreviated JPEG would decode with
+/// another frame's tables, and the error for a corrupt file would depend on which frame the
+/// thread decoded before (PIL, too, starts each image afresh).
 fn decode_jpeg(bytes: &[u8], max_side: usize) -> Result<Option<RgbImage>, PixelError> {
     let jpeg = |e: turbojpeg::Error| PixelError::Jpeg(e.to_string());
-    DECOMPRESSOR.with(|cell| {
-        let mut slot = cell.borrow_mut();
-        let decompressor = match slot.as_mut() {
-            Some(d) => d,
-            None => slot.insert(turbojpeg::Decompressor::new().map_err(jpeg)?),
-        };
-        let header = decompressor.read_header(bytes).map_err(jpeg)?;
+    let mut decompressor = turbojpeg::Decompressor::new().map_err(jpeg)?;
+    let header = decompressor.read_header(bytes).map_err(|e| match e {
+        // libjpeg accepts a stream that ends before its first frame header as "tables only"
+        // and leaves the size unset (-1), which the binding reports as an overflow.
+        turbojpeg::Error::IntegerOverflow(_) => {
+            PixelError::Jpeg("the data holds no image (truncated, or tables only)".into())
+        }
+        e => jpeg(e),
+    })?;
+    {
         if matches!(
             header.colorspace,
             turbojpeg::Colorspace::CMYK | turbojpeg::Colorspace::YCCK
@@ -126,7 +127,7 @@ fn decode_jpeg(bytes: &[u8], max_side: usize) -> Result<Option<RgbImage>, PixelE
             u32::try_from(height).map_err(|_| too_big())?,
         );
         Ok(Some(RgbImage::from_raw(w, h, pixels).expect("3·w·h bytes")))
-    })
+    }
 }
 
 /// PNG and the rest through the image crate (lossless formats decode identically anywhere).
@@ -396,5 +397,60 @@ mod tests {
         assert_eq!(decode(&jpeg).unwrap().dimensions(), (64, 48));
         let err = decode(&jpeg[..jpeg.len() / 2]).unwrap_err();
         assert!(matches!(err, PixelError::Jpeg(_)), "{err}");
+    }
+
+    fn sample_jpeg() -> Vec<u8> {
+        let mut jpeg = Vec::new();
+        let img = RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 4, y as u8 * 5, 99]));
+        img.write_to(
+            &mut std::io::Cursor::new(&mut jpeg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        jpeg
+    }
+
+    /// The same JPEG with its DQT segments cut out: an "abbreviated" image that relies on
+    /// tables from elsewhere.
+    fn without_quant_tables(jpeg: &[u8]) -> Vec<u8> {
+        let mut out = jpeg[..2].to_vec();
+        let mut at = 2;
+        while at + 4 <= jpeg.len() && jpeg[at] == 0xFF && jpeg[at + 1] != 0xDA {
+            let len = u16::from_be_bytes([jpeg[at + 2], jpeg[at + 3]]) as usize;
+            if jpeg[at + 1] != 0xDB {
+                out.extend_from_slice(&jpeg[at..at + 2 + len]);
+            }
+            at += 2 + len;
+        }
+        out.extend_from_slice(&jpeg[at..]);
+        assert!(out.len() < jpeg.len(), "the sample JPEG had no DQT segment");
+        out
+    }
+
+    #[test]
+    fn a_decode_does_not_depend_on_what_the_thread_decoded_before() {
+        let garbage = b"\xff\xd8\xff\xe0 definitely not a JPEG";
+        let jpeg = sample_jpeg();
+        let abbreviated = without_quant_tables(&jpeg);
+        // On a thread that has decoded nothing yet...
+        let (first_garbage, first_abbreviated) = std::thread::spawn(move || {
+            (
+                decode(garbage).unwrap_err().to_string(),
+                decode(&without_quant_tables(&sample_jpeg())).is_err(),
+            )
+        })
+        .join()
+        .unwrap();
+        // ...and on one that has just decoded a full JPEG (whose tables it could reuse).
+        decode(&jpeg).unwrap();
+        assert_eq!(decode(garbage).unwrap_err().to_string(), first_garbage);
+        decode(&jpeg).unwrap();
+        assert!(
+            first_abbreviated,
+            "an image without tables decoded on a fresh thread"
+        );
+        let second = decode(&abbreviated).map(|_| "decoded with the previous frame's tables");
+        assert!(matches!(second, Err(PixelError::Jpeg(_))), "{second:?}");
+        assert!(first_garbage.contains("no image"), "{first_garbage}");
     }
 }
