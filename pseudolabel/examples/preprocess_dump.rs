@@ -13,6 +13,7 @@ use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
 use anyd_pseudolabel::frames::load_image;
+use anyd_pseudolabel::pixels::JpegDecoding;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -41,7 +42,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .ok_or_else(|| format!("{}:{}: no \"path\"", manifest.display(), n + 1))?
             .to_string();
         // The pipeline's own decode + resize; CHW floats are px / 255, so rounding recovers px.
-        let chw = load_image(&base.join(&path), (h, w))?;
+        let chw = load_image(&base.join(&path), (h, w), JpegDecoding::Exact)?;
         let plane = h * w;
         let mut rgb = vec![0u8; plane * 3];
         for (i, px) in rgb.chunks_exact_mut(3).enumerate() {

@@ -11,6 +11,8 @@ use std::sync::Arc;
 
 use serde::Deserialize;
 
+use crate::pixels::JpegDecoding;
+
 /// Problems reading sources (job-level; per-frame problems become failed records instead).
 #[derive(Debug, thiserror::Error)]
 pub enum FramesError {
@@ -87,18 +89,12 @@ pub struct Video {
 /// What to decode for one work item.
 #[derive(Debug, Clone, PartialEq)]
 pub enum FrameKind {
-    Image {
-        path: PathBuf,
-    },
+    /// An image file: `dir` joined with the item's `source`.
+    Image { dir: Arc<Path> },
     /// Source frame `index` of a video.
-    VideoFrame {
-        video: Arc<Video>,
-        index: usize,
-    },
+    VideoFrame { video: Arc<Video>, index: usize },
     /// Known to be unusable before decoding (e.g. a video ffprobe cannot read).
-    Broken {
-        reason: String,
-    },
+    Broken { reason: String },
 }
 
 /// One unit of the work order.
@@ -110,11 +106,12 @@ pub struct WorkItem {
     pub id: String,
     /// The input as written in the source (`MIA/MIA-000123.jpg`, `MIA-0.mp4#35`).
     pub source: String,
-    pub city: String,
+    pub city: Arc<str>,
     pub lat: Option<f64>,
     pub lon: Option<f64>,
     pub speed: Option<f64>,
-    pub command: Option<String>,
+    /// The command recorded in the source, if any.
+    pub command: Option<Arc<str>>,
     pub timestamp: Option<f64>,
     pub kind: FrameKind,
 }
@@ -179,124 +176,27 @@ fn ext_of(path: &str) -> String {
 
 /// Expands sources into the work order. Videos are probed (frame count, fps) here, so a missing
 /// ffmpeg is reported before any frame is processed; an unreadable video becomes one broken item.
+///
+/// Manifests are read line by line straight into work items, and items share their directory,
+/// city and command strings, so the order costs about 200 bytes per frame (a 1M-line manifest:
+/// ~0.2 GB) rather than a parsed copy of the manifest plus the items.
 pub fn work_order(sources: &[Source], video: &VideoOptions) -> Result<Vec<WorkItem>, FramesError> {
-    let mut out = Vec::new();
-    let mut checked_ffmpeg = false;
+    let mut order = OrderBuilder {
+        video,
+        out: Vec::new(),
+        checked_ffmpeg: false,
+        strings: std::collections::HashSet::new(),
+    };
     for source in sources {
-        let entries = match source {
-            Source::Manifest(path) => read_manifest(path)?,
+        match source {
+            Source::Manifest(path) => read_manifest(path, &mut order)?,
             Source::Dir {
                 root,
                 city_component,
-            } => walk_dir(root, *city_component)?,
-        };
-        for (base, origin, line, e) in entries {
-            let path = e.path.clone().ok_or_else(|| FramesError::Manifest {
-                path: origin.clone(),
-                line,
-                problem: "has no `path`".into(),
-            })?;
-            let city =
-                e.city
-                    .clone()
-                    .filter(|c| !c.is_empty())
-                    .ok_or_else(|| FramesError::Manifest {
-                        path: origin.clone(),
-                        line,
-                        problem: format!("{path}: has no `city`"),
-                    })?;
-            let ext = ext_of(&path);
-            let is_video = e.video.is_some() || VIDEO_EXTS.contains(&ext.as_str());
-            if !is_video && !IMAGE_EXTS.contains(&ext.as_str()) {
-                return Err(FramesError::Manifest {
-                    path: origin.clone(),
-                    line,
-                    problem: format!(
-                        "{path}: unsupported file type (images: JPEG/PNG, videos: MP4/MKV/WebM)"
-                    ),
-                });
-            }
-            let full = base.join(&path);
-            if !is_video {
-                let one = |s: &Option<Series>| match s {
-                    Some(Series::One(v)) => Some(*v),
-                    _ => None,
-                };
-                out.push(WorkItem {
-                    seq: out.len(),
-                    id: e.id.clone().unwrap_or_else(|| path.clone()),
-                    source: path.clone(),
-                    city,
-                    lat: one(&e.lat),
-                    lon: one(&e.lon),
-                    speed: one(&e.speed),
-                    command: e.command.clone(),
-                    timestamp: e.timestamp,
-                    kind: FrameKind::Image { path: full },
-                });
-                continue;
-            }
-            if !checked_ffmpeg {
-                check_ffmpeg(video, &origin)?;
-                checked_ffmpeg = true;
-            }
-            let id = e
-                .video
-                .clone()
-                .or(e.id.clone())
-                .unwrap_or_else(|| path.clone());
-            let series = |s: &Option<Series>| match s {
-                Some(Series::Many(v)) => Some(v.clone()),
-                _ => None,
-            };
-            match probe(&full, video) {
-                Err(reason) => out.push(WorkItem {
-                    seq: out.len(),
-                    id: id.clone(),
-                    source: path.clone(),
-                    city,
-                    lat: None,
-                    lon: None,
-                    speed: None,
-                    command: None,
-                    timestamp: None,
-                    kind: FrameKind::Broken { reason },
-                }),
-                Ok((count, probed_fps)) => {
-                    let fps = e.fps.unwrap_or(probed_fps);
-                    let v = Arc::new(Video {
-                        id: id.clone(),
-                        path: full.clone(),
-                        source: path.clone(),
-                        fps,
-                        lat: series(&e.lat),
-                        lon: series(&e.lon),
-                        speed: series(&e.speed),
-                    });
-                    for index in sample_indices(count, fps, video.sample_rate) {
-                        let at = |s: &Option<Vec<Option<f64>>>| {
-                            s.as_ref().and_then(|v| v.get(index).copied().flatten())
-                        };
-                        out.push(WorkItem {
-                            seq: out.len(),
-                            id: format!("{id}#{index}"),
-                            source: format!("{path}#{index}"),
-                            city: city.clone(),
-                            lat: at(&v.lat),
-                            lon: at(&v.lon),
-                            speed: at(&v.speed),
-                            command: e.command.clone(),
-                            timestamp: e.timestamp.map(|t| t + index as f64 / fps),
-                            kind: FrameKind::VideoFrame {
-                                video: v.clone(),
-                                index,
-                            },
-                        });
-                    }
-                }
-            }
+            } => walk_dir(root, *city_component, &mut order)?,
         }
     }
+    let out = order.out;
     let mut seen = HashMap::with_capacity(out.len());
     for (i, item) in out.iter().enumerate() {
         if let Some(first) = seen.insert(item.id.as_str(), i) {
@@ -307,6 +207,132 @@ pub fn work_order(sources: &[Source], video: &VideoOptions) -> Result<Vec<WorkIt
         }
     }
     Ok(out)
+}
+
+/// The work order as it is read: entries in, items out.
+struct OrderBuilder<'a> {
+    video: &'a VideoOptions,
+    out: Vec<WorkItem>,
+    checked_ffmpeg: bool,
+    /// One shared copy of each city and command string.
+    strings: std::collections::HashSet<Arc<str>>,
+}
+
+impl OrderBuilder<'_> {
+    fn shared(&mut self, s: &str) -> Arc<str> {
+        if let Some(hit) = self.strings.get(s) {
+            return hit.clone();
+        }
+        let new: Arc<str> = Arc::from(s);
+        self.strings.insert(new.clone());
+        new
+    }
+
+    /// Adds one manifest entry (line `line` of `origin`; paths relative to `dir`).
+    fn push(
+        &mut self,
+        dir: &Arc<Path>,
+        origin: &Path,
+        line: usize,
+        e: Entry,
+    ) -> Result<(), FramesError> {
+        let manifest_error = |problem: String| FramesError::Manifest {
+            path: origin.to_path_buf(),
+            line,
+            problem,
+        };
+        let path = e
+            .path
+            .ok_or_else(|| manifest_error("has no `path`".into()))?;
+        let city = match e.city.as_deref() {
+            Some(c) if !c.is_empty() => self.shared(c),
+            _ => return Err(manifest_error(format!("{path}: has no `city`"))),
+        };
+        let command = e.command.as_deref().map(|c| self.shared(c));
+        let ext = ext_of(&path);
+        let is_video = e.video.is_some() || VIDEO_EXTS.contains(&ext.as_str());
+        if !is_video && !IMAGE_EXTS.contains(&ext.as_str()) {
+            return Err(manifest_error(format!(
+                "{path}: unsupported file type (images: JPEG/PNG, videos: MP4/MKV/WebM)"
+            )));
+        }
+        if !is_video {
+            let one = |s: &Option<Series>| match s {
+                Some(Series::One(v)) => Some(*v),
+                _ => None,
+            };
+            self.out.push(WorkItem {
+                seq: self.out.len(),
+                id: e.id.unwrap_or_else(|| path.clone()),
+                lat: one(&e.lat),
+                lon: one(&e.lon),
+                speed: one(&e.speed),
+                source: path,
+                city,
+                command,
+                timestamp: e.timestamp,
+                kind: FrameKind::Image { dir: dir.clone() },
+            });
+            return Ok(());
+        }
+        if !self.checked_ffmpeg {
+            check_ffmpeg(self.video, origin)?;
+            self.checked_ffmpeg = true;
+        }
+        let full = dir.join(&path);
+        let id = e.video.or(e.id).unwrap_or_else(|| path.clone());
+        let series = |s: Option<Series>| match s {
+            Some(Series::Many(v)) => Some(v),
+            _ => None,
+        };
+        match probe(&full, self.video) {
+            Err(reason) => self.out.push(WorkItem {
+                seq: self.out.len(),
+                id,
+                source: path,
+                city,
+                lat: None,
+                lon: None,
+                speed: None,
+                command: None,
+                timestamp: None,
+                kind: FrameKind::Broken { reason },
+            }),
+            Ok((count, probed_fps)) => {
+                let fps = e.fps.unwrap_or(probed_fps);
+                let v = Arc::new(Video {
+                    id: id.clone(),
+                    path: full,
+                    source: path.clone(),
+                    fps,
+                    lat: series(e.lat),
+                    lon: series(e.lon),
+                    speed: series(e.speed),
+                });
+                for index in sample_indices(count, fps, self.video.sample_rate) {
+                    let at = |s: &Option<Vec<Option<f64>>>| {
+                        s.as_ref().and_then(|v| v.get(index).copied().flatten())
+                    };
+                    self.out.push(WorkItem {
+                        seq: self.out.len(),
+                        id: format!("{id}#{index}"),
+                        source: format!("{path}#{index}"),
+                        city: city.clone(),
+                        lat: at(&v.lat),
+                        lon: at(&v.lon),
+                        speed: at(&v.speed),
+                        command: command.clone(),
+                        timestamp: e.timestamp.map(|t| t + index as f64 / fps),
+                        kind: FrameKind::VideoFrame {
+                            video: v.clone(),
+                            index,
+                        },
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Source frame indices sampled at `rate` frames/s from a `fps` video of `count` frames: the frame
@@ -339,15 +365,12 @@ pub fn sample_indices(count: usize, fps: f64, rate: f64) -> Vec<usize> {
     out
 }
 
-type RawEntry = (PathBuf, PathBuf, usize, Entry);
-
-fn read_manifest(path: &Path) -> Result<Vec<RawEntry>, FramesError> {
-    let base = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+fn read_manifest(path: &Path, order: &mut OrderBuilder) -> Result<(), FramesError> {
+    let base: Arc<Path> = Arc::from(path.parent().unwrap_or(Path::new(".")));
     let file = std::fs::File::open(path).map_err(|source| FramesError::Read {
         path: path.to_path_buf(),
         source,
     })?;
-    let mut out = Vec::new();
     if ext_of(&path.to_string_lossy()) == "csv" {
         let mut reader = csv::ReaderBuilder::new()
             .trim(csv::Trim::All)
@@ -358,7 +381,7 @@ fn read_manifest(path: &Path) -> Result<Vec<RawEntry>, FramesError> {
                 line: i + 2,
                 problem: e.to_string(),
             })?;
-            out.push((base.clone(), path.to_path_buf(), i + 2, entry));
+            order.push(&base, path, i + 2, entry)?;
         }
     } else {
         for (i, line) in BufReader::new(file).lines().enumerate() {
@@ -374,13 +397,17 @@ fn read_manifest(path: &Path) -> Result<Vec<RawEntry>, FramesError> {
                 line: i + 1,
                 problem: format!("not a manifest JSON object: {e}"),
             })?;
-            out.push((base.clone(), path.to_path_buf(), i + 1, entry));
+            order.push(&base, path, i + 1, entry)?;
         }
     }
-    Ok(out)
+    Ok(())
 }
 
-fn walk_dir(root: &Path, city_component: usize) -> Result<Vec<RawEntry>, FramesError> {
+fn walk_dir(
+    root: &Path,
+    city_component: usize,
+    order: &mut OrderBuilder,
+) -> Result<(), FramesError> {
     let mut files = Vec::new();
     let mut stack = vec![root.to_path_buf()];
     while let Some(dir) = stack.pop() {
@@ -407,7 +434,7 @@ fn walk_dir(root: &Path, city_component: usize) -> Result<Vec<RawEntry>, FramesE
     }
     // Sorted, so the work order does not depend on the file system's listing order.
     files.sort();
-    let mut out = Vec::with_capacity(files.len());
+    let base: Arc<Path> = Arc::from(root);
     for (i, p) in files.into_iter().enumerate() {
         let rel = p.strip_prefix(root).unwrap_or(&p);
         let parts: Vec<String> = rel
@@ -432,9 +459,9 @@ fn walk_dir(root: &Path, city_component: usize) -> Result<Vec<RawEntry>, FramesE
             city: Some(parts[city_component].clone()),
             ..Entry::default()
         };
-        out.push((root.to_path_buf(), root.to_path_buf(), i + 1, entry));
+        order.push(&base, root, i + 1, entry)?;
     }
-    Ok(out)
+    Ok(())
 }
 
 fn ffprobe_of(ffmpeg: &Path) -> PathBuf {
@@ -522,12 +549,19 @@ fn probe(path: &Path, video: &VideoOptions) -> Result<(usize, f64), String> {
     }
 }
 
-/// Decodes and resizes one image file to `(h, w)` as the training code's PIL does
-/// ([`crate::pixels`]), CHW floats in [0, 1].
-pub fn load_image(path: &Path, size: (usize, usize)) -> Result<Vec<f32>, String> {
+/// Decodes and resizes one image file to `(h, w)`, CHW floats in [0, 1]. With
+/// [`JpegDecoding::Exact`] these are the training code's PIL pixels ([`crate::pixels`]).
+pub fn load_image(
+    path: &Path,
+    size: (usize, usize),
+    decoding: JpegDecoding,
+) -> Result<Vec<f32>, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-    let rgb =
-        crate::pixels::decode(&bytes).map_err(|e| format!("decoding {}: {e}", path.display()))?;
+    let rgb = match decoding {
+        JpegDecoding::Exact => crate::pixels::decode(&bytes),
+        JpegDecoding::Draft => crate::pixels::decode_draft(&bytes, usize::MAX, (size.1, size.0)),
+    }
+    .map_err(|e| format!("decoding {}: {e}", path.display()))?;
     Ok(crate::pixels::model_input(&rgb, size))
 }
 

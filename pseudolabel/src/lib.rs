@@ -29,3 +29,4 @@ pub use ensemble::{
 pub use filter::Filter;
 pub use model::{MemberInfo, ModelError, ModelSpec, Normalization};
 pub use pipeline::{merge, run, PipelineError, Progress, RunConfig, RunReport, Summary};
+pub use pixels::JpegDecoding;

@@ -24,6 +24,7 @@ use crate::eval::{self, Scored};
 use crate::filter::{self, Filter};
 use crate::frames::{self, FrameKind, Source, VideoOptions, WorkItem};
 use crate::model::{ModelError, COMMANDS};
+use crate::pixels::JpegDecoding;
 use crate::shard::Shard;
 use crate::write::{
     self, AtomicFile, FailedRecord, Journal, JournalEntry, LabelRecord, WriteError,
@@ -76,6 +77,9 @@ pub struct RunConfig {
     pub ensemble: EnsembleOptions,
     /// Speed (m/s) used when a frame has none; such labels say `speed_imputed`.
     pub default_speed: f32,
+    /// How JPEG frames are decoded before the resize ([`JpegDecoding::Exact`]: the training
+    /// code's pixels).
+    pub jpeg_decoding: JpegDecoding,
     pub video: VideoOptions,
     pub shard: Shard,
     pub progress: Progress,
@@ -107,6 +111,7 @@ impl RunConfig {
                 .unwrap_or(2),
             ensemble: EnsembleOptions::default(),
             default_speed: 8.0,
+            jpeg_decoding: JpegDecoding::Exact,
             video: VideoOptions::default(),
             shard: Shard::default(),
             progress: Progress::Auto,
@@ -130,8 +135,15 @@ pub struct RunManifest {
     pub batch_size: usize,
     pub default_speed: f32,
     pub sample_rate: f64,
+    /// Absent for exact decoding, so run directories from before the setting existed resume.
+    #[serde(default, skip_serializing_if = "is_exact")]
+    pub jpeg_decoding: JpegDecoding,
     pub models: Vec<String>,
     pub region_map_hash: String,
+}
+
+fn is_exact(d: &JpegDecoding) -> bool {
+    *d == JpegDecoding::Exact
 }
 
 /// Counts of one city in the summary.
@@ -227,10 +239,11 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     let started = Instant::now();
     let (map, ensemble) = load_models(config)?;
     tracing::info!(
-        "ONNX Runtime: {}; batch size {}, decode threads {}",
+        "ONNX Runtime: {}; batch size {}, decode threads {}, JPEG decoding {}",
         ensemble.options().describe(),
         config.batch_size,
-        config.decode_threads
+        config.decode_threads,
+        config.jpeg_decoding
     );
     let all = frames::work_order(&config.sources, &config.video)?;
     let total_items = all.len();
@@ -256,6 +269,7 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
         batch_size: config.batch_size,
         default_speed: config.default_speed,
         sample_rate: config.video.sample_rate,
+        jpeg_decoding: config.jpeg_decoding,
         models: ensemble.spec().model_hashes(),
         region_map_hash: map.content_hash.clone(),
     };
@@ -364,11 +378,16 @@ fn describe_manifest_diff(a: &RunManifest, b: &RunManifest) -> String {
     );
     let mut diffs = Vec::new();
     if let (Some(oa), Some(ob)) = (va.as_object(), vb.as_object()) {
-        for (k, x) in oa {
-            if k != "job" && ob.get(k) != Some(x) {
+        // Both sides' keys: a setting left at its default is absent from the file.
+        let keys: std::collections::BTreeSet<&String> = oa.keys().chain(ob.keys()).collect();
+        let show =
+            |v: Option<&serde_json::Value>| v.map_or("(default)".to_string(), |v| v.to_string());
+        for k in keys {
+            if k != "job" && oa.get(k) != ob.get(k) {
                 diffs.push(format!(
-                    "{k}: {x} before, {} now",
-                    ob.get(k).unwrap_or(&serde_json::Value::Null)
+                    "{k}: {} before, {} now",
+                    show(oa.get(k)),
+                    show(ob.get(k))
                 ));
             }
         }
@@ -448,7 +467,13 @@ fn decode_batch(
     let decoded: Vec<Decoded> = units
         .par_iter()
         .map(|unit| match &items[unit[0]].kind {
-            FrameKind::Image { path } => vec![(unit[0], frames::load_image(path, size))],
+            FrameKind::Image { dir } => {
+                let path = dir.join(&items[unit[0]].source);
+                vec![(
+                    unit[0],
+                    frames::load_image(&path, size, config.jpeg_decoding),
+                )]
+            }
             FrameKind::Broken { reason } => vec![(unit[0], Err(reason.clone()))],
             FrameKind::VideoFrame { video, .. } => {
                 let indices: Vec<usize> = unit
@@ -593,12 +618,12 @@ fn process(
                             seq: item.seq,
                             id: item.id.clone(),
                             source: item.source.clone(),
-                            city: item.city.clone(),
+                            city: item.city.to_string(),
                             region: vocabulary[p.region].clone(),
                             region_index: p.region,
                             region_source: p.region_source.to_string(),
                             command: command.to_string(),
-                            recorded_command: item.command.clone(),
+                            recorded_command: item.command.as_deref().map(str::to_string),
                             speed: p.speed,
                             speed_imputed: p.speed_imputed,
                             timestamp: item.timestamp,
@@ -616,7 +641,7 @@ fn process(
                         seq: item.seq,
                         id: item.id.clone(),
                         source: item.source.clone(),
-                        city: item.city.clone(),
+                        city: item.city.to_string(),
                         reason: reason.clone(),
                     });
                     failed_now += 1;

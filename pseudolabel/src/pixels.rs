@@ -73,20 +73,111 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage, PixelError> {
 /// ```
 pub fn decode_within(bytes: &[u8], max_side: usize) -> Result<RgbImage, PixelError> {
     if bytes.starts_with(JPEG_MAGIC) {
-        if let Some(rgb) = decode_jpeg(bytes, max_side)? {
+        if let Some(rgb) = decode_jpeg(bytes, max_side, None)? {
             return Ok(rgb);
         }
     }
     decode_other(bytes, max_side)
 }
 
-/// libjpeg-turbo decoding; `Ok(None)` for JPEGs whose colour space PIL converts itself (CMYK).
+/// How JPEGs are decoded before the resize to the model input.
+///
+/// ```
+/// use anyd_pseudolabel::pixels::JpegDecoding;
+/// assert_eq!(JpegDecoding::default(), JpegDecoding::Exact);
+/// assert_eq!("draft".parse::<JpegDecoding>(), Ok(JpegDecoding::Draft));
+/// assert_eq!(JpegDecoding::Draft.to_string(), "draft");
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JpegDecoding {
+    /// Full size, then the bilinear resize: exactly the training code's pixels
+    /// (`Image.open(p).convert("RGB").resize(size, Image.BILINEAR)`).
+    #[default]
+    Exact,
+    /// libjpeg's DCT-domain downscale first, by the largest of 1/2, 1/4, 1/8 that keeps the
+    /// picture at least the model input, then the same resize: PIL with `im.draft("RGB", size)`
+    /// before `convert`, byte for byte (see [`decode_draft`]). Much less decoding work on frames
+    /// two or more times the model input, but the pixels are not the ones the models were
+    /// trained on, so labels move a little (the README gives the measured difference).
+    Draft,
+}
+
+impl std::fmt::Display for JpegDecoding {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            JpegDecoding::Exact => "exact",
+            JpegDecoding::Draft => "draft",
+        })
+    }
+}
+
+impl std::str::FromStr for JpegDecoding {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "exact" => Ok(JpegDecoding::Exact),
+            "draft" => Ok(JpegDecoding::Draft),
+            other => Err(format!(
+                "JPEG decoding {other:?}: expected \"exact\" or \"draft\""
+            )),
+        }
+    }
+}
+
+/// The DCT scale denominator PIL's `draft` picks for a `width`×`height` JPEG and a `target`
+/// (width, height): the largest of 8, 4, 2 that divides neither side below the target, else 1.
+///
+/// ```
+/// use anyd_pseudolabel::pixels::draft_scale;
+/// assert_eq!(draft_scale(1920, 1080, (80, 48)), 8);  // 240×135
+/// assert_eq!(draft_scale(333, 201, (80, 48)), 4);    // 84×51
+/// assert_eq!(draft_scale(160, 96, (80, 48)), 2);     // 80×48
+/// assert_eq!(draft_scale(120, 72, (80, 48)), 1);
+/// ```
+pub fn draft_scale(width: usize, height: usize, (w, h): (usize, usize)) -> usize {
+    let fits = (width / w.max(1)).min(height / h.max(1));
+    [8, 4, 2].into_iter().find(|&s| fits >= s).unwrap_or(1)
+}
+
+/// Decodes like [`decode_within`], but a JPEG is scaled down in the DCT domain by
+/// [`draft_scale`] as it is decoded (to ⌈width/s⌉×⌈height/s⌉), as PIL's
+/// `im = Image.open(p); im.draft("RGB", target); im.convert("RGB")` does. Other formats decode
+/// at full size.
+///
+/// ```
+/// let mut jpeg = Vec::new();
+/// image::RgbImage::from_pixel(640, 384, image::Rgb([90, 120, 150]))
+///     .write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg)?;
+/// let rgb = anyd_pseudolabel::pixels::decode_draft(&jpeg, usize::MAX, (80, 48))?;
+/// assert_eq!(rgb.dimensions(), (80, 48));
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub fn decode_draft(
+    bytes: &[u8],
+    max_side: usize,
+    target: (usize, usize),
+) -> Result<RgbImage, PixelError> {
+    if bytes.starts_with(JPEG_MAGIC) {
+        if let Some(rgb) = decode_jpeg(bytes, max_side, Some(target))? {
+            return Ok(rgb);
+        }
+    }
+    decode_other(bytes, max_side)
+}
+
+/// libjpeg-turbo decoding, at full size or (`draft`: the target width, height) scaled as PIL's
+/// `draft` does; `Ok(None)` for JPEGs whose colour space PIL converts itself (CMYK).
 ///
 /// A fresh handle per image (≈ 0.35 µs against ≈ 110 µs for a 160×96 decode): a reused handle
 /// keeps the previous image's quantisation tables, so an abbreviated JPEG would decode with
 /// another frame's tables, and the error for a corrupt file would depend on which frame the
 /// thread decoded before (PIL, too, starts each image afresh).
-fn decode_jpeg(bytes: &[u8], max_side: usize) -> Result<Option<RgbImage>, PixelError> {
+fn decode_jpeg(
+    bytes: &[u8],
+    max_side: usize,
+    draft: Option<(usize, usize)>,
+) -> Result<Option<RgbImage>, PixelError> {
     let jpeg = |e: turbojpeg::Error| PixelError::Jpeg(e.to_string());
     let mut decompressor = turbojpeg::Decompressor::new().map_err(jpeg)?;
     let header = decompressor.read_header(bytes).map_err(|e| match e {
@@ -104,14 +195,26 @@ fn decode_jpeg(bytes: &[u8], max_side: usize) -> Result<Option<RgbImage>, PixelE
         ) {
             return Ok(None);
         }
-        let (width, height) = (header.width, header.height);
-        if width > max_side || height > max_side {
+        if header.width > max_side || header.height > max_side {
             return Err(PixelError::TooLarge {
-                width,
-                height,
+                width: header.width,
+                height: header.height,
                 max_side,
             });
         }
+        let scale = match draft {
+            // libjpeg cannot scale lossless JPEGs; PIL then decodes them at full size too.
+            Some(t) if !header.is_lossless => draft_scale(header.width, header.height, t),
+            _ => 1,
+        };
+        let (width, height) = if scale > 1 {
+            let factor = turbojpeg::ScalingFactor::new(1, scale);
+            decompressor.set_scaling_factor(factor).map_err(jpeg)?;
+            // ⌈side / scale⌉, as libjpeg's scaled output and PIL's draft size.
+            (factor.scale(header.width), factor.scale(header.height))
+        } else {
+            (header.width, header.height)
+        };
         let mut pixels = vec![0u8; 3 * width * height];
         let image = turbojpeg::Image {
             pixels: pixels.as_mut_slice(),

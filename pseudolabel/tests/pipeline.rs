@@ -436,3 +436,43 @@ fn changed_arguments_are_refused_on_resume() {
     let err = anyd_pseudolabel::run(&c2).unwrap_err().to_string();
     assert!(err.contains("chunk_size"), "{err}");
 }
+
+/// `--jpeg-decoding draft`: JPEGs at least twice the model input (24×16 here) get other pixels,
+/// so other labels; everything else labels as with exact decoding; and the setting is part of the
+/// job, so a run directory is not resumed with the other one.
+#[test]
+fn draft_decoding_changes_only_the_jpegs_it_shrinks_and_is_part_of_the_job() {
+    use anyd_pseudolabel::pixels::{draft_scale, JpegDecoding};
+    let (dir, manifest) = setup();
+    let exact = small_run(dir.path(), &manifest, "exact");
+    anyd_pseudolabel::run(&exact).unwrap();
+    let mut draft = small_run(dir.path(), &manifest, "draft");
+    draft.jpeg_decoding = JpegDecoding::Draft;
+    anyd_pseudolabel::run(&draft).unwrap();
+
+    let (a, b) = (all_labels(&exact.out), all_labels(&draft.out));
+    assert_eq!(a.len(), b.len());
+    let data = dir.path().join("data");
+    let (mut shrunk, mut same) = (0, 0);
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!((x.seq, &x.command), (y.seq, &y.command));
+        let path = data.join(&x.source);
+        let scaled = x.source.ends_with(".jpg") && {
+            let (w, h) = image::image_dimensions(&path).unwrap();
+            draft_scale(w as usize, h as usize, (24, 16)) > 1
+        };
+        if scaled {
+            shrunk += 1;
+            assert_ne!(x.waypoints, y.waypoints, "{} kept its labels", x.source);
+        } else {
+            same += 1;
+            assert_eq!(x.waypoints, y.waypoints, "{} changed", x.source);
+        }
+    }
+    assert!(shrunk > 0 && same > 0, "shrunk {shrunk}, same {same}");
+
+    let mut resumed = exact.clone();
+    resumed.jpeg_decoding = JpegDecoding::Draft;
+    let err = anyd_pseudolabel::run(&resumed).unwrap_err().to_string();
+    assert!(err.contains("jpeg_decoding"), "{err}");
+}

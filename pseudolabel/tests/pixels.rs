@@ -1,13 +1,14 @@
 //! `pixels` against Pillow itself: decoding and bilinear resizing must give PIL's bytes exactly
 //! (the training code's preprocessing, `anyd_train.data._decode`), on every sample frame, on random
 //! PNGs of odd sizes, and on JPEGs PIL encodes with every chroma subsampling, progressive and
-//! grayscale. PIL's results come back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
+//! grayscale; and the DCT-scaled `draft` decode against PIL's `Image.draft`. PIL's results come
+//! back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
 
 mod common;
 
 use std::path::{Path, PathBuf};
 
-use anyd_pseudolabel::pixels::{decode, model_input, resize_bilinear};
+use anyd_pseudolabel::pixels::{decode, decode_draft, model_input, resize_bilinear};
 use common::{fixtures, python};
 use image::RgbImage;
 
@@ -69,6 +70,8 @@ struct PilCase {
     src: PathBuf,
     decoded: RgbImage,
     resized: Vec<((u32, u32), RgbImage)>,
+    /// PIL's `draft("RGB", size)` decode for each size.
+    draft: Vec<((u32, u32), RgbImage)>,
 }
 
 /// Runs PIL on `sources` (plus the JPEGs the script encodes itself), each resized to [`SIZES`]
@@ -95,6 +98,16 @@ fn pil(work: &Path, sources: &[(PathBuf, Vec<(u32, u32)>)]) -> Vec<PilCase> {
     );
     let listing: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let load = |p: &serde_json::Value| image::open(p.as_str().unwrap()).unwrap().into_rgb8();
+    let by_size = |m: &serde_json::Value| -> Vec<((u32, u32), RgbImage)> {
+        m.as_object()
+            .unwrap()
+            .iter()
+            .map(|(size, path)| {
+                let (w, h) = size.split_once('x').unwrap();
+                ((w.parse().unwrap(), h.parse().unwrap()), load(path))
+            })
+            .collect()
+    };
     listing
         .as_array()
         .unwrap()
@@ -102,15 +115,8 @@ fn pil(work: &Path, sources: &[(PathBuf, Vec<(u32, u32)>)]) -> Vec<PilCase> {
         .map(|case| PilCase {
             src: PathBuf::from(case["src"].as_str().unwrap()),
             decoded: load(&case["decoded"]),
-            resized: case["resized"]
-                .as_object()
-                .unwrap()
-                .iter()
-                .map(|(size, path)| {
-                    let (w, h) = size.split_once('x').unwrap();
-                    ((w.parse().unwrap(), h.parse().unwrap()), load(path))
-                })
-                .collect(),
+            resized: by_size(&case["resized"]),
+            draft: by_size(&case["draft"]),
         })
         .collect()
 }
@@ -159,6 +165,16 @@ fn check(cases: &[PilCase]) -> usize {
                 ));
             }
         }
+        for ((w, h), want) in &case.draft {
+            let got = decode_draft(&bytes, usize::MAX, (*w as usize, *h as usize)).unwrap();
+            if &got != want {
+                failures.push(format!(
+                    "{} draft-decoded for {w}×{h}: {}",
+                    case.src.display(),
+                    diff(&got, want)
+                ));
+            }
+        }
     }
     assert!(
         failures.is_empty(),
@@ -185,6 +201,19 @@ fn decoding_and_resizing_equal_pil_byte_for_byte() {
     assert_eq!(cases.len(), sources.len() + 35);
     let compared = check(&cases);
     assert_eq!(compared, cases.len() * SIZES.len());
+    // The draft comparisons include real DCT scaling (PIL shrank these while decoding).
+    let scaled: Vec<_> = cases
+        .iter()
+        .flat_map(|c| c.draft.iter().map(move |(_, d)| (c, d)))
+        .filter(|(c, d)| d.dimensions() != c.decoded.dimensions())
+        .map(|(c, d)| c.decoded.width() / d.width())
+        .collect();
+    for factor in [2, 4, 8] {
+        assert!(
+            scaled.contains(&factor),
+            "no draft case scaled by 1/{factor}"
+        );
+    }
 }
 
 /// The order of the two passes matters (the intermediate is rounded to bytes) and Pillow picks it

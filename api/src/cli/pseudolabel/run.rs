@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
 use anyd_pseudolabel::frames::Source;
 use anyd_pseudolabel::shard::Shard;
-use anyd_pseudolabel::{Progress, RunConfig};
+use anyd_pseudolabel::{JpegDecoding, Progress, RunConfig};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
@@ -81,6 +81,12 @@ pub struct RunArgs {
     /// Speed (m/s) for frames without one; their labels say speed_imputed.
     #[arg(long, value_name = "M/S", default_value_t = 8.0)]
     pub default_speed: f32,
+    /// How JPEG frames are decoded: "exact" gives the training code's pixels (PIL's full decode,
+    /// then its bilinear resize); "draft" lets libjpeg shrink the picture by 1/2, 1/4 or 1/8 while
+    /// decoding (PIL's Image.draft), several times faster on frames much larger than the model
+    /// input, at the cost of pixels the models were not trained on.
+    #[arg(long, value_name = "MODE", default_value = "exact", value_parser = parse_jpeg_decoding)]
+    pub jpeg_decoding: JpegDecoding,
     /// Video frames sampled per second (2 = the 0.5 s waypoint step).
     #[arg(long, value_name = "FPS", default_value_t = 2.0)]
     pub sample_rate: f64,
@@ -100,6 +106,10 @@ pub struct RunArgs {
     /// Progress display.
     #[arg(long, value_enum, default_value = "auto")]
     pub progress: ProgressArg,
+}
+
+fn parse_jpeg_decoding(s: &str) -> Result<JpegDecoding, String> {
+    s.parse()
 }
 
 pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
@@ -141,6 +151,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         },
     };
     config.default_speed = args.default_speed;
+    config.jpeg_decoding = args.jpeg_decoding;
     if !(args.sample_rate.is_finite() && args.sample_rate > 0.0) {
         anyhow::bail!(
             "invalid --sample-rate {}: must be frames per second, > 0",
