@@ -10,11 +10,18 @@
 # except intra_op_num_threads = the CPU count (what onnxruntime picks anyway), members in turn.
 #
 #   bench/pseudolabel.sh [N_FRAMES=2000] [BATCH=32]
+#   SCALES=1,2,4,0.75 bench/pseudolabel.sh 1000 32                 # mixed sizes up to 640x384
+#   SCALES=1,2,4,0.75 DRAFT=1 bench/pseudolabel.sh 1000 32         # ... with --jpeg-decoding draft
+# Frames: the benchmark generator's sample frames (data/frames, 160x96, the models' input is 80x48)
+# repeated to N and re-encoded; SCALES makes them cycle through other sizes (one factor per pass
+# over the 330 sample frames).
 # Env: MODELS (dir with ensemble.toml; default data/models, else the test fixtures),
 #      REGIONS (default data/regions.json with data/models), THREADS (decode threads; default: the
 #      pipeline's own default), ORT_FLAGS (extra `anyd pseudolabel run` ONNX Runtime flags for rust
 #      and bound, e.g. "--sequential-members --ort-threads 2 --ort-spinning" = onnxruntime's defaults),
-#      PY_THREADS (the Python peer's intra_op_num_threads; default: the CPU count).
+#      PY_THREADS (the Python peer's intra_op_num_threads; default: the CPU count),
+#      SCALES (frame size factors, default 1), DRAFT=1 (rust --jpeg-decoding draft and the Python
+#      peer's Image.draft: both shrink large JPEGs while decoding; the bound has no decoding).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 N=${1:-2000}
@@ -39,12 +46,14 @@ if [ -z "${MODELS:-}" ]; then
 fi
 CITIES=${CITIES:-}
 REGIONS=${REGIONS:-data/regions.json}
+SCALES=${SCALES:-1}
+DRAFT=${DRAFT:-}
 
-frames="$work/frames-$N${CITIES:+-$CITIES}"
+frames="$work/frames-$N${CITIES:+-$CITIES}-x${SCALES//,/_}"
 if [ ! -f "$frames/manifest.jsonl" ]; then
   echo "bench: making $N frames from data/frames in $frames" >&2
   rm -rf "$frames.tmp"
-  "$PY" bench/pseudolabel_frames.py data/frames "$frames.tmp" "$N" $CITIES
+  SCALES=$SCALES "$PY" bench/pseudolabel_frames.py data/frames "$frames.tmp" "$N" $CITIES
   mv "$frames.tmp" "$frames"
 fi
 
@@ -59,6 +68,7 @@ cat "$frames"/*/*.jpg > /dev/null
 rm -rf "$work/out"
 "$bin" pseudolabel run --out "$work/out" --model "$MODELS" --manifest "$frames/manifest.jsonl" \
   --regions "$REGIONS" --batch-size "$BATCH" ${THREADS:+--threads "$THREADS"} $ORT_FLAGS \
+  ${DRAFT:+--jpeg-decoding draft} \
   --progress log 2> "$work/rust.log" || { rc=$?; [ $rc = 3 ] || { cat "$work/rust.log" >&2; exit $rc; }; }
 rust=$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["throughput"]["frames_per_s"])' "$work/out/summary.json")
 # The pipeline logs the settings it ran with ("ONNX Runtime: ..., decode threads N").
@@ -66,14 +76,15 @@ rust_ort=$(grep -o 'ONNX Runtime: .*' "$work/rust.log" | head -1 | sed 's/\x1b\[
 
 target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" $ORT_FLAGS > "$work/bound.json"
 python=$("$PY" bench/pseudolabel_py.py --manifest "$frames/manifest.jsonl" --ensemble "$MODELS/ensemble.toml" \
-  --regions "$REGIONS" --out "$work/python-labels.jsonl" --batch-size "$BATCH" --threads "$PY_THREADS")
+  --regions "$REGIONS" --out "$work/python-labels.jsonl" --batch-size "$BATCH" --threads "$PY_THREADS" \
+  ${DRAFT:+--draft})
 
 "$PY" - "$rust" "$work/bound.json" "$python" "$rust_ort" <<PYEOF
 import json, sys
 rust = float(sys.argv[1])
 bound = json.load(open(sys.argv[2]))
 python = json.loads(sys.argv[3])
-print(f"frames: $N  batch: $BATCH  cpus: $CPUS  models: $MODELS  load: $(cut -d' ' -f1-3 /proc/loadavg)")
+print(f"frames: $N (size factors $SCALES${DRAFT:+, draft JPEG decoding})  batch: $BATCH  cpus: $CPUS  models: $MODELS  load: $(cut -d' ' -f1-3 /proc/loadavg)")
 print(f"rust end-to-end   {rust:10.1f} frames/s   {sys.argv[4]}")
 print(f"ort bound         {bound['frames_per_s']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s']:.2f}  (target >= 0.8)   ONNX Runtime: {bound['ort']}")
 print(f"python pipeline   {python['frames_per_s']:10.1f} frames/s   rust/python = {rust / python['frames_per_s']:.2f}  (target >= 2)     onnxruntime: {python['ort']}")

@@ -3,6 +3,8 @@
 frames in data/frames (or a given directory with the same layout), plus a manifest.jsonl.
 
 usage: pseudolabel_frames.py SRC_DIR OUT_DIR N [CITY,CITY...]   (only frames of these cities)
+Env: SCALES (comma-separated size factors the frames cycle through, one factor per pass over the
+     sample; default "1": the benchmark generator's own 160x96 frames, re-encoded).
 """
 import json
 import os
@@ -25,7 +27,8 @@ def sample_entries(src, cities=None):
 def main():
     src, out, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
     entries = sample_entries(src, sys.argv[4] if len(sys.argv) > 4 else None)
-    scales = [1.0, 2.0, 4.0, 0.75]  # sizes from 120x72 to 640x384: the resize is part of the work
+    # "1,2,4,0.75" gives sizes from 120x72 to 640x384, a third of them 640x384 (decode-heavy).
+    scales = [float(v) for v in os.environ.get("SCALES", "1").split(",")]
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "manifest.jsonl"), "w") as m:
         for i in range(n):

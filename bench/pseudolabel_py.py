@@ -4,7 +4,10 @@
 PIL + numpy + onnxruntime, one batch at a time. Prints one JSON line with frames/s.
 
 usage: pseudolabel_py.py --manifest M --ensemble ensemble.toml --regions regions.json --out labels.jsonl
-       [--batch-size 32] [--threads 2]
+       [--batch-size 32] [--threads 2] [--draft]
+
+--draft does what `anyd pseudolabel run --jpeg-decoding draft` does: PIL's Image.draft("RGB",
+size) before convert, so libjpeg shrinks large JPEGs while decoding.
 """
 import argparse
 import json
@@ -49,6 +52,7 @@ def main():
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--default-speed", type=float, default=8.0)
+    p.add_argument("--draft", action="store_true", help="PIL Image.draft before convert")
     a = p.parse_args()
 
     start = time.perf_counter()
@@ -74,6 +78,8 @@ def main():
             imgs = []
             for e in batch:
                 with Image.open(os.path.join(mdir, e["path"])) as im:
+                    if a.draft:
+                        im.draft("RGB", (w, h))
                     im = im.convert("RGB").resize((w, h), Image.BILINEAR)
                     imgs.append(np.asarray(im, dtype=np.float32).transpose(2, 0, 1) / 255.0)
             image = np.stack(imgs)

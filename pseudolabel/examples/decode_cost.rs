@@ -1,6 +1,6 @@
 //! What preprocessing costs per frame, on one thread: JPEG/PNG decode, then resize + CHW layout to
-//! the model input (the pipeline's exact path, [`anyd_pseudolabel::ensemble::preprocess`]), grouped
-//! by source size. Files are read into memory first, so disk time is not counted. Prints one JSON
+//! the model input, for both of the pipeline's JPEG decodings ([`pixels::decode`], the default
+//! `exact`, and [`pixels::decode_draft`], `--jpeg-decoding draft`), grouped by source size. Files are read into memory first, so disk time is not counted. Prints one JSON
 //! line per source size and one for all frames.
 //!
 //! ```text
@@ -11,6 +11,8 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
+
+use anyd_pseudolabel::pixels;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut manifest = None;
@@ -42,36 +44,45 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .ok_or("a manifest line has no path")?;
         files.push(std::fs::read(base.join(path))?);
     }
-    // (width, height) -> (frames, decode seconds, resize seconds)
-    let mut by_size: BTreeMap<(u32, u32), (usize, f64, f64)> = BTreeMap::new();
+    // (width, height) -> (frames, seconds: exact decode, exact resize, draft decode, draft resize)
+    let mut by_size: BTreeMap<(u32, u32), (usize, [f64; 4])> = BTreeMap::new();
     let mut checksum = 0f64;
+    let (h, w) = size;
     for _ in 0..rounds {
         for bytes in &files {
             let t0 = Instant::now();
-            let image = image::load_from_memory(bytes)?;
+            let exact = pixels::decode(bytes)?;
             let t1 = Instant::now();
-            let pixels = anyd_pseudolabel::ensemble::preprocess(&image, size);
+            let a = pixels::model_input(&exact, size);
             let t2 = Instant::now();
-            checksum += pixels[pixels.len() / 2] as f64;
-            let e = by_size.entry((image.width(), image.height())).or_default();
+            let draft = pixels::decode_draft(bytes, usize::MAX, (w, h))?;
+            let t3 = Instant::now();
+            let b = pixels::model_input(&draft, size);
+            let t4 = Instant::now();
+            checksum += (a[a.len() / 2] + b[b.len() / 2]) as f64;
+            let e = by_size.entry(exact.dimensions()).or_default();
             e.0 += 1;
-            e.1 += (t1 - t0).as_secs_f64();
-            e.2 += (t2 - t1).as_secs_f64();
+            for (k, (from, to)) in [(t0, t1), (t1, t2), (t2, t3), (t3, t4)].iter().enumerate() {
+                e.1[k] += (*to - *from).as_secs_f64();
+            }
         }
     }
-    let line = |label: String, (n, d, r): (usize, f64, f64)| {
+    let us = |s: f64, n: usize| (s / n as f64 * 1e7).round() / 10.0;
+    let line = |label: String, (n, t): (usize, [f64; 4])| {
         println!(
             "{}",
             serde_json::json!({"source": label, "frames": n,
-                "decode_us": (d / n as f64 * 1e7).round() / 10.0,
-                "resize_us": (r / n as f64 * 1e7).round() / 10.0,
-                "total_us": ((d + r) / n as f64 * 1e7).round() / 10.0})
+                "exact": {"decode_us": us(t[0], n), "resize_us": us(t[1], n), "total_us": us(t[0] + t[1], n)},
+                "draft": {"decode_us": us(t[2], n), "resize_us": us(t[3], n), "total_us": us(t[2] + t[3], n)}})
         )
     };
-    let mut all = (0, 0.0, 0.0);
+    let mut all = (0, [0.0; 4]);
     for (&(w, h), &v) in &by_size {
         line(format!("{w}x{h}"), v);
-        all = (all.0 + v.0, all.1 + v.1, all.2 + v.2);
+        all.0 += v.0;
+        for k in 0..4 {
+            all.1[k] += v.1[k];
+        }
     }
     line("all".into(), all);
     eprintln!("checksum {checksum}");
