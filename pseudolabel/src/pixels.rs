@@ -399,9 +399,10 @@ pub fn resize_bilinear(src: &RgbImage, width: u32, height: u32) -> RgbImage {
 ///
 /// Every output pixel gets the same number of taps (the widest window, `ksize` at most): windows
 /// near the right edge are moved left and windows are padded with zero weights. Integer sums do
-/// not depend on the order or on added zeros, so the result is Pillow's; but the inner loop now
-/// has a fixed length and one bounds check per pixel, which makes it ~3× faster than walking each
-/// window's own length.
+/// not depend on the order or on added zeros, so the result is Pillow's, and the inner loop has a
+/// fixed length with one bounds check per pixel (~10 % faster than each window's own length). The
+/// pass stays scalar: three 32-bit sums per pixel do not map onto the compiler's vectorisation,
+/// and 16-bit SIMD weights (Pillow-SIMD's trick) would not give Pillow's bytes.
 fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &Taps) -> Vec<u8> {
     let out_width = h.first.len();
     let taps = h.count.iter().copied().max().unwrap_or(0).min(width);
