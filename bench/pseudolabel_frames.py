@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Builds the pseudo-labelling benchmark's frames: N JPEGs made by repeating and resizing the sample
-frames in data/frames (or a given directory with the same layout), plus a manifest.jsonl.
+frames in data/frames (or a given directory with the same layout), plus a manifest.jsonl, and, when
+SRC_DIR has a truth.jsonl, a truth.jsonl for the copies (each copy has its source frame's truth).
 
 usage: pseudolabel_frames.py SRC_DIR OUT_DIR N [CITY,CITY...]   (only frames of these cities)
 Env: SCALES (comma-separated size factors the frames cycle through, one factor per pass over the
@@ -30,6 +31,11 @@ def main():
     # "1,2,4,0.75" gives sizes from 120x72 to 640x384, a third of them 640x384 (decode-heavy).
     scales = [float(v) for v in os.environ.get("SCALES", "1").split(",")]
     os.makedirs(out, exist_ok=True)
+    truth_src = os.path.join(src, "truth.jsonl")
+    truth = {}
+    if os.path.exists(truth_src):
+        truth = {t["id"]: t for t in map(json.loads, filter(str.strip, open(truth_src)))}
+    t_out = open(os.path.join(out, "truth.jsonl"), "w") if truth else None
     with open(os.path.join(out, "manifest.jsonl"), "w") as m:
         for i in range(n):
             e = entries[i % len(entries)]
@@ -44,6 +50,10 @@ def main():
             rec = {k: v for k, v in e.items() if k in ("city", "lat", "lon", "speed", "command", "timestamp")}
             rec.update({"id": f"bench-{i:06d}", "path": rel})
             m.write(json.dumps(rec) + "\n")
+            if t_out and e["id"] in truth:
+                t_out.write(json.dumps({**truth[e["id"]], "id": rec["id"]}) + "\n")
+    if t_out:
+        t_out.close()
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 //! What preprocessing costs per frame, on one thread: JPEG/PNG decode, then resize + CHW layout to
 //! the model input, for both of the pipeline's JPEG decodings ([`pixels::decode`], the default
-//! `exact`, and [`pixels::decode_draft`], `--jpeg-decoding draft`), grouped by source size. Files are read into memory first, so disk time is not counted. Prints one JSON
-//! line per source size and one for all frames.
+//! `exact`, and [`pixels::decode_draft`], `--jpeg-decoding draft`), grouped by source size. Files
+//! are read into memory first, so disk time is not counted. Prints one JSON line per source size
+//! and one for all frames. (`SCALES=1,2,4,0.75 bash bench/pseudolabel.sh 5000` makes the frames.)
 //!
 //! ```text
 //! cargo run --release -p anyd-pseudolabel --example decode_cost -- \
-//!     --manifest .anyd/bench-pseudolabel/frames-1000/manifest.jsonl [--size 48x80] [--rounds 3]
+//!     --manifest .anyd/bench-pseudolabel/frames-5000-x1_2_4_0.75/manifest.jsonl [--size 48x80] [--rounds 3]
 //! ```
 
 use std::collections::BTreeMap;

@@ -18,6 +18,10 @@
 //! - **Resize** is Pillow's resampling algorithm, reimplemented: a separable convolution, the
 //!   horizontal pass first into a `u8` intermediate, then the vertical pass, with 22-bit
 //!   fixed-point weights (see [`resize_bilinear`]).
+//! - **Draft** ([`decode_draft`], `--jpeg-decoding draft`, opt-in) is PIL's `Image.draft`: libjpeg
+//!   scales the JPEG by 1/2, 1/4 or 1/8 while decoding. Byte-equal to PIL with `draft`, but not to
+//!   the training code's pixels, so it trades some label accuracy for much less decoding work on
+//!   large frames.
 
 use image::RgbImage;
 
