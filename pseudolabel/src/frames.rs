@@ -565,8 +565,13 @@ pub fn load_image(
     Ok(crate::pixels::model_input(&rgb, size))
 }
 
-/// Decodes the given source frames of a video (ascending indices), scaled to `(h, w)` by ffmpeg.
+/// Decodes the given source frames of a video (ascending indices) to `(h, w)` model input.
 /// Returns one result per index: frames the stream ends before are errors.
+///
+/// ffmpeg decodes each frame at its own size to RGB (swscale's `bitexact` colour conversion, so
+/// every CPU gets the same bytes, with full chroma interpolation); the resize to the model input is
+/// then [`crate::pixels::resize_bilinear`], Pillow's, as for image files. Frames come as PPM,
+/// whose header gives each frame's size (after ffmpeg's rotation of rotated phone videos).
 pub fn decode_video(
     video: &Video,
     indices: &[usize],
@@ -593,7 +598,7 @@ pub fn decode_video(
             .collect::<Vec<_>>()
             .join("+")
     };
-    let filter = format!("select='{select}',scale={w}:{h}:flags=bilinear");
+    let filter = format!("select='{select}'");
     let child = Command::new(ffmpeg)
         .args(["-v", "error", "-nostdin", "-i"])
         .arg(&video.path)
@@ -605,7 +610,8 @@ pub fn decode_video(
             "-frames:v",
             &indices.len().to_string(),
         ])
-        .args(["-pix_fmt", "rgb24", "-f", "rawvideo", "-"])
+        .args(["-sws_flags", "bitexact+accurate_rnd+full_chroma_int"])
+        .args(["-pix_fmt", "rgb24", "-c:v", "ppm", "-f", "image2pipe", "-"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn();
@@ -619,15 +625,13 @@ pub fn decode_video(
             ))
         }
     };
-    let mut stdout = child.stdout.take().expect("piped");
-    let frame_bytes = h * w * 3;
+    let mut stdout = std::io::BufReader::new(child.stdout.take().expect("piped"));
     let mut results = Vec::with_capacity(indices.len());
-    let mut buf = vec![0u8; frame_bytes];
     for &index in indices {
-        match stdout.read_exact(&mut buf) {
-            Ok(()) => results.push(Ok(crate::ensemble::rgb8_to_chw(&buf, (h, w)))),
-            Err(_) => results.push(Err(format!(
-                "video {} ended before source frame {index}",
+        match read_ppm(&mut stdout) {
+            Ok(rgb) => results.push(Ok(crate::pixels::model_input(&rgb, (h, w)))),
+            Err(e) => results.push(Err(format!(
+                "video {}: source frame {index}: {e}",
                 video.path.display()
             ))),
         }
@@ -650,4 +654,43 @@ pub fn decode_video(
         }
     }
     results
+}
+
+/// One binary PPM (`P6`, maxval 255) from ffmpeg's image2pipe: the header's size, then the bytes.
+fn read_ppm(r: &mut impl BufRead) -> Result<image::RgbImage, String> {
+    // Header: "P6", then width, height, maxval as decimal tokens, each after whitespace; one
+    // whitespace byte ends it. ffmpeg writes no comments.
+    let mut tokens = Vec::with_capacity(4);
+    let mut token = Vec::new();
+    let mut byte = [0u8; 1];
+    while tokens.len() < 4 {
+        match r.read(&mut byte) {
+            Ok(0) if tokens.is_empty() && token.is_empty() => {
+                return Err("the stream ended before this frame".into())
+            }
+            Ok(0) => return Err("the stream ended inside a frame header".into()),
+            Ok(_) if byte[0].is_ascii_whitespace() => {
+                if !token.is_empty() {
+                    tokens.push(String::from_utf8_lossy(&token).into_owned());
+                    token.clear();
+                }
+            }
+            Ok(_) if token.len() < 16 => token.push(byte[0]),
+            Ok(_) => return Err("ffmpeg wrote a malformed frame header".into()),
+            Err(e) => return Err(format!("reading ffmpeg's output: {e}")),
+        }
+    }
+    let number = |t: &str| t.parse::<u32>().ok().filter(|&v| v > 0);
+    let (width, height) = match (tokens[0].as_str(), number(&tokens[1]), number(&tokens[2])) {
+        ("P6", Some(w), Some(h)) if tokens[3] == "255" && w <= 1 << 15 && h <= 1 << 15 => (w, h),
+        _ => {
+            return Err(format!(
+                "ffmpeg wrote an unexpected frame header {tokens:?}"
+            ))
+        }
+    };
+    let mut pixels = vec![0u8; 3 * width as usize * height as usize];
+    r.read_exact(&mut pixels)
+        .map_err(|_| "the stream ended inside a frame".to_string())?;
+    Ok(image::RgbImage::from_raw(width, height, pixels).expect("3·w·h bytes"))
 }

@@ -293,3 +293,81 @@ fn the_benchmark_pool_equals_pil() {
     let cases = pil(work.path(), &plain(sources));
     check(&cases);
 }
+
+/// Video frames: ffmpeg decodes at full size to RGB (bit-exact colour conversion), then the resize
+/// is Pillow's, as for image files. Checked against PIL resizing the same full-size frame, which
+/// ffmpeg writes to a PNG with the same conversion.
+#[test]
+fn video_frames_are_resized_like_pil() {
+    use anyd_pseudolabel::frames::{decode_video, Video};
+    let work = tempfile::tempdir().unwrap();
+    let video = work.path().join("drive.mp4");
+    let ffmpeg = |args: &[&str]| {
+        let status = std::process::Command::new("ffmpeg")
+            .args(["-v", "error", "-y"])
+            .args(args)
+            .status()
+            .expect("ffmpeg (scripts/setup.sh installs it)");
+        assert!(status.success(), "ffmpeg {args:?}");
+    };
+    let path = video.to_str().unwrap();
+    ffmpeg(&[
+        "-f",
+        "lavfi",
+        "-i",
+        "testsrc2=size=98x62:rate=10",
+        "-frames:v",
+        "12",
+        "-c:v",
+        "libx264",
+        "-pix_fmt",
+        "yuv420p",
+        path,
+    ]);
+    let png = work.path().join("frame5.png");
+    ffmpeg(&[
+        "-i",
+        path,
+        "-vf",
+        r"select=eq(n\,5)",
+        "-sws_flags",
+        "bitexact+accurate_rnd+full_chroma_int",
+        "-pix_fmt",
+        "rgb24",
+        "-frames:v",
+        "1",
+        png.to_str().unwrap(),
+    ]);
+    let case = pil(work.path(), &[(png, vec![(24, 16)])]).remove(0);
+    let want = &case.resized.iter().find(|(s, _)| *s == (24, 16)).unwrap().1;
+
+    let v = Video {
+        id: "drive".into(),
+        path: video.clone(),
+        source: "drive.mp4".into(),
+        fps: 10.0,
+        lat: None,
+        lon: None,
+        speed: None,
+    };
+    let got = decode_video(&v, &[0, 5, 10], (16, 24), std::path::Path::new("ffmpeg"));
+    assert_eq!(got.len(), 3);
+    let frame5 = got[1].as_ref().unwrap();
+    let plane = 16 * 24;
+    for (i, px) in want.pixels().enumerate() {
+        for c in 0..3 {
+            assert_eq!(
+                frame5[c * plane + i],
+                px.0[c] as f32 / 255.0,
+                "pixel {i} channel {c}"
+            );
+        }
+    }
+    // The other frames are other pictures (the selection picked the frames asked for).
+    assert_ne!(got[0].as_ref().unwrap(), frame5);
+    // A frame past the end is an error naming the frame, not a shorter result.
+    let past = decode_video(&v, &[5, 40], (16, 24), std::path::Path::new("ffmpeg"));
+    assert!(past[0].is_ok());
+    let err = past[1].as_ref().unwrap_err();
+    assert!(err.contains("source frame 40"), "{err}");
+}
