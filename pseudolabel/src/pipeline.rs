@@ -138,9 +138,18 @@ pub struct RunManifest {
     /// Absent for exact decoding, so run directories from before the setting existed resume.
     #[serde(default, skip_serializing_if = "is_exact")]
     pub jpeg_decoding: JpegDecoding,
+    /// [`PREPROCESSING_VERSION`] of the binary that started the run (0: before it was recorded),
+    /// so a run is never finished with other pixels than it started with.
+    #[serde(default)]
+    pub preprocessing: u32,
     pub models: Vec<String>,
     pub region_map_hash: String,
 }
+
+/// Version of the frames → pixels path (decoding, resizing, video conversion): bumped whenever a
+/// change gives any frame other model inputs. 1: PIL-exact images, ffmpeg-scaled video frames;
+/// 2: video frames decoded at full size and resized like images.
+pub const PREPROCESSING_VERSION: u32 = 2;
 
 fn is_exact(d: &JpegDecoding) -> bool {
     *d == JpegDecoding::Exact
@@ -270,6 +279,7 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
         default_speed: config.default_speed,
         sample_rate: config.video.sample_rate,
         jpeg_decoding: config.jpeg_decoding,
+        preprocessing: PREPROCESSING_VERSION,
         models: ensemble.spec().model_hashes(),
         region_map_hash: map.content_hash.clone(),
     };

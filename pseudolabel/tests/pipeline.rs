@@ -435,6 +435,20 @@ fn changed_arguments_are_refused_on_resume() {
     c2.chunk_size = 5;
     let err = anyd_pseudolabel::run(&c2).unwrap_err().to_string();
     assert!(err.contains("chunk_size"), "{err}");
+
+    // A run started by a binary with another frames → pixels path (here: one from before the
+    // version was recorded) is not finished with this one's pixels.
+    let run_json = c.out.join("run.json");
+    let mut old: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&run_json).unwrap()).unwrap();
+    assert_eq!(
+        old["preprocessing"],
+        anyd_pseudolabel::pipeline::PREPROCESSING_VERSION
+    );
+    old.as_object_mut().unwrap().remove("preprocessing");
+    std::fs::write(&run_json, old.to_string()).unwrap();
+    let err = anyd_pseudolabel::run(&c).unwrap_err().to_string();
+    assert!(err.contains("preprocessing: 0 before, 2 now"), "{err}");
 }
 
 /// `--jpeg-decoding draft`: JPEGs at least twice the model input (24×16 here) get other pixels,

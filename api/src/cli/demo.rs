@@ -62,6 +62,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         "pseudo-labels: three-seed ensemble over the sample frames and videos",
     );
     let labels_arg = labels.display().to_string();
+    // A fresh run each time: step 1 has just rebuilt the map, and a run directory left by another
+    // version of anyd would be refused (resuming needs the same inputs and settings).
+    if labels.exists() {
+        std::fs::remove_dir_all(&labels)
+            .with_context(|| format!("removing the previous demo run {}", labels.display()))?;
+    }
     let code = sub(&[
         "pseudolabel",
         "run",
