@@ -517,13 +517,7 @@ mod tests {
 
     #[test]
     fn a_truncated_jpeg_is_an_error_not_a_partial_picture() {
-        let mut jpeg = Vec::new();
-        let img = RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 4, y as u8 * 5, 99]));
-        img.write_to(
-            &mut std::io::Cursor::new(&mut jpeg),
-            image::ImageFormat::Jpeg,
-        )
-        .unwrap();
+        let jpeg = sample_jpeg();
         assert_eq!(decode(&jpeg).unwrap().dimensions(), (64, 48));
         let err = decode(&jpeg[..jpeg.len() / 2]).unwrap_err();
         assert!(matches!(err, PixelError::Jpeg(_)), "{err}");
