@@ -9,7 +9,7 @@
 # pipeline runs them. The Python peer is a straightforward onnxruntime user: default SessionOptions
 # except intra_op_num_threads = the CPU count (what onnxruntime picks anyway), members in turn.
 #
-#   bench/pseudolabel.sh [N_FRAMES=2000] [BATCH=32]
+#   bench/pseudolabel.sh [N_FRAMES=5000] [BATCH=32]
 #   SCALES=1,2,4,0.75 bench/pseudolabel.sh 1000 32                 # mixed sizes up to 640x384
 #   SCALES=1,2,4,0.75 DRAFT=1 bench/pseudolabel.sh 1000 32         # ... with --jpeg-decoding draft
 # Frames: the benchmark generator's sample frames (data/frames, 160x96, the models' input is 80x48)
@@ -24,7 +24,7 @@
 #      peer's Image.draft: both shrink large JPEGs while decoding; the bound has no decoding).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-N=${1:-2000}
+N=${1:-5000}  # at 1000 each contender runs ~1 s and the ratio is noise
 BATCH=${2:-32}
 eval "$(scripts/setup.sh --env)"
 PY=${ANYD_PYTHON:-.venv/bin/python}
