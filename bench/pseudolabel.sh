@@ -10,8 +10,8 @@
 # except intra_op_num_threads = the CPU count (what onnxruntime picks anyway), members in turn.
 #
 #   bench/pseudolabel.sh [N_FRAMES=5000] [BATCH=32]
-#   SCALES=1,2,4,0.75 bench/pseudolabel.sh 1000 32                 # mixed sizes up to 640x384
-#   SCALES=1,2,4,0.75 DRAFT=1 bench/pseudolabel.sh 1000 32         # ... with --jpeg-decoding draft
+#   SCALES=1,2,4,0.75 bench/pseudolabel.sh 5000 32                 # mixed sizes up to 640x384
+#   SCALES=1,2,4,0.75 DRAFT=1 bench/pseudolabel.sh 5000 32         # ... with --jpeg-decoding draft
 # Frames: the benchmark generator's sample frames (data/frames, 160x96, the models' input is 80x48)
 # repeated to N and re-encoded; SCALES makes them cycle through other sizes (one factor per pass
 # over the 330 sample frames).
