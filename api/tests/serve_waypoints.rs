@@ -34,10 +34,26 @@ fn b64(bytes: &[u8]) -> String {
 
 /// What the ensemble says for an image, called directly (the oracle).
 fn direct(bytes: &[u8], speed: f32, region: i64) -> anyd_pseudolabel::FrameStats {
+    direct_with(bytes, speed, region, anyd_pseudolabel::JpegDecoding::Exact)
+}
+
+/// [`direct`] with the given JPEG decoding.
+fn direct_with(
+    bytes: &[u8],
+    speed: f32,
+    region: i64,
+    decoding: anyd_pseudolabel::JpegDecoding,
+) -> anyd_pseudolabel::FrameStats {
+    use anyd_pseudolabel::pixels;
     anyd_pseudolabel::runtime::init().expect("ONNX Runtime (scripts/setup.sh)");
     let e = Ensemble::from_toml(&fixtures_dir().join("models/ensemble.toml")).unwrap();
     // The pseudo-labeller's own decoder: the server must give the models the same pixels.
-    let img = image::DynamicImage::ImageRgb8(anyd_pseudolabel::pixels::decode(bytes).unwrap());
+    let (h, w) = e.spec().input_size;
+    let rgb = match decoding {
+        anyd_pseudolabel::JpegDecoding::Exact => pixels::decode(bytes),
+        anyd_pseudolabel::JpegDecoding::Draft => pixels::decode_draft(bytes, usize::MAX, (w, h)),
+    };
+    let img = image::DynamicImage::ImageRgb8(rgb.unwrap());
     let pixels = e.preprocess(&img);
     e.predict(&[FrameInput {
         pixels,
@@ -147,6 +163,29 @@ async fn one_frame_as_json_or_multipart_gets_the_ensemble_statistics() {
     assert_eq!(a.json["region"]["source"], "request");
     assert!(a.json["command"].is_null());
     assert_matches(&a.json, &direct(&png, 3.0, 2));
+    server.shutdown().await.unwrap();
+}
+
+/// `jpeg_decoding = "draft"`: a JPEG four times the model input gets the pixels of
+/// `pixels::decode_draft`, so the answer is the ensemble on those (and not the exact one).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn draft_decoding_serves_the_draft_pixels() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = fixture_config(dir.path());
+    config.jpeg_decoding = anyd_pseudolabel::JpegDecoding::Draft;
+    let server = start(config).await;
+    let url = format!("http://{}/v1/waypoints", server.addr);
+    let jpeg = picture(96, 64, 23, image::ImageFormat::Jpeg);
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&jpeg), "speed": 4.0, "region": "PIT-0"}),
+    )
+    .await;
+    assert_eq!(a.status, 200, "{}", a.text);
+    let draft = direct_with(&jpeg, 4.0, 2, anyd_pseudolabel::JpegDecoding::Draft);
+    assert_matches(&a.json, &draft);
+    let exact = direct(&jpeg, 4.0, 2);
+    assert_ne!(draft.branches[0].mean, exact.branches[0].mean);
     server.shutdown().await.unwrap();
 }
 

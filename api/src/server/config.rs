@@ -5,6 +5,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
+use anyd_pseudolabel::JpegDecoding;
 use clap::{Args, ValueEnum};
 use serde::{Deserialize, Serialize};
 
@@ -56,6 +57,10 @@ pub struct ServeConfig {
     pub ort_spinning: bool,
     /// ONNX Runtime graph optimisation level: disable, basic, extended, layout or all.
     pub graph_optimization: GraphOptimization,
+    /// How uploaded JPEGs are decoded: `exact` (the training code's PIL pixels) or `draft`
+    /// (libjpeg shrinks large pictures while decoding, PIL's `Image.draft`: less CPU per frame,
+    /// pixels the models were not trained on). The pseudo-labeller's `--jpeg-decoding`.
+    pub jpeg_decoding: JpegDecoding,
     /// Longest time one request may take, seconds.
     pub request_timeout_s: f64,
     /// Largest request body, bytes.
@@ -97,6 +102,7 @@ impl Default for ServeConfig {
             sequential_members: !ort.parallel_members,
             ort_spinning: ort.intra_op_spinning,
             graph_optimization: ort.optimization,
+            jpeg_decoding: JpegDecoding::Exact,
             request_timeout_s: 30.0,
             max_body_bytes: 32 << 20,
             max_image_bytes: 8 << 20,
@@ -257,6 +263,9 @@ pub struct ConfigArgs {
     /// ONNX Runtime graph optimisation level: disable, basic, extended, layout, all [default: all].
     #[arg(long, env = "ANYD_GRAPH_OPTIMIZATION", value_name = "LEVEL")]
     pub graph_optimization: Option<GraphOptimization>,
+    /// How uploaded JPEGs are decoded: exact (the training code's PIL pixels) or draft (libjpeg shrinks large pictures while decoding, as PIL's Image.draft: less CPU, other pixels) [default: exact].
+    #[arg(long, env = "ANYD_JPEG_DECODING", value_name = "MODE", value_parser = parse_jpeg_decoding)]
+    pub jpeg_decoding: Option<JpegDecoding>,
     /// Longest time one request may take, seconds (then 503) [default: 30].
     #[arg(long, env = "ANYD_REQUEST_TIMEOUT_S", value_name = "SECONDS")]
     pub request_timeout_s: Option<f64>,
@@ -292,6 +301,10 @@ pub struct ConfigArgs {
     /// Benchmark only: add GET /bench/constant, a route that answers a constant.
     #[arg(long, hide = true)]
     pub bench_constant_route: bool,
+}
+
+fn parse_jpeg_decoding(s: &str) -> Result<JpegDecoding, String> {
+    s.parse()
 }
 
 impl ConfigArgs {
@@ -330,6 +343,7 @@ impl ConfigArgs {
             sequential_members,
             ort_spinning,
             graph_optimization,
+            jpeg_decoding,
             request_timeout_s,
             max_body_bytes,
             max_image_bytes,
@@ -432,6 +446,32 @@ mod tests {
             GraphOptimization::Extended,
             "environment"
         );
+
+        // JPEG decoding: default, file, then a flag over the file; a bad value names itself.
+        assert_eq!(c.jpeg_decoding, JpegDecoding::Exact, "default");
+        std::fs::write(&file, "jpeg_decoding = \"draft\"\n").unwrap();
+        let from_file = Cli::parse_from(["anyd", "--config", file.to_str().unwrap()]);
+        assert_eq!(
+            from_file.config.resolve().unwrap().jpeg_decoding,
+            JpegDecoding::Draft,
+            "file"
+        );
+        let flag = Cli::parse_from([
+            "anyd",
+            "--config",
+            file.to_str().unwrap(),
+            "--jpeg-decoding",
+            "exact",
+        ]);
+        assert_eq!(
+            flag.config.resolve().unwrap().jpeg_decoding,
+            JpegDecoding::Exact
+        );
+        let err = Cli::try_parse_from(["anyd", "--jpeg-decoding", "fast"])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("\"fast\"") && err.contains("draft"), "{err}");
     }
 
     #[test]

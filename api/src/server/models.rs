@@ -4,7 +4,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyd_pseudolabel::Ensemble;
+use anyd_pseudolabel::{Ensemble, JpegDecoding};
 use anyd_regions::map::RegionMap;
 use image::DynamicImage;
 use serde::Serialize;
@@ -45,6 +45,8 @@ type Preprocess = dyn Fn(&DynamicImage) -> Vec<f32> + Send + Sync;
 /// A loaded ensemble with its inference thread.
 pub struct Models {
     pub info: ModelsInfo,
+    /// How uploaded JPEGs are decoded before the resize (the config's `jpeg_decoding`).
+    pub jpeg_decoding: JpegDecoding,
     preprocess: Arc<Preprocess>,
     pub batcher: Batcher<FrameInput, FrameStats>,
 }
@@ -134,6 +136,7 @@ impl Models {
         .map_err(|e| format!("starting the inference thread: {e}"))?;
         Ok(Self {
             info,
+            jpeg_decoding: config.jpeg_decoding,
             preprocess,
             batcher,
         })
