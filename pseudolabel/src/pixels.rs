@@ -11,8 +11,8 @@
 //! - **JPEG** goes through libjpeg-turbo (the `turbojpeg` crate, built from its bundled 3.1 source)
 //!   with TurboJPEG's defaults, which are PIL's: accurate integer IDCT (ISLOW) and fancy
 //!   (triangle) chroma upsampling. Grayscale JPEGs are expanded to RGB by libjpeg, as PIL's
-//!   `convert("RGB")` does (R = G = B = Y). CMYK/YCCK JPEGs are not PIL-exact: they fall back to
-//!   the image crate.
+//!   `convert("RGB")` does (R = G = B = Y). CMYK and YCCK JPEGs are decoded to CMYK and
+//!   converted with PIL's formula (`cmyk_to_rgb`).
 //! - **PNG** (and any other format the image crate reads) stays on the image crate: PNG is
 //!   lossless, so 8-bit PNGs decode to the same bytes anywhere.
 //! - **Resize** is Pillow's resampling algorithm, reimplemented: a separable convolution, the
@@ -77,9 +77,7 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage, PixelError> {
 /// ```
 pub fn decode_within(bytes: &[u8], max_side: usize) -> Result<RgbImage, PixelError> {
     if bytes.starts_with(JPEG_MAGIC) {
-        if let Some(rgb) = decode_jpeg(bytes, max_side, None)? {
-            return Ok(rgb);
-        }
+        return decode_jpeg(bytes, max_side, None);
     }
     decode_other(bytes, max_side)
 }
@@ -163,15 +161,13 @@ pub fn decode_draft(
     target: (usize, usize),
 ) -> Result<RgbImage, PixelError> {
     if bytes.starts_with(JPEG_MAGIC) {
-        if let Some(rgb) = decode_jpeg(bytes, max_side, Some(target))? {
-            return Ok(rgb);
-        }
+        return decode_jpeg(bytes, max_side, Some(target));
     }
     decode_other(bytes, max_side)
 }
 
 /// libjpeg-turbo decoding, at full size or (`draft`: the target width, height) scaled as PIL's
-/// `draft` does; `Ok(None)` for JPEGs whose colour space PIL converts itself (CMYK).
+/// `draft` does.
 ///
 /// A fresh handle per image (≈ 0.35 µs against ≈ 110 µs for a 160×96 decode): a reused handle
 /// keeps the previous image's quantisation tables, so an abbreviated JPEG would decode with
@@ -181,7 +177,7 @@ fn decode_jpeg(
     bytes: &[u8],
     max_side: usize,
     draft: Option<(usize, usize)>,
-) -> Result<Option<RgbImage>, PixelError> {
+) -> Result<RgbImage, PixelError> {
     let jpeg = |e: turbojpeg::Error| PixelError::Jpeg(e.to_string());
     let mut decompressor = turbojpeg::Decompressor::new().map_err(jpeg)?;
     let header = decompressor.read_header(bytes).map_err(|e| match e {
@@ -192,49 +188,75 @@ fn decode_jpeg(
         }
         e => jpeg(e),
     })?;
-    {
-        if matches!(
-            header.colorspace,
-            turbojpeg::Colorspace::CMYK | turbojpeg::Colorspace::YCCK
-        ) {
-            return Ok(None);
-        }
-        if header.width > max_side || header.height > max_side {
-            return Err(PixelError::TooLarge {
-                width: header.width,
-                height: header.height,
-                max_side,
-            });
-        }
-        let scale = match draft {
-            // libjpeg cannot scale lossless JPEGs; PIL then decodes them at full size too.
-            Some(t) if !header.is_lossless => draft_scale(header.width, header.height, t),
-            _ => 1,
-        };
-        let (width, height) = if scale > 1 {
-            let factor = turbojpeg::ScalingFactor::new(1, scale);
-            decompressor.set_scaling_factor(factor).map_err(jpeg)?;
-            // ⌈side / scale⌉, as libjpeg's scaled output and PIL's draft size.
-            (factor.scale(header.width), factor.scale(header.height))
-        } else {
-            (header.width, header.height)
-        };
-        let mut pixels = vec![0u8; 3 * width * height];
-        let image = turbojpeg::Image {
-            pixels: pixels.as_mut_slice(),
-            width,
-            pitch: 3 * width,
-            height,
-            format: turbojpeg::PixelFormat::RGB,
-        };
-        decompressor.decompress(bytes, image).map_err(jpeg)?;
-        let too_big = || PixelError::Jpeg(format!("{width}×{height} does not fit in u32"));
-        let (w, h) = (
-            u32::try_from(width).map_err(|_| too_big())?,
-            u32::try_from(height).map_err(|_| too_big())?,
-        );
-        Ok(Some(RgbImage::from_raw(w, h, pixels).expect("3·w·h bytes")))
+    if header.width > max_side || header.height > max_side {
+        return Err(PixelError::TooLarge {
+            width: header.width,
+            height: header.height,
+            max_side,
+        });
     }
+    let scale = match draft {
+        // libjpeg cannot scale lossless JPEGs; PIL then decodes them at full size too.
+        Some(t) if !header.is_lossless => draft_scale(header.width, header.height, t),
+        _ => 1,
+    };
+    let (width, height) = if scale > 1 {
+        let factor = turbojpeg::ScalingFactor::new(1, scale);
+        decompressor.set_scaling_factor(factor).map_err(jpeg)?;
+        // ⌈side / scale⌉, as libjpeg's scaled output and PIL's draft size.
+        (factor.scale(header.width), factor.scale(header.height))
+    } else {
+        (header.width, header.height)
+    };
+    // Four-channel JPEGs (CMYK, and YCCK which libjpeg turns into CMYK) decode to CMYK and are
+    // converted below as PIL does; everything else straight to RGB.
+    let cmyk = matches!(
+        header.colorspace,
+        turbojpeg::Colorspace::CMYK | turbojpeg::Colorspace::YCCK
+    );
+    let (channels, format) = if cmyk {
+        (4, turbojpeg::PixelFormat::CMYK)
+    } else {
+        (3, turbojpeg::PixelFormat::RGB)
+    };
+    let mut pixels = vec![0u8; channels * width * height];
+    let image = turbojpeg::Image {
+        pixels: pixels.as_mut_slice(),
+        width,
+        pitch: channels * width,
+        height,
+        format,
+    };
+    decompressor.decompress(bytes, image).map_err(jpeg)?;
+    if cmyk {
+        pixels = cmyk_to_rgb(&pixels);
+    }
+    let too_big = || PixelError::Jpeg(format!("{width}×{height} does not fit in u32"));
+    let (w, h) = (
+        u32::try_from(width).map_err(|_| too_big())?,
+        u32::try_from(height).map_err(|_| too_big())?,
+    );
+    Ok(RgbImage::from_raw(w, h, pixels).expect("3·w·h bytes"))
+}
+
+/// CMYK as libjpeg stores it to RGB, as PIL's `Image.open(p).convert("RGB")` does: PIL reads
+/// every CMYK JPEG as inverted ("CMYK;I", Adobe's convention, which is what Photoshop and PIL
+/// write), then per channel `255 − k − c·(255 − k)/255` in its fixed-point rounding.
+fn cmyk_to_rgb(raw: &[u8]) -> Vec<u8> {
+    // (a·b + 128) / 255, rounded, as Pillow's MULDIV255.
+    let muldiv255 = |a: i32, b: i32| {
+        let t = a * b + 128;
+        ((t >> 8) + t) >> 8
+    };
+    let mut out = Vec::with_capacity(raw.len() / 4 * 3);
+    for px in raw.chunks_exact(4) {
+        let [c, m, y, k] = [px[0], px[1], px[2], px[3]].map(|v| 255 - v as i32);
+        let nk = 255 - k;
+        for v in [c, m, y] {
+            out.push((nk - muldiv255(v, nk)).clamp(0, 255) as u8);
+        }
+    }
+    out
 }
 
 /// PNG and the rest through the image crate (lossless formats decode identically anywhere).

@@ -1,7 +1,7 @@
 //! `pixels` against Pillow itself: decoding and bilinear resizing must give PIL's bytes exactly
 //! (the training code's preprocessing, `anyd_train.data._decode`), on every sample frame, on random
-//! PNGs of odd sizes, and on JPEGs PIL encodes with every chroma subsampling, progressive and
-//! grayscale; and the DCT-scaled `draft` decode against PIL's `Image.draft`. PIL's results come
+//! PNGs of odd sizes, and on JPEGs PIL encodes with every chroma subsampling, progressive,
+//! grayscale and CMYK; and the DCT-scaled `draft` decode against PIL's `Image.draft`. PIL's results come
 //! back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
 
 mod common;
@@ -197,8 +197,8 @@ fn decoding_and_resizing_equal_pil_byte_for_byte() {
     );
     sources.extend(plain(random_pngs(work.path())));
     let cases = pil(work.path(), &sources);
-    // The script adds its own JPEGs: 7 sizes × 5 codings.
-    assert_eq!(cases.len(), sources.len() + 35);
+    // The script adds its own JPEGs: 7 sizes × 6 codings.
+    assert_eq!(cases.len(), sources.len() + 42);
     let compared = check(&cases);
     assert_eq!(compared, cases.len() * SIZES.len());
     // The draft comparisons include real DCT scaling (PIL shrank these while decoding).
