@@ -11,8 +11,9 @@
 //! - **JPEG** goes through libjpeg-turbo (the `turbojpeg` crate, built from its bundled 3.1 source)
 //!   with TurboJPEG's defaults, which are PIL's: accurate integer IDCT (ISLOW) and fancy
 //!   (triangle) chroma upsampling. Grayscale JPEGs are expanded to RGB by libjpeg, as PIL's
-//!   `convert("RGB")` does (R = G = B = Y). CMYK and YCCK JPEGs are decoded to CMYK and
-//!   converted with PIL's formula (`cmyk_to_rgb`).
+//!   `convert("RGB")` does (R = G = B = Y). CMYK JPEGs are decoded to CMYK and converted with
+//!   PIL's formula (`cmyk_to_rgb`), tested against PIL; YCCK ones go through libjpeg's YCCK → CMYK
+//!   step first, as in PIL's libjpeg, but no test encodes one (PIL cannot write YCCK).
 //! - **PNG** (and any other format the image crate reads) stays on the image crate: PNG is
 //!   lossless, so 8-bit PNGs decode to the same bytes anywhere.
 //! - **Resize** is Pillow's resampling algorithm, reimplemented: a separable convolution, the

@@ -1,8 +1,8 @@
 //! `pixels` against Pillow itself: decoding and bilinear resizing must give PIL's bytes exactly
 //! (the training code's preprocessing, `anyd_train.data._decode`), on every sample frame, on random
 //! PNGs of odd sizes, and on JPEGs PIL encodes with every chroma subsampling, progressive,
-//! grayscale and CMYK; and the DCT-scaled `draft` decode against PIL's `Image.draft`. PIL's results come
-//! back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
+//! grayscale and CMYK; and the DCT-scaled `draft` decode against PIL's `Image.draft`. PIL's
+//! results come back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
 
 mod common;
 
