@@ -47,7 +47,8 @@ fi
 CITIES=${CITIES:-}
 REGIONS=${REGIONS:-data/regions.json}
 SCALES=${SCALES:-1}
-DRAFT=${DRAFT:-}
+# DRAFT=1 turns draft decoding on; unset, empty or 0 leaves it off.
+case "${DRAFT:-0}" in 0|"") DRAFT= ;; 1) DRAFT=1 ;; *) echo "bench: DRAFT must be 0 or 1, not $DRAFT" >&2; exit 2 ;; esac
 
 frames="$work/frames-$N${CITIES:+-$CITIES}-x${SCALES//,/_}"
 if [ ! -f "$frames/manifest.jsonl" ]; then

@@ -28,7 +28,8 @@ def sample_entries(src, cities=None):
 def main():
     src, out, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
     entries = sample_entries(src, sys.argv[4] if len(sys.argv) > 4 else None)
-    # "1,2,4,0.75" gives sizes from 120x72 to 640x384, a third of them 640x384 (decode-heavy).
+    # "1,2,4,0.75" gives sizes from 120x72 to 640x384 (one factor per pass over the sample: at
+    # N=5000, 1320 frames each of the first three sizes and 1040 of 120x72).
     scales = [float(v) for v in os.environ.get("SCALES", "1").split(",")]
     os.makedirs(out, exist_ok=True)
     truth_src = os.path.join(src, "truth.jsonl")

@@ -625,22 +625,42 @@ pub fn decode_video(
             ))
         }
     };
+    // stderr is drained on its own thread: a video that makes ffmpeg write more errors than the
+    // pipe holds would otherwise block ffmpeg while this thread waits on stdout.
+    let stderr_reader = child.stderr.take().map(|mut e| {
+        std::thread::spawn(move || {
+            let mut text = String::new();
+            let _ = e.read_to_string(&mut text);
+            text
+        })
+    });
     let mut stdout = std::io::BufReader::new(child.stdout.take().expect("piped"));
     let mut results = Vec::with_capacity(indices.len());
+    let mut broken: Option<usize> = None;
     for &index in indices {
+        // After a bad frame the stream position is unknown: the rest are not read.
+        if let Some(first) = broken {
+            results.push(Err(format!(
+                "video {}: source frame {index}: not read, source frame {first} failed before it",
+                video.path.display()
+            )));
+            continue;
+        }
         match read_ppm(&mut stdout) {
             Ok(rgb) => results.push(Ok(crate::pixels::model_input(&rgb, (h, w)))),
-            Err(e) => results.push(Err(format!(
-                "video {}: source frame {index}: {e}",
-                video.path.display()
-            ))),
+            Err(e) => {
+                broken = Some(index);
+                results.push(Err(format!(
+                    "video {}: source frame {index}: {e}",
+                    video.path.display()
+                )))
+            }
         }
     }
     drop(stdout);
-    let mut stderr = String::new();
-    if let Some(mut e) = child.stderr.take() {
-        let _ = e.read_to_string(&mut stderr);
-    }
+    let stderr = stderr_reader
+        .and_then(|t| t.join().ok())
+        .unwrap_or_default();
     let _ = child.wait();
     if let Some(last_err) = stderr
         .lines()

@@ -135,7 +135,7 @@ pub struct RunManifest {
     pub batch_size: usize,
     pub default_speed: f32,
     pub sample_rate: f64,
-    /// Absent for exact decoding, so run directories from before the setting existed resume.
+    /// Absent when exact (the default).
     #[serde(default, skip_serializing_if = "is_exact")]
     pub jpeg_decoding: JpegDecoding,
     /// [`PREPROCESSING_VERSION`] of the binary that started the run (0: before it was recorded),
@@ -147,8 +147,9 @@ pub struct RunManifest {
 }
 
 /// Version of the frames → pixels path (decoding, resizing, video conversion): bumped whenever a
-/// change gives any frame other model inputs. 1: PIL-exact images, ffmpeg-scaled video frames;
-/// 2: video frames decoded at full size and resized like images.
+/// change gives any frame other model inputs. 0: not recorded (older binaries: PIL-exact RGB and
+/// grayscale JPEGs and PNGs, ffmpeg-scaled video frames, CMYK JPEGs through the image crate);
+/// 2: video frames decoded at full size and resized like images, PIL-exact CMYK JPEGs.
 pub const PREPROCESSING_VERSION: u32 = 2;
 
 fn is_exact(d: &JpegDecoding) -> bool {
@@ -186,6 +187,10 @@ pub struct Summary {
     pub calibration: Option<serde_json::Value>,
     pub models: Vec<String>,
     pub region_map_hash: String,
+    /// How JPEG frames were decoded (`exact`: the training code's pixels).
+    pub jpeg_decoding: JpegDecoding,
+    /// [`PREPROCESSING_VERSION`] of the binary that made the labels.
+    pub preprocessing: u32,
     pub shards: Vec<String>,
     /// Of the invocation that wrote this file (frames processed now, not skipped as finished).
     pub throughput: Throughput,
@@ -858,6 +863,8 @@ fn finalise(
         city_thresholds: decision.city_thresholds.clone(),
         region_map_hash: manifest.region_map_hash.clone(),
         models: manifest.models.clone(),
+        jpeg_decoding: manifest.jpeg_decoding.to_string(),
+        preprocessing: manifest.preprocessing,
     };
     for (name, subset) in [("labels", "kept"), ("rejected", "rejected")] {
         footer.subset = subset.into();
@@ -935,6 +942,8 @@ fn finalise(
         calibration,
         models: manifest.models.clone(),
         region_map_hash: manifest.region_map_hash.clone(),
+        jpeg_decoding: manifest.jpeg_decoding,
+        preprocessing: manifest.preprocessing,
         shards: dirs
             .iter()
             .map(|d| shard_of(d).unwrap_or_default())

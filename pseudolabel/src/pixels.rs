@@ -197,7 +197,8 @@ fn decode_jpeg(
         });
     }
     let scale = match draft {
-        // libjpeg cannot scale lossless JPEGs; PIL then decodes them at full size too.
+        // libjpeg cannot scale lossless JPEGs, so they decode at full size (what PIL's draft
+        // gives for them is untested: its size bookkeeping assumes the scaling happened).
         Some(t) if !header.is_lossless => draft_scale(header.width, header.height, t),
         _ => 1,
     };

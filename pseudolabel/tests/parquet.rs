@@ -175,6 +175,16 @@ fn run_writes_parquet_rows_equal_to_the_jsonl_with_typed_columns_and_footer() {
     assert_eq!(kv["anyd.region_map_hash"], s.region_map_hash);
     let models: Vec<String> = serde_json::from_str(&kv["anyd.models"]).unwrap();
     assert_eq!(models, s.models);
+    assert_eq!(kv["anyd.jpeg_decoding"], "exact");
+    assert_eq!(kv["anyd.jpeg_decoding"], s.jpeg_decoding.to_string());
+    assert_eq!(
+        kv["anyd.preprocessing"],
+        anyd_pseudolabel::pipeline::PREPROCESSING_VERSION.to_string()
+    );
+    assert_eq!(
+        s.preprocessing,
+        anyd_pseudolabel::pipeline::PREPROCESSING_VERSION
+    );
     let threshold: Option<f32> = serde_json::from_str(&kv["anyd.threshold"]).unwrap();
     assert_eq!(threshold, s.threshold);
     // The same text as summary.json's threshold (an f32's shortest form).

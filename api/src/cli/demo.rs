@@ -17,7 +17,8 @@ use super::Cli;
 /// Run the whole pipeline on the embedded default data: build the region map, pseudo-label the
 /// sample frames and videos, then serve the API over both and print example queries.
 ///
-/// Outputs go to --out; a second run resumes the pseudo-labelling from there.
+/// Outputs go to --out (the map, and the pseudo-labels in <out>/pseudolabels, which each run
+/// starts afresh).
 #[derive(Debug, Args)]
 pub struct DemoArgs {
     /// Where the region map and the pseudo-labels are written.
@@ -39,6 +40,26 @@ const LOOKUPS: [(f64, f64); 4] = [
     (51.3380, 0.7330),
     (0.0, 0.0),
 ];
+
+/// A pseudo-labelling run directory: it has a `run.json`, or it is what a run killed before writing
+/// one leaves (nothing but an empty `chunks/`).
+fn is_run_dir(dir: &std::path::Path) -> bool {
+    if dir.join("run.json").is_file() {
+        return true;
+    }
+    let names: Option<Vec<_>> = std::fs::read_dir(dir).ok().map(|entries| {
+        entries
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name())
+            .collect()
+    });
+    let empty = |d: std::path::PathBuf| std::fs::read_dir(d).is_ok_and(|mut e| e.next().is_none());
+    match names.as_deref() {
+        Some([]) => true,
+        Some([only]) => only == "chunks" && empty(dir.join("chunks")),
+        _ => false,
+    }
+}
 
 pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     std::fs::create_dir_all(&args.out)
@@ -63,8 +84,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     );
     let labels_arg = labels.display().to_string();
     // A fresh run each time: step 1 has just rebuilt the map, and a run directory left by another
-    // version of anyd would be refused (resuming needs the same inputs and settings).
+    // version of anyd would be refused (resuming needs the same inputs and settings). Only a
+    // pseudo-labelling run directory (it has a run.json) is removed, never anything else.
     if labels.exists() {
+        anyhow::ensure!(
+            is_run_dir(&labels),
+            "{} exists and is not a pseudo-labelling run; choose another --out",
+            labels.display()
+        );
         std::fs::remove_dir_all(&labels)
             .with_context(|| format!("removing the previous demo run {}", labels.display()))?;
     }
@@ -207,4 +234,27 @@ fn pretty(body: &str) -> String {
     serde_json::from_str::<serde_json::Value>(body)
         .and_then(|v| serde_json::to_string_pretty(&v))
         .unwrap_or_else(|_| body.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::is_run_dir;
+
+    #[test]
+    fn only_pseudolabelling_run_directories_count_as_the_demos() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("pseudolabels");
+        std::fs::create_dir(&dir).unwrap();
+        assert!(is_run_dir(&dir), "empty");
+        std::fs::create_dir(dir.join("chunks")).unwrap();
+        assert!(is_run_dir(&dir), "a run killed before run.json");
+        std::fs::write(dir.join("chunks/notes.txt"), "mine").unwrap();
+        assert!(!is_run_dir(&dir), "something in chunks/ but no run.json");
+        std::fs::write(dir.join("run.json"), "{}").unwrap();
+        assert!(is_run_dir(&dir), "a run");
+        let other = d.path().join("photos");
+        std::fs::create_dir(&other).unwrap();
+        std::fs::write(other.join("a.jpg"), "x").unwrap();
+        assert!(!is_run_dir(&other), "someone's files");
+    }
 }

@@ -90,6 +90,10 @@ pub struct FooterMetadata {
     pub region_map_hash: String,
     /// `sha256:` of each member model.
     pub models: Vec<String>,
+    /// `exact` or `draft` (the run's `--jpeg-decoding`).
+    pub jpeg_decoding: String,
+    /// The preprocessing version (`pipeline::PREPROCESSING_VERSION` of the binary).
+    pub preprocessing: u32,
 }
 
 impl FooterMetadata {
@@ -120,6 +124,8 @@ impl FooterMetadata {
             ("anyd.city_thresholds", json(&thresholds)),
             ("anyd.region_map_hash", self.region_map_hash.clone()),
             ("anyd.models", json(&self.models)),
+            ("anyd.jpeg_decoding", self.jpeg_decoding.clone()),
+            ("anyd.preprocessing", self.preprocessing.to_string()),
             (
                 "anyd.waypoints",
                 "x0..x4, y0..y4: ensemble mean, metres, ego frame (x right, y forward), every 0.5 s; \
