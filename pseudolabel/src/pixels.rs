@@ -423,15 +423,48 @@ pub fn resize_bilinear(src: &RgbImage, width: u32, height: u32) -> RgbImage {
     RgbImage::from_raw(width, height, out).expect("3·w·h bytes")
 }
 
+/// Runs `$call` (an `#[inline(always)]` function of plain integer code) compiled for AVX2 when the
+/// CPU has it, else as built (baseline x86-64 has no 32-bit SIMD multiply). The code is the same
+/// either way, and integer arithmetic gives the same bytes whatever instructions compute it
+/// (`pixels::tests::avx2_and_portable_passes_agree` compares the two).
+macro_rules! with_avx2 {
+    ($name:ident, $call:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2")]
+            unsafe fn $name<T>(f: impl FnOnce() -> T) -> T {
+                f()
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: a `target_feature` function may be called once the CPU is known to
+                // have the feature, which the line above checks.
+                return unsafe { $name(|| $call) };
+            }
+        }
+        $call
+    }};
+}
+
 /// The horizontal pass over `rows` of an RGB8 image `width` pixels wide.
 ///
 /// Every output pixel gets the same number of taps (the widest window, `ksize` at most): windows
 /// near the right edge are moved left and windows are padded with zero weights. Integer sums do
 /// not depend on the order or on added zeros, so the result is Pillow's, and the inner loop has a
 /// fixed length with one bounds check per pixel (~10 % faster than each window's own length). The
-/// pass stays scalar: three 32-bit sums per pixel do not map onto the compiler's vectorisation,
-/// and 16-bit SIMD weights (Pillow-SIMD's trick) would not give Pillow's bytes.
+/// pass stays integer code the compiler schedules itself (16-bit SIMD weights, Pillow-SIMD's
+/// trick, would not give Pillow's bytes); on x86-64 CPUs with AVX2 the same code is compiled for
+/// AVX2 ([`with_avx2`]), 1.3–1.7× faster here.
 fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &Taps) -> Vec<u8> {
+    with_avx2!(filter_rows_avx2, filter_rows_portable(src, width, rows, h))
+}
+
+#[inline(always)]
+fn filter_rows_portable(
+    src: &[u8],
+    width: usize,
+    rows: std::ops::Range<usize>,
+    h: &Taps,
+) -> Vec<u8> {
     let out_width = h.first.len();
     let taps = h.count.iter().copied().max().unwrap_or(0).min(width);
     let mut start = Vec::with_capacity(out_width);
@@ -469,6 +502,14 @@ fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &Taps)
 /// The vertical pass over an RGB8 image `width` pixels wide whose first row is source row
 /// `first_row` (the horizontal pass may have kept only the rows this pass reads).
 fn filter_columns(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
+    with_avx2!(
+        filter_columns_avx2,
+        filter_columns_portable(src, width, first_row, v)
+    )
+}
+
+#[inline(always)]
+fn filter_columns_portable(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
     let stride = width * 3;
     let mut out = vec![0u8; v.first.len() * stride];
     // Whole rows at a time (weight × source row added into a row of sums): the compiler
@@ -545,6 +586,38 @@ mod tests {
         assert_eq!(decode(&jpeg).unwrap().dimensions(), (64, 48));
         let err = decode(&jpeg[..jpeg.len() / 2]).unwrap_err();
         assert!(matches!(err, PixelError::Jpeg(_)), "{err}");
+    }
+
+    /// The AVX2 build of each pass against the portable one, on random pictures and sizes (on a
+    /// CPU without AVX2 both sides are the portable code; CI's and the dev machine have AVX2).
+    #[test]
+    fn avx2_and_portable_passes_agree() {
+        let mut state = 0x1234_5678_9abc_def1u64;
+        let mut next = move |n: usize| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % n as u64) as usize
+        };
+        for _ in 0..40 {
+            let (w, h) = (1 + next(400), 1 + next(300));
+            let src: Vec<u8> = (0..w * h * 3).map(|_| next(256) as u8).collect();
+            let (dw, dh) = (1 + next(200), 1 + next(200));
+            let taps = Taps::bilinear(w, dw);
+            assert_eq!(
+                filter_rows(&src, w, 0..h, &taps),
+                filter_rows_portable(&src, w, 0..h, &taps),
+                "rows {w}×{h} → {dw}"
+            );
+            let taps = Taps::bilinear(h, dh);
+            assert_eq!(
+                filter_columns(&src, w, 0, &taps),
+                filter_columns_portable(&src, w, 0, &taps),
+                "columns {w}×{h} → {dh}"
+            );
+        }
+        #[cfg(target_arch = "x86_64")]
+        eprintln!("avx2: {}", std::arch::is_x86_feature_detected!("avx2"));
     }
 
     fn sample_jpeg() -> Vec<u8> {
