@@ -589,7 +589,7 @@ mod tests {
     }
 
     /// The AVX2 build of each pass against the portable one, on random pictures and sizes (on a
-    /// CPU without AVX2 both sides are the portable code; CI's and the dev machine have AVX2).
+    /// CPU without AVX2 both sides are the portable code, and the test says so on stderr).
     #[test]
     fn avx2_and_portable_passes_agree() {
         let mut state = 0x1234_5678_9abc_def1u64;
