@@ -557,11 +557,9 @@ pub fn load_image(
     decoding: JpegDecoding,
 ) -> Result<Vec<f32>, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-    let rgb = match decoding {
-        JpegDecoding::Exact => crate::pixels::decode(&bytes),
-        JpegDecoding::Draft => crate::pixels::decode_draft(&bytes, usize::MAX, (size.1, size.0)),
-    }
-    .map_err(|e| format!("decoding {}: {e}", path.display()))?;
+    let rgb = decoding
+        .decode(&bytes, usize::MAX, size)
+        .map_err(|e| format!("decoding {}: {e}", path.display()))?;
     Ok(crate::pixels::model_input(&rgb, size))
 }
 

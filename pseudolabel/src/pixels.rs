@@ -77,8 +77,18 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage, PixelError> {
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
 pub fn decode_within(bytes: &[u8], max_side: usize) -> Result<RgbImage, PixelError> {
+    decode_any(bytes, max_side, None)
+}
+
+/// JPEGs through libjpeg-turbo (at full size, or scaled towards `draft`'s (width, height) as
+/// PIL's `draft` does), everything else through the image crate.
+fn decode_any(
+    bytes: &[u8],
+    max_side: usize,
+    draft: Option<(usize, usize)>,
+) -> Result<RgbImage, PixelError> {
     if bytes.starts_with(JPEG_MAGIC) {
-        return decode_jpeg(bytes, max_side, None);
+        return decode_jpeg(bytes, max_side, draft);
     }
     decode_other(bytes, max_side)
 }
@@ -104,6 +114,31 @@ pub enum JpegDecoding {
     /// two or more times the model input, but the pixels are not the ones the models were
     /// trained on, so labels move a little (the README gives the measured difference).
     Draft,
+}
+
+impl JpegDecoding {
+    /// Decodes a picture for a model whose input is `(height, width)`: [`decode_within`] when
+    /// exact, [`decode_draft`] towards that size when draft.
+    ///
+    /// ```
+    /// use anyd_pseudolabel::pixels::JpegDecoding;
+    /// let mut jpeg = Vec::new();
+    /// image::RgbImage::from_pixel(640, 384, image::Rgb([90, 120, 150]))
+    ///     .write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg)?;
+    /// let exact = JpegDecoding::Exact.decode(&jpeg, usize::MAX, (48, 80))?;
+    /// let draft = JpegDecoding::Draft.decode(&jpeg, usize::MAX, (48, 80))?;
+    /// assert_eq!((exact.dimensions(), draft.dimensions()), ((640, 384), (80, 48)));
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn decode(
+        self,
+        bytes: &[u8],
+        max_side: usize,
+        (height, width): (usize, usize),
+    ) -> Result<RgbImage, PixelError> {
+        let draft = (self == JpegDecoding::Draft).then_some((width, height));
+        decode_any(bytes, max_side, draft)
+    }
 }
 
 impl std::fmt::Display for JpegDecoding {
@@ -161,10 +196,7 @@ pub fn decode_draft(
     max_side: usize,
     target: (usize, usize),
 ) -> Result<RgbImage, PixelError> {
-    if bytes.starts_with(JPEG_MAGIC) {
-        return decode_jpeg(bytes, max_side, Some(target));
-    }
-    decode_other(bytes, max_side)
+    decode_any(bytes, max_side, Some(target))
 }
 
 /// libjpeg-turbo decoding, at full size or (`draft`: the target width, height) scaled as PIL's
@@ -428,17 +460,17 @@ pub fn resize_bilinear(src: &RgbImage, width: u32, height: u32) -> RgbImage {
 /// either way, and integer arithmetic gives the same bytes whatever instructions compute it
 /// (`pixels::tests::avx2_and_portable_passes_agree` compares the two).
 macro_rules! with_avx2 {
-    ($name:ident, $call:expr) => {{
+    ($call:expr) => {{
         #[cfg(target_arch = "x86_64")]
         {
             #[target_feature(enable = "avx2")]
-            unsafe fn $name<T>(f: impl FnOnce() -> T) -> T {
+            unsafe fn avx2<T>(f: impl FnOnce() -> T) -> T {
                 f()
             }
             if std::arch::is_x86_feature_detected!("avx2") {
                 // SAFETY: a `target_feature` function may be called once the CPU is known to
                 // have the feature, which the line above checks.
-                return unsafe { $name(|| $call) };
+                return unsafe { avx2(|| $call) };
             }
         }
         $call
@@ -455,7 +487,7 @@ macro_rules! with_avx2 {
 /// trick, would not give Pillow's bytes); on x86-64 CPUs with AVX2 the same code is compiled for
 /// AVX2 ([`with_avx2`]), 1.3–1.7× faster here.
 fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &Taps) -> Vec<u8> {
-    with_avx2!(filter_rows_avx2, filter_rows_portable(src, width, rows, h))
+    with_avx2!(filter_rows_portable(src, width, rows, h))
 }
 
 #[inline(always)]
@@ -502,10 +534,7 @@ fn filter_rows_portable(
 /// The vertical pass over an RGB8 image `width` pixels wide whose first row is source row
 /// `first_row` (the horizontal pass may have kept only the rows this pass reads).
 fn filter_columns(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
-    with_avx2!(
-        filter_columns_avx2,
-        filter_columns_portable(src, width, first_row, v)
-    )
+    with_avx2!(filter_columns_portable(src, width, first_row, v))
 }
 
 #[inline(always)]

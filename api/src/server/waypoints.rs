@@ -7,7 +7,6 @@
 use std::io::Cursor;
 use std::sync::Arc;
 
-use anyd_pseudolabel::JpegDecoding;
 use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{header, StatusCode};
 use axum::Json;
@@ -311,15 +310,11 @@ fn decode_and_preprocess(
     // The pseudo-labeller's decoder (libjpeg-turbo for JPEG), so a frame served here gets the
     // same pixels as in `anyd pseudolabel run` with the same `jpeg_decoding` (exact: as in
     // training, PIL's, byte for byte).
-    let max_side = MAX_IMAGE_SIDE as usize;
-    let rgb = match models.jpeg_decoding {
-        JpegDecoding::Exact => anyd_pseudolabel::pixels::decode_within(bytes, max_side),
-        JpegDecoding::Draft => {
-            let [h, w] = models.info.input_size;
-            anyd_pseudolabel::pixels::decode_draft(bytes, max_side, (w, h))
-        }
-    }
-    .map_err(|e| not_image(e.to_string()))?;
+    let [h, w] = models.info.input_size;
+    let rgb = models
+        .jpeg_decoding
+        .decode(bytes, MAX_IMAGE_SIDE as usize, (h, w))
+        .map_err(|e| not_image(e.to_string()))?;
     Ok(models.preprocess(&image::DynamicImage::ImageRgb8(rgb)))
 }
 
