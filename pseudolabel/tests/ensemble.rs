@@ -183,18 +183,9 @@ fn output_matches_python_onnxruntime() {
             .collect::<Vec<_>>(),
     ] {
         let ensemble = Ensemble::load(&paths).unwrap();
-        let out = std::process::Command::new(python())
-            .arg(fixtures().join("ort_reference.py"))
-            .arg(dir.path())
-            .args(&paths)
-            .output()
-            .expect("running the Python reference (scripts/setup.sh makes .venv)");
-        assert!(
-            out.status.success(),
-            "python: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let reference: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let args =
+            std::iter::once(dir.path().as_os_str()).chain(paths.iter().map(|p| p.as_os_str()));
+        let reference = python_json("ort_reference.py", args);
         let flat: Vec<f32> = frames
             .iter()
             .flat_map(|f| f.pixels.iter().copied())

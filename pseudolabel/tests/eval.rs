@@ -69,18 +69,7 @@ fn eval_matches_numpy_on_the_commanded_branch() {
 
     let report = anyd_pseudolabel::eval::evaluate(&c.out, &truth_path).unwrap();
     let ours = report.commanded.expect("commanded metrics");
-    let out = std::process::Command::new(python())
-        .arg(fixtures().join("eval_reference.py"))
-        .arg(&c.out)
-        .arg(&truth_path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let py: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let py = python_json("eval_reference.py", [&c.out, &truth_path]);
     assert_eq!(ours.frames as u64, py["frames"].as_u64().unwrap());
     assert_eq!(ours.frames, DATASET_LABELLED);
     assert!(

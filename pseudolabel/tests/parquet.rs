@@ -246,18 +246,7 @@ fn pyarrow_reads_the_same_rows_and_types() {
     let (dir, manifest) = setup();
     let c = small_run(dir.path(), &manifest, "out");
     let report = anyd_pseudolabel::run(&c).unwrap();
-    let out = std::process::Command::new(python())
-        .arg(fixtures().join("parquet_check.py"))
-        .arg(&c.out)
-        .output()
-        .expect("running python (scripts/setup.sh makes .venv with pyarrow)");
-    assert!(
-        out.status.success(),
-        "pyarrow check: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let seen: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let seen = python_json("parquet_check.py", [&c.out]);
     assert_eq!(seen["labels"]["rows"], report.summary.kept);
     assert_eq!(seen["rejected"]["rows"], report.summary.rejected);
     assert_eq!(seen["labels"]["row_groups"], 1);

@@ -9,7 +9,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use anyd_pseudolabel::pixels::{decode, decode_draft, model_input, resize_bilinear};
-use common::{fixtures, python};
+use common::python_json;
 use image::RgbImage;
 
 /// Target sizes (width×height): the models' 80×48, a shrink by a non-integer factor with odd
@@ -85,18 +85,9 @@ fn pil(work: &Path, sources: &[(PathBuf, Vec<(u32, u32)>)]) -> Vec<PilCase> {
         })
         .collect();
     std::fs::write(work.join("sources.txt"), list).unwrap();
-    let out = std::process::Command::new(python())
-        .arg(fixtures().join("pil_pixels.py"))
-        .arg(work)
-        .args(SIZES.iter().map(|(w, h)| format!("{w}x{h}")))
-        .output()
-        .expect("running PIL (scripts/setup.sh makes .venv)");
-    assert!(
-        out.status.success(),
-        "pil_pixels.py: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let listing: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let args = std::iter::once(work.display().to_string())
+        .chain(SIZES.iter().map(|(w, h)| format!("{w}x{h}")));
+    let listing = python_json("pil_pixels.py", args);
     let load = |p: &serde_json::Value| image::open(p.as_str().unwrap()).unwrap().into_rgb8();
     let by_size = |m: &serde_json::Value| -> Vec<((u32, u32), RgbImage)> {
         m.as_object()

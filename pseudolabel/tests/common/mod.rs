@@ -39,6 +39,27 @@ pub fn python() -> PathBuf {
     }
 }
 
+/// Runs the Python fixture script `tests/fixtures/{script}` with `args` in the repo's virtualenv and
+/// returns the JSON it prints; a failure panics with what it printed.
+pub fn python_json<S: AsRef<std::ffi::OsStr>>(
+    script: &str,
+    args: impl IntoIterator<Item = S>,
+) -> serde_json::Value {
+    let out = std::process::Command::new(python())
+        .arg(fixtures().join(script))
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("running {script} ({e}; scripts/setup.sh makes .venv)"));
+    assert!(
+        out.status.success(),
+        "{script}: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{script} printed no JSON document ({e})"))
+}
+
 /// Asserts `got` is within `tol` of the JSON number array `want`.
 pub fn assert_close(what: &str, got: &[f32], want: &serde_json::Value, tol: f64) {
     let want: Vec<f64> = want
