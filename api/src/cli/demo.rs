@@ -85,7 +85,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     let labels_arg = labels.display().to_string();
     // A fresh run each time: step 1 has just rebuilt the map, and a run directory left by another
     // version of anyd would be refused (resuming needs the same inputs and settings). Only a
-    // pseudo-labelling run directory (it has a run.json) is removed, never anything else.
+    // pseudo-labelling run directory ([`is_run_dir`]) is removed, never anything else.
     if labels.exists() {
         anyhow::ensure!(
             is_run_dir(&labels),

@@ -264,7 +264,7 @@ pub struct ConfigArgs {
     #[arg(long, env = "ANYD_GRAPH_OPTIMIZATION", value_name = "LEVEL")]
     pub graph_optimization: Option<GraphOptimization>,
     /// How uploaded JPEGs are decoded: exact (the training code's PIL pixels) or draft (libjpeg shrinks large pictures while decoding, as PIL's Image.draft: less CPU, other pixels) [default: exact].
-    #[arg(long, env = "ANYD_JPEG_DECODING", value_name = "MODE", value_parser = parse_jpeg_decoding)]
+    #[arg(long, env = "ANYD_JPEG_DECODING", value_name = "MODE", value_parser = str::parse::<JpegDecoding>)]
     pub jpeg_decoding: Option<JpegDecoding>,
     /// Longest time one request may take, seconds (then 503) [default: 30].
     #[arg(long, env = "ANYD_REQUEST_TIMEOUT_S", value_name = "SECONDS")]
@@ -301,10 +301,6 @@ pub struct ConfigArgs {
     /// Benchmark only: add GET /bench/constant, a route that answers a constant.
     #[arg(long, hide = true)]
     pub bench_constant_route: bool,
-}
-
-fn parse_jpeg_decoding(s: &str) -> Result<JpegDecoding, String> {
-    s.parse()
 }
 
 impl ConfigArgs {

@@ -85,7 +85,7 @@ pub struct RunArgs {
     /// then its bilinear resize); "draft" lets libjpeg shrink the picture by 1/2, 1/4 or 1/8 while
     /// decoding (PIL's Image.draft), several times faster on frames much larger than the model
     /// input, at the cost of pixels the models were not trained on.
-    #[arg(long, value_name = "MODE", default_value = "exact", value_parser = parse_jpeg_decoding)]
+    #[arg(long, value_name = "MODE", default_value = "exact", value_parser = str::parse::<JpegDecoding>)]
     pub jpeg_decoding: JpegDecoding,
     /// Video frames sampled per second (2 = the 0.5 s waypoint step).
     #[arg(long, value_name = "FPS", default_value_t = 2.0)]
@@ -106,10 +106,6 @@ pub struct RunArgs {
     /// Progress display.
     #[arg(long, value_enum, default_value = "auto")]
     pub progress: ProgressArg,
-}
-
-fn parse_jpeg_decoding(s: &str) -> Result<JpegDecoding, String> {
-    s.parse()
 }
 
 pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
