@@ -1,6 +1,6 @@
 //! What preprocessing costs per frame, on one thread: JPEG/PNG decode, then resize + CHW layout to
-//! the model input, for both of the pipeline's JPEG decodings ([`pixels::decode`], the default
-//! `exact`, and [`pixels::decode_draft`], `--jpeg-decoding draft`), grouped by source size. Files
+//! the model input, for both of the pipeline's JPEG decodings ([`JpegDecoding::decode`]: the
+//! default `exact`, and `--jpeg-decoding draft`), grouped by source size. Files
 //! are read into memory first, so disk time is not counted. Prints one JSON line per source size
 //! and one for all frames. (`SCALES=1,2,4,0.75 bash bench/pseudolabel.sh 5000` makes the frames.)
 //!
@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyd_pseudolabel::pixels;
+use anyd_pseudolabel::pixels::{self, JpegDecoding};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut manifest = None;
@@ -48,15 +48,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // (width, height) -> (frames, seconds: exact decode, exact resize, draft decode, draft resize)
     let mut by_size: BTreeMap<(u32, u32), (usize, [f64; 4])> = BTreeMap::new();
     let mut checksum = 0f64;
-    let (h, w) = size;
     for _ in 0..rounds {
         for bytes in &files {
             let t0 = Instant::now();
-            let exact = pixels::decode(bytes)?;
+            let exact = JpegDecoding::Exact.decode(bytes, usize::MAX, size)?;
             let t1 = Instant::now();
             let a = pixels::model_input(&exact, size);
             let t2 = Instant::now();
-            let draft = pixels::decode_draft(bytes, usize::MAX, (w, h))?;
+            let draft = JpegDecoding::Draft.decode(bytes, usize::MAX, size)?;
             let t3 = Instant::now();
             let b = pixels::model_input(&draft, size);
             let t4 = Instant::now();

@@ -1,7 +1,8 @@
 //! What PIL-exact preprocessing costs against the previous path, side by side on one thread over
 //! the same in-memory JPEGs: decoding with [`anyd_pseudolabel::pixels::decode`] (libjpeg-turbo)
 //! vs the image crate, and resizing with [`anyd_pseudolabel::pixels::resize_bilinear`] (Pillow's
-//! fixed-point algorithm, scalar) vs fast_image_resize's SIMD bilinear. Prints µs per frame and
+//! fixed-point algorithm, plain integer code, AVX2 build where the CPU has it) vs fast_image_resize's
+//! SIMD bilinear. Prints µs per frame and
 //! the ratios (new / old; < 1 is faster).
 //!
 //! ```text
