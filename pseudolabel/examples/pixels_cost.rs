@@ -1,9 +1,9 @@
 //! What PIL-exact preprocessing costs against the previous path, side by side on one thread over
 //! the same in-memory JPEGs: decoding with [`anyd_pseudolabel::pixels::decode`] (libjpeg-turbo)
 //! vs the image crate, and resizing with [`anyd_pseudolabel::pixels::resize_bilinear`] (Pillow's
-//! fixed-point algorithm, plain integer code, AVX2 build where the CPU has it) vs fast_image_resize's
-//! SIMD bilinear. Prints µs per frame and
-//! the ratios (new / old; < 1 is faster).
+//! fixed-point algorithm, plain integer code, AVX2 build where the CPU has it) vs
+//! fast_image_resize's SIMD bilinear. Prints µs per frame and the ratios (new / old; < 1 is
+//! faster).
 //!
 //! ```text
 //! cargo run --release -p anyd-pseudolabel --example pixels_cost -- [DIR=data/frames] [ROUNDS=5] [HxW=48x80]
