@@ -6,6 +6,8 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh --training --test >/dev/null
 eval "$(bash scripts/setup.sh --env)"
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
+# A one-off build (CI, a fresh clone) gains nothing from incremental state but its disk space.
+if [ -n "${CI:-}" ]; then export CARGO_INCREMENTAL=0; fi
 echo "== cargo test (workspace)"
 cargo test --workspace --locked
 echo "== pytest (training/)"
