@@ -13,7 +13,7 @@
 //!   (triangle) chroma upsampling. Grayscale JPEGs are expanded to RGB by libjpeg, as PIL's
 //!   `convert("RGB")` does (R = G = B = Y). CMYK JPEGs are decoded to CMYK and converted with
 //!   PIL's formula (`cmyk_to_rgb`), tested against PIL; YCCK ones go through libjpeg's YCCK → CMYK
-//!   step first, as in PIL's libjpeg, but no test encodes one (PIL cannot write YCCK).
+//!   step first, as in PIL's libjpeg (tested on YCCK JPEGs that TurboJPEG writes, since PIL cannot).
 //! - **PNG** (and any other format the image crate reads) stays on the image crate: PNG is
 //!   lossless, so 8-bit PNGs decode to the same bytes anywhere.
 //! - **Resize** is Pillow's resampling algorithm, reimplemented: a separable convolution, the

@@ -1,7 +1,7 @@
 //! `pixels` against Pillow itself: decoding and bilinear resizing must give PIL's bytes exactly
 //! (the training code's preprocessing, `anyd_train.data._decode`), on every sample frame, on random
 //! PNGs of odd sizes, and on JPEGs PIL encodes with every chroma subsampling, progressive,
-//! grayscale and CMYK; and the DCT-scaled `draft` decode against PIL's `Image.draft`. PIL's
+//! grayscale and CMYK, and on YCCK JPEGs TurboJPEG encodes; and the DCT-scaled `draft` decode against PIL's `Image.draft`. PIL's
 //! results come back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
 
 mod common;
@@ -61,6 +61,55 @@ fn random_pngs(dir: &Path) -> Vec<PathBuf> {
         let img = RgbImage::from_fn(w, h, |_, _| image::Rgb([next(), next(), next()]));
         let p = dir.join(format!("noise-{h}x{w}.png"));
         img.save(&p).unwrap();
+        p
+    })
+    .collect()
+}
+
+/// YCCK JPEGs (Adobe transform 2: CMYK stored as YCbCr + K, as Photoshop writes them), which PIL
+/// cannot write, so TurboJPEG encodes them here; PIL and `decode` both let libjpeg turn them back
+/// into CMYK. Smooth gradients plus noise, in sizes that need partial MCUs and, at 640×480, real
+/// DCT scaling under draft.
+fn ycck_jpegs(dir: &Path) -> Vec<PathBuf> {
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut noise = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 58) as i32 - 32
+    };
+    [
+        (97, 161, turbojpeg::Subsamp::Sub2x2),
+        (17, 33, turbojpeg::Subsamp::None),
+        (480, 640, turbojpeg::Subsamp::Sub2x1),
+    ]
+    .into_iter()
+    .map(|(h, w, subsamp)| {
+        let mut cmyk = Vec::with_capacity(4 * w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let base = [x * 255 / w, y * 255 / h, (x + y) % 256, (x * y) % 200];
+                cmyk.extend(base.map(|v| (v as i32 + noise()).clamp(0, 255) as u8));
+            }
+        }
+        let mut compressor = turbojpeg::Compressor::new().unwrap();
+        compressor
+            .set_colorspace(turbojpeg::Colorspace::YCCK)
+            .unwrap();
+        compressor.set_subsamp(subsamp).unwrap();
+        compressor.set_quality(90).unwrap();
+        let image = turbojpeg::Image {
+            pixels: cmyk.as_slice(),
+            width: w,
+            pitch: 4 * w,
+            height: h,
+            format: turbojpeg::PixelFormat::CMYK,
+        };
+        let jpeg = compressor.compress_to_vec(image).unwrap();
+        let header = turbojpeg::read_header(&jpeg).unwrap();
+        assert_eq!(header.colorspace, turbojpeg::Colorspace::YCCK, "{h}×{w}");
+        let p = dir.join(format!("ycck-{h}x{w}.jpg"));
+        std::fs::write(&p, jpeg).unwrap();
         p
     })
     .collect()
@@ -187,6 +236,7 @@ fn decoding_and_resizing_equal_pil_byte_for_byte() {
         "data/frames has {sample_frames} JPEGs"
     );
     sources.extend(plain(random_pngs(work.path())));
+    sources.extend(plain(ycck_jpegs(work.path())));
     let cases = pil(work.path(), &sources);
     // The script adds its own JPEGs: 7 sizes × 6 codings.
     assert_eq!(cases.len(), sources.len() + 42);
