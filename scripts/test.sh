@@ -6,8 +6,16 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh --training --test >/dev/null
 eval "$(bash scripts/setup.sh --env)"
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
-# A one-off build (CI, a fresh clone) gains nothing from incremental state but its disk space.
-if [ -n "${CI:-}" ]; then export CARGO_INCREMENTAL=0; fi
+# A one-off build (CI, a fresh clone) gains nothing from incremental state but its disk space; and
+# CI's verdict should depend on the commit alone, so its property tests run from a fixed seed
+# (elsewhere each run draws a new one and explores further).
+if [ -n "${CI:-}" ]; then
+  export CARGO_INCREMENTAL=0
+  export PROPTEST_RNG_SEED="${PROPTEST_RNG_SEED:-20261214}"
+fi
+# Every test server is on loopback: never send that traffic to a proxy the environment names.
+export NO_PROXY="${NO_PROXY:+$NO_PROXY,}127.0.0.1,localhost,::1"
+export no_proxy="$NO_PROXY"
 echo "== cargo test (workspace)"
 cargo test --workspace --locked
 echo "== pytest (training/)"

@@ -104,6 +104,18 @@ async fn killed_fetch_resumes_from_its_cache() {
         .map(|r| (r.bbox.clone(), r.page))
         .collect();
     let requests_before = osm.log(|log| log.requests.clone());
+    // Count the resumed run's concurrency alone: a request of the killed process may still be
+    // in its handler for a moment.
+    let settle = std::time::Instant::now();
+    while osm.in_flight.load(std::sync::atomic::Ordering::SeqCst) > 0 {
+        assert!(
+            settle.elapsed() < Duration::from_secs(30),
+            "the server never went idle"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    osm.max_in_flight
+        .store(0, std::sync::atomic::Ordering::SeqCst);
 
     let resumed = fetch_command(&rec, &base_url, out.path(), "100")
         .output()

@@ -90,6 +90,8 @@ fn command_with(dir: &Path, manifest: &Path, out: &Path, models: &[PathBuf]) -> 
     .arg(dir.join("regions.json"))
     .arg("--keep")
     .arg("0.6")
+    // The test reads the "resuming" log line: an inherited RUST_LOG must not filter it out.
+    .env("RUST_LOG", "info")
     .stdout(Stdio::null())
     .stderr(Stdio::piped());
     cmd

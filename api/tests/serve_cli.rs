@@ -46,6 +46,18 @@ fn signal(pid: u32, sig: &str) {
     assert!(ok.success());
 }
 
+/// Kills the server if the test fails before it stops it, so no process outlives the test.
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_binary_serves_reloads_on_sighup_and_stops_on_sigterm() {
     let dir = tempfile::tempdir().unwrap();
@@ -62,6 +74,7 @@ async fn the_binary_serves_reloads_on_sighup_and_stops_on_sigterm() {
         .spawn()
         .unwrap();
     let stderr = child.stderr.take().unwrap();
+    let mut child = KillOnDrop(child);
     let (tx, rx) = std::sync::mpsc::channel::<String>();
     std::thread::spawn(move || {
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
@@ -89,9 +102,10 @@ async fn the_binary_serves_reloads_on_sighup_and_stops_on_sigterm() {
     assert_eq!(ready.status, 200, "{}", ready.text);
     assert_eq!(ready.json["generation"], 1);
 
-    signal(child.id(), "-HUP");
+    // Generous waits (30 s each): a reload loads three ONNX sessions, on a machine that may be busy.
+    signal(child.0.id(), "-HUP");
     let mut generation = 1;
-    for _ in 0..100 {
+    for _ in 0..600 {
         generation = get(&format!("{base}/readyz")).await.json["generation"]
             .as_u64()
             .unwrap();
@@ -102,10 +116,10 @@ async fn the_binary_serves_reloads_on_sighup_and_stops_on_sigterm() {
     }
     assert_eq!(generation, 2, "SIGHUP did not reload");
 
-    signal(child.id(), "-TERM");
+    signal(child.0.id(), "-TERM");
     let mut status = None;
-    for _ in 0..100 {
-        if let Some(s) = child.try_wait().unwrap() {
+    for _ in 0..600 {
+        if let Some(s) = child.0.try_wait().unwrap() {
             status = Some(s);
             break;
         }

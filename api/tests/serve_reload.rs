@@ -204,8 +204,9 @@ async fn shutdown_lets_in_flight_requests_finish() {
     let dir = tempfile::tempdir().unwrap();
     let (map, models) = workspace(dir.path());
     let mut cfg = config(map, models);
-    // A long batching wait keeps the request in flight while the server is told to stop.
-    cfg.max_wait_ms = 400;
+    // A long batching wait keeps the request in flight while the server is told to stop; the
+    // request gets a second to arrive first, however busy the machine.
+    cfg.max_wait_ms = 3000;
     cfg.max_batch = 64;
     let server = start(cfg).await;
     let url = format!("http://{}/v1/waypoints", server.addr);
@@ -216,7 +217,7 @@ async fn shutdown_lets_in_flight_requests_finish() {
         .unwrap();
     let frame = json!({"image": base64::engine::general_purpose::STANDARD.encode(png.into_inner()), "speed": 5, "region": "MIA-0"});
     let in_flight = tokio::spawn(async move { post_json(&url, &frame).await });
-    tokio::time::sleep(std::time::Duration::from_millis(150)).await;
+    tokio::time::sleep(std::time::Duration::from_secs(1)).await;
     server.shutdown().await.unwrap();
     let a = in_flight.await.unwrap();
     assert_eq!(a.status, 200, "{}", a.text);

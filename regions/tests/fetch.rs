@@ -29,7 +29,9 @@ fn bbox(rec: &Recording) -> Extent {
     }
 }
 
-/// The recording's tiling and page size, fast retries, a short timeout.
+/// The recording's tiling and page size, fast retries. The timeout is generous: a page that
+/// merely took long on a loaded machine must not turn into an extra retry and break the counts
+/// the tests assert (`timeouts_are_retried` shortens it).
 fn config(base_url: &str, rec: &Recording) -> FetchConfig {
     FetchConfig {
         base_url: base_url.to_string(),
@@ -37,7 +39,7 @@ fn config(base_url: &str, rec: &Recording) -> FetchConfig {
         max_retries: 3,
         backoff_base: Duration::from_millis(5),
         backoff_cap: Duration::from_millis(40),
-        timeout: Duration::from_millis(500),
+        timeout: Duration::from_secs(10),
         tile_size_deg: rec.tile_size_deg,
         page_size: rec.page_size,
         ..FetchConfig::default()
@@ -210,11 +212,16 @@ async fn timeouts_are_retried() {
     // stalled answer would still count as in flight after the client moved on.
     let rec = recording();
     let slow = key(&rec, 3, 0);
-    let faults = vec![(slow.clone(), Fault::Slow(Duration::from_secs(3)))];
+    // The stall is far longer than the timeout, so no scheduling delay can let it answer in time.
+    let faults = vec![(slow.clone(), Fault::Slow(Duration::from_secs(60)))];
     let (base_url, osm) = fetch_server::start(&rec, faults, Duration::ZERO).await;
     let out = tempfile::tempdir().unwrap();
+    let config = FetchConfig {
+        timeout: Duration::from_secs(2),
+        ..config(&base_url, &rec)
+    };
 
-    let (result, events) = run(&config(&base_url, &rec), &rec, out.path()).await;
+    let (result, events) = run(&config, &rec, out.path()).await;
     assert_eq!(result.unwrap().retries, 1);
     let reasons: Vec<&String> = events
         .iter()

@@ -33,7 +33,11 @@ pub fn run(args: ServeArgs, verbose: u8) -> anyhow::Result<ExitCode> {
         .build()
         .context("starting the async runtime")?;
     runtime
-        .block_on(anyd::server::serve(config, anyd::server::shutdown_signal()))
+        .block_on(async {
+            // Handlers first (inside the runtime), then the loading and binding.
+            let shutdown = anyd::server::shutdown_signal();
+            anyd::server::serve(config, shutdown).await
+        })
         .context("anyd serve")?;
     Ok(ExitCode::SUCCESS)
 }

@@ -436,11 +436,14 @@ pub async fn serve<F>(config: ServeConfig, shutdown: F) -> Result<(), ServeError
 where
     F: Future<Output = ()> + Send + 'static,
 {
+    // The SIGHUP handler goes in before the server binds and logs its address: a hangup sent as
+    // soon as the server answers must reload it, not kill it (SIGHUP's default action).
+    #[cfg(unix)]
+    let mut hangups = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())?;
     let server = spawn(config).await?;
     #[cfg(unix)]
     {
         let state = server.state.clone();
-        let mut hangups = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())?;
         tokio::spawn(async move {
             while hangups.recv().await.is_some() {
                 tracing::info!("SIGHUP: reloading map and models");
@@ -453,25 +456,37 @@ where
     server.shutdown().await
 }
 
-/// Resolves on SIGTERM or Ctrl-C: the shutdown signal of `anyd serve`.
-pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
+/// Resolves on SIGTERM or Ctrl-C (SIGINT): the shutdown signal of `anyd serve`.
+///
+/// The handlers are installed by this call, not when the future is first polled, so a signal
+/// that arrives while the server is still loading asks for a clean shutdown once it is up rather
+/// than killing the process unannounced. Call it inside a Tokio runtime.
+pub fn shutdown_signal() -> impl Future<Output = ()> + Send + 'static {
     #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let streams = signal(SignalKind::terminate()).and_then(|term| {
+            let interrupt = signal(SignalKind::interrupt())?;
+            Ok((term, interrupt))
+        });
+        async move {
+            match streams {
+                Ok((mut term, mut interrupt)) => {
+                    tokio::select! {
+                        _ = term.recv() => {},
+                        _ = interrupt.recv() => {},
+                    }
+                }
+                // No signal handling to be had: Ctrl-C as tokio offers it, or never.
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                }
             }
-            Err(_) => std::future::pending::<()>().await,
         }
-    };
+    }
     #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {},
-        _ = term => {},
+    async {
+        let _ = tokio::signal::ctrl_c().await;
     }
 }
 

@@ -26,7 +26,9 @@ const context = await chromium.launchPersistentContext(profile, {
   headless: true,
   viewport: { width: 1100, height: 760 },
   args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
-    '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+    '--disable-background-networking', '--disable-component-update', '--disable-sync',
+    // A container's /dev/shm can be too small for Chromium's shared memory.
+    '--disable-dev-shm-usage'],
 });
 const summary = {};
 try {

@@ -143,7 +143,7 @@ pub struct Osm {
     /// Faults for every request from now on, for any key (a server that is down).
     pub down: Mutex<Option<Fault>>,
     pub log: Mutex<Log>,
-    in_flight: AtomicUsize,
+    pub in_flight: AtomicUsize,
     pub max_in_flight: AtomicUsize,
     /// Time each response takes, so that concurrent requests overlap observably.
     delay: Duration,
