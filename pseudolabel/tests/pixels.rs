@@ -37,15 +37,20 @@ fn jpegs_under(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// Random-noise RGB PNGs (the hardest case for rounding: no two neighbours alike).
-fn random_pngs(dir: &Path) -> Vec<PathBuf> {
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let mut next = move || {
+/// A seeded xorshift64 generator: the same test pictures on every run.
+fn xorshift(mut state: u64) -> impl FnMut() -> u64 {
+    move || {
         state ^= state << 13;
         state ^= state >> 7;
         state ^= state << 17;
-        (state >> 24) as u8
-    };
+        state
+    }
+}
+
+/// Random-noise RGB PNGs (the hardest case for rounding: no two neighbours alike).
+fn random_pngs(dir: &Path) -> Vec<PathBuf> {
+    let mut random = xorshift(0x2545_f491_4f6c_dd1d);
+    let mut next = move || (random() >> 24) as u8;
     // (height, width), as in the issue: 97×161 and 480×640 shrink to 48×80, 20×30 enlarges.
     [
         (97, 161),
@@ -71,13 +76,8 @@ fn random_pngs(dir: &Path) -> Vec<PathBuf> {
 /// into CMYK. Smooth gradients plus noise, in sizes that need partial MCUs and, at 640×480, real
 /// DCT scaling under draft.
 fn ycck_jpegs(dir: &Path) -> Vec<PathBuf> {
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let mut noise = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 58) as i32 - 32
-    };
+    let mut random = xorshift(0x9e37_79b9_7f4a_7c15);
+    let mut noise = move || (random() >> 58) as i32 - 32;
     [
         (97, 161, turbojpeg::Subsamp::Sub2x2),
         (17, 33, turbojpeg::Subsamp::None),
