@@ -46,21 +46,20 @@ if [ "$only_env" = 0 ]; then
   if [ "$want_training" = 1 ]; then reqs="$reqs training/requirements-training.txt"; stamp=.venv/.anyd-requirements-training; need_gib=8; fi
   # shellcheck disable=SC2086
   sum=$(cat $reqs | sha256sum | cut -c1-16)
+  # The stamp lives inside .venv: without it (or with other requirements) install.
   if [ "$(cat "$stamp" 2>/dev/null)" != "$sum" ]; then
-    # PyTorch's wheel pulls in ~4 GiB of CUDA libraries (PyPI has no CPU-only build) and the .venv ends
-    # up ~6 GiB: say so up front rather than let pip die half-way with "No space left on device".
+    # PyTorch's wheel pulls in 4 GiB of GPU-only packages (CUDA libraries, Triton; PyPI has no
+    # CPU-only build) and the .venv ends up 6 GiB: say so up front rather than let pip die half-way
+    # with "No space left on device".
     free_kib=$(df -Pk . | awk 'NR==2 {print $4}')
     if [ "$free_kib" -lt $((need_gib * 1024 * 1024)) ]; then
       log "not enough disk space for the Python packages: $reqs need about $need_gib GiB free under $root, but only $((free_kib / 1024)) MiB are free (df -h $root)"
       exit 1
     fi
-  fi
-
-  if [ ! -x .venv/bin/python ]; then
-    log "creating .venv"
-    python3 -m venv .venv >&2
-  fi
-  if [ "$(cat "$stamp" 2>/dev/null)" != "$sum" ]; then
+    if [ ! -x .venv/bin/python ]; then
+      log "creating .venv"
+      python3 -m venv .venv >&2
+    fi
     log "installing Python packages from $reqs"
     # --no-cache-dir: a second copy of the wheels (~3 GiB with torch) in ~/.cache would only be used by
     # another fresh .venv.

@@ -1,8 +1,8 @@
 //! `pixels` against Pillow itself: decoding and bilinear resizing must give PIL's bytes exactly
 //! (the training code's preprocessing, `anyd_train.data._decode`), on every sample frame, on random
-//! PNGs of odd sizes, and on JPEGs PIL encodes with every chroma subsampling, progressive,
-//! grayscale and CMYK, and on YCCK JPEGs TurboJPEG encodes; and the DCT-scaled `draft` decode against PIL's `Image.draft`. PIL's
-//! results come back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
+//! PNGs of odd sizes, on JPEGs PIL encodes with every chroma subsampling, progressive, grayscale
+//! and CMYK, and on YCCK JPEGs TurboJPEG encodes; and the DCT-scaled `draft` decode against PIL's
+//! `Image.draft`. PIL's results come back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
 
 mod common;
 
@@ -263,13 +263,8 @@ fn decoding_and_resizing_equal_pil_byte_for_byte() {
 #[test]
 fn both_pass_orders_equal_pil_on_random_sizes() {
     let work = tempfile::tempdir().unwrap();
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = move |n: u32| {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state % n as u64) as u32
-    };
+    let mut random = xorshift(0x9e37_79b9_7f4a_7c15);
+    let mut next = move |n: u32| (random() % n as u64) as u32;
     let mut sources = Vec::new();
     for i in 0..12 {
         let (w, h) = (2 + next(250), 2 + next(250));
