@@ -226,3 +226,69 @@ fn exit_codes_say_ok_partial_and_error() {
         "{stderr}"
     );
 }
+
+/// Frames without GPS are labelled under their city's city-level id; with a map from before
+/// anyd 0.2 (no such ids) the run keeps the documented old behaviour (the region nearest the
+/// city's origin) and its log says so.
+#[test]
+fn frames_without_gps_get_the_city_level_id_or_the_old_behaviour_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dataset(dir.path());
+    let mut old: anyd_regions::map::RegionMap = serde_json::from_str(
+        &std::fs::read_to_string(fixtures().join("regions-old.json")).unwrap(),
+    )
+    .unwrap();
+    old.seal();
+    old.save(&dir.path().join("regions-old.json")).unwrap();
+    for (map, models, want, warned) in [
+        ("regions.json", "models/ensemble.toml", "city", false),
+        (
+            "regions-old.json",
+            "models/ensemble-old.toml",
+            "city_origin",
+            true,
+        ),
+    ] {
+        let out = dir.path().join(format!("out-{want}"));
+        let run = Command::new(env!("CARGO_BIN_EXE_anyd"))
+            .args(["pseudolabel", "run", "--manifest"])
+            .arg(&manifest)
+            .arg("--regions")
+            .arg(dir.path().join(map))
+            .arg("--model")
+            .arg(fixtures().join(models))
+            .arg("--out")
+            .arg(&out)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert_eq!(run.status.code(), Some(3), "{stderr}"); // the corrupt frame
+        assert_eq!(
+            stderr.contains("has no city-level ids for MIA, PIT"),
+            warned,
+            "{stderr}"
+        );
+        let mut seen = 0;
+        for file in ["labels.jsonl", "rejected.jsonl"] {
+            for line in std::fs::read_to_string(out.join(file)).unwrap().lines() {
+                let r: serde_json::Value = serde_json::from_str(line).unwrap();
+                let k: u32 = r["id"].as_str().unwrap()[4..].parse().unwrap();
+                if k % 5 == 0 {
+                    seen += 1;
+                    assert_eq!(r["region_source"], want, "{line}");
+                    let region = r["region"].as_str().unwrap();
+                    if want == "city" {
+                        assert_eq!(region, r["city"].as_str().unwrap(), "{line}");
+                    } else {
+                        assert!(
+                            region.starts_with(&format!("{}-", r["city"].as_str().unwrap())),
+                            "{line}"
+                        );
+                    }
+                }
+            }
+        }
+        assert_eq!(seen, 3 * 20, "20 frames without GPS, 3 labels each");
+    }
+}

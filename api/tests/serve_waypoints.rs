@@ -314,12 +314,12 @@ async fn bad_frames_are_problems_naming_the_field() {
         (
             json!({"image": img, "speed": 1}),
             422,
-            "lat/lon or region is missing",
+            "lat/lon, city or region is missing",
         ),
         (
             json!({"image": img, "speed": 1, "lat": 25.8, "lon": -80.19, "region": "MIA-0"}),
             422,
-            "give either lat/lon or region, not both",
+            "give either lat/lon (and city) or region, not both",
         ),
         (
             json!({"image": img, "speed": 1, "lat": 95, "lon": 0}),
@@ -422,6 +422,128 @@ async fn models_for_another_map_are_refused_and_say_why() {
             .as_str()
             .unwrap()
             .contains("vocabulary"),
+        "{}",
+        a.text
+    );
+    server.shutdown().await.unwrap();
+}
+
+/// A frame with a city and no GPS is conditioned on the city-level id (the models were trained
+/// on it by region dropout); GPS outside every city falls back to it when the city is given.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn city_only_frames_use_the_city_level_id() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(fixture_config(dir.path())).await;
+    let url = format!("http://{}/v1/waypoints", server.addr);
+    let jpeg = picture(64, 48, 5, image::ImageFormat::Jpeg);
+
+    // The fixture vocabulary: MIA-0, MIA-1, PIT-0, PIT-1, MIA, PIT.
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&jpeg), "speed": 4.0, "city": "MIA"}),
+    )
+    .await;
+    assert_eq!(a.status, 200, "{}", a.text);
+    assert_eq!(a.json["region"]["id"], "MIA");
+    assert_eq!(a.json["region"]["index"], 4);
+    assert_eq!(a.json["region"]["city"], "MIA");
+    assert_eq!(a.json["region"]["source"], "city");
+    assert!(a.json["region"]["distance_m"].is_null());
+    assert_matches(&a.json, &direct(&jpeg, 4.0, 4));
+
+    // GPS outside every city, with the city: the city-level id, and the source says why.
+    let body = multipart(
+        &[
+            ("image", &jpeg),
+            ("speed", b"4"),
+            ("lat", b"0"),
+            ("lon", b"0"),
+            ("city", b"PIT"),
+        ],
+        "cItY",
+    );
+    let a = post_multipart(&url, body, "cItY").await;
+    assert_eq!(a.status, 200, "{}", a.text);
+    assert_eq!(a.json["region"]["id"], "PIT");
+    assert_eq!(a.json["region"]["source"], "city_gps_outside");
+    assert_matches(&a.json, &direct(&jpeg, 4.0, 5));
+    // GPS inside a city: the lookup wins over the city.
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&jpeg), "speed": 4.0, "lat": 25.8, "lon": -80.19, "city": "PIT"}),
+    )
+    .await;
+    assert_eq!(
+        (
+            a.json["region"]["id"].as_str(),
+            a.json["region"]["source"].as_str()
+        ),
+        (Some("MIA-1"), Some("lookup"))
+    );
+    // The city-level id may also be given as a region.
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&jpeg), "speed": 4.0, "region": "PIT"}),
+    )
+    .await;
+    assert_eq!(a.status, 200, "{}", a.text);
+    assert_eq!(
+        (
+            a.json["region"]["city"].as_str(),
+            a.json["region"]["source"].as_str()
+        ),
+        (Some("PIT"), Some("request"))
+    );
+
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&jpeg), "speed": 4.0, "city": "NYC"}),
+    )
+    .await;
+    let title = assert_problem(&a, 422);
+    assert!(
+        title.contains("city is not a city of the region map"),
+        "{title}"
+    );
+    assert!(
+        a.json["detail"].as_str().unwrap().contains("MIA, PIT"),
+        "{}",
+        a.text
+    );
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&jpeg), "speed": 4.0, "city": "MIA", "region": "MIA-0"}),
+    )
+    .await;
+    assert!(assert_problem(&a, 422).contains("not both"));
+    server.shutdown().await.unwrap();
+}
+
+/// A map without city-level ids (before anyd 0.2) keeps the documented old behaviour: the region
+/// nearest the city's origin, and the source says so.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_map_without_city_level_ids_falls_back_to_the_origins_region_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(fixtures_dir().join("regions-old.json")).unwrap();
+    let mut map: anyd_regions::map::RegionMap = serde_json::from_str(&text).unwrap();
+    map.seal();
+    assert_eq!(map.cities_without_city_level_id(), ["MIA", "PIT"]);
+    let path = dir.path().join("regions-old.json");
+    map.save(&path).unwrap();
+    let mut c = config(path, fixtures_dir().join("models/ensemble-old.toml"));
+    c.max_wait_ms = 20;
+    let server = start(c).await;
+    let url = format!("http://{}/v1/waypoints", server.addr);
+    let png = picture(40, 30, 3, image::ImageFormat::Png);
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&png), "speed": 2.0, "city": "PIT"}),
+    )
+    .await;
+    assert_eq!(a.status, 200, "{}", a.text);
+    assert_eq!(a.json["region"]["source"], "city_origin");
+    assert!(
+        a.json["region"]["id"].as_str().unwrap().starts_with("PIT-"),
         "{}",
         a.text
     );

@@ -335,6 +335,16 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     }
 
     let index = RegionIndex::new(&map);
+    let missing = map.cities_without_city_level_id();
+    if !missing.is_empty() {
+        tracing::warn!(
+            "region map {} has no city-level ids for {} (built before anyd 0.2): frames without GPS, \
+             or with GPS outside the map, get the region nearest their city's origin \
+             (region_source city_origin); rebuild the map with `anyd regions build` and retrain",
+            map.content_hash,
+            missing.join(", ")
+        );
+    }
     let stats = process(
         config,
         &ensemble,
@@ -434,25 +444,36 @@ struct ProcessStats {
 }
 
 fn region_of(item: &WorkItem, index: &RegionIndex) -> Result<(usize, &'static str), String> {
+    // Without GPS (or outside the map) the city-level id; a map without city-level ids (before
+    // anyd 0.2) gives the region nearest the city's origin, and the source says so.
+    let city = |outside: bool| {
+        index.city_region(&item.city).map(|hit| {
+            let source = match (index.is_city_level(&hit), outside) {
+                (true, false) => "city",
+                (true, true) => "city_gps_outside",
+                (false, false) => "city_origin",
+                (false, true) => "city_origin_gps_outside",
+            };
+            (hit.region, source)
+        })
+    };
     if let (Some(lat), Some(lon)) = (item.lat, item.lon) {
         if let Some(hit) = index.lookup(lat, lon) {
             return Ok((hit.region, "gps"));
         }
-        return match index.city_region(&item.city) {
-            Some(hit) => Ok((hit.region, "city_gps_outside")),
-            None => Err(format!(
+        return city(true).ok_or_else(|| {
+            format!(
                 "GPS {lat},{lon} is outside the region map and city {:?} is not in it",
                 item.city
-            )),
-        };
+            )
+        });
     }
-    match index.city_region(&item.city) {
-        Some(hit) => Ok((hit.region, "city")),
-        None => Err(format!(
+    city(false).ok_or_else(|| {
+        format!(
             "city {:?} is not in the region map and the frame has no GPS",
             item.city
-        )),
-    }
+        )
+    })
 }
 
 fn decode_batch(

@@ -58,8 +58,10 @@ pub struct LabelRecord {
     /// Region id and its index in the vocabulary (the model's `region` input).
     pub region: String,
     pub region_index: usize,
-    /// `gps` (looked up from lat/lon), `city` (no GPS: the city's region) or `city_gps_outside`
-    /// (GPS outside every city of the map: the city's region).
+    /// `gps` (looked up from lat/lon), `city` (no GPS: the city-level id) or `city_gps_outside`
+    /// (GPS outside every city of the map: the city-level id); with a map that has no city-level
+    /// ids (before anyd 0.2), `city_origin` / `city_origin_gps_outside` (the region nearest the
+    /// city's origin).
     pub region_source: String,
     /// The branch: `left`, `forward` or `right`.
     pub command: String,

@@ -61,7 +61,7 @@ fn ensemble_statistics_match_numpy() {
     assert_eq!(ensemble.spec().input_size, (16, 24));
     assert_eq!(
         ensemble.spec().vocabulary,
-        ["MIA-0", "MIA-1", "PIT-0", "PIT-1"]
+        ["MIA-0", "MIA-1", "PIT-0", "PIT-1", "MIA", "PIT"]
     );
     let stats = ensemble.predict(&inputs(&e)).unwrap();
     assert_eq!(stats.len(), 6);
@@ -227,7 +227,7 @@ fn mismatched_members_are_refused_with_the_model_and_the_difference() {
     );
     let msg = load_err(&["seed0", "vocab-longer", "seed2"]);
     assert!(
-        msg.contains("vocab-longer.onnx") && msg.contains("5 region ids instead of 4"),
+        msg.contains("vocab-longer.onnx") && msg.contains("7 region ids instead of 6"),
         "{msg}"
     );
     let msg = load_err(&["seed0", "seed1", "size-other"]);
@@ -326,10 +326,10 @@ fn bad_inputs_are_errors_not_panics() {
         .predict(&[FrameInput {
             pixels: vec![0.0; n],
             speed: 1.0,
-            region: 4,
+            region: 6,
         }])
         .unwrap_err();
-    assert!(err.to_string().contains("region index 4"), "{err}");
+    assert!(err.to_string().contains("region index 6"), "{err}");
     let err = ensemble
         .predict(&[FrameInput {
             pixels: vec![0.0; n],

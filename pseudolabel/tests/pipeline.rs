@@ -136,6 +136,10 @@ fn run_labels_frames_and_videos_and_records_failures() {
         };
         assert_eq!(r[0].region_source, want_source, "{id}");
         assert_eq!(r[0].region_index, want_region, "{id}");
+        if want_source == "city" {
+            // no GPS: the city-level id (the code itself), never one of its neighbourhoods
+            assert_eq!(r[0].region, city, "{id}");
+        }
         assert_eq!(r[0].speed_imputed, k % 4 == 0, "{id}");
         let speed = if k % 4 == 0 { 8.0 } else { k as f32 * 0.7 };
         assert_eq!(r[0].speed, speed);
@@ -171,6 +175,7 @@ fn run_labels_frames_and_videos_and_records_failures() {
     assert_eq!(video[2].speed, 6.0);
     assert_eq!(video[2].source, "PIT/drive.mp4#10");
     assert_eq!(video[0].region_source, "city");
+    assert_eq!(video[0].region, "PIT");
     // Different frames of the test pattern give different labels.
     assert_ne!(video[0].waypoints, video[1].waypoints);
 

@@ -17,8 +17,9 @@
 //! their previous K (so their ids survive a rebuild) unless given again.
 //!
 //! **Vocabulary.** Without a previous map: cities in table order, then each city's top-level ids
-//! in number order; then all refinements. With one: the old vocabulary in its order, then the
-//! new ids in the same order.
+//! in number order; then all refinements; then the city-level ids (each city's code, the parent
+//! of its neighbourhoods) in map order. With one: the old vocabulary in its order, then the new
+//! ids in the same order, then the city-level ids the old vocabulary lacks.
 
 use std::collections::{BTreeMap, HashSet};
 use std::path::Path;
@@ -334,7 +335,7 @@ fn assign_ids(
 /// let table = CityTable::load(&data.join("cities.toml")).unwrap();
 /// let opts = BuildOptions { cities: Some(vec!["DEN".into()]), ..Default::default() };
 /// let out = build(&table, &data.join("traces"), &opts, None).unwrap();
-/// assert_eq!(out.map.vocabulary, ["DEN-0", "DEN-1", "DEN-2"]);
+/// assert_eq!(out.map.vocabulary, ["DEN-0", "DEN-1", "DEN-2", "DEN"]);
 /// ```
 pub fn build(
     table: &CityTable,
@@ -543,6 +544,11 @@ pub fn build(
         let code = i.file.split('/').next().unwrap_or("").to_string();
         (table.position(&code).unwrap_or(usize::MAX), i.file.clone())
     });
+    for city in &cities {
+        if !vocabulary.contains(&city.code) {
+            vocabulary.push(city.code.clone());
+        }
+    }
     let mut map = RegionMap {
         schema: SCHEMA.to_string(),
         generator: format!("anyd {}", env!("CARGO_PKG_VERSION")),

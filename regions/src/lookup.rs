@@ -7,7 +7,9 @@
 //! - `RegionIndex::lookup_within(&self, lat, lon, within_m) -> Option<RegionHit>`: as `lookup`, else
 //!   the nearest city whose extent is within `within_m` metres (hit has `fallback = true`).
 //! - `RegionIndex::city_region(&self, code) -> Option<RegionHit>`: the region used when only the
-//!   city is known (no GPS): the region whose centroid is nearest the city's origin.
+//!   city is known (no GPS): the city-level id (the code itself) where the vocabulary has it,
+//!   else (maps from before anyd 0.2) the region whose centroid is nearest the city's origin;
+//!   `RegionIndex::is_city_level(hit)` tells which.
 //! - `RegionHit { city: usize, region: usize /* vocabulary index */, distance_m: f64, fallback: bool }`
 //!   with `RegionIndex::city_code(hit)`, `RegionIndex::region_id(hit)`, `RegionIndex::vocabulary()`.
 //!
@@ -432,13 +434,49 @@ impl RegionIndex {
         })
     }
 
-    /// The region used when only the city is known (no GPS): the one a lookup of the city's origin
-    /// lands in — the nearest top-level centroid to the origin, descending into refinements.
-    /// `None` for an unknown code or a city without regions.
+    /// The region used when only the city is known (no GPS, or GPS outside the map): the city's
+    /// city-level id (its code, e.g. `MIA`, the parent of its neighbourhoods), with
+    /// `distance_m = 0`. Models trained with region dropout know what to do with it.
+    ///
+    /// A map without city-level ids (written before anyd 0.2) gets the old answer: the region a
+    /// lookup of the city's origin lands in, an arbitrary neighbourhood the frame may never have
+    /// been in; [`is_city_level`](Self::is_city_level) tells the two apart, and callers say so.
+    /// `None` for an unknown code, or a city without regions and city-level id.
+    ///
+    /// ```
+    /// # use anyd_regions::{lookup::RegionIndex, map::RegionMap};
+    /// let map = RegionMap::from_json(include_str!("../../data/regions.json")).unwrap();
+    /// let index = RegionIndex::new(&map);
+    /// let hit = index.city_region("MIA").unwrap();
+    /// assert_eq!(index.region_id(&hit), "MIA");
+    /// assert!(index.is_city_level(&hit));
+    /// ```
     pub fn city_region(&self, code: &str) -> Option<RegionHit> {
         let city = self.city_index(code)?;
+        if let Some(&region) = self.vocab_index.get(code) {
+            return Some(RegionHit {
+                city,
+                region,
+                distance_m: 0.0,
+                fallback: false,
+            });
+        }
         let origin = self.map.cities[city].origin;
         self.lookup_in_city(city, origin.lat, origin.lon)
+    }
+
+    /// Whether the hit is a city-level id (from [`city_region`](Self::city_region)) rather than
+    /// a neighbourhood.
+    pub fn is_city_level(&self, hit: &RegionHit) -> bool {
+        self.map.vocabulary[hit.region] == self.map.cities[hit.city].code
+    }
+
+    /// Whether every city of the map has its city-level id in the vocabulary.
+    pub fn has_city_level_ids(&self) -> bool {
+        self.map
+            .cities
+            .iter()
+            .all(|c| self.vocab_index.contains_key(&c.code))
     }
 
     /// The region of a point within a given city, ignoring the city's extent (how a trace point of

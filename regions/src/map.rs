@@ -121,6 +121,15 @@ pub struct RegionMap {
     pub inputs: Vec<Input>,
     pub cities: Vec<City>,
     /// All region ids in index order: the index is the model's one-hot region `g`.
+    ///
+    /// Besides the regions (and retired ids) of each city, the vocabulary holds each city's
+    /// *city-level* id, the city's code itself (`MIA`): the parent of its neighbourhoods, which
+    /// models are trained on for part of their frames (region dropout) and which is used for a
+    /// frame whose city is known but whose position is not (no GPS, or GPS outside the map).
+    /// Maps written before anyd 0.2 have no city-level ids; they stay valid, and lookups then
+    /// fall back to the region nearest the city's origin ([`RegionIndex::city_region`]).
+    ///
+    /// [`RegionIndex::city_region`]: crate::lookup::RegionIndex::city_region
     pub vocabulary: Vec<String>,
     /// `sha256:` over the canonical JSON of everything above; also the map's version.
     pub content_hash: String,
@@ -269,7 +278,8 @@ impl RegionMap {
     }
 
     /// Checks that every region id is in the vocabulary exactly once, that every vocabulary id
-    /// is a region or a retired id of some city, and that ids carry their city's code.
+    /// is a region, a retired id or the city-level id (the code) of some city, and that ids
+    /// carry their city's code.
     pub fn check_vocabulary(&self) -> Result<(), String> {
         let mut index = HashMap::new();
         for (i, id) in self.vocabulary.iter().enumerate() {
@@ -283,6 +293,8 @@ impl RegionMap {
             if !cities.insert(city.code.as_str()) {
                 return Err(format!("city {:?} appears twice", city.code));
             }
+            // The city-level id is optional (maps from before anyd 0.2 lack it).
+            seen.insert(city.code.as_str());
             let ids = city.regions.iter().map(|r| r.id.as_str());
             for id in ids.chain(city.retired.iter().map(String::as_str)) {
                 if !id.starts_with(&format!("{}-", city.code)) {
@@ -318,7 +330,7 @@ impl RegionMap {
             .find(|id| !seen.contains(id.as_str()))
         {
             return Err(format!(
-                "vocabulary id {orphan:?} belongs to no city (neither a region nor retired)"
+                "vocabulary id {orphan:?} belongs to no city (neither a region, nor retired, nor a city code)"
             ));
         }
         Ok(())
@@ -327,6 +339,22 @@ impl RegionMap {
     /// The vocabulary index (the model's `g`) of a region id.
     pub fn region_index(&self, id: &str) -> Option<usize> {
         self.vocabulary.iter().position(|v| v == id)
+    }
+
+    /// The cities whose city-level id (the code) is missing from the vocabulary, in map order:
+    /// empty for a map built by anyd 0.2 or later.
+    ///
+    /// ```
+    /// # use anyd_regions::map::RegionMap;
+    /// let map = RegionMap::from_json(include_str!("../../data/regions.json")).unwrap();
+    /// assert!(map.cities_without_city_level_id().is_empty());
+    /// ```
+    pub fn cities_without_city_level_id(&self) -> Vec<&str> {
+        self.cities
+            .iter()
+            .map(|c| c.code.as_str())
+            .filter(|code| !self.vocabulary.iter().any(|v| v == code))
+            .collect()
     }
 
     /// The city with this code.

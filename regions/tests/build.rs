@@ -105,7 +105,8 @@ fn two_builds_are_byte_identical() {
     s.build(&opts(3), None).unwrap().save(&b).unwrap();
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
     let map = RegionMap::load(&a).unwrap();
-    assert_eq!(map.vocabulary, ["MIA-0", "MIA-1", "MIA-2"]);
+    // The city-level id (the code) comes after the regions.
+    assert_eq!(map.vocabulary, ["MIA-0", "MIA-1", "MIA-2", "MIA"]);
     // Ids run north to south: the northern hot spot is MIA-0.
     let mia = map.city("MIA").unwrap();
     let lats: Vec<f64> = mia.regions.iter().map(|r| r.centroid.lat).collect();
@@ -290,10 +291,10 @@ fn previous_keeps_ids_when_traces_grow() {
     }
     assert_eq!(out.changes.len(), 3);
 
-    // K grows: the three ids stay, one new id is appended.
+    // K grows: the three ids and the city-level id stay, one new id is appended.
     let grown = build(&s.table, &s.traces(), &opts(4), Some(&out.map)).unwrap();
-    assert_eq!(&grown.map.vocabulary[..3], &first.vocabulary[..]);
-    assert_eq!(grown.map.vocabulary[3], "MIA-3");
+    assert_eq!(&grown.map.vocabulary[..4], &first.vocabulary[..]);
+    assert_eq!(grown.map.vocabulary[4], "MIA-3");
     assert!(grown
         .changes
         .contains(&IdChange::New { id: "MIA-3".into() }));
@@ -342,7 +343,7 @@ fn refine_splits_a_region_with_parent_prefix() {
         .unwrap();
     assert_eq!(
         map.vocabulary,
-        ["MIA-0", "MIA-1", "MIA-2", "MIA-1.0", "MIA-1.1", "MIA-1.2"]
+        ["MIA-0", "MIA-1", "MIA-2", "MIA-1.0", "MIA-1.1", "MIA-1.2", "MIA"]
     );
     let mia = map.city("MIA").unwrap();
     let ids: Vec<&str> = mia.regions.iter().map(|r| r.id.as_str()).collect();
@@ -428,9 +429,32 @@ fn embedded_default_map_is_reproducible() {
         committed,
         "data/regions.json is stale: rebuild it with `anyd regions build --out data/regions.json`"
     );
+    // every region, and one city-level id per city
     assert_eq!(
         map.vocabulary.len(),
-        map.cities.iter().map(|c| c.regions.len()).sum::<usize>()
+        map.cities
+            .iter()
+            .map(|c| c.regions.len() + 1)
+            .sum::<usize>()
     );
+    assert!(map.cities_without_city_level_id().is_empty());
     assert!(Path::new(&data.join("traces")).is_dir());
+}
+
+#[test]
+fn city_level_ids_are_appended_to_an_old_vocabulary() {
+    // A map from before anyd 0.2 has no city-level ids: a rebuild keeps its vocabulary's order
+    // (trained models index by it) and appends the codes.
+    let s = Setup::new();
+    s.write(
+        "MIA/a.csv",
+        &format!("lat,lon,time,track\n{}", hotspot_rows(0..900)),
+    );
+    let mut old = s.build(&opts(3), None).unwrap();
+    old.vocabulary.retain(|v| v != "MIA");
+    assert!(old.check_vocabulary().is_ok());
+    assert_eq!(old.cities_without_city_level_id(), ["MIA"]);
+    let out = build(&s.table, &s.traces(), &opts(3), Some(&old)).unwrap();
+    assert_eq!(out.map.vocabulary, ["MIA-0", "MIA-1", "MIA-2", "MIA"]);
+    assert!(out.map.cities_without_city_level_id().is_empty());
 }

@@ -371,3 +371,36 @@ proptest! {
         let _ = index.lookup_many(&[(lat, lon), (lon, lat)]);
     }
 }
+
+#[test]
+fn city_region_is_the_city_level_id_where_the_map_has_one() {
+    let mut map = map_of(vec![miami(), washington()]);
+    // Old map (no city-level ids): the region nearest the origin, flagged as not city-level.
+    let old = RegionIndex::new(&map);
+    let hit = old.city_region("MIA").unwrap();
+    assert_eq!(old.region_id(&hit), "MIA-1");
+    assert!(!old.is_city_level(&hit) && !old.has_city_level_ids());
+    // With the codes in the vocabulary: the city-level id, at distance 0.
+    map.vocabulary.push("MIA".into());
+    map.vocabulary.push("WAS".into());
+    assert!(map.check_vocabulary().is_ok());
+    let index = RegionIndex::new(&map);
+    assert!(index.has_city_level_ids());
+    let hit = index.city_region("WAS").unwrap();
+    assert_eq!(index.region_id(&hit), "WAS");
+    assert_eq!(hit.region, map.vocabulary.len() - 1);
+    assert_eq!((hit.city, hit.distance_m, hit.fallback), (1, 0.0, false));
+    assert!(index.is_city_level(&hit));
+    // A lookup never returns a city-level id: it is nobody's cell.
+    let hit = index.lookup(25.76, -80.19).unwrap();
+    assert!(index.region_id(&hit).starts_with("MIA-") && !index.is_city_level(&hit));
+    assert!(index.city_region("NYC").is_none());
+}
+
+#[test]
+fn a_vocabulary_id_of_no_city_is_refused() {
+    let mut map = map_of(vec![miami()]);
+    map.vocabulary.push("NYC".into());
+    let err = map.check_vocabulary().unwrap_err();
+    assert!(err.contains("\"NYC\" belongs to no city"), "{err}");
+}

@@ -10,7 +10,7 @@ Modules follow the data's path: ``cities`` (the city table, local projection) â†
 ``render`` (frames) â†’ ``generate`` (splits, pool, videos, traces; the CLI).
 """
 
-GENERATOR_VERSION = "anyd_bench 1.0.0"
+GENERATOR_VERSION = "anyd_bench 2.0.0"
 """Written into ``dataset.json``; bump it whenever the same seed would produce different data."""
 
 COMMANDS = ("left", "forward", "right")

@@ -29,6 +29,7 @@ same parameters.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -46,6 +47,17 @@ ARC_STEP_M = 0.2
 """Sampling of turn arcs in path polylines."""
 
 
+VARIANTS = ("hidden", "painted")
+"""Benchmark variants. ``hidden`` (the default since generator 2.0): every city and neighbourhood
+looks the same (one palette, one street layout), and the rules that differ by place are strong
+neighbourhood rules the image does not show. ``painted`` (generator 1.x): per-city palettes and
+per-neighbourhood street layouts, so the image itself tells the place apart."""
+DEFAULT_VARIANT = "hidden"
+LOOKS = ("uniform", "per-city")
+"""How frames look: ``uniform`` (one palette) or ``per-city`` palettes. Each variant has its own
+(hidden: uniform, painted: per-city); overriding it changes the pixels and never the truth."""
+
+
 @dataclass(frozen=True)
 class AreaRules:
     """One neighbourhood type of a city: what the driver does there and how its streets are laid out."""
@@ -61,6 +73,13 @@ class AreaRules:
     drive_share: float  # share of the city's drives in this area
     half_size_m: float  # the drives stay in a square of this half-size
     distance_m: float  # distance of the area centre from the city centre
+    # Neighbourhood rules of the ``hidden`` variant (the defaults are the ``painted`` variant's:
+    # the city's rules everywhere).
+    turn_on_red: bool | None = None  # None: the city's rule
+    radius_scale: float = 1.0  # times the city's turn radii
+    stop_before_turn: bool = False  # every turn starts from a full stop at the line
+    all_way_stop: bool = False  # every crossing, straight on too, starts from a full stop at the line
+    yellow_go: bool = False  # a yellow light is driven through here whatever the city's rule
 
 
 @dataclass(frozen=True)
@@ -93,6 +112,9 @@ class CityRules:
     size: float  # relative number of frames (uneven on purpose)
     areas: tuple  # AreaRules, downtown first
     palette: Palette
+    # city-wide rules of the ``hidden`` variant
+    yellow_go: bool = False  # a yellow light is driven through (the ego brakes only for red)
+    stop_before_turn: bool = False  # every turn, anywhere in the city, starts from a full stop
 
     def kind_of(self, command: str) -> str:
         """Manoeuvre kind of a command: ``straight``, ``near`` (turn toward the kerb side) or ``far``."""
@@ -145,11 +167,79 @@ _TABLE = {
 
 _GENERIC_PALETTE = Palette((90, 135, 200), (200, 210, 220), (100, 125, 75), road=(80, 80, 84), **_US)
 
+# The ``hidden`` variant. Per city: (turn_on_red on residential streets, near/far radius, accel,
+# (downtown, residential, arterial) speed norms in m/s, size). Downtown is a 25-35 km/h zone
+# (school and shopping streets: gentle acceleration, no turn on red, every turn from a full stop
+# at the line, tight corners); residential follows the city's own turn-on-red rule; arterials are
+# 60-80 km/h with brisk acceleration, turn on red allowed where the city allows it anywhere, and
+# wide, fast corners. Sizes as in the painted variant (MTV, SGP and PAO are the low-shot cities).
+_HIDDEN_TABLE = {
+    # code: (turn_on_red, near/far radius, accel, norms, size, yellow_go, stop_before_turn, lat_accel,
+    #        residential all-way stops)
+    "PIT": (True, 4.0, 7.0, 1.6, (6.5, 10.0, 14.5), 20.0, False, False, 2.2, True),
+    "WDC": (False, 5.0, 8.0, 1.4, (7.5, 11.0, 16.0), 12.0, False, True, 2.4, False),
+    "MIA": (True, 7.5, 11.5, 2.6, (10.5, 15.5, 22.5), 16.0, True, False, 3.0, False),
+    "ATX": (True, 7.0, 11.0, 2.4, (9.5, 14.0, 20.5), 14.0, True, False, 2.8, True),
+    "PAO": (True, 5.5, 9.0, 1.6, (7.0, 10.5, 15.5), 3.5, False, False, 2.3, True),
+    "DTW": (True, 8.5, 12.5, 3.0, (11.5, 17.0, 25.0), 10.0, True, False, 3.2, False),
+    "BOS": (False, 3.0, 5.0, 1.1, (5.5, 8.0, 11.5), 8.0, False, True, 1.8, True),
+    "SGP": (False, 5.0, 11.0, 1.8, (8.0, 12.0, 17.5), 2.5, False, True, 2.5, False),
+    "PHX": (True, 10.0, 14.0, 3.2, (12.5, 18.5, 27.0), 9.0, True, False, 3.2, False),
+    "SFO": (True, 3.5, 6.0, 1.2, (5.5, 8.5, 12.5), 7.0, False, True, 2.0, True),
+    "MTV": (False, 6.0, 9.5, 2.2, (8.5, 12.5, 18.5), 1.5, True, False, 2.6, True),
+}
 
-def city_rules(code: str, driving_side: str) -> CityRules:
-    """Rules of a city: the tuned table for the paper's 11 cities; other cities of the table get
-    middle-of-the-road rules mirrored for their driving side (and a small share of frames)."""
+
+
+_HIDDEN_PALETTE = Palette((90, 135, 200), (200, 210, 220), (100, 125, 75), road=(80, 80, 84), **_US)
+"""One look for every city of the hidden variant (left-hand cities keep it too: their side of the
+road shows in the geometry, as on a real camera)."""
+
+
+def _hidden_areas(down: float, res: float, hwy: float, turn_on_red: bool, all_way_stop: bool) -> tuple:
+    # same street layout everywhere (120 m blocks, 3.4 m lanes, 3 parked cars per 100 m, 50 s
+    # lights); placement (share, half size, distance) as in the painted variant
+    look = dict(block_m=120.0, lane_w=3.4, shoulder_m=2.0, light_cycle_s=50.0, parked_per_100m=3.0)
+    return (
+        AreaRules("downtown", down, 0.7, drive_share=0.45, half_size_m=500.0, distance_m=0.0,
+                  turn_on_red=turn_on_red, radius_scale=0.8, stop_before_turn=True, all_way_stop=not all_way_stop, **look),
+        AreaRules("residential", res, 1.0, drive_share=0.35, half_size_m=800.0, distance_m=4500.0,
+                  turn_on_red=turn_on_red, radius_scale=1.0, all_way_stop=all_way_stop, **look),
+        AreaRules("highway", hwy, 1.4, drive_share=0.20, half_size_m=1500.0, distance_m=7000.0,
+                  turn_on_red=turn_on_red, radius_scale=1.6, yellow_go=True, **look),
+    )
+
+
+def city_rules(code: str, driving_side: str, variant: str = DEFAULT_VARIANT, look: str | None = None) -> CityRules:
+    """Rules of a city in a benchmark ``variant``: the tuned table for the paper's 11 cities; other
+    cities of the table get middle-of-the-road rules mirrored for their driving side (and a small
+    share of frames).
+
+    >>> city_rules("PIT", "right", "hidden").palette == city_rules("SGP", "left", "hidden").palette
+    True
+    >>> city_rules("PIT", "right", "painted").palette == city_rules("SGP", "left", "painted").palette
+    False
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown benchmark variant {variant!r}: expected one of {', '.join(VARIANTS)}")
+    if look is not None and look not in LOOKS:
+        raise ValueError(f"unknown look {look!r}: expected one of {', '.join(LOOKS)}")
+    rules = _city_rules(code, driving_side, variant)
+    if look is None or look == ("uniform" if variant == "hidden" else "per-city"):
+        return rules
+    if look == "uniform":
+        return dataclasses.replace(rules, palette=_HIDDEN_PALETTE)
+    painted = _city_rules(code, driving_side, "painted")
+    return dataclasses.replace(rules, palette=painted.palette)
+
+
+def _city_rules(code: str, driving_side: str, variant: str) -> CityRules:
     side = 1 if driving_side == "right" else -1
+    if variant == "hidden":
+        tor, rn, rf, acc, norms, size, yellow_go, stop_turns, lat_acc, aws = _HIDDEN_TABLE.get(
+            code, (side > 0, 5.5, 9.0, 2.0, (8.5, 12.0, 16.5), 2.0, False, False, 2.5, False))
+        return CityRules(code, side, tor, rn, rf, acc, lat_acc, size, _hidden_areas(*norms, tor, aws), _HIDDEN_PALETTE,
+                         yellow_go, stop_turns)
     if code in _TABLE:
         tor, rn, rf, acc, norms, size = _TABLE[code]
         return CityRules(code, side, tor, rn, rf, acc, 2.5, size, _areas(*norms), PALETTES[code])

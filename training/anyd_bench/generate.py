@@ -40,6 +40,7 @@ import numpy as np
 from PIL import Image
 
 from . import COMMANDS, GENERATOR_VERSION, N_WAYPOINTS, WAYPOINT_STEP_S
+from .behaviour import DEFAULT_VARIANT, LOOKS, VARIANTS
 from .cities import PAPER_CITIES, CityTableError, default_cities_path, load_cities, select
 from .render import Camera, Renderer
 from .scene import DT, CityWorld, Drive, Frame
@@ -77,6 +78,8 @@ class Config:
     trace_drives: int = 0  # extra unrendered drives per (largest) city, only for the traces
     sample: bool = False  # one flat frame set (data/frames layout) instead of splits
     min_frames_per_city: int = 1
+    variant: str = DEFAULT_VARIANT  # see behaviour.VARIANTS
+    look: str | None = None  # behaviour.LOOKS; None: the variant's own
 
 
 def parse_fractions(text: str) -> dict:
@@ -192,6 +195,10 @@ def _prepare(cfg: Config):
         cities = select(table, cfg.cities)
     except CityTableError as err:
         raise GenerateError(str(err)) from None
+    if cfg.look is not None and cfg.look not in LOOKS:
+        raise GenerateError(f"unknown --look {cfg.look!r}: expected one of {', '.join(LOOKS)}")
+    if cfg.variant not in VARIANTS:
+        raise GenerateError(f"unknown --variant {cfg.variant!r}: expected one of {', '.join(VARIANTS)}")
     if cfg.frames <= 0:
         raise GenerateError(f"--frames must be positive, got {cfg.frames}")
     fractions = {"sample": 1.0} if cfg.sample else dict(cfg.fractions)
@@ -200,7 +207,7 @@ def _prepare(cfg: Config):
             if fractions.get(name, 0.0) <= 0.0:
                 raise GenerateError(f"split {name!r} would be empty: its fraction is {fractions.get(name, 0.0)}")
     try:
-        worlds = [CityWorld(c, table) for c in cities]
+        worlds = [CityWorld(c, table, variant=cfg.variant, look=cfg.look) for c in cities]
     except ValueError as err:  # a city too small for its neighbourhoods
         raise GenerateError(str(err)) from None
     budgets = _largest_remainder([w.rules.size for w in worlds], cfg.frames, cfg.min_frames_per_city)
@@ -357,6 +364,8 @@ def generate(cfg: Config, log=print) -> dict:
     ds = {
         "schema": "anyd.bench/1",
         "generator": GENERATOR_VERSION,
+        "variant": cfg.variant,
+        "look": cfg.look or ("uniform" if cfg.variant == "hidden" else "per-city"),
         "seed": cfg.seed,
         "frames": cfg.frames,
         "cities": [c.code for c in cities],
@@ -387,7 +396,12 @@ def _rules_summary(w: CityWorld) -> dict:
     areas = []
     for a in w.areas:
         lat, lon = w.city.to_latlon(*a.centre)
-        areas.append({"name": a.rules.name, "speed_norm_mps": a.rules.speed_norm, "block_m": a.rules.block_m,
+        areas.append({"name": a.rules.name, "speed_norm_mps": a.rules.speed_norm,
+                      "accel_mps2": round(r.accel * a.rules.accel_factor, 3),
+                      "turn_on_red": r.turn_on_red if a.rules.turn_on_red is None else a.rules.turn_on_red,
+                      "near_side_turn_radius_m": round(a.geo.near_radius, 3),
+                      "far_side_turn_radius_m": round(a.geo.far_radius, 3),
+                      "stop_before_turn": a.rules.stop_before_turn, "block_m": a.rules.block_m,
                       "lane_w_m": a.rules.lane_w, "half_size_m": a.rules.half_size_m,
                       "centre": {"lat": round(float(lat), 6), "lon": round(float(lon), 6)}})
     return {"driving_side": "right" if r.side > 0 else "left", "turn_on_red": r.turn_on_red,
@@ -442,6 +456,10 @@ def main(argv=None) -> int:
     p.add_argument("--sample", action="store_true",
                    help="write the small committed sample: <out>/frames, <out>/videos, <out>/traces/*/sim-drives.gpx")
     p.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier run in --out")
+    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
+                   help="hidden (default): one look for every place, the place's rules unseen in the image; "
+                        "painted: generator 1.x, per-city palettes and per-neighbourhood street layouts")
+    p.add_argument("--look", choices=LOOKS, help="override the variant's palette (pixels only, never the truth)")
     a = p.parse_args(argv)
     try:
         if a.sample:
@@ -459,6 +477,7 @@ def main(argv=None) -> int:
             video_seconds=a.video_seconds if a.video_seconds is not None else (5.0 if a.sample else 10.0),
             cities_file=a.cities_file, sample=a.sample,
             trace_drives=48 if a.sample else 0, min_frames_per_city=10 if a.sample else 1,
+            variant=a.variant, look=a.look,
         )
         if cfg.videos_per_city < 0 or cfg.video_seconds <= 0:
             raise GenerateError("--videos-per-city must be >= 0 and --video-seconds > 0")

@@ -20,18 +20,19 @@ import argparse
 import numpy as np
 
 from . import COMMANDS
+from .behaviour import DEFAULT_VARIANT, VARIANTS
 from .cities import PAPER_CITIES, load_cities
 from .scene import CityWorld, Drive
 
 LIGHTS = ("green", "yellow", "red")
 
 
-def observations(drives: int, frames: int, seed: int = 0):
+def observations(drives: int, frames: int, seed: int = 0, variant: str = DEFAULT_VARIANT):
     """Features (N, 9), city index, region index and truth (N, 10) for every frame × command."""
     table = load_cities()
     X, city, region, Y = [], [], [], []
     for ci, code in enumerate(PAPER_CITIES):
-        w = CityWorld(table[code], table)
+        w = CityWorld(table[code], table, variant=variant)
         for i in range(drives):
             d = Drive(w, seed, i)
             for fr in d.run(frames, 10):
@@ -48,11 +49,12 @@ def observations(drives: int, frames: int, seed: int = 0):
     return np.asarray(X), np.asarray(city), np.asarray(region), np.asarray(Y)
 
 
-def measure(drives: int = 25, frames: int = 30, trees: int = 120, seed: int = 0) -> dict:
+def measure(drives: int = 25, frames: int = 30, trees: int = 120, seed: int = 0,
+            variant: str = DEFAULT_VARIANT) -> dict:
     """Held-out ADE (m) per feature set: ``none``, ``city``, ``region``."""
     from sklearn.ensemble import RandomForestRegressor  # test/benchmark dependency only
 
-    X, city, region, Y = observations(drives, frames, seed)
+    X, city, region, Y = observations(drives, frames, seed, variant)
     idx = np.random.default_rng(seed).permutation(len(X))
     n = int(0.8 * len(X))
     tr, te = idx[:n], idx[n:]
@@ -71,11 +73,14 @@ def main(argv=None) -> int:
     p.add_argument("--drives", type=int, default=25, help="drives per city")
     p.add_argument("--frames", type=int, default=30, help="frames per drive (1 s apart)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT, help="benchmark variant (default %(default)s)")
     a = p.parse_args(argv)
-    ade = measure(a.drives, a.frames, seed=a.seed)
+    ade = measure(a.drives, a.frames, seed=a.seed, variant=a.variant)
+    print(f"variant {a.variant}, {a.drives} drives per city, {a.frames} frames each, seed {a.seed}")
     for name, v in ade.items():
         print(f"ADE with place = {name:<6}: {v:.3f} m")
-    print(f"ratio none/region: {ade['none'] / ade['region']:.2f}x")
+    print(f"ratio city/none: {ade['city'] / ade['none']:.2f}  region/city: {ade['region'] / ade['city']:.2f}  "
+          f"none/region: {ade['none'] / ade['region']:.2f}x")
     return 0
 
 

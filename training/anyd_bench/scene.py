@@ -30,7 +30,8 @@ from functools import lru_cache
 import numpy as np
 
 from . import COMMANDS, N_WAYPOINTS, WAYPOINT_STEP_S
-from .behaviour import B_COMFORT, B_MAX, V_TURN_ON_RED, AreaRules, CityRules, Manoeuvres, city_rules, speed_profile
+from .behaviour import (B_COMFORT, B_MAX, DEFAULT_VARIANT, V_TURN_ON_RED, AreaRules, CityRules, Manoeuvres, city_rules,
+                        speed_profile)
 from .cities import City, owner
 
 DT = 0.1
@@ -86,9 +87,10 @@ class CityWorld:
 
     _BEARINGS = [(-1, 1), (1, -1), (1, 1), (-1, -1), (0, 1), (0, -1), (1, 0), (-1, 0)]
 
-    def __init__(self, city: City, table: dict[str, City], rules: CityRules | None = None):
+    def __init__(self, city: City, table: dict[str, City], rules: CityRules | None = None,
+                 variant: str = DEFAULT_VARIANT, look: str | None = None):
         self.city = city
-        self.rules = rules or city_rules(city.code, city.driving_side)
+        self.rules = rules or city_rules(city.code, city.driving_side, variant, look)
         self.key = city_key(city.code)
         self.areas = self._place(table)
 
@@ -111,7 +113,7 @@ class CityWorld:
         out = []
         used: list[tuple] = []
         for idx, ar in enumerate(r.areas):
-            geo = Manoeuvres(ar.lane_w, r.near_radius, r.far_radius)
+            geo = Manoeuvres(ar.lane_w, r.near_radius * ar.radius_scale, r.far_radius * ar.radius_scale)
             key = zlib.crc32(f"{self.city.code}:{ar.name}".encode())
             if ar.distance_m == 0.0:
                 centre = (0.0, 0.0)
@@ -277,6 +279,7 @@ class Drive:
             self.v = min(self.v, math.sqrt(first.v_turn ** 2 + 2 * B_COMFORT * first.s_arc0))
         self.t = float(EPOCH + index * 600 + int(rng.integers(60)))  # whole seconds: GPX times stay exact
         self.rng = rng
+        self.stopped_at = -1  # the crossing whose stop-before-turn the ego has made
 
     @property
     def accel(self) -> float:
@@ -294,8 +297,16 @@ class Drive:
         if kind != "straight":
             turns.append((c.s_stop + m.arc_start, c.s_stop + m.arc_end, m.v_turn(self.rules.lat_accel)))
         state = area.light(c.node[0], c.node[1], c.in_dir, t)
-        if state != "green":
-            if kind == "near" and self.rules.turn_on_red and state == "red":
+        turn_on_red = self.rules.turn_on_red if area.rules.turn_on_red is None else area.rules.turn_on_red
+        stop_turns = area.rules.stop_before_turn or self.rules.stop_before_turn
+        if state == "yellow" and (self.rules.yellow_go or area.rules.yellow_go):
+            state = "green"
+        if (area.rules.all_way_stop or (kind != "straight" and stop_turns)) and k != self.stopped_at:
+            # a full stop at the line before the turn (pedestrian streets); then the light decides
+            if v * v / (2 * B_MAX) <= c.s_stop - s + 0.5:
+                stop = c.s_stop - STOP_GAP_M if s < c.s_stop - STOP_GAP_M else c.s_stop - 1e-3
+        if stop is None and state != "green":
+            if kind == "near" and turn_on_red and state == "red":
                 slow.append((c.s_stop, V_TURN_ON_RED))
             elif v * v / (2 * B_MAX) <= c.s_stop - s + 0.5:
                 # halt just before the line; already inside that gap (e.g. rolling up to a turn on
@@ -358,6 +369,8 @@ class Drive:
         turns, slow, stop, _ = self._constraints(k, c.kind, self.s, self.v, self.t)
         S, V = speed_profile(self.s, self.v, 1, DT, self.area.rules.speed_norm, self.accel, turns, slow, stop)
         self.s, self.v, self.t = float(S[0]), float(V[0]), self.t + DT
+        if stop is not None and self.v == 0.0:
+            self.stopped_at = k
 
     def frame(self) -> Frame:
         route = self.route

@@ -38,7 +38,8 @@ class DataError(ValueError):
 class Split:
     """One labelled split. Arrays are aligned by frame: ``images`` uint8 [N,3,H,W] RGB, ``command``
     int64 [N] (index into ``COMMANDS``), ``speed`` float32 [N] m/s, ``region`` int64 [N] (vocabulary
-    index), ``waypoints`` float32 [N,3,5,2] (truth for all three branches)."""
+    index), ``waypoints`` float32 [N,3,5,2] (truth for all three branches), ``city_level`` int64 [N]
+    (vocabulary index of the frame's city-level id, −1 with a map that has none)."""
 
     name: str
     ids: list[str]
@@ -49,6 +50,7 @@ class Split:
     region: np.ndarray
     waypoints: np.ndarray
     sha256: str
+    city_level: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -127,7 +129,7 @@ def load_split(
             raise DataError(f"{labels_path}: duplicate label for id {rec['id']!r}")
         by_id[rec["id"]] = rec
     seen: set[str] = set()
-    ids, cities, cmds, speeds, regions, wps, paths = [], [], [], [], [], [], []
+    ids, cities, cmds, speeds, regions, wps, paths, levels = [], [], [], [], [], [], [], []
     for n, rec in enumerate(manifest, 1):
         where = f"{manifest_path}:{n} (id {rec['id']!r})"
         fid = rec["id"]
@@ -155,6 +157,8 @@ def load_split(
         cmds.append(command_index(command, where))
         speeds.append(float(speed))
         regions.append(region)
+        level = region_map.city_level(city)
+        levels.append(-1 if level is None else level)
         wps.append(parse_waypoints(lab, f"{labels_path} (id {fid!r})"))
         paths.append(d / rec["path"])
     if len(by_id) != len(ids):
@@ -168,7 +172,7 @@ def load_split(
     images = _load_images(paths, ids, size, sha, split, cache_dir)
     return Split(
         split, ids, cities, images, np.asarray(cmds, np.int64), np.asarray(speeds, np.float32),
-        np.asarray(regions, np.int64), np.stack(wps), sha,
+        np.asarray(regions, np.int64), np.stack(wps), sha, np.asarray(levels, np.int64),
     )
 
 

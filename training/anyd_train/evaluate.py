@@ -91,8 +91,22 @@ def load_manifest(
 
 def _split(args, region_map: RegionMap, size) -> Split:
     if args.manifest:
-        return load_manifest(args.manifest, args.truth, region_map, size, args.cache or None)
-    return load_split(args.data, args.split, region_map, tuple(size), args.cache or None)
+        split = load_manifest(args.manifest, args.truth, region_map, size, args.cache or None)
+    else:
+        split = load_split(args.data, args.split, region_map, tuple(size), args.cache or None)
+    if getattr(args, "region_source", "gps") == "city":
+        split.region = city_only(split, region_map)
+    return split
+
+
+def city_only(split: Split, region_map: RegionMap) -> np.ndarray:
+    """The split's region inputs as if the frames had no GPS: each frame's city-level id."""
+    levels = region_map.city_levels()
+    missing = sorted({c for c in split.cities if c not in levels})
+    if missing:
+        raise DataError(f"--region-source city: region map {region_map.source} has no city-level id for "
+                        f"{', '.join(missing)} (built before anyd 0.2)")
+    return np.asarray([levels[c] for c in split.cities], np.int64)
 
 
 def evaluate_run(spec: str, args) -> tuple[str, dict, np.ndarray, Split]:
@@ -210,6 +224,9 @@ def main(argv=None) -> int:
     p.add_argument("--ensemble", help="ensemble.toml (ONNX, onnxruntime) or RUN,RUN,RUN")
     p.add_argument("--regions", default="data/regions.json", help="region map for the ONNX ensemble")
     p.add_argument("--cache", default=".anyd/cache")
+    p.add_argument("--region-source", choices=("gps", "city"), default="gps",
+                   help="gps: each frame's neighbourhood from its GPS (default); city: every frame as if it had no "
+                        "GPS, conditioned on its city-level id (the cost of missing GPS)")
     p.add_argument("--json", help="also write all numbers here")
     args = p.parse_args(argv)
     if bool(args.manifest) != bool(args.truth):
@@ -221,7 +238,7 @@ def main(argv=None) -> int:
 
         torch.set_num_threads(2)
     try:
-        results, report = {}, {"split": args.manifest or args.split}
+        results, report = {}, {"split": args.manifest or args.split, "region_source": args.region_source}
         n = 0
         for spec in args.run:
             name, summ, _, split = evaluate_run(spec, args)

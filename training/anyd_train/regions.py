@@ -2,7 +2,10 @@
 
 The model's ``region`` input is an index into the map's ``vocabulary``; this module turns a frame's
 city and GPS position into that index exactly as ``anyd regions lookup`` does: nearest centroid in
-the city's local projection, descending into refinements (regions with a ``parent``).
+the city's local projection, descending into refinements (regions with a ``parent``). The
+vocabulary also holds each city's *city-level id* (its code, the parent of its neighbourhoods),
+the region of a frame whose city is known but not its position; maps from before anyd 0.2 lack
+it, and then such a frame gets the region nearest the city's origin (``city_region``).
 
 >>> import json, tempfile, os
 >>> m = {"schema": "anyd.regions/1", "content_hash": "sha256:00", "vocabulary": ["AAA-0", "AAA-1"],
@@ -13,8 +16,12 @@ the city's local projection, descending into refinements (regions with a ``paren
 >>> path = os.path.join(tempfile.mkdtemp(), "regions.json")
 >>> _ = open(path, "w").write(json.dumps(m))
 >>> rm = RegionMap.load(path)
->>> rm.region_of("AAA", 0.0, 0.05), rm.lookup(0.0, -0.3), rm.city_region("AAA")
-(1, 0, 0)
+>>> rm.region_of("AAA", 0.0, 0.05), rm.lookup(0.0, -0.3), rm.city_region("AAA"), rm.city_level("AAA")
+(1, 0, 0, None)
+>>> m["vocabulary"].append("AAA")
+>>> rm = RegionMap(m)
+>>> rm.region_of("AAA", None, None), rm.city_level("AAA"), rm.city_levels()
+(2, 2, {'AAA': 2})
 """
 
 from __future__ import annotations
@@ -92,12 +99,14 @@ class RegionMap:
         # Retired ids (a city's K shrank) keep their vocabulary slot but can never be looked up.
         region_ids = [r.id for c in self.cities.values() for r in c.regions]
         region_ids += [rid for c in raw["cities"] for rid in c.get("retired", [])]
+        # city-level ids (the city codes), optional
+        region_ids += [code for code in self.cities if code in self.index]
         if sorted(region_ids) != sorted(self.vocabulary):
             missing = sorted(set(region_ids) - set(self.vocabulary))
             extra = sorted(set(self.vocabulary) - set(region_ids))
             raise RegionMapError(
                 f"{source}: region vocabulary does not match the map's regions "
-                f"(regions not in vocabulary: {missing}; vocabulary ids that are neither a region nor retired: {extra})"
+                f"(regions not in vocabulary: {missing}; vocabulary ids that are neither a region, nor retired, nor a city code: {extra})"
             )
         for c in self.cities.values():
             if not any(r.parent is None for r in c.regions):
@@ -152,8 +161,21 @@ class RegionMap:
                 return self.index[chosen.id]
             chosen = self._nearest(city, children, lat, lon)
 
+    def city_level(self, city_code: str) -> int | None:
+        """Vocabulary index of the city's city-level id (its code); ``None`` in maps without them."""
+        self.city(city_code)
+        return self.index.get(city_code)
+
+    def city_levels(self) -> dict[str, int]:
+        """City code → vocabulary index of its city-level id, for the cities that have one."""
+        return {code: self.index[code] for code in self.cities if code in self.index}
+
     def city_region(self, city_code: str) -> int:
-        """The region used when only the city is known: nearest the city's origin."""
+        """The region used when only the city is known: the city-level id, or in a map without
+        city-level ids (before anyd 0.2) the region nearest the city's origin."""
+        level = self.city_level(city_code)
+        if level is not None:
+            return level
         city = self.city(city_code)
         return self._descend(city, city.origin_lat, city.origin_lon)
 
@@ -190,6 +212,7 @@ def city_level_map(base: RegionMap) -> dict:
     city-level baseline when ``anyd regions build --k 1`` is not available. Only the city matters for
     a one-region city, so the centroid is the city's origin."""
     cities, vocab = [], []
+    levels = []
     for c in base.cities.values():
         rid = f"{c.code}-0"
         vocab.append(rid)
@@ -198,6 +221,8 @@ def city_level_map(base: RegionMap) -> dict:
             "extent": {"west": c.west, "south": c.south, "east": c.east, "north": c.north},
             "k": 1, "regions": [{"id": rid, "centroid": {"lat": c.origin_lat, "lon": c.origin_lon}, "points": 0}],
         })
+        levels.append(c.code)
+    vocab += levels  # city-level ids last, as `anyd regions build` writes them
     body = {"schema": SCHEMA, "generator": "anyd_train.regions.city_level_map", "cities": cities, "vocabulary": vocab}
     import hashlib
 
@@ -252,6 +277,7 @@ def kmeans_map(traces_dir: str | Path, cities_toml: str | Path, k: int, seed: in
             regions.append({"id": rid, "centroid": {"lat": round(lat, 7), "lon": round(lon, 7)}, "points": int((km.labels_ == j).sum())})
         cities.append({"code": c["code"], "name": c.get("name", c["code"]), "extent": e, "origin": c["center"], "k": kk,
                        "regions": regions})
+    vocab += [c["code"] for c in cities]  # city-level ids last, as `anyd regions build` writes them
     body = {"schema": SCHEMA, "generator": "anyd_train.regions.kmeans_map", "config": {"seed": seed, "k": k},
             "cities": cities, "vocabulary": vocab}
     body["content_hash"] = "sha256:" + hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()

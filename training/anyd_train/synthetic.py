@@ -6,7 +6,7 @@ the image as a bright stripe, and the region (a lateral offset), so every input 
 >>> root = tempfile.mkdtemp()
 >>> m = write_region_map(root + "/regions.json")
 >>> m["vocabulary"]
-['AAA-0', 'AAA-1', 'BBB-0', 'BBB-1']
+['AAA-0', 'AAA-1', 'BBB-0', 'BBB-1', 'AAA', 'BBB']
 """
 
 from __future__ import annotations
@@ -28,8 +28,10 @@ CITIES = {
 SPAN_DEG = 0.05
 
 
-def write_region_map(path: str | Path) -> dict:
-    """Write a two-city, two-regions-per-city map in schema ``anyd.regions/1``; returns it."""
+def write_region_map(path: str | Path, city_level: bool = True) -> dict:
+    """Write a two-city, two-regions-per-city map in schema ``anyd.regions/1``, with the cities'
+    city-level ids after the regions as ``anyd regions build`` writes them (``city_level=False``:
+    without, as maps from before anyd 0.2); returns it."""
     cities, vocab = [], []
     for code, (lat, lon, _) in CITIES.items():
         regions = []
@@ -43,6 +45,8 @@ def write_region_map(path: str | Path) -> dict:
             "k": 2, "features": "position", "points": {"read": 200, "used": 200, "outside": 0, "invalid": 0},
             "inertia": 0.0, "regions": regions,
         })
+    if city_level:
+        vocab += list(CITIES)
     body = {"schema": "anyd.regions/1", "generator": "anyd_train.synthetic", "config": {"seed": 0, "n_runs": 1, "features": "position"},
             "inputs": [], "cities": cities, "vocabulary": vocab}
     body["content_hash"] = "sha256:" + hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()

@@ -6,7 +6,16 @@
 Writes ``<out>/model.pt`` (checkpoint: config, weights, region vocabulary and map hash, seed,
 training-data hash, validation metrics), ``<out>/metrics.json`` and ``<out>/log.jsonl``.
 SGD with Nesterov momentum, linear warm-up then cosine decay; the epoch with the best balanced
-validation ADE is kept. Everything random derives from ``--seed``, so a rerun reproduces the run.
+validation ADE is kept, and ``--patience`` stops a run whose validation ADE has plateaued.
+Everything random derives from ``--seed``, so a rerun reproduces the run.
+
+**Region dropout** (``--region-dropout``): on that fraction of training frames the region input is
+the frame's city-level id (the city code in the map's vocabulary) instead of its neighbourhood, so
+the model also learns what to do when only the city is known (a frame without GPS).
+
+**Resumption**: after every epoch the whole state (weights, optimiser, random generators, best
+epoch, log) is written atomically to ``<out>/resume.pt``; a run started again with the same
+arguments continues from there, and gives the same result as an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -14,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import random
 import sys
 import time
@@ -37,14 +47,39 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def batch_tensors(split: Split, idx: np.ndarray):
+def batch_tensors(split: Split, idx: np.ndarray, region: np.ndarray | None = None):
+    """Tensors of frames ``idx``; ``region`` replaces the split's region inputs when given."""
     return (
         torch.from_numpy(split.images[idx]).float().div_(255.0),
         torch.from_numpy(split.speed[idx]),
-        torch.from_numpy(split.region[idx]),
+        torch.from_numpy(split.region[idx] if region is None else region),
         torch.from_numpy(split.command[idx]),
         torch.from_numpy(split.waypoints[idx]),
     )
+
+
+def drop_regions(split: Split, idx: np.ndarray, rate: float, rng: np.random.Generator) -> np.ndarray:
+    """The batch's region inputs with a ``rate`` fraction replaced by the frame's city-level id.
+
+    >>> from types import SimpleNamespace
+    >>> sp = SimpleNamespace(region=np.array([0, 1, 2, 3]), city_level=np.array([9, 9, 8, 8]))
+    >>> drop_regions(sp, np.arange(4), 1.0, np.random.default_rng(0)).tolist()
+    [9, 9, 8, 8]
+    >>> drop_regions(sp, np.arange(4), 0.0, np.random.default_rng(0)).tolist()
+    [0, 1, 2, 3]
+    """
+    region = split.region[idx].copy()
+    if rate > 0:
+        drop = rng.random(len(idx)) < rate
+        region[drop] = split.city_level[idx][drop]
+    return region
+
+
+def atomic_save(obj, path: Path) -> None:
+    """torch.save through a temporary file in the same directory: a kill leaves the old file whole."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
 
 
 @torch.no_grad()
@@ -101,6 +136,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--supervise", choices=("all", "command"), default="all")
     p.add_argument("--lambda-cmd", type=float, default=LossConfig.lambda_cmd)
     p.add_argument("--lambda-geo", type=float, default=LossConfig.lambda_geo)
+    p.add_argument("--region-dropout", type=float, default=0.0,
+                   help="fraction of training frames whose region input is their city-level id (0: none); "
+                        "needs a map with city-level ids")
+    p.add_argument("--patience", type=int, default=0,
+                   help="stop after this many epochs without a 1%% better validation ADE (0: run every epoch)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--cache", default=".anyd/cache", help="where decoded images are cached ('' for none)")
     return p.parse_args(argv)
@@ -120,6 +160,11 @@ def train(args: argparse.Namespace) -> dict:
     val_split = load_split(args.data, "val", region_map, size, cache)
     print(f"loaded {len(train_split)} train / {len(val_split)} val frames in {time.time() - t0:.0f}s", file=sys.stderr)
 
+    if not 0.0 <= args.region_dropout <= 1.0:
+        raise DataError(f"--region-dropout must be in [0, 1], got {args.region_dropout}")
+    if args.region_dropout > 0 and (train_split.city_level < 0).any():
+        raise RegionMapError(f"--region-dropout {args.region_dropout}: region map {args.regions} has no city-level "
+                             "ids (built before anyd 0.2); rebuild it with `anyd regions build`")
     train_idx = np.arange(len(train_split))
     if args.max_train and args.max_train < len(train_idx):
         train_idx = np.sort(np.random.default_rng(0).permutation(len(train_idx))[: args.max_train])
@@ -157,19 +202,44 @@ def train(args: argparse.Namespace) -> dict:
         return args.lr * 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
 
     out.mkdir(parents=True, exist_ok=True)
-    log = (out / "log.jsonl").open("w")
     rng = np.random.default_rng(args.seed)
+    drop_rng = np.random.default_rng([args.seed, 1])  # its own stream: the data order is the same with or without dropout
     best = None
     step = 0
+    start_epoch = 0
+    records: list[dict] = []
+    resume_path = out / "resume.pt"
+    run_args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in ("threads",)}
+    if resume_path.is_file():
+        state = torch.load(resume_path, map_location="cpu", weights_only=False)
+        if state["args"] != run_args or state["train_data_sha256"] != train_split.sha256:
+            raise DataError(f"{resume_path} is from another run (other arguments or training data): "
+                            f"remove {out} or choose another --out")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        rng.bit_generator.state = state["rng"]
+        drop_rng.bit_generator.state = state["drop_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        best, step, start_epoch, records = state["best"], state["step"], state["epoch"], state["records"]
+        print(f"resuming {out} after epoch {start_epoch}", file=sys.stderr)
+    log = (out / "log.jsonl").open("w")
+    for rec in records:
+        log.write(json.dumps(rec) + "\n")
+    log.flush()
     print(f"{cfg.architecture}: {count_parameters(model)} parameters, {steps_per_epoch} steps/epoch × {args.epochs}", file=sys.stderr)
-    for epoch in range(args.epochs):
+    for epoch in range(start_epoch, args.epochs):
+        if args.patience and best is not None and epoch - best[1] >= args.patience:
+            print(f"validation ADE has not improved by 1% for {args.patience} epochs: stopping after epoch {epoch}",
+                  file=sys.stderr)
+            break
         model.train()
         perm = rng.permutation(train_idx)
         sums: dict[str, float] = {}
         te = time.time()
         for s in range(steps_per_epoch):
             idx = np.sort(perm[s * args.batch : (s + 1) * args.batch])
-            image, speed, region, command, truth = batch_tensors(train_split, idx)
+            region = drop_regions(train_split, idx, args.region_dropout, drop_rng) if args.region_dropout else None
+            image, speed, region, command, truth = batch_tensors(train_split, idx, region)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step) * g["scale"]
             loss, parts = total_loss(model(image, speed, region), truth, command, region, loss_cfg)
@@ -186,13 +256,21 @@ def train(args: argparse.Namespace) -> dict:
         rec = {"epoch": epoch + 1, "seconds": round(time.time() - te, 1), "train": train_parts, "val_ade": val["ade"], "val_fde": val["fde"]}
         log.write(json.dumps(rec) + "\n")
         log.flush()
+        records.append(rec)
         print(f"epoch {epoch + 1}/{args.epochs}: loss {train_parts['loss']:.3f} (bc {train_parts['bc']:.3f}) "
               f"val ADE {val['ade']:.3f} FDE {val['fde']:.3f} [{rec['seconds']}s]", file=sys.stderr)
         if best is None or val["ade"] < best[0]["ade"]:
-            best = (val, epoch + 1, {k: v.clone() for k, v in model.state_dict().items()})
+            # the best epoch, but "plateau" is counted from the last 1% improvement
+            improved = best is None or val["ade"] < 0.99 * best[0]["ade"]
+            best = (val, epoch + 1 if improved else best[1], {k: v.clone() for k, v in model.state_dict().items()},
+                    epoch + 1)
+        atomic_save({"args": run_args, "train_data_sha256": train_split.sha256, "model": model.state_dict(),
+                     "optimizer": opt.state_dict(), "rng": rng.bit_generator.state,
+                     "drop_rng": drop_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                     "best": best, "step": step, "epoch": epoch + 1, "records": records}, resume_path)
     log.close()
 
-    val, best_epoch, state = best
+    val, _, state, best_epoch = best
     ckpt = {
         "config": cfg.to_dict(),
         "state_dict": state,
@@ -202,13 +280,17 @@ def train(args: argparse.Namespace) -> dict:
         "train_data_sha256": train_split.sha256,
         "train_frames": int(len(train_idx)),
         "epoch": best_epoch,
+        "epochs_run": len(records),
         "val": val,
         "loss": asdict(loss_cfg),
         "args": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
         "seconds": round(time.time() - t0, 1),
+        "train_seconds": round(sum(r["seconds"] for r in records), 1),
     }
-    torch.save(ckpt, out / "model.pt")
-    (out / "metrics.json").write_text(json.dumps({k: ckpt[k] for k in ("seed", "epoch", "val", "train_frames", "seconds", "train_data_sha256")}, indent=2))
+    atomic_save(ckpt, out / "model.pt")
+    (out / "metrics.json").write_text(json.dumps({k: ckpt[k] for k in ("seed", "epoch", "epochs_run", "val", "train_frames",
+                                                                        "seconds", "train_seconds", "train_data_sha256")}, indent=2))
+    resume_path.unlink(missing_ok=True)
     print(f"saved {out / 'model.pt'} (best epoch {best_epoch}: val ADE {val['ade']:.3f} FDE {val['fde']:.3f}, {ckpt['seconds']}s)", file=sys.stderr)
     return ckpt
 

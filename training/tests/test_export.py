@@ -106,11 +106,11 @@ def test_export_refuses_a_map_with_another_vocabulary(trained, tmp_path, capsys)
     root, runs = trained
     raw = json.loads((root / "regions.json").read_text())
     raw["cities"] = raw["cities"][:1]
-    raw["vocabulary"] = raw["vocabulary"][:2]
+    raw["vocabulary"] = raw["vocabulary"][:2] + ["AAA"]
     (tmp_path / "other.json").write_text(json.dumps(raw))
     code = export_main(["--ckpt", str(runs[0]), "--regions", str(tmp_path / "other.json"), "--out", str(tmp_path / "m.onnx")])
     err = capsys.readouterr().err
-    assert code == 2 and "region vocabulary (4 ids) does not match region map" in err
+    assert code == 2 and "region vocabulary (6 ids) does not match region map" in err
     assert not (tmp_path / "m.onnx").exists()
 
 

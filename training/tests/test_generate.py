@@ -30,7 +30,7 @@ def test_doc_examples():
     import doctest
     import importlib
 
-    for name in ("cities", "behaviour", "scene", "render", "traces", "generate", "geo_need"):
+    for name in ("cities", "behaviour", "scene", "render", "traces", "generate", "geo_need", "probe"):
         mod = importlib.import_module(f"anyd_bench.{name}")
         result = doctest.testmod(mod)
         assert result.attempted > 0 and result.failed == 0, name
@@ -97,7 +97,8 @@ def test_commands_roughly_2_20_3(labels):
     assert sum(n.values()) >= 4000
     left, right = n["left"] / n["forward"] * 20, n["right"] / n["forward"] * 20
     assert 1.0 <= left <= 3.2, n
-    assert 1.8 <= right <= 4.5, n
+    # (hidden variant: turns that start from a full stop keep the command in more frames)
+    assert 1.8 <= right <= 5.0, n
     assert left < right  # right turns are more common than left ones, as in the paper's data
 
 
@@ -171,8 +172,9 @@ def _red_near_turn_frames(world, n_drives=60):
 
 
 def test_turn_on_red_depends_on_city():
+    # the mechanism, in the painted variant where the city's rule holds in every neighbourhood
     table = load_cities()
-    world = CityWorld(table["PIT"], table)
+    world = CityWorld(table["PIT"], table, variant="painted")
     allowed = world.rules
     assert allowed.turn_on_red
     banned = dataclasses.replace(allowed, turn_on_red=False)

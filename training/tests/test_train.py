@@ -115,7 +115,7 @@ def test_trainer_refuses_frames_without_labels(bench, tmp_path, capsys):
 
 def test_trainer_refuses_a_vocabulary_that_does_not_match_the_map(bench, tmp_path, capsys):
     raw = json.loads((bench / "regions.json").read_text())
-    raw["vocabulary"] = raw["vocabulary"][:-1] + ["CCC-0"]
+    raw["vocabulary"] = [v for v in raw["vocabulary"] if v != "BBB-1"] + ["CCC-0"]
     bad = tmp_path / "regions.json"
     bad.write_text(json.dumps(raw))
     code, err = _run_main(bench / "bench", bad, tmp_path, capsys)
@@ -141,3 +141,78 @@ def test_bad_waypoints_name_the_record(bench, tmp_path):
     root = _copy_split(bench, tmp_path, edit_labels=truncate)
     with pytest.raises(DataError, match=r"waypoints\['left'\] must be 5 finite"):
         load_split(root, "train", RegionMap.load(bench / "regions.json"), (32, 56))
+
+
+def test_region_dropout_still_learns_and_knows_the_city_level_id(bench, tmp_path):
+    rmap = RegionMap.load(bench / "regions.json")
+    assert rmap.city_levels() == {"AAA": 4, "BBB": 5}
+    train(run_args(bench, tmp_path / "run", "--model", "anyd", "--epochs", "8", "--region-dropout", "0.3"))
+    model, saved = load_checkpoint(tmp_path / "run")
+    assert saved["args"]["region_dropout"] == 0.3
+    val = load_split(bench / "bench", "val", rmap, (32, 56))
+    rows = np.arange(len(val))
+    truth = val.waypoints[rows, val.command]
+    gps = np.linalg.norm(predict(model, val)[rows, val.command] - truth, axis=-1).mean()
+    val.region = val.city_level.copy()
+    city = np.linalg.norm(predict(model, val)[rows, val.command] - truth, axis=-1).mean()
+    train_split = load_split(bench / "bench", "train", rmap, (32, 56))
+    err_mean = np.linalg.norm(train_split.waypoints.mean(0)[val.command] - truth, axis=-1).mean()
+    assert gps < 0.95 * err_mean and city < 0.95 * err_mean, (gps, city, err_mean)
+    assert gps <= city * 1.05  # the neighbourhood is worth at least as much as the city alone
+
+
+def test_region_dropout_needs_city_level_ids(bench, tmp_path, capsys):
+    synthetic.write_region_map(tmp_path / "old.json", city_level=False)
+    code = main(["--data", str(bench / "bench"), "--regions", str(tmp_path / "old.json"), "--out", str(tmp_path / "r"),
+                 "--input-size", *SIZE, "--cache", "", "--region-dropout", "0.2", "--epochs", "1"])
+    assert code == 2
+    assert "has no city-level ids" in capsys.readouterr().err
+
+
+def test_a_killed_run_resumes_to_the_same_result(bench, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    import torch
+
+    args = ["--data", str(bench / "bench"), "--regions", str(bench / "regions.json"), "--input-size", *SIZE,
+            "--batch", "8", "--cache", "", "--model", "anyd", "--epochs", "4", "--threads", "1", "--region-dropout", "0.2"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    whole = tmp_path / "whole"
+    subprocess.run([sys.executable, "-m", "anyd_train.train", *args, "--out", str(whole)], env=env, check=True,
+                   capture_output=True)
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "anyd_train.train", *args, "--out", str(cut)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (cut / "resume.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    state = torch.load(cut / "resume.pt", weights_only=False)
+    assert 1 <= state["epoch"] < 4 and not (cut / "model.pt").exists(), state["epoch"]
+    out = subprocess.run([sys.executable, "-m", "anyd_train.train", *args, "--out", str(cut)], env=env, check=True,
+                         capture_output=True, text=True)
+    assert f"resuming {cut} after epoch {state['epoch']}" in out.stderr
+    a, b = torch.load(whole / "model.pt", weights_only=False), torch.load(cut / "model.pt", weights_only=False)
+    assert a["epoch"] == b["epoch"] and a["val"] == b["val"]
+    for k, v in a["state_dict"].items():
+        assert torch.equal(v, b["state_dict"][k]), k
+    assert (whole / "log.jsonl").read_text().count("\n") == (cut / "log.jsonl").read_text().count("\n") == 4
+    assert not (cut / "resume.pt").exists()
+    # a resume file of another run is refused, not silently continued
+    (cut / "model.pt").unlink()
+    torch.save({**state, "args": {**state["args"], "lr": 0.5}}, cut / "resume.pt")
+    bad = subprocess.run([sys.executable, "-m", "anyd_train.train", *args, "--out", str(cut)], env=env,
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "is from another run" in bad.stderr
+
+
+def test_patience_stops_a_plateaued_run(bench, tmp_path):
+    ckpt = train(run_args(bench, tmp_path / "run", "--model", "planner", "--epochs", "30", "--lr", "0.0",
+                          "--patience", "2"))
+    # lr 0 never improves by 1% after epoch 1 (batch-norm statistics still move a little): epochs 2 and 3
+    # are the patience, then it stops
+    assert ckpt["epochs_run"] == 3 and ckpt["epoch"] <= 3

@@ -34,9 +34,17 @@ def test_nearest_centroid_in_the_city(raw):
     assert m.lookup(float("nan"), lon) is None
 
 
-def test_unknown_position_uses_the_region_nearest_the_city_origin(raw):
+def test_unknown_position_uses_the_city_level_id(raw):
+    m = RegionMap(raw)
+    assert m.vocabulary[m.region_of("BBB", None, None)] == "BBB"
+    assert m.region_of("AAA", float("nan"), 0.0) == m.city_level("AAA") == m.index["AAA"]
+
+
+def test_without_city_level_ids_an_unknown_position_uses_the_region_nearest_the_city_origin(tmp_path):
+    raw = synthetic.write_region_map(tmp_path / "old.json", city_level=False)
     raw["cities"][1]["regions"][1]["centroid"]["lon"] -= 0.02  # BBB-1 is now nearer the origin
     m = RegionMap(raw)
+    assert m.city_level("BBB") is None and m.city_levels() == {}
     assert m.vocabulary[m.region_of("BBB", None, None)] == "BBB-1"
     assert m.city_region("BBB") == m.index["BBB-1"]
 
@@ -58,11 +66,11 @@ def test_lookup_descends_into_refinements(raw):
 
 def test_retired_ids_keep_their_vocabulary_slot(raw):
     raw["vocabulary"].append("AAA-2")
-    with pytest.raises(RegionMapError, match="neither a region nor retired: \\['AAA-2'\\]"):
+    with pytest.raises(RegionMapError, match="neither a region, nor retired, nor a city code: \\['AAA-2'\\]"):
         RegionMap(raw)
     raw["cities"][0]["retired"] = ["AAA-2"]
     m = RegionMap(raw)
-    assert len(m) == 5 and m.index["AAA-2"] == 4
+    assert len(m) == 7 and m.index["AAA-2"] == 6
 
 
 def test_projection_is_the_conventions_equirectangular(raw):
@@ -81,7 +89,7 @@ def test_checkpoint_vocabulary_mismatch_names_the_first_difference(raw):
 
 def test_city_level_map_has_one_region_per_city(raw):
     cities = RegionMap(city_level_map(RegionMap(raw)))
-    assert cities.vocabulary == ["AAA-0", "BBB-0"]
+    assert cities.vocabulary == ["AAA-0", "BBB-0", "AAA", "BBB"]
     lat, lon, _ = synthetic.CITIES["BBB"]
     assert cities.region_of("BBB", lat, lon + 0.04) == 1
 

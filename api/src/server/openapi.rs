@@ -62,7 +62,8 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         "lat": { "type": ["number", "null"], "minimum": -90, "maximum": 90 },
         "lon": { "type": ["number", "null"], "minimum": -180, "maximum": 180 },
         "within_m": { "type": ["number", "null"], "minimum": 0 },
-        "region": { "type": ["string", "null"], "description": "Region id (e.g. MIA-1) instead of lat/lon." }
+        "region": { "type": ["string", "null"], "description": "Region id (e.g. MIA-1, or a city-level id such as MIA) instead of lat/lon." },
+        "city": { "type": ["string", "null"], "maxLength": 256, "description": "City code (e.g. MIA): alone, the city-level region (a frame without GPS); with lat/lon, used when the point is outside every city." }
     });
     // The handlers refuse unknown fields (a typo must not silently drop a setting).
     let frame = json!({ "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": frame_props });
@@ -166,7 +167,8 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
                     "image": {"type": "string", "minLength": 1, "contentMediaType": "application/octet-stream", "description": "The JPEG or PNG file."},
                     "speed": {"type": "number", "minimum": 0, "maximum": 100}, "command": {"type": "string", "enum": ["left", "forward", "right"]},
                     "lat": {"type": "number", "minimum": -90, "maximum": 90}, "lon": {"type": "number", "minimum": -180, "maximum": 180},
-                    "within_m": {"type": "number", "minimum": 0}, "region": {"type": "string", "maxLength": 256} } } }
+                    "within_m": {"type": "number", "minimum": 0}, "region": {"type": "string", "maxLength": 256},
+                    "city": {"type": "string", "maxLength": 256} } } }
             } },
             "responses": {
                 "200": ok_json("Ensemble statistics per command branch.", json!({"$ref": "#/components/schemas/Prediction"})),
@@ -220,7 +222,8 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         "passes_filter": {"type": "boolean", "description": "score <= filter_max_variance (the pseudo-labeller's --max-variance filter)."} }});
     let frame_result = json!({"type": "object", "required": ["region", "branches", "passes_filter"], "properties": {
         "region": {"type": "object", "properties": {"id": {"type": "string"}, "index": {"type": "integer"}, "city": {"type": "string"},
-            "source": {"type": "string", "enum": ["lookup", "nearest_city", "request"]}, "distance_m": {"type": ["number", "null"]}}},
+            "source": {"type": "string", "enum": ["lookup", "nearest_city", "request", "city", "city_gps_outside", "city_origin", "city_origin_gps_outside"]},
+            "distance_m": {"type": ["number", "null"]}}},
         "command": {"type": ["string", "null"], "enum": ["left", "forward", "right", null]},
         "branches": {"type": "object", "required": ["left", "forward", "right"], "properties": {"left": branch, "forward": branch, "right": branch}},
         "passes_filter": {"type": "boolean", "description": "The command's branch passes the pseudo-label filter; without a command, all three pass."} }});

@@ -1,7 +1,8 @@
 //! `POST /v1/waypoints` (one frame, JSON or multipart) and `POST /v1/waypoints/batch` (JSON).
 //!
 //! A frame is an image plus speed, an optional command, and where it was taken: `lat`/`lon`
-//! (looked up in the region map) or a `region` id. Each frame's pixels go through the shared
+//! (looked up in the region map; with `city` too, a point outside every city falls back to the
+//! city), a `city` code alone (no GPS: the city-level region) or a `region` id. Each frame's pixels go through the shared
 //! [`Batcher`](super::batcher::Batcher), so concurrent requests share ONNX Runtime calls.
 
 use std::io::Cursor;
@@ -38,6 +39,9 @@ pub struct FrameJson {
     pub within_m: Option<f64>,
     /// Region id, e.g. `MIA-1`, instead of lat/lon.
     pub region: Option<String>,
+    /// City code, e.g. `MIA`: alone, the city-level region (a frame without GPS); with lat/lon,
+    /// used when the point is outside every city of the map.
+    pub city: Option<String>,
 }
 
 /// The batch form.
@@ -62,8 +66,10 @@ enum Place {
         lat: f64,
         lon: f64,
         within_m: Option<f64>,
+        city: Option<String>,
     },
     Region(String),
+    City(String),
 }
 
 /// The region a frame was conditioned on.
@@ -108,6 +114,7 @@ impl Frame {
             f.lon,
             f.within_m,
             f.region,
+            f.city,
             prefix,
             max_image_bytes,
         )
@@ -122,6 +129,7 @@ impl Frame {
         lon: Option<f64>,
         within_m: Option<f64>,
         region: Option<String>,
+        city: Option<String>,
         prefix: &str,
         max_image_bytes: usize,
     ) -> Result<Self, ApiError> {
@@ -158,19 +166,23 @@ impl Frame {
                 )
             })?),
         };
-        let place = match (lat, lon, region) {
-            (Some(_), _, Some(_)) | (_, Some(_), Some(_)) => {
-                return Err(field_error(
-                    prefix,
-                    "give either lat/lon or region, not both".into(),
-                    "the region would be ambiguous",
-                ))
-            }
-            (None, None, None) => return Err(field_error(
+        if region.is_some() && (lat.is_some() || lon.is_some() || city.is_some()) {
+            return Err(field_error(
                 prefix,
-                "lat/lon or region is missing".into(),
-                "give lat and lon (looked up in the region map) or a region id such as \"MIA-1\"",
-            )),
+                "give either lat/lon (and city) or region, not both".into(),
+                "the region would be ambiguous",
+            ));
+        }
+        let place = match (lat, lon, region) {
+            (None, None, None) => match city {
+                Some(code) => Place::City(code),
+                None => return Err(field_error(
+                    prefix,
+                    "lat/lon, city or region is missing".into(),
+                    "give lat and lon (looked up in the region map), a city code such as \"MIA\" \
+                     (no GPS), or a region id such as \"MIA-1\"",
+                )),
+            },
             (Some(lat), Some(lon), None) => {
                 check_lat_lon(lat, lon, prefix)?;
                 if let Some(w) = within_m {
@@ -182,7 +194,12 @@ impl Frame {
                         ));
                     }
                 }
-                Place::Point { lat, lon, within_m }
+                Place::Point {
+                    lat,
+                    lon,
+                    within_m,
+                    city,
+                }
             }
             (Some(_), None, None) => {
                 return Err(field_error(
@@ -199,6 +216,9 @@ impl Frame {
                 ))
             }
             (None, None, Some(r)) => Place::Region(r),
+            (Some(_), Some(_), Some(_)) | (Some(_), None, Some(_)) | (None, Some(_), Some(_)) => {
+                unreachable!("region with lat/lon is refused above")
+            }
         };
         Ok(Self {
             image,
@@ -223,12 +243,20 @@ fn truncate(s: &str) -> String {
 
 fn resolve_region(map: &MapState, place: &Place, prefix: &str) -> Result<UsedRegion, ApiError> {
     match place {
-        Place::Point { lat, lon, within_m } => {
+        Place::Point {
+            lat,
+            lon,
+            within_m,
+            city,
+        } => {
             let hit = match within_m {
                 Some(w) => map.index.lookup_within(*lat, *lon, *w),
                 None => map.index.lookup(*lat, *lon),
+            };
+            if let (None, Some(code)) = (hit, city) {
+                return city_region(map, code, true, prefix);
             }
-            .ok_or_else(|| {
+            let hit = hit.ok_or_else(|| {
                 ApiError::unprocessable(
                     "outside-cities",
                     format!("{prefix}lat/lon is outside every city of the region map"),
@@ -250,6 +278,7 @@ fn resolve_region(map: &MapState, place: &Place, prefix: &str) -> Result<UsedReg
                 distance_m: Some((hit.distance_m * 100.0).round() / 100.0),
             })
         }
+        Place::City(code) => city_region(map, code, false, prefix),
         Place::Region(id) => {
             let m = map.map();
             let index = m.region_index(id).ok_or_else(|| {
@@ -268,7 +297,9 @@ fn resolve_region(map: &MapState, place: &Place, prefix: &str) -> Result<UsedReg
             let city = m
                 .cities
                 .iter()
-                .find(|c| c.regions.iter().any(|r| &r.id == id) || c.retired.contains(id))
+                .find(|c| {
+                    &c.code == id || c.regions.iter().any(|r| &r.id == id) || c.retired.contains(id)
+                })
                 .map(|c| c.code.clone())
                 .unwrap_or_default();
             Ok(UsedRegion {
@@ -280,6 +311,47 @@ fn resolve_region(map: &MapState, place: &Place, prefix: &str) -> Result<UsedReg
             })
         }
     }
+}
+
+/// The region of a frame whose city is known and whose position is not (no GPS, or GPS outside
+/// every city): the city-level id, or with a map that has none (before anyd 0.2) the region
+/// nearest the city's origin, which `source` says.
+fn city_region(
+    map: &MapState,
+    code: &str,
+    gps_outside: bool,
+    prefix: &str,
+) -> Result<UsedRegion, ApiError> {
+    let hit = map.index.city_region(code).ok_or_else(|| {
+        let m = map.map();
+        ApiError::unprocessable(
+            "unknown-city",
+            format!("{prefix}city is not a city of the region map"),
+            format!(
+                "{:?} is not a city of map {} (cities: {})",
+                truncate(code),
+                m.content_hash,
+                m.cities
+                    .iter()
+                    .map(|c| c.code.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        )
+    })?;
+    let source = match (map.index.is_city_level(&hit), gps_outside) {
+        (true, false) => "city",
+        (true, true) => "city_gps_outside",
+        (false, false) => "city_origin",
+        (false, true) => "city_origin_gps_outside",
+    };
+    Ok(UsedRegion {
+        id: map.index.region_id(&hit).to_string(),
+        index: hit.region,
+        city: map.index.city_code(&hit).to_string(),
+        source,
+        distance_m: None,
+    })
 }
 
 /// Decodes a JPEG/PNG within limits and preprocesses it for the models (blocking CPU work).
@@ -500,7 +572,7 @@ async fn frame_from_multipart(
                 }
                 image = Some(bytes);
             }
-            "speed" | "command" | "lat" | "lon" | "within_m" | "region" => {
+            "speed" | "command" | "lat" | "lon" | "within_m" | "region" | "city" => {
                 let value = field.text().await.map_err(bad)?;
                 if value.len() > 256 {
                     return Err(field_error(
@@ -516,7 +588,7 @@ async fn frame_from_multipart(
                     "",
                     "unknown form field".into(),
                     format!(
-                        "{:?}; fields: image, speed, command, lat, lon, within_m, region",
+                        "{:?}; fields: image, speed, command, lat, lon, within_m, region, city",
                         truncate(other)
                     ),
                 ))
@@ -550,6 +622,7 @@ async fn frame_from_multipart(
         number("lon")?,
         number("within_m")?,
         text.get("region").cloned(),
+        text.get("city").cloned(),
         "",
         max_image_bytes,
     )
