@@ -274,7 +274,7 @@ fn frames_without_gps_get_the_city_level_id_or_the_old_behaviour_with_a_warning(
             for line in std::fs::read_to_string(out.join(file)).unwrap().lines() {
                 let r: serde_json::Value = serde_json::from_str(line).unwrap();
                 let k: u32 = r["id"].as_str().unwrap()[4..].parse().unwrap();
-                if k % 5 == 0 {
+                if k.is_multiple_of(5) {
                     seen += 1;
                     assert_eq!(r["region_source"], want, "{line}");
                     let region = r["region"].as_str().unwrap();

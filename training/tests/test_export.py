@@ -128,7 +128,10 @@ def test_committed_ensemble_matches_the_committed_region_map():
         sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         meta = sess.get_modelmeta().custom_metadata_map
         assert KEYS <= set(meta)
-        assert json.loads(meta["anyd.region_vocabulary"]) == rmap.vocabulary
+        vocab = json.loads(meta["anyd.region_vocabulary"])
+        assert vocab == rmap.vocabulary
+        # every city's city-level id (the code) is in the exported vocabulary: frames without GPS
+        assert set(rmap.cities) <= set(vocab) and rmap.city_levels().keys() == rmap.cities.keys()
         assert meta["anyd.region_map_hash"] == rmap.content_hash
         seeds.add(meta["anyd.seed"])
         h, w = json.loads(meta["anyd.input_size"])

@@ -63,7 +63,7 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
         "lon": { "type": ["number", "null"], "minimum": -180, "maximum": 180 },
         "within_m": { "type": ["number", "null"], "minimum": 0 },
         "region": { "type": ["string", "null"], "description": "Region id (e.g. MIA-1, or a city-level id such as MIA) instead of lat/lon." },
-        "city": { "type": ["string", "null"], "maxLength": 256, "description": "City code (e.g. MIA): alone, the city-level region (a frame without GPS); with lat/lon, used when the point is outside every city." }
+        "city": { "type": ["string", "null"], "description": "City code (e.g. MIA): alone, the city-level region (a frame without GPS); with lat/lon, used when the point is outside every city." }
     });
     // The handlers refuse unknown fields (a typo must not silently drop a setting).
     let frame = json!({ "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": frame_props });

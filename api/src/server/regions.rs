@@ -451,6 +451,8 @@ mod tests {
                 }
             }
         }
-        assert!(checked >= 3 * map.vocabulary.len(), "{checked}");
+        // every region (the city-level ids are nobody's cell: a lookup never answers with one)
+        let regions: usize = map.cities.iter().map(|c| c.regions.len()).sum();
+        assert!(checked >= 3 * regions, "{checked}");
     }
 }
