@@ -166,14 +166,17 @@ impl Frame {
                 )
             })?),
         };
-        if region.is_some() && (lat.is_some() || lon.is_some() || city.is_some()) {
-            return Err(field_error(
+        let both = || {
+            field_error(
                 prefix,
                 "give either lat/lon (and city) or region, not both".into(),
                 "the region would be ambiguous",
-            ));
-        }
+            )
+        };
         let place = match (lat, lon, region) {
+            (Some(_), _, Some(_)) | (_, Some(_), Some(_)) => return Err(both()),
+            (None, None, Some(_)) if city.is_some() => return Err(both()),
+            (None, None, Some(r)) => Place::Region(r),
             (None, None, None) => match city {
                 Some(code) => Place::City(code),
                 None => return Err(field_error(
@@ -214,10 +217,6 @@ impl Frame {
                     "lat is missing".into(),
                     "lon was given without lat",
                 ))
-            }
-            (None, None, Some(r)) => Place::Region(r),
-            (Some(_), Some(_), Some(_)) | (Some(_), None, Some(_)) | (None, Some(_), Some(_)) => {
-                unreachable!("region with lat/lon is refused above")
             }
         };
         Ok(Self {
