@@ -69,6 +69,16 @@ fn demo_runs_the_whole_pipeline_on_the_embedded_data() {
         kept.lines().count() as u64,
         summary["kept"].as_u64().unwrap()
     );
+    // The filter is the committed ensemble's calibrated threshold (data/models/ensemble.toml), and
+    // the sample frames are like the calibration frames: no out-of-distribution warning.
+    let calibrated = &summary["ensemble_calibration"]["max_variance"];
+    assert!(
+        calibrated.is_number(),
+        "no [calibration] in data/models: {summary}"
+    );
+    assert_eq!(&summary["filter"]["max_variance"], calibrated, "{summary}");
+    assert_eq!(&summary["threshold"], calibrated, "{summary}");
+    assert!(summary.get("warnings").is_none(), "{summary}");
 
     // 3. The API answered both example queries; its region agrees with the CLI lookup above it.
     let lookup_line = stdout

@@ -549,3 +549,49 @@ async fn a_map_without_city_level_ids_falls_back_to_the_origins_region_and_says_
     );
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passes_filter_uses_the_ensembles_calibrated_threshold_unless_configured() {
+    // The fixture members behind an ensemble.toml with a [calibration] table.
+    let dir = tempfile::tempdir().unwrap();
+    let members: Vec<String> = ["seed0", "seed1", "seed2"]
+        .iter()
+        .map(|m| {
+            format!(
+                "{:?}",
+                fixture_models()
+                    .join(format!("{m}.onnx"))
+                    .display()
+                    .to_string()
+            )
+        })
+        .collect();
+    let toml = dir.path().join("ensemble.toml");
+    std::fs::write(
+        &toml,
+        format!(
+            "members = [{}]\n[calibration]\nmax_variance = 0.125\ntarget_ade = 0.3\n\
+             score_p50 = 0.01\nscore_p90 = 0.05\n",
+            members.join(", ")
+        ),
+    )
+    .unwrap();
+    let jpeg = picture(64, 48, 11, image::ImageFormat::Jpeg);
+    let body = json!({"image": b64(&jpeg), "speed": 6.5, "command": "left", "city": "MIA"});
+    for (configured, expected) in [(None, 0.125), (Some(0.25), 0.25)] {
+        let mut c = fixture_config(dir.path());
+        c.models = vec![toml.clone()];
+        c.filter_max_variance = configured;
+        let server = start(c).await;
+        let a = post_json(&format!("http://{}/v1/waypoints", server.addr), &body).await;
+        assert_eq!(a.status, 200, "{}", a.text);
+        assert_eq!(a.json["filter_max_variance"], expected);
+        let score = a.json["branches"]["left"]["score"].as_f64().unwrap();
+        assert_eq!(
+            a.json["branches"]["left"]["passes_filter"],
+            score <= expected,
+            "{}",
+            a.text
+        );
+    }
+}

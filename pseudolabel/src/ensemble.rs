@@ -11,6 +11,7 @@ use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::filter::Calibration;
 use crate::model::{self, MemberSpec, ModelError, ModelSpec, WAYPOINTS};
 use crate::runtime;
 
@@ -118,9 +119,6 @@ impl EnsembleOptions {
     }
 }
 
-/// Earlier name of [`EnsembleOptions`].
-pub type LoadOptions = EnsembleOptions;
-
 /// ONNX Runtime graph optimisation levels (`GraphOptimizationLevel`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -179,11 +177,14 @@ impl std::str::FromStr for GraphOptimization {
     }
 }
 
-/// The ensemble file format (`ensemble.toml`): member paths relative to the file.
+/// The ensemble file format (`ensemble.toml`): member paths relative to the file, and optionally
+/// the calibrated default filter.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct EnsembleFile {
     members: Vec<PathBuf>,
+    #[serde(default)]
+    calibration: Option<Calibration>,
 }
 
 struct Member {
@@ -710,8 +711,7 @@ pub fn member_paths_in_dir(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
     Ok(paths)
 }
 
-/// The member files listed by an ensemble file, resolved relative to it.
-pub fn member_paths_in_toml(file: &Path) -> Result<Vec<PathBuf>, ModelError> {
+fn read_ensemble_file(file: &Path) -> Result<EnsembleFile, ModelError> {
     let text = std::fs::read_to_string(file).map_err(|source| ModelError::Read {
         path: file.to_path_buf(),
         source,
@@ -720,8 +720,47 @@ pub fn member_paths_in_toml(file: &Path) -> Result<Vec<PathBuf>, ModelError> {
         source_desc: file.display().to_string(),
         problem: format!("is not a valid ensemble file (members = [\"a.onnx\", ...]): {e}"),
     })?;
+    if let Some(c) = &parsed.calibration {
+        c.validate().map_err(|problem| ModelError::Ensemble {
+            source_desc: file.display().to_string(),
+            problem: format!("[calibration]: {problem}"),
+        })?;
+    }
+    Ok(parsed)
+}
+
+/// The member files listed by an ensemble file, resolved relative to it.
+pub fn member_paths_in_toml(file: &Path) -> Result<Vec<PathBuf>, ModelError> {
+    let parsed = read_ensemble_file(file)?;
     let base = file.parent().unwrap_or(Path::new("."));
     Ok(parsed.members.iter().map(|m| base.join(m)).collect())
+}
+
+/// The calibrated default filter of what `--model` names: the `[calibration]` of its
+/// `ensemble.toml` (one directory holding one, or the file itself); `None` for model files listed
+/// one by one, a directory without `ensemble.toml`, or a file without the table.
+///
+/// ```
+/// let dir = tempfile::tempdir().unwrap();
+/// let toml = dir.path().join("ensemble.toml");
+/// std::fs::write(&toml, "members = [\"a.onnx\", \"b.onnx\"]\n").unwrap();
+/// assert_eq!(anyd_pseudolabel::ensemble::calibration_of(&[toml.clone()]).unwrap(), None);
+/// std::fs::write(&toml, "members = [\"a.onnx\", \"b.onnx\"]\n[calibration]\nmax_variance = 0.02\n\
+///     target_ade = 0.3\nscore_p50 = 0.01\nscore_p90 = 0.05\n").unwrap();
+/// let c = anyd_pseudolabel::ensemble::calibration_of(&[dir.path().to_path_buf()]).unwrap().unwrap();
+/// assert_eq!(c.max_variance, 0.02);
+/// std::fs::write(&toml, "members = [\"a.onnx\"]\n[calibration]\nmax_variance = -1\n\
+///     target_ade = 0.3\nscore_p50 = 0.01\nscore_p90 = 0.05\n").unwrap();
+/// let err = anyd_pseudolabel::ensemble::calibration_of(&[toml]).unwrap_err().to_string();
+/// assert!(err.contains("[calibration]: max_variance -1"), "{err}");
+/// ```
+pub fn calibration_of(paths: &[PathBuf]) -> Result<Option<Calibration>, ModelError> {
+    let file = match paths {
+        [one] if one.is_dir() && one.join("ensemble.toml").is_file() => one.join("ensemble.toml"),
+        [one] if one.extension().is_some_and(|e| e == "toml") => one.clone(),
+        _ => return Ok(None),
+    };
+    Ok(read_ensemble_file(&file)?.calibration)
 }
 
 /// What `--model` arguments name: one directory or `.toml` file, or the model files themselves.

@@ -1,5 +1,8 @@
 //! Which pseudo-labels to keep: an absolute variance threshold, the lowest-variance fraction
-//! (globally or per city), or a threshold calibrated on labelled frames to a target ADE.
+//! (globally or per city), or a threshold calibrated on labelled frames to a target ADE. The
+//! default is the threshold calibrated into the ensemble itself ([`Calibration`], the
+//! `[calibration]` table of `ensemble.toml`), an absolute threshold that does not move with
+//! whatever frames a run is given.
 //!
 //! Filtering runs at finalisation over the scores stored with every chunk record, so a fraction
 //! can see all scores, and re-running with another filter only redoes this step.
@@ -14,6 +17,10 @@ use crate::eval::{self, RiskRow, Scored};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Filter {
+    /// The ensemble's calibrated threshold ([`Calibration::max_variance`]); an ensemble without
+    /// one keeps the lowest-variance half ([`Filter::default`]). [`Filter::resolve`] turns it into
+    /// one of the others before anything is decided.
+    Calibrated,
     /// Keep labels with score ≤ this variance (m²).
     MaxVariance(f32),
     /// Keep the lowest-score `fraction` of labels, over all labels or within each city.
@@ -23,11 +30,146 @@ pub enum Filter {
 }
 
 impl Default for Filter {
+    /// The filter of an ensemble without a calibration, and of `merge`: the lowest-variance half.
     fn default() -> Self {
         Filter::Keep {
             fraction: 0.5,
             per_city: false,
         }
+    }
+}
+
+impl Filter {
+    /// [`Filter::Calibrated`] becomes `MaxVariance` of the calibration, or the default fraction
+    /// without one; every other filter is itself.
+    ///
+    /// ```
+    /// use anyd_pseudolabel::filter::{Calibration, Filter};
+    /// let c = Calibration { max_variance: 0.02, target_ade: 0.3, score_p50: 0.01, score_p90: 0.05, ..Default::default() };
+    /// assert_eq!(Filter::Calibrated.resolve(Some(&c)), Filter::MaxVariance(0.02));
+    /// assert_eq!(Filter::Calibrated.resolve(None), Filter::default());
+    /// assert_eq!(Filter::MaxVariance(1.0).resolve(Some(&c)), Filter::MaxVariance(1.0));
+    /// ```
+    pub fn resolve(&self, calibration: Option<&Calibration>) -> Filter {
+        match (self, calibration) {
+            (Filter::Calibrated, Some(c)) => Filter::MaxVariance(c.max_variance),
+            (Filter::Calibrated, None) => Filter::default(),
+            (f, _) => f.clone(),
+        }
+    }
+}
+
+/// A run whose median score is more than this many times the calibration frames' median is
+/// warned that its frames are unlike them. Measured (`training/README.md`, semi-supervised loop):
+/// the benchmark's unlabelled pool is at 1.2×, frames of the other benchmark variant (another
+/// look, the same rules) at 2.8×, where the kept labels' ADE was 2.4× the calibrated target.
+pub const OUT_OF_DISTRIBUTION_FACTOR: f64 = 2.0;
+
+/// The default filter of an ensemble, chosen on labelled frames when the models were exported
+/// (`python -m anyd_train.export --calibration`): the `[calibration]` table of `ensemble.toml`.
+///
+/// `max_variance` is the largest score threshold whose kept labels among those frames have ADE
+/// at most `target_ade`. The score quantiles of those frames tell how far a run's frames are from
+/// them: a run whose median score is more than [`OUT_OF_DISTRIBUTION_FACTOR`] × `score_p50` gets a
+/// warning ([`Calibration::warning`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// Keep labels with score ≤ this (m²).
+    pub max_variance: f32,
+    /// The ADE (m) the kept calibration labels stay within.
+    pub target_ade: f64,
+    /// Median and 90th percentile of the calibration labels' scores (m²).
+    pub score_p50: f64,
+    pub score_p90: f64,
+    /// What the threshold was chosen on (e.g. "validation split of …, without GPS").
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub source: String,
+    /// Calibration labels, and the fraction of them the threshold keeps, with their ADE (m).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub labels: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kept_fraction: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kept_ade: Option<f64>,
+}
+
+impl Calibration {
+    /// Every number in its range, or what is wrong (the caller names the file).
+    ///
+    /// ```
+    /// use anyd_pseudolabel::filter::Calibration;
+    /// let ok = Calibration { max_variance: 0.02, target_ade: 0.3, score_p50: 0.01, score_p90: 0.05, ..Default::default() };
+    /// assert!(ok.validate().is_ok());
+    /// assert!(Calibration { target_ade: -1.0, ..ok.clone() }.validate().unwrap_err().contains("target_ade"));
+    /// assert!(Calibration { score_p90: 0.001, ..ok }.validate().unwrap_err().contains("score_p90"));
+    /// ```
+    pub fn validate(&self) -> Result<(), String> {
+        let finite_non_negative = |v: f64| v.is_finite() && v >= 0.0;
+        if !finite_non_negative(self.max_variance as f64) {
+            return Err(format!(
+                "max_variance {} must be a variance in m², >= 0",
+                self.max_variance
+            ));
+        }
+        if !(self.target_ade.is_finite() && self.target_ade > 0.0) {
+            return Err(format!(
+                "target_ade {} must be a distance in metres, > 0",
+                self.target_ade
+            ));
+        }
+        if !finite_non_negative(self.score_p50) || !finite_non_negative(self.score_p90) {
+            return Err(format!(
+                "score_p50 {} and score_p90 {} must be variances in m², >= 0",
+                self.score_p50, self.score_p90
+            ));
+        }
+        if self.score_p90 < self.score_p50 {
+            return Err(format!(
+                "score_p90 {} is below score_p50 {}",
+                self.score_p90, self.score_p50
+            ));
+        }
+        if let Some(f) = self.kept_fraction {
+            if !(0.0..=1.0).contains(&f) {
+                return Err(format!("kept_fraction {f} must be a fraction in [0, 1]"));
+            }
+        }
+        Ok(())
+    }
+
+    /// A warning when a run's median score is more than [`OUT_OF_DISTRIBUTION_FACTOR`] times the
+    /// calibration frames' median: its frames are then probably unlike the ones the models were
+    /// trained and calibrated on, and the threshold's ADE promise does not carry over.
+    ///
+    /// ```
+    /// use anyd_pseudolabel::filter::Calibration;
+    /// let c = Calibration { max_variance: 0.02, target_ade: 0.3, score_p50: 0.01, score_p90: 0.05, ..Default::default() };
+    /// assert!(c.warning(0.015).is_none());
+    /// assert!(c.warning(0.1).unwrap().contains("10.0× the median"));
+    /// ```
+    pub fn warning(&self, run_median: f64) -> Option<String> {
+        if run_median.is_nan() || run_median <= OUT_OF_DISTRIBUTION_FACTOR * self.score_p50 {
+            return None;
+        }
+        let ratio = if self.score_p50 > 0.0 {
+            format!("{:.1}×", run_median / self.score_p50)
+        } else {
+            "above".to_string()
+        };
+        Some(format!(
+            "the median score {run_median:.6} m² is {ratio} the median {:.6} m² of the frames the \
+             ensemble was calibrated on{} (more than {OUT_OF_DISTRIBUTION_FACTOR}× is flagged): these \
+             frames are probably unlike the training data, and the kept labels may be far worse than \
+             the calibrated {:.3} m ADE",
+            self.score_p50,
+            if self.source.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", self.source)
+            },
+            self.target_ade
+        ))
     }
 }
 
@@ -68,6 +210,10 @@ pub fn decide(
 ) -> Result<Decision, FilterError> {
     let by_threshold = |t: f32| labels.iter().map(|(s, _)| *s <= t).collect::<Vec<bool>>();
     match filter {
+        Filter::Calibrated => Err(FilterError(
+            "the calibrated filter must be resolved against the ensemble first (Filter::resolve)"
+                .into(),
+        )),
         Filter::MaxVariance(t) => {
             if !(t.is_finite() && *t >= 0.0) {
                 return Err(FilterError(format!(

@@ -24,9 +24,9 @@ pub mod shard;
 pub mod write;
 
 pub use ensemble::{
-    BranchStats, Ensemble, EnsembleOptions, FrameInput, FrameStats, GraphOptimization, LoadOptions,
+    BranchStats, Ensemble, EnsembleOptions, FrameInput, FrameStats, GraphOptimization,
 };
-pub use filter::Filter;
+pub use filter::{Calibration, Filter};
 pub use model::{MemberInfo, ModelError, ModelSpec, Normalization};
 pub use pipeline::{merge, run, PipelineError, Progress, RunConfig, RunReport, Summary};
 pub use pixels::JpegDecoding;

@@ -19,9 +19,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::ensemble::{Ensemble, EnsembleOptions};
+use crate::ensemble::{self, Ensemble, EnsembleOptions};
 use crate::eval::{self, Scored};
-use crate::filter::{self, Filter};
+use crate::filter::{self, Calibration, Filter};
 use crate::frames::{self, FrameKind, Source, VideoOptions, WorkItem};
 use crate::model::{ModelError, COMMANDS};
 use crate::pixels::JpegDecoding;
@@ -103,7 +103,7 @@ impl RunConfig {
             ],
             region_map: data.join("regions.json"),
             out,
-            filter: Filter::default(),
+            filter: Filter::Calibrated,
             batch_size: 32,
             chunk_size: 256,
             decode_threads: std::thread::available_parallelism()
@@ -185,6 +185,12 @@ pub struct Summary {
     pub score_quantiles: BTreeMap<String, f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub calibration: Option<serde_json::Value>,
+    /// The ensemble's `[calibration]` (its default filter), when the run's models have one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ensemble_calibration: Option<Calibration>,
+    /// What a user should know about the result, e.g. scores far outside the calibration's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
     pub models: Vec<String>,
     pub region_map_hash: String,
     /// How JPEG frames were decoded (`exact`: the training code's pixels).
@@ -252,6 +258,22 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     }
     let started = Instant::now();
     let (map, ensemble) = load_models(config)?;
+    let calibration = ensemble::calibration_of(&config.models)?;
+    let filter = config.filter.resolve(calibration.as_ref());
+    match (&config.filter, &calibration) {
+        (Filter::Calibrated, Some(c)) => tracing::info!(
+            "filter: the ensemble's calibrated threshold, score <= {} m² (target ADE {} m{})",
+            c.max_variance,
+            c.target_ade,
+            if c.source.is_empty() { String::new() } else { format!(", {}", c.source) }
+        ),
+        (Filter::Calibrated, None) => tracing::warn!(
+            "filter: the ensemble has no [calibration] in its ensemble.toml, so the lowest-variance \
+             half of this run's labels is kept, whatever their scores; calibrate it \
+             (python -m anyd_train.export --calibration) or pass --max-variance / --calibrate"
+        ),
+        _ => {}
+    }
     tracing::info!(
         "ONNX Runtime: {}; batch size {}, decode threads {}, JPEG decoding {}",
         ensemble.options().describe(),
@@ -335,15 +357,8 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     }
 
     let index = RegionIndex::new(&map);
-    let missing = map.cities_without_city_level_id();
-    if !missing.is_empty() {
-        tracing::warn!(
-            "region map {} has no city-level ids for {} (built before anyd 0.2): frames without GPS, \
-             or with GPS outside the map, get the region nearest their city's origin \
-             (region_source city_origin); rebuild the map with `anyd regions build` and retrain",
-            map.content_hash,
-            missing.join(", ")
-        );
+    if let Some(warning) = map.city_level_warning() {
+        tracing::warn!("{warning}");
     }
     let stats = process(
         config,
@@ -368,7 +383,8 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     let summary = finalise(
         std::slice::from_ref(out),
         out,
-        &config.filter,
+        &filter,
+        calibration.as_ref(),
         throughput,
         &[n_chunks],
         &manifest,
@@ -447,15 +463,9 @@ fn region_of(item: &WorkItem, index: &RegionIndex) -> Result<(usize, &'static st
     // Without GPS (or outside the map) the city-level id; a map without city-level ids (before
     // anyd 0.2) gives the region nearest the city's origin, and the source says so.
     let city = |outside: bool| {
-        index.city_region(&item.city).map(|hit| {
-            let source = match (index.is_city_level(&hit), outside) {
-                (true, false) => "city",
-                (true, true) => "city_gps_outside",
-                (false, false) => "city_origin",
-                (false, true) => "city_origin_gps_outside",
-            };
-            (hit.region, source)
-        })
+        index
+            .city_region(&item.city)
+            .map(|hit| (hit.region, index.city_source(&hit, outside)))
     };
     if let (Some(lat), Some(lon)) = (item.lat, item.lon) {
         if let Some(hit) = index.lookup(lat, lon) {
@@ -800,6 +810,7 @@ fn finalise(
     dirs: &[PathBuf],
     out: &Path,
     filter: &Filter,
+    ensemble_calibration: Option<&Calibration>,
     throughput: Throughput,
     n_chunks: &[usize],
     manifest: &RunManifest,
@@ -942,6 +953,12 @@ fn finalise(
     }
     per_city_scores.sort_by(|a, b| a.0.cmp(&b.0));
     let kept = decision.keep.iter().filter(|k| **k).count();
+    let score_quantiles = quantiles(scan.labels.iter().map(|l| l.0).collect());
+    let warnings: Vec<String> = ensemble_calibration
+        .zip(score_quantiles.get("p50"))
+        .and_then(|(c, median)| c.warning(*median))
+        .into_iter()
+        .collect();
     let calibration = decision.calibration.as_ref().map(|(table, chosen)| {
         serde_json::json!({
             "labels": scan.calibration.len(),
@@ -959,8 +976,10 @@ fn finalise(
         rejected: scan.labels.len() - kept,
         failed: scan.failed.iter().sum(),
         cities,
-        score_quantiles: quantiles(scan.labels.iter().map(|l| l.0).collect()),
+        score_quantiles,
         calibration,
+        ensemble_calibration: ensemble_calibration.cloned(),
+        warnings,
         models: manifest.models.clone(),
         region_map_hash: manifest.region_map_hash.clone(),
         jpeg_decoding: manifest.jpeg_decoding,
@@ -1215,5 +1234,13 @@ pub fn merge(shards: &[PathBuf], out: &Path, filter: &Filter) -> Result<Summary,
         frames_per_s: 0.0,
         resumed_chunks: 0,
     };
-    finalise(shards, out, filter, throughput, &n_chunks, first)
+    finalise(
+        shards,
+        out,
+        &filter.resolve(None),
+        None,
+        throughput,
+        &n_chunks,
+        first,
+    )
 }

@@ -495,3 +495,94 @@ fn draft_decoding_changes_only_the_jpegs_it_shrinks_and_is_part_of_the_job() {
     let err = anyd_pseudolabel::run(&resumed).unwrap_err().to_string();
     assert!(err.contains("jpeg_decoding"), "{err}");
 }
+
+/// An ensemble file next to the fixture models' absolute paths, with this `[calibration]`.
+fn calibrated_ensemble(dir: &Path, calibration: &str) -> PathBuf {
+    let members: Vec<String> = ["seed0", "seed1", "seed2"]
+        .iter()
+        .map(|m| {
+            format!(
+                "{:?}",
+                models().join(format!("{m}.onnx")).display().to_string()
+            )
+        })
+        .collect();
+    let path = dir.join("ensemble.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "members = [{}]\n[calibration]\n{calibration}",
+            members.join(", ")
+        ),
+    )
+    .unwrap();
+    path
+}
+
+#[test]
+fn the_default_filter_is_the_ensembles_calibrated_threshold() {
+    let (dir, manifest) = setup();
+    let mut c = small_run(dir.path(), &manifest, "plain");
+    // No [calibration]: the lowest-variance half, as before, and no warning.
+    let s = anyd_pseudolabel::run(&c).unwrap().summary;
+    assert_eq!(s.filter, Filter::default());
+    assert_eq!(s.kept, (0.5 * s.labels as f64).round() as usize);
+    assert!(s.ensemble_calibration.is_none() && s.warnings.is_empty());
+    let p25 = s.score_quantiles["p25"] as f32;
+    let (p50, p90) = (s.score_quantiles["p50"], s.score_quantiles["p90"]);
+
+    // With one: an absolute threshold, whatever fraction of this run it keeps.
+    let ens = calibrated_ensemble(
+        dir.path(),
+        &format!("max_variance = {p25}\ntarget_ade = 0.5\nscore_p50 = {p50}\nscore_p90 = {p90}\nsource = \"fixture\"\n"),
+    );
+    c.models = vec![ens.clone()];
+    c.out = dir.path().join("calibrated");
+    let s = anyd_pseudolabel::run(&c).unwrap().summary;
+    assert_eq!(s.filter, Filter::MaxVariance(p25));
+    assert_eq!(s.threshold, Some(p25));
+    let kept: Vec<LabelRecord> = read(&c.out.join("labels.jsonl"));
+    assert!(!kept.is_empty() && kept.iter().all(|r| r.score <= p25));
+    assert_eq!(s.ensemble_calibration.as_ref().unwrap().source, "fixture");
+    assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+
+    // Scores far above the calibration frames' (here: a p90 far below this run's median): a warning
+    // in summary.json, and the explicit filter still decides.
+    calibrated_ensemble(
+        dir.path(),
+        &format!(
+            "max_variance = {p25}\ntarget_ade = 0.5\nscore_p50 = {}\nscore_p90 = {}\n",
+            p50 / 100.0,
+            p50 / 10.0
+        ),
+    );
+    c.filter = Filter::Keep {
+        fraction: 1.0,
+        per_city: false,
+    };
+    c.out = dir.path().join("shifted");
+    let s = anyd_pseudolabel::run(&c).unwrap().summary;
+    assert_eq!(s.kept, s.labels);
+    assert_eq!(s.warnings.len(), 1, "{:?}", s.warnings);
+    assert!(
+        s.warnings[0].contains("probably unlike the training data"),
+        "{}",
+        s.warnings[0]
+    );
+    let on_disk: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(c.out.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(on_disk["warnings"][0], s.warnings[0].as_str());
+
+    // A calibration out of range is refused at load time, naming the file and the field.
+    calibrated_ensemble(
+        dir.path(),
+        "max_variance = 0.1\ntarget_ade = 0.5\nscore_p50 = 0.2\nscore_p90 = 0.1\n",
+    );
+    c.out = dir.path().join("bad");
+    let err = anyd_pseudolabel::run(&c).unwrap_err().to_string();
+    assert!(
+        err.contains("ensemble.toml") && err.contains("[calibration]: score_p90"),
+        "{err}"
+    );
+}

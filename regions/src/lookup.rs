@@ -471,6 +471,18 @@ impl RegionIndex {
         self.map.vocabulary[hit.region] == self.map.cities[hit.city].code
     }
 
+    /// The `region_source` of a [`city_region`](Self::city_region) hit, as `anyd pseudolabel` and
+    /// `anyd serve` record it: `city` / `city_gps_outside` for a city-level id, `city_origin` /
+    /// `city_origin_gps_outside` for the old fallback (a map without city-level ids).
+    pub fn city_source(&self, hit: &RegionHit, gps_outside: bool) -> &'static str {
+        match (self.is_city_level(hit), gps_outside) {
+            (true, false) => "city",
+            (true, true) => "city_gps_outside",
+            (false, false) => "city_origin",
+            (false, true) => "city_origin_gps_outside",
+        }
+    }
+
     /// Whether every city of the map has its city-level id in the vocabulary.
     pub fn has_city_level_ids(&self) -> bool {
         self.map

@@ -357,6 +357,21 @@ impl RegionMap {
             .collect()
     }
 
+    /// The warning `anyd pseudolabel` and `anyd serve` log for a map without city-level ids
+    /// (`None` when every city has one).
+    pub fn city_level_warning(&self) -> Option<String> {
+        let missing = self.cities_without_city_level_id();
+        (!missing.is_empty()).then(|| {
+            format!(
+                "region map {} has no city-level ids for {} (built before anyd 0.2): a frame \
+                 without GPS, or with GPS outside the map, gets the region nearest its city's \
+                 origin (source city_origin); rebuild the map with `anyd regions build` and retrain",
+                self.content_hash,
+                missing.join(", ")
+            )
+        })
+    }
+
     /// The city with this code.
     pub fn city(&self, code: &str) -> Option<&City> {
         self.cities.iter().find(|c| c.code == code)

@@ -163,14 +163,14 @@ class _Jsonl:
 class _Video:
     """An MP4 written by piping raw RGB frames to ffmpeg (libx264, yuv420p, bit-exact flags)."""
 
-    def __init__(self, path: Path, cam: Camera):
+    def __init__(self, path: Path, cam: Camera, fps: float = FPS):
         ffmpeg = shutil.which("ffmpeg")
         if ffmpeg is None:
             raise GenerateError("ffmpeg not found on PATH: install it (scripts/setup.sh) or pass --videos-per-city 0")
         self.path = path
         self.proc = subprocess.Popen(
             [ffmpeg, "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{cam.w}x{cam.h}",
-             "-r", str(FPS), "-i", "-", "-c:v", "libx264", "-preset", "medium", "-crf", "18", "-pix_fmt", "yuv420p",
+             "-r", f"{fps:g}", "-i", "-", "-c:v", "libx264", "-preset", "medium", "-crf", "18", "-pix_fmt", "yuv420p",
              "-threads", "1", "-map_metadata", "-1", "-fflags", "+bitexact", "-flags:v", "+bitexact",
              "-movflags", "+faststart", str(path)],
             stdin=subprocess.PIPE, stderr=subprocess.PIPE)

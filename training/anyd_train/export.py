@@ -7,6 +7,9 @@
         --ckpt .anyd/runs/anyd-s2 --regions data/regions.json --out-dir data/models
     # the region map changed but kept its vocabulary: rewrite only the metadata
     python -m anyd_train.export --metadata-only data/models/anyd-seed0.onnx --regions data/regions.json
+    # the calibrated default filter (anyd_train.ssl's calibrate step does this):
+    python -m anyd_train.export --ensemble-toml data/models/ensemble.toml --calibration CALIBRATED/summary.json \\
+        --calibration-source "validation split, without GPS"
 
 Inputs ``image`` [N,3,H,W] RGB 0..1, ``command`` [N,3] one-hot, ``speed`` [N] m/s, ``region`` [N]
 int64; output ``waypoints`` [N,3,5,2]. Opset 17, dynamic batch axis, weights inside the file,
@@ -18,7 +21,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tomllib
 import warnings
 from pathlib import Path
 
@@ -162,26 +167,81 @@ def rewrite_metadata(path: str | Path, region_map: RegionMap) -> None:
     onnx.save(proto, str(path))
 
 
-def write_ensemble(out_dir: Path, members: list[str]) -> Path:
+def write_ensemble(out_dir: Path, members: list[str], calibration: dict | None = None) -> Path:
+    """``ensemble.toml``: the members, and the calibrated default filter when given."""
     path = out_dir / "ensemble.toml"
     lines = ["# Three-seed AnyD ensemble for pseudo-labelling (written by python -m anyd_train.export).",
              "# Paths are relative to this file; confidence = variance across members.",
              "members = [" + ", ".join(json.dumps(m) for m in members) + "]", ""]
-    path.write_text("\n".join(lines))
+    if calibration:
+        lines += ["# The default filter of `anyd pseudolabel run`: keep labels with score <= max_variance (m²),",
+                  "# the largest threshold whose kept labels on the calibration frames have ADE <= target_ade (m).",
+                  "# A run whose median score is above 2 × score_p50 is warned that its frames are unlike these.",
+                  "[calibration]"]
+        lines += [f"{k} = {json.dumps(v)}" for k, v in calibration.items()]
+        lines.append("")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, path)
     return path
+
+
+def read_members(ensemble_toml: Path) -> list[str]:
+    with ensemble_toml.open("rb") as f:
+        return list(tomllib.load(f)["members"])
+
+
+def calibration_from_summary(summary_path: str | Path, source: str) -> dict:
+    """The ``[calibration]`` table from the ``summary.json`` of ``anyd pseudolabel run --calibrate``
+    over the calibration frames only (its score quantiles are theirs).
+
+    >>> s = {"filter": {"calibrate": {"labelled": "val.jsonl", "target_ade": 0.3}}, "threshold": 0.02,
+    ...      "labels": 300, "kept": 120, "score_quantiles": {"p50": 0.025, "p90": 0.2},
+    ...      "calibration": {"chosen": {"ade": 0.29}}}
+    >>> import tempfile, os; p = os.path.join(tempfile.mkdtemp(), "summary.json"); _ = open(p, "w").write(json.dumps(s))
+    >>> calibration_from_summary(p, "val")
+    {'max_variance': 0.02, 'target_ade': 0.3, 'score_p50': 0.025, 'score_p90': 0.2, 'source': 'val', 'labels': 300, 'kept_fraction': 0.4, 'kept_ade': 0.29}
+    """
+    s = json.loads(Path(summary_path).read_text())
+    cal = s.get("filter", {}).get("calibrate") if isinstance(s.get("filter"), dict) else None
+    if cal is None:
+        raise ExportError(f"{summary_path}: not the summary of a `--calibrate` run (filter {s.get('filter')!r})")
+    if s.get("threshold") is None:
+        raise ExportError(f"{summary_path}: no threshold reached the target ADE {cal['target_ade']} m; "
+                          "choose a larger --target-ade")
+    q = s["score_quantiles"]
+    return {"max_variance": s["threshold"], "target_ade": cal["target_ade"], "score_p50": q["p50"], "score_p90": q["p90"],
+            "source": source, "labels": s["labels"], "kept_fraction": round(s["kept"] / s["labels"], 6),
+            "kept_ade": round(s["calibration"]["chosen"]["ade"], 6)}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m anyd_train.export", description=__doc__.split("\n\n")[0])
     p.add_argument("--ckpt", action="append", default=[], help="run directory or model.pt (repeatable)")
-    p.add_argument("--regions", required=True, help="the region map the models will be used with")
+    p.add_argument("--regions", help="the region map the models will be used with (required but with --ensemble-toml)")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--out", help="output .onnx (one --ckpt)")
     g.add_argument("--out-dir", help="write anyd-seed<S>.onnx per --ckpt and ensemble.toml here")
     g.add_argument("--metadata-only", nargs="+", metavar="ONNX", help="only update anyd.region_map_hash of these models")
+    g.add_argument("--ensemble-toml", help="with --calibration: the ensemble.toml to write the calibrated filter into")
+    p.add_argument("--calibration", metavar="SUMMARY.json",
+                   help="summary.json of `anyd pseudolabel run --calibrate LABELS --target-ade A` over the calibration "
+                        "frames only: its threshold becomes the ensemble's default filter")
+    p.add_argument("--calibration-source", default="", help="what the calibration frames were, for the record")
     args = p.parse_args(argv)
     torch.set_num_threads(2)
     try:
+        if args.ensemble_toml:
+            if not args.calibration:
+                p.error("--ensemble-toml needs --calibration")
+            path = Path(args.ensemble_toml)
+            cal = calibration_from_summary(args.calibration, args.calibration_source)
+            write_ensemble(path.parent, read_members(path), cal)
+            print(f"{path}: [calibration] max_variance = {cal['max_variance']} (target ADE {cal['target_ade']} m, "
+                  f"keeps {cal['kept_fraction']:.1%} of {cal['labels']} calibration labels)", file=sys.stderr)
+            return 0
+        if not args.regions:
+            p.error("--regions is required")
         region_map = RegionMap.load(args.regions)
         if args.metadata_only:
             for m in args.metadata_only:

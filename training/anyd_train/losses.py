@@ -4,6 +4,10 @@
 >>> pred = torch.zeros(4, 3, 5, 2); truth = torch.ones(4, 3, 5, 2)
 >>> float(behaviour_cloning(pred, truth, torch.tensor([0, 1, 2, 1])))
 10.0
+>>> truth[:, 1:] = 2.0  # the masked-out branches are far off: a mask on branch 0 ignores them
+>>> mask = torch.tensor([[1.0, 0.0, 0.0]] * 4)
+>>> round(float(behaviour_cloning(pred, truth, None, "all")), 3), float(behaviour_cloning(pred, truth, None, "all", mask))
+(16.667, 10.0)
 """
 
 from __future__ import annotations
@@ -30,11 +34,17 @@ def _commanded(x: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
     return x[torch.arange(x.shape[0]), command]
 
 
-def behaviour_cloning(pred: torch.Tensor, truth: torch.Tensor, command: torch.Tensor, supervise: str = "command") -> torch.Tensor:
+def behaviour_cloning(pred: torch.Tensor, truth: torch.Tensor, command: torch.Tensor, supervise: str = "command",
+                      mask: torch.Tensor | None = None) -> torch.Tensor:
     """L1 on the waypoints, summed over a trajectory's 10 coordinates and averaged over samples (and
-    branches): on the commanded branch (``command``) or on all three branches (``all``)."""
+    branches): on the commanded branch (``command``) or on all three branches (``all``). With
+    ``all``, ``mask`` [N,3] (1 = labelled) averages over the labelled branches only: a pseudo-labelled
+    frame whose filter kept some of its three labels."""
     if supervise == "all":
-        return (pred - truth).abs().sum((-1, -2)).mean()
+        per = (pred - truth).abs().sum((-1, -2))
+        if mask is None:
+            return per.mean()
+        return (per * mask).sum() / mask.sum().clamp(min=1.0)
     if supervise == "command":
         return (_commanded(pred, command) - _commanded(truth, command)).abs().sum((-1, -2)).mean()
     raise ValueError(f"supervise must be 'all' or 'command', got {supervise!r}")
@@ -66,9 +76,12 @@ def geo_contrastive(weights: torch.Tensor, region: torch.Tensor, tau: float) -> 
     return -mean_log_prob.mean()
 
 
-def total_loss(out, truth: torch.Tensor, command: torch.Tensor, region: torch.Tensor, cfg: LossConfig) -> tuple[torch.Tensor, dict]:
-    """The weighted sum and its parts (floats, for the log)."""
-    bc = behaviour_cloning(out.waypoints, truth, command, cfg.supervise)
+def total_loss(out, truth: torch.Tensor, command: torch.Tensor, region: torch.Tensor, cfg: LossConfig,
+               mask: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    """The weighted sum and its parts (floats, for the log); ``mask`` as in ``behaviour_cloning``."""
+    if mask is not None and cfg.supervise != "all":
+        raise ValueError("a label mask needs supervise='all'")
+    bc = behaviour_cloning(out.waypoints, truth, command, cfg.supervise, mask)
     cmd = command_contrastive(out.waypoints, truth, command, cfg.tau_cmd)
     loss = bc + cfg.lambda_cmd * cmd
     parts = {"bc": bc.item(), "cmd_ct": cmd.item()}

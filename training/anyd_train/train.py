@@ -75,6 +75,19 @@ def drop_regions(split: Split, idx: np.ndarray, rate: float, rng: np.random.Gene
     return region
 
 
+def param_groups(model: DrivingModel, geo_lr_scale: float, embedding_lr_scale: float | None):
+    """The parameters per top-level module (the region embedding on its own) and each group's
+    learning-rate factor; ``finetune`` retrains with the same groups."""
+    groups: dict[str, list] = {}
+    for name, param in model.named_parameters():
+        group = "geo.embedding" if name.startswith("geo.embedding.") else name.split(".")[0]
+        groups.setdefault(group, []).append(param)
+    scale = {"geo": geo_lr_scale, "geo.embedding": geo_lr_scale}
+    if embedding_lr_scale is not None:
+        scale["geo.embedding"] = scale["embedding"] = embedding_lr_scale
+    return groups, scale
+
+
 def atomic_save(obj, path: Path) -> None:
     """torch.save through a temporary file in the same directory: a kill leaves the old file whole."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -183,13 +196,7 @@ def train(args: argparse.Namespace) -> dict:
     # 120 steps on the benchmark).
     # The region embedding gets its own group (``--embedding-lr-scale``): inside the geo transformer
     # its gradient passes through the near-identity readout, so it is tiny at the start.
-    groups: dict[str, list] = {}
-    for name, param in model.named_parameters():
-        group = "geo.embedding" if name.startswith("geo.embedding.") else name.split(".")[0]
-        groups.setdefault(group, []).append(param)
-    scale = {"geo": args.geo_lr_scale, "geo.embedding": args.geo_lr_scale}
-    if args.embedding_lr_scale is not None:
-        scale["geo.embedding"] = scale["embedding"] = args.embedding_lr_scale
+    groups, scale = param_groups(model, args.geo_lr_scale, args.embedding_lr_scale)
     opt = torch.optim.SGD([{"params": ps, "name": g, "scale": scale.get(g, 1.0)} for g, ps in groups.items()],
                           lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay)
     steps_per_epoch = max(1, len(train_idx) // args.batch)

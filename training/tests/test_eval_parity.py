@@ -16,6 +16,7 @@ from pathlib import Path
 
 import onnxruntime
 import pytest
+from conftest import anyd_binary as _anyd
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -32,15 +33,6 @@ def _compare_module():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-def _anyd() -> Path:
-    if os.environ.get("ANYD_BIN"):
-        return Path(os.environ["ANYD_BIN"])
-    built = [p for p in (REPO / "target" / "debug" / "anyd", REPO / "target" / "release" / "anyd") if p.is_file()]
-    if not built:
-        pytest.fail("no anyd binary: run `cargo build -p anyd` (or set ANYD_BIN)")
-    return max(built, key=lambda p: p.stat().st_mtime)
 
 
 def _env() -> dict:

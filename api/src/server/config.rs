@@ -73,7 +73,9 @@ pub struct ServeConfig {
     pub max_frames_per_request: usize,
     /// A branch's prediction passes the pseudo-label filter when its score (the ensemble variance
     /// averaged over the waypoints, m²) is at most this: the pseudo-labeller's `--max-variance`.
-    pub filter_max_variance: f32,
+    /// `None`: the ensemble's calibrated default filter (`[calibration]` in its `ensemble.toml`,
+    /// the pseudo-labeller's default too), or 0.5 m² for an ensemble without one.
+    pub filter_max_variance: Option<f32>,
     /// Bearer token for `/v1/admin/*`; without one the admin routes are off (404).
     pub admin_token: Option<String>,
     /// Tile URL template for the map page (e.g. `https://tile.example/{z}/{x}/{y}.png`); none: plain background.
@@ -108,7 +110,7 @@ impl Default for ServeConfig {
             max_image_bytes: 8 << 20,
             max_lookup_batch: 100_000,
             max_frames_per_request: 64,
-            filter_max_variance: 0.5,
+            filter_max_variance: None,
             admin_token: None,
             tile_url: None,
             log_format: LogFormat::Text,
@@ -203,8 +205,10 @@ impl ServeConfig {
         if self.max_image_bytes == 0 || self.max_body_bytes == 0 {
             return invalid("max_body_bytes", "limits must be at least 1 byte");
         }
-        if !(self.filter_max_variance.is_finite() && self.filter_max_variance >= 0.0) {
-            return invalid("filter_max_variance", "must be a finite number >= 0");
+        if let Some(v) = self.filter_max_variance {
+            if !(v.is_finite() && v >= 0.0) {
+                return invalid("filter_max_variance", "must be a finite number >= 0");
+            }
         }
         if self
             .admin_token
@@ -281,7 +285,7 @@ pub struct ConfigArgs {
     /// Most frames in one POST /v1/waypoints/batch (then 413) [default: 64].
     #[arg(long, env = "ANYD_MAX_FRAMES_PER_REQUEST", value_name = "N")]
     pub max_frames_per_request: Option<usize>,
-    /// Pseudo-label filter (the pseudo-labeller's --max-variance): a branch passes when its score, the mean waypoint variance in m², is at most this [default: 0.5].
+    /// Pseudo-label filter (the pseudo-labeller's --max-variance): a branch passes when its score, the mean waypoint variance in m², is at most this [default: the ensemble's calibrated threshold, 0.5 without one].
     #[arg(long, env = "ANYD_FILTER_MAX_VARIANCE", value_name = "M2")]
     pub filter_max_variance: Option<f32>,
     /// Bearer token for /v1/admin/* (reload); unset: admin routes are off.
@@ -345,9 +349,11 @@ impl ConfigArgs {
             max_image_bytes,
             max_lookup_batch,
             max_frames_per_request,
-            filter_max_variance,
             log_format
         );
+        if let Some(v) = self.filter_max_variance {
+            c.filter_max_variance = Some(v);
+        }
         if let Some(v) = &self.ort_library {
             c.ort_library = Some(v.clone());
         }

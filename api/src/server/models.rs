@@ -47,9 +47,15 @@ pub struct Models {
     pub info: ModelsInfo,
     /// How uploaded JPEGs are decoded before the resize (the config's `jpeg_decoding`).
     pub jpeg_decoding: JpegDecoding,
+    /// The threshold `passes_filter` uses: the config's `filter_max_variance`, else the
+    /// ensemble's calibrated default filter, else [`UNCALIBRATED_FILTER_MAX_VARIANCE`].
+    pub filter_max_variance: f32,
     preprocess: Arc<Preprocess>,
     pub batcher: Batcher<FrameInput, FrameStats>,
 }
+
+/// `passes_filter`'s threshold (m²) for an ensemble without a `[calibration]` table.
+pub const UNCALIBRATED_FILTER_MAX_VARIANCE: f32 = 0.5;
 
 impl std::fmt::Debug for Models {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -83,6 +89,8 @@ impl Models {
         let options = config.ensemble_options();
         let ensemble = Ensemble::open(&config.models, &options).map_err(|e| e.to_string())?;
         tracing::info!(ort = %options.describe(), "ensemble loaded");
+        let calibration = anyd_pseudolabel::ensemble::calibration_of(&config.models)
+            .map_err(|e| e.to_string())?;
         ensemble.check_vocabulary(map).map_err(|e| e.to_string())?;
         let spec = ensemble.spec();
         let info = ModelsInfo {
@@ -105,13 +113,19 @@ impl Models {
         };
         let ensemble = Arc::new(ensemble);
         let for_preprocess = ensemble.clone();
-        Self::from_parts(
+        let mut models = Self::from_parts(
             info,
             Arc::new(move |image: &DynamicImage| for_preprocess.preprocess(image)),
             move |frames: Vec<FrameInput>| ensemble.predict(&frames).map_err(|e| e.to_string()),
             config,
             metrics,
-        )
+        )?;
+        if config.filter_max_variance.is_none() {
+            if let Some(c) = calibration {
+                models.filter_max_variance = c.max_variance;
+            }
+        }
+        Ok(models)
     }
 
     /// Wraps an already loaded predictor (used by [`Models::load`]).
@@ -137,6 +151,9 @@ impl Models {
         Ok(Self {
             info,
             jpeg_decoding: config.jpeg_decoding,
+            filter_max_variance: config
+                .filter_max_variance
+                .unwrap_or(UNCALIBRATED_FILTER_MAX_VARIANCE),
             preprocess,
             batcher,
         })

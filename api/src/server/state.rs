@@ -130,15 +130,8 @@ pub struct AppState {
 /// Loads the map of `config`, naming the file in the error.
 pub fn load_map(config: &ServeConfig) -> Result<Arc<MapState>, String> {
     let map = RegionMap::load(&config.map).map_err(|e| e.to_string())?;
-    let missing = map.cities_without_city_level_id();
-    if !missing.is_empty() {
-        tracing::warn!(
-            "region map {} has no city-level ids for {} (built before anyd 0.2): a frame with \
-             only a city, or GPS outside the map, gets the region nearest its city's origin \
-             (source city_origin); rebuild the map with `anyd regions build` and retrain",
-            config.map.display(),
-            missing.join(", ")
-        );
+    if let Some(warning) = map.city_level_warning() {
+        tracing::warn!("{}: {warning}", config.map.display());
     }
     Ok(Arc::new(MapState::new(RegionIndex::new(&map))))
 }

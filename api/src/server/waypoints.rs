@@ -338,12 +338,7 @@ fn city_region(
             ),
         )
     })?;
-    let source = match (map.index.is_city_level(&hit), gps_outside) {
-        (true, false) => "city",
-        (true, true) => "city_gps_outside",
-        (false, false) => "city_origin",
-        (false, true) => "city_origin_gps_outside",
-    };
+    let source = map.index.city_source(&hit, gps_outside);
     Ok(UsedRegion {
         id: map.index.region_id(&hit).to_string(),
         index: hit.region,
@@ -485,19 +480,14 @@ async fn predict(
             .await
             .map_err(|_| batch_error(state, BatchError::Stopped))?
             .map_err(|e| batch_error(state, e))?;
-        results.push(answer_json(
-            &out,
-            u,
-            f.command,
-            state.config.filter_max_variance,
-        ));
+        results.push(answer_json(&out, u, f.command, models.filter_max_variance));
     }
     state
         .metrics
         .frames_predicted
         .fetch_add(results.len() as u64, std::sync::atomic::Ordering::Relaxed);
     let head = json!({
-        "filter_max_variance": state.config.filter_max_variance,
+        "filter_max_variance": models.filter_max_variance,
         "map_version": map.map().content_hash,
         "models": models.info,
     });

@@ -18,7 +18,10 @@ pub struct FilterArgs {
     /// Keep labels whose score (mean per-waypoint variance across the models, m²) is at most V.
     #[arg(long, value_name = "V", conflicts_with_all = ["keep", "calibrate"])]
     pub max_variance: Option<f32>,
-    /// Keep the lowest-variance fraction of labels (0..1) [default filter: --keep 0.5].
+    /// Keep the lowest-variance fraction of labels (0..1). Without a filter flag, `run` keeps the
+    /// labels under the threshold calibrated into the ensemble (the [calibration] table of its
+    /// ensemble.toml, written by `python -m anyd_train.export --calibration`); an ensemble without
+    /// one, and `merge`, keep the lowest-variance half (--keep 0.5).
     #[arg(long, value_name = "FRACTION", conflicts_with = "calibrate")]
     pub keep: Option<f64>,
     /// With --keep: the fraction applies over all labels or within each city.
@@ -75,7 +78,7 @@ impl FilterArgs {
                         target_ade: a,
                     }
                 }
-                _ => Filter::default(),
+                _ => Filter::Calibrated,
             },
         )
     }
@@ -107,4 +110,26 @@ pub fn report(summary: &anyd_pseudolabel::Summary) {
             .map(|t| format!("{t} m²"))
             .unwrap_or_else(|| "per city".into())
     );
+    if let (anyd_pseudolabel::Filter::MaxVariance(_), Some(c)) =
+        (&summary.filter, &summary.ensemble_calibration)
+    {
+        if summary.threshold == Some(c.max_variance) {
+            eprintln!(
+                "filter: the ensemble's calibrated default (kept labels' ADE <= {} m on {})",
+                c.target_ade,
+                if c.source.is_empty() {
+                    "its calibration frames"
+                } else {
+                    &c.source
+                }
+            );
+        }
+    }
+}
+
+/// Prints the summary's warnings; the CLI calls it last, so they are the run's last lines.
+pub fn warn(summary: &anyd_pseudolabel::Summary) {
+    for w in &summary.warnings {
+        eprintln!("warning: {w}");
+    }
 }

@@ -34,6 +34,7 @@ pub fn run(args: MergeArgs) -> anyhow::Result<ExitCode> {
         )
     })?;
     filter_args::report(&summary);
+    filter_args::warn(&summary);
     Ok(if summary.failed > 0 {
         ExitCode::from(super::EXIT_PARTIAL)
     } else {

@@ -176,6 +176,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         report.summary.throughput.frames_per_s,
         report.out.display()
     );
+    filter_args::warn(&report.summary);
     Ok(if report.partial() {
         ExitCode::from(super::EXIT_PARTIAL)
     } else {

@@ -1,0 +1,131 @@
+"""`python -m anyd_train.ssl --small`: the semi-supervised loop end to end at the test size, with the
+real `anyd` binary (pseudo-labelling, calibration) and real training.
+
+What must hold at any size: every step's files exist and parse, counts agree from step to step,
+no pool frame is lost or labelled twice, the calibrated threshold reaches the ensemble's
+ensemble.toml and becomes the pool run's filter, a rerun skips every step and rewrites the
+report byte for byte, and a step redone after a "kill" gives the same bytes.
+
+Needs the `anyd` binary: $ANYD_BIN, else the newer of target/debug/anyd and target/release/anyd.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+from conftest import anyd_binary as _anyd
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _ssl(out: Path, *extra) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(REPO / "training"))
+    return subprocess.run([sys.executable, "-m", "anyd_train.ssl", "--small", "--out", str(out), "--anyd", str(_anyd()),
+                           *extra], env=env, capture_output=True, text=True, timeout=1200)
+
+
+def _jsonl(p: Path) -> list[dict]:
+    return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def loop(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ssl")
+    proc = _ssl(out)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return out, proc
+
+
+def test_every_step_writes_its_files_and_the_report_is_complete(loop):
+    out, proc = loop
+    steps = sorted(p.stem for p in (out / "steps").glob("*.json"))
+    expected = {"bench", "pool", "regions", "export", "calibrate", "pseudolabel", "evaluate",
+                *(f"cl-s{s}" for s in range(3)),
+                *(f"ft-{v}-s{s}" for v in ("ssl-filtered", "ssl-unfiltered", "cl-continued") for s in range(3))}
+    assert set(steps) == expected
+    res = out / "results"
+    for f in ("ssl.json", "ssl.md", "ssl_cities.png", "ssl_risk_coverage.png", "ssl_kept.png"):
+        assert (res / f).is_file() and (res / f).stat().st_size > 0, f
+    r = json.loads((res / "ssl.json").read_text())
+    assert r["schema"] == "anyd.ssl-report/1"
+    for m in ("cl", "cl-continued", "ssl-unfiltered", "ssl-filtered"):
+        t = r["test"]["gps"]["models"][m]
+        assert len(t["ade_per_seed"]) == 3 and all(v > 0 for v in t["ade_per_seed"])
+        assert set(t["cities"]) == {"PIT", "SGP", "MTV"}
+    # steps ran two side by side: the run's wall time is between the longest step and their sum
+    steps_s = r["wall_time"]["steps_s"].values()
+    assert max(steps_s) <= r["wall_time"]["total_s"] <= sum(steps_s) + 1e-6
+    assert "SSL-filtered" in (res / "ssl.md").read_text()
+    assert (res / "ssl_cities.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_no_pool_frame_is_lost_or_labelled_twice(loop):
+    out, _ = loop
+    pool = json.loads((out / "pool" / "pool.json").read_text())
+    truth_ids = [r["id"] for r in _jsonl(out / "pool" / "truth.jsonl")]
+    assert len(truth_ids) == len(set(truth_ids)) == sum(pool["counts"].values())
+    ds = json.loads((out / "bench" / "dataset.json").read_text())
+    assert sum(pool["counts"].values()) == round(2.0 * sum(ds["counts"]["train"].values()))
+    manifest = _jsonl(out / "pool" / "manifest.jsonl")
+    assert all("lat" not in m and "lon" not in m for m in manifest), "the default pool has no GPS"
+    kept, rejected = _jsonl(out / "pseudo" / "labels.jsonl"), _jsonl(out / "pseudo" / "rejected.jsonl")
+    failed = _jsonl(out / "pseudo" / "failed.jsonl")
+    assert failed == []
+    pairs = [(r["id"], r["command"]) for r in kept + rejected]
+    assert len(pairs) == len(set(pairs)) == 3 * len(truth_ids)
+    assert {p[0] for p in pairs} == set(truth_ids)
+    assert all(r["region_source"] == "city" for r in kept + rejected), "clips without GPS get the city-level id"
+    summary = json.loads((out / "pseudo" / "summary.json").read_text())
+    assert (summary["frames"], summary["kept"], summary["rejected"]) == (len(truth_ids), len(kept), len(rejected))
+    r = json.loads((out / "results" / "ssl.json").read_text())
+    assert r["pseudo_labels"]["kept"] == len(kept)
+    assert sum(v["kept"] for v in r["pseudo_labels"]["by_city"].values()) == len(kept)
+
+
+def test_the_calibrated_threshold_is_the_ensembles_default_filter(loop):
+    out, _ = loop
+    with (out / "models" / "ensemble.toml").open("rb") as f:
+        ens = tomllib.load(f)
+    cal = json.loads((out / "calib" / "calibrated" / "summary.json").read_text())
+    assert ens["calibration"]["max_variance"] == pytest.approx(cal["threshold"])
+    assert ens["calibration"]["target_ade"] == cal["filter"]["calibrate"]["target_ade"]
+    assert "without GPS" in ens["calibration"]["source"]
+    summary = json.loads((out / "pseudo" / "summary.json").read_text())
+    assert summary["filter"] == {"max_variance": pytest.approx(cal["threshold"])}
+    assert summary["ensemble_calibration"]["max_variance"] == pytest.approx(cal["threshold"])
+    # the retrained models saw exactly the labels the filter decided on
+    ft = {v: json.loads((out / "runs" / f"{v}-s0" / "metrics.json").read_text()) for v in ("ssl-filtered", "ssl-unfiltered")}
+    assert ft["ssl-filtered"]["pseudo_labels"] == summary["kept"]
+    assert ft["ssl-unfiltered"]["pseudo_labels"] == summary["labels"]
+    assert json.loads((out / "runs" / "cl-continued-s0" / "metrics.json").read_text())["pseudo_labels"] == 0
+
+
+def test_a_rerun_skips_every_step_and_a_redone_step_gives_the_same_bytes(loop):
+    out, _ = loop
+    report = (out / "results" / "ssl.json").read_bytes()
+    proc = _ssl(out)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "running" not in proc.stderr, proc.stderr
+    assert (out / "results" / "ssl.json").read_bytes() == report
+    # "kill" two steps: their outputs half there, no stamp
+    labels = (out / "pseudo" / "labels.jsonl").read_bytes()
+    evaluation = (out / "eval-test-gps.json").read_bytes()
+    (out / "steps" / "pseudolabel.json").unlink()
+    (out / "pseudo" / "labels.jsonl").unlink()
+    model_stamp = json.loads((out / "steps" / "ft-ssl-filtered-s1.json").read_text())["outputs"]
+    (out / "steps" / "ft-ssl-filtered-s1.json").unlink()
+    shutil.rmtree(out / "runs" / "ssl-filtered-s1")
+    proc = _ssl(out)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "pseudolabel: running" in proc.stderr and "ft-ssl-filtered-s1: running" in proc.stderr
+    assert "cl-s0: inputs unchanged, skipped" in proc.stderr
+    assert (out / "pseudo" / "labels.jsonl").read_bytes() == labels
+    assert json.loads((out / "steps" / "ft-ssl-filtered-s1.json").read_text())["outputs"] == model_stamp
+    assert (out / "eval-test-gps.json").read_bytes() == evaluation
