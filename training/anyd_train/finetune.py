@@ -42,7 +42,7 @@ from . import COMMANDS, N_WAYPOINTS, metrics
 from .data import DataError, load_split
 from .losses import LossConfig, total_loss
 from .regions import RegionMap, RegionMapError
-from .train import atomic_save, batch_tensors, load_checkpoint, param_groups, predict, seed_everything
+from .train import atomic_save, batch_tensors, drop_regions, load_checkpoint, param_groups, predict, seed_everything
 
 
 @dataclass
@@ -242,19 +242,13 @@ def finetune(args: argparse.Namespace) -> dict:
         for g in opt.param_groups:
             g["lr"] = lr * g["scale"]
         idx = np.sort(rng.choice(len(train_split), n_lab, replace=False))
-        region = train_split.region[idx].copy()
-        if rate > 0:  # the region dropout the model was trained with
-            drop = rng.random(len(idx)) < rate
-            region[drop] = train_split.city_level[idx][drop]
+        region = drop_regions(train_split, idx, rate, rng)  # the region dropout the model was trained with
         image, speed, region_t, command, truth = batch_tensors(train_split, idx, region)
         mask = torch.ones(n_lab, len(COMMANDS))
         if n_pseudo:
             pidx = np.sort(rng.choice(len(pseudo), n_pseudo, replace=len(pseudo) < n_pseudo))
-            image = torch.cat([image, torch.from_numpy(pseudo.images[pidx]).float().div_(255.0)])
-            speed = torch.cat([speed, torch.from_numpy(pseudo.speed[pidx])])
-            region_t = torch.cat([region_t, torch.from_numpy(pseudo.region[pidx])])
-            command = torch.cat([command, torch.from_numpy(pseudo.command[pidx])])
-            truth = torch.cat([truth, torch.from_numpy(pseudo.waypoints[pidx])])
+            parts = zip((image, speed, region_t, command, truth), batch_tensors(pseudo, pidx))
+            image, speed, region_t, command, truth = (torch.cat(pair) for pair in parts)
             mask = torch.cat([mask, torch.from_numpy(pseudo.mask[pidx])])
         loss, parts = total_loss(model(image, speed, region_t), truth, command, region_t, loss_cfg, mask)
         opt.zero_grad(set_to_none=True)
