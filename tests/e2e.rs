@@ -125,3 +125,110 @@ fn json_blocks(stdout: &str) -> Vec<serde_json::Value> {
     }
     blocks
 }
+
+/// `anyd regions build` on trace CSVs as exports name their columns: `Latitude,Longitude,
+/// timestamp,trip_id` (ISO 8601 times with an offset) by alias, and odd names through `--columns`.
+/// Both give the regions of the same points written as `lat,lon,time,track`; only the `--columns`
+/// map records a mapping.
+#[test]
+fn regions_build_reads_exported_csv_column_names() {
+    // lat, lon, minute, track.
+    type Row = (f64, f64, usize, &'static str);
+    let dir = tempfile::tempdir().unwrap();
+    let rows: Vec<Row> = (0..30)
+        .map(|i| {
+            let lat = 25.70 + 0.004 * i as f64;
+            let lon = -80.25 + 0.003 * ((i * 7) % 10) as f64;
+            (lat, lon, i, ["a", "b", "c"][i % 3])
+        })
+        .collect();
+    let unix = |i: usize| 1_525_889_636 + 60 * i;
+    let write = |name: &str, header: &str, row: &dyn Fn(&Row) -> String| {
+        let city = dir.path().join(name).join("MIA");
+        std::fs::create_dir_all(&city).unwrap();
+        let mut text = format!("{header}\n");
+        for r in &rows {
+            text.push_str(&row(r));
+            text.push('\n');
+        }
+        std::fs::write(city.join("a.csv"), text).unwrap();
+        dir.path().join(name)
+    };
+    let plain = write("plain", "lat,lon,time,track", &|&(la, lo, i, t)| {
+        format!("{la},{lo},{},{t}", unix(i))
+    });
+    // The same instants, two hours east of UTC.
+    let exported = write(
+        "exported",
+        "\u{feff}Latitude,Longitude,timestamp,trip_id",
+        &|&(la, lo, i, t)| format!("{la},{lo},2018-05-09T20:{:02}:56+02:00,{t}", 13 + i),
+    );
+    let odd = write("odd", "Latitude_x,Lng_x,when,ride", &|&(la, lo, i, t)| {
+        format!("{la},{lo},{},{t}", unix(i))
+    });
+    let build = |traces: &std::path::Path, extra: &[&str]| {
+        let out = dir.path().join(format!(
+            "{}.json",
+            traces.file_name().unwrap().to_string_lossy()
+        ));
+        let run = anyd()
+            .args(["regions", "build", "--features", "traffic", "--traces"])
+            .arg(traces)
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .expect("run anyd regions build");
+        let stderr = String::from_utf8_lossy(&run.stderr).into_owned();
+        let map = run.status.success().then(|| {
+            serde_json::from_slice::<serde_json::Value>(&std::fs::read(&out).unwrap()).unwrap()
+        });
+        (map, stderr)
+    };
+    let (plain_map, e) = build(&plain, &[]);
+    let plain_map = plain_map.unwrap_or_else(|| panic!("{e}"));
+    let (exported_map, e) = build(&exported, &[]);
+    let exported_map = exported_map.unwrap_or_else(|| panic!("{e}"));
+    let columns = "lat=Latitude_x,lon=Lng_x,time=when,track=ride";
+    let (odd_map, e) = build(&odd, &["--columns", columns]);
+    let odd_map = odd_map.unwrap_or_else(|| panic!("{e}"));
+    for map in [&exported_map, &odd_map] {
+        assert_eq!(map["cities"], plain_map["cities"]);
+        assert_eq!(map["vocabulary"], plain_map["vocabulary"]);
+        assert_eq!(map["inputs"][0]["points"], 30);
+    }
+    assert_eq!(plain_map["config"].get("columns"), None);
+    assert_eq!(exported_map["config"].get("columns"), None);
+    assert_eq!(
+        odd_map["config"]["columns"],
+        serde_json::json!({"lat": "Latitude_x", "lon": "Lng_x", "time": "when", "track": "ride"})
+    );
+
+    // Without --columns the odd names are an error naming the file, its columns and the flag.
+    let (map, stderr) = build(&odd, &[]);
+    assert!(map.is_none());
+    assert!(
+        stderr.contains("MIA/a.csv: no latitude or longitude column (columns: \"Latitude_x\", \"Lng_x\", \"when\", \"ride\"); name them with --columns lat=<column>,lon=<column>"),
+        "{stderr}"
+    );
+    // A --columns column that is not in the header, and a malformed flag.
+    let (map, stderr) = build(&odd, &["--columns", "lat=Breite,lon=Lng_x"]);
+    assert!(map.is_none());
+    assert!(
+        stderr.contains("MIA/a.csv: --columns lat=Breite: no column \"Breite\" in the header (columns: \"Latitude_x\", \"Lng_x\", \"when\", \"ride\")"),
+        "{stderr}"
+    );
+    for (flag, problem) in [
+        ("lat", "\"lat\" is not FIELD=COLUMN"),
+        ("latt=x", "unknown field \"latt\""),
+        ("lat=", "lat= names no column"),
+        ("lat=a,lat=b", "the lat field is given twice"),
+    ] {
+        let (map, stderr) = build(&odd, &["--columns", flag]);
+        assert!(map.is_none(), "{flag}");
+        assert!(
+            stderr.contains("--columns") && stderr.contains(problem),
+            "{flag}: {stderr}"
+        );
+    }
+}

@@ -12,17 +12,19 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::filter::Calibration;
+use crate::interface::Interface;
 use crate::model::{self, MemberSpec, ModelError, ModelSpec, WAYPOINTS};
 use crate::runtime;
 
 /// One frame, preprocessed, as fed to the ensemble.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameInput {
-    /// `3·H·W` floats, CHW, RGB in [0, 1] (see [`Ensemble::preprocess`]).
+    /// `3·H·W` floats, CHW, RGB in [0, 1] (see [`Ensemble::preprocess`]); an `[interface]`'s
+    /// channel order and scaling are applied when the members run.
     pub pixels: Vec<f32>,
     /// Ego speed, m/s.
     pub speed: f32,
-    /// Index into the ensemble's region vocabulary.
+    /// The model's region input: [`Ensemble::region_inputs`] of the frame's region.
     pub region: i64,
 }
 
@@ -185,10 +187,15 @@ struct EnsembleFile {
     members: Vec<PathBuf>,
     #[serde(default)]
     calibration: Option<Calibration>,
+    /// How to feed and read models of another convention.
+    #[serde(default)]
+    interface: Option<Interface>,
 }
 
 struct Member {
     path: PathBuf,
+    /// Fed in pieces of this many frames (a model exported with a fixed batch dimension).
+    fixed_batch: Option<usize>,
     // `Session::run` takes `&mut self` in ort 2.0.0-rc.15; the mutex makes the ensemble `Sync` so a
     // server can share one behind an `Arc`.
     session: Mutex<Session>,
@@ -216,6 +223,10 @@ pub struct Ensemble {
     members: Vec<Member>,
     has_command_input: bool,
     options: EnsembleOptions,
+    /// The `[interface]`, or anyd's convention.
+    interface: Interface,
+    /// Region inputs must be below this: the vocabulary's length, or the city index's bound.
+    region_bound: i64,
 }
 
 impl std::fmt::Debug for Ensemble {
@@ -254,6 +265,15 @@ impl Ensemble {
 
     /// [`Ensemble::load`] with session settings.
     pub fn load_with(paths: &[PathBuf], options: &EnsembleOptions) -> Result<Ensemble, ModelError> {
+        Self::build(paths, options, None)
+    }
+
+    /// Loads the members; `interface` maps models of another convention onto anyd's.
+    fn build(
+        paths: &[PathBuf],
+        options: &EnsembleOptions,
+        interface: Option<Interface>,
+    ) -> Result<Ensemble, ModelError> {
         let desc = || {
             paths
                 .iter()
@@ -293,7 +313,7 @@ impl Ensemble {
                 .map_err(|e| ort_err(path, e))?
                 .commit_from_memory(&bytes)
                 .map_err(|e| ort_err(path, e))?;
-            let spec = model::read_spec(&session, path, sha256)?;
+            let spec = model::read_spec(&session, path, sha256, interface.as_ref())?;
             if let Some(reference) = specs.first() {
                 if let Some((what, detail)) = model::compare(reference, &spec) {
                     return Err(ModelError::Mismatch {
@@ -304,11 +324,12 @@ impl Ensemble {
                     });
                 }
             }
-            specs.push(spec);
             members.push(Member {
                 path: path.clone(),
+                fixed_batch: spec.fixed_batch,
                 session: Mutex::new(session),
             });
+            specs.push(spec);
         }
         let first = &specs[0];
         if first.waypoints != WAYPOINTS {
@@ -330,13 +351,20 @@ impl Ensemble {
             waypoint_step_s: first.waypoint_step_s,
             waypoint_units: first.waypoint_units.clone(),
             members: specs.iter().map(|s| s.info.clone()).collect(),
+            interface: interface.clone(),
         };
         let has_command_input = specs.iter().all(|s| s.has_command_input);
+        let interface = interface.unwrap_or_default();
+        let region_bound = interface
+            .city_index_bound()
+            .unwrap_or(spec.vocabulary.len() as i64);
         Ok(Ensemble {
             spec,
             members,
             has_command_input,
             options: *options,
+            interface,
+            region_bound,
         })
     }
 
@@ -347,22 +375,29 @@ impl Ensemble {
 
     /// [`Ensemble::from_dir`] with session settings.
     pub fn from_dir_with(dir: &Path, options: &EnsembleOptions) -> Result<Ensemble, ModelError> {
-        Self::load_with(&member_paths_in_dir(dir)?, options)
+        Self::open(&[dir.to_path_buf()], options)
     }
 
-    /// Loads an ensemble file: `members = ["a.onnx", "b.onnx", "c.onnx"]`, paths relative to the file.
+    /// Loads an ensemble file: `members = ["a.onnx", "b.onnx", "c.onnx"]`, paths relative to the
+    /// file, and optionally its `[interface]` (models of another convention).
     pub fn from_toml(file: &Path) -> Result<Ensemble, ModelError> {
         Self::from_toml_with(file, &EnsembleOptions::default())
     }
 
     /// [`Ensemble::from_toml`] with session settings.
     pub fn from_toml_with(file: &Path, options: &EnsembleOptions) -> Result<Ensemble, ModelError> {
-        Self::load_with(&member_paths_in_toml(file)?, options)
+        let parsed = read_ensemble_file(file)?;
+        let base = file.parent().unwrap_or(Path::new("."));
+        let paths: Vec<PathBuf> = parsed.members.iter().map(|m| base.join(m)).collect();
+        Self::build(&paths, options, parsed.interface)
     }
 
     /// Loads from what a user named: one directory, one `.toml` file, or several model files.
     pub fn open(paths: &[PathBuf], options: &EnsembleOptions) -> Result<Ensemble, ModelError> {
-        Self::load_with(&resolve_member_paths(paths)?, options)
+        match ensemble_file_of(paths) {
+            Some(file) => Self::from_toml_with(&file, options),
+            None => Self::load_with(&resolve_member_paths(paths)?, options),
+        }
     }
 
     /// What the members agree on, and each member's hash.
@@ -370,8 +405,19 @@ impl Ensemble {
         &self.spec
     }
 
-    /// Refuses a region map whose vocabulary is not the models' (the region input would be misread).
-    pub fn check_vocabulary(&self, map: &RegionMap) -> Result<(), ModelError> {
+    /// The models' region input for each region of `map`'s vocabulary, by vocabulary index.
+    ///
+    /// For anyd's models the index itself, once the map's vocabulary is checked to be the models'
+    /// (else the region input would be misread); for an `[interface]` with a city index, the
+    /// index of the region's city, checked to cover every city of the map.
+    pub fn region_inputs(&self, map: &RegionMap) -> Result<Vec<i64>, ModelError> {
+        if let Some(inputs) = self.interface.city_inputs(map) {
+            return inputs.map_err(|problem| ModelError::Vocabulary {
+                model: self.spec.members[0].path.clone(),
+                map: map.content_hash.clone(),
+                problem,
+            });
+        }
         if map.vocabulary != self.spec.vocabulary {
             return Err(ModelError::Vocabulary {
                 model: self.spec.members[0].path.clone(),
@@ -398,7 +444,7 @@ impl Ensemble {
                 map.content_hash
             );
         }
-        Ok(())
+        Ok((0..map.vocabulary.len() as i64).collect())
     }
 
     /// Resizes an image of any size to the model input and lays it out as CHW RGB floats in [0, 1].
@@ -454,14 +500,14 @@ impl Ensemble {
                 n * 3 * h * w
             )));
         }
-        let g = self.spec.vocabulary.len() as i64;
+        let g = self.region_bound;
         if let Some((i, r)) = region
             .iter()
             .enumerate()
             .find(|(_, r)| !(0..g).contains(*r))
         {
             return Err(ModelError::Input(format!(
-                "frame {i}: region index {r} is outside the vocabulary (0..{g})"
+                "frame {i}: region input {r} is outside the models' range (0..{g})"
             )));
         }
         if let Some((i, s)) = speed.iter().enumerate().find(|(_, s)| !s.is_finite()) {
@@ -472,8 +518,10 @@ impl Ensemble {
         if n == 0 {
             return Ok(vec![Vec::new(); self.members.len()]);
         }
+        // The interface's channel order and scaling, once for every member.
+        let fed = self.interface.feed_pixels(pixels, h * w);
         let batch = Batch {
-            pixels,
+            pixels: &fed,
             speed,
             region,
             n,
@@ -508,16 +556,11 @@ impl Ensemble {
         &self.options
     }
 
-    /// One member's waypoints for a checked batch, `N·3·5·2`.
+    /// One member's waypoints for a checked batch, `N·3·5·2`, in metres on anyd's axes.
     fn member_output(&self, member: &Member, batch: &Batch<'_>) -> Result<Vec<f32>, ModelError> {
-        let Batch {
-            pixels,
-            speed,
-            region,
-            n,
-        } = *batch;
-        let (h, w) = self.spec.input_size;
+        let n = batch.n;
         let per_branch = WAYPOINTS * 2;
+        let iface = &self.interface;
         let mut session = member.session.lock().unwrap_or_else(|p| p.into_inner());
         let mut flat = vec![0f32; n * 3 * per_branch];
         // Three-branch models ignore the command; one-branch models run once per command.
@@ -529,18 +572,9 @@ impl Ensemble {
         for &c in commands {
             let mut command = vec![0f32; n * 3];
             for row in command.chunks_mut(3) {
-                row[c] = 1.0;
+                row[iface.command_position(c)] = 1.0;
             }
-            let values = run_member(
-                &mut session,
-                &member.path,
-                pixels,
-                (n, h, w),
-                &command,
-                speed,
-                region,
-                self.has_command_input,
-            )?;
+            let values = self.run_pieces(&mut session, member, batch, &command)?;
             let expect = n * per_branch * self.spec.branches;
             if values.len() != expect {
                 return Err(ModelError::Run {
@@ -551,17 +585,96 @@ impl Ensemble {
                     ),
                 });
             }
-            if self.spec.branches == 3 {
-                flat.copy_from_slice(&values);
-            } else {
-                for i in 0..n {
-                    let dst = (i * 3 + c) * per_branch;
+            for i in 0..n {
+                // anyd's branch b (left, forward, right) is the model's branch in command order.
+                let branches: Vec<(usize, usize)> = if self.spec.branches == 3 {
+                    (0..3)
+                        .map(|b| (b, i * 3 + iface.command_position(b)))
+                        .collect()
+                } else {
+                    vec![(c, i)]
+                };
+                for (b, src) in branches {
+                    let dst = (i * 3 + b) * per_branch;
                     flat[dst..dst + per_branch]
-                        .copy_from_slice(&values[i * per_branch..(i + 1) * per_branch]);
+                        .copy_from_slice(&values[src * per_branch..(src + 1) * per_branch]);
                 }
             }
         }
+        if !iface.is_anyd_output() {
+            for p in flat.chunks_exact_mut(2) {
+                let m = iface.to_metres([p[0], p[1]]);
+                p.copy_from_slice(&m);
+            }
+        }
         Ok(flat)
+    }
+
+    /// Runs a member on the batch, in pieces of its fixed batch size if it has one (the last piece
+    /// padded with copies of its last frame, whose outputs are dropped).
+    fn run_pieces(
+        &self,
+        session: &mut Session,
+        member: &Member,
+        batch: &Batch<'_>,
+        command: &[f32],
+    ) -> Result<Vec<f32>, ModelError> {
+        let (h, w) = self.spec.input_size;
+        let per = 3 * h * w;
+        let Some(size) = member.fixed_batch.filter(|&b| b != batch.n) else {
+            return run_member(
+                session,
+                &member.path,
+                &self.interface,
+                batch,
+                command,
+                (h, w),
+                self.has_command_input,
+            );
+        };
+        let mut out = Vec::new();
+        for start in (0..batch.n).step_by(size) {
+            let end = (start + size).min(batch.n);
+            let pad = |values: &[f32], width: usize| {
+                let mut v = values[start * width..end * width].to_vec();
+                let last = v[v.len() - width..].to_vec();
+                for _ in end - start..size {
+                    v.extend_from_slice(&last);
+                }
+                v
+            };
+            let (pixels, speed, region, command) = (
+                pad(batch.pixels, per),
+                pad(batch.speed, 1),
+                batch.region[start..end]
+                    .iter()
+                    .copied()
+                    .chain(std::iter::repeat_n(
+                        batch.region[end - 1],
+                        size - (end - start),
+                    ))
+                    .collect::<Vec<i64>>(),
+                pad(command, 3),
+            );
+            let piece = Batch {
+                pixels: &pixels,
+                speed: &speed,
+                region: &region,
+                n: size,
+            };
+            let values = run_member(
+                session,
+                &member.path,
+                &self.interface,
+                &piece,
+                &command,
+                (h, w),
+                self.has_command_input,
+            )?;
+            let per_frame = values.len() / size;
+            out.extend_from_slice(&values[..(end - start) * per_frame]);
+        }
+        Ok(out)
     }
 }
 
@@ -574,32 +687,34 @@ struct Batch<'a> {
     n: usize,
 }
 
-#[allow(clippy::too_many_arguments)]
 fn run_member(
     session: &mut Session,
     path: &Path,
-    pixels: &[f32],
-    (n, h, w): (usize, usize, usize),
+    iface: &Interface,
+    batch: &Batch<'_>,
     command: &[f32],
-    speed: &[f32],
-    region: &[i64],
+    (h, w): (usize, usize),
     with_command: bool,
 ) -> Result<Vec<f32>, ModelError> {
     let run_err = |e: ort::Error| ModelError::Run {
         path: path.to_path_buf(),
         message: e.to_string(),
     };
-    let image = TensorRef::from_array_view(([n, 3, h, w], pixels)).map_err(run_err)?;
-    let speed = TensorRef::from_array_view(([n], speed)).map_err(run_err)?;
-    let region = TensorRef::from_array_view(([n], region)).map_err(run_err)?;
-    let outputs = if with_command {
+    let n = batch.n;
+    let image = TensorRef::from_array_view(([n, 3, h, w], batch.pixels)).map_err(run_err)?;
+    let speed = TensorRef::from_array_view(([n], batch.speed)).map_err(run_err)?;
+    let region = TensorRef::from_array_view(([n], batch.region)).map_err(run_err)?;
+    let mut inputs = ort::inputs! {
+        iface.image.as_str() => image,
+        iface.speed.as_str() => speed,
+        iface.region.as_str() => region,
+    };
+    if with_command {
         let command = TensorRef::from_array_view(([n, 3], command)).map_err(run_err)?;
-        session.run(ort::inputs! {"image" => image, "command" => command, "speed" => speed, "region" => region})
-    } else {
-        session.run(ort::inputs! {"image" => image, "speed" => speed, "region" => region})
+        inputs.push((iface.command.as_str().into(), command.into()));
     }
-    .map_err(run_err)?;
-    let (_, values) = outputs["waypoints"]
+    let outputs = session.run(inputs).map_err(run_err)?;
+    let (_, values) = outputs[iface.output.as_str()]
         .try_extract_tensor::<f32>()
         .map_err(run_err)?;
     Ok(values.to_vec())
@@ -726,6 +841,12 @@ fn read_ensemble_file(file: &Path) -> Result<EnsembleFile, ModelError> {
             problem: format!("[calibration]: {problem}"),
         })?;
     }
+    if let Some(i) = &parsed.interface {
+        i.validate().map_err(|problem| ModelError::Ensemble {
+            source_desc: file.display().to_string(),
+            problem: format!("[interface]: {problem}"),
+        })?;
+    }
     Ok(parsed)
 }
 
@@ -755,12 +876,21 @@ pub fn member_paths_in_toml(file: &Path) -> Result<Vec<PathBuf>, ModelError> {
 /// assert!(err.contains("[calibration]: max_variance -1"), "{err}");
 /// ```
 pub fn calibration_of(paths: &[PathBuf]) -> Result<Option<Calibration>, ModelError> {
-    let file = match paths {
-        [one] if one.is_dir() && one.join("ensemble.toml").is_file() => one.join("ensemble.toml"),
-        [one] if one.extension().is_some_and(|e| e == "toml") => one.clone(),
-        _ => return Ok(None),
-    };
-    Ok(read_ensemble_file(&file)?.calibration)
+    match ensemble_file_of(paths) {
+        Some(file) => Ok(read_ensemble_file(&file)?.calibration),
+        None => Ok(None),
+    }
+}
+
+/// The ensemble file `--model` names: one directory holding `ensemble.toml`, or one `.toml` file.
+fn ensemble_file_of(paths: &[PathBuf]) -> Option<PathBuf> {
+    match paths {
+        [one] if one.is_dir() && one.join("ensemble.toml").is_file() => {
+            Some(one.join("ensemble.toml"))
+        }
+        [one] if one.extension().is_some_and(|e| e == "toml") => Some(one.clone()),
+        _ => None,
+    }
 }
 
 /// What `--model` arguments name: one directory or `.toml` file, or the model files themselves.

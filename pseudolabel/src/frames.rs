@@ -4,11 +4,12 @@
 //! (`video#frame_index`); it is what makes chunks, resumption and sharding reproducible.
 
 use std::collections::HashMap;
-use std::io::{BufRead, BufReader, Read};
+use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 
+use anyd_regions::columns::{self, ColumnMap, MANIFEST_COLUMNS};
 use serde::Deserialize;
 
 use crate::pixels::JpegDecoding;
@@ -42,7 +43,9 @@ pub enum FramesError {
 /// Where frames come from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Source {
-    /// A JSONL or CSV manifest (by extension); paths relative to the manifest's directory.
+    /// A JSONL or CSV manifest (by extension); paths relative to the manifest's directory. JSONL
+    /// keys are exactly `path`, `city`, `lat`, …; CSV headers may also use the aliases of
+    /// [`MANIFEST_COLUMNS`] (`latitude`, `lng`, `speed_kmh`, …) or `--columns` names.
     Manifest(PathBuf),
     /// A directory tree of images/videos; the city is the path component at `city_component`
     /// (0 = first directory below `root`).
@@ -81,6 +84,8 @@ pub struct Video {
     /// The path as written in the source (recorded in outputs).
     pub source: String,
     pub fps: f64,
+    /// Frames in the video's first video stream (ffprobe's packet count).
+    pub frames: usize,
     pub lat: Option<Vec<Option<f64>>>,
     pub lon: Option<Vec<Option<f64>>>,
     pub speed: Option<Vec<Option<f64>>>,
@@ -130,8 +135,31 @@ struct Entry {
     #[serde(default, deserialize_with = "scalar_or_list")]
     speed: Option<Series>,
     command: Option<String>,
+    #[serde(default, deserialize_with = "seconds_or_time")]
     timestamp: Option<f64>,
     fps: Option<f64>,
+}
+
+/// A timestamp: unix seconds, or (as text) any time [`anyd_regions::ingest::parse_time`] reads.
+fn seconds_or_time<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        Seconds(f64),
+        Text(String),
+    }
+    match Option::<Raw>::deserialize(d)? {
+        None => Ok(None),
+        Some(Raw::Seconds(t)) => Ok(Some(t)),
+        Some(Raw::Text(s)) if s.trim().is_empty() => Ok(None),
+        Some(Raw::Text(s)) => anyd_regions::ingest::parse_time(&s)
+            .map(Some)
+            .ok_or_else(|| {
+                serde::de::Error::custom(format!(
+                    "timestamp {s:?} is neither unix seconds nor an ISO 8601 time with an offset"
+                ))
+            }),
+    }
 }
 
 /// A per-frame value, or a per-source-frame array for videos.
@@ -180,7 +208,13 @@ fn ext_of(path: &str) -> String {
 /// Manifests are read line by line straight into work items, and items share their directory,
 /// city and command strings, so the order costs about 200 bytes per frame (a 1M-line manifest:
 /// ~0.2 GB) rather than a parsed copy of the manifest plus the items.
-pub fn work_order(sources: &[Source], video: &VideoOptions) -> Result<Vec<WorkItem>, FramesError> {
+///
+/// `columns` names columns of CSV manifests explicitly (`--columns`); JSONL is not affected.
+pub fn work_order(
+    sources: &[Source],
+    video: &VideoOptions,
+    columns: &ColumnMap,
+) -> Result<Vec<WorkItem>, FramesError> {
     let mut order = OrderBuilder {
         video,
         out: Vec::new(),
@@ -189,7 +223,7 @@ pub fn work_order(sources: &[Source], video: &VideoOptions) -> Result<Vec<WorkIt
     };
     for source in sources {
         match source {
-            Source::Manifest(path) => read_manifest(path, &mut order)?,
+            Source::Manifest(path) => read_manifest(path, &mut order, columns)?,
             Source::Dir {
                 root,
                 city_component,
@@ -305,6 +339,7 @@ impl OrderBuilder<'_> {
                     path: full,
                     source: path.clone(),
                     fps,
+                    frames: count,
                     lat: series(e.lat),
                     lon: series(e.lon),
                     speed: series(e.speed),
@@ -365,24 +400,18 @@ pub fn sample_indices(count: usize, fps: f64, rate: f64) -> Vec<usize> {
     out
 }
 
-fn read_manifest(path: &Path, order: &mut OrderBuilder) -> Result<(), FramesError> {
+fn read_manifest(
+    path: &Path,
+    order: &mut OrderBuilder,
+    columns: &ColumnMap,
+) -> Result<(), FramesError> {
     let base: Arc<Path> = Arc::from(path.parent().unwrap_or(Path::new(".")));
     let file = std::fs::File::open(path).map_err(|source| FramesError::Read {
         path: path.to_path_buf(),
         source,
     })?;
     if ext_of(&path.to_string_lossy()) == "csv" {
-        let mut reader = csv::ReaderBuilder::new()
-            .trim(csv::Trim::All)
-            .from_reader(file);
-        for (i, row) in reader.deserialize::<Entry>().enumerate() {
-            let entry = row.map_err(|e| FramesError::Manifest {
-                path: path.to_path_buf(),
-                line: i + 2,
-                problem: e.to_string(),
-            })?;
-            order.push(&base, path, i + 2, entry)?;
-        }
+        read_csv_manifest(file, path, &base, order, columns)?;
     } else {
         for (i, line) in BufReader::new(file).lines().enumerate() {
             let line = line.map_err(|source| FramesError::Read {
@@ -399,6 +428,50 @@ fn read_manifest(path: &Path, order: &mut OrderBuilder) -> Result<(), FramesErro
             })?;
             order.push(&base, path, i + 1, entry)?;
         }
+    }
+    Ok(())
+}
+
+/// A CSV manifest: the header's columns are found by alias or `columns` ([`MANIFEST_COLUMNS`]),
+/// and speeds in other units (`speed_mph`, `speed_kmh`, …) converted to m/s.
+fn read_csv_manifest(
+    file: std::fs::File,
+    path: &Path,
+    base: &Arc<Path>,
+    order: &mut OrderBuilder,
+    columns: &ColumnMap,
+) -> Result<(), FramesError> {
+    let error = |line: usize, problem: String| FramesError::Manifest {
+        path: path.to_path_buf(),
+        line,
+        problem,
+    };
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_reader(file);
+    let header = reader
+        .headers()
+        .map_err(|e| error(1, e.to_string()))?
+        .clone();
+    let names: Vec<&str> = header.iter().collect();
+    let found = columns::resolve(&MANIFEST_COLUMNS, &names, columns)
+        .and_then(|found| found.require(&["path", "city"]).map(|()| found))
+        .map_err(|e| error(1, e.to_string()))?;
+    // Each found column under its field's name, the others under none (so they are ignored).
+    let mut canonical = vec![""; names.len()];
+    for field in MANIFEST_COLUMNS.fields {
+        if let Some(i) = found.index(field.key) {
+            canonical[i] = field.key;
+        }
+    }
+    reader.set_headers(csv::StringRecord::from(canonical));
+    let speed_scale = found.get("speed").map_or(1.0, |f| f.scale);
+    for (i, row) in reader.deserialize::<Entry>().enumerate() {
+        let mut entry = row.map_err(|e| error(i + 2, e.to_string()))?;
+        if let Some(Series::One(v)) = entry.speed.as_mut() {
+            *v *= speed_scale;
+        }
+        order.push(base, path, i + 2, entry)?;
     }
     Ok(())
 }
@@ -514,7 +587,7 @@ fn probe(path: &Path, video: &VideoOptions) -> Result<(usize, f64), String> {
             "-of",
             "default=noprint_wrappers=1",
         ])
-        .arg(path)
+        .arg(crate::video::video_arg(path))
         .output()
         .map_err(|e| format!("running ffprobe on {}: {e}", path.display()))?;
     let text = String::from_utf8_lossy(&out.stdout);
@@ -563,152 +636,80 @@ pub fn load_image(
     Ok(crate::pixels::model_input(&rgb, size))
 }
 
-/// Decodes the given source frames of a video (ascending indices) to `(h, w)` model input.
-/// Returns one result per index: frames the stream ends before are errors.
-///
-/// ffmpeg decodes each frame at its own size to RGB (swscale's `bitexact` colour conversion, so
-/// every CPU gets the same bytes, with full chroma interpolation); the resize to the model input is
-/// then [`crate::pixels::resize_bilinear`], Pillow's, as for image files. Frames come as PPM,
-/// whose header gives each frame's size (after ffmpeg's rotation of rotated phone videos).
-pub fn decode_video(
-    video: &Video,
-    indices: &[usize],
-    (h, w): (usize, usize),
-    ffmpeg: &Path,
-) -> Vec<Result<Vec<f32>, String>> {
-    let fail = |msg: String| indices.iter().map(|_| Err(msg.clone())).collect::<Vec<_>>();
-    if indices.is_empty() {
-        return Vec::new();
-    }
-    let (first, last) = (indices[0], *indices.last().unwrap());
-    let step = if indices.len() > 1 {
-        indices[1] - indices[0]
-    } else {
-        1
-    };
-    let progression = step > 0 && indices.windows(2).all(|p| p[1] - p[0] == step);
-    let select = if progression {
-        format!("between(n\\,{first}\\,{last})*not(mod(n-{first}\\,{step}))")
-    } else {
-        indices
-            .iter()
-            .map(|i| format!("eq(n\\,{i})"))
-            .collect::<Vec<_>>()
-            .join("+")
-    };
-    let filter = format!("select='{select}'");
-    let child = Command::new(ffmpeg)
-        .args(["-v", "error", "-nostdin", "-i"])
-        .arg(&video.path)
-        .args([
-            "-vf",
-            &filter,
-            "-fps_mode",
-            "passthrough",
-            "-frames:v",
-            &indices.len().to_string(),
-        ])
-        .args(["-sws_flags", "bitexact+accurate_rnd+full_chroma_int"])
-        .args(["-pix_fmt", "rgb24", "-c:v", "ppm", "-f", "image2pipe", "-"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn();
-    let mut child = match child {
-        Ok(c) => c,
-        Err(e) => {
-            return fail(format!(
-                "running {} on {}: {e}",
-                ffmpeg.display(),
-                video.path.display()
-            ))
-        }
-    };
-    // stderr is drained on its own thread: a video that makes ffmpeg write more errors than the
-    // pipe holds would otherwise block ffmpeg while this thread waits on stdout.
-    let stderr_reader = child.stderr.take().map(|mut e| {
-        std::thread::spawn(move || {
-            let mut text = String::new();
-            let _ = e.read_to_string(&mut text);
-            text
-        })
-    });
-    let mut stdout = std::io::BufReader::new(child.stdout.take().expect("piped"));
-    let mut results = Vec::with_capacity(indices.len());
-    let mut broken: Option<usize> = None;
-    for &index in indices {
-        // After a bad frame the stream position is unknown: the rest are not read.
-        if let Some(first) = broken {
-            results.push(Err(format!(
-                "video {}: source frame {index}: not read, source frame {first} failed before it",
-                video.path.display()
-            )));
-            continue;
-        }
-        match read_ppm(&mut stdout) {
-            Ok(rgb) => results.push(Ok(crate::pixels::model_input(&rgb, (h, w)))),
-            Err(e) => {
-                broken = Some(index);
-                results.push(Err(format!(
-                    "video {}: source frame {index}: {e}",
-                    video.path.display()
-                )))
-            }
-        }
-    }
-    drop(stdout);
-    let stderr = stderr_reader
-        .and_then(|t| t.join().ok())
-        .unwrap_or_default();
-    let _ = child.wait();
-    if let Some(last_err) = stderr
-        .lines()
-        .last()
-        .filter(|_| results.iter().any(|r| r.is_err()))
-    {
-        for r in results.iter_mut() {
-            if let Err(msg) = r {
-                msg.push_str(&format!(" (ffmpeg: {})", last_err.trim()));
-            }
-        }
-    }
-    results
-}
+#[cfg(test)]
+mod csv_manifest_tests {
+    use super::*;
 
-/// One binary PPM (`P6`, maxval 255) from ffmpeg's image2pipe: the header's size, then the bytes.
-fn read_ppm(r: &mut impl BufRead) -> Result<image::RgbImage, String> {
-    // Header: "P6", then width, height, maxval as decimal tokens, each after whitespace; one
-    // whitespace byte ends it. ffmpeg writes no comments.
-    let mut tokens = Vec::with_capacity(4);
-    let mut token = Vec::new();
-    let mut byte = [0u8; 1];
-    while tokens.len() < 4 {
-        match r.read(&mut byte) {
-            Ok(0) if tokens.is_empty() && token.is_empty() => {
-                return Err("the stream ended before this frame".into())
-            }
-            Ok(0) => return Err("the stream ended inside a frame header".into()),
-            Ok(_) if byte[0].is_ascii_whitespace() => {
-                if !token.is_empty() {
-                    tokens.push(String::from_utf8_lossy(&token).into_owned());
-                    token.clear();
-                }
-            }
-            Ok(_) if token.len() < 16 => token.push(byte[0]),
-            Ok(_) => return Err("ffmpeg wrote a malformed frame header".into()),
-            Err(e) => return Err(format!("reading ffmpeg's output: {e}")),
-        }
+    fn items(name: &str, text: &str, columns: &str) -> Result<Vec<WorkItem>, FramesError> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(name);
+        std::fs::write(&path, text).unwrap();
+        let columns = match columns {
+            "" => ColumnMap::default(),
+            spec => ColumnMap::parse(spec, &MANIFEST_COLUMNS).unwrap(),
+        };
+        work_order(
+            &[Source::Manifest(path)],
+            &VideoOptions::default(),
+            &columns,
+        )
     }
-    let number = |t: &str| t.parse::<u32>().ok().filter(|&v| v > 0);
-    let (width, height) = match (tokens[0].as_str(), number(&tokens[1]), number(&tokens[2])) {
-        ("P6", Some(w), Some(h)) if tokens[3] == "255" && w <= 1 << 15 && h <= 1 << 15 => (w, h),
-        _ => {
-            return Err(format!(
-                "ffmpeg wrote an unexpected frame header {tokens:?}"
-            ))
-        }
-    };
-    let mut pixels = vec![0u8; 3 * width as usize * height as usize];
-    r.read_exact(&mut pixels)
-        .map_err(|_| "the stream ended inside a frame".to_string())?;
-    Ok(image::RgbImage::from_raw(width, height, pixels).expect("3·w·h bytes"))
+
+    #[test]
+    fn latitude_lng_speed_mph_are_read_and_converted_to_m_s() {
+        let text = "\u{feff}Path,City,latitude,lng,speed_mph,capture_time\n\
+                    a.jpg,MIA,25.77,-80.19,30,2018-05-09T20:13:56+02:00\n\
+                    b.jpg,PIT,,,,\n";
+        let got = items("m.csv", text, "").unwrap();
+        assert_eq!(got.len(), 2);
+        let a = &got[0];
+        assert_eq!((a.source.as_str(), &*a.city), ("a.jpg", "MIA"));
+        assert_eq!((a.lat, a.lon), (Some(25.77), Some(-80.19)));
+        assert!((a.speed.unwrap() - 13.4112).abs() < 1e-9, "{:?}", a.speed);
+        assert_eq!(a.timestamp, Some(1_525_889_636.0));
+        assert_eq!(
+            (got[1].lat, got[1].speed, got[1].timestamp),
+            (None, None, None)
+        );
+        // km/h and plain m/s.
+        let got = items("k.csv", "path,city,speed_kmh\na.jpg,MIA,36\n", "").unwrap();
+        assert!((got[0].speed.unwrap() - 10.0).abs() < 1e-9);
+        let got = items("s.csv", "path,city,speed\na.jpg,MIA,36\n", "").unwrap();
+        assert_eq!(got[0].speed, Some(36.0));
+    }
+
+    #[test]
+    fn csv_manifest_columns_flag_and_header_errors() {
+        let text = "file_name,town,y,x,v\na.jpg,MIA,25.77,-80.19,72\n";
+        let got = items("m.csv", text, "city=town,lat=y,lon=x,speed_kmh=v").unwrap();
+        assert_eq!(
+            (&*got[0].city, got[0].lat, got[0].lon),
+            ("MIA", Some(25.77), Some(-80.19))
+        );
+        assert!((got[0].speed.unwrap() - 20.0).abs() < 1e-9);
+        let err = items("m.csv", text, "").unwrap_err().to_string();
+        assert!(
+            err.ends_with("m.csv:1: no city column (columns: \"file_name\", \"town\", \"y\", \"x\", \"v\"); name it with --columns city=<column>"),
+            "{err}"
+        );
+        let err = items("m.csv", "path,city,lat,latitude\n", "")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("\"lat\" and \"latitude\" both look like the latitude"),
+            "{err}"
+        );
+        let err = items("m.csv", text, "city=Stadt").unwrap_err().to_string();
+        assert!(
+            err.contains("--columns city=Stadt: no column \"Stadt\""),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn jsonl_keys_are_not_aliased() {
+        let text = "{\"path\": \"a.jpg\", \"city\": \"MIA\", \"latitude\": 25.77, \"lat\": 1.5, \"speed_mph\": 30}\n";
+        let got = items("m.jsonl", text, "").unwrap();
+        assert_eq!((got[0].lat, got[0].speed), (Some(1.5), None));
+    }
 }

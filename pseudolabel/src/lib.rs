@@ -16,11 +16,13 @@ pub mod ensemble;
 pub mod eval;
 pub mod filter;
 pub mod frames;
+pub mod interface;
 pub mod model;
 pub mod pipeline;
 pub mod pixels;
 pub mod runtime;
 pub mod shard;
+pub mod video;
 pub mod write;
 
 pub use ensemble::{

@@ -10,6 +10,7 @@ use ort::session::Session;
 use ort::value::TensorElementType;
 use serde::{Deserialize, Serialize};
 
+use crate::interface::{Interface, OutputLayout};
 use crate::runtime::RuntimeError;
 
 /// The metadata schema tag every model must carry in `anyd.schema`.
@@ -92,11 +93,12 @@ pub struct MemberInfo {
 /// The shared contract of an ensemble's members: how to feed them and how to read their output.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelSpec {
-    /// Region ids in index order: the model's `region` input is an index into this list.
+    /// Region ids in index order: the model's `region` input is an index into this list (empty
+    /// when an `[interface]` makes the region input a city index).
     pub vocabulary: Vec<String>,
     /// Input image size `(height, width)`.
     pub input_size: (usize, usize),
-    /// Always `RGB`.
+    /// `RGB`, or `BGR` with an `[interface]` that says so.
     pub channel_order: String,
     pub normalization: Normalization,
     /// Output branches: 3 (`[N,3,5,2]`, all commands at once) or 1 (`[N,5,2]`, chosen by `command`).
@@ -109,6 +111,8 @@ pub struct ModelSpec {
     pub waypoint_units: String,
     /// One entry per member, in ensemble order.
     pub members: Vec<MemberInfo>,
+    /// The `[interface]` of the ensemble file, when the models follow another convention.
+    pub interface: Option<Interface>,
 }
 
 impl ModelSpec {
@@ -134,6 +138,9 @@ pub(crate) struct MemberSpec {
     pub waypoint_step_s: f32,
     pub waypoint_units: String,
     pub has_command_input: bool,
+    /// The batch size the model was exported with, when fixed (`[1,3,H,W]`): batches are fed in
+    /// pieces of this size.
+    pub fixed_batch: Option<usize>,
     pub info: MemberInfo,
 }
 
@@ -152,99 +159,144 @@ fn sig_err(path: &Path, problem: impl Into<String>) -> ModelError {
     }
 }
 
-/// Reads and checks a loaded session's metadata and signature.
+/// Reads and checks a loaded session's metadata and signature. Without an `[interface]` the model
+/// must follow anyd's convention and carry its metadata; with one, the metadata is optional and
+/// the interface names the inputs and output and says how to feed and read them.
 pub(crate) fn read_spec(
     session: &Session,
     path: &Path,
     sha256: String,
+    interface: Option<&Interface>,
 ) -> Result<MemberSpec, ModelError> {
     let meta = session.metadata().map_err(|e| ModelError::Load {
         path: path.to_path_buf(),
         message: format!("reading metadata: {e}"),
     })?;
-    let get = |key: &str| -> Result<String, ModelError> {
-        meta.custom(key)
-            .ok_or_else(|| meta_err(path, key, "is missing (not an anyd.model/1 model?)"))
-    };
+    let anyd_convention = Interface::default();
+    let iface = interface.unwrap_or(&anyd_convention);
+    let foreign = interface.is_some();
     let opt = |key: &str| meta.custom(key);
+    let get = |key: &str| -> Result<String, ModelError> {
+        opt(key).ok_or_else(|| meta_err(path, key, "is missing (not an anyd.model/1 model?)"))
+    };
 
-    let schema = get("anyd.schema")?;
-    if schema != MODEL_SCHEMA {
-        return Err(meta_err(
-            path,
-            "anyd.schema",
-            format!("is {schema:?}, expected {MODEL_SCHEMA:?}"),
-        ));
+    match opt("anyd.schema") {
+        Some(schema) if schema != MODEL_SCHEMA => {
+            return Err(meta_err(
+                path,
+                "anyd.schema",
+                format!("is {schema:?}, expected {MODEL_SCHEMA:?}"),
+            ))
+        }
+        Some(_) => {}
+        None if foreign => {}
+        None => {
+            return Err(meta_err(
+                path,
+                "anyd.schema",
+                "is missing (not an anyd.model/1 model? a model from another codebase needs an [interface] table in ensemble.toml)",
+            ))
+        }
     }
-    let vocabulary: Vec<String> =
-        serde_json::from_str(&get("anyd.region_vocabulary")?).map_err(|e| {
+    let vocabulary: Vec<String> = match opt("anyd.region_vocabulary") {
+        Some(v) => serde_json::from_str(&v).map_err(|e| {
             meta_err(
                 path,
                 "anyd.region_vocabulary",
                 format!("is not a JSON list of strings: {e}"),
             )
-        })?;
-    if vocabulary.is_empty() {
+        })?,
+        None if iface.city_index.is_some() => Vec::new(),
+        None if foreign => return Err(meta_err(
+            path,
+            "anyd.region_vocabulary",
+            "is missing: without it the region input must be a city index ([interface] city_index)",
+        )),
+        None => get("anyd.region_vocabulary").map(|_| Vec::new())?,
+    };
+    if vocabulary.is_empty() && iface.city_index.is_none() {
         return Err(meta_err(path, "anyd.region_vocabulary", "is empty"));
     }
-    let hw: Vec<usize> = serde_json::from_str(&get("anyd.input_size")?)
-        .map_err(|e| meta_err(path, "anyd.input_size", format!("is not JSON [H, W]: {e}")))?;
-    let input_size = match hw.as_slice() {
-        [h, w] if *h > 0 && *w > 0 => (*h, *w),
-        _ => {
-            return Err(meta_err(
-                path,
-                "anyd.input_size",
-                format!("is {hw:?}, expected [H, W] with H, W > 0"),
-            ))
+    let image_shape = input_shape(session, &iface.image);
+    let from_meta = match opt("anyd.input_size") {
+        Some(text) => {
+            let hw: Vec<usize> = serde_json::from_str(&text).map_err(|e| {
+                meta_err(path, "anyd.input_size", format!("is not JSON [H, W]: {e}"))
+            })?;
+            match hw.as_slice() {
+                [h, w] if *h > 0 && *w > 0 => Some((*h, *w)),
+                _ => {
+                    return Err(meta_err(
+                        path,
+                        "anyd.input_size",
+                        format!("is {hw:?}, expected [H, W] with H, W > 0"),
+                    ))
+                }
+            }
         }
+        None => None,
     };
-    let channel_order = opt("anyd.channel_order").unwrap_or_else(|| "RGB".into());
-    if channel_order != "RGB" {
-        return Err(meta_err(
-            path,
-            "anyd.channel_order",
-            format!("is {channel_order:?}; only RGB is supported"),
-        ));
-    }
-    let normalization: Normalization = match opt("anyd.normalization") {
-        Some(s) => serde_json::from_str(&s).map_err(|e| {
-            meta_err(
+    let from_shape = match image_shape.as_deref() {
+        Some([_, _, h, w]) if *h > 0 && *w > 0 => Some((*h as usize, *w as usize)),
+        _ => None,
+    };
+    let input_size = match (iface.input_size, from_meta) {
+        (Some([h, w]), _) => (h, w),
+        (None, Some(hw)) => hw,
+        (None, None) if foreign => from_shape.ok_or_else(|| {
+            sig_err(
                 path,
-                "anyd.normalization",
-                format!("is not the expected JSON object: {e}"),
+                format!(
+                    "input `{}` has no fixed height and width ({image_shape:?}): give input_size = [H, W] in [interface]",
+                    iface.image
+                ),
             )
         })?,
-        None => Normalization {
-            input_scale: "0..1".into(),
-            mean: vec![],
-            std: vec![],
-            applied: "inside_model".into(),
-        },
+        (None, None) => get("anyd.input_size").map(|_| (0, 0))?,
     };
-    if normalization.input_scale != "0..1" || normalization.applied != "inside_model" {
-        return Err(meta_err(
-            path,
-            "anyd.normalization",
-            format!(
-                "has input_scale {:?} / applied {:?}; only \"0..1\" / \"inside_model\" are supported",
-                normalization.input_scale, normalization.applied
-            ),
-        ));
-    }
-    if let Some(c) = opt("anyd.commands") {
-        let cmds: Vec<String> = serde_json::from_str(&c)
-            .map_err(|e| meta_err(path, "anyd.commands", format!("is not a JSON list: {e}")))?;
-        if cmds != COMMANDS {
+    let channel_order = if foreign {
+        format!("{:?}", iface.channel_order).to_uppercase()
+    } else {
+        let order = opt("anyd.channel_order").unwrap_or_else(|| "RGB".into());
+        if order != "RGB" {
             return Err(meta_err(
                 path,
-                "anyd.commands",
-                format!("is {cmds:?}, expected {COMMANDS:?}"),
+                "anyd.channel_order",
+                format!("is {order:?}; only RGB is supported without an [interface] table"),
             ));
+        }
+        order
+    };
+    let normalization = if foreign {
+        Normalization {
+            input_scale: format!("0..{}", iface.pixel_max),
+            mean: iface.mean.map(Vec::from).unwrap_or_default(),
+            std: iface.std.map(Vec::from).unwrap_or_default(),
+            applied: if iface.mean.is_some() {
+                "by_anyd"
+            } else {
+                "inside_model"
+            }
+            .into(),
+        }
+    } else {
+        anyd_normalization(path, opt("anyd.normalization"))?
+    };
+    if !foreign {
+        if let Some(c) = opt("anyd.commands") {
+            let cmds: Vec<String> = serde_json::from_str(&c)
+                .map_err(|e| meta_err(path, "anyd.commands", format!("is not a JSON list: {e}")))?;
+            if cmds != COMMANDS {
+                return Err(meta_err(
+                    path,
+                    "anyd.commands",
+                    format!("is {cmds:?}, expected {COMMANDS:?}"),
+                ));
+            }
         }
     }
     let waypoint_units = opt("anyd.waypoint_units").unwrap_or_else(|| "m".into());
-    if waypoint_units != "m" {
+    if waypoint_units != "m" && !foreign {
         return Err(meta_err(
             path,
             "anyd.waypoint_units",
@@ -269,20 +321,31 @@ pub(crate) fn read_spec(
             None => None,
         };
 
-    // Graph signature: the inputs the convention names, with the right element types.
+    // Graph signature: the inputs the interface names, with the right element types.
     let mut has_command_input = false;
-    for name in ["image", "speed", "region", "command"] {
-        let Some(input) = session.inputs().iter().find(|i| i.name() == name) else {
-            if name == "command" {
+    let mut fixed_batch = None;
+    for (role, name) in [
+        ("image", &iface.image),
+        ("speed", &iface.speed),
+        ("region", &iface.region),
+        ("command", &iface.command),
+    ] {
+        let Some(input) = session.inputs().iter().find(|i| i.name() == name.as_str()) else {
+            if role == "command" {
                 continue;
             }
             let names: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
+            let hint = if foreign {
+                ""
+            } else {
+                "; a model from another codebase needs an [interface] table in ensemble.toml"
+            };
             return Err(sig_err(
                 path,
-                format!("has no input `{name}` (inputs: {names:?})"),
+                format!("has no {role} input `{name}` (inputs: {names:?}){hint}"),
             ));
         };
-        let want = if name == "region" {
+        let want = if role == "region" {
             TensorElementType::Int64
         } else {
             TensorElementType::Float32
@@ -299,12 +362,12 @@ pub(crate) fn read_spec(
             .tensor_shape()
             .map(|s| s.to_vec())
             .unwrap_or_default();
-        match name {
+        match role {
             "image" => {
                 if shape.len() != 4 {
                     return Err(sig_err(
                         path,
-                        format!("input `image` has shape {shape:?}, expected [N,3,H,W]"),
+                        format!("input `{name}` has shape {shape:?}, expected [N,3,H,W]"),
                     ));
                 }
                 let declared = [3, input_size.0 as i64, input_size.1 as i64];
@@ -313,7 +376,7 @@ pub(crate) fn read_spec(
                         return Err(sig_err(
                             path,
                             format!(
-                                "input `image` has shape {shape:?} but anyd.input_size says [{}, {}] (dim {} differs)",
+                                "input `{name}` has shape {shape:?} but the input size is [{}, {}] (dim {} differs)",
                                 input_size.0,
                                 input_size.1,
                                 i + 1
@@ -321,13 +384,16 @@ pub(crate) fn read_spec(
                         ));
                     }
                 }
+                if shape[0] > 0 {
+                    fixed_batch = Some(shape[0] as usize);
+                }
             }
             "command" => {
                 has_command_input = true;
                 if shape.len() != 2 || (shape[1] >= 0 && shape[1] != 3) {
                     return Err(sig_err(
                         path,
-                        format!("input `command` has shape {shape:?}, expected [N,3]"),
+                        format!("input `{name}` has shape {shape:?}, expected [N,3]"),
                     ));
                 }
             }
@@ -341,29 +407,43 @@ pub(crate) fn read_spec(
             }
         }
     }
-    let Some(output) = session.outputs().iter().find(|o| o.name() == "waypoints") else {
+    let out_name = iface.output.as_str();
+    let Some(output) = session.outputs().iter().find(|o| o.name() == out_name) else {
         let names: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
         return Err(sig_err(
             path,
-            format!("has no output `waypoints` (outputs: {names:?})"),
+            format!("has no output `{out_name}` (outputs: {names:?})"),
         ));
     };
     if output.dtype().tensor_type() != Some(TensorElementType::Float32) {
-        return Err(sig_err(path, "output `waypoints` is not float32"));
+        return Err(sig_err(path, format!("output `{out_name}` is not float32")));
     }
     let oshape: Vec<i64> = output
         .dtype()
         .tensor_shape()
         .map(|s| s.to_vec())
         .unwrap_or_default();
-    let (branches, waypoints) = match oshape.as_slice() {
-        [_, 3, k, 2] if *k > 0 => (3, *k as usize),
-        [_, k, 2] if *k > 0 => (1, *k as usize),
-        _ => {
+    let shaped = match oshape.as_slice() {
+        [_, 3, k, 2] if *k > 0 => Some((3, *k as usize)),
+        [_, k, 2] if *k > 0 => Some((1, *k as usize)),
+        _ => None,
+    };
+    let (branches, waypoints) = match (iface.output_layout, shaped) {
+        (OutputLayout::Auto, Some(bk))
+        | (OutputLayout::All, Some(bk @ (3, _)))
+        | (OutputLayout::Commanded, Some(bk @ (1, _))) => bk,
+        (layout, _) => {
+            let want = match layout {
+                OutputLayout::Auto => format!("[N,3,{WAYPOINTS},2] or [N,{WAYPOINTS},2]"),
+                OutputLayout::All => format!("[N,3,{WAYPOINTS},2] (output_layout = \"all\")"),
+                OutputLayout::Commanded => {
+                    format!("[N,{WAYPOINTS},2] (output_layout = \"commanded\")")
+                }
+            };
             return Err(sig_err(
                 path,
-                format!("output `waypoints` has shape {oshape:?}, expected [N,3,{WAYPOINTS},2] or [N,{WAYPOINTS},2]"),
-            ))
+                format!("output `{out_name}` has shape {oshape:?}, expected {want}"),
+            ));
         }
     };
     if let Some(m) = meta_waypoints {
@@ -378,7 +458,10 @@ pub(crate) fn read_spec(
     if branches == 1 && !has_command_input {
         return Err(sig_err(
             path,
-            "outputs one branch ([N,K,2]) but has no `command` input to choose it",
+            format!(
+                "outputs one branch ([N,K,2]) but has no command input `{}` to choose it",
+                iface.command
+            ),
         ));
     }
     let parse_f = |k: &str| opt(k).and_then(|s| s.parse::<f64>().ok());
@@ -392,6 +475,7 @@ pub(crate) fn read_spec(
         waypoint_step_s,
         waypoint_units,
         has_command_input,
+        fixed_batch,
         info: MemberInfo {
             path: path.to_path_buf(),
             sha256,
@@ -402,6 +486,42 @@ pub(crate) fn read_spec(
             val_fde: parse_f("anyd.val_fde"),
         },
     })
+}
+
+/// The declared shape of input `name`, if the model has it.
+fn input_shape(session: &Session, name: &str) -> Option<Vec<i64>> {
+    let input = session.inputs().iter().find(|i| i.name() == name)?;
+    input.dtype().tensor_shape().map(|s| s.to_vec())
+}
+
+/// `anyd.normalization` of an anyd model: only "normalised inside the graph, fed [0, 1]".
+fn anyd_normalization(path: &Path, text: Option<String>) -> Result<Normalization, ModelError> {
+    let normalization: Normalization = match text {
+        Some(s) => serde_json::from_str(&s).map_err(|e| {
+            meta_err(
+                path,
+                "anyd.normalization",
+                format!("is not the expected JSON object: {e}"),
+            )
+        })?,
+        None => Normalization {
+            input_scale: "0..1".into(),
+            mean: vec![],
+            std: vec![],
+            applied: "inside_model".into(),
+        },
+    };
+    if normalization.input_scale != "0..1" || normalization.applied != "inside_model" {
+        return Err(meta_err(
+            path,
+            "anyd.normalization",
+            format!(
+                "has input_scale {:?} / applied {:?}; only \"0..1\" / \"inside_model\" are supported without an [interface] table",
+                normalization.input_scale, normalization.applied
+            ),
+        ));
+    }
+    Ok(normalization)
 }
 
 /// Names the first difference of member `b` from the reference member `a`: `(what, detail)`.

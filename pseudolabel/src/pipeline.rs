@@ -13,6 +13,7 @@ use std::sync::mpsc::sync_channel;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use anyd_regions::columns::ColumnMap;
 use anyd_regions::lookup::RegionIndex;
 use anyd_regions::map::RegionMap;
 use rayon::prelude::*;
@@ -26,6 +27,7 @@ use crate::frames::{self, FrameKind, Source, VideoOptions, WorkItem};
 use crate::model::{ModelError, COMMANDS};
 use crate::pixels::JpegDecoding;
 use crate::shard::Shard;
+use crate::video::VideoStreams;
 use crate::write::{
     self, AtomicFile, FailedRecord, Journal, JournalEntry, LabelRecord, WriteError,
 };
@@ -63,6 +65,8 @@ pub struct RunConfig {
     /// Model files, or one directory / `ensemble.toml`.
     pub models: Vec<PathBuf>,
     pub sources: Vec<Source>,
+    /// Columns of CSV manifests named explicitly (`--columns`); other fields by alias.
+    pub columns: ColumnMap,
     /// The `regions.json` the models were trained on.
     pub region_map: PathBuf,
     pub out: PathBuf,
@@ -101,6 +105,7 @@ impl RunConfig {
                 Source::Manifest(data.join("frames").join("manifest.jsonl")),
                 Source::Manifest(data.join("videos").join("manifest.jsonl")),
             ],
+            columns: ColumnMap::default(),
             region_map: data.join("regions.json"),
             out,
             filter: Filter::Calibrated,
@@ -129,6 +134,10 @@ pub struct RunManifest {
     /// Items in the whole (unsharded) work order, and the hash of their ids in order.
     pub total_items: usize,
     pub work_order_sha256: String,
+    /// `--columns` of CSV manifests (field → column), which the ids above do not show; absent when
+    /// none were named.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub columns: BTreeMap<String, String>,
     /// Items of this shard.
     pub items: usize,
     pub chunk_size: usize,
@@ -143,6 +152,10 @@ pub struct RunManifest {
     #[serde(default)]
     pub preprocessing: u32,
     pub models: Vec<String>,
+    /// The ensemble's `[interface]`: it changes what the same model files are fed and how their
+    /// output is read. Absent for models of anyd's convention.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interface: Option<crate::interface::Interface>,
     pub region_map_hash: String,
 }
 
@@ -234,7 +247,7 @@ pub fn load_models(config: &RunConfig) -> Result<(RegionMap, Ensemble), Pipeline
         problem: e.to_string(),
     })?;
     let ensemble = Ensemble::open(&config.models, &config.ensemble)?;
-    ensemble.check_vocabulary(&map)?;
+    ensemble.region_inputs(&map)?;
     Ok((map, ensemble))
 }
 
@@ -281,7 +294,7 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
         config.decode_threads,
         config.jpeg_decoding
     );
-    let all = frames::work_order(&config.sources, &config.video)?;
+    let all = frames::work_order(&config.sources, &config.video, &config.columns)?;
     let total_items = all.len();
     let mut ids = Sha256::new();
     for item in &all {
@@ -300,6 +313,7 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
         shard: config.shard.to_string(),
         total_items,
         work_order_sha256,
+        columns: config.columns.to_map(),
         items: items.len(),
         chunk_size: config.chunk_size,
         batch_size: config.batch_size,
@@ -308,6 +322,7 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
         jpeg_decoding: config.jpeg_decoding,
         preprocessing: PREPROCESSING_VERSION,
         models: ensemble.spec().model_hashes(),
+        interface: ensemble.spec().interface.clone(),
         region_map_hash: map.content_hash.clone(),
     };
     manifest.job = job_hash(&manifest);
@@ -492,9 +507,10 @@ fn decode_batch(
     size: (usize, usize),
     config: &RunConfig,
     index: &RegionIndex,
+    streams: &VideoStreams,
 ) -> (Vec<Prepared>, Vec<(usize, String)>) {
-    // Units of decoding work: single images, or runs of consecutive frames of one video (decoded by
-    // one ffmpeg process).
+    // Units of decoding work: single images, or runs of consecutive frames of one video (read from
+    // that video's ffmpeg process, which stays open for the next batch).
     let mut units: Vec<Vec<usize>> = Vec::new();
     for i in range {
         let same_video = match (&items[i].kind, units.last().and_then(|u| u.last())) {
@@ -531,12 +547,7 @@ fn decode_batch(
                     .collect();
                 unit.iter()
                     .copied()
-                    .zip(frames::decode_video(
-                        video,
-                        &indices,
-                        size,
-                        &config.video.ffmpeg,
-                    ))
+                    .zip(streams.read(video, &indices, size))
                     .collect()
             }
         })
@@ -596,17 +607,21 @@ fn process(
         .sum();
     let progress = ProgressReporter::new(config.progress, total, already);
     let models = ensemble.spec().model_hashes();
-    let vocabulary = &ensemble.spec().vocabulary;
+    // Records name the map's region ids; the models get their own encoding of each region.
+    let vocabulary = &index.map().vocabulary;
+    let region_inputs = ensemble.region_inputs(index.map())?;
     let pause = std::env::var("ANYD_PSEUDOLABEL_CHUNK_PAUSE_MS")
         .ok()
         .and_then(|v| v.parse::<u64>().ok());
     let mut frames_done = 0usize;
+    let streams = VideoStreams::new(&config.video);
 
     std::thread::scope(|scope| -> Result<(), PipelineError> {
         // Bounded: at most two decoded batches wait for the inference thread, so memory does not
         // grow with the manifest.
         let (tx, rx) = sync_channel::<Batch>(2);
         let pool = &pool;
+        let streams = &streams;
         let producer = scope.spawn(move || {
             for &chunk in pending {
                 let start = chunk * config.chunk_size;
@@ -615,7 +630,7 @@ fn process(
                 while b < end {
                     let e = (b + config.batch_size).min(end);
                     let (ready, failed) =
-                        pool.install(|| decode_batch(items, b..e, size, config, index));
+                        pool.install(|| decode_batch(items, b..e, size, config, index, streams));
                     let batch = Batch {
                         chunk,
                         last_of_chunk: e == end,
@@ -639,7 +654,11 @@ fn process(
             chunk_items += batch.items;
             pixels.clear();
             let speed: Vec<f32> = batch.ready.iter().map(|p| p.speed).collect();
-            let region: Vec<i64> = batch.ready.iter().map(|p| p.region as i64).collect();
+            let region: Vec<i64> = batch
+                .ready
+                .iter()
+                .map(|p| region_inputs[p.region])
+                .collect();
             for p in &batch.ready {
                 pixels.extend_from_slice(&p.pixels);
             }

@@ -276,11 +276,9 @@ fn mismatched_members_are_refused_with_the_model_and_the_difference() {
 #[test]
 fn vocabulary_is_checked_against_the_region_map() {
     let ensemble = Ensemble::load(&seeds()).unwrap();
-    ensemble
-        .check_vocabulary(&region_map("regions.json"))
-        .unwrap();
+    ensemble.region_inputs(&region_map("regions.json")).unwrap();
     let err = ensemble
-        .check_vocabulary(&region_map("regions-other.json"))
+        .region_inputs(&region_map("regions-other.json"))
         .unwrap_err();
     assert!(matches!(err, ModelError::Vocabulary { .. }));
     let msg = err.to_string();
@@ -329,7 +327,7 @@ fn bad_inputs_are_errors_not_panics() {
             region: 6,
         }])
         .unwrap_err();
-    assert!(err.to_string().contains("region index 6"), "{err}");
+    assert!(err.to_string().contains("region input 6"), "{err}");
     let err = ensemble
         .predict(&[FrameInput {
             pixels: vec![0.0; n],
@@ -374,4 +372,186 @@ fn fixture_region_maps_are_valid_sealed_maps() {
         let map = anyd_regions::map::RegionMap::load(&fixtures().join(name)).unwrap();
         assert_eq!(map.cities.len(), 2, "{name}");
     }
+}
+
+/// A model from another codebase (the authors' h2xlab/anyd interface: BGR 225×400, a city index,
+/// one normalised branch, seed 2 with a fixed batch of 1) runs through the `[interface]` table,
+/// with no change to the model files, and gives what Python onnxruntime gives on the same frames
+/// with the documented preprocessing. Cities outside the table get its `other_city`.
+#[test]
+fn a_foreign_interface_is_mapped_onto_anyds() {
+    use anyd_pseudolabel::frames::load_image;
+    use anyd_pseudolabel::JpegDecoding;
+    let dir = tempfile::tempdir().unwrap();
+    let fixture = |args: &[&std::ffi::OsStr]| {
+        let out = std::process::Command::new(python())
+            .arg(fixtures().join("foreign_models.py"))
+            .args(args)
+            .output()
+            .expect("python (scripts/setup.sh makes .venv)");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out.stdout
+    };
+    fixture(&["make".as_ref(), dir.path().as_os_str()]);
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data");
+    // Two cities of the table and MTV, which it lacks; frames of the sample set.
+    let frames: Vec<serde_json::Value> =
+        std::fs::read_to_string(data.join("frames/manifest.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|e| ["PIT", "MIA", "MTV"].contains(&e["city"].as_str().unwrap()))
+            .step_by(20)
+            .take(7)
+            .collect();
+    assert!(
+        frames.iter().any(|e| e["city"] == "MTV"),
+        "a city outside the table"
+    );
+    let manifest = dir.path().join("frames.jsonl");
+    let lines: Vec<String> = frames
+        .iter()
+        .map(|e| {
+            let mut e = e.clone();
+            e["path"] = data
+                .join("frames")
+                .join(e["path"].as_str().unwrap())
+                .to_string_lossy()
+                .into();
+            e.to_string()
+        })
+        .collect();
+    std::fs::write(&manifest, lines.join("\n") + "\n").unwrap();
+    let want: serde_json::Value = serde_json::from_slice(&fixture(&[
+        "reference".as_ref(),
+        dir.path().as_os_str(),
+        manifest.as_os_str(),
+    ]))
+    .unwrap();
+
+    let ensemble = Ensemble::from_toml(&dir.path().join("ensemble.toml")).unwrap();
+    assert_eq!(ensemble.spec().input_size, (225, 400));
+    assert_eq!(ensemble.spec().channel_order, "BGR");
+    let map = anyd_regions::map::RegionMap::load(&data.join("regions.json")).unwrap();
+    let region_inputs = ensemble.region_inputs(&map).unwrap();
+    let index = anyd_regions::lookup::RegionIndex::new(&map);
+    let inputs: Vec<FrameInput> = frames
+        .iter()
+        .map(|e| {
+            let city = e["city"].as_str().unwrap();
+            let region = index.city_region(city).unwrap().region;
+            FrameInput {
+                pixels: load_image(
+                    &data.join("frames").join(e["path"].as_str().unwrap()),
+                    (225, 400),
+                    JpegDecoding::Exact,
+                )
+                .unwrap(),
+                speed: e["speed"].as_f64().unwrap() as f32,
+                region: region_inputs[region],
+            }
+        })
+        .collect();
+    let got = ensemble.predict(&inputs).unwrap();
+    for (i, (g, w)) in got.iter().zip(want.as_array().unwrap()).enumerate() {
+        assert_eq!(
+            inputs[i].region,
+            w["city_input"].as_i64().unwrap(),
+            "frame {i}: city input"
+        );
+        for b in 0..3 {
+            let what = format!("frame {i} ({}) branch {b}", frames[i]["city"]);
+            let mean: Vec<f32> = g.branches[b].mean.iter().flatten().copied().collect();
+            let want_mean = serde_json::json!(flatten_points(&w["branches"][b]["mean"]));
+            assert_close(&format!("{what} mean"), &mean, &want_mean, 1e-3);
+            assert_close(
+                &format!("{what} variance"),
+                &g.branches[b].variance,
+                &w["branches"][b]["variance"],
+                1e-3,
+            );
+        }
+    }
+    // The branches differ: the command input was fed in the model's order.
+    assert_ne!(got[0].branches[0].mean, got[0].branches[2].mean);
+
+    // The batch job feeds them the same way: GPS frames get their neighbourhood's city index, and
+    // the labels name the map's region ids.
+    let mut config = anyd_pseudolabel::RunConfig::with_defaults(dir.path().join("run"));
+    config.models = vec![dir.path().join("ensemble.toml")];
+    config.sources = vec![anyd_pseudolabel::frames::Source::Manifest(manifest.clone())];
+    config.region_map = data.join("regions.json");
+    config.filter = anyd_pseudolabel::Filter::Keep {
+        fraction: 1.0,
+        per_city: false,
+    };
+    config.batch_size = 4;
+    config.progress = anyd_pseudolabel::Progress::Quiet;
+    let report = anyd_pseudolabel::run(&config).unwrap();
+    assert_eq!(
+        (report.summary.frames, report.summary.failed),
+        (frames.len(), 0)
+    );
+    let labels = std::fs::read_to_string(dir.path().join("run/labels.jsonl")).unwrap();
+    let labels: Vec<serde_json::Value> = labels
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(labels.len(), 3 * frames.len());
+    for label in &labels {
+        let i = frames.iter().position(|e| e["id"] == label["id"]).unwrap();
+        let b = ["left", "forward", "right"]
+            .iter()
+            .position(|c| label["command"] == *c)
+            .unwrap();
+        assert!(
+            map.vocabulary.iter().any(|v| label["region"] == *v),
+            "{label}"
+        );
+        let wp: Vec<f32> = flatten_points(&label["waypoints"])
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let want_mean = serde_json::json!(flatten_points(&want[i]["branches"][b]["mean"]));
+        assert_close(
+            &format!("label {} {}", label["id"], label["command"]),
+            &wp,
+            &want_mean,
+            1e-3,
+        );
+    }
+
+    // The same table without `other_city` refuses the map: MTV and the others would be misread.
+    let toml_path = dir.path().join("ensemble.toml");
+    let text = std::fs::read_to_string(&toml_path).unwrap();
+    std::fs::write(&toml_path, text.replace("other_city = 10\n", "")).unwrap();
+    let strict = Ensemble::from_toml(&toml_path).unwrap();
+    let err = strict.region_inputs(&map).unwrap_err().to_string();
+    assert!(err.contains("MTV") && err.contains("other_city"), "{err}");
+    // Without the table at all, the model is refused at load time with a pointer to it.
+    std::fs::write(
+        &toml_path,
+        "members = [\"seed0.onnx\", \"seed1.onnx\", \"seed2.onnx\"]\n",
+    )
+    .unwrap();
+    let err = Ensemble::from_toml(&toml_path).unwrap_err().to_string();
+    assert!(
+        err.contains("seed0.onnx") && err.contains("[interface]"),
+        "{err}"
+    );
+    // A bad field is named.
+    std::fs::write(
+        &toml_path,
+        text.replace("channel_order = \"BGR\"", "channel_order = \"GBR\""),
+    )
+    .unwrap();
+    let err = Ensemble::from_toml(&toml_path).unwrap_err().to_string();
+    assert!(
+        err.contains("channel_order") || err.contains("GBR"),
+        "{err}"
+    );
 }

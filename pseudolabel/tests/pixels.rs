@@ -335,7 +335,8 @@ fn the_benchmark_pool_equals_pil() {
 /// ffmpeg writes to a PNG with the same conversion.
 #[test]
 fn video_frames_are_resized_like_pil() {
-    use anyd_pseudolabel::frames::{decode_video, Video};
+    use anyd_pseudolabel::frames::Video;
+    use anyd_pseudolabel::video::decode_video;
     let work = tempfile::tempdir().unwrap();
     let video = work.path().join("drive.mp4");
     let ffmpeg = |args: &[&str]| {
@@ -382,6 +383,7 @@ fn video_frames_are_resized_like_pil() {
         path: video.clone(),
         source: "drive.mp4".into(),
         fps: 10.0,
+        frames: 12,
         lat: None,
         lon: None,
         speed: None,
@@ -406,4 +408,60 @@ fn video_frames_are_resized_like_pil() {
     assert!(past[0].is_ok());
     let err = past[1].as_ref().unwrap_err();
     assert!(err.contains("source frame 40"), "{err}");
+}
+
+/// One ffmpeg process per video serves every batch: the frames each call gets are the sampled
+/// source frames asked for, across calls, after a skip, and from a fresh start mid-video (a resumed
+/// run). Frame `n` of the lossless clip is flat grey `7·n mod 256`, so each frame names itself.
+#[test]
+fn video_streams_deliver_the_sampled_frames_across_batches() {
+    use anyd_pseudolabel::frames::{sample_indices, Video, VideoOptions};
+    use anyd_pseudolabel::video::VideoStreams;
+    use std::sync::Arc;
+    let work = tempfile::tempdir().unwrap();
+    let path = work.path().join("grey.mkv");
+    let status = std::process::Command::new("ffmpeg")
+        .args(["-v", "error", "-y", "-f", "lavfi", "-i"])
+        .arg("color=c=black:size=32x16:rate=25,format=gbrp,geq=r='mod(N*7,256)':g='mod(N*7,256)':b='mod(N*7,256)'")
+        .args(["-frames:v", "110", "-c:v", "ffv1"])
+        .arg(&path)
+        .status()
+        .expect("ffmpeg (scripts/setup.sh installs it)");
+    assert!(status.success());
+    let video = Arc::new(Video {
+        id: "grey".into(),
+        path,
+        source: "grey.mkv".into(),
+        fps: 25.0,
+        frames: 110,
+        lat: None,
+        lon: None,
+        speed: None,
+    });
+    let options = VideoOptions::default();
+    let sampled = sample_indices(110, 25.0, options.sample_rate);
+    assert_eq!(sampled, [0, 12, 25, 37, 50, 62, 75, 87, 100]);
+    let grey = |frame: &Result<Vec<f32>, String>| {
+        let px = frame.as_ref().expect("decoded");
+        assert!(px.iter().all(|&v| v == px[0]), "a flat frame");
+        (px[0] * 255.0).round() as usize
+    };
+    let check = |streams: &VideoStreams, indices: &[usize]| {
+        let got = streams.read(&video, indices, (16, 32));
+        let greys: Vec<usize> = got.iter().map(grey).collect();
+        let want: Vec<usize> = indices.iter().map(|n| n * 7 % 256).collect();
+        assert_eq!(greys, want, "frames {indices:?}");
+    };
+    let streams = VideoStreams::new(&options);
+    check(&streams, &[0, 12, 25]);
+    check(&streams, &[37, 50]);
+    check(&streams, &[75, 87]); // 62 skipped
+    check(&streams, &[100]);
+    // A fresh run resuming mid-video.
+    check(&VideoStreams::new(&options), &[62, 75]);
+    // Past the end: an error naming the frame, and the frames before are still served.
+    let past = VideoStreams::new(&options).read(&video, &[100, 112], (16, 32));
+    assert_eq!(grey(&past[0]), 100 * 7 % 256);
+    let err = past[1].as_ref().unwrap_err();
+    assert!(err.contains("source frame 112"), "{err}");
 }

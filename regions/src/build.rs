@@ -28,9 +28,10 @@ use rayon::prelude::*;
 
 use crate::city::{CityError, CityTable};
 use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
+use crate::columns::ColumnMap;
 use crate::features::{feature_points, positions};
 use crate::hungarian::min_cost_assignment;
-use crate::ingest::{city_dirs, read_city, IngestError};
+use crate::ingest::{city_dirs, read_city_with, IngestError};
 use crate::map::{BuildConfig, City, Features, LatLon, Region, RegionMap, SCHEMA};
 use crate::project::{haversine_m, LocalProjection};
 
@@ -47,6 +48,9 @@ pub struct BuildOptions {
     pub cities: Option<Vec<String>>,
     /// Regions to split again, with their K.
     pub refine: Vec<Refine>,
+    /// CSV columns named explicitly (`--columns`); other fields by alias. Recorded in the map's
+    /// config when not empty.
+    pub columns: ColumnMap,
 }
 
 impl Default for BuildOptions {
@@ -58,6 +62,7 @@ impl Default for BuildOptions {
             features: Features::Position,
             cities: None,
             refine: Vec::new(),
+            columns: ColumnMap::default(),
         }
     }
 }
@@ -223,7 +228,7 @@ fn build_city(
     opts: &BuildOptions,
 ) -> Result<CityClusters, BuildError> {
     let entry = table.require(code, "given")?;
-    let traces = read_city(traces_dir, entry)?;
+    let traces = read_city_with(traces_dir, entry, &opts.columns)?;
     let c = traces.counts;
     if traces.len() < opts.k {
         return Err(BuildError::TooFewPoints {
@@ -556,6 +561,7 @@ pub fn build(
             seed: opts.seed,
             n_runs: opts.n_runs,
             features: opts.features,
+            columns: opts.columns.to_map(),
         },
         inputs,
         cities,

@@ -10,6 +10,9 @@
 //! kept. Malformed input (truncated XML, a non-numeric coordinate, an unreadable time) is an
 //! error naming the file and line, never silently dropped.
 //!
+//! CSV headers may spell their columns as real exports do (`Latitude`, `lng`, `capture_time`,
+//! `trip_id`, …): see [`columns`](crate::columns) for the aliases and `--columns` mappings.
+//!
 //! GPX is read with a streaming pass of `xml-rs` (the XML parser under the `gpx` crate) rather
 //! than `gpx::read`, because `gpx::read` rejects a whole file for one out-of-range coordinate
 //! and its errors carry no line number; track/segment structure and `<time>` are kept.
@@ -20,11 +23,12 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
-use time::format_description::well_known::Rfc3339;
+use time::format_description::well_known::{Iso8601, Rfc3339};
 use xml::common::Position;
 use xml::reader::{ParserConfig, XmlEvent};
 
 use crate::city::CityEntry;
+use crate::columns::{self, ColumnError, ColumnMap, TRACE_COLUMNS};
 use crate::map::{Input, PointCounts};
 
 /// One valid trace point; `time` is unix seconds, NaN when the point has none.
@@ -99,6 +103,9 @@ pub enum IngestError {
     },
     #[error("{path}: {problem}")]
     Format { path: PathBuf, problem: String },
+    /// A CSV header whose columns could not be mapped (missing, ambiguous, not as `--columns` says).
+    #[error("{path}: {source}")]
+    Columns { path: PathBuf, source: ColumnError },
     #[error("traces directory {dir}: subdirectory {name:?} is not a city code of the city table (known: {known})")]
     UnknownCityDir {
         dir: PathBuf,
@@ -112,12 +119,18 @@ fn is_valid(lat: f64, lon: f64) -> bool {
     (-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon)
 }
 
-/// Parses RFC 3339 (`2018-05-09T18:13:56Z`) or unix seconds into unix seconds.
+/// Parses unix seconds, RFC 3339 (`2018-05-09T18:13:56Z`, `2018-05-09 20:13:56.5+02:00`) or
+/// another ISO 8601 date and time with an offset (`2018-05-09T20:13:56+0200`,
+/// `20180509T181356Z`) into unix seconds. A time without an offset is not read (its zone is
+/// unknown).
 ///
 /// ```
 /// use anyd_regions::ingest::parse_time;
 /// assert_eq!(parse_time("1970-01-01T00:01:00Z"), Some(60.0));
+/// assert_eq!(parse_time("1970-01-01T02:01:00+02:00"), Some(60.0));
+/// assert_eq!(parse_time("1970-01-01 02:01:00+0200"), Some(60.0));
 /// assert_eq!(parse_time("1525152000"), Some(1525152000.0));
+/// assert_eq!(parse_time("1970-01-01T00:01:00"), None);
 /// assert_eq!(parse_time("yesterday"), None);
 /// ```
 pub fn parse_time(text: &str) -> Option<f64> {
@@ -125,7 +138,16 @@ pub fn parse_time(text: &str) -> Option<f64> {
     if let Ok(secs) = text.parse::<f64>() {
         return secs.is_finite().then_some(secs);
     }
-    let t = time::OffsetDateTime::parse(text, &Rfc3339).ok()?;
+    let t = time::OffsetDateTime::parse(text, &Rfc3339)
+        .or_else(|_| time::OffsetDateTime::parse(text, &Iso8601::DEFAULT))
+        .or_else(|e| match text.split_once(' ') {
+            // ISO 8601 separates date and time with `T`; exports often use a space.
+            Some((date, rest)) => {
+                time::OffsetDateTime::parse(&format!("{date}T{rest}"), &Iso8601::DEFAULT)
+            }
+            None => Err(e),
+        })
+        .ok()?;
     Some(t.unix_timestamp_nanos() as f64 / 1e9)
 }
 
@@ -268,9 +290,11 @@ pub fn read_gpx(bytes: &[u8], path: &Path) -> Result<TraceFile, IngestError> {
     Ok(file)
 }
 
-/// Reads one normalised CSV file's bytes: header `lat,lon[,time[,track]]` (any column order,
-/// extra columns ignored); `time` RFC 3339 or unix seconds, may be empty; rows with the same
-/// `track` form one segment (in row order), tracks in order of first appearance.
+/// Reads one CSV file's bytes: a header naming lat and lon columns, optionally time and track
+/// (any column order, extra columns ignored; the names `lat,lon,time,track` or their aliases, see
+/// [`columns`](crate::columns)); times unix seconds or ISO 8601 with an offset ([`parse_time`]),
+/// may be empty; rows with the same track form one segment (in row order), tracks in order of
+/// first appearance.
 ///
 /// ```
 /// use anyd_regions::ingest::read_csv;
@@ -282,6 +306,23 @@ pub fn read_gpx(bytes: &[u8], path: &Path) -> Result<TraceFile, IngestError> {
 /// assert!(err.contains("b.csv: line 3"), "{err}");
 /// ```
 pub fn read_csv(bytes: &[u8], path: &Path) -> Result<TraceFile, IngestError> {
+    read_csv_with(bytes, path, &ColumnMap::default())
+}
+
+/// [`read_csv`] with explicit column names (`--columns`) for some fields; the others by alias.
+///
+/// ```
+/// use anyd_regions::{columns::{ColumnMap, TRACE_COLUMNS}, ingest::read_csv_with};
+/// let csv = b"Breite,Laenge,Zeit\n52.5,13.4,2020-01-01T01:00:00+01:00\n";
+/// let map = ColumnMap::parse("lat=Breite,lon=Laenge,time=Zeit", &TRACE_COLUMNS).unwrap();
+/// let file = read_csv_with(csv, "b.csv".as_ref(), &map).unwrap();
+/// assert_eq!(file.segments[0][0].time, 1577836800.0);
+/// ```
+pub fn read_csv_with(
+    bytes: &[u8],
+    path: &Path,
+    columns: &ColumnMap,
+) -> Result<TraceFile, IngestError> {
     let mut reader = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .from_reader(bytes);
@@ -294,18 +335,22 @@ pub fn read_csv(bytes: &[u8], path: &Path) -> Result<TraceFile, IngestError> {
         }
     };
     let headers = reader.headers().map_err(csv_err)?.clone();
-    let column = |name: &str| headers.iter().position(|h| h.eq_ignore_ascii_case(name));
-    let (Some(lat_col), Some(lon_col)) = (column("lat"), column("lon")) else {
-        return Err(IngestError::Malformed {
-            path: path.to_path_buf(),
-            line: 1,
-            problem: format!(
-                "header must name lat and lon columns (lat,lon[,time[,track]]), got {:?}",
-                headers.iter().collect::<Vec<_>>().join(",")
-            ),
-        });
+    let header: Vec<&str> = headers.iter().collect();
+    let columns_err = |source| IngestError::Columns {
+        path: path.to_path_buf(),
+        source,
     };
-    let (time_col, track_col) = (column("time"), column("track"));
+    let found = columns::resolve(&TRACE_COLUMNS, &header, columns).map_err(columns_err)?;
+    found.require(&["lat", "lon"]).map_err(columns_err)?;
+    let (Some(lat_col), Some(lon_col)) = (found.index("lat"), found.index("lon")) else {
+        unreachable!("required above");
+    };
+    let (lat_name, lon_name) = (
+        found.header()[lat_col].clone(),
+        found.header()[lon_col].clone(),
+    );
+    let time_name = found.column("time").unwrap_or("time").to_string();
+    let (time_col, track_col) = (found.index("time"), found.index("track"));
     let mut file = TraceFile::default();
     let mut track_index: HashMap<String, usize> = HashMap::new();
     let mut record = csv::StringRecord::new();
@@ -321,12 +366,12 @@ pub fn read_csv(bytes: &[u8], path: &Path) -> Result<TraceFile, IngestError> {
             text.parse::<f64>()
                 .map_err(|_| malformed(format!("{name} {text:?} is not a number")))
         };
-        let (lat, lon) = (number(lat_col, "lat")?, number(lon_col, "lon")?);
+        let (lat, lon) = (number(lat_col, &lat_name)?, number(lon_col, &lon_name)?);
         let time = match time_col.and_then(|c| record.get(c)).unwrap_or("") {
             "" => f64::NAN,
             text => parse_time(text).ok_or_else(|| {
                 malformed(format!(
-                    "time {text:?} is neither RFC 3339 nor unix seconds"
+                    "{time_name} {text:?} is neither unix seconds nor an ISO 8601 time with an offset"
                 ))
             })?,
         };
@@ -405,6 +450,15 @@ pub fn city_dirs(dir: &Path, known: &[&str]) -> Result<Vec<String>, IngestError>
 
 /// Reads one trace file (by extension) and returns it with its [`Input`] record.
 pub fn read_trace_file(path: &Path, name: &str) -> Result<(TraceFile, Input), IngestError> {
+    read_trace_file_with(path, name, &ColumnMap::default())
+}
+
+/// [`read_trace_file`] with explicit CSV column names (unused for GPX).
+pub fn read_trace_file_with(
+    path: &Path,
+    name: &str,
+    columns: &ColumnMap,
+) -> Result<(TraceFile, Input), IngestError> {
     let bytes = std::fs::read(path).map_err(|source| IngestError::Io {
         path: path.to_path_buf(),
         source,
@@ -415,7 +469,7 @@ pub fn read_trace_file(path: &Path, name: &str) -> Result<(TraceFile, Input), In
     let file = if is_gpx {
         read_gpx(&bytes, path)?
     } else {
-        read_csv(&bytes, path)?
+        read_csv_with(&bytes, path, columns)?
     };
     let input = Input {
         file: name.to_string(),
@@ -439,6 +493,15 @@ pub fn read_trace_file(path: &Path, name: &str) -> Result<(TraceFile, Input), In
 /// assert_eq!(c.used as usize, den.len());
 /// ```
 pub fn read_city(traces_dir: &Path, city: &CityEntry) -> Result<CityTraces, IngestError> {
+    read_city_with(traces_dir, city, &ColumnMap::default())
+}
+
+/// [`read_city`] with explicit CSV column names (`--columns`), applied to every CSV file.
+pub fn read_city_with(
+    traces_dir: &Path,
+    city: &CityEntry,
+    columns: &ColumnMap,
+) -> Result<CityTraces, IngestError> {
     let dir = traces_dir.join(&city.code);
     let mut traces = CityTraces {
         code: city.code.clone(),
@@ -453,7 +516,7 @@ pub fn read_city(traces_dir: &Path, city: &CityEntry) -> Result<CityTraces, Inge
             city.code,
             path.file_name().unwrap_or_default().to_string_lossy()
         );
-        let (file, input) = read_trace_file(&path, &name)?;
+        let (file, input) = read_trace_file_with(&path, &name, columns)?;
         traces.counts.read += file.read;
         traces.counts.invalid += file.invalid;
         for segment in file.segments {
@@ -561,9 +624,9 @@ mod tests {
         let err = read_csv(b"x,y\n1,2\n", Path::new("h.csv"))
             .unwrap_err()
             .to_string();
-        assert!(
-            err.contains("h.csv: line 1") && err.contains("lat and lon"),
-            "{err}"
+        assert_eq!(
+            err,
+            "h.csv: no latitude or longitude column (columns: \"x\", \"y\"); name them with --columns lat=<column>,lon=<column>"
         );
         let err = read_csv(b"lat,lon,time\n1,2,noon\n", Path::new("t.csv"))
             .unwrap_err()
@@ -576,5 +639,157 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("r.csv: line 3"), "{err}");
+    }
+
+    fn lens(f: &TraceFile) -> Vec<usize> {
+        f.segments.iter().map(Vec::len).collect()
+    }
+
+    #[test]
+    fn csv_latitude_longitude_timestamp_trip_id() {
+        let text = "Latitude,Longitude,timestamp,trip_id,speed_mph\n\
+                    25.70,-80.20,1525889636,t1,30\n\
+                    25.71,-80.21,1525889637,t2,31\n\
+                    25.72,-80.22,1525889638,t1,32\n";
+        let f = read_csv(text.as_bytes(), Path::new("a.csv")).unwrap();
+        assert_eq!(f.read, 3);
+        assert_eq!(lens(&f), [2, 1]);
+        assert_eq!(f.segments[0][1].lat, 25.72);
+        assert_eq!(f.segments[0][1].lon, -80.22);
+        assert_eq!(f.segments[0][1].time(), Some(1_525_889_638.0));
+    }
+
+    #[test]
+    fn csv_lat_lng_lat_deg_and_bom() {
+        for header in [
+            "Lat,Lng",
+            "lat_deg,lon_deg",
+            "\u{feff}latitude,LONG",
+            " LAT , Lng ",
+        ] {
+            let text = format!("{header}\n25.7,-80.2\n");
+            let f = read_csv(text.as_bytes(), Path::new("a.csv")).unwrap();
+            assert_eq!(lens(&f), [1], "{header}");
+            let p = f.segments[0][0];
+            assert_eq!((p.lat, p.lon, p.time()), (25.7, -80.2, None), "{header}");
+        }
+        // The BOM is dropped before matching (the csv crate keeps it in the first header).
+        let f = read_csv(b"\xef\xbb\xbflat,lon\n1,2\n", Path::new("bom.csv")).unwrap();
+        assert_eq!((f.segments[0][0].lat, f.segments[0][0].lon), (1.0, 2.0));
+    }
+
+    #[test]
+    fn csv_capture_time_iso8601_with_offsets() {
+        let text = "lat,lon,capture_time,journey_id\n\
+                    25.7,-80.2,2018-05-09T20:13:56+02:00,j\n\
+                    25.7,-80.2,2018-05-09 13:13:56-05:00,j\n\
+                    25.7,-80.2,2018-05-09T18:13:56.500Z,j\n\
+                    25.7,-80.2,2018-05-09T20:13:56+0200,j\n\
+                    25.7,-80.2,,j\n";
+        let f = read_csv(text.as_bytes(), Path::new("c.csv")).unwrap();
+        let times: Vec<Option<f64>> = f.segments[0].iter().map(TracePoint::time).collect();
+        let t = 1_525_889_636.0;
+        assert_eq!(times, [Some(t), Some(t), Some(t + 0.5), Some(t), None]);
+        let err = read_csv(
+            b"lat,lon,capture_time\n1,2,2018-05-09T20:13:56\n",
+            Path::new("c.csv"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.starts_with("c.csv: line 2: capture_time \"2018-05-09T20:13:56\"")
+                && err.contains("with an offset"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn csv_header_problems_name_the_file_and_the_columns() {
+        let err = read_csv(b"lat,lon,latitude\n1,2,3\n", Path::new("d.csv"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with("d.csv: columns \"lat\" and \"latitude\" both")
+                && err.contains("--columns lat=<column>"),
+            "{err}"
+        );
+        let err = read_csv(b"Latitude_x,Lng,ts\n1,2,3\n", Path::new("traces/MIA/a.csv"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            err,
+            "traces/MIA/a.csv: no latitude column (columns: \"Latitude_x\", \"Lng\", \"ts\"); name it with --columns lat=<column>"
+        );
+    }
+
+    #[test]
+    fn csv_explicit_columns() {
+        let text = "Latitude_x,Lng,ts,vehicle_id,trip_id\n\
+                    25.7,-80.2,1,v,a\n25.8,-80.3,2,v,b\n";
+        let map = ColumnMap::parse("lat=Latitude_x,track=trip_id", &TRACE_COLUMNS).unwrap();
+        let f = read_csv_with(text.as_bytes(), Path::new("e.csv"), &map).unwrap();
+        assert_eq!(lens(&f), [1, 1]);
+        assert_eq!(f.segments[1][0].time(), Some(2.0));
+        // Without track=…, the trip is the track (not the vehicle).
+        let map = ColumnMap::parse("lat=Latitude_x", &TRACE_COLUMNS).unwrap();
+        let f = read_csv_with(text.as_bytes(), Path::new("e.csv"), &map).unwrap();
+        assert_eq!(lens(&f), [1, 1]);
+        let map = ColumnMap::parse("lat=Breite", &TRACE_COLUMNS).unwrap();
+        let err = read_csv_with(text.as_bytes(), Path::new("e.csv"), &map)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            err,
+            "e.csv: --columns lat=Breite: no column \"Breite\" in the header (columns: \"Latitude_x\", \"Lng\", \"ts\", \"vehicle_id\", \"trip_id\")"
+        );
+        // Values are named by their column in errors.
+        let bad = "Latitude_x,Lng\nnorth,1\n";
+        let map = ColumnMap::parse("lat=Latitude_x", &TRACE_COLUMNS).unwrap();
+        let err = read_csv_with(bad.as_bytes(), Path::new("e.csv"), &map)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(err, "e.csv: line 2: Latitude_x \"north\" is not a number");
+    }
+
+    #[test]
+    fn gpx_with_garmin_and_strava_extensions() {
+        let gpx = r#"<?xml version="1.0" encoding="UTF-8"?>
+<gpx creator="StravaGPX" version="1.1" xmlns="http://www.topografix.com/GPX/1/1"
+     xmlns:gpxtpx="http://www.garmin.com/xmlschemas/TrackPointExtension/v1"
+     xmlns:gpxx="http://www.garmin.com/xmlschemas/GpxExtensions/v3">
+ <metadata><time>2020-05-01T07:00:00Z</time></metadata>
+ <trk>
+  <name>Morning Drive</name>
+  <type>driving</type>
+  <extensions><gpxx:TrackExtension><gpxx:DisplayColor>Red</gpxx:DisplayColor></gpxx:TrackExtension></extensions>
+  <trkseg>
+   <trkpt lat="25.7700" lon="-80.1900">
+    <ele>2.0</ele>
+    <time>2020-05-01T07:00:01Z</time>
+    <extensions>
+     <gpxtpx:TrackPointExtension>
+      <gpxtpx:atemp>27</gpxtpx:atemp>
+      <gpxtpx:hr>140</gpxtpx:hr>
+      <gpxtpx:cad>80</gpxtpx:cad>
+     </gpxtpx:TrackPointExtension>
+     <power>210</power>
+    </extensions>
+   </trkpt>
+   <trkpt lat="25.7710" lon="-80.1910">
+    <time>2020-05-01T07:00:02Z</time>
+    <extensions><gpxtpx:TrackPointExtension><gpxtpx:hr>141</gpxtpx:hr></gpxtpx:TrackPointExtension></extensions>
+   </trkpt>
+  </trkseg>
+ </trk>
+</gpx>
+"#;
+        let f = read_gpx(gpx.as_bytes(), Path::new("strava.gpx")).unwrap();
+        assert_eq!((f.read, f.invalid), (2, 0));
+        assert_eq!(lens(&f), [2]);
+        let p = f.segments[0][1];
+        assert_eq!(
+            (p.lat, p.lon, p.time()),
+            (25.771, -80.191, Some(1_588_316_402.0))
+        );
     }
 }

@@ -3,7 +3,8 @@
 //! OpenStreetMap GPS traces in, a versioned region map out, and fast lat/lon → region lookup.
 //!
 //! The modules follow the data's path:
-//! [`fetch`] (OSM API trackpoints) → [`ingest`] (GPX/CSV → validated points) →
+//! [`fetch`] (OSM API trackpoints) → [`ingest`] (GPX/CSV → validated points; CSV column
+//! names via [`columns`]) →
 //! [`project`] (lat/lon → local metres) → [`features`] (position, traffic patterns) →
 //! [`cluster`] (per-city K-means) → [`map`] (the `anyd.regions/1` file), with [`build`]
 //! running the whole path per city of the [`city`] table (stable ids via [`hungarian`]
@@ -12,6 +13,7 @@
 pub mod build;
 pub mod city;
 pub mod cluster;
+pub mod columns;
 pub mod export;
 pub mod features;
 pub mod fetch;

@@ -3,7 +3,7 @@
 //! The order of [`RegionMap::vocabulary`] is the region index `g` a model is conditioned on, so it
 //! only ever grows: rebuilding with `--previous` keeps existing ids at their index.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -108,6 +108,10 @@ pub struct BuildConfig {
     pub seed: u64,
     pub n_runs: usize,
     pub features: Features,
+    /// CSV columns named with `--columns` (field → column); absent when none were, so maps built
+    /// without it are byte-identical to those of earlier versions.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub columns: BTreeMap<String, String>,
 }
 
 /// A versioned region map.
@@ -464,6 +468,7 @@ impl RegionMap {
                 seed: 0,
                 n_runs: 4,
                 features: Features::Position,
+                columns: BTreeMap::new(),
             },
             inputs: vec![Input {
                 file: "MIA/example.csv".to_string(),

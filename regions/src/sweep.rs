@@ -9,8 +9,9 @@ use serde::Serialize;
 use crate::build::{select_cities, BuildError};
 use crate::city::CityTable;
 use crate::cluster::{silhouette_sampled, Clusterer, GridKMeans};
+use crate::columns::ColumnMap;
 use crate::features::{feature_points, positions};
-use crate::ingest::read_city;
+use crate::ingest::read_city_with;
 use crate::map::Features;
 use crate::project::LocalProjection;
 
@@ -26,6 +27,8 @@ pub struct SweepOptions {
     pub cities: Option<Vec<String>>,
     /// Points sampled (fixed seed) for the silhouette, which costs O(sample²).
     pub silhouette_sample: usize,
+    /// CSV columns named explicitly (`--columns`); other fields by alias.
+    pub columns: ColumnMap,
 }
 
 impl Default for SweepOptions {
@@ -37,6 +40,7 @@ impl Default for SweepOptions {
             features: Features::Position,
             cities: None,
             silhouette_sample: 2000,
+            columns: ColumnMap::default(),
         }
     }
 }
@@ -82,7 +86,7 @@ pub fn sweep(
         .par_iter()
         .map(|code| -> Result<Vec<SweepRow>, BuildError> {
             let entry = table.require(code, "given")?;
-            let traces = read_city(traces_dir, entry)?;
+            let traces = read_city_with(traces_dir, entry, &opts.columns)?;
             let max_k = opts.ks.iter().copied().max().unwrap_or(1);
             if traces.len() < max_k {
                 let c = traces.counts;

@@ -45,8 +45,8 @@ VARIANTS = ("ssl-filtered", "ssl-unfiltered", "cl-continued")
 SIZES = {
     "default": {"frames": 30_000, "cities": None, "epochs": 16, "patience": 4, "pool_factor": 3.0,
                 "clip_seconds": 60.0, "steps": 500},
-    "small": {"frames": 1_200, "cities": "PIT,SGP,MTV", "epochs": 2, "patience": 0, "pool_factor": 2.0,
-              "clip_seconds": 10.0, "steps": 20},
+    "small": {"frames": 600, "cities": "PIT,SGP,MTV", "epochs": 1, "patience": 0, "pool_factor": 1.5,
+              "clip_seconds": 10.0, "steps": 10},
 }
 
 
@@ -425,7 +425,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", default=str(ROOT / ".anyd" / "ssl"), help="run directory (created; an existing one resumes)")
     p.add_argument("--results", help="where ssl.json, ssl.md and the plots go [default: <out>/results; "
                                      "training/results for the committed run]")
-    p.add_argument("--small", action="store_true", help="the test suite's size: 3 cities, 1,200 frames, minutes")
+    p.add_argument("--small", action="store_true", help="the test suite's size: 3 cities, 600 frames, 1 epoch, minutes")
     p.add_argument("--seed", type=int, default=0, help="benchmark and pool seed")
     p.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[0, 1, 2],
                    help="the CL seeds (the ensemble's members)")
@@ -433,7 +433,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--region-dropout", type=float, default=0.15, help="CL's region dropout (run_all.sh's)")
     p.add_argument("--target-ratio", type=float, default=0.5,
                    help="calibration target: this × the ADE of all validation labels")
-    p.add_argument("--steps", type=int, help="retraining steps [default: 500; 20 with --small]")
+    p.add_argument("--steps", type=int, help="retraining steps [default: 500; 10 with --small]")
     p.add_argument("--lr", type=float, default=1e-3, help="retraining peak learning rate (the paper's 1e-3)")
     p.add_argument("--pseudo-share", type=float, default=0.5, help="share of pseudo-labelled frames in a batch")
     p.add_argument("--reuse-runs", help="a runs directory (run_all.sh's .anyd/runs) whose anyd-s<S> runs are reused "

@@ -91,7 +91,8 @@ impl Models {
         tracing::info!(ort = %options.describe(), "ensemble loaded");
         let calibration = anyd_pseudolabel::ensemble::calibration_of(&config.models)
             .map_err(|e| e.to_string())?;
-        ensemble.check_vocabulary(map).map_err(|e| e.to_string())?;
+        // Requests carry the map's region index; the models may encode regions their own way.
+        let region_inputs = ensemble.region_inputs(map).map_err(|e| e.to_string())?;
         let spec = ensemble.spec();
         let info = ModelsInfo {
             members: spec
@@ -116,7 +117,15 @@ impl Models {
         let mut models = Self::from_parts(
             info,
             Arc::new(move |image: &DynamicImage| for_preprocess.preprocess(image)),
-            move |frames: Vec<FrameInput>| ensemble.predict(&frames).map_err(|e| e.to_string()),
+            move |mut frames: Vec<FrameInput>| {
+                for f in &mut frames {
+                    f.region = usize::try_from(f.region)
+                        .ok()
+                        .and_then(|i| region_inputs.get(i).copied())
+                        .ok_or_else(|| format!("region index {} is not in the map", f.region))?;
+                }
+                ensemble.predict(&frames).map_err(|e| e.to_string())
+            },
             config,
             metrics,
         )?;

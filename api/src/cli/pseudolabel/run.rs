@@ -7,6 +7,7 @@ use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
 use anyd_pseudolabel::frames::Source;
 use anyd_pseudolabel::shard::Shard;
 use anyd_pseudolabel::{JpegDecoding, Progress, RunConfig};
+use anyd_regions::columns::{ColumnMap, MANIFEST_COLUMNS};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
@@ -44,6 +45,15 @@ pub struct RunArgs {
     /// timestamp; videos: video, fps, per-frame lat/lon/speed arrays). Repeatable.
     #[arg(long = "manifest", value_name = "PATH")]
     pub manifests: Vec<PathBuf>,
+    /// Name the columns of CSV manifests whose names are not recognised, e.g. --columns
+    /// path=frame_file,city=town,lat=y,lon=x,speed_kmh=v (fields: path, city, lat, lon, speed,
+    /// command, timestamp, id, video, fps; speed_mph=/speed_kmh=/speed_kph= give the speed's unit).
+    /// Without it, and for the fields it does not name, columns are found by name, ignoring case:
+    /// latitude, lng/long/longitude, file/filename/image, capture_time/ts, speed_mph and
+    /// speed_kmh/speed_kph (converted to m/s), and more (README, "CSV columns"). JSONL keys are
+    /// never aliased.
+    #[arg(long, value_name = "FIELD=COLUMN,...", value_parser = parse_manifest_columns)]
+    pub columns: Option<ColumnMap>,
     /// Directory tree of images/videos, the city taken from a path component. Repeatable.
     #[arg(long = "frames-dir", value_name = "DIR")]
     pub frames_dirs: Vec<PathBuf>,
@@ -108,6 +118,12 @@ pub struct RunArgs {
     pub progress: ProgressArg,
 }
 
+/// `--columns` of `anyd pseudolabel run`, checked against the CSV manifest fields.
+fn parse_manifest_columns(spec: &str) -> Result<ColumnMap, String> {
+    ColumnMap::parse(spec, &MANIFEST_COLUMNS)
+        .map_err(|e| e.to_string().trim_start_matches("--columns: ").to_string())
+}
+
 pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let mut config = RunConfig::with_defaults(args.out.clone());
     if !args.models.is_empty() {
@@ -126,6 +142,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
                 root: d.clone(),
                 city_component: args.city_component,
             }));
+    }
+    if let Some(c) = &args.columns {
+        config.columns = c.clone();
     }
     if let Some(r) = &args.regions {
         config.region_map = r.clone();

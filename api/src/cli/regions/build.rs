@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use anyd_regions::build::{build, BuildOptions, IdChange, Refine};
 use anyd_regions::city::CityTable;
+use anyd_regions::columns::{ColumnMap, TRACE_COLUMNS};
 use anyd_regions::map::{Features, RegionMap};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
@@ -41,6 +42,19 @@ pub struct TraceInputArgs {
     /// Only these cities (comma-separated codes). Default: every city with a trace directory.
     #[arg(long, value_name = "CODES", value_delimiter = ',')]
     pub city: Option<Vec<String>>,
+    /// Name the CSV columns of fields (lat, lon, time, track) whose column has no recognised name,
+    /// e.g. --columns lat=Latitude_x,lon=Lng_x,time=ts,track=ride. Without it, and for the fields
+    /// it does not name, columns are found by name, ignoring case: lat/latitude/lat_deg,
+    /// lon/lng/long/longitude, time/timestamp/capture_time/ts, track/trip_id/journey_id/
+    /// vehicle_id/segment, and more (README, "CSV columns").
+    #[arg(long, value_name = "FIELD=COLUMN,...", value_parser = parse_trace_columns)]
+    pub columns: Option<ColumnMap>,
+}
+
+/// `--columns` of `anyd regions build`/`sweep`, checked against the trace CSV fields.
+fn parse_trace_columns(spec: &str) -> Result<ColumnMap, String> {
+    ColumnMap::parse(spec, &TRACE_COLUMNS)
+        .map_err(|e| e.to_string().trim_start_matches("--columns: ").to_string())
 }
 
 impl TraceInputArgs {
@@ -120,6 +134,7 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         features: args.features.into(),
         cities: args.input.city,
         refine,
+        columns: args.input.columns.unwrap_or_default(),
     };
     let out = build(&table, &traces, &opts, previous.as_ref())?;
     let hash = out.map.save(&args.out)?;

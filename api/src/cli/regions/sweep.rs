@@ -40,6 +40,7 @@ pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
         features: args.features.into(),
         cities: args.input.city,
         silhouette_sample: args.silhouette_sample,
+        columns: args.input.columns.unwrap_or_default(),
     };
     let rows = sweep(&table, &traces, &opts)?;
     if args.json {
