@@ -3,6 +3,7 @@
 # the Rust workspace's tests (unit, integration, end-to-end, doc tests) and the Python training tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+SECONDS=0
 bash scripts/setup.sh --training --test >/dev/null
 eval "$(bash scripts/setup.sh --env)"
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
@@ -16,7 +17,10 @@ fi
 # Every test server is on loopback: never send that traffic to a proxy the environment names.
 export NO_PROXY="${NO_PROXY:+$NO_PROXY,}127.0.0.1,localhost,::1"
 export no_proxy="$NO_PROXY"
-echo "== cargo test (workspace)"
+# Each phase's wall time, so a slow CI run shows where its minutes went.
+phase() { echo "== $1 (at ${SECONDS}s)"; }
+phase "cargo test (workspace)"
 cargo test --workspace --locked
-echo "== pytest (training/)"
+phase "pytest (training/)"
 (cd training && "$ANYD_PYTHON" -m pytest -q tests)
+phase "done"
