@@ -23,6 +23,9 @@ import pytest
 from conftest import anyd_binary as _anyd
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "training"))
+
+from anyd_train.ssl import SIZES  # noqa: E402
 
 
 def _ssl(out: Path, *extra) -> subprocess.CompletedProcess:
@@ -72,7 +75,8 @@ def test_no_pool_frame_is_lost_or_labelled_twice(loop):
     truth_ids = [r["id"] for r in _jsonl(out / "pool" / "truth.jsonl")]
     assert len(truth_ids) == len(set(truth_ids)) == sum(pool["counts"].values())
     ds = json.loads((out / "bench" / "dataset.json").read_text())
-    assert sum(pool["counts"].values()) == round(2.0 * sum(ds["counts"]["train"].values()))
+    factor = SIZES["small"]["pool_factor"]
+    assert sum(pool["counts"].values()) == round(factor * sum(ds["counts"]["train"].values()))
     manifest = _jsonl(out / "pool" / "manifest.jsonl")
     assert all("lat" not in m and "lon" not in m for m in manifest), "the default pool has no GPS"
     kept, rejected = _jsonl(out / "pseudo" / "labels.jsonl"), _jsonl(out / "pseudo" / "rejected.jsonl")
