@@ -1,6 +1,10 @@
 //! The `anyd` command and HTTP service.
 //!
-//! The library half of the `anyd` package: [`server`] is the axum service behind `anyd serve`
-//! (and what `anyd demo` starts in-process). The command line lives in the binary.
+//! The library half of the `anyd` package: the axum service behind `anyd serve` (and what
+//! `anyd demo` starts in-process), exported at the crate root: [`ServeConfig`] → [`spawn`] or
+//! [`serve`]. The command line lives in the binary.
 
-pub mod server;
+mod server;
+
+// The server's exports are the crate's: `server/mod.rs` lists them, so each type has one path.
+pub use server::*;

@@ -11,7 +11,7 @@ async fn region_lookups_answer_with_city_region_distance_and_version() {
     let map = example_map(dir.path());
     let server = start(config(map, dir.path().join("no-models"))).await;
     let base = format!("http://{}", server.addr);
-    let version = anyd_regions::map::RegionMap::load(&dir.path().join("regions.json"))
+    let version = anyd_regions::RegionMap::load(&dir.path().join("regions.json"))
         .unwrap()
         .content_hash;
 

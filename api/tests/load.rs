@@ -61,7 +61,7 @@ async fn thirty_seconds_of_256_plus_32_connections_lose_no_valid_request() {
     let (region_ok, frames_ok) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
     // One client each, made before the clock starts: one connection each.
     let clients: Vec<reqwest::Client> = (0..REGION_CONNECTIONS + WAYPOINT_CLIENTS)
-        .map(|_| reqwest::Client::new())
+        .map(|_| anyd_regions::http_client().build().unwrap())
         .collect();
     let mut tasks = Vec::new();
     for (i, client) in clients.into_iter().enumerate() {

@@ -111,7 +111,7 @@ async fn every_documented_operation_answers_as_documented() {
     cfg.ort_threads = 2;
     cfg.sequential_members = true;
     cfg.ort_spinning = true;
-    cfg.graph_optimization = anyd_pseudolabel::ensemble::GraphOptimization::Basic;
+    cfg.graph_optimization = anyd_pseudolabel::GraphOptimization::Basic;
     let server = start(cfg).await;
     let base = format!("http://{}", server.addr);
     let doc = get(&format!("{base}/openapi.json")).await;
@@ -173,14 +173,15 @@ async fn every_documented_operation_answers_as_documented() {
         }
     }
     // Every route of the router is documented (the geojson route under its public spelling).
-    for route in anyd::server::ROUTES {
-        let documented = match *route {
+    for route in anyd::ROUTES {
+        let documented = match route.template() {
             "/v1/regions/{file}" => "/v1/regions/{city}.geojson",
             r => r,
         };
         assert!(
             paths.contains_key(documented),
-            "route {route} is not in /openapi.json"
+            "route {} is not in /openapi.json",
+            route.template()
         );
     }
     server.shutdown().await.unwrap();
@@ -250,4 +251,56 @@ async fn a_malformed_request_line_gets_hypers_bare_400_and_the_server_keeps_serv
         200
     );
     server.shutdown().await.unwrap();
+}
+
+/// The committed copy of the served document (default limits, admin route on).
+const SNAPSHOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/snapshots/openapi.json");
+
+/// `/openapi.json` byte for byte as committed: the document is built in code, so a refactoring
+/// that changes a number's spelling (`90` vs `90.0`) or a key must show up here. After a change
+/// meant to alter the document, rewrite the snapshot with
+/// `UPDATE_SNAPSHOTS=1 cargo test -p anyd --test openapi` and review its diff.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_served_document_is_byte_identical_to_its_snapshot() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(example_map(dir.path()), dir.path().join("none"));
+    cfg.admin_token = Some("doc-token".into());
+    let server = start(cfg).await;
+    let served = client()
+        .get(format!("http://{}/openapi.json", server.addr))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    server.shutdown().await.unwrap();
+    if std::env::var_os("UPDATE_SNAPSHOTS").is_some_and(|v| v == "1") {
+        std::fs::create_dir_all(std::path::Path::new(SNAPSHOT).parent().unwrap()).unwrap();
+        std::fs::write(SNAPSHOT, &served).unwrap();
+        return;
+    }
+    let committed = std::fs::read(SNAPSHOT).unwrap_or_else(|e| {
+        panic!(
+            "{SNAPSHOT}: {e}; write it with `UPDATE_SNAPSHOTS=1 cargo test -p anyd --test openapi`"
+        )
+    });
+    if served != committed {
+        let at = served
+            .iter()
+            .zip(&committed)
+            .position(|(a, b)| a != b)
+            .unwrap_or(served.len().min(committed.len()));
+        let around = |b: &[u8]| {
+            String::from_utf8_lossy(&b[at.saturating_sub(80)..(at + 80).min(b.len())]).into_owned()
+        };
+        panic!(
+            "/openapi.json differs from {SNAPSHOT} at byte {at} (served {} bytes, committed {}):\n  served:    …{}…\n  committed: …{}…\n\
+             If the change is meant, rewrite the snapshot with `UPDATE_SNAPSHOTS=1 cargo test -p anyd --test openapi` and review its diff.",
+            served.len(),
+            committed.len(),
+            around(&served),
+            around(&committed),
+        );
+    }
 }

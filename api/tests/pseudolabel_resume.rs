@@ -12,7 +12,7 @@ fn fixtures() -> PathBuf {
 /// 96 PNG frames of two cities (a few without GPS or speed) and one corrupt file.
 fn dataset(dir: &Path) -> PathBuf {
     let text = std::fs::read_to_string(fixtures().join("regions.json")).unwrap();
-    let mut map: anyd_regions::map::RegionMap = serde_json::from_str(&text).unwrap();
+    let mut map: anyd_regions::RegionMap = serde_json::from_str(&text).unwrap();
     map.seal();
     map.save(&dir.join("regions.json")).unwrap();
     let mut lines = String::new();
@@ -234,7 +234,7 @@ fn exit_codes_say_ok_partial_and_error() {
 fn frames_without_gps_get_the_city_level_id_or_the_old_behaviour_with_a_warning() {
     let dir = tempfile::tempdir().unwrap();
     let manifest = dataset(dir.path());
-    let mut old: anyd_regions::map::RegionMap = serde_json::from_str(
+    let mut old: anyd_regions::RegionMap = serde_json::from_str(
         &std::fs::read_to_string(fixtures().join("regions-old.json")).unwrap(),
     )
     .unwrap();

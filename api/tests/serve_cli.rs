@@ -19,7 +19,7 @@ fn help_documents_every_config_field() {
         .unwrap();
     assert!(out.status.success());
     let help = String::from_utf8(out.stdout).unwrap();
-    let fields = serde_json::to_value(anyd::server::ServeConfig::default()).unwrap();
+    let fields = serde_json::to_value(anyd::ServeConfig::default()).unwrap();
     for field in fields.as_object().unwrap().keys() {
         if field == "bench_constant_route" {
             continue; // benchmark-only, hidden on purpose

@@ -106,7 +106,7 @@ async fn admin_needs_the_token_and_bad_files_are_refused() {
         models.join("seed1.onnx"),
     )
     .unwrap();
-    let mut other = anyd_regions::map::RegionMap::load(&map).unwrap();
+    let mut other = anyd_regions::RegionMap::load(&map).unwrap();
     other.generator = "reload-test".into();
     other.save(&map).unwrap();
     let a = reload(&base, Some("let-me-in")).await;

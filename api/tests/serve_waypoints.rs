@@ -8,7 +8,7 @@ use base64::Engine as _;
 use serde_json::{json, Value};
 use support::*;
 
-fn fixture_config(dir: &std::path::Path) -> anyd::server::ServeConfig {
+fn fixture_config(dir: &std::path::Path) -> anyd::ServeConfig {
     let mut c = config(fixture_map(dir), fixture_models());
     c.max_image_bytes = 64 * 1024;
     c.max_frames_per_request = 4;
@@ -44,17 +44,17 @@ fn direct_with(
     region: i64,
     decoding: anyd_pseudolabel::JpegDecoding,
 ) -> anyd_pseudolabel::FrameStats {
-    use anyd_pseudolabel::pixels;
-    anyd_pseudolabel::runtime::init().expect("ONNX Runtime (scripts/setup.sh)");
+    anyd_pseudolabel::init_runtime().expect("ONNX Runtime (scripts/setup.sh)");
     let e = Ensemble::from_toml(&fixtures_dir().join("models/ensemble.toml")).unwrap();
     // The pseudo-labeller's own decoder: the server must give the models the same pixels.
     let (h, w) = e.spec().input_size;
     let rgb = match decoding {
-        anyd_pseudolabel::JpegDecoding::Exact => pixels::decode(bytes),
-        anyd_pseudolabel::JpegDecoding::Draft => pixels::decode_draft(bytes, usize::MAX, (w, h)),
+        anyd_pseudolabel::JpegDecoding::Exact => anyd_pseudolabel::decode(bytes),
+        anyd_pseudolabel::JpegDecoding::Draft => {
+            anyd_pseudolabel::decode_draft(bytes, usize::MAX, (w, h))
+        }
     };
-    let img = image::DynamicImage::ImageRgb8(rgb.unwrap());
-    let pixels = e.preprocess(&img);
+    let pixels = anyd_pseudolabel::model_input(&rgb.unwrap(), (h, w));
     e.predict(&[FrameInput {
         pixels,
         speed,
@@ -525,7 +525,7 @@ async fn city_only_frames_use_the_city_level_id() {
 async fn a_map_without_city_level_ids_falls_back_to_the_origins_region_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
     let text = std::fs::read_to_string(fixtures_dir().join("regions-old.json")).unwrap();
-    let mut map: anyd_regions::map::RegionMap = serde_json::from_str(&text).unwrap();
+    let mut map: anyd_regions::RegionMap = serde_json::from_str(&text).unwrap();
     map.seal();
     assert_eq!(map.cities_without_city_level_id(), ["MIA", "PIT"]);
     let path = dir.path().join("regions-old.json");

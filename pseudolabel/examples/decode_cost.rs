@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyd_pseudolabel::pixels::{self, JpegDecoding};
+use anyd_pseudolabel::{model_input, JpegDecoding};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut manifest = None;
@@ -53,11 +53,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let t0 = Instant::now();
             let exact = JpegDecoding::Exact.decode(bytes, usize::MAX, size)?;
             let t1 = Instant::now();
-            let a = pixels::model_input(&exact, size);
+            let a = model_input(&exact, size);
             let t2 = Instant::now();
             let draft = JpegDecoding::Draft.decode(bytes, usize::MAX, size)?;
             let t3 = Instant::now();
-            let b = pixels::model_input(&draft, size);
+            let b = model_input(&draft, size);
             let t4 = Instant::now();
             checksum += (a[a.len() / 2] + b[b.len() / 2]) as f64;
             let e = by_size.entry(exact.dimensions()).or_default();

@@ -13,8 +13,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
-use anyd_pseudolabel::Ensemble;
+use anyd_pseudolabel::{Ensemble, EnsembleOptions, GraphOptimization};
 
 #[path = "support/synthetic.rs"]
 mod synthetic;
@@ -42,10 +41,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     // As `anyd pseudolabel run` maps its flags.
     let options = EnsembleOptions {
-        parallel_members: !sequential,
-        intra_op_spinning: spinning,
-        optimization,
-        intra_threads: match (threads, sequential) {
+        sequential_members: sequential,
+        ort_spinning: spinning,
+        graph_optimization: optimization,
+        ort_threads: match (threads, sequential) {
             (Some(n), _) => Some(n),
             (None, false) => Some(1),
             (None, true) => None,

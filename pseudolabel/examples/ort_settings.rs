@@ -11,8 +11,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
-use anyd_pseudolabel::Ensemble;
+use anyd_pseudolabel::{Ensemble, EnsembleOptions, GraphOptimization};
 
 #[path = "support/synthetic.rs"]
 mod synthetic;
@@ -46,14 +45,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         (
             "in turn, spinning off",
             EnsembleOptions {
-                intra_op_spinning: false,
+                ort_spinning: false,
                 ..ort
             },
         ),
         (
             "in turn, 1 thread",
             EnsembleOptions {
-                intra_threads: Some(1),
+                ort_threads: Some(1),
                 ..ort
             },
         ),
@@ -61,21 +60,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         (
             "parallel, cpus threads, spinning off",
             EnsembleOptions {
-                intra_threads: Some(cpus),
+                ort_threads: Some(cpus),
                 ..EnsembleOptions::default()
             },
         ),
         (
             "parallel, 1 thread, extended",
             EnsembleOptions {
-                optimization: GraphOptimization::Extended,
+                graph_optimization: GraphOptimization::Extended,
                 ..EnsembleOptions::default()
             },
         ),
         (
             "parallel, 1 thread, basic",
             EnsembleOptions {
-                optimization: GraphOptimization::Basic,
+                graph_optimization: GraphOptimization::Basic,
                 ..EnsembleOptions::default()
             },
         ),

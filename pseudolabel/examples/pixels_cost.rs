@@ -1,6 +1,6 @@
 //! What PIL-exact preprocessing costs against the previous path, side by side on one thread over
-//! the same in-memory JPEGs: decoding with [`anyd_pseudolabel::pixels::decode`] (libjpeg-turbo)
-//! vs the image crate, and resizing with [`anyd_pseudolabel::pixels::resize_bilinear`] (Pillow's
+//! the same in-memory JPEGs: decoding with [`anyd_pseudolabel::decode`] (libjpeg-turbo)
+//! vs the image crate, and resizing with [`anyd_pseudolabel::resize_bilinear`] (Pillow's
 //! fixed-point algorithm, plain integer code, AVX2 build where the CPU has it) vs
 //! fast_image_resize's SIMD bilinear. Prints µs per frame and the ratios (new / old; < 1 is
 //! faster).
@@ -48,7 +48,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let decoded: Vec<image::RgbImage> = files
         .iter()
-        .map(|b| anyd_pseudolabel::pixels::decode(b))
+        .map(|b| anyd_pseudolabel::decode(b))
         .collect::<Result<_, _>>()?;
     let n = (files.len() * rounds) as f64;
     // Each contender runs over every file `rounds` times; the checksum keeps the work observable.
@@ -63,7 +63,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (turbo, _) = time(&mut || {
         files
             .iter()
-            .map(|b| anyd_pseudolabel::pixels::decode(b).unwrap().as_raw()[0] as u64)
+            .map(|b| anyd_pseudolabel::decode(b).unwrap().as_raw()[0] as u64)
             .sum()
     });
     let (image_crate, _) = time(&mut || {
@@ -75,7 +75,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (pil, _) = time(&mut || {
         decoded
             .iter()
-            .map(|img| anyd_pseudolabel::pixels::resize_bilinear(img, w, h).as_raw()[0] as u64)
+            .map(|img| anyd_pseudolabel::resize_bilinear(img, w, h).as_raw()[0] as u64)
             .sum()
     });
     let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));

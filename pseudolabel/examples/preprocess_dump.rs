@@ -12,8 +12,7 @@
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
-use anyd_pseudolabel::frames::load_image;
-use anyd_pseudolabel::pixels::JpegDecoding;
+use anyd_pseudolabel::{load_image, JpegDecoding};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();

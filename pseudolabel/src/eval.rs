@@ -1,15 +1,15 @@
-//! Scoring pseudo-labels against held-back ground truth: ADE/FDE and the risk–coverage table.
+//! Scoring pseudo-labels against held-back ground truth: ADE/FDE overall, per city and on the
+//! commanded branch, and the risk–coverage table over kept and rejected labels.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::metrics::{ade_fde, risk_coverage, ErrorMetrics, Path5, RiskRow, Scored};
 use crate::model::{COMMANDS, WAYPOINTS};
-use crate::write::{read_jsonl, LabelRecord, WriteError};
-
-/// Waypoints of one path: `[x, y]` metres at 0.5, 1.0, …, 2.5 s.
-pub type Path5 = [[f32; 2]; WAYPOINTS];
+use crate::schema::LabelRecord;
+use crate::write::{read_jsonl, WriteError};
 
 /// Ground truth for one frame: a path per command (left, forward, right).
 #[derive(Debug, Clone, PartialEq)]
@@ -89,125 +89,6 @@ pub fn load_truth(path: &Path) -> Result<HashMap<String, TruthEntry>, WriteError
     Ok(out)
 }
 
-/// Average and final displacement error (metres) of a predicted path.
-///
-/// ```
-/// let pred = [[0.0, 1.0], [0.0, 2.0], [0.0, 3.0], [0.0, 4.0], [0.0, 5.0]];
-/// let truth = [[0.0, 1.0], [0.0, 2.0], [0.0, 3.0], [0.0, 4.0], [3.0, 9.0]];
-/// let (ade, fde) = anyd_pseudolabel::eval::ade_fde(&pred, &truth);
-/// assert_eq!(fde, 5.0);
-/// assert_eq!(ade, 1.0);
-/// ```
-pub fn ade_fde(pred: &Path5, truth: &Path5) -> (f64, f64) {
-    let d: Vec<f64> = pred
-        .iter()
-        .zip(truth)
-        .map(|(p, t)| {
-            ((p[0] as f64 - t[0] as f64).powi(2) + (p[1] as f64 - t[1] as f64).powi(2)).sqrt()
-        })
-        .collect();
-    (d.iter().sum::<f64>() / WAYPOINTS as f64, d[WAYPOINTS - 1])
-}
-
-/// Error of a set of labels.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-pub struct Metrics {
-    /// Labels scored (frame, command pairs with truth).
-    pub labels: usize,
-    pub ade: f64,
-    pub fde: f64,
-}
-
-/// One row of the risk–coverage table: keeping labels with score ≤ `threshold`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct RiskRow {
-    pub threshold: f32,
-    /// Fraction of the scored labels kept.
-    pub coverage: f64,
-    pub kept: usize,
-    pub ade: f64,
-    pub fde: f64,
-}
-
-/// A scored label: `(score, ade, fde)`.
-pub type Scored = (f32, f64, f64);
-
-/// Sorts by score and returns the cumulative error after each label (ties are kept together: a
-/// threshold keeps every label with that score).
-pub fn cumulative(points: &mut [Scored]) -> Vec<RiskRow> {
-    points.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let n = points.len();
-    let (mut sa, mut sf) = (0f64, 0f64);
-    let mut rows = Vec::new();
-    for (i, p) in points.iter().enumerate() {
-        sa += p.1;
-        sf += p.2;
-        if i + 1 < n && points[i + 1].0 == p.0 {
-            continue;
-        }
-        let k = i + 1;
-        rows.push(RiskRow {
-            threshold: p.0,
-            coverage: k as f64 / n as f64,
-            kept: k,
-            ade: sa / k as f64,
-            fde: sf / k as f64,
-        });
-    }
-    rows
-}
-
-/// The risk–coverage table at coverages 10 %, 20 %, …, 100 % (the first threshold reaching each).
-///
-/// ```
-/// use anyd_pseudolabel::eval::risk_coverage;
-/// let mut pts: Vec<(f32, f64, f64)> = (1..=10).map(|i| (i as f32, i as f64, 2.0 * i as f64)).collect();
-/// let table = risk_coverage(&mut pts);
-/// assert_eq!(table.len(), 10);
-/// assert_eq!(table[0].kept, 1);
-/// assert_eq!(table[9].ade, 5.5); // all ten kept: mean of 1..=10
-/// ```
-pub fn risk_coverage(points: &mut [Scored]) -> Vec<RiskRow> {
-    let rows = cumulative(points);
-    let mut out = Vec::new();
-    for decile in 1..=10 {
-        let want = decile as f64 / 10.0;
-        if let Some(r) = rows.iter().find(|r| r.coverage + 1e-12 >= want) {
-            if out.last() != Some(r) {
-                out.push(*r);
-            }
-        }
-    }
-    out
-}
-
-/// The largest threshold whose kept labels have mean ADE ≤ `target` (None if no threshold does).
-pub fn calibrate(points: &mut [Scored], target: f64) -> Option<RiskRow> {
-    cumulative(points)
-        .into_iter()
-        .filter(|r| r.ade <= target)
-        .max_by(|a, b| a.threshold.total_cmp(&b.threshold))
-}
-
-/// Prints a risk–coverage table as aligned text.
-pub fn format_table(rows: &[RiskRow]) -> String {
-    let mut s = format!(
-        "{:>12} {:>9} {:>8} {:>9} {:>9}\n",
-        "threshold", "coverage", "kept", "ADE (m)", "FDE (m)"
-    );
-    for r in rows {
-        s.push_str(&format!(
-            "{:>12.6} {:>8.1}% {:>8} {:>9.4} {:>9.4}\n",
-            r.threshold,
-            r.coverage * 100.0,
-            r.kept,
-            r.ade,
-            r.fde
-        ));
-    }
-    s
-}
-
 /// `anyd pseudolabel eval`: kept labels against truth, overall and per city, and the risk–coverage
 /// table over kept and rejected labels together.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -215,10 +96,10 @@ pub struct EvalReport {
     pub labels: PathBuf,
     pub truth: PathBuf,
     /// Kept labels (frame, command) scored against truth.
-    pub overall: Metrics,
-    pub per_city: BTreeMap<String, Metrics>,
+    pub overall: ErrorMetrics,
+    pub per_city: BTreeMap<String, ErrorMetrics>,
     /// Over every label with truth, kept or rejected.
-    pub all_labels: Metrics,
+    pub all_labels: ErrorMetrics,
     pub risk_coverage: Vec<RiskRow>,
     /// Labels whose frame is not in the truth file.
     pub without_truth: usize,
@@ -239,7 +120,7 @@ pub struct Commanded {
     pub fde: f64,
     /// Plain mean over frames.
     pub ade_mean: f64,
-    pub cities: BTreeMap<String, Metrics>,
+    pub cities: BTreeMap<String, ErrorMetrics>,
     /// Keeping the lowest-variance 10 %, 25 %, 50 %, 75 %, 100 % of frames.
     pub risk_coverage: Vec<CoverageRow>,
 }
@@ -270,12 +151,12 @@ fn commanded(mut labels: Vec<CommandedLabel>) -> Option<Commanded> {
         e.1 += a;
         e.2 += f;
     }
-    let cities: BTreeMap<String, Metrics> = by_city
+    let cities: BTreeMap<String, ErrorMetrics> = by_city
         .into_iter()
         .map(|(c, (n, a, f))| {
             (
                 c,
-                Metrics {
+                ErrorMetrics {
                     labels: n,
                     ade: a / n as f64,
                     fde: f / n as f64,
@@ -284,7 +165,7 @@ fn commanded(mut labels: Vec<CommandedLabel>) -> Option<Commanded> {
         })
         .collect();
     let balanced =
-        |g: fn(&Metrics) -> f64| cities.values().map(g).sum::<f64>() / cities.len() as f64;
+        |g: fn(&ErrorMetrics) -> f64| cities.values().map(g).sum::<f64>() / cities.len() as f64;
     let n = labels.len();
     // Lowest variance first, ties by work order (numpy's stable argsort over the split order).
     labels.sort_by(|a, b| a.2.total_cmp(&b.2).then(a.0.cmp(&b.0)));
@@ -364,7 +245,7 @@ pub fn evaluate(out_dir: &Path, truth_path: &Path) -> Result<EvalReport, WriteEr
             Ok(())
         })?;
     }
-    let metrics = |(n, a, f): (usize, f64, f64)| Metrics {
+    let metrics = |(n, a, f): (usize, f64, f64)| ErrorMetrics {
         labels: n,
         ade: if n > 0 { a / n as f64 } else { f64::NAN },
         fde: if n > 0 { f / n as f64 } else { f64::NAN },

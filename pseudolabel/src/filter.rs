@@ -11,7 +11,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{self, RiskRow, Scored};
+use crate::metrics::{self, RiskRow, Scored};
 
 /// The filter of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -44,7 +44,7 @@ impl Filter {
     /// without one; every other filter is itself.
     ///
     /// ```
-    /// use anyd_pseudolabel::filter::{Calibration, Filter};
+    /// use anyd_pseudolabel::{Calibration, Filter};
     /// let c = Calibration { max_variance: 0.02, target_ade: 0.3, score_p50: 0.01, score_p90: 0.05, ..Default::default() };
     /// assert_eq!(Filter::Calibrated.resolve(Some(&c)), Filter::MaxVariance(0.02));
     /// assert_eq!(Filter::Calibrated.resolve(None), Filter::default());
@@ -55,6 +55,34 @@ impl Filter {
             (Filter::Calibrated, Some(c)) => Filter::MaxVariance(c.max_variance),
             (Filter::Calibrated, None) => Filter::default(),
             (f, _) => f.clone(),
+        }
+    }
+
+    /// Every parameter in its range, or what is wrong, in the words of the flag it comes from
+    /// (`run` checks it before any frame is read, `merge` before any shard is).
+    ///
+    /// ```
+    /// use anyd_pseudolabel::Filter;
+    /// assert!(Filter::MaxVariance(0.1).validate().is_ok());
+    /// let err = Filter::Keep { fraction: 1.5, per_city: false }.validate().unwrap_err();
+    /// assert_eq!(err.to_string(), "invalid --keep 1.5: must be a fraction between 0 and 1");
+    /// ```
+    pub fn validate(&self) -> Result<(), FilterError> {
+        match self {
+            Filter::MaxVariance(v) if !(v.is_finite() && *v >= 0.0) => Err(FilterError(format!(
+                "invalid --max-variance {v}: must be a variance in m², >= 0"
+            ))),
+            Filter::Keep { fraction, .. } if !(0.0..=1.0).contains(fraction) => Err(FilterError(
+                format!("invalid --keep {fraction}: must be a fraction between 0 and 1"),
+            )),
+            Filter::Calibrate { target_ade, .. }
+                if !(target_ade.is_finite() && *target_ade > 0.0) =>
+            {
+                Err(FilterError(format!(
+                    "invalid --target-ade {target_ade}: must be a distance in metres, > 0"
+                )))
+            }
+            _ => Ok(()),
         }
     }
 }
@@ -98,7 +126,7 @@ impl Calibration {
     /// Every number in its range, or what is wrong (the caller names the file).
     ///
     /// ```
-    /// use anyd_pseudolabel::filter::Calibration;
+    /// use anyd_pseudolabel::Calibration;
     /// let ok = Calibration { max_variance: 0.02, target_ade: 0.3, score_p50: 0.01, score_p90: 0.05, ..Default::default() };
     /// assert!(ok.validate().is_ok());
     /// assert!(Calibration { target_ade: -1.0, ..ok.clone() }.validate().unwrap_err().contains("target_ade"));
@@ -143,7 +171,7 @@ impl Calibration {
     /// trained and calibrated on, and the threshold's ADE promise does not carry over.
     ///
     /// ```
-    /// use anyd_pseudolabel::filter::Calibration;
+    /// use anyd_pseudolabel::Calibration;
     /// let c = Calibration { max_variance: 0.02, target_ade: 0.3, score_p50: 0.01, score_p90: 0.05, ..Default::default() };
     /// assert!(c.warning(0.015).is_none());
     /// assert!(c.warning(0.1).unwrap().contains("10.0× the median"));
@@ -193,7 +221,7 @@ pub struct FilterError(pub String);
 /// Decides over `(score, city index)` per label; `calibration` holds the scored labels with truth.
 ///
 /// ```
-/// use anyd_pseudolabel::filter::{decide, Filter};
+/// use anyd_pseudolabel::{decide, Filter};
 /// let labels = [(0.3, 0), (0.1, 0), (0.2, 1), (0.9, 1)];
 /// let d = decide(&Filter::Keep { fraction: 0.5, per_city: false }, &labels, &["A".into(), "B".into()], None).unwrap();
 /// assert_eq!(d.keep, [false, true, true, false]);
@@ -208,31 +236,20 @@ pub fn decide(
     cities: &[String],
     calibration: Option<&mut [Scored]>,
 ) -> Result<Decision, FilterError> {
+    filter.validate()?;
     let by_threshold = |t: f32| labels.iter().map(|(s, _)| *s <= t).collect::<Vec<bool>>();
     match filter {
         Filter::Calibrated => Err(FilterError(
             "the calibrated filter must be resolved against the ensemble first (Filter::resolve)"
                 .into(),
         )),
-        Filter::MaxVariance(t) => {
-            if !(t.is_finite() && *t >= 0.0) {
-                return Err(FilterError(format!(
-                    "--max-variance {t} must be a non-negative number (m²)"
-                )));
-            }
-            Ok(Decision {
-                keep: by_threshold(*t),
-                threshold: Some(*t),
-                city_thresholds: vec![],
-                calibration: None,
-            })
-        }
+        Filter::MaxVariance(t) => Ok(Decision {
+            keep: by_threshold(*t),
+            threshold: Some(*t),
+            city_thresholds: vec![],
+            calibration: None,
+        }),
         Filter::Keep { fraction, per_city } => {
-            if !(0.0..=1.0).contains(fraction) {
-                return Err(FilterError(format!(
-                    "--keep {fraction} must be a fraction in [0, 1]"
-                )));
-            }
             let mut keep = vec![false; labels.len()];
             let mut pick = |members: &mut Vec<usize>| -> Option<f32> {
                 // Stable order by (score, record order): ties are broken the same way on every run.
@@ -279,8 +296,8 @@ pub fn decide(
                     labelled.display()
                 ))
             })?;
-            let chosen = eval::calibrate(points, *target_ade);
-            let table = eval::risk_coverage(points);
+            let chosen = metrics::calibrate(points, *target_ade);
+            let table = metrics::risk_coverage(points);
             // No threshold reaches the target: keep nothing rather than silently keep bad labels.
             let threshold = chosen.map(|r| r.threshold);
             let keep = match threshold {

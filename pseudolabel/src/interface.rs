@@ -9,7 +9,7 @@
 //! without touching the model file; every field defaults to anyd's convention.
 //!
 //! ```
-//! use anyd_pseudolabel::interface::{Axis, ChannelOrder, Interface};
+//! use anyd_pseudolabel::{Axis, ChannelOrder, Interface};
 //! // The authors' public AnyD code (h2xlab/anyd): BGR 225×400 in [0, 1], a city index, one
 //! // branch for the commanded manoeuvre, normalised as (x/25, (y-25)/25).
 //! let iface: Interface = toml::from_str(r#"
@@ -34,7 +34,7 @@
 use std::borrow::Cow;
 use std::collections::BTreeMap;
 
-use anyd_regions::map::RegionMap;
+use anyd_regions::RegionMap;
 use serde::{Deserialize, Serialize};
 
 use crate::model::COMMANDS;

@@ -4,31 +4,71 @@
 //! city-tagged frames; the variance across them is each label's confidence; low-confidence labels
 //! are filtered out and the kept ones join the training set.
 //!
-//! The modules follow the data's path:
-//! [`runtime`] (find and load ONNX Runtime) → [`model`] / [`ensemble`] (metadata, checks, inference,
-//! statistics) → [`frames`] (manifests, directory trees, videos → the work order, decoded tensors;
-//! [`pixels`]: PIL-exact decoding and resizing) →
-//! [`pipeline`] (chunked, resumable, sharded batch job) → [`filter`] → [`write`] (JSONL chunks,
-//! journal, summary, histogram) → [`eval`] (ADE/FDE, risk–coverage); [`shard`] splits jobs and
-//! [`pipeline::merge`] joins them.
+//! The modules follow the data's path. They are private: what they export is re-exported here,
+//! so every item has the one path `anyd_pseudolabel::Item`.
+//!
+//! 1. **Models**: `runtime` finds and loads ONNX Runtime ([`init_runtime`]); `model` reads and
+//!    checks one model's metadata and signature ([`ModelSpec`], [`COMMANDS`]); `interface` maps
+//!    models of another convention onto anyd's ([`Interface`]); `ensemble` loads the members,
+//!    checks them against each other, runs them and computes the statistics ([`Ensemble`],
+//!    [`EnsembleOptions`], [`member_statistics`]).
+//! 2. **Frames**: `frames` turns manifests and directory trees into the work order ([`Source`],
+//!    [`work_order`]); `pixels` decodes and resizes pictures exactly as the training code's PIL
+//!    and makes the model input ([`decode`], [`resize_bilinear`], [`model_input`]); `video`
+//!    streams the sampled frames of videos ([`VideoStreams`]).
+//! 3. **The job**: `job` is the chunked, resumable, sharded batch job ([`run`], [`RunConfig`]);
+//!    `shard` splits a job ([`Shard`]) and [`merge`] joins its shards.
+//! 4. **Outputs**: `filter` decides which labels are kept ([`Filter`], [`Calibration`]); `schema`
+//!    holds the records of every file a run writes ([`LabelRecord`], [`RunManifest`],
+//!    [`Summary`]); `write` writes them (JSON lines, journal, histogram, Parquet:
+//!    [`jsonl_to_parquet`]).
+//! 5. **Evaluation**: `eval` scores a run against held-back truth ([`evaluate`]) with the error
+//!    metrics of `metrics` ([`ade_fde`], [`risk_coverage`]).
 
-pub mod ensemble;
-pub mod eval;
-pub mod filter;
-pub mod frames;
-pub mod interface;
-pub mod model;
-pub mod pipeline;
-pub mod pixels;
-pub mod runtime;
-pub mod shard;
-pub mod video;
-pub mod write;
+mod ensemble;
+mod eval;
+mod filter;
+mod frames;
+mod interface;
+mod job;
+mod metrics;
+mod model;
+mod pixels;
+mod runtime;
+mod schema;
+mod shard;
+mod video;
+mod write;
 
 pub use ensemble::{
-    BranchStats, Ensemble, EnsembleOptions, FrameInput, FrameStats, GraphOptimization,
+    calibration_of, member_statistics, BranchStats, Ensemble, EnsembleOptions, FrameInput,
+    FrameStats, GraphOptimization,
 };
-pub use filter::{Calibration, Filter};
-pub use model::{MemberInfo, ModelError, ModelSpec, Normalization};
-pub use pipeline::{merge, run, PipelineError, Progress, RunConfig, RunReport, Summary};
-pub use pixels::JpegDecoding;
+pub use eval::{evaluate, load_truth, Commanded, CoverageRow, EvalReport, TruthEntry, COVERAGES};
+pub use filter::{decide, Calibration, Decision, Filter, FilterError, OUT_OF_DISTRIBUTION_FACTOR};
+pub use frames::{
+    sample_indices, work_order, FrameKind, FramesError, Source, Video, VideoOptions, WorkItem,
+};
+pub use interface::{Axis, ChannelOrder, Interface, OutputLayout};
+pub use job::{merge, run, PipelineError, Progress, RunConfig, RunReport};
+pub use metrics::{
+    ade_fde, format_risk_coverage, risk_coverage, ErrorMetrics, Path5, RiskRow, Scored,
+};
+pub use model::{
+    MemberInfo, ModelError, ModelSpec, Normalization, COMMANDS, MODEL_SCHEMA, WAYPOINTS,
+};
+pub use pixels::{
+    decode, decode_draft, decode_within, draft_scale, load_image, model_input, resize_bilinear,
+    JpegDecoding, PixelError, PREPROCESSING_VERSION,
+};
+pub use runtime::{init_runtime, RuntimeError};
+pub use schema::{
+    CalibrationReport, CityCounts, FailedRecord, JournalEntry, LabelRecord, RunManifest, Summary,
+    Throughput, RUN_SCHEMA, SUMMARY_SCHEMA,
+};
+pub use shard::{stable_hash, Shard};
+pub use video::{decode_video, VideoStreams};
+pub use write::{
+    jsonl_to_parquet, jsonl_to_parquet_with, read_jsonl, FooterMetadata, LabelParquetWriter,
+    WriteError, PARQUET_FILE_SCHEMA, PARQUET_ROW_GROUP_ROWS, PARQUET_SCHEMA,
+};

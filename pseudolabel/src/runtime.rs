@@ -26,15 +26,7 @@ static ENVIRONMENT: OnceLock<Result<(PathBuf, Environment), RuntimeError>> = Onc
 ///
 /// The library is `$ORT_DYLIB_PATH` when set, else
 /// `<repo>/.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so*`.
-///
-/// ```
-/// let env = anyd_pseudolabel::runtime::environment();
-/// // Either ONNX Runtime is installed (scripts/setup.sh), or the error says what was tried.
-/// if let Err(err) = env {
-///     assert!(err.to_string().contains("scripts/setup.sh"));
-/// }
-/// ```
-pub fn environment() -> Result<&'static Environment, RuntimeError> {
+pub(crate) fn environment() -> Result<&'static Environment, RuntimeError> {
     match ENVIRONMENT.get_or_init(load) {
         Ok((_, env)) => Ok(env),
         Err(e) => Err(e.clone()),
@@ -44,11 +36,13 @@ pub fn environment() -> Result<&'static Environment, RuntimeError> {
 /// Loads ONNX Runtime and returns the path of the library that was loaded.
 ///
 /// ```
-/// if let Ok(path) = anyd_pseudolabel::runtime::init() {
-///     assert!(path.to_string_lossy().contains("onnxruntime"));
+/// match anyd_pseudolabel::init_runtime() {
+///     Ok(path) => assert!(path.to_string_lossy().contains("onnxruntime")),
+///     // Not installed (scripts/setup.sh installs it): the error says what was tried.
+///     Err(err) => assert!(err.to_string().contains("scripts/setup.sh")),
 /// }
 /// ```
-pub fn init() -> Result<&'static Path, RuntimeError> {
+pub fn init_runtime() -> Result<&'static Path, RuntimeError> {
     environment()?;
     match ENVIRONMENT.get() {
         Some(Ok((path, _))) => Ok(path),
@@ -57,7 +51,7 @@ pub fn init() -> Result<&'static Path, RuntimeError> {
 }
 
 /// The candidate library paths, in the order they are tried.
-pub fn candidates() -> Vec<PathBuf> {
+fn candidates() -> Vec<PathBuf> {
     let mut out = Vec::new();
     if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
         out.push(PathBuf::from(p));

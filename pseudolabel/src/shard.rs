@@ -42,7 +42,7 @@ impl std::str::FromStr for Shard {
 
 impl Shard {
     /// ```
-    /// use anyd_pseudolabel::shard::Shard;
+    /// use anyd_pseudolabel::Shard;
     /// assert!(Shard::new(3, 4).is_ok());
     /// assert!(Shard::new(4, 4).is_err());
     /// ```
@@ -67,7 +67,7 @@ impl Shard {
     /// [`Shard::from_env`] over any variable lookup.
     ///
     /// ```
-    /// use anyd_pseudolabel::shard::Shard;
+    /// use anyd_pseudolabel::Shard;
     /// let vars = |k: &str| match k {
     ///     "JOB_COMPLETION_INDEX" => Some("2".to_string()),
     ///     "JOB_COMPLETIONS" => Some("5".to_string()),
@@ -101,7 +101,7 @@ impl Shard {
     /// Whether a frame belongs to this shard.
     ///
     /// ```
-    /// use anyd_pseudolabel::shard::Shard;
+    /// use anyd_pseudolabel::Shard;
     /// let owners: Vec<usize> = (0..4).filter(|&i| Shard { index: i, count: 4 }.contains("MIA-000123")).collect();
     /// assert_eq!(owners.len(), 1);
     /// ```

@@ -36,8 +36,7 @@ const MAX_LISTED: usize = 256;
 ///
 /// ```no_run
 /// use std::sync::Arc;
-/// use anyd_pseudolabel::frames::{Video, VideoOptions};
-/// use anyd_pseudolabel::video::VideoStreams;
+/// use anyd_pseudolabel::{Video, VideoOptions, VideoStreams};
 /// let streams = VideoStreams::new(&VideoOptions::default());
 /// let video = Arc::new(Video {
 ///     id: "drive".into(), path: "drive.mp4".into(), source: "drive.mp4".into(),

@@ -115,7 +115,7 @@ fn uniform_images_of_any_size_give_known_labels() {
             .collect();
         for (w, h) in [(24, 16), (640, 360), (7, 5)] {
             let img = image::RgbImage::from_pixel(w, h, image::Rgb([rgb[0], rgb[1], rgb[2]]));
-            let pixels = ensemble.preprocess(&image::DynamicImage::ImageRgb8(img));
+            let pixels = anyd_pseudolabel::model_input(&img, ensemble.spec().input_size);
             let input = FrameInput {
                 pixels,
                 speed: case["speed"].as_f64().unwrap() as f32,
@@ -143,7 +143,7 @@ fn output_matches_python_onnxruntime() {
         image::Rgb([(x * 2) as u8, (y * 4) as u8, ((x + y) % 256) as u8])
     });
     frames.push(FrameInput {
-        pixels: ensemble.preprocess(&grad.into()),
+        pixels: anyd_pseudolabel::model_input(&grad, ensemble.spec().input_size),
         speed: 4.0,
         region: 3,
     });
@@ -369,7 +369,7 @@ fn ensemble_is_shareable_across_threads() {
 #[test]
 fn fixture_region_maps_are_valid_sealed_maps() {
     for name in ["regions.json", "regions-other.json"] {
-        let map = anyd_regions::map::RegionMap::load(&fixtures().join(name)).unwrap();
+        let map = anyd_regions::RegionMap::load(&fixtures().join(name)).unwrap();
         assert_eq!(map.cities.len(), 2, "{name}");
     }
 }
@@ -380,7 +380,7 @@ fn fixture_region_maps_are_valid_sealed_maps() {
 /// with the documented preprocessing. Cities outside the table get its `other_city`.
 #[test]
 fn a_foreign_interface_is_mapped_onto_anyds() {
-    use anyd_pseudolabel::frames::load_image;
+    use anyd_pseudolabel::load_image;
     use anyd_pseudolabel::JpegDecoding;
     let dir = tempfile::tempdir().unwrap();
     let fixture = |args: &[&std::ffi::OsStr]| {
@@ -436,9 +436,9 @@ fn a_foreign_interface_is_mapped_onto_anyds() {
     let ensemble = Ensemble::from_toml(&dir.path().join("ensemble.toml")).unwrap();
     assert_eq!(ensemble.spec().input_size, (225, 400));
     assert_eq!(ensemble.spec().channel_order, "BGR");
-    let map = anyd_regions::map::RegionMap::load(&data.join("regions.json")).unwrap();
+    let map = anyd_regions::RegionMap::load(&data.join("regions.json")).unwrap();
     let region_inputs = ensemble.region_inputs(&map).unwrap();
-    let index = anyd_regions::lookup::RegionIndex::new(&map);
+    let index = anyd_regions::RegionIndex::new(&map);
     let inputs: Vec<FrameInput> = frames
         .iter()
         .map(|e| {
@@ -483,7 +483,7 @@ fn a_foreign_interface_is_mapped_onto_anyds() {
     // the labels name the map's region ids.
     let mut config = anyd_pseudolabel::RunConfig::with_defaults(dir.path().join("run"));
     config.models = vec![dir.path().join("ensemble.toml")];
-    config.sources = vec![anyd_pseudolabel::frames::Source::Manifest(manifest.clone())];
+    config.sources = vec![anyd_pseudolabel::Source::Manifest(manifest.clone())];
     config.region_map = data.join("regions.json");
     config.filter = anyd_pseudolabel::Filter::Keep {
         fraction: 1.0,
@@ -504,7 +504,7 @@ fn a_foreign_interface_is_mapped_onto_anyds() {
     assert_eq!(labels.len(), 3 * frames.len());
     for label in &labels {
         let i = frames.iter().position(|e| e["id"] == label["id"]).unwrap();
-        let b = ["left", "forward", "right"]
+        let b = anyd_pseudolabel::COMMANDS
             .iter()
             .position(|c| label["command"] == *c)
             .unwrap();

@@ -2,9 +2,7 @@
 
 mod common;
 
-use anyd_pseudolabel::frames::Source;
-use anyd_pseudolabel::write::LabelRecord;
-use anyd_pseudolabel::{Progress, RunConfig};
+use anyd_pseudolabel::{LabelRecord, Progress, RunConfig, Source, COMMANDS};
 use common::*;
 
 #[test]
@@ -23,14 +21,14 @@ fn eval_matches_numpy_on_the_commanded_branch() {
     // Truth: each frame's label perturbed by a deterministic, frame-dependent offset.
     let mut labels: Vec<LabelRecord> = Vec::new();
     for f in ["labels.jsonl", "rejected.jsonl"] {
-        anyd_pseudolabel::write::read_jsonl(&c.out.join(f), |r| {
+        anyd_pseudolabel::read_jsonl(&c.out.join(f), |r| {
             labels.push(r);
             Ok(())
         })
         .unwrap();
     }
     let mut truth = String::new();
-    let commands = ["left", "forward", "right"];
+    let commands = COMMANDS;
     let mut ids: Vec<(usize, String, String)> = labels
         .iter()
         .map(|r| (r.seq, r.id.clone(), r.city.clone()))
@@ -67,7 +65,7 @@ fn eval_matches_numpy_on_the_commanded_branch() {
     let truth_path = dir.path().join("truth.jsonl");
     std::fs::write(&truth_path, truth).unwrap();
 
-    let report = anyd_pseudolabel::eval::evaluate(&c.out, &truth_path).unwrap();
+    let report = anyd_pseudolabel::evaluate(&c.out, &truth_path).unwrap();
     let ours = report.commanded.expect("commanded metrics");
     let py = python_json("eval_reference.py", [&c.out, &truth_path]);
     assert_eq!(ours.frames as u64, py["frames"].as_u64().unwrap());

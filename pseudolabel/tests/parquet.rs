@@ -121,7 +121,36 @@ fn run_writes_parquet_rows_equal_to_the_jsonl_with_typed_columns_and_footer() {
     );
     assert_eq!((kept, rejected), (s.kept, s.rejected));
     assert!(kept > 0 && rejected > 0);
-    assert!(!c.out.join("labels.parquet.tmp").exists());
+    // No temporary file of any name is left: the directories hold the outputs and nothing else.
+    let names = |dir: &Path| {
+        let mut names: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names
+    };
+    assert_eq!(
+        names(&c.out),
+        [
+            "chunks",
+            "failed.jsonl",
+            "histogram.png",
+            "journal.jsonl",
+            "labels.jsonl",
+            "labels.parquet",
+            "rejected.jsonl",
+            "rejected.parquet",
+            "run.json",
+            "summary.json"
+        ]
+    );
+    let chunk_file = |n: &String| {
+        let stem = n.trim_end_matches(".jsonl").trim_end_matches(".failed");
+        stem.len() == 6 && stem.bytes().all(|b| b.is_ascii_digit())
+    };
+    let chunk_files = names(&c.out.join("chunks"));
+    assert!(chunk_files.iter().all(chunk_file), "{chunk_files:?}");
 
     // Types a dataframe reader maps to int64 / int32 / string / float32 / bool / float64 / list.
     let reader =
@@ -179,12 +208,9 @@ fn run_writes_parquet_rows_equal_to_the_jsonl_with_typed_columns_and_footer() {
     assert_eq!(kv["anyd.jpeg_decoding"], s.jpeg_decoding.to_string());
     assert_eq!(
         kv["anyd.preprocessing"],
-        anyd_pseudolabel::pipeline::PREPROCESSING_VERSION.to_string()
+        anyd_pseudolabel::PREPROCESSING_VERSION.to_string()
     );
-    assert_eq!(
-        s.preprocessing,
-        anyd_pseudolabel::pipeline::PREPROCESSING_VERSION
-    );
+    assert_eq!(s.preprocessing, anyd_pseudolabel::PREPROCESSING_VERSION);
     let threshold: Option<f32> = serde_json::from_str(&kv["anyd.threshold"]).unwrap();
     assert_eq!(threshold, s.threshold);
     // The same text as summary.json's threshold (an f32's shortest form).
@@ -219,7 +245,7 @@ fn merge_writes_the_parquet_an_unsharded_run_writes() {
     for i in 0..2 {
         let mut c = small_run(dir.path(), &manifest, &format!("shard{i}"));
         c.filter = filter.clone();
-        c.shard = anyd_pseudolabel::shard::Shard::new(i, 2).unwrap();
+        c.shard = anyd_pseudolabel::Shard::new(i, 2).unwrap();
         anyd_pseudolabel::run(&c).unwrap();
         // Each shard's own output is consistent too.
         assert_rows_equal_jsonl(&c.out.join("labels.parquet"), &c.out.join("labels.jsonl"));
@@ -270,8 +296,9 @@ fn peak_rss_mib() -> Option<f64> {
 #[test]
 #[ignore = "writes ≈ 0.5 GB of temporary files; run explicitly"]
 fn a_million_labels_stream_through_row_groups_in_bounded_memory() {
-    use anyd_pseudolabel::write::parquet::{jsonl_to_parquet, ROW_GROUP_ROWS};
-    use anyd_pseudolabel::write::{AtomicFile, LabelRecord};
+    use anyd_pseudolabel::{jsonl_to_parquet, LabelRecord, COMMANDS, PARQUET_ROW_GROUP_ROWS};
+    use anyd_regions::AtomicFile;
+    use std::io::Write;
     const ROWS: usize = 1_000_000;
     let dir = tempfile::tempdir().unwrap();
     let jsonl_path = dir.path().join("labels.jsonl");
@@ -279,7 +306,7 @@ fn a_million_labels_stream_through_row_groups_in_bounded_memory() {
     let models: Vec<String> = (0..3).map(|m| format!("sha256:{:064x}", m + 1)).collect();
     for seq in 0..ROWS {
         let f = (seq % 9973) as f32 * 1e-3;
-        out.line(&LabelRecord {
+        let record = LabelRecord {
             seq: seq / 3,
             id: format!("MIA-{:07}", seq / 3),
             source: format!("MIA/MIA-{:07}.jpg", seq / 3),
@@ -287,7 +314,7 @@ fn a_million_labels_stream_through_row_groups_in_bounded_memory() {
             region: "MIA-2".into(),
             region_index: 2,
             region_source: "gps".into(),
-            command: ["left", "forward", "right"][seq % 3].into(),
+            command: COMMANDS[seq % 3].into(),
             recorded_command: None,
             speed: 8.0 + f,
             speed_imputed: false,
@@ -297,10 +324,11 @@ fn a_million_labels_stream_through_row_groups_in_bounded_memory() {
             score: f * 3e-2,
             max_variance: f * 5e-2,
             models: models.clone(),
-        })
-        .unwrap();
+        };
+        serde_json::to_writer(&mut out, &record).unwrap();
+        out.write_all(b"\n").unwrap();
     }
-    out.finish().unwrap();
+    out.commit().unwrap();
     let before = peak_rss_mib().unwrap_or(0.0);
     let started = std::time::Instant::now();
     let parquet_path = dir.path().join("labels.parquet");
@@ -310,7 +338,10 @@ fn a_million_labels_stream_through_row_groups_in_bounded_memory() {
     assert_eq!(rows, ROWS);
     let reader = SerializedFileReader::new(std::fs::File::open(&parquet_path).unwrap()).unwrap();
     assert_eq!(reader.metadata().file_metadata().num_rows() as usize, ROWS);
-    assert_eq!(reader.num_row_groups(), ROWS.div_ceil(ROW_GROUP_ROWS));
+    assert_eq!(
+        reader.num_row_groups(),
+        ROWS.div_ceil(PARQUET_ROW_GROUP_ROWS)
+    );
     // The last row is the last record.
     let last = reader.get_row_group(reader.num_row_groups() - 1).unwrap();
     let last_row = last.get_row_iter(None).unwrap().last().unwrap().unwrap();

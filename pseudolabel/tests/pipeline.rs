@@ -5,14 +5,12 @@ mod common;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyd_pseudolabel::frames::Source;
-use anyd_pseudolabel::write::{FailedRecord, LabelRecord};
-use anyd_pseudolabel::{Ensemble, Filter, FrameInput};
+use anyd_pseudolabel::{Ensemble, FailedRecord, Filter, FrameInput, LabelRecord, Source, COMMANDS};
 use common::*;
 
 fn read<T: for<'de> serde::Deserialize<'de>>(path: &Path) -> Vec<T> {
     let mut out = Vec::new();
-    anyd_pseudolabel::write::read_jsonl(path, |r| {
+    anyd_pseudolabel::read_jsonl(path, |r| {
         out.push(r);
         Ok(())
     })
@@ -23,12 +21,7 @@ fn read<T: for<'de> serde::Deserialize<'de>>(path: &Path) -> Vec<T> {
 fn all_labels(out: &Path) -> Vec<LabelRecord> {
     let mut v: Vec<LabelRecord> = read(&out.join("labels.jsonl"));
     v.extend(read::<LabelRecord>(&out.join("rejected.jsonl")));
-    let cmd = |c: &str| {
-        ["left", "forward", "right"]
-            .iter()
-            .position(|x| *x == c)
-            .unwrap()
-    };
+    let cmd = |c: &str| COMMANDS.iter().position(|x| *x == c).unwrap();
     v.sort_by_key(|r| (r.seq, cmd(&r.command)));
     v
 }
@@ -76,6 +69,7 @@ fn run_labels_frames_and_videos_and_records_failures() {
         assert_eq!(r.models, report.summary.models);
     }
     assert_eq!(per_frame.len(), DATASET_LABELLED);
+    // The records' command order, spelled out (not COMMANDS): it is the files' contract.
     assert!(per_frame
         .values()
         .all(|c| c == &["left", "forward", "right"]));
@@ -108,9 +102,8 @@ fn run_labels_frames_and_videos_and_records_failures() {
 
     // Patterned JPEGs: what the pipeline wrote equals preprocess + predict on the decoded file.
     let ensemble = Ensemble::load(&seeds()).unwrap();
-    let index = anyd_regions::lookup::RegionIndex::new(
-        &anyd_regions::map::RegionMap::load(&c.region_map).unwrap(),
-    );
+    let index =
+        anyd_regions::RegionIndex::new(&anyd_regions::RegionMap::load(&c.region_map).unwrap());
     for k in [0usize, 1, 4, 7] {
         let city = if k % 2 == 0 { "MIA" } else { "PIT" };
         let id = format!("{city}-{k:06}");
@@ -123,7 +116,7 @@ fn run_labels_frames_and_videos_and_records_failures() {
                 .join(format!("{city}/frame-{k:03}.jpg")),
         )
         .unwrap();
-        let img = image::DynamicImage::ImageRgb8(anyd_pseudolabel::pixels::decode(&jpeg).unwrap());
+        let img = anyd_pseudolabel::decode(&jpeg).unwrap();
         let (want_source, want_region) = if k % 3 == 0 {
             ("city", index.city_region(city).unwrap().region)
         } else {
@@ -145,7 +138,7 @@ fn run_labels_frames_and_videos_and_records_failures() {
         assert_eq!(r[0].speed, speed);
         let stats = ensemble
             .predict(&[FrameInput {
-                pixels: ensemble.preprocess(&img),
+                pixels: anyd_pseudolabel::model_input(&img, ensemble.spec().input_size),
                 speed,
                 region: want_region as i64,
             }])
@@ -286,18 +279,15 @@ fn each_filter_mode_keeps_what_it_says() {
     let s = anyd_pseudolabel::run(&c2).unwrap().summary;
     let t = s.threshold.expect("a threshold reaches ADE 5 m");
     // Independent check: among labelled records, cumulative ADE by score.
-    let truth_map = anyd_pseudolabel::eval::load_truth(&truth_path).unwrap();
+    let truth_map = anyd_pseudolabel::load_truth(&truth_path).unwrap();
     let mut pts: Vec<(f32, f64)> = labels
         .iter()
         .filter_map(|r| {
             let tr = truth_map.get(&r.id)?;
-            let c = ["left", "forward", "right"]
-                .iter()
-                .position(|c| *c == r.command)
-                .unwrap();
+            let c = COMMANDS.iter().position(|c| *c == r.command).unwrap();
             Some((
                 r.score,
-                anyd_pseudolabel::eval::ade_fde(&r.waypoints, &tr.paths[c]).0,
+                anyd_pseudolabel::ade_fde(&r.waypoints, &tr.paths[c]).0,
             ))
         })
         .collect();
@@ -327,7 +317,7 @@ fn shards_merged_equal_an_unsharded_run() {
     let mut shard_dirs = Vec::new();
     for i in 0..3 {
         let mut c = small_run(dir.path(), &manifest, &format!("shard{i}"));
-        c.shard = anyd_pseudolabel::shard::Shard::new(i, 3).unwrap();
+        c.shard = anyd_pseudolabel::Shard::new(i, 3).unwrap();
         let r = anyd_pseudolabel::run(&c).unwrap();
         assert!(r.summary.frames < DATASET_LABELLED);
         shard_dirs.push(c.out);
@@ -448,7 +438,7 @@ fn changed_arguments_are_refused_on_resume() {
         serde_json::from_str(&std::fs::read_to_string(&run_json).unwrap()).unwrap();
     assert_eq!(
         old["preprocessing"],
-        anyd_pseudolabel::pipeline::PREPROCESSING_VERSION
+        anyd_pseudolabel::PREPROCESSING_VERSION
     );
     old.as_object_mut().unwrap().remove("preprocessing");
     std::fs::write(&run_json, old.to_string()).unwrap();
@@ -461,7 +451,7 @@ fn changed_arguments_are_refused_on_resume() {
 /// job, so a run directory is not resumed with the other one.
 #[test]
 fn draft_decoding_changes_only_the_jpegs_it_shrinks_and_is_part_of_the_job() {
-    use anyd_pseudolabel::pixels::{draft_scale, JpegDecoding};
+    use anyd_pseudolabel::{draft_scale, JpegDecoding};
     let (dir, manifest) = setup();
     let exact = small_run(dir.path(), &manifest, "exact");
     anyd_pseudolabel::run(&exact).unwrap();

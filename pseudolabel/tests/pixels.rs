@@ -8,7 +8,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use anyd_pseudolabel::pixels::{decode, decode_draft, model_input, resize_bilinear};
+use anyd_pseudolabel::{decode, decode_draft, model_input, resize_bilinear};
 use common::python_json;
 use image::RgbImage;
 
@@ -335,8 +335,7 @@ fn the_benchmark_pool_equals_pil() {
 /// ffmpeg writes to a PNG with the same conversion.
 #[test]
 fn video_frames_are_resized_like_pil() {
-    use anyd_pseudolabel::frames::Video;
-    use anyd_pseudolabel::video::decode_video;
+    use anyd_pseudolabel::{decode_video, Video};
     let work = tempfile::tempdir().unwrap();
     let video = work.path().join("drive.mp4");
     let ffmpeg = |args: &[&str]| {
@@ -415,8 +414,7 @@ fn video_frames_are_resized_like_pil() {
 /// run). Frame `n` of the lossless clip is flat grey `7·n mod 256`, so each frame names itself.
 #[test]
 fn video_streams_deliver_the_sampled_frames_across_batches() {
-    use anyd_pseudolabel::frames::{sample_indices, Video, VideoOptions};
-    use anyd_pseudolabel::video::VideoStreams;
+    use anyd_pseudolabel::{sample_indices, Video, VideoOptions, VideoStreams};
     use std::sync::Arc;
     let work = tempfile::tempdir().unwrap();
     let path = work.path().join("grey.mkv");

@@ -9,9 +9,7 @@
 use std::hint::black_box;
 use std::path::PathBuf;
 
-use anyd_regions::city::CityTable;
-use anyd_regions::lookup::RegionIndex;
-use anyd_regions::map::{LatLon, Region, RegionMap};
+use anyd_regions::{CityTable, LatLon, Region, RegionIndex, RegionMap};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;

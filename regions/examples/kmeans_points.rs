@@ -11,9 +11,7 @@
 
 use std::time::Instant;
 
-use anyd_regions::cluster::{Clusterer, GridKMeans, Seeding, WeightedPoints};
-use anyd_regions::map::LatLon;
-use anyd_regions::project::LocalProjection;
+use anyd_regions::{Clusterer, GridKMeans, LatLon, LocalProjection, Seeding, WeightedPoints};
 
 fn peak_rss_mib() -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;

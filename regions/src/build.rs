@@ -1,8 +1,7 @@
 //! The whole build: city table + traces → [`RegionMap`], with stable ids and refinements.
 //!
-//! Per city: [`ingest`](crate::ingest) (counted drops) → [`project`](crate::project) →
-//! [`features`](crate::features) → [`cluster`](crate::cluster) → regions. Cities are built in
-//! parallel; each is deterministic, so the map is byte-identical for the same inputs.
+//! Per city: `ingest` (counted drops) → `project` → `features` → `cluster` → regions. Cities are
+//! built in parallel; each is deterministic, so the map is byte-identical for the same inputs.
 //!
 //! **Ids.** Without a previous map, a city's clusters are numbered `<CODE>-0 …` north to
 //! south by centroid latitude (west to east on ties). With a previous map, new clusters are
@@ -29,10 +28,10 @@ use rayon::prelude::*;
 use crate::city::{CityError, CityTable};
 use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
 use crate::columns::ColumnMap;
-use crate::features::{feature_points, positions};
+use crate::features::{feature_points, projected_positions};
 use crate::hungarian::min_cost_assignment;
 use crate::ingest::{city_dirs, read_city_with, IngestError};
-use crate::map::{BuildConfig, City, Features, LatLon, Region, RegionMap, SCHEMA};
+use crate::map::{BuildConfig, City, Features, LatLon, Region, RegionMap, MAP_SCHEMA};
 use crate::project::{haversine_m, LocalProjection};
 
 /// Build settings: the `anyd regions build` flags, minus file paths.
@@ -133,7 +132,7 @@ struct CityClusters {
     centroids: Vec<LatLon>,
     positions: WeightedPoints,
     features: WeightedPoints,
-    inputs: Vec<crate::map::Input>,
+    inputs: Vec<crate::map::InputFile>,
     /// Members of each refined region, by id.
     refined: Vec<(String, Vec<u32>)>,
 }
@@ -245,7 +244,7 @@ fn build_city(
         city: code.to_string(),
         source,
     };
-    let xy = positions(&traces, &projection).map_err(cluster_err)?;
+    let xy = projected_positions(&traces, &projection).map_err(cluster_err)?;
     let features = feature_points(&traces, &xy, opts.features).map_err(cluster_err)?;
     let (members, centroids, inertia) = cluster_subset(
         code,
@@ -335,7 +334,7 @@ fn assign_ids(
 /// Builds the region map.
 ///
 /// ```
-/// use anyd_regions::{build::{build, BuildOptions}, city::CityTable, default_data_dir};
+/// use anyd_regions::{build, default_data_dir, BuildOptions, CityTable};
 /// let data = default_data_dir();
 /// let table = CityTable::load(&data.join("cities.toml")).unwrap();
 /// let opts = BuildOptions { cities: Some(vec!["DEN".into()]), ..Default::default() };
@@ -555,7 +554,7 @@ pub fn build(
         }
     }
     let mut map = RegionMap {
-        schema: SCHEMA.to_string(),
+        schema: MAP_SCHEMA.to_string(),
         generator: format!("anyd {}", env!("CARGO_PKG_VERSION")),
         config: BuildConfig {
             seed: opts.seed,

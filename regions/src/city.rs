@@ -17,7 +17,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::map::{Extent, LatLon};
+use crate::coord::{valid_lat_lon, LAT_LIMIT, LON_LIMIT};
+use crate::map::{Extent, LatLon, RegionMap};
 
 /// Which side of the road traffic drives on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -81,19 +82,53 @@ pub enum CityError {
         code: String,
         problem: String,
     },
-    #[error("unknown city code {code:?} (the city table {origin} has: {known})")]
-    UnknownCity {
-        origin: String,
-        code: String,
-        known: String,
-    },
+    #[error("unknown city code {:?} (the city table {origin} has: {})", .city.code, .city.known)]
+    UnknownCity { origin: String, city: UnknownCity },
+}
+
+/// A city code that is not among the known ones (a region map's cities, a city table's): the one
+/// home of the "unknown city" error and of the list of known codes that messages show.
+///
+/// ```
+/// use anyd_regions::{RegionMap, UnknownCity};
+/// let err = UnknownCity::of_map(&RegionMap::example(), "XXX");
+/// assert_eq!(err.to_string(), "unknown city \"XXX\": the map has MIA");
+/// assert_eq!(err.known, "MIA");
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown city {code:?}: the map has {known}")]
+pub struct UnknownCity {
+    /// The code asked for.
+    pub code: String,
+    /// The known codes in map (or table) order, as messages list them: `MIA, DEN`.
+    pub known: String,
+}
+
+impl UnknownCity {
+    /// `code` is none of `known`.
+    pub fn new<'a>(code: &str, known: impl IntoIterator<Item = &'a str>) -> UnknownCity {
+        UnknownCity {
+            code: code.to_string(),
+            known: known.into_iter().collect::<Vec<_>>().join(", "),
+        }
+    }
+
+    /// `code` is not a city of the region map.
+    pub fn of_map(map: &RegionMap, code: &str) -> UnknownCity {
+        UnknownCity::new(code, map.cities.iter().map(|c| c.code.as_str()))
+    }
+
+    /// `code` is not a city of the city table.
+    pub fn of_table(table: &CityTable, code: &str) -> UnknownCity {
+        UnknownCity::new(code, table.cities.iter().map(|c| c.code.as_str()))
+    }
 }
 
 impl CityTable {
     /// Reads and validates a city table file.
     ///
     /// ```
-    /// let table = anyd_regions::city::CityTable::load(
+    /// let table = anyd_regions::CityTable::load(
     ///     &anyd_regions::default_data_dir().join("cities.toml")).unwrap();
     /// assert!(table.get("MIA").is_some());
     /// ```
@@ -112,7 +147,7 @@ impl CityTable {
     /// range, centre inside the extent.
     ///
     /// ```
-    /// use anyd_regions::city::CityTable;
+    /// use anyd_regions::CityTable;
     /// let toml = r#"
     ///     [[city]]
     ///     code = "MIA"
@@ -158,11 +193,9 @@ impl CityTable {
                 return Err(invalid("code appears twice".into()));
             }
             let e = city.extent;
-            let lat_ok = |v: f64| (-90.0..=90.0).contains(&v);
-            let lon_ok = |v: f64| (-180.0..=180.0).contains(&v);
-            if !(lat_ok(e.south) && lat_ok(e.north) && lon_ok(e.west) && lon_ok(e.east)) {
+            if !(valid_lat_lon(e.south, e.west) && valid_lat_lon(e.north, e.east)) {
                 return Err(invalid(format!(
-                    "extent {e:?} is out of range (lat in [-90, 90], lon in [-180, 180])"
+                    "extent {e:?} is out of range (lat in [-{LAT_LIMIT}, {LAT_LIMIT}], lon in [-{LON_LIMIT}, {LON_LIMIT}])"
                 )));
             }
             if e.west >= e.east || e.south >= e.north {
@@ -194,13 +227,7 @@ impl CityTable {
     pub fn require(&self, code: &str, origin: &str) -> Result<&CityEntry, CityError> {
         self.get(code).ok_or_else(|| CityError::UnknownCity {
             origin: origin.to_string(),
-            code: code.to_string(),
-            known: self
-                .cities
-                .iter()
-                .map(|c| c.code.as_str())
-                .collect::<Vec<_>>()
-                .join(", "),
+            city: UnknownCity::of_table(self, code),
         })
     }
 }

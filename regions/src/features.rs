@@ -24,14 +24,13 @@ const MAX_SPEED: f64 = 70.0;
 /// order.
 ///
 /// ```
-/// use anyd_regions::{features::positions, ingest::{CityTraces, TracePoint}, map::LatLon,
-///     project::LocalProjection};
+/// use anyd_regions::{projected_positions, CityTraces, LatLon, LocalProjection, TracePoint};
 /// let traces = CityTraces { segments: vec![vec![TracePoint { lat: 1.0, lon: 2.0, time: f64::NAN }]],
 ///     ..Default::default() };
-/// let xy = positions(&traces, &LocalProjection::new(LatLon { lat: 1.0, lon: 2.0 })).unwrap();
+/// let xy = projected_positions(&traces, &LocalProjection::new(LatLon { lat: 1.0, lon: 2.0 })).unwrap();
 /// assert_eq!(xy.point(0), &[0.0, 0.0][..]);
 /// ```
-pub fn positions(
+pub fn projected_positions(
     traces: &CityTraces,
     projection: &LocalProjection,
 ) -> Result<WeightedPoints, ClusterError> {
@@ -158,7 +157,7 @@ mod tests {
             lat: 10.0,
             lon: 20.0,
         });
-        let xy = positions(&traces, &proj).unwrap();
+        let xy = projected_positions(&traces, &proj).unwrap();
         let f = feature_points(&traces, &xy, Features::Traffic).unwrap();
         assert_eq!((f.dim(), f.len()), (5, 7));
         // Heading north: cos = 1, sin = 0; east: cos = 0, sin = 1.

@@ -7,7 +7,7 @@
 /// same way every time (deterministic).
 ///
 /// ```
-/// use anyd_regions::hungarian::min_cost_assignment;
+/// use anyd_regions::min_cost_assignment;
 /// let cost = vec![vec![4.0, 1.0, 3.0], vec![2.0, 0.0, 5.0], vec![3.0, 2.0, 2.0]];
 /// assert_eq!(min_cost_assignment(&cost), [Some(1), Some(0), Some(2)]);
 /// // More rows than columns: the costliest row is left out.

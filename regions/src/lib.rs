@@ -2,27 +2,75 @@
 //!
 //! OpenStreetMap GPS traces in, a versioned region map out, and fast lat/lon → region lookup.
 //!
-//! The modules follow the data's path:
-//! [`fetch`] (OSM API trackpoints) → [`ingest`] (GPX/CSV → validated points; CSV column
-//! names via [`columns`]) →
-//! [`project`] (lat/lon → local metres) → [`features`] (position, traffic patterns) →
-//! [`cluster`] (per-city K-means) → [`map`] (the `anyd.regions/1` file), with [`build`]
-//! running the whole path per city of the [`city`] table (stable ids via [`hungarian`]
-//! matching) and [`sweep`] comparing K values → [`lookup`] → [`export`] (GeoJSON, PNG).
+//! The modules follow the data's path (every module is private; what they export is re-exported
+//! here, so each item has one path, `anyd_regions::Item`):
+//!
+//! `fetch` (OSM API trackpoints → `OUT/<CITY>/*.gpx`, [`fetch()`]) → `ingest` (GPX/CSV →
+//! validated points, [`read_city`]; CSV column names via `columns`, [`resolve_columns`]) →
+//! `project` (lat/lon → local metres, [`LocalProjection`]) → `features` (position, traffic
+//! patterns) → `cluster` (per-city K-means, [`GridKMeans`]) → `map` (the `anyd.regions/1` file,
+//! [`RegionMap`]), with `build` running the whole path per city of the `city` table
+//! ([`CityTable`]; stable ids via `hungarian` matching, [`build()`]) and `sweep` comparing K
+//! values ([`sweep()`]) → `lookup` ([`RegionIndex`]) → `export` (GeoJSON, PNG).
+//!
+//! Shared by all stages (and by the other crates): `coord` ([`valid_lat_lon`], the ±90/±180
+//! limits) and `atomic` ([`write_atomic`], [`AtomicFile`]: the workspace's one atomic write), and
+//! [`http_client`] (the one way to build an HTTP client: rustls with the ring provider).
 
-pub mod build;
-pub mod city;
-pub mod cluster;
-pub mod columns;
-pub mod export;
-pub mod features;
-pub mod fetch;
-pub mod hungarian;
-pub mod ingest;
-pub mod lookup;
-pub mod map;
-pub mod project;
-pub mod sweep;
+mod atomic;
+mod build;
+mod city;
+mod cluster;
+mod columns;
+mod coord;
+mod export;
+mod features;
+mod fetch;
+mod http;
+mod hungarian;
+mod ingest;
+mod lookup;
+mod map;
+mod project;
+mod sweep;
+
+pub use atomic::{is_atomic_temp, write_atomic, AtomicFile};
+pub use build::{build, BuildError, BuildOptions, BuildOutput, IdChange, Refine};
+pub use city::{CityEntry, CityError, CityTable, DrivingSide, UnknownCity};
+pub use cluster::{
+    silhouette_sampled, ClusterError, Clusterer, Clustering, GridKMeans, LinfaKMeans, Seeding,
+    WeightedPoints,
+};
+pub use columns::{
+    normalise_column, resolve_columns, ColumnError, ColumnField, ColumnMap, ColumnSchema,
+    FoundColumn, ResolvedColumns, MANIFEST_COLUMNS, TRACE_COLUMNS,
+};
+pub use coord::{valid_lat_lon, LAT_LIMIT, LON_LIMIT};
+pub use export::{
+    cells_of, city_cells, city_geojson, city_position, geojson_of, palette_colour, png_of,
+    render_png, ExportError, GeoJsonOptions, PngOptions, RegionCell, Rgb,
+};
+pub use features::{feature_points, projected_positions};
+pub use fetch::{
+    check_bbox, default_user_agent, fetch, page_points, parse_bbox, parse_page, plan_tiles,
+    FetchConfig, FetchError, FetchEvent, FetchManifest, FetchProgress, FetchReport, PageError,
+    PageRecord, Tile, TileRecord, FETCH_MANIFEST_FILE, FETCH_MANIFEST_SCHEMA, MAX_PAGE_POINTS,
+    MAX_REQUEST_AREA_DEG2, MAX_RETRY_AFTER, OSM_API,
+};
+pub use http::http_client;
+pub use hungarian::min_cost_assignment;
+pub use ingest::{
+    city_dirs, parse_time, read_city, read_city_with, read_csv, read_csv_with, read_gpx,
+    read_trace_file, read_trace_file_with, trace_files, CityTraces, IngestError, TraceFile,
+    TracePoint,
+};
+pub use lookup::{RegionHit, RegionIndex, GRID_MARGIN_M2};
+pub use map::{
+    BuildConfig, City, Extent, Features, InputFile, LatLon, MapError, MapProblem, PointCounts,
+    Region, RegionMap, MAP_SCHEMA,
+};
+pub use project::{haversine_m, LocalProjection, EARTH_RADIUS_M};
+pub use sweep::{format_sweep_table, sweep, SweepOptions, SweepRow};
 
 use std::path::PathBuf;
 

@@ -4,14 +4,13 @@
 //! only ever grows: rebuilding with `--previous` keeps existing ids at their index.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 /// The schema tag written to and required from every region map.
-pub const SCHEMA: &str = "anyd.regions/1";
+pub const MAP_SCHEMA: &str = "anyd.regions/1";
 
 /// A WGS84 position in degrees.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -94,7 +93,7 @@ pub struct City {
 
 /// One input file of the build.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Input {
+pub struct InputFile {
     /// File name as given (relative paths stay relative, so maps are byte-identical across checkouts).
     pub file: String,
     pub points: u64,
@@ -117,12 +116,12 @@ pub struct BuildConfig {
 /// A versioned region map.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RegionMap {
-    /// Always [`SCHEMA`].
+    /// Always [`MAP_SCHEMA`].
     pub schema: String,
     /// The tool that wrote it, e.g. `anyd 0.1.0`.
     pub generator: String,
     pub config: BuildConfig,
-    pub inputs: Vec<Input>,
+    pub inputs: Vec<InputFile>,
     pub cities: Vec<City>,
     /// All region ids in index order: the index is the model's one-hot region `g`.
     ///
@@ -166,9 +165,9 @@ pub enum MapError {
 /// What is wrong with an invalid region map.
 #[derive(Debug, thiserror::Error)]
 pub enum MapProblem {
-    #[error("not valid JSON for schema {SCHEMA}: {0}")]
+    #[error("not valid JSON for schema {MAP_SCHEMA}: {0}")]
     Json(#[from] serde_json::Error),
-    #[error("unknown schema {found:?} (this build reads {SCHEMA:?})")]
+    #[error("unknown schema {found:?} (this build reads {MAP_SCHEMA:?})")]
     Schema { found: String },
     #[error("inconsistent vocabulary: {0}")]
     Vocabulary(String),
@@ -200,7 +199,7 @@ impl Extent {
     /// True when `lat`/`lon` lies inside the rectangle (edges included).
     ///
     /// ```
-    /// use anyd_regions::map::Extent;
+    /// use anyd_regions::Extent;
     /// let e = Extent { west: -80.5, south: 25.5, east: -80.0, north: 26.0 };
     /// assert!(e.contains(25.77, -80.19));
     /// assert!(!e.contains(40.0, -80.19));
@@ -224,7 +223,7 @@ impl RegionMap {
     /// Every error names the file.
     ///
     /// ```
-    /// # use anyd_regions::map::*;
+    /// # use anyd_regions::RegionMap;
     /// # let dir = tempfile::tempdir().unwrap();
     /// # let path = dir.path().join("regions.json");
     /// # RegionMap::example().save(&path).unwrap();
@@ -246,7 +245,7 @@ impl RegionMap {
     /// Parses and checks a region map from JSON text (as [`RegionMap::load`], without a file).
     ///
     /// ```
-    /// # use anyd_regions::map::*;
+    /// # use anyd_regions::RegionMap;
     /// let json = RegionMap::example().to_json();
     /// assert_eq!(RegionMap::from_json(&json).unwrap().cities[0].code, "MIA");
     /// let err = RegionMap::from_json(&json.replace("anyd.regions/1", "anyd.regions/9")).unwrap_err();
@@ -264,7 +263,7 @@ impl RegionMap {
         // than a confusing "missing field".
         let value: serde_json::Value = serde_json::from_str(text)?;
         let found = value.get("schema").and_then(|s| s.as_str()).unwrap_or("");
-        if found != SCHEMA {
+        if found != MAP_SCHEMA {
             return Err(MapProblem::Schema {
                 found: found.to_string(),
             });
@@ -349,7 +348,7 @@ impl RegionMap {
     /// empty for a map built by anyd 0.2 or later.
     ///
     /// ```
-    /// # use anyd_regions::map::RegionMap;
+    /// # use anyd_regions::RegionMap;
     /// let map = RegionMap::from_json(include_str!("../../data/regions.json")).unwrap();
     /// assert!(map.cities_without_city_level_id().is_empty());
     /// ```
@@ -413,11 +412,11 @@ impl RegionMap {
         text
     }
 
-    /// Writes the sealed map atomically (temporary file in the same directory, then rename), so a
-    /// reader never sees half a map. Returns the content hash written.
+    /// Writes the sealed map atomically ([`write_atomic`](crate::write_atomic)), so a reader never
+    /// sees half a map. Returns the content hash written.
     ///
     /// ```
-    /// # use anyd_regions::map::*;
+    /// # use anyd_regions::RegionMap;
     /// let dir = tempfile::tempdir().unwrap();
     /// let path = dir.path().join("regions.json");
     /// let hash = RegionMap::example().save(&path).unwrap();
@@ -426,29 +425,10 @@ impl RegionMap {
     /// ```
     pub fn save(&self, path: &Path) -> Result<String, MapError> {
         let text = self.to_json();
-        let write_err = |source| MapError::Write {
+        crate::atomic::write_atomic(path, text.as_bytes()).map_err(|source| MapError::Write {
             path: path.to_path_buf(),
             source,
-        };
-        let dir = match path.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p,
-            _ => Path::new("."),
-        };
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-        let result = (|| {
-            let mut file = std::fs::File::create(&tmp)?;
-            file.write_all(text.as_bytes())?;
-            file.sync_all()?;
-            std::fs::rename(&tmp, path)
-        })();
-        if let Err(e) = result {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(write_err(e));
-        }
+        })?;
         let sealed: RegionMap = serde_json::from_str(&text).expect("just written");
         Ok(sealed.content_hash)
     }
@@ -462,7 +442,7 @@ impl RegionMap {
             points,
         };
         let mut map = RegionMap {
-            schema: SCHEMA.to_string(),
+            schema: MAP_SCHEMA.to_string(),
             generator: format!("anyd {}", env!("CARGO_PKG_VERSION")),
             config: BuildConfig {
                 seed: 0,
@@ -470,7 +450,7 @@ impl RegionMap {
                 features: Features::Position,
                 columns: BTreeMap::new(),
             },
-            inputs: vec![Input {
+            inputs: vec![InputFile {
                 file: "MIA/example.csv".to_string(),
                 points: 4,
                 sha256: format!("sha256:{}", hex::encode(Sha256::digest(b"example"))),
@@ -537,7 +517,7 @@ mod tests {
         let path = dir.path().join("old.json");
         let text = RegionMap::example()
             .to_json()
-            .replace(SCHEMA, "anyd.regions/0");
+            .replace(MAP_SCHEMA, "anyd.regions/0");
         std::fs::write(&path, text).unwrap();
         let err = RegionMap::load(&path).unwrap_err().to_string();
         assert!(err.contains("old.json"), "{err}");

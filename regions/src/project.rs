@@ -16,10 +16,13 @@ use crate::map::LatLon;
 /// Mean Earth radius (IUGG), metres.
 pub const EARTH_RADIUS_M: f64 = 6_371_008.8;
 
+/// Metres per degree of latitude (R·π/180).
+pub(crate) const M_PER_DEG_LAT: f64 = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
+
 /// Local equirectangular projection about `origin`; `x` metres east, `y` metres north.
 ///
 /// ```
-/// use anyd_regions::{map::LatLon, project::LocalProjection};
+/// use anyd_regions::{LatLon, LocalProjection};
 /// let miami = LocalProjection::new(LatLon { lat: 25.7617, lon: -80.1918 });
 /// let (x, y) = miami.to_xy(25.7617 + 0.01, -80.1918 + 0.01);
 /// assert!((y - 1111.95).abs() < 0.1);          // 0.01° of latitude ≈ 1.1 km
@@ -40,11 +43,10 @@ pub struct LocalProjection {
 impl LocalProjection {
     /// The projection about `origin` (a city centre).
     pub fn new(origin: LatLon) -> Self {
-        let m_per_deg_lat = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
         Self {
             origin,
-            m_per_deg_lat,
-            m_per_deg_lon: m_per_deg_lat * origin.lat.to_radians().cos(),
+            m_per_deg_lat: M_PER_DEG_LAT,
+            m_per_deg_lon: M_PER_DEG_LAT * origin.lat.to_radians().cos(),
         }
     }
 
@@ -70,7 +72,7 @@ impl LocalProjection {
 /// Great-circle distance in metres (haversine), the reference the projection is measured against.
 ///
 /// ```
-/// use anyd_regions::{map::LatLon, project::haversine_m};
+/// use anyd_regions::{haversine_m, LatLon};
 /// let d = haversine_m(LatLon { lat: 0.0, lon: 0.0 }, LatLon { lat: 0.0, lon: 1.0 });
 /// assert!((d - 111_195.0).abs() < 1.0);
 /// ```

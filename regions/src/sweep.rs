@@ -10,7 +10,7 @@ use crate::build::{select_cities, BuildError};
 use crate::city::CityTable;
 use crate::cluster::{silhouette_sampled, Clusterer, GridKMeans};
 use crate::columns::ColumnMap;
-use crate::features::{feature_points, positions};
+use crate::features::{feature_points, projected_positions};
 use crate::ingest::read_city_with;
 use crate::map::Features;
 use crate::project::LocalProjection;
@@ -64,7 +64,7 @@ pub struct SweepRow {
 /// Runs the sweep: one row per city (table order) and K (given order).
 ///
 /// ```
-/// use anyd_regions::{city::CityTable, default_data_dir, sweep::{sweep, SweepOptions}};
+/// use anyd_regions::{default_data_dir, sweep, CityTable, SweepOptions};
 /// let data = default_data_dir();
 /// let table = CityTable::load(&data.join("cities.toml")).unwrap();
 /// let opts = SweepOptions { ks: vec![1, 3], cities: Some(vec!["DEN".into()]), ..Default::default() };
@@ -103,7 +103,8 @@ pub fn sweep(
                 city: code.clone(),
                 source,
             };
-            let xy = positions(&traces, &LocalProjection::new(entry.center)).map_err(err)?;
+            let xy =
+                projected_positions(&traces, &LocalProjection::new(entry.center)).map_err(err)?;
             let features = feature_points(&traces, &xy, opts.features).map_err(err)?;
             let clusterer = GridKMeans {
                 n_runs: opts.n_runs,
@@ -138,13 +139,13 @@ pub fn sweep(
 /// The rows as an aligned text table.
 ///
 /// ```
-/// use anyd_regions::sweep::{format_table, SweepRow};
+/// use anyd_regions::{format_sweep_table, SweepRow};
 /// let row = SweepRow { city: "DEN".into(), k: 2, points: 3, inertia: 1.5e6,
 ///     silhouette: Some(0.5), sizes: vec![2, 1] };
-/// let text = format_table(&[row]);
+/// let text = format_sweep_table(&[row]);
 /// assert!(text.contains("DEN") && text.contains("0.500") && text.contains("2 1"));
 /// ```
-pub fn format_table(rows: &[SweepRow]) -> String {
+pub fn format_sweep_table(rows: &[SweepRow]) -> String {
     let mut out = format!(
         "{:<6} {:>4} {:>9} {:>16} {:>10}  sizes (largest first)\n",
         "city", "k", "points", "inertia", "silhouette"

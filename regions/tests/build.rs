@@ -4,9 +4,9 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use anyd_regions::build::{build, BuildError, BuildOptions, IdChange, Refine};
-use anyd_regions::city::CityTable;
-use anyd_regions::map::{MapError, RegionMap};
+use anyd_regions::{
+    build, BuildError, BuildOptions, CityTable, IdChange, MapError, Refine, RegionMap,
+};
 
 const CITIES: &str = r#"
 [[city]]
@@ -391,13 +391,13 @@ fn traffic_features_build_from_timed_tracks() {
     let data = anyd_regions::default_data_dir();
     let table = CityTable::load(&data.join("cities.toml")).unwrap();
     let opts = BuildOptions {
-        features: anyd_regions::map::Features::Traffic,
+        features: anyd_regions::Features::Traffic,
         cities: Some(vec!["NRU".into()]),
         ..opts(3)
     };
     let out = build(&table, &data.join("traces"), &opts, None).unwrap();
     let nru = out.map.city("NRU").unwrap();
-    assert_eq!(nru.features, anyd_regions::map::Features::Traffic);
+    assert_eq!(nru.features, anyd_regions::Features::Traffic);
     assert_eq!(
         nru.regions.iter().map(|r| r.points).sum::<u64>(),
         nru.points.used

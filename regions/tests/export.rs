@@ -2,12 +2,10 @@
 //! with deterministic synthetic centroids: validity (RFC 7946), exact tiling of the extent, and
 //! agreement of every cell with what `RegionIndex` returns.
 
-use anyd_regions::city::CityTable;
-use anyd_regions::export::{
-    city_cells, city_geojson, render_png, ExportError, GeoJsonOptions, PngOptions,
+use anyd_regions::{
+    city_cells, city_geojson, render_png, CityTable, ExportError, GeoJsonOptions, LatLon,
+    PngOptions, Region, RegionIndex, RegionMap,
 };
-use anyd_regions::lookup::RegionIndex;
-use anyd_regions::map::{LatLon, Region, RegionMap};
 use geo::{Area, BooleanOps, Contains, Point};
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -314,7 +312,7 @@ fn png_has_the_right_size_aspect_and_a_colour_per_cell() {
         // Longer side of the map area = size - 2·margin; the legend strip adds 32 px below.
         let (w, h) = (image.width() as f64 - 32.0, image.height() as f64 - 64.0);
         assert_eq!(w.max(h), size as f64 - 32.0);
-        let proj = anyd_regions::project::LocalProjection::new(city.origin);
+        let proj = anyd_regions::LocalProjection::new(city.origin);
         let e = city.extent;
         let (x0, y0) = proj.to_xy(e.south, e.west);
         let (x1, y1) = proj.to_xy(e.north, e.east);

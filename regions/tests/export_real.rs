@@ -2,13 +2,11 @@
 //! K = 10, like the paper's Miami/Washington figure. The pictures are written to
 //! `$ANYD_EXPORT_OUT` (when set) so a person can look at them.
 
-use anyd_regions::city::CityTable;
-use anyd_regions::cluster::{Clusterer, GridKMeans, WeightedPoints};
-use anyd_regions::export::{cells, city_geojson, render_png, GeoJsonOptions, PngOptions};
-use anyd_regions::ingest::read_city;
-use anyd_regions::lookup::RegionIndex;
-use anyd_regions::map::{LatLon, Region, RegionMap};
-use anyd_regions::project::LocalProjection;
+use anyd_regions::{
+    cells_of, city_geojson, read_city, render_png, CityTable, Clusterer, GeoJsonOptions,
+    GridKMeans, LatLon, LocalProjection, PngOptions, Region, RegionIndex, RegionMap,
+    WeightedPoints,
+};
 
 /// A one-city map clustered from the city's embedded traces, and those trace points.
 fn clustered(code: &str, k: usize) -> (RegionMap, Vec<LatLon>) {
@@ -65,7 +63,7 @@ fn real_traces_k3_and_k10_export_consistently() {
         for k in [3, 10] {
             let (map, points) = clustered(code, k);
             let index = RegionIndex::new(&map);
-            let cells = cells::cells_of(&index, 0).unwrap();
+            let cells = cells_of(&index, 0).unwrap();
             assert_eq!(cells.len(), k, "{code} K={k}");
 
             // Trace points in the GeoJSON are the points K-means assigned to each cluster: the

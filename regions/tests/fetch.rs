@@ -8,11 +8,10 @@ use std::fs;
 use std::path::Path;
 use std::time::Duration;
 
-use anyd_regions::fetch::{
-    fetch, parse_page, plan_tiles, FetchConfig, FetchError, FetchEvent, FetchManifest, FetchReport,
-    MANIFEST_FILE,
+use anyd_regions::{
+    fetch, parse_page, plan_tiles, Extent, FetchConfig, FetchError, FetchEvent, FetchManifest,
+    FetchReport, FETCH_MANIFEST_FILE,
 };
-use anyd_regions::map::Extent;
 use fetch_server::{Fault, Key, Recording};
 
 fn recording() -> Recording {
@@ -74,7 +73,7 @@ fn files_in(dir: &Path) -> BTreeSet<String> {
 fn assert_output_is_the_recording(rec: &Recording, out: &Path) {
     let dir = out.join("NRU");
     let mut expected: BTreeSet<String> = rec.responses.iter().map(|r| r.file.clone()).collect();
-    expected.insert(MANIFEST_FILE.to_string());
+    expected.insert(FETCH_MANIFEST_FILE.to_string());
     assert_eq!(files_in(&dir), expected);
     for r in &rec.responses {
         assert!(
@@ -83,7 +82,7 @@ fn assert_output_is_the_recording(rec: &Recording, out: &Path) {
             r.file
         );
     }
-    let manifest = FetchManifest::read(&dir.join(MANIFEST_FILE)).unwrap();
+    let manifest = FetchManifest::read(&dir.join(FETCH_MANIFEST_FILE)).unwrap();
     assert!(manifest.complete);
     assert_eq!(manifest.points(), rec.points);
     let recorded: Vec<(String, u32, usize)> = rec
@@ -270,7 +269,7 @@ async fn truncated_page_is_reported_then_resumed_without_refetching() {
 
     // What is on disk is whole, recorded pages and the manifest lists exactly those.
     let dir = out.path().join("NRU");
-    let manifest = FetchManifest::read(&dir.join(MANIFEST_FILE)).unwrap();
+    let manifest = FetchManifest::read(&dir.join(FETCH_MANIFEST_FILE)).unwrap();
     assert!(!manifest.complete);
     assert!(!manifest.tiles[2].complete);
     let listed: BTreeSet<String> = manifest
@@ -280,7 +279,7 @@ async fn truncated_page_is_reported_then_resumed_without_refetching() {
         .map(|p| p.file.clone())
         .collect();
     let mut on_disk = files_in(&dir);
-    on_disk.remove(MANIFEST_FILE);
+    on_disk.remove(FETCH_MANIFEST_FILE);
     assert_eq!(listed, on_disk);
     assert!(!on_disk.contains("tile-2-page-1.gpx"));
     for r in rec.responses.iter().filter(|r| on_disk.contains(&r.file)) {
@@ -385,7 +384,7 @@ fn pages_keep_timed_traces_and_anonymous_points_with_their_segments() {
 }
 
 fn fetch_points(gpx: &gpx::Gpx) -> usize {
-    anyd_regions::fetch::page_points(gpx)
+    anyd_regions::page_points(gpx)
 }
 
 #[test]
@@ -393,7 +392,7 @@ fn ingest_reads_every_page_as_fetched() {
     // The contract with `regions build`: the pages written by fetch are what ingest reads.
     let rec = recording();
     for r in &rec.responses {
-        let file = anyd_regions::ingest::read_gpx(&r.body, Path::new(&r.file)).unwrap();
+        let file = anyd_regions::read_gpx(&r.body, Path::new(&r.file)).unwrap();
         assert_eq!(file.read as usize, r.points, "{}", r.file);
         assert_eq!(file.invalid, 0, "{}", r.file);
         let segments: usize = parse_page(&r.body)
@@ -413,7 +412,7 @@ async fn default_page_size_reads_full_5000_point_pages() {
         env!("CARGO_MANIFEST_DIR"),
         "nauru-5000",
     ));
-    assert_eq!(rec.page_size, anyd_regions::fetch::MAX_PAGE_POINTS);
+    assert_eq!(rec.page_size, anyd_regions::MAX_PAGE_POINTS);
     assert!(rec.responses.iter().any(|r| r.points == rec.page_size));
     let past = "Sun, 06 Nov 1994 08:49:37 GMT";
     let faults = vec![(key(&rec, 1, 0), Fault::Unavailable(past.to_string()))];

@@ -1,9 +1,9 @@
 //! `RegionIndex` against hand-built maps: known points, outside, fallback radius, overlapping
 //! cities, refined regions, retired ids, and a property test that no f64 input panics.
 
-use anyd_regions::lookup::RegionIndex;
-use anyd_regions::map::{City, Extent, LatLon, Region, RegionMap};
-use anyd_regions::project::{haversine_m, LocalProjection};
+use anyd_regions::{
+    haversine_m, City, Extent, LatLon, LocalProjection, Region, RegionIndex, RegionMap,
+};
 use proptest::prelude::*;
 
 fn region(id: &str, parent: Option<&str>, lat: f64, lon: f64) -> Region {

@@ -1,9 +1,8 @@
 //! `sweep` on the embedded data: one row per city and K, consistent sizes, falling inertia.
 
-use anyd_regions::build::BuildError;
-use anyd_regions::city::CityTable;
-use anyd_regions::default_data_dir;
-use anyd_regions::sweep::{format_table, sweep, SweepOptions};
+use anyd_regions::{
+    default_data_dir, format_sweep_table, sweep, BuildError, CityTable, SweepOptions,
+};
 
 fn table() -> CityTable {
     CityTable::load(&default_data_dir().join("cities.toml")).unwrap()
@@ -39,7 +38,7 @@ fn sweep_rows_per_city_and_k() {
             }
         }
     }
-    let text = format_table(&rows);
+    let text = format_sweep_table(&rows);
     assert_eq!(text.lines().count(), 7);
     // Deterministic.
     assert_eq!(

@@ -14,7 +14,9 @@ GENERATOR_VERSION = "anyd_bench 2.0.0"
 """Written into ``dataset.json``; bump it whenever the same seed would produce different data."""
 
 COMMANDS = ("left", "forward", "right")
-"""Navigation commands in branch order (the truth's ``waypoints`` keys and the models' branches)."""
+"""Navigation commands in branch order: the truth's ``waypoints`` keys, the models' branches, the ONNX
+``command`` one-hot and output branch order (``anyd_train`` imports them from here; the Rust side
+checks the exported models' ``anyd.commands`` against its own ``COMMANDS``)."""
 
 N_WAYPOINTS = 5
 WAYPOINT_STEP_S = 0.5

@@ -38,7 +38,7 @@ DT = 0.1
 """Simulation step (s): also the video frame interval (10 fps)."""
 DIRS = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])
 """Grid directions N, E, S, W (index = direction id)."""
-COMMAND_PROBS = {"left": 0.055, "forward": 0.82, "right": 0.125}
+COMMAND_PROBS = dict(zip(COMMANDS, (0.055, 0.82, 0.125)))
 """Driver's choice at an intersection; frames come out near 2:20:3 (forced turns at area edges included)."""
 YELLOW_S = 3.0
 STOP_GAP_M = 0.1

@@ -5,8 +5,9 @@ Modules follow the data's path: ``regions`` (region map reader) → ``data`` (fr
 index per frame) → ``model`` / ``losses`` → ``train`` → ``evaluate`` / ``export``.
 """
 
-COMMANDS = ("left", "forward", "right")
-"""Navigation commands in branch order (the ONNX ``command`` one-hot and output branch order)."""
+# One home for the command names: the benchmark (the lower layer: ``anyd_train`` runs it, never the
+# other way round) defines them, and the exported models' branch order follows.
+from anyd_bench import COMMANDS  # noqa: F401
 
 N_WAYPOINTS = 5
 WAYPOINT_STEP_S = 0.5

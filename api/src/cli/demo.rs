@@ -171,17 +171,19 @@ fn first_sample_frame(data: &Path) -> anyhow::Result<SampleFrame> {
 }
 
 async fn serve_and_query(args: &DemoArgs, map: &Path, frame: &SampleFrame) -> anyhow::Result<()> {
-    let config = anyd::server::config::ServeConfig {
+    let config = anyd::ServeConfig {
         listen: args.listen,
         map: map.to_owned(),
         ..Default::default()
     };
-    let server = anyd::server::spawn(config)
+    let server = anyd::spawn(config)
         .await
         .with_context(|| format!("starting the API on {}", args.listen))?;
     let base = format!("http://{}", server.addr);
     println!("serving on {base} (map page: {base}/)");
-    let client = reqwest::Client::new();
+    let client = anyd_regions::http_client()
+        .build()
+        .context("building the HTTP client")?;
 
     let region_url = format!("{base}/v1/region?lat=25.7617&lon=-80.1918");
     println!("\n$ curl '{region_url}'");
@@ -224,7 +226,7 @@ async fn serve_and_query(args: &DemoArgs, map: &Path, frame: &SampleFrame) -> an
         "\nmore: curl {base}/v1/regions | curl {base}/v1/regions/MIA.geojson | curl {base}/metrics"
     );
     println!("serving until Ctrl-C / SIGTERM");
-    anyd::server::shutdown_signal().await;
+    anyd::shutdown_signal().await;
     server.shutdown().await?;
     Ok(())
 }

@@ -4,10 +4,10 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-pub mod demo;
-pub mod pseudolabel;
-pub mod regions;
-pub mod serve;
+mod demo;
+mod pseudolabel;
+mod regions;
+mod serve;
 
 /// anyd — geo-aware driving data: region maps from GPS traces, ensemble pseudo-labels, and an HTTP API.
 ///

@@ -1,12 +1,12 @@
-//! `anyd serve`: the command line of [`anyd::server`]; every flag is a field of
-//! [`anyd::server::ServeConfig`] (see `anyd serve --help`).
+//! `anyd serve`: the command line of [`anyd`]; every flag is a field of
+//! [`anyd::ServeConfig`] (see `anyd serve --help`).
 
 use std::process::ExitCode;
 
 use anyhow::Context as _;
 use clap::Args;
 
-use anyd::server::{ConfigArgs, LogFormat};
+use anyd::{ConfigArgs, LogFormat};
 
 /// Serve region lookups, waypoint predictions and region maps over HTTP.
 ///
@@ -35,8 +35,8 @@ pub fn run(args: ServeArgs, verbose: u8) -> anyhow::Result<ExitCode> {
     runtime
         .block_on(async {
             // Handlers first (inside the runtime), then the loading and binding.
-            let shutdown = anyd::server::shutdown_signal();
-            anyd::server::serve(config, shutdown).await
+            let shutdown = anyd::shutdown_signal();
+            anyd::serve(config, shutdown).await
         })
         .context("anyd serve")?;
     Ok(ExitCode::SUCCESS)

@@ -33,7 +33,7 @@ struct Job<I, O> {
 /// handle is dropped and the queue is drained, so a reload never drops queued frames.
 ///
 /// ```
-/// use anyd::server::{Batcher, Metrics};
+/// use anyd::{Batcher, Metrics};
 /// use std::{sync::Arc, time::Duration};
 /// let metrics = Arc::new(Metrics::new(Vec::<String>::new()));
 /// let double = |xs: Vec<i32>| Ok(xs.into_iter().map(|x| x * 2).collect());

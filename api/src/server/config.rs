@@ -4,8 +4,7 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
-use anyd_pseudolabel::JpegDecoding;
+use anyd_pseudolabel::{EnsembleOptions, GraphOptimization, JpegDecoding};
 use clap::{Args, ValueEnum};
 use serde::{Deserialize, Serialize};
 
@@ -24,7 +23,7 @@ pub enum LogFormat {
 /// serves the embedded default data on 127.0.0.1:8080.
 ///
 /// ```
-/// let config = anyd::server::ServeConfig::from_toml_str("listen = \"127.0.0.1:0\"\nmax_batch = 8").unwrap();
+/// let config = anyd::ServeConfig::from_toml_str("listen = \"127.0.0.1:0\"\nmax_batch = 8").unwrap();
 /// assert_eq!(config.max_batch, 8);
 /// assert_eq!(config.max_image_bytes, 8 << 20);
 /// ```
@@ -47,8 +46,8 @@ pub struct ServeConfig {
     pub queue: usize,
     /// ONNX Runtime intra-op threads per ensemble member; 0 lets ONNX Runtime choose (one per
     /// core). One keeps the members from competing with the request and image-decoding threads
-    /// on a small machine. (The names of the `ort_*`/members settings are those of
-    /// `anyd pseudolabel run`'s flags.)
+    /// on a small machine. (The ONNX Runtime settings have the names of `anyd pseudolabel run`'s
+    /// flags and of [`EnsembleOptions`]' fields.)
     pub ort_threads: usize,
     /// Run the ensemble members one after another instead of side by side.
     pub sequential_members: bool,
@@ -100,10 +99,10 @@ impl Default for ServeConfig {
             max_batch: 32,
             max_wait_ms: 2,
             queue: 1024,
-            ort_threads: ort.intra_threads.unwrap_or(0),
-            sequential_members: !ort.parallel_members,
-            ort_spinning: ort.intra_op_spinning,
-            graph_optimization: ort.optimization,
+            ort_threads: ort.ort_threads.unwrap_or(0),
+            sequential_members: ort.sequential_members,
+            ort_spinning: ort.ort_spinning,
+            graph_optimization: ort.graph_optimization,
             jpeg_decoding: JpegDecoding::Exact,
             request_timeout_s: 30.0,
             max_body_bytes: 32 << 20,
@@ -140,17 +139,17 @@ impl ServeConfig {
     /// The ONNX Runtime session settings of the ensemble, from the `ort_*` fields.
     ///
     /// ```
-    /// let config = anyd::server::ServeConfig::from_toml_str("ort_threads = 0").unwrap();
-    /// assert_eq!(config.ensemble_options().intra_threads, None); // ONNX Runtime's choice
+    /// let config = anyd::ServeConfig::from_toml_str("ort_threads = 0").unwrap();
+    /// assert_eq!(config.ensemble_options().ort_threads, None); // ONNX Runtime's choice
     /// ```
     // The update keeps the pseudo-labeller's defaults for any setting this config does not name.
     #[allow(clippy::needless_update)]
     pub fn ensemble_options(&self) -> EnsembleOptions {
         EnsembleOptions {
-            intra_threads: (self.ort_threads > 0).then_some(self.ort_threads),
-            intra_op_spinning: self.ort_spinning,
-            parallel_members: !self.sequential_members,
-            optimization: self.graph_optimization,
+            ort_threads: (self.ort_threads > 0).then_some(self.ort_threads),
+            ort_spinning: self.ort_spinning,
+            sequential_members: self.sequential_members,
+            graph_optimization: self.graph_optimization,
             ..EnsembleOptions::default()
         }
     }
@@ -315,7 +314,7 @@ impl ConfigArgs {
     /// #[derive(Parser)]
     /// struct Cli {
     ///     #[command(flatten)]
-    ///     config: anyd::server::ConfigArgs,
+    ///     config: anyd::ConfigArgs,
     /// }
     /// let cli = Cli::parse_from(["anyd", "--max-batch", "4", "--listen", "127.0.0.1:0"]);
     /// let config = cli.config.resolve().unwrap();
@@ -440,11 +439,14 @@ mod tests {
         );
         assert!(c.sequential_members, "file, under the environment");
         let options = from_flag.config.resolve().unwrap().ensemble_options();
-        assert_eq!(options.intra_threads, None, "flag 0: ONNX Runtime's choice");
-        assert!(options.intra_op_spinning, "bare flag: true");
-        assert!(options.parallel_members, "flag =false over the file's true");
+        assert_eq!(options.ort_threads, None, "flag 0: ONNX Runtime's choice");
+        assert!(options.ort_spinning, "bare flag: true");
+        assert!(
+            !options.sequential_members,
+            "flag =false over the file's true"
+        );
         assert_eq!(
-            options.optimization,
+            options.graph_optimization,
             GraphOptimization::Extended,
             "environment"
         );

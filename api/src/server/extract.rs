@@ -1,6 +1,7 @@
 //! Extractors that wrap axum's `Json`, `Query` and `Path` so that their rejections (plain text in
 //! axum) become [`ApiError`] problem documents with a title naming the input.
 
+use anyd_regions::{valid_lat_lon, LAT_LIMIT, LON_LIMIT};
 use axum::extract::rejection::{JsonRejection, PathRejection, QueryRejection};
 use axum::extract::{FromRequest, FromRequestParts, Request};
 use axum::http::request::Parts;
@@ -110,33 +111,37 @@ where
     }
 }
 
-/// Checks a latitude/longitude pair, naming the field (`what`, e.g. `lat` or `points[3].lat`).
+/// Checks a latitude/longitude pair ([`anyd_regions::valid_lat_lon`]), naming the field that is
+/// wrong after `prefix` (e.g. `lat`, or `points[3].lat` with the prefix `points[3].`).
 ///
 /// ```
-/// use anyd::server::check_lat_lon;
+/// use anyd::check_lat_lon;
 /// assert!(check_lat_lon(25.7, -80.2, "").is_ok());
 /// let e = check_lat_lon(91.0, 0.0, "").unwrap_err();
 /// assert_eq!(e.title, "lat is outside [-90, 90]");
 /// assert_eq!(check_lat_lon(f64::NAN, 0.0, "").unwrap_err().title, "lat is not a finite number");
+/// assert_eq!(check_lat_lon(0.0, -181.0, "points[3].").unwrap_err().title, "points[3].lon is outside [-180, 180]");
 /// ```
 pub fn check_lat_lon(lat: f64, lon: f64, prefix: &str) -> Result<(), ApiError> {
-    for (name, value, limit) in [("lat", lat, 90.0), ("lon", lon, 180.0)] {
-        if !value.is_finite() {
-            return Err(ApiError::bad_request(
-                "invalid-coordinate",
-                format!("{prefix}{name} is not a finite number"),
-                format!("{prefix}{name} = {value}"),
-            ));
-        }
-        if !(-limit..=limit).contains(&value) {
-            return Err(ApiError::bad_request(
-                "invalid-coordinate",
-                format!("{prefix}{name} is outside [-{limit}, {limit}]"),
-                format!("{prefix}{name} = {value}"),
-            ));
-        }
+    if valid_lat_lon(lat, lon) {
+        return Ok(());
     }
-    Ok(())
+    // Name the first wrong one: the latitude, checked with a longitude that is surely valid.
+    let (name, value, limit) = if valid_lat_lon(lat, 0.0) {
+        ("lon", lon, LON_LIMIT)
+    } else {
+        ("lat", lat, LAT_LIMIT)
+    };
+    let title = if value.is_finite() {
+        format!("{prefix}{name} is outside [-{limit}, {limit}]")
+    } else {
+        format!("{prefix}{name} is not a finite number")
+    };
+    Err(ApiError::bad_request(
+        "invalid-coordinate",
+        title,
+        format!("{prefix}{name} = {value}"),
+    ))
 }
 
 /// The query of `GET /v1/region`: `lat`, `lon` and an optional `within_m`, all numbers.
@@ -148,7 +153,7 @@ pub fn check_lat_lon(lat: f64, lon: f64, prefix: &str) -> Result<(), ApiError> {
 /// [`check_lat_lon`]).
 ///
 /// ```
-/// use anyd::server::extract::PointQuery;
+/// use anyd::PointQuery;
 /// let q = PointQuery::parse(Some("lat=25.76&lon=-80.19&x=1")).unwrap();
 /// assert_eq!((q.lat, q.lon, q.within_m), (25.76, -80.19, None));
 /// assert_eq!(PointQuery::parse(Some("lat=1&lon=%2D2&within_m=5e3")).unwrap().within_m, Some(5000.0));

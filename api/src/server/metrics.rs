@@ -97,7 +97,7 @@ impl RouteSeries {
 /// All the service's metrics.
 ///
 /// ```
-/// let m = anyd::server::Metrics::new(["/v1/region"]);
+/// let m = anyd::Metrics::new(["/v1/region"]);
 /// m.observe_request("/v1/region", 200, std::time::Duration::from_millis(3));
 /// assert!(m.render().contains("anyd_http_requests_total{route=\"/v1/region\",status=\"200\"} 1"));
 /// ```
@@ -160,7 +160,7 @@ impl Metrics {
     /// The index of a route template, for [`Metrics::observe_route`]; `None` if it is not one.
     ///
     /// ```
-    /// let m = anyd::server::Metrics::new(["/healthz", "/v1/region"]);
+    /// let m = anyd::Metrics::new(["/healthz", "/v1/region"]);
     /// assert_eq!(m.route_index("/v1/region"), Some(1));
     /// assert_eq!(m.route_index("/nope"), None);
     /// ```

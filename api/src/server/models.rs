@@ -5,16 +5,13 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyd_pseudolabel::{Ensemble, JpegDecoding};
-use anyd_regions::map::RegionMap;
-use image::DynamicImage;
+use anyd_regions::RegionMap;
+use image::RgbImage;
 use serde::Serialize;
 
 use super::batcher::Batcher;
 use super::config::ServeConfig;
 use super::metrics::Metrics;
-
-/// Command branches in model order.
-pub const COMMANDS: [&str; 3] = ["left", "forward", "right"];
 
 pub use anyd_pseudolabel::{BranchStats, FrameInput, FrameStats};
 
@@ -40,8 +37,6 @@ pub struct ModelsInfo {
     pub region_map_hash: Option<String>,
 }
 
-type Preprocess = dyn Fn(&DynamicImage) -> Vec<f32> + Send + Sync;
-
 /// A loaded ensemble with its inference thread.
 pub struct Models {
     pub info: ModelsInfo,
@@ -50,7 +45,6 @@ pub struct Models {
     /// The threshold `passes_filter` uses: the config's `filter_max_variance`, else the
     /// ensemble's calibrated default filter, else [`UNCALIBRATED_FILTER_MAX_VARIANCE`].
     pub filter_max_variance: f32,
-    preprocess: Arc<Preprocess>,
     pub batcher: Batcher<FrameInput, FrameStats>,
 }
 
@@ -69,9 +63,11 @@ impl Models {
         self.info.members.iter().map(|m| m.sha256.clone()).collect()
     }
 
-    /// Resizes and scales a decoded image to the models' input (CPU work: call off the async workers).
-    pub fn preprocess(&self, image: &DynamicImage) -> Vec<f32> {
-        (self.preprocess)(image)
+    /// The models' input of a decoded image: [`anyd_pseudolabel::model_input`] at their input size
+    /// (CPU work: call off the async workers).
+    pub fn model_input(&self, image: &RgbImage) -> Vec<f32> {
+        let [h, w] = self.info.input_size;
+        anyd_pseudolabel::model_input(image, (h, w))
     }
 
     /// Loads the configured ensemble and checks its region vocabulary against `map`.
@@ -85,12 +81,12 @@ impl Models {
                 return Err(format!("model path {} does not exist", p.display()));
             }
         }
-        anyd_pseudolabel::runtime::init().map_err(|e| e.to_string())?;
+        anyd_pseudolabel::init_runtime().map_err(|e| e.to_string())?;
         let options = config.ensemble_options();
         let ensemble = Ensemble::open(&config.models, &options).map_err(|e| e.to_string())?;
         tracing::info!(ort = %options.describe(), "ensemble loaded");
-        let calibration = anyd_pseudolabel::ensemble::calibration_of(&config.models)
-            .map_err(|e| e.to_string())?;
+        let calibration =
+            anyd_pseudolabel::calibration_of(&config.models).map_err(|e| e.to_string())?;
         // Requests carry the map's region index; the models may encode regions their own way.
         let region_inputs = ensemble.region_inputs(map).map_err(|e| e.to_string())?;
         let spec = ensemble.spec();
@@ -112,11 +108,8 @@ impl Models {
             input_size: [spec.input_size.0, spec.input_size.1],
             region_map_hash: spec.members.first().and_then(|m| m.region_map_hash.clone()),
         };
-        let ensemble = Arc::new(ensemble);
-        let for_preprocess = ensemble.clone();
         let mut models = Self::from_parts(
             info,
-            Arc::new(move |image: &DynamicImage| for_preprocess.preprocess(image)),
             move |mut frames: Vec<FrameInput>| {
                 for f in &mut frames {
                     f.region = usize::try_from(f.region)
@@ -140,7 +133,6 @@ impl Models {
     /// Wraps an already loaded predictor (used by [`Models::load`]).
     pub fn from_parts<F>(
         info: ModelsInfo,
-        preprocess: Arc<Preprocess>,
         predict: F,
         config: &ServeConfig,
         metrics: Arc<Metrics>,
@@ -163,7 +155,6 @@ impl Models {
             filter_max_variance: config
                 .filter_max_variance
                 .unwrap_or(UNCALIBRATED_FILTER_MAX_VARIANCE),
-            preprocess,
             batcher,
         })
     }

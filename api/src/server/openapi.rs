@@ -1,10 +1,19 @@
-//! The OpenAPI 3.1 document served at `/openapi.json`, built in code next to the handlers it
-//! describes (`api/tests/openapi.rs` requests every path and method it lists and checks the
-//! answers' status codes and content types against it).
+//! The OpenAPI 3.1 document served at `/openapi.json`, built in code: one function per route's
+//! operation object (the route table, `routes.rs`, names each route's function and puts it under
+//! the route's path), and [`document`] around them with the shared schemas.
+//!
+//! `api/tests/openapi.rs` requests every documented path and method and checks the answers'
+//! status codes and content types against this document, and compares the served bytes with
+//! `api/tests/snapshots/openapi.json`.
 
+use anyd_pseudolabel::{COMMANDS, WAYPOINTS};
+use anyd_regions::{LAT_LIMIT, LON_LIMIT};
 use serde_json::{json, Value};
 
 use super::config::ServeConfig;
+use super::page;
+use super::regions::MAX_WITHIN_M;
+use super::waypoints::MAX_SPEED;
 
 fn problem(description: &str) -> Value {
     json!({
@@ -24,6 +33,36 @@ fn num_param(name: &str, description: &str, required: bool, min: f64, max: f64) 
     })
 }
 
+/// A bound as a JSON integer: the body schemas spell their limits `90`, where the query
+/// parameters ([`num_param`]) spell theirs `90.0` (the snapshot test pins both spellings).
+fn whole(limit: f64) -> Value {
+    json!(limit as i64)
+}
+
+/// A coordinate in a request body: a number within ±`limit` degrees.
+fn body_coordinate(limit: f64) -> Value {
+    json!({"type": "number", "minimum": whole(-limit), "maximum": whole(limit)})
+}
+
+/// `schema` that also takes `null`: the optional fields take null for "not given", as serde's
+/// `Option` reads them.
+fn or_null(mut schema: Value, ty: &str) -> Value {
+    schema["type"] = json!([ty, "null"]);
+    schema
+}
+
+/// The command names, in branch order.
+fn commands() -> Vec<Value> {
+    COMMANDS.iter().map(|c| json!(c)).collect()
+}
+
+/// `command`: one of the commands, or null.
+fn command_or_null() -> Value {
+    let mut names = commands();
+    names.push(Value::Null);
+    json!({"type": ["string", "null"], "enum": names})
+}
+
 /// A real 16×12 PNG (sky over grass), base64: the documented examples must be requests that
 /// succeed, so that schema-driven testers (`api/tests/schemathesis.rs`) reach the 200 answers
 /// and check them against their schemas.
@@ -33,52 +72,130 @@ const EXAMPLE_PNG_BASE64: &str = "iVBORw0KGgoAAAANSUhEUgAAABAAAAAMCAIAAADkharWAA
 const EXAMPLE_LAT: f64 = 25.76;
 const EXAMPLE_LON: f64 = -80.19;
 
-/// The document for a configuration (limits and the admin route depend on it).
-///
-/// ```
-/// let doc = anyd::server::openapi_document(&anyd::server::ServeConfig::default());
-/// assert_eq!(doc["openapi"], "3.1.0");
-/// assert!(doc["paths"]["/v1/region"]["get"].is_object());
-/// // Without an admin token the admin routes are off, and not documented.
-/// assert!(doc["paths"].get("/v1/admin/reload").is_none());
-/// ```
-pub fn openapi_document(config: &ServeConfig) -> Value {
-    let within = num_param(
-        "within_m",
-        "Outside every city, use the nearest city whose extent is within this many metres.",
-        false,
-        0.0,
-        20_037_508.0,
-    );
-    let mut lat = num_param("lat", "Latitude, degrees.", true, -90.0, 90.0);
-    lat["example"] = json!(EXAMPLE_LAT);
-    let mut lon = num_param("lon", "Longitude, degrees.", true, -180.0, 180.0);
-    lon["example"] = json!(EXAMPLE_LON);
-    let frame_props = json!({
+/// One frame of a JSON waypoints request.
+fn frame(config: &ServeConfig) -> Value {
+    let props = json!({
         "image": { "type": "string", "minLength": 1, "contentEncoding": "base64", "description": format!("JPEG or PNG bytes, base64 (a data: URL prefix is accepted); at most {} bytes decoded.", config.max_image_bytes) },
-        "speed": { "type": "number", "minimum": 0, "maximum": 100, "description": "Ego speed, m/s." },
-        // The optional fields take null for "not given", as serde's `Option` reads them.
-        "command": { "type": ["string", "null"], "enum": ["left", "forward", "right", null] },
-        "lat": { "type": ["number", "null"], "minimum": -90, "maximum": 90 },
-        "lon": { "type": ["number", "null"], "minimum": -180, "maximum": 180 },
+        "speed": { "type": "number", "minimum": 0, "maximum": whole(MAX_SPEED), "description": "Ego speed, m/s." },
+        "command": command_or_null(),
+        "lat": or_null(body_coordinate(LAT_LIMIT), "number"),
+        "lon": or_null(body_coordinate(LON_LIMIT), "number"),
         "within_m": { "type": ["number", "null"], "minimum": 0 },
         "region": { "type": ["string", "null"], "description": "Region id (e.g. MIA-1, or a city-level id such as MIA) instead of lat/lon." },
         "city": { "type": ["string", "null"], "description": "City code (e.g. MIA): alone, the city-level region (a frame without GPS); with lat/lon, used when the point is outside every city." }
     });
     // The handlers refuse unknown fields (a typo must not silently drop a setting).
-    let frame = json!({ "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": frame_props });
-    let example_frame = json!({ "image": EXAMPLE_PNG_BASE64, "speed": 5.0, "command": "forward", "lat": EXAMPLE_LAT, "lon": EXAMPLE_LON });
-    // Its own `json!`: one literal for every path would pass the macro's recursion limit.
-    let lookup_body = json!({ "required": true, "content": { "application/json": {
+    json!({ "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": props })
+}
+
+fn example_frame() -> Value {
+    json!({ "image": EXAMPLE_PNG_BASE64, "speed": 5.0, "command": "forward", "lat": EXAMPLE_LAT, "lon": EXAMPLE_LON })
+}
+
+/// `GET /`
+pub(super) fn page(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "Map page", "operationId": "page",
+        "responses": { "200": { "description": "The HTML map page.", "content": { "text/html": { "schema": { "type": "string" } } } } }
+    })
+}
+
+/// `GET /assets/{file}`
+pub(super) fn asset(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "Map page assets", "operationId": "asset",
+        "parameters": [{ "name": "file", "in": "path", "required": true, "example": "app.js", "schema": { "type": "string", "enum": page::asset_names().collect::<Vec<_>>() } }],
+        "responses": {
+            "200": { "description": "The asset.", "content": { "text/javascript": {"schema": {"type": "string"}}, "text/css": {"schema": {"type": "string"}}, "application/json": {"schema": {"type": "object"}} } },
+            "404": problem("No such asset.")
+        }
+    })
+}
+
+/// `GET /healthz`
+pub(super) fn healthz(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "Liveness", "operationId": "healthz",
+        "responses": { "200": ok_json("The process answers.", json!({"type": "object", "properties": {"status": {"const": "ok"}}})) }
+    })
+}
+
+/// `GET /readyz`
+pub(super) fn readyz(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "Readiness: map and models loaded", "operationId": "readyz",
+        "responses": {
+            "200": ok_json("Map and models are loaded.", json!({"$ref": "#/components/schemas/Readiness"})),
+            "503": ok_json("Something is missing; `map.error` / `models.error` say what.", json!({"$ref": "#/components/schemas/Readiness"}))
+        }
+    })
+}
+
+/// `GET /metrics`
+pub(super) fn metrics(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "Prometheus metrics", "operationId": "metrics",
+        "responses": { "200": { "description": "Text exposition format 0.0.4.", "content": { "text/plain": { "schema": { "type": "string" } } } } }
+    })
+}
+
+/// `GET /openapi.json`
+pub(super) fn openapi(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "This document", "operationId": "openapi",
+        "responses": { "200": ok_json("OpenAPI 3.1.", json!({"type": "object"})) }
+    })
+}
+
+/// `GET /v1/region`
+pub(super) fn region(_: &ServeConfig) -> Value {
+    let within = num_param(
+        "within_m",
+        "Outside every city, use the nearest city whose extent is within this many metres.",
+        false,
+        0.0,
+        MAX_WITHIN_M,
+    );
+    let mut lat = num_param("lat", "Latitude, degrees.", true, -LAT_LIMIT, LAT_LIMIT);
+    lat["example"] = json!(EXAMPLE_LAT);
+    let mut lon = num_param("lon", "Longitude, degrees.", true, -LON_LIMIT, LON_LIMIT);
+    lon["example"] = json!(EXAMPLE_LON);
+    json!({
+        "summary": "Region of a point", "operationId": "region",
+        "parameters": [lat, lon, within],
+        "responses": {
+            "200": ok_json("The point's region.", json!({"$ref": "#/components/schemas/RegionOfPoint"})),
+            "400": problem("lat/lon missing, not numbers, NaN or out of range; within_m invalid."),
+            "404": problem("The point is outside every city (and none is within within_m)."),
+            "503": problem("No region map is loaded.")
+        }
+    })
+}
+
+/// `GET /v1/regions`
+pub(super) fn regions(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "The region map: cities, K, region ids, vocabulary, version", "operationId": "regions",
+        "responses": {
+            "200": ok_json("The map.", json!({"$ref": "#/components/schemas/RegionMapSummary"})),
+            "503": problem("No region map is loaded.")
+        }
+    })
+}
+
+/// `POST /v1/regions/lookup`
+pub(super) fn lookup_batch(config: &ServeConfig) -> Value {
+    let point = json!({ "type": "object", "required": ["lat", "lon"], "properties": {
+        "lat": body_coordinate(LAT_LIMIT), "lon": body_coordinate(LON_LIMIT) } });
+    let feature = json!({ "type": "object", "required": ["geometry"], "properties": { "geometry": {
+        "type": "object", "required": ["type", "coordinates"], "properties": {
+            "type": {"const": "Point"},
+            "coordinates": {"type": "array", "minItems": 2, "prefixItems": [body_coordinate(LON_LIMIT), body_coordinate(LAT_LIMIT)]} } } } });
+    let body = json!({ "required": true, "content": { "application/json": {
         "schema": { "oneOf": [
-            { "type": "array", "maxItems": config.max_lookup_batch, "items": { "type": "object", "required": ["lat", "lon"], "properties": {
-                "lat": {"type": "number", "minimum": -90, "maximum": 90}, "lon": {"type": "number", "minimum": -180, "maximum": 180} } } },
+            { "type": "array", "maxItems": config.max_lookup_batch, "items": point },
             { "type": "object", "description": "GeoJSON FeatureCollection of Point features (coordinates [lon, lat]).", "required": ["type", "features"],
-              "properties": { "type": {"const": "FeatureCollection"}, "features": {"type": "array", "maxItems": config.max_lookup_batch, "items": {
-                  "type": "object", "required": ["geometry"], "properties": { "geometry": { "type": "object", "required": ["type", "coordinates"], "properties": {
-                      "type": {"const": "Point"},
-                      "coordinates": {"type": "array", "minItems": 2, "prefixItems": [
-                          {"type": "number", "minimum": -180, "maximum": 180}, {"type": "number", "minimum": -90, "maximum": 90}]} } } } } } } }
+              "properties": { "type": {"const": "FeatureCollection"}, "features": {"type": "array", "maxItems": config.max_lookup_batch, "items": feature } } }
         ] },
         "examples": {
             "points": { "value": [{"lat": EXAMPLE_LAT, "lon": EXAMPLE_LON}, {"lat": 0.0, "lon": 0.0}] },
@@ -86,146 +203,120 @@ pub fn openapi_document(config: &ServeConfig) -> Value {
                 {"type": "Feature", "properties": {}, "geometry": {"type": "Point", "coordinates": [EXAMPLE_LON, EXAMPLE_LAT]}}]} }
         }
     } } });
-    let mut paths = json!({
-        "/healthz": { "get": {
-            "summary": "Liveness", "operationId": "healthz",
-            "responses": { "200": ok_json("The process answers.", json!({"type": "object", "properties": {"status": {"const": "ok"}}})) }
-        }},
-        "/readyz": { "get": {
-            "summary": "Readiness: map and models loaded", "operationId": "readyz",
-            "responses": {
-                "200": ok_json("Map and models are loaded.", json!({"$ref": "#/components/schemas/Readiness"})),
-                "503": ok_json("Something is missing; `map.error` / `models.error` say what.", json!({"$ref": "#/components/schemas/Readiness"}))
-            }
-        }},
-        "/metrics": { "get": {
-            "summary": "Prometheus metrics", "operationId": "metrics",
-            "responses": { "200": { "description": "Text exposition format 0.0.4.", "content": { "text/plain": { "schema": { "type": "string" } } } } }
-        }},
-        "/openapi.json": { "get": {
-            "summary": "This document", "operationId": "openapi",
-            "responses": { "200": ok_json("OpenAPI 3.1.", json!({"type": "object"})) }
-        }},
-        "/": { "get": {
-            "summary": "Map page", "operationId": "page",
-            "responses": { "200": { "description": "The HTML map page.", "content": { "text/html": { "schema": { "type": "string" } } } } }
-        }},
-        "/assets/{file}": { "get": {
-            "summary": "Map page assets", "operationId": "asset",
-            "parameters": [{ "name": "file", "in": "path", "required": true, "example": "app.js", "schema": { "type": "string", "enum": ["app.js", "style.css", "leaflet.js", "leaflet.css", "config.json"] } }],
-            "responses": {
-                "200": { "description": "The asset.", "content": { "text/javascript": {"schema": {"type": "string"}}, "text/css": {"schema": {"type": "string"}}, "application/json": {"schema": {"type": "object"}} } },
-                "404": problem("No such asset.")
-            }
-        }},
-        "/v1/region": { "get": {
-            "summary": "Region of a point", "operationId": "region",
-            "parameters": [lat, lon, within],
-            "responses": {
-                "200": ok_json("The point's region.", json!({"$ref": "#/components/schemas/RegionOfPoint"})),
-                "400": problem("lat/lon missing, not numbers, NaN or out of range; within_m invalid."),
-                "404": problem("The point is outside every city (and none is within within_m)."),
-                "503": problem("No region map is loaded.")
-            }
-        }},
-        "/v1/regions": { "get": {
-            "summary": "The region map: cities, K, region ids, vocabulary, version", "operationId": "regions",
-            "responses": {
-                "200": ok_json("The map.", json!({"$ref": "#/components/schemas/RegionMapSummary"})),
-                "503": problem("No region map is loaded.")
-            }
-        }},
-        "/v1/regions/lookup": { "post": {
-            "summary": "Region of many points, answers in input order", "operationId": "lookupBatch",
-            "parameters": [ num_param("within_m", "As for /v1/region.", false, 0.0, 20_037_508.0) ],
-            "requestBody": lookup_body,
-            "responses": {
-                "200": ok_json("One result per point; null outside every city.", json!({"type": "object", "required": ["map_version", "count", "results"], "properties": {
-                    "map_version": {"type": "string"}, "count": {"type": "integer"},
-                    "results": {"type": "array", "items": {"oneOf": [{"$ref": "#/components/schemas/RegionAnswer"}, {"type": "null"}]}} }})),
-                "400": problem("Body is not JSON, or a point's coordinates are out of range."),
-                "413": problem(&format!("More than {} points, or a body over {} bytes.", config.max_lookup_batch, config.max_body_bytes)),
-                "415": problem("Content-Type is not application/json."),
-                "422": problem("The body has the wrong shape; the title names the element."),
-                "503": problem("No region map is loaded.")
-            }
-        }},
-        "/v1/regions/{city}.geojson": { "get": {
-            "summary": "A city's region cells and centroids, GeoJSON (RFC 7946)", "operationId": "cityGeojson",
-            "parameters": [{ "name": "city", "in": "path", "required": true, "description": "City code, e.g. MIA.", "example": "MIA", "schema": { "type": "string" } }],
-            "responses": {
-                "200": { "description": "FeatureCollection: one Polygon per region cell and one Point per centroid; properties region, region_index, city.", "content": { "application/geo+json": { "schema": { "type": "object" } } } },
-                "404": problem("Unknown city code."),
-                "503": problem("No region map is loaded.")
-            }
-        }},
-        "/v1/waypoints": { "post": {
-            "summary": "Predict waypoints for one frame", "operationId": "waypoints",
-            "requestBody": { "required": true, "content": {
-                "application/json": { "schema": frame, "example": example_frame },
-                "multipart/form-data": { "schema": { "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": {
-                    "image": {"type": "string", "minLength": 1, "contentMediaType": "application/octet-stream", "description": "The JPEG or PNG file."},
-                    "speed": {"type": "number", "minimum": 0, "maximum": 100}, "command": {"type": "string", "enum": ["left", "forward", "right"]},
-                    "lat": {"type": "number", "minimum": -90, "maximum": 90}, "lon": {"type": "number", "minimum": -180, "maximum": 180},
-                    "within_m": {"type": "number", "minimum": 0}, "region": {"type": "string", "maxLength": 256},
-                    "city": {"type": "string", "maxLength": 256} } } }
-            } },
-            "responses": {
-                "200": ok_json("Ensemble statistics per command branch.", json!({"$ref": "#/components/schemas/Prediction"})),
-                "400": problem("Body is not JSON / not readable multipart; coordinates out of range."),
-                "413": problem(&format!("Image over {} bytes or body over {} bytes.", config.max_image_bytes, config.max_body_bytes)),
-                "415": problem("Content-Type is neither application/json nor multipart/form-data."),
-                "422": problem("A field is missing or invalid: image not a JPEG/PNG, unknown region id, point outside every city, ..."),
-                "500": problem("The model call failed."),
-                "503": problem("No models or map are loaded, or the inference queue is full.")
-            }
-        }},
-        "/v1/waypoints/batch": { "post": {
-            "summary": "Predict waypoints for several frames, answers in order", "operationId": "waypointsBatch",
-            "requestBody": { "required": true, "content": { "application/json": {
-                "schema": { "type": "object", "required": ["frames"], "additionalProperties": false, "properties": {
-                    "frames": { "type": "array", "minItems": 1, "maxItems": config.max_frames_per_request, "items": frame } } },
-                "example": { "frames": [example_frame, { "image": EXAMPLE_PNG_BASE64, "speed": 0.0, "region": "MIA-1" }] }
-            } } },
-            "responses": {
-                "200": ok_json("One result per frame.", json!({"type": "object", "required": ["results", "models", "map_version", "filter_max_variance"], "properties": {
-                    "results": {"type": "array", "items": {"$ref": "#/components/schemas/FrameResult"}},
-                    "models": {"$ref": "#/components/schemas/Models"}, "map_version": {"type": "string"}, "filter_max_variance": {"type": "number"} }})),
-                "400": problem("Body is not JSON; coordinates out of range."),
-                "413": problem(&format!("More than {} frames, an image too large, or the body too large.", config.max_frames_per_request)),
-                "415": problem("Content-Type is not application/json."),
-                "422": problem("A frame is invalid; the title names it (frames[i].field)."),
-                "500": problem("The model call failed."),
-                "503": problem("No models or map are loaded, or the inference queue is full.")
-            }
-        }}
-    });
-    if config.admin_token.is_some() {
-        paths["/v1/admin/reload"] = json!({ "post": {
-            "summary": "Reload the region map and models from their configured paths, atomically", "operationId": "reload",
-            "security": [{ "bearer": [] }],
-            "responses": {
-                "200": ok_json("The new generation is serving.", json!({"type": "object", "properties": {
-                    "generation": {"type": "integer"}, "map_version": {"type": ["string", "null"]},
-                    "models": {"type": ["array", "null"], "items": {"type": "string"}}, "models_error": {"type": ["string", "null"]} }})),
-                "401": problem("Missing or wrong bearer token."),
-                "409": problem("The new map or models were refused; the old ones keep serving.")
-            }
-        }});
-    }
+    json!({
+        "summary": "Region of many points, answers in input order", "operationId": "lookupBatch",
+        "parameters": [ num_param("within_m", "As for /v1/region.", false, 0.0, MAX_WITHIN_M) ],
+        "requestBody": body,
+        "responses": {
+            "200": ok_json("One result per point; null outside every city.", json!({"type": "object", "required": ["map_version", "count", "results"], "properties": {
+                "map_version": {"type": "string"}, "count": {"type": "integer"},
+                "results": {"type": "array", "items": {"oneOf": [{"$ref": "#/components/schemas/RegionAnswer"}, {"type": "null"}]}} }})),
+            "400": problem("Body is not JSON, or a point's coordinates are out of range."),
+            "413": problem(&format!("More than {} points, or a body over {} bytes.", config.max_lookup_batch, config.max_body_bytes)),
+            "415": problem("Content-Type is not application/json."),
+            "422": problem("The body has the wrong shape; the title names the element."),
+            "503": problem("No region map is loaded.")
+        }
+    })
+}
+
+/// `GET /v1/regions/{city}.geojson`
+pub(super) fn city_geojson(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "A city's region cells and centroids, GeoJSON (RFC 7946)", "operationId": "cityGeojson",
+        "parameters": [{ "name": "city", "in": "path", "required": true, "description": "City code, e.g. MIA.", "example": "MIA", "schema": { "type": "string" } }],
+        "responses": {
+            "200": { "description": "FeatureCollection: one Polygon per region cell and one Point per centroid; properties region, region_index, city.", "content": { "application/geo+json": { "schema": { "type": "object" } } } },
+            "404": problem("Unknown city code."),
+            "503": problem("No region map is loaded.")
+        }
+    })
+}
+
+/// `POST /v1/waypoints`
+pub(super) fn waypoints(config: &ServeConfig) -> Value {
+    let form = json!({ "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": {
+        "image": {"type": "string", "minLength": 1, "contentMediaType": "application/octet-stream", "description": "The JPEG or PNG file."},
+        "speed": {"type": "number", "minimum": 0, "maximum": whole(MAX_SPEED)}, "command": {"type": "string", "enum": commands()},
+        "lat": body_coordinate(LAT_LIMIT), "lon": body_coordinate(LON_LIMIT),
+        "within_m": {"type": "number", "minimum": 0}, "region": {"type": "string", "maxLength": 256},
+        "city": {"type": "string", "maxLength": 256} } });
+    json!({
+        "summary": "Predict waypoints for one frame", "operationId": "waypoints",
+        "requestBody": { "required": true, "content": {
+            "application/json": { "schema": frame(config), "example": example_frame() },
+            "multipart/form-data": { "schema": form }
+        } },
+        "responses": {
+            "200": ok_json("Ensemble statistics per command branch.", json!({"$ref": "#/components/schemas/Prediction"})),
+            "400": problem("Body is not JSON / not readable multipart; coordinates out of range."),
+            "413": problem(&format!("Image over {} bytes or body over {} bytes.", config.max_image_bytes, config.max_body_bytes)),
+            "415": problem("Content-Type is neither application/json nor multipart/form-data."),
+            "422": problem("A field is missing or invalid: image not a JPEG/PNG, unknown region id, point outside every city, ..."),
+            "500": problem("The model call failed."),
+            "503": problem("No models or map are loaded, or the inference queue is full.")
+        }
+    })
+}
+
+/// `POST /v1/waypoints/batch`
+pub(super) fn waypoints_batch(config: &ServeConfig) -> Value {
+    json!({
+        "summary": "Predict waypoints for several frames, answers in order", "operationId": "waypointsBatch",
+        "requestBody": { "required": true, "content": { "application/json": {
+            "schema": { "type": "object", "required": ["frames"], "additionalProperties": false, "properties": {
+                "frames": { "type": "array", "minItems": 1, "maxItems": config.max_frames_per_request, "items": frame(config) } } },
+            "example": { "frames": [example_frame(), { "image": EXAMPLE_PNG_BASE64, "speed": 0.0, "region": "MIA-1" }] }
+        } } },
+        "responses": {
+            "200": ok_json("One result per frame.", json!({"type": "object", "required": ["results", "models", "map_version", "filter_max_variance"], "properties": {
+                "results": {"type": "array", "items": {"$ref": "#/components/schemas/FrameResult"}},
+                "models": {"$ref": "#/components/schemas/Models"}, "map_version": {"type": "string"}, "filter_max_variance": {"type": "number"} }})),
+            "400": problem("Body is not JSON; coordinates out of range."),
+            "413": problem(&format!("More than {} frames, an image too large, or the body too large.", config.max_frames_per_request)),
+            "415": problem("Content-Type is not application/json."),
+            "422": problem("A frame is invalid; the title names it (frames[i].field)."),
+            "500": problem("The model call failed."),
+            "503": problem("No models or map are loaded, or the inference queue is full.")
+        }
+    })
+}
+
+/// `POST /v1/admin/reload` (documented, as mounted, only with an admin token)
+pub(super) fn reload(_: &ServeConfig) -> Value {
+    json!({
+        "summary": "Reload the region map and models from their configured paths, atomically", "operationId": "reload",
+        "security": [{ "bearer": [] }],
+        "responses": {
+            "200": ok_json("The new generation is serving.", json!({"type": "object", "properties": {
+                "generation": {"type": "integer"}, "map_version": {"type": ["string", "null"]},
+                "models": {"type": ["array", "null"], "items": {"type": "string"}}, "models_error": {"type": ["string", "null"]} }})),
+            "401": problem("Missing or wrong bearer token."),
+            "409": problem("The new map or models were refused; the old ones keep serving.")
+        }
+    })
+}
+
+/// The document around `paths` (the route table's operations under their paths): the service's
+/// description and the shared schemas.
+pub(super) fn document(paths: Value) -> Value {
     let branch = json!({"type": "object", "required": ["waypoints", "variance", "score", "max_variance", "passes_filter"], "properties": {
-        "waypoints": {"type": "array", "minItems": 5, "maxItems": 5, "description": "Ensemble mean [x, y], metres, ego frame (x right, y forward), at 0.5, 1.0, ..., 2.5 s.",
+        "waypoints": {"type": "array", "minItems": WAYPOINTS, "maxItems": WAYPOINTS, "description": "Ensemble mean [x, y], metres, ego frame (x right, y forward), at 0.5, 1.0, ..., 2.5 s.",
             "items": {"type": "array", "minItems": 2, "maxItems": 2, "items": {"type": "number"}}},
-        "variance": {"type": "array", "minItems": 5, "maxItems": 5, "items": {"type": "number"}, "description": "Ensemble variance per waypoint, m²."},
+        "variance": {"type": "array", "minItems": WAYPOINTS, "maxItems": WAYPOINTS, "items": {"type": "number"}, "description": "Ensemble variance per waypoint, m²."},
         "score": {"type": "number", "description": "The paper's confidence score: variance averaged over the waypoints, m² (lower = more confident)."},
         "max_variance": {"type": "number"},
         "passes_filter": {"type": "boolean", "description": "score <= filter_max_variance (the pseudo-labeller's --max-variance filter)."} }});
+    let branches: serde_json::Map<String, Value> = COMMANDS
+        .iter()
+        .map(|c| (c.to_string(), branch.clone()))
+        .collect();
     let frame_result = json!({"type": "object", "required": ["region", "branches", "passes_filter"], "properties": {
         "region": {"type": "object", "properties": {"id": {"type": "string"}, "index": {"type": "integer"}, "city": {"type": "string"},
             "source": {"type": "string", "enum": ["lookup", "nearest_city", "request", "city", "city_gps_outside", "city_origin", "city_origin_gps_outside"]},
             "distance_m": {"type": ["number", "null"]}}},
-        "command": {"type": ["string", "null"], "enum": ["left", "forward", "right", null]},
-        "branches": {"type": "object", "required": ["left", "forward", "right"], "properties": {"left": branch, "forward": branch, "right": branch}},
+        "command": command_or_null(),
+        "branches": {"type": "object", "required": commands(), "properties": branches},
         "passes_filter": {"type": "boolean", "description": "The command's branch passes the pseudo-label filter; without a command, all three pass."} }});
     let mut prediction = frame_result.clone();
     prediction["properties"]["models"] = json!({"$ref": "#/components/schemas/Models"});

@@ -18,6 +18,21 @@ const STYLE_CSS: &str = include_str!("../../web/src/style.css");
 const LEAFLET_JS: &str = include_str!("../../web/vendor/leaflet.js");
 const LEAFLET_CSS: &str = include_str!("../../web/vendor/leaflet.css");
 
+/// The files under `/assets/`: name, content type, body.
+const ASSETS: [(&str, &str, &str); 4] = [
+    ("app.js", "text/javascript; charset=utf-8", APP_JS),
+    ("style.css", "text/css; charset=utf-8", STYLE_CSS),
+    ("leaflet.js", "text/javascript; charset=utf-8", LEAFLET_JS),
+    ("leaflet.css", "text/css; charset=utf-8", LEAFLET_CSS),
+];
+/// The one asset written per request: the page's settings from the configuration.
+const CONFIG_JSON: &str = "config.json";
+
+/// Every name under `/assets/`, as the 404 answer and `/openapi.json` list them.
+pub(super) fn asset_names() -> impl Iterator<Item = &'static str> {
+    ASSETS.iter().map(|(name, _, _)| *name).chain([CONFIG_JSON])
+}
+
 /// Only this server and, when configured, the tile server (images) may be contacted by the page.
 fn security_headers(response: &mut Response, tile_url: Option<&str>) {
     let tiles = tile_url.and_then(tile_origin).unwrap_or_default();
@@ -67,21 +82,18 @@ pub async fn assets(
     State(state): State<Arc<AppState>>,
     ApiPath(file): ApiPath<String>,
 ) -> Result<Response, ApiError> {
+    if file == CONFIG_JSON {
+        return Ok(axum::Json(json!({ "tile_url": state.config.tile_url })).into_response());
+    }
     let tile = state.config.tile_url.as_deref();
-    Ok(match file.as_str() {
-        "app.js" => asset("text/javascript; charset=utf-8", APP_JS, tile),
-        "style.css" => asset("text/css; charset=utf-8", STYLE_CSS, tile),
-        "leaflet.js" => asset("text/javascript; charset=utf-8", LEAFLET_JS, tile),
-        "leaflet.css" => asset("text/css; charset=utf-8", LEAFLET_CSS, tile),
-        "config.json" => axum::Json(json!({ "tile_url": state.config.tile_url })).into_response(),
-        _ => {
-            return Err(ApiError::not_found(
-                "not-found",
-                "No such asset",
-                "assets: app.js, style.css, leaflet.js, leaflet.css, config.json",
-            ))
-        }
-    })
+    match ASSETS.iter().find(|(name, _, _)| *name == file) {
+        Some((_, content_type, body)) => Ok(asset(content_type, body, tile)),
+        None => Err(ApiError::not_found(
+            "not-found",
+            "No such asset",
+            format!("assets: {}", asset_names().collect::<Vec<_>>().join(", ")),
+        )),
+    }
 }
 
 #[cfg(test)]

@@ -1,6 +1,6 @@
 //! [`ApiError`]: the one error type of the service, answered as RFC 9457 `application/problem+json`.
 //!
-//! Axum's own rejections are plain text, so the extractors in [`crate::server::extract`] and a
+//! Axum's own rejections are plain text, so the extractors in `extract` and a
 //! last resort in the request middleware ([`ensure_problem`]) turn every error answer into a problem document.
 
 use axum::http::{header, HeaderValue, StatusCode};
@@ -82,7 +82,7 @@ impl std::fmt::Display for RequestId {
 /// An error answer: HTTP status, a stable `type` slug, a title naming what was wrong, and detail.
 ///
 /// ```
-/// use anyd::server::ApiError;
+/// use anyd::ApiError;
 /// let e = ApiError::bad_request("invalid-coordinate", "lat is outside [-90, 90]", "lat = 91");
 /// assert_eq!(e.status.as_u16(), 400);
 /// assert_eq!(e.problem_type(), "/problems/invalid-coordinate");
@@ -249,4 +249,24 @@ pub fn ensure_problem(response: Response) -> Response {
         replaced.headers_mut().insert(header::ALLOW, allow);
     }
     replaced
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RequestId;
+
+    #[test]
+    fn fresh_request_ids_are_prefix_dash_counter() {
+        let id = RequestId::fresh(0xab, 0x1f);
+        assert_eq!(id.as_str(), "000000ab-1f");
+        assert_eq!(RequestId::fresh(u32::MAX, 0).as_str(), "ffffffff-0");
+        assert_eq!(
+            RequestId::fresh(1, u64::MAX).as_str(),
+            "00000001-ffffffffffffffff"
+        );
+        assert!(RequestId::plain(b"abc-123").is_some());
+        assert!(RequestId::plain(b"a b").is_none());
+        assert!(RequestId::plain(&[b'a'; 65]).is_none());
+        assert!(RequestId::plain(b"").is_none());
+    }
 }

@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use anyd_regions::lookup::RegionHit;
+use anyd_regions::{RegionHit, UnknownCity};
 use axum::body::Body;
 use axum::extract::{Request, State};
 use axum::http::{header, HeaderValue};
@@ -16,7 +16,7 @@ use super::problem::ApiError;
 use super::state::{AppState, MapState};
 
 /// Largest accepted `within_m`: half the Earth's circumference.
-const MAX_WITHIN_M: f64 = 20_037_508.0;
+pub(super) const MAX_WITHIN_M: f64 = 20_037_508.0;
 
 /// The map of the current generation, or 503 naming why there is none.
 pub fn current_map(state: &AppState) -> Result<Arc<MapState>, ApiError> {
@@ -390,7 +390,6 @@ pub async fn city_geojson(
     let map = current_map(&state)?;
     let m = map.map();
     let Some(city) = map.index.city_index(code) else {
-        let codes: Vec<&str> = m.cities.iter().map(|c| c.code.as_str()).collect();
         return Err(ApiError::not_found(
             "unknown-city",
             "Unknown city code",
@@ -398,16 +397,16 @@ pub async fn city_geojson(
                 "{:?} is not a city of map {}; cities: {}",
                 truncate(code),
                 m.content_hash,
-                codes.join(", ")
+                UnknownCity::of_map(m, code).known
             ),
         ));
     };
     // Cells and centroids only: the trace points are not part of the served map.
-    let geojson = anyd_regions::export::geojson::geojson_of(
+    let geojson = anyd_regions::geojson_of(
         &map.index,
         city,
         None,
-        anyd_regions::export::GeoJsonOptions::default(),
+        anyd_regions::GeoJsonOptions::default(),
     )
     .map_err(|e| ApiError::internal(format!("exporting {code}: {e}")))?;
     let body = serde_json::to_vec(&geojson).map_err(|e| ApiError::internal(e.to_string()))?;
@@ -423,8 +422,8 @@ mod tests {
     #[test]
     fn prepared_point_answers_match_serde() {
         let dir = anyd_regions::default_data_dir();
-        let map = anyd_regions::map::RegionMap::load(&dir.join("regions.json")).unwrap();
-        let state = MapState::new(anyd_regions::lookup::RegionIndex::new(&map));
+        let map = anyd_regions::RegionMap::load(&dir.join("regions.json")).unwrap();
+        let state = MapState::new(anyd_regions::RegionIndex::new(&map));
         let mut checked = 0;
         for (c, city) in map.cities.iter().enumerate() {
             for region in &city.regions {

@@ -5,8 +5,7 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::SystemTime;
 
-use anyd_regions::lookup::RegionIndex;
-use anyd_regions::map::RegionMap;
+use anyd_regions::{RegionIndex, RegionMap};
 use arc_swap::ArcSwap;
 use serde::Serialize;
 
@@ -39,8 +38,8 @@ impl MapState {
     ///
     /// ```
     /// let dir = anyd_regions::default_data_dir();
-    /// let map = anyd_regions::map::RegionMap::load(&dir.join("regions.json")).unwrap();
-    /// let state = anyd::server::state::MapState::new(anyd_regions::lookup::RegionIndex::new(&map));
+    /// let map = anyd_regions::RegionMap::load(&dir.join("regions.json")).unwrap();
+    /// let state = anyd::MapState::new(anyd_regions::RegionIndex::new(&map));
     /// let hit = state.index.lookup(25.7617, -80.1918).unwrap();
     /// let part = state.region_json(hit.city, hit.region).unwrap();
     /// assert!(part.starts_with(",\"city\":\"MIA\",\"city_name\":\"Miami\""), "{part}");

@@ -8,6 +8,8 @@
 use std::io::Cursor;
 use std::sync::Arc;
 
+use anyd_pseudolabel::COMMANDS;
+use anyd_regions::UnknownCity;
 use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{header, StatusCode};
 use axum::Json;
@@ -17,14 +19,14 @@ use serde_json::{json, Value};
 
 use super::batcher::BatchError;
 use super::extract::{check_lat_lon, ApiJson};
-use super::models::{BranchStats, FrameInput, FrameStats, Models, COMMANDS};
+use super::models::{BranchStats, FrameInput, FrameStats, Models};
 use super::problem::ApiError;
 use super::state::{AppState, MapState};
 
 /// Largest accepted image side, pixels: bounds decoder memory whatever the file claims.
 const MAX_IMAGE_SIDE: u32 = 8192;
 /// Highest accepted speed, m/s (360 km/h).
-const MAX_SPEED: f64 = 100.0;
+pub(super) const MAX_SPEED: f64 = 100.0;
 
 /// One frame as it arrives, before validation (the JSON form).
 #[derive(Debug, Default, Deserialize)]
@@ -161,7 +163,7 @@ impl Frame {
             Some(c) => Some(COMMANDS.iter().position(|k| *k == c).ok_or_else(|| {
                 field_error(
                     prefix,
-                    "command is not one of left, forward, right".into(),
+                    format!("command is not one of {}", COMMANDS.join(", ")),
                     format!("command = {:?}", truncate(c)),
                 )
             })?),
@@ -330,11 +332,7 @@ fn city_region(
                 "{:?} is not a city of map {} (cities: {})",
                 truncate(code),
                 m.content_hash,
-                m.cities
-                    .iter()
-                    .map(|c| c.code.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                UnknownCity::of_map(m, code).known
             ),
         )
     })?;
@@ -381,7 +379,7 @@ fn decode_and_preprocess(
         .jpeg_decoding
         .decode(bytes, MAX_IMAGE_SIDE as usize, (h, w))
         .map_err(|e| not_image(e.to_string()))?;
-    Ok(models.preprocess(&image::DynamicImage::ImageRgb8(rgb)))
+    Ok(models.model_input(&rgb))
 }
 
 fn branch_json(b: &BranchStats, max_variance: f32) -> Value {

@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use anyd::server::{RunningServer, ServeConfig};
-use anyd_regions::map::RegionMap;
+use anyd::{RunningServer, ServeConfig};
+use anyd_regions::RegionMap;
 use serde_json::Value;
 
 /// Writes the regions crate's two-region Miami example map into `dir`.
@@ -28,11 +28,11 @@ pub fn config(map: PathBuf, models: PathBuf) -> ServeConfig {
 }
 
 pub async fn start(config: ServeConfig) -> RunningServer {
-    anyd::server::spawn(config).await.expect("server starts")
+    anyd::spawn(config).await.expect("server starts")
 }
 
 pub fn client() -> reqwest::Client {
-    reqwest::Client::builder()
+    anyd_regions::http_client()
         .pool_max_idle_per_host(64)
         .build()
         .unwrap()

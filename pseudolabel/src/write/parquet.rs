@@ -9,11 +9,10 @@
 //!
 //! The schema is flat and typed, one column per JSONL field; the waypoints are fixed columns
 //! `x0, y0, …, x4, y4` (metres, ego frame) and `var0 … var4` (m²), the layout every dataframe
-//! library reads as plain float columns. See [`SCHEMA`].
+//! library reads as plain float columns. See [`PARQUET_SCHEMA`].
 
-use std::fs::File;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use parquet::basic::Compression;
@@ -25,14 +24,17 @@ use parquet::file::properties::WriterProperties;
 use parquet::file::writer::{SerializedFileWriter, SerializedRowGroupWriter};
 use parquet::schema::parser::parse_message_type;
 
-use super::{commit, read_jsonl, tmp_path, LabelRecord, WriteError};
+use anyd_regions::AtomicFile;
+
+use super::{read_jsonl, WriteError};
 use crate::model::WAYPOINTS;
+use crate::schema::LabelRecord;
 
 /// The Parquet schema of `labels.parquet` and `rejected.parquet`, in the JSONL's field order.
 ///
 /// `recorded_command` and `timestamp` are the only nullable columns (absent in the JSONL when the
 /// source did not say). `models` is a standard three-level `LIST` of strings.
-pub const SCHEMA: &str = "message anyd_pseudolabel {
+pub const PARQUET_SCHEMA: &str = "message anyd_pseudolabel {
   required int64 seq;
   required binary id (STRING);
   required binary source (STRING);
@@ -70,7 +72,7 @@ pub const SCHEMA: &str = "message anyd_pseudolabel {
 }";
 
 /// Rows per row group: about 10 MB of column data, so a million labels never sit in memory at once.
-pub const ROW_GROUP_ROWS: usize = 65_536;
+pub const PARQUET_ROW_GROUP_ROWS: usize = 65_536;
 
 /// What produced the rows, written as key-value metadata in the file footer (`anyd.*` keys).
 ///
@@ -100,7 +102,7 @@ impl FooterMetadata {
     /// The footer's key-value pairs, in a fixed order.
     ///
     /// ```
-    /// use anyd_pseudolabel::write::parquet::FooterMetadata;
+    /// use anyd_pseudolabel::FooterMetadata;
     /// let m = FooterMetadata { subset: "kept".into(), threshold: Some(0.1), ..Default::default() };
     /// let kv = m.key_values();
     /// assert_eq!(kv[0], ("anyd.schema".to_string(), "anyd.pseudolabel-labels/1".to_string()));
@@ -117,7 +119,7 @@ impl FooterMetadata {
             .map(|(c, t)| (c.as_str(), *t))
             .collect();
         [
-            ("anyd.schema", FILE_SCHEMA.to_string()),
+            ("anyd.schema", PARQUET_FILE_SCHEMA.to_string()),
             ("anyd.subset", self.subset.clone()),
             ("anyd.filter", self.filter.clone()),
             ("anyd.threshold", json(&self.threshold)),
@@ -140,13 +142,12 @@ impl FooterMetadata {
 }
 
 /// The `anyd.schema` footer value: bumped when the columns change.
-pub const FILE_SCHEMA: &str = "anyd.pseudolabel-labels/1";
+pub const PARQUET_FILE_SCHEMA: &str = "anyd.pseudolabel-labels/1";
 
-/// Writes [`LabelRecord`]s as Parquet, one row group per [`ROW_GROUP_ROWS`] records.
+/// Writes [`LabelRecord`]s as Parquet, one row group per [`PARQUET_ROW_GROUP_ROWS`] records.
 ///
 /// ```
-/// use anyd_pseudolabel::write::parquet::{FooterMetadata, LabelParquetWriter};
-/// use anyd_pseudolabel::write::LabelRecord;
+/// use anyd_pseudolabel::{FooterMetadata, LabelParquetWriter, LabelRecord};
 /// use parquet::file::reader::{FileReader, SerializedFileReader};
 ///
 /// let record = LabelRecord {
@@ -175,9 +176,9 @@ pub struct LabelParquetWriter<W: Write + Send> {
 }
 
 impl<W: Write + Send> LabelParquetWriter<W> {
-    /// A writer with [`ROW_GROUP_ROWS`] rows per row group.
+    /// A writer with [`PARQUET_ROW_GROUP_ROWS`] rows per row group.
     pub fn new(out: W, footer: &FooterMetadata) -> Result<Self, ParquetError> {
-        Self::with_row_group_rows(out, footer, ROW_GROUP_ROWS)
+        Self::with_row_group_rows(out, footer, PARQUET_ROW_GROUP_ROWS)
     }
 
     /// A writer with `row_group_rows` (at least 1) rows per row group.
@@ -186,7 +187,7 @@ impl<W: Write + Send> LabelParquetWriter<W> {
         footer: &FooterMetadata,
         row_group_rows: usize,
     ) -> Result<Self, ParquetError> {
-        let schema = Arc::new(parse_message_type(SCHEMA)?);
+        let schema = Arc::new(parse_message_type(PARQUET_SCHEMA)?);
         let kv = footer
             .key_values()
             .into_iter()
@@ -335,7 +336,7 @@ impl Columns {
         Ok(())
     }
 
-    /// Writes the columns in [`SCHEMA`] order.
+    /// Writes the columns in [`PARQUET_SCHEMA`] order.
     fn write<W: Write + Send>(
         self,
         group: &mut SerializedRowGroupWriter<'_, W>,
@@ -384,7 +385,7 @@ fn column<T: DataType, W: Write + Send>(
 /// temporary file, fsynced, renamed into place. Returns the number of rows.
 ///
 /// ```
-/// use anyd_pseudolabel::write::parquet::{jsonl_to_parquet, FooterMetadata};
+/// use anyd_pseudolabel::{jsonl_to_parquet, FooterMetadata};
 /// let dir = tempfile::tempdir()?;
 /// std::fs::write(dir.path().join("labels.jsonl"), "")?;
 /// let rows = jsonl_to_parquet(
@@ -401,7 +402,7 @@ pub fn jsonl_to_parquet(
     parquet: &Path,
     footer: &FooterMetadata,
 ) -> Result<usize, WriteError> {
-    jsonl_to_parquet_with(jsonl, parquet, footer, ROW_GROUP_ROWS)
+    jsonl_to_parquet_with(jsonl, parquet, footer, PARQUET_ROW_GROUP_ROWS)
 }
 
 /// [`jsonl_to_parquet`] with `row_group_rows` rows per row group.
@@ -411,28 +412,20 @@ pub fn jsonl_to_parquet_with(
     footer: &FooterMetadata,
     row_group_rows: usize,
 ) -> Result<usize, WriteError> {
-    let tmp = tmp_path(parquet);
-    let pq = |path: &PathBuf| {
-        let path = path.clone();
-        move |source: ParquetError| WriteError::Parquet { path, source }
+    let io = |source| WriteError::Io {
+        path: parquet.to_path_buf(),
+        source,
     };
-    let file = File::create(&tmp).map_err(|source| WriteError::Io {
-        path: tmp.clone(),
+    let pq = |source: ParquetError| WriteError::Parquet {
+        path: parquet.to_path_buf(),
         source,
-    })?;
+    };
+    let file = AtomicFile::create(parquet).map_err(io)?;
     let mut writer =
-        LabelParquetWriter::with_row_group_rows(file, footer, row_group_rows).map_err(pq(&tmp))?;
-    read_jsonl(jsonl, |record: LabelRecord| {
-        writer.push(record).map_err(pq(&tmp))
-    })?;
+        LabelParquetWriter::with_row_group_rows(file, footer, row_group_rows).map_err(pq)?;
+    read_jsonl(jsonl, |record: LabelRecord| writer.push(record).map_err(pq))?;
     let rows = writer.rows();
-    let file = writer.finish().map_err(pq(&tmp))?;
-    file.sync_all().map_err(|source| WriteError::Io {
-        path: tmp.clone(),
-        source,
-    })?;
-    drop(file);
-    commit(&tmp, parquet)?;
+    writer.finish().map_err(pq)?.commit().map_err(io)?;
     Ok(rows)
 }
 
@@ -441,6 +434,7 @@ mod tests {
     use super::*;
     use parquet::file::reader::{FileReader, SerializedFileReader};
     use parquet::record::{ListAccessor, RowAccessor};
+    use std::fs::File;
 
     fn record(seq: usize) -> LabelRecord {
         let f = seq as f32;
@@ -452,7 +446,7 @@ mod tests {
             region: format!("R{}", seq % 7),
             region_index: seq % 7,
             region_source: "gps".into(),
-            command: ["left", "forward", "right"][seq % 3].into(),
+            command: crate::model::COMMANDS[seq % 3].into(),
             recorded_command: seq.is_multiple_of(2).then(|| "forward".to_string()),
             speed: f * 0.25,
             speed_imputed: seq.is_multiple_of(5),

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyd_regions::map::RegionMap;
+use anyd_regions::RegionMap;
 
 pub fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
@@ -200,14 +200,12 @@ pub fn small_run(
 ) -> anyd_pseudolabel::RunConfig {
     let mut c = anyd_pseudolabel::RunConfig::with_defaults(dir.join(out));
     c.models = vec![models().join("ensemble.toml")];
-    c.sources = vec![anyd_pseudolabel::frames::Source::Manifest(
-        manifest.to_path_buf(),
-    )];
+    c.sources = vec![anyd_pseudolabel::Source::Manifest(manifest.to_path_buf())];
     c.region_map = dir.join("regions.json");
     c.batch_size = 4;
     c.chunk_size = 8;
     c.decode_threads = 2;
-    c.ensemble.intra_threads = Some(1);
+    c.ensemble.ort_threads = Some(1);
     c.progress = anyd_pseudolabel::Progress::Quiet;
     c
 }

@@ -3,6 +3,7 @@
 use geo::{Coord, LineString, Polygon};
 
 use super::{city_position, palette_colour, ExportError, Rgb};
+use crate::city::UnknownCity;
 use crate::lookup::RegionIndex;
 use crate::map::{LatLon, Region, RegionMap};
 use crate::project::LocalProjection;
@@ -35,7 +36,7 @@ pub struct RegionCell {
 /// or lies so far outside the extent that no point of the extent is nearest to it) has none.
 ///
 /// ```
-/// use anyd_regions::{export::city_cells, map::RegionMap};
+/// use anyd_regions::{city_cells, RegionMap};
 /// use geo::Area;
 /// let map = RegionMap::example();
 /// let cells = city_cells(&map, "MIA").unwrap();
@@ -53,15 +54,7 @@ pub fn city_cells(map: &RegionMap, code: &str) -> Result<Vec<RegionCell>, Export
 pub fn cells_of(index: &RegionIndex, city: usize) -> Result<Vec<RegionCell>, ExportError> {
     let map = index.map();
     let Some(c) = map.cities.get(city) else {
-        return Err(ExportError::UnknownCity {
-            code: format!("#{city}"),
-            valid: map
-                .cities
-                .iter()
-                .map(|c| c.code.as_str())
-                .collect::<Vec<_>>()
-                .join(", "),
-        });
+        return Err(UnknownCity::of_map(map, &format!("#{city}")).into());
     };
     let e = c.extent;
     let finite = [e.west, e.south, e.east, e.north, c.origin.lat, c.origin.lon]

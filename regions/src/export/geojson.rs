@@ -32,7 +32,7 @@ impl Default for GeoJsonOptions {
 ///   (`kind: "traces"`, `trace_points` = all of them, sampled to `max_points_per_region`).
 ///
 /// ```
-/// use anyd_regions::{export::{city_geojson, GeoJsonOptions}, map::{LatLon, RegionMap}};
+/// use anyd_regions::{city_geojson, GeoJsonOptions, LatLon, RegionMap};
 /// let map = RegionMap::example();
 /// let traces = [LatLon { lat: 25.9, lon: -80.2 }, LatLon { lat: 25.6, lon: -80.3 }];
 /// let fc = city_geojson(&map, "MIA", Some(&traces), GeoJsonOptions::default()).unwrap();

@@ -7,21 +7,22 @@
 //! (refinements). [`cells`] computes them exactly by intersecting half-planes; the projection is
 //! affine per axis, so a cell that is a convex polygon in metres is the same polygon in lon/lat.
 
-pub mod cells;
-pub mod geojson;
-pub mod png;
+mod cells;
+mod geojson;
+mod png;
 
-pub use cells::{city_cells, RegionCell};
-pub use geojson::{city_geojson, GeoJsonOptions};
-pub use png::{render_png, PngOptions};
+pub use cells::{cells_of, city_cells, RegionCell};
+pub use geojson::{city_geojson, geojson_of, GeoJsonOptions};
+pub use png::{png_of, render_png, PngOptions};
 
+use crate::city::UnknownCity;
 use crate::map::{LatLon, RegionMap};
 
 /// Why a region map could not be exported. Every variant names the city or setting at fault.
 #[derive(Debug, thiserror::Error)]
 pub enum ExportError {
-    #[error("unknown city {code:?}: the map has {valid}")]
-    UnknownCity { code: String, valid: String },
+    #[error(transparent)]
+    UnknownCity(#[from] UnknownCity),
     #[error("city {code}: no regions to draw (the map has no usable region for it)")]
     NoRegions { code: String },
     #[error("city {code}: extent is not a finite west <= east, south <= north rectangle")]
@@ -35,7 +36,7 @@ pub enum ExportError {
 /// Index of the city with `code` in `map`, or an error listing the codes the map has.
 ///
 /// ```
-/// use anyd_regions::{export::city_position, map::RegionMap};
+/// use anyd_regions::{city_position, RegionMap};
 /// let map = RegionMap::example();
 /// assert_eq!(city_position(&map, "MIA").unwrap(), 0);
 /// let err = city_position(&map, "XXX").unwrap_err().to_string();
@@ -45,15 +46,7 @@ pub fn city_position(map: &RegionMap, code: &str) -> Result<usize, ExportError> 
     map.cities
         .iter()
         .position(|c| c.code == code)
-        .ok_or_else(|| ExportError::UnknownCity {
-            code: code.to_string(),
-            valid: map
-                .cities
-                .iter()
-                .map(|c| c.code.as_str())
-                .collect::<Vec<_>>()
-                .join(", "),
-        })
+        .ok_or_else(|| UnknownCity::of_map(map, code).into())
 }
 
 /// An sRGB colour.
@@ -95,7 +88,7 @@ const PALETTE: [Rgb; 20] = [
 /// by the golden angle (distinct for any count, if less distinguishable).
 ///
 /// ```
-/// use anyd_regions::export::{palette_colour, Rgb};
+/// use anyd_regions::{palette_colour, Rgb};
 /// assert_eq!(palette_colour(0), Rgb(0x1f, 0x77, 0xb4));
 /// assert_ne!(palette_colour(3), palette_colour(13));
 /// assert_ne!(palette_colour(20), palette_colour(21));

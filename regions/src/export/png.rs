@@ -38,7 +38,7 @@ const FONT_PX: f32 = 3.0;
 /// bytes.
 ///
 /// ```
-/// use anyd_regions::{export::{render_png, PngOptions}, map::{LatLon, RegionMap}};
+/// use anyd_regions::{render_png, LatLon, PngOptions, RegionMap};
 /// let map = RegionMap::example();
 /// let traces = [LatLon { lat: 25.9, lon: -80.2 }];
 /// let png = render_png(&map, "MIA", Some(&traces), PngOptions { size_px: 256 }).unwrap();

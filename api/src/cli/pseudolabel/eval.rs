@@ -22,7 +22,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
-    let report = anyd_pseudolabel::eval::evaluate(&args.out, &args.labels).with_context(|| {
+    let report = anyd_pseudolabel::evaluate(&args.out, &args.labels).with_context(|| {
         format!(
             "evaluating {} against {}",
             args.out.display(),
@@ -76,7 +76,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     println!("risk–coverage (all labels, every command):");
     print!(
         "{}",
-        anyd_pseudolabel::eval::format_table(&report.risk_coverage)
+        anyd_pseudolabel::format_risk_coverage(&report.risk_coverage)
     );
     Ok(ExitCode::SUCCESS)
 }

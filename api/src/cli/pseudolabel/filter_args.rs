@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyd_pseudolabel::Filter;
+use anyd_pseudolabel::{format_risk_coverage, Filter, Summary};
 use clap::{Args, ValueEnum};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -44,55 +44,35 @@ pub struct FilterArgs {
 }
 
 impl FilterArgs {
+    /// The filter the flags name, checked ([`Filter::validate`]).
     pub fn filter(&self) -> anyhow::Result<Filter> {
-        Ok(
-            match (
-                self.max_variance,
-                self.keep,
-                &self.calibrate,
-                self.target_ade,
-            ) {
-                (Some(v), _, _, _) => {
-                    if !(v.is_finite() && v >= 0.0) {
-                        anyhow::bail!("invalid --max-variance {v}: must be a variance in m², >= 0");
-                    }
-                    Filter::MaxVariance(v)
-                }
-                (_, Some(f), _, _) => {
-                    if !(0.0..=1.0).contains(&f) {
-                        anyhow::bail!("invalid --keep {f}: must be a fraction between 0 and 1");
-                    }
-                    Filter::Keep {
-                        fraction: f,
-                        per_city: self.per == KeepScope::City,
-                    }
-                }
-                (_, _, Some(path), Some(a)) => {
-                    if !(a.is_finite() && a > 0.0) {
-                        anyhow::bail!(
-                            "invalid --target-ade {a}: must be a distance in metres, > 0"
-                        );
-                    }
-                    Filter::Calibrate {
-                        labelled: path.clone(),
-                        target_ade: a,
-                    }
-                }
-                _ => Filter::Calibrated,
+        let filter = match (
+            self.max_variance,
+            self.keep,
+            &self.calibrate,
+            self.target_ade,
+        ) {
+            (Some(v), _, _, _) => Filter::MaxVariance(v),
+            (_, Some(f), _, _) => Filter::Keep {
+                fraction: f,
+                per_city: self.per == KeepScope::City,
             },
-        )
+            (_, _, Some(path), Some(a)) => Filter::Calibrate {
+                labelled: path.clone(),
+                target_ade: a,
+            },
+            _ => Filter::Calibrated,
+        };
+        filter.validate()?;
+        Ok(filter)
     }
 }
 
 /// Prints what the filter did (stderr: stdout stays for machine-readable output).
-pub fn report(summary: &anyd_pseudolabel::Summary) {
+pub fn report(summary: &Summary) {
     if let Some(cal) = &summary.calibration {
-        if let Ok(rows) = serde_json::from_value::<Vec<anyd_pseudolabel::eval::RiskRow>>(
-            cal["risk_coverage"].clone(),
-        ) {
-            eprintln!("risk–coverage on {} calibration labels:", cal["labels"]);
-            eprint!("{}", anyd_pseudolabel::eval::format_table(&rows));
-        }
+        eprintln!("risk–coverage on {} calibration labels:", cal.labels);
+        eprint!("{}", format_risk_coverage(&cal.risk_coverage));
         match summary.threshold {
             Some(t) => eprintln!("calibrated threshold: {t} m²"),
             None => eprintln!("no threshold reaches the target ADE: nothing kept"),
@@ -110,9 +90,7 @@ pub fn report(summary: &anyd_pseudolabel::Summary) {
             .map(|t| format!("{t} m²"))
             .unwrap_or_else(|| "per city".into())
     );
-    if let (anyd_pseudolabel::Filter::MaxVariance(_), Some(c)) =
-        (&summary.filter, &summary.ensemble_calibration)
-    {
+    if let (Filter::MaxVariance(_), Some(c)) = (&summary.filter, &summary.ensemble_calibration) {
         if summary.threshold == Some(c.max_variance) {
             eprintln!(
                 "filter: the ensemble's calibrated default (kept labels' ADE <= {} m on {})",
@@ -128,7 +106,7 @@ pub fn report(summary: &anyd_pseudolabel::Summary) {
 }
 
 /// Prints the summary's warnings; the CLI calls it last, so they are the run's last lines.
-pub fn warn(summary: &anyd_pseudolabel::Summary) {
+pub fn warn(summary: &Summary) {
     for w in &summary.warnings {
         eprintln!("warning: {w}");
     }

@@ -3,11 +3,10 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyd_pseudolabel::ensemble::{EnsembleOptions, GraphOptimization};
-use anyd_pseudolabel::frames::Source;
-use anyd_pseudolabel::shard::Shard;
-use anyd_pseudolabel::{JpegDecoding, Progress, RunConfig};
-use anyd_regions::columns::{ColumnMap, MANIFEST_COLUMNS};
+use anyd_pseudolabel::{
+    EnsembleOptions, GraphOptimization, JpegDecoding, Progress, RunConfig, Shard, Source,
+};
+use anyd_regions::{ColumnMap, MANIFEST_COLUMNS};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
@@ -156,10 +155,10 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         config.decode_threads = t;
     }
     config.ensemble = EnsembleOptions {
-        parallel_members: !args.sequential_members,
-        intra_op_spinning: args.ort_spinning,
-        optimization: args.graph_optimization,
-        intra_threads: match (args.ort_threads, args.sequential_members) {
+        sequential_members: args.sequential_members,
+        ort_spinning: args.ort_spinning,
+        graph_optimization: args.graph_optimization,
+        ort_threads: match (args.ort_threads, args.sequential_members) {
             (Some(n), _) => Some(n),
             (None, false) => Some(1),
             (None, true) => None,
@@ -167,12 +166,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     };
     config.default_speed = args.default_speed;
     config.jpeg_decoding = args.jpeg_decoding;
-    if !(args.sample_rate.is_finite() && args.sample_rate > 0.0) {
-        anyhow::bail!(
-            "invalid --sample-rate {}: must be frames per second, > 0",
-            args.sample_rate
-        );
-    }
     config.video.sample_rate = args.sample_rate;
     config.video.ffmpeg = args.ffmpeg.clone();
     config.shard = match args.shard {

@@ -3,10 +3,9 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyd_regions::build::{build, BuildOptions, IdChange, Refine};
-use anyd_regions::city::CityTable;
-use anyd_regions::columns::{ColumnMap, TRACE_COLUMNS};
-use anyd_regions::map::{Features, RegionMap};
+use anyd_regions::{
+    build, BuildOptions, CityTable, ColumnMap, Features, IdChange, Refine, RegionMap, TRACE_COLUMNS,
+};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 

@@ -4,9 +4,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use anyd_regions::city::CityTable;
-use anyd_regions::fetch::{self, FetchConfig, FetchEvent, FetchProgress};
-use anyd_regions::map::Extent;
+use anyd_regions::{
+    fetch, parse_bbox, CityTable, Extent, FetchConfig, FetchEvent, FetchProgress, MAX_PAGE_POINTS,
+    OSM_API,
+};
 use anyhow::Context;
 use clap::Args;
 
@@ -27,7 +28,7 @@ pub struct FetchArgs {
     #[arg(long, value_name = "FILE")]
     pub cities: Option<PathBuf>,
     /// OSM API root (a mirror, or a local server in tests).
-    #[arg(long, value_name = "URL", default_value = fetch::OSM_API)]
+    #[arg(long, value_name = "URL", default_value = OSM_API)]
     pub base_url: String,
     /// Requests started per second at most, retries included.
     #[arg(long, value_name = "R", default_value_t = 1.0)]
@@ -45,7 +46,7 @@ pub struct FetchArgs {
     #[arg(long, value_name = "DEG", default_value_t = 0.5)]
     pub tile_size: f64,
     /// Points per page of the server; only a server other than OSM's (a test server) differs.
-    #[arg(long, value_name = "N", default_value_t = fetch::MAX_PAGE_POINTS, hide = true)]
+    #[arg(long, value_name = "N", default_value_t = MAX_PAGE_POINTS, hide = true)]
     pub page_size: usize,
     /// First backoff between retries in seconds, doubled per retry up to 60 s.
     #[arg(long, value_name = "SECS", default_value_t = 1.0, hide = true)]
@@ -77,7 +78,7 @@ Example: anyd regions fetch --city MIA --bbox -80.32,25.65,-80.05,25.86 --out tr
 
 pub fn run(args: FetchArgs) -> anyhow::Result<ExitCode> {
     let (city, bbox) = match &args.bbox {
-        Some(text) => (args.city.clone(), fetch::parse_bbox(text)?),
+        Some(text) => (args.city.clone(), parse_bbox(text)?),
         None => city_extent(&args)?,
     };
     let seconds = |what: &str, v: f64| {
@@ -105,13 +106,7 @@ pub fn run(args: FetchArgs) -> anyhow::Result<ExitCode> {
         .build()
         .context("starting the async runtime")?;
     let report = runtime
-        .block_on(fetch::fetch(
-            &config,
-            &city,
-            &bbox,
-            &args.out,
-            print_progress,
-        ))
+        .block_on(fetch(&config, &city, &bbox, &args.out, print_progress))
         .with_context(|| {
             format!(
                 "fetching {} into {} (run again to resume)",

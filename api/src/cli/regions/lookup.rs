@@ -7,8 +7,7 @@ use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyd_regions::lookup::{RegionHit, RegionIndex};
-use anyd_regions::map::RegionMap;
+use anyd_regions::{RegionHit, RegionIndex, RegionMap, LAT_LIMIT, LON_LIMIT};
 use anyhow::{bail, Context};
 use clap::Args;
 use serde_json::json;
@@ -58,8 +57,8 @@ pub fn run(args: LookupArgs) -> anyhow::Result<ExitCode> {
     let Some(lon) = &args.lon else {
         bail!("missing LON: give `LAT LON`, or `-` to read lat,lon lines from stdin");
     };
-    let lat = parse_coordinate("latitude", &args.lat, 90.0)?;
-    let lon = parse_coordinate("longitude", lon, 180.0)?;
+    let lat = parse_coordinate("latitude", &args.lat, LAT_LIMIT)?;
+    let lon = parse_coordinate("longitude", lon, LON_LIMIT)?;
     let hit = lookup(&index, lat, lon, args.within_m);
     let mut out = std::io::stdout().lock();
     match hit {
@@ -159,8 +158,8 @@ fn lookup_stream(
         }
         let mut fields = line.split(',');
         let parsed = match (fields.next(), fields.next()) {
-            (Some(lat), Some(lon)) => parse_coordinate("latitude", lat, 90.0)
-                .and_then(|lat| Ok((lat, parse_coordinate("longitude", lon, 180.0)?))),
+            (Some(lat), Some(lon)) => parse_coordinate("latitude", lat, LAT_LIMIT)
+                .and_then(|lat| Ok((lat, parse_coordinate("longitude", lon, LON_LIMIT)?))),
             _ => Err(anyhow::anyhow!("expected `lat,lon`, got {line:?}")),
         };
         match parsed {
@@ -240,11 +239,11 @@ mod tests {
 
     #[test]
     fn coordinates_out_of_range_are_rejected_by_name() {
-        let err = parse_coordinate("latitude", "95", 90.0).unwrap_err();
+        let err = parse_coordinate("latitude", "95", LAT_LIMIT).unwrap_err();
         assert!(err.to_string().contains("invalid latitude \"95\""));
-        assert!(parse_coordinate("longitude", "NaN", 180.0).is_err());
+        assert!(parse_coordinate("longitude", "NaN", LON_LIMIT).is_err());
         assert_eq!(
-            parse_coordinate("longitude", " -80.19", 180.0).unwrap(),
+            parse_coordinate("longitude", " -80.19", LON_LIMIT).unwrap(),
             -80.19
         );
     }

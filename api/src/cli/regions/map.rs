@@ -3,10 +3,10 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyd_regions::export::{self, cells, geojson, png, GeoJsonOptions, PngOptions};
-use anyd_regions::ingest;
-use anyd_regions::lookup::RegionIndex;
-use anyd_regions::map::{LatLon, RegionMap};
+use anyd_regions::{
+    cells_of, city_position, geojson_of, png_of, read_trace_file, trace_files, GeoJsonOptions,
+    LatLon, PngOptions, RegionIndex, RegionMap,
+};
 use anyhow::{bail, Context};
 use clap::Args;
 
@@ -48,7 +48,7 @@ pub fn run(args: MapArgs) -> anyhow::Result<ExitCode> {
         .clone()
         .unwrap_or_else(|| anyd_regions::default_data_dir().join("regions.json"));
     let map = RegionMap::load(&map_path).context("loading the region map")?;
-    let city = export::city_position(&map, &args.city)
+    let city = city_position(&map, &args.city)
         .with_context(|| format!("region map {}", map_path.display()))?;
     let index = RegionIndex::new(&map);
     // Check the size before reading traces, so a typo fails fast.
@@ -79,7 +79,7 @@ pub fn run(args: MapArgs) -> anyhow::Result<ExitCode> {
         }
         Some(points)
     };
-    let cells = cells::cells_of(&index, city)?;
+    let cells = cells_of(&index, city)?;
     let extent = map.cities[city].extent;
     let inside = traces.as_ref().map_or(0, |t| {
         t.iter().filter(|p| extent.contains(p.lat, p.lon)).count()
@@ -89,13 +89,13 @@ pub fn run(args: MapArgs) -> anyhow::Result<ExitCode> {
         let options = GeoJsonOptions {
             max_points_per_region: args.max_points,
         };
-        let fc = geojson::geojson_of(&index, city, traces.as_deref(), options)?;
+        let fc = geojson_of(&index, city, traces.as_deref(), options)?;
         let text = serde_json::to_string(&fc)?;
         std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &args.png {
         let options = PngOptions { size_px: args.size };
-        let bytes = png::png_of(&index, city, traces.as_deref(), options)?;
+        let bytes = png_of(&index, city, traces.as_deref(), options)?;
         std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))?;
     }
     let written: Vec<String> = [&args.geojson, &args.png]
@@ -124,9 +124,9 @@ fn read_points(root: &Path, code: &str) -> anyhow::Result<Vec<LatLon>> {
         return Ok(Vec::new());
     };
     let mut points = Vec::new();
-    for path in ingest::trace_files(&dir)? {
+    for path in trace_files(&dir)? {
         let name = path.display().to_string();
-        let (file, _) = ingest::read_trace_file(&path, &name)?;
+        let (file, _) = read_trace_file(&path, &name)?;
         points.extend(file.segments.iter().flatten().map(|p| LatLon {
             lat: p.lat,
             lon: p.lon,

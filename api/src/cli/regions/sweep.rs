@@ -2,7 +2,7 @@
 
 use std::process::ExitCode;
 
-use anyd_regions::sweep::{format_table, sweep, SweepOptions};
+use anyd_regions::{format_sweep_table, sweep, SweepOptions};
 use clap::Args;
 
 use super::build::{FeaturesArg, TraceInputArgs};
@@ -46,7 +46,7 @@ pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
-        print!("{}", format_table(&rows));
+        print!("{}", format_sweep_table(&rows));
     }
     Ok(ExitCode::SUCCESS)
 }

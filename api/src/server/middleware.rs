@@ -1,0 +1,236 @@
+//! The request middleware: [`Observe`], one hand-written service around the whole router (request
+//! id, timeout, catch-panic, body limit, problem documents, metrics, one log line per request),
+//! and [`service`], the router of the route table inside it.
+
+use std::convert::Infallible;
+use std::future::Future;
+use std::hash::{BuildHasher, Hasher};
+use std::panic::AssertUnwindSafe;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::sync::{Arc, OnceLock};
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
+
+use axum::extract::{DefaultBodyLimit, Request};
+use axum::http::{HeaderName, HeaderValue, Method};
+use axum::response::{IntoResponse, Response};
+use axum::routing::future::RouteFuture;
+use axum::routing::get;
+use axum::Router;
+use tower::Layer as _;
+use tracing::Instrument as _;
+
+use super::problem::{self, ApiError, RequestId, REQUEST_ID};
+use super::routes::{route_of, router, ROUTES};
+use super::state::AppState;
+
+/// The header that carries the request id in and out.
+pub const REQUEST_ID_HEADER: &str = "x-request-id";
+
+/// The whole HTTP service: [`router`] inside the request middleware ([`Observe`]: request id,
+/// timeout, catch-panic, body limit, problem documents, metrics, logs). With
+/// `bench_constant_route`, `GET /bench/constant` is answered by a bare axum router outside all of
+/// it: the benchmark's peer.
+///
+/// ```
+/// # tokio::runtime::Runtime::new().unwrap().block_on(async {
+/// use tower::{Service, ServiceExt};
+/// let config = anyd::ServeConfig { map: "/nonexistent.json".into(), ..Default::default() };
+/// let state = anyd::load_state(config).await.unwrap();
+/// let mut service = anyd::service(state);
+/// let request = axum::http::Request::get("/healthz").body(axum::body::Body::empty()).unwrap();
+/// let response = service.ready().await.unwrap().call(request).await.unwrap();
+/// assert_eq!(response.status(), 200);
+/// assert!(response.headers().contains_key("x-request-id"));
+/// # });
+/// ```
+pub fn service(
+    state: Arc<AppState>,
+) -> Observe<
+    impl tower::Service<
+            Request,
+            Response = Response,
+            Error = Infallible,
+            Future = RouteFuture<Infallible>,
+        > + Clone
+        + Send
+        + Sync
+        + 'static,
+> {
+    let body_limit = DefaultBodyLimit::max(state.config.max_body_bytes);
+    let bench_constant = state
+        .config
+        .bench_constant_route
+        .then(|| Router::new().route("/bench/constant", get(|| async { "ok" })));
+    let routes = router(state.clone());
+    Observe {
+        admin: state.config.admin_token.is_some(),
+        timeout: Duration::from_secs_f64(state.config.request_timeout_s),
+        with_body: body_limit.layer(routes.clone()),
+        without_body: routes,
+        bench_constant,
+        state,
+    }
+}
+
+/// The request middleware, one hand-written service around the whole router: request id,
+/// timeout, catch-panic, problem documents for every error answer, metrics and one log line per
+/// request. One service instead of a stack of layers: every boxed layer costs allocations and
+/// dynamic calls per request, which on `/v1/region` outweighed the handler.
+#[derive(Clone)]
+pub struct Observe<S> {
+    state: Arc<AppState>,
+    /// The router with the configured body limit, for requests that can have a body.
+    with_body: S,
+    /// The same router for GET and HEAD, whose handlers read no body: the limit is an entry in
+    /// the request's extensions, which costs a map allocation per request on the hot route.
+    without_body: Router,
+    bench_constant: Option<Router>,
+    admin: bool,
+    timeout: Duration,
+}
+
+impl<S> tower::Service<Request> for Observe<S>
+where
+    // The router's own future: the body limit only adds an extension on the way in.
+    S: tower::Service<
+        Request,
+        Response = Response,
+        Error = Infallible,
+        Future = RouteFuture<Infallible>,
+    >,
+{
+    type Response = Response;
+    type Error = Infallible;
+    type Future = Pin<Box<dyn Future<Output = Result<Response, Infallible>> + Send>>;
+
+    fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
+        // The router is always ready.
+        Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, request: Request) -> Self::Future {
+        if let Some(bench) = &mut self.bench_constant {
+            if request.uri().path() == "/bench/constant" {
+                let answer = bench.call(request);
+                return Box::pin(answer);
+            }
+        }
+        let started = Instant::now();
+        let given = request.headers().get(REQUEST_ID_HEADER);
+        let (id, id_header) = match given.and_then(|v| RequestId::plain(v.as_bytes())) {
+            // The client's own header value, shared, not copied.
+            Some(id) => (id, given.cloned()),
+            None => (fresh_request_id(), None),
+        };
+        let route = route_of(request.uri().path(), self.admin);
+        let route_label = route.map_or("unmatched", |i| ROUTES[i].template());
+        let method = request.method().clone();
+        // Inside the request-id scope and caught: the router may run a handler's first steps here.
+        let bodiless = matches!(method, Method::GET | Method::HEAD);
+        let answer = REQUEST_ID.sync_scope(id, || {
+            std::panic::catch_unwind(AssertUnwindSafe(|| {
+                if bodiless {
+                    self.without_body.call(request)
+                } else {
+                    self.with_body.call(request)
+                }
+            }))
+        });
+        let state = self.state.clone();
+        let timeout = self.timeout;
+        Box::pin(async move {
+            // A debug span: handler events carry the request id when debugging, and the common
+            // case (info level) pays nothing for it; the one line per request below names the
+            // request itself.
+            let span =
+                tracing::debug_span!("request", id = %id, method = %method, route = route_label);
+            let mut response = REQUEST_ID
+                .scope(id, async move {
+                    let answered = match answer {
+                        Ok(answer) => within(timeout, caught(answer)).await,
+                        Err(_) => Ok(Err(())),
+                    };
+                    // Inside the request-id scope, so that problems made here name the request.
+                    match answered {
+                        Ok(Ok(Ok(response))) => problem::ensure_problem(response),
+                        Ok(Ok(Err(never))) => match never {},
+                        Ok(Err(())) => ApiError::internal("the handler panicked; this is a bug")
+                            .into_response(),
+                        Err(_) => ApiError::unavailable(
+                            "timeout",
+                            "Request timed out",
+                            format!(
+                                "no answer within request_timeout_s = {}",
+                                timeout.as_secs_f64()
+                            ),
+                        )
+                        .into_response(),
+                    }
+                })
+                .instrument(span)
+                .await;
+            let id_value = id_header.or_else(|| HeaderValue::from_bytes(id.as_bytes()).ok());
+            if let Some(v) = id_value {
+                response.headers_mut().insert(REQUEST_ID_NAME, v);
+            }
+            let status = response.status();
+            let elapsed = started.elapsed();
+            state.metrics.observe_route(route, status.as_u16(), elapsed);
+            let code = status.as_u16();
+            if status.is_server_error() {
+                let ms = elapsed.as_secs_f64() * 1e3;
+                tracing::warn!(%id, %method, route = route_label, status = code, ms, "answered");
+            } else if status.is_client_error() {
+                let ms = elapsed.as_secs_f64() * 1e3;
+                tracing::info!(%id, %method, route = route_label, status = code, ms, "answered");
+            } else {
+                tracing::debug!(%id, %method, route = route_label, status = code, ms = elapsed.as_secs_f64() * 1e3, "answered");
+            }
+            Ok(response)
+        })
+    }
+}
+
+/// `x-request-id` as a header name, made once.
+const REQUEST_ID_NAME: HeaderName = HeaderName::from_static(REQUEST_ID_HEADER);
+
+/// A fresh request id: a random per-process prefix and a counter.
+fn fresh_request_id() -> RequestId {
+    static PREFIX: OnceLock<u32> = OnceLock::new();
+    static NEXT: AtomicU64 = AtomicU64::new(1);
+    let prefix = PREFIX.get_or_init(|| {
+        std::collections::hash_map::RandomState::new()
+            .build_hasher()
+            .finish() as u32
+    });
+    RequestId::fresh(*prefix, NEXT.fetch_add(1, Relaxed))
+}
+
+/// `tokio::time::timeout`, with the timer armed only when the first poll is not already the
+/// answer: most answers (every `/v1/region` one) are ready at once, and a timer costs a clock
+/// read, a handle to the runtime and the timer wheel's lock to set and clear.
+async fn within<F: Future>(
+    limit: Duration,
+    future: F,
+) -> Result<F::Output, tokio::time::error::Elapsed> {
+    let mut future = std::pin::pin!(future);
+    match std::future::poll_fn(|cx| Poll::Ready(future.as_mut().poll(cx))).await {
+        Poll::Ready(output) => Ok(output),
+        Poll::Pending => tokio::time::timeout(limit, future).await,
+    }
+}
+
+/// Polls `future`, turning a panic in it into `Err(())`.
+async fn caught<F: Future>(future: F) -> Result<F::Output, ()> {
+    let mut future = std::pin::pin!(future);
+    std::future::poll_fn(move |cx| {
+        match std::panic::catch_unwind(AssertUnwindSafe(|| future.as_mut().poll(cx))) {
+            Ok(Poll::Ready(output)) => Poll::Ready(Ok(output)),
+            Ok(Poll::Pending) => Poll::Pending,
+            Err(_) => Poll::Ready(Err(())),
+        }
+    })
+    .await
+}

@@ -1,0 +1,256 @@
+//! Entries → work items: one item per image, one per sampled frame of a video.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use serde::Deserialize;
+
+use super::probe::{check_ffmpeg, probe};
+use super::{FrameKind, FramesError, Video, VideoOptions, WorkItem};
+
+/// One manifest line (JSONL object or CSV row).
+#[derive(Debug, Clone, Default, Deserialize)]
+pub(super) struct Entry {
+    pub(super) id: Option<String>,
+    pub(super) video: Option<String>,
+    pub(super) path: Option<String>,
+    pub(super) city: Option<String>,
+    #[serde(default, deserialize_with = "scalar_or_list")]
+    pub(super) lat: Option<Series>,
+    #[serde(default, deserialize_with = "scalar_or_list")]
+    pub(super) lon: Option<Series>,
+    #[serde(default, deserialize_with = "scalar_or_list")]
+    pub(super) speed: Option<Series>,
+    pub(super) command: Option<String>,
+    #[serde(default, deserialize_with = "seconds_or_time")]
+    pub(super) timestamp: Option<f64>,
+    pub(super) fps: Option<f64>,
+}
+
+/// A timestamp: unix seconds, or (as text) any time [`anyd_regions::parse_time`] reads.
+fn seconds_or_time<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        Seconds(f64),
+        Text(String),
+    }
+    match Option::<Raw>::deserialize(d)? {
+        None => Ok(None),
+        Some(Raw::Seconds(t)) => Ok(Some(t)),
+        Some(Raw::Text(s)) if s.trim().is_empty() => Ok(None),
+        Some(Raw::Text(s)) => anyd_regions::parse_time(&s).map(Some).ok_or_else(|| {
+            serde::de::Error::custom(format!(
+                "timestamp {s:?} is neither unix seconds nor an ISO 8601 time with an offset"
+            ))
+        }),
+    }
+}
+
+/// A per-frame value, or a per-source-frame array for videos.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) enum Series {
+    One(f64),
+    Many(Vec<Option<f64>>),
+}
+
+fn scalar_or_list<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Series>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        One(f64),
+        Many(Vec<Option<f64>>),
+        Text(String),
+    }
+    Ok(match Option::<Raw>::deserialize(d)? {
+        None => None,
+        Some(Raw::One(v)) => Some(Series::One(v)),
+        Some(Raw::Many(v)) => Some(Series::Many(v)),
+        // CSV cells arrive as text; an empty cell means "not given".
+        Some(Raw::Text(s)) if s.trim().is_empty() => None,
+        Some(Raw::Text(s)) => {
+            Some(Series::One(s.trim().parse().map_err(|_| {
+                serde::de::Error::custom(format!("{s:?} is not a number"))
+            })?))
+        }
+    })
+}
+
+pub(super) const IMAGE_EXTS: [&str; 3] = ["jpg", "jpeg", "png"];
+pub(super) const VIDEO_EXTS: [&str; 3] = ["mp4", "mkv", "webm"];
+
+pub(super) fn ext_of(path: &str) -> String {
+    Path::new(path)
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase()
+}
+
+/// The work order as it is read: entries in, items out.
+pub(super) struct OrderBuilder<'a> {
+    video: &'a VideoOptions,
+    pub(super) out: Vec<WorkItem>,
+    checked_ffmpeg: bool,
+    /// One shared copy of each city and command string.
+    strings: std::collections::HashSet<Arc<str>>,
+}
+
+impl<'a> OrderBuilder<'a> {
+    pub(super) fn new(video: &'a VideoOptions) -> Self {
+        OrderBuilder {
+            video,
+            out: Vec::new(),
+            checked_ffmpeg: false,
+            strings: std::collections::HashSet::new(),
+        }
+    }
+}
+
+impl OrderBuilder<'_> {
+    fn shared(&mut self, s: &str) -> Arc<str> {
+        if let Some(hit) = self.strings.get(s) {
+            return hit.clone();
+        }
+        let new: Arc<str> = Arc::from(s);
+        self.strings.insert(new.clone());
+        new
+    }
+
+    /// Adds one manifest entry (line `line` of `origin`; paths relative to `dir`).
+    pub(super) fn push(
+        &mut self,
+        dir: &Arc<Path>,
+        origin: &Path,
+        line: usize,
+        e: Entry,
+    ) -> Result<(), FramesError> {
+        let manifest_error = |problem: String| FramesError::Manifest {
+            path: origin.to_path_buf(),
+            line,
+            problem,
+        };
+        let path = e
+            .path
+            .ok_or_else(|| manifest_error("has no `path`".into()))?;
+        let city = match e.city.as_deref() {
+            Some(c) if !c.is_empty() => self.shared(c),
+            _ => return Err(manifest_error(format!("{path}: has no `city`"))),
+        };
+        let command = e.command.as_deref().map(|c| self.shared(c));
+        let ext = ext_of(&path);
+        let is_video = e.video.is_some() || VIDEO_EXTS.contains(&ext.as_str());
+        if !is_video && !IMAGE_EXTS.contains(&ext.as_str()) {
+            return Err(manifest_error(format!(
+                "{path}: unsupported file type (images: JPEG/PNG, videos: MP4/MKV/WebM)"
+            )));
+        }
+        if !is_video {
+            let one = |s: &Option<Series>| match s {
+                Some(Series::One(v)) => Some(*v),
+                _ => None,
+            };
+            self.out.push(WorkItem {
+                seq: self.out.len(),
+                id: e.id.unwrap_or_else(|| path.clone()),
+                lat: one(&e.lat),
+                lon: one(&e.lon),
+                speed: one(&e.speed),
+                source: path,
+                city,
+                command,
+                timestamp: e.timestamp,
+                kind: FrameKind::Image { dir: dir.clone() },
+            });
+            return Ok(());
+        }
+        if !self.checked_ffmpeg {
+            check_ffmpeg(self.video, origin)?;
+            self.checked_ffmpeg = true;
+        }
+        let full = dir.join(&path);
+        let id = e.video.or(e.id).unwrap_or_else(|| path.clone());
+        let series = |s: Option<Series>| match s {
+            Some(Series::Many(v)) => Some(v),
+            _ => None,
+        };
+        match probe(&full, self.video) {
+            Err(reason) => self.out.push(WorkItem {
+                seq: self.out.len(),
+                id,
+                source: path,
+                city,
+                lat: None,
+                lon: None,
+                speed: None,
+                command: None,
+                timestamp: None,
+                kind: FrameKind::Broken { reason },
+            }),
+            Ok((count, probed_fps)) => {
+                let fps = e.fps.unwrap_or(probed_fps);
+                let v = Arc::new(Video {
+                    id: id.clone(),
+                    path: full,
+                    source: path.clone(),
+                    fps,
+                    frames: count,
+                    lat: series(e.lat),
+                    lon: series(e.lon),
+                    speed: series(e.speed),
+                });
+                for index in sample_indices(count, fps, self.video.sample_rate) {
+                    let at = |s: &Option<Vec<Option<f64>>>| {
+                        s.as_ref().and_then(|v| v.get(index).copied().flatten())
+                    };
+                    self.out.push(WorkItem {
+                        seq: self.out.len(),
+                        id: format!("{id}#{index}"),
+                        source: format!("{path}#{index}"),
+                        city: city.clone(),
+                        lat: at(&v.lat),
+                        lon: at(&v.lon),
+                        speed: at(&v.speed),
+                        command: command.clone(),
+                        timestamp: e.timestamp.map(|t| t + index as f64 / fps),
+                        kind: FrameKind::VideoFrame {
+                            video: v.clone(),
+                            index,
+                        },
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Source frame indices sampled at `rate` frames/s from a `fps` video of `count` frames: the frame
+/// nearest each multiple of `1/rate` seconds (0, 5, 10, … for 10 fps at 2/s).
+///
+/// ```
+/// use anyd_pseudolabel::sample_indices;
+/// assert_eq!(sample_indices(12, 10.0, 2.0), vec![0, 5, 10]);
+/// // 25 fps at 10 frames/s: 0 s, 0.1 s, 0.2 s → frames 0, 2 (2.5 floored), 5.
+/// assert_eq!(sample_indices(6, 25.0, 10.0), vec![0, 2, 5]);
+/// ```
+pub fn sample_indices(count: usize, fps: f64, rate: f64) -> Vec<usize> {
+    if count == 0 || fps.is_nan() || rate.is_nan() || fps <= 0.0 || rate <= 0.0 {
+        return Vec::new();
+    }
+    let step = fps / rate;
+    let mut out = Vec::new();
+    let mut k = 0usize;
+    loop {
+        // Floor of k·step (plus a tolerance for float error): deterministic and never past the end.
+        let idx = (k as f64 * step + 1e-9).floor() as usize;
+        if idx >= count {
+            break;
+        }
+        if out.last() != Some(&idx) {
+            out.push(idx);
+        }
+        k += 1;
+    }
+    out
+}

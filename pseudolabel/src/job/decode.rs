@@ -1,0 +1,186 @@
+//! Decoding, on the decode threads: the work items of each batch → model inputs with their speed
+//! and region. A frame that cannot be used becomes a failure with its reason, not an error.
+
+use std::sync::mpsc::SyncSender;
+use std::sync::Arc;
+
+use anyd_regions::RegionIndex;
+use rayon::prelude::*;
+use rayon::ThreadPool;
+
+use super::order::WorkOrder;
+use super::{PipelineError, RunConfig};
+use crate::frames::{FrameKind, WorkItem};
+use crate::pixels::load_image;
+use crate::video::VideoStreams;
+
+/// A decoded frame ready for the ensemble.
+pub(super) struct Prepared {
+    /// Index into the work order's items.
+    pub(super) item: usize,
+    pub(super) pixels: Vec<f32>,
+    pub(super) speed: f32,
+    pub(super) speed_imputed: bool,
+    pub(super) region: usize,
+    pub(super) region_source: &'static str,
+}
+
+/// A batch of one chunk, decoded.
+pub(super) struct DecodedBatch {
+    pub(super) chunk: usize,
+    pub(super) last_of_chunk: bool,
+    pub(super) items: usize,
+    /// In work order, as are the failures (item index, reason).
+    pub(super) ready: Vec<Prepared>,
+    pub(super) failed: Vec<(usize, String)>,
+}
+
+/// The decode threads.
+pub(super) fn decode_pool(threads: usize) -> Result<ThreadPool, PipelineError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("anyd-decode-{i}"))
+        .build()
+        .map_err(|e| PipelineError::Config(format!("starting {threads} decode threads: {e}")))
+}
+
+/// Decodes the pending chunks batch by batch on `pool` and sends the batches to `tx`, in order;
+/// stops early when the receiver is gone (it stopped on an error).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn decode_chunks(
+    config: &RunConfig,
+    order: &WorkOrder,
+    pending: &[usize],
+    size: (usize, usize),
+    index: &RegionIndex,
+    streams: &VideoStreams,
+    pool: &ThreadPool,
+    tx: SyncSender<DecodedBatch>,
+) {
+    for &chunk in pending {
+        let items = order.chunk(chunk);
+        let mut b = items.start;
+        while b < items.end {
+            let e = (b + config.batch_size).min(items.end);
+            let (ready, failed) =
+                pool.install(|| decode_batch(&order.items, b..e, size, config, index, streams));
+            let batch = DecodedBatch {
+                chunk,
+                last_of_chunk: e == items.end,
+                items: e - b,
+                ready,
+                failed,
+            };
+            if tx.send(batch).is_err() {
+                return;
+            }
+            b = e;
+        }
+    }
+}
+
+/// Decodes items `range` of the work order (in parallel, on the pool it is installed in) and finds
+/// each frame's region and speed.
+fn decode_batch(
+    items: &[WorkItem],
+    range: std::ops::Range<usize>,
+    size: (usize, usize),
+    config: &RunConfig,
+    index: &RegionIndex,
+    streams: &VideoStreams,
+) -> (Vec<Prepared>, Vec<(usize, String)>) {
+    // Units of decoding work: single images, or runs of consecutive frames of one video (read from
+    // that video's ffmpeg process, which stays open for the next batch).
+    let mut units: Vec<Vec<usize>> = Vec::new();
+    for i in range {
+        let same_video = match (&items[i].kind, units.last().and_then(|u| u.last())) {
+            (FrameKind::VideoFrame { video, .. }, Some(&prev)) => {
+                matches!(&items[prev].kind, FrameKind::VideoFrame { video: pv, .. } if Arc::ptr_eq(pv, video))
+            }
+            _ => false,
+        };
+        if same_video {
+            units.last_mut().unwrap().push(i);
+        } else {
+            units.push(vec![i]);
+        }
+    }
+    type Decoded = Vec<(usize, Result<Vec<f32>, String>)>;
+    let decoded: Vec<Decoded> = units
+        .par_iter()
+        .map(|unit| match &items[unit[0]].kind {
+            FrameKind::Image { dir } => {
+                let path = dir.join(&items[unit[0]].source);
+                vec![(unit[0], load_image(&path, size, config.jpeg_decoding))]
+            }
+            FrameKind::Broken { reason } => vec![(unit[0], Err(reason.clone()))],
+            FrameKind::VideoFrame { video, .. } => {
+                let indices: Vec<usize> = unit
+                    .iter()
+                    .map(|&i| match &items[i].kind {
+                        FrameKind::VideoFrame { index, .. } => *index,
+                        _ => unreachable!(),
+                    })
+                    .collect();
+                unit.iter()
+                    .copied()
+                    .zip(streams.read(video, &indices, size))
+                    .collect()
+            }
+        })
+        .collect();
+    let mut ready = Vec::new();
+    let mut failed = Vec::new();
+    for (i, result) in decoded.into_iter().flatten() {
+        let item = &items[i];
+        let outcome = result.and_then(|pixels| {
+            let (region, region_source) = region_of(item, index)?;
+            let (speed, speed_imputed) = match item.speed {
+                Some(s) if s.is_finite() => (s as f32, false),
+                Some(s) => return Err(format!("speed {s} is not a number")),
+                None => (config.default_speed, true),
+            };
+            Ok(Prepared {
+                item: i,
+                pixels,
+                speed,
+                speed_imputed,
+                region,
+                region_source,
+            })
+        });
+        match outcome {
+            Ok(p) => ready.push(p),
+            Err(reason) => failed.push((i, reason)),
+        }
+    }
+    (ready, failed)
+}
+
+/// The frame's region (an index into the map's vocabulary) and how it was found.
+fn region_of(item: &WorkItem, index: &RegionIndex) -> Result<(usize, &'static str), String> {
+    // Without GPS (or outside the map) the city-level id; a map without city-level ids (before
+    // anyd 0.2) gives the region nearest the city's origin, and the source says so.
+    let city = |outside: bool| {
+        index
+            .city_region(&item.city)
+            .map(|hit| (hit.region, index.city_source(&hit, outside)))
+    };
+    if let (Some(lat), Some(lon)) = (item.lat, item.lon) {
+        if let Some(hit) = index.lookup(lat, lon) {
+            return Ok((hit.region, "gps"));
+        }
+        return city(true).ok_or_else(|| {
+            format!(
+                "GPS {lat},{lon} is outside the region map and city {:?} is not in it",
+                item.city
+            )
+        });
+    }
+    city(false).ok_or_else(|| {
+        format!(
+            "city {:?} is not in the region map and the frame has no GPS",
+            item.city
+        )
+    })
+}

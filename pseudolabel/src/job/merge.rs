@@ -1,0 +1,152 @@
+//! `anyd pseudolabel merge`: the shard directories of one job, checked to be complete and
+//! consistent, finalised together into one output.
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Deserialize;
+
+use super::chunks::{for_each_line, parse_line};
+use super::finalise::finalise;
+use super::{run_dir, PipelineError};
+use crate::filter::Filter;
+use crate::model::COMMANDS;
+use crate::schema::{Summary, Throughput};
+use crate::shard::Shard;
+use crate::write::{Journal, WriteError};
+
+/// `anyd pseudolabel merge`: checks that shard directories are the complete, finished shards of one
+/// job (same job hash, every shard index once, every chunk journaled, no frame id twice, item counts
+/// adding up) and writes the filtered outputs over all of them to `out`.
+pub fn merge(shards: &[PathBuf], out: &Path, filter: &Filter) -> Result<Summary, PipelineError> {
+    let started = Instant::now();
+    if shards.is_empty() {
+        return Err(PipelineError::Config(
+            "merge needs at least one shard directory".into(),
+        ));
+    }
+    filter.validate()?;
+    let mut manifests = Vec::new();
+    for dir in shards {
+        let (path, manifest) = run_dir::read_manifest(dir)?;
+        manifests.push(manifest.map_err(|e| {
+            PipelineError::Config(format!("{}: not a run manifest: {e}", path.display()))
+        })?);
+    }
+    let first = &manifests[0];
+    let mut seen_shards = BTreeMap::new();
+    let mut count = None;
+    for (dir, m) in shards.iter().zip(&manifests) {
+        if m.job != first.job {
+            return Err(PipelineError::Config(format!(
+                "{} is from another job than {} ({})",
+                dir.display(),
+                shards[0].display(),
+                first.describe_diff(m)
+            )));
+        }
+        let shard: Shard = m.shard.parse().map_err(PipelineError::Config)?;
+        if *count.get_or_insert(shard.count) != shard.count {
+            return Err(PipelineError::Config(format!(
+                "{} is shard {} but others are of {}",
+                dir.display(),
+                m.shard,
+                count.unwrap()
+            )));
+        }
+        if let Some(other) = seen_shards.insert(shard.index, dir.clone()) {
+            return Err(PipelineError::Config(format!(
+                "shard {} appears twice: {} and {}",
+                m.shard,
+                other.display(),
+                dir.display()
+            )));
+        }
+    }
+    let count = count.unwrap();
+    if let Some(missing) = (0..count).find(|i| !seen_shards.contains_key(i)) {
+        return Err(PipelineError::Config(format!(
+            "shard {missing}/{count} is missing"
+        )));
+    }
+    // Completeness: every chunk of every shard is journaled with its files present.
+    let mut n_chunks = Vec::new();
+    let mut items = 0usize;
+    for (dir, m) in shards.iter().zip(&manifests) {
+        let n = m.items.div_ceil(m.chunk_size);
+        let (_, done) = Journal::open(&run_dir::journal(dir))?;
+        if let Some(c) = (0..n).find(|&c| !run_dir::is_finished(dir, &done, c)) {
+            return Err(PipelineError::Config(format!(
+                "{} (shard {}) is unfinished: chunk {c} of {n} is not done; run that shard again to finish it",
+                dir.display(),
+                m.shard
+            )));
+        }
+        let journaled: usize = done.values().filter(|e| e.chunk < n).map(|e| e.items).sum();
+        if journaled != m.items {
+            return Err(PipelineError::Config(format!(
+                "{}: journal covers {journaled} of {} items",
+                dir.display(),
+                m.items
+            )));
+        }
+        items += m.items;
+        n_chunks.push(n);
+    }
+    if items != first.total_items {
+        return Err(PipelineError::Config(format!(
+            "the shards hold {items} frames but the job's work order has {}",
+            first.total_items
+        )));
+    }
+    // No frame twice, across labelled and failed records of all shards.
+    let mut ids: HashSet<String> = HashSet::with_capacity(items);
+    for_each_line(shards, &n_chunks, |line| {
+        #[derive(Deserialize)]
+        struct Id {
+            id: String,
+            #[serde(default)]
+            command: Option<String>,
+        }
+        let r: Id = parse_line(&line)?;
+        if !line.failed && r.command.as_deref() != Some(COMMANDS[0]) {
+            return Ok(());
+        }
+        if !ids.insert(r.id.clone()) {
+            return Err(WriteError::Invalid(format!(
+                "frame {} appears more than once across the shards (again in {})",
+                r.id,
+                line.origin.display()
+            )));
+        }
+        Ok(())
+    })?;
+    if ids.len() != items {
+        return Err(PipelineError::Config(format!(
+            "the shards' records name {} frames, expected {items}",
+            ids.len()
+        )));
+    }
+    drop(ids);
+    std::fs::create_dir_all(out).map_err(|source| WriteError::Io {
+        path: out.to_path_buf(),
+        source,
+    })?;
+    let elapsed = started.elapsed().as_secs_f64();
+    let throughput = Throughput {
+        frames: 0,
+        seconds: elapsed,
+        frames_per_s: 0.0,
+        resumed_chunks: 0,
+    };
+    finalise(
+        shards,
+        out,
+        &filter.resolve(None),
+        None,
+        throughput,
+        &n_chunks,
+        first,
+    )
+}

@@ -1,0 +1,91 @@
+//! Run identity and resumption: `run.json` says which job a directory holds (a run with other
+//! inputs or settings is refused), and the journal which of its chunks are finished.
+
+use std::path::Path;
+
+use anyd_regions::RegionMap;
+
+use super::order::WorkOrder;
+use super::{run_dir, PipelineError, RunConfig};
+use crate::ensemble::Ensemble;
+use crate::pixels::PREPROCESSING_VERSION;
+use crate::schema::{RunManifest, RUN_SCHEMA};
+use crate::write::{self, Journal, WriteError};
+
+/// The identity of this run: its inputs and every setting that changes its labels.
+pub(super) fn identity(
+    config: &RunConfig,
+    order: &WorkOrder,
+    ensemble: &Ensemble,
+    map: &RegionMap,
+) -> RunManifest {
+    let mut manifest = RunManifest {
+        schema: RUN_SCHEMA.into(),
+        job: String::new(),
+        shard: config.shard.to_string(),
+        total_items: order.total_items,
+        work_order_sha256: order.sha256.clone(),
+        columns: config.columns.to_map(),
+        items: order.items.len(),
+        chunk_size: config.chunk_size,
+        batch_size: config.batch_size,
+        default_speed: config.default_speed,
+        sample_rate: config.video.sample_rate,
+        jpeg_decoding: config.jpeg_decoding,
+        preprocessing: PREPROCESSING_VERSION,
+        models: ensemble.spec().model_hashes(),
+        interface: ensemble.spec().interface.clone(),
+        region_map_hash: map.content_hash.clone(),
+    };
+    manifest.job = manifest.job_hash();
+    manifest
+}
+
+/// Makes `out` the directory of this run: writes its `run.json`, or checks that the one there is
+/// this run's.
+pub(super) fn claim(out: &Path, manifest: &RunManifest) -> Result<(), PipelineError> {
+    let chunks = run_dir::chunks(out);
+    std::fs::create_dir_all(&chunks).map_err(|source| WriteError::Io {
+        path: chunks,
+        source,
+    })?;
+    let run_json = run_dir::run_json(out);
+    if !run_json.exists() {
+        write::write_atomic(&run_json, &write::pretty_json(manifest))?;
+        return Ok(());
+    }
+    let (_, previous) = run_dir::read_manifest(out)?;
+    let previous = previous.map_err(|e| {
+        PipelineError::Config(format!(
+            "{}: not a run manifest ({e}); use an empty --out",
+            run_json.display()
+        ))
+    })?;
+    if previous != *manifest {
+        return Err(PipelineError::Config(format!(
+            "{} holds a run with other inputs or settings ({}); resume with the same arguments or use another --out",
+            out.display(),
+            previous.describe_diff(manifest)
+        )));
+    }
+    Ok(())
+}
+
+/// Opens the journal of `out` and returns it with the chunks still to label, in order.
+pub(super) fn pending_chunks(
+    out: &Path,
+    n_chunks: usize,
+) -> Result<(Journal, Vec<usize>), PipelineError> {
+    let (journal, done) = Journal::open(&run_dir::journal(out))?;
+    let pending: Vec<usize> = (0..n_chunks)
+        .filter(|&c| !run_dir::is_finished(out, &done, c))
+        .collect();
+    let resumed = n_chunks - pending.len();
+    if resumed > 0 {
+        tracing::info!(
+            "resuming {}: {resumed} of {n_chunks} chunks already finished",
+            out.display()
+        );
+    }
+    Ok((journal, pending))
+}

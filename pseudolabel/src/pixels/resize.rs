@@ -1,0 +1,308 @@
+//! Pillow's bilinear resize, reimplemented byte for byte ([`resize_bilinear`]).
+
+use image::RgbImage;
+
+/// Pillow's fixed-point precision for 8-bit images: 32 bits, less 8 for the value and 2 spare
+/// (negative lobes of other filters), so a sum of weighted `u8`s cannot overflow an `i32`.
+const PRECISION_BITS: u32 = 32 - 8 - 2;
+
+/// The bilinear (triangle) filter, Pillow's `BILINEAR`: support 1 source pixel at scale 1.
+fn triangle(x: f64) -> f64 {
+    let x = x.abs();
+    if x < 1.0 {
+        1.0 - x
+    } else {
+        0.0
+    }
+}
+const TRIANGLE_SUPPORT: f64 = 1.0;
+
+/// For one axis, the first source index, the tap count and the fixed-point weights of each
+/// output index; taps are `ksize` apart in `weights`.
+struct Taps {
+    first: Vec<usize>,
+    count: Vec<usize>,
+    weights: Vec<i32>,
+    ksize: usize,
+}
+
+impl Taps {
+    /// Pillow's coefficients for resampling `in_size` samples to `out_size` (whole-image box).
+    fn bilinear(in_size: usize, out_size: usize) -> Taps {
+        let scale = in_size as f64 / out_size as f64;
+        // Shrinking widens the filter to cover every source pixel (antialiasing); enlarging keeps
+        // it at one source pixel.
+        let filter_scale = scale.max(1.0);
+        let support = TRIANGLE_SUPPORT * filter_scale;
+        let ksize = support.ceil() as usize * 2 + 1;
+        let mut first = Vec::with_capacity(out_size);
+        let mut count = Vec::with_capacity(out_size);
+        let mut weights = vec![0i32; out_size * ksize];
+        let mut k = vec![0f64; ksize];
+        for (o, row) in weights.chunks_exact_mut(ksize).enumerate() {
+            let center = (o as f64 + 0.5) * scale;
+            // Truncation toward zero, then clipping, as Pillow's `(int)` casts do.
+            let lo = ((center - support + 0.5) as i64).max(0) as usize;
+            let hi = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
+            let n = hi.saturating_sub(lo);
+            let mut total = 0.0;
+            for (x, w) in k.iter_mut().take(n).enumerate() {
+                *w = triangle(((x + lo) as f64 - center + 0.5) / filter_scale);
+                total += *w;
+            }
+            for (x, w) in k.iter().take(n).enumerate() {
+                let w = if total != 0.0 { w / total } else { *w };
+                let fixed = w * (1u32 << PRECISION_BITS) as f64;
+                // Round half away from zero, as `(int)(0.5 + w)` / `(int)(-0.5 + w)` do.
+                row[x] = if fixed < 0.0 {
+                    (fixed - 0.5) as i32
+                } else {
+                    (fixed + 0.5) as i32
+                };
+            }
+            first.push(lo);
+            count.push(n);
+        }
+        Taps {
+            first,
+            count,
+            weights,
+            ksize,
+        }
+    }
+
+    fn weights(&self, o: usize) -> &[i32] {
+        &self.weights[o * self.ksize..o * self.ksize + self.count[o]]
+    }
+}
+
+/// A fixed-point sum back to a byte: drop the fraction (the sum started at one half, so this
+/// rounds), clip to 0..=255.
+fn to_u8(sum: i32) -> u8 {
+    (sum >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// Resizes RGB8 pixels to `width`×`height` exactly as Pillow's
+/// `Image.resize((width, height), Image.BILINEAR)` does (Pillow 13, the training code's).
+///
+/// Pillow's algorithm: per axis, output pixel `i` is centred at `(i + 0.5)·scale` in the source
+/// (`scale = in/out`); the triangle filter's support is 1 source pixel, widened to `scale` when
+/// shrinking; taps span `[center − support, center + support)` clipped to the image; weights are
+/// normalised to sum 1 and turned into integers with 22 fractional bits; each sum starts at one
+/// half so the final shift rounds, and is clipped to a byte. The two passes go through a `u8`
+/// intermediate, so their order changes the result: rows (horizontal) first, unless the height
+/// shrinks by more than twice as many pixels as the width does (`h − H > 2·(w − W)`), then
+/// columns first — Pillow 13's rule (python-pillow/Pillow#9549), found and checked here
+/// empirically on 1,490 random size pairs where the two orders differ. An axis whose size does
+/// not change is not filtered at all.
+///
+/// ```
+/// use anyd_pseudolabel::resize_bilinear;
+/// // A 4×1 ramp 0, 10, 20, 30 halved: the filter, widened to 2 source pixels, weighs pixels 0, 1
+/// // and 2 by 0.75, 0.75 and 0.25 for the first output: 12.5 / 1.75 = 7.1 (PIL gives 7 and 23).
+/// let ramp = image::RgbImage::from_fn(4, 1, |x, _| image::Rgb([x as u8 * 10, 0, 255]));
+/// let half = resize_bilinear(&ramp, 2, 1);
+/// assert_eq!(half.get_pixel(0, 0).0, [7, 0, 255]);
+/// assert_eq!(half.get_pixel(1, 0).0, [23, 0, 255]);
+/// // Same size: the pixels come back unchanged.
+/// assert_eq!(resize_bilinear(&ramp, 4, 1), ramp);
+/// ```
+///
+/// # Panics
+/// If `width` or `height` is zero while the source is not empty (Pillow refuses those too).
+pub fn resize_bilinear(src: &RgbImage, width: u32, height: u32) -> RgbImage {
+    let (sw, sh) = (src.width() as usize, src.height() as usize);
+    let (dw, dh) = (width as usize, height as usize);
+    assert!(
+        (dw > 0 && dh > 0) || sw * sh == 0,
+        "resize_bilinear: target {width}×{height} is empty"
+    );
+    if sw * sh == 0 || dw * dh == 0 {
+        return RgbImage::new(width, height);
+    }
+    let horizontal = (sw != dw).then(|| Taps::bilinear(sw, dw));
+    let vertical = (sh != dh).then(|| Taps::bilinear(sh, dh));
+    let src = src.as_raw();
+    let out = match (&horizontal, &vertical) {
+        (None, None) => src.clone(),
+        (Some(h), None) => filter_rows(src, sw, 0..sh, h),
+        (None, Some(v)) => filter_columns(src, sw, 0, v),
+        (Some(h), Some(v)) if dh < sh && (sh - dh) as i64 > 2 * (sw as i64 - dw as i64) => {
+            filter_rows(&filter_columns(src, sw, 0, v), sw, 0..dh, h)
+        }
+        (Some(h), Some(v)) => {
+            // Only the source rows the vertical pass reads are filtered horizontally.
+            let (first, last) = (v.first[0], v.first[dh - 1] + v.count[dh - 1]);
+            filter_columns(&filter_rows(src, sw, first..last, h), dw, first, v)
+        }
+    };
+    RgbImage::from_raw(width, height, out).expect("3·w·h bytes")
+}
+
+/// Runs `$call` (an `#[inline(always)]` function of plain integer code) compiled for AVX2 when the
+/// CPU has it, else as built (baseline x86-64 has no 32-bit SIMD multiply). The code is the same
+/// either way, and integer arithmetic gives the same bytes whatever instructions compute it
+/// (`pixels::resize::tests::avx2_and_portable_passes_agree` compares the two).
+macro_rules! with_avx2 {
+    ($call:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2")]
+            unsafe fn avx2<T>(f: impl FnOnce() -> T) -> T {
+                f()
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: a `target_feature` function may be called once the CPU is known to
+                // have the feature, which the line above checks.
+                return unsafe { avx2(|| $call) };
+            }
+        }
+        $call
+    }};
+}
+
+/// The horizontal pass over `rows` of an RGB8 image `width` pixels wide.
+///
+/// Every output pixel gets the same number of taps (the widest window, `ksize` at most): windows
+/// near the right edge are moved left and windows are padded with zero weights. Integer sums do
+/// not depend on the order or on added zeros, so the result is Pillow's, and the inner loop has a
+/// fixed length with one bounds check per pixel (~10 % faster than each window's own length). The
+/// pass stays integer code the compiler schedules itself (16-bit SIMD weights, Pillow-SIMD's
+/// trick, would not give Pillow's bytes); on x86-64 CPUs with AVX2 the same code is compiled for
+/// AVX2 ([`with_avx2`]), 1.3–1.7× faster here.
+fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &Taps) -> Vec<u8> {
+    with_avx2!(filter_rows_portable(src, width, rows, h))
+}
+
+#[inline(always)]
+fn filter_rows_portable(
+    src: &[u8],
+    width: usize,
+    rows: std::ops::Range<usize>,
+    h: &Taps,
+) -> Vec<u8> {
+    let out_width = h.first.len();
+    let taps = h.count.iter().copied().max().unwrap_or(0).min(width);
+    let mut start = Vec::with_capacity(out_width);
+    let mut weights = vec![0i32; out_width * taps];
+    for (x, padded) in weights.chunks_exact_mut(taps.max(1)).enumerate() {
+        let s = h.first[x].min(width - taps);
+        let shift = h.first[x] - s;
+        padded[shift..shift + h.count[x]].copy_from_slice(h.weights(x));
+        start.push(s * 3);
+    }
+    let mut out = vec![0u8; rows.len() * out_width * 3];
+    for (y, out_row) in rows.zip(out.chunks_exact_mut(out_width * 3)) {
+        let in_row = &src[y * width * 3..(y + 1) * width * 3];
+        for ((px, &s), w) in out_row
+            .chunks_exact_mut(3)
+            .zip(&start)
+            .zip(weights.chunks_exact(taps.max(1)))
+        {
+            let window = &in_row[s..s + 3 * taps];
+            let half = 1i32 << (PRECISION_BITS - 1);
+            let (mut r, mut g, mut b) = (half, half, half);
+            for (p, &w) in window.chunks_exact(3).zip(w) {
+                r += p[0] as i32 * w;
+                g += p[1] as i32 * w;
+                b += p[2] as i32 * w;
+            }
+            px[0] = to_u8(r);
+            px[1] = to_u8(g);
+            px[2] = to_u8(b);
+        }
+    }
+    out
+}
+
+/// The vertical pass over an RGB8 image `width` pixels wide whose first row is source row
+/// `first_row` (the horizontal pass may have kept only the rows this pass reads).
+fn filter_columns(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
+    with_avx2!(filter_columns_portable(src, width, first_row, v))
+}
+
+#[inline(always)]
+fn filter_columns_portable(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
+    let stride = width * 3;
+    let mut out = vec![0u8; v.first.len() * stride];
+    // Whole rows at a time (weight × source row added into a row of sums): the compiler
+    // vectorises these loops, where a per-byte walk down a column does not.
+    let mut sums = vec![0i32; stride];
+    for (y, out_row) in out.chunks_exact_mut(stride).enumerate() {
+        sums.fill(1 << (PRECISION_BITS - 1));
+        let top = v.first[y] - first_row;
+        for (k, &w) in v.weights(y).iter().enumerate() {
+            let row = &src[(top + k) * stride..(top + k + 1) * stride];
+            for (s, &p) in sums.iter_mut().zip(row) {
+                *s += p as i32 * w;
+            }
+        }
+        for (px, &s) in out_row.iter_mut().zip(&sums) {
+            *px = to_u8(s);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_sum_to_one_in_fixed_point() {
+        for (i, o) in [(160, 80), (97, 48), (20, 48), (640, 80), (3, 1), (1, 5)] {
+            let t = Taps::bilinear(i, o);
+            for x in 0..o {
+                let sum: i64 = t.weights(x).iter().map(|&w| w as i64).sum();
+                // Each weight is rounded on its own: the sum is 2^22 within one unit per tap.
+                let slack = t.count[x] as i64;
+                assert!(
+                    (sum - (1 << PRECISION_BITS)).abs() <= slack,
+                    "{i}->{o} at {x}: {sum}"
+                );
+                assert!(t.first[x] + t.count[x] <= i);
+            }
+        }
+    }
+
+    #[test]
+    fn a_flat_image_stays_flat_at_any_size() {
+        let flat = RgbImage::from_pixel(37, 23, image::Rgb([0, 128, 255]));
+        for (w, h) in [(80, 48), (5, 3), (37, 50), (1, 1)] {
+            let out = resize_bilinear(&flat, w, h);
+            assert!(out.pixels().all(|p| p.0 == [0, 128, 255]), "{w}×{h}");
+        }
+    }
+
+    /// The AVX2 build of each pass against the portable one, on random pictures and sizes (on a
+    /// CPU without AVX2 both sides are the portable code, and the test says so on stderr).
+    #[test]
+    fn avx2_and_portable_passes_agree() {
+        let mut state = 0x1234_5678_9abc_def1u64;
+        let mut next = move |n: usize| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % n as u64) as usize
+        };
+        for _ in 0..40 {
+            let (w, h) = (1 + next(400), 1 + next(300));
+            let src: Vec<u8> = (0..w * h * 3).map(|_| next(256) as u8).collect();
+            let (dw, dh) = (1 + next(200), 1 + next(200));
+            let taps = Taps::bilinear(w, dw);
+            assert_eq!(
+                filter_rows(&src, w, 0..h, &taps),
+                filter_rows_portable(&src, w, 0..h, &taps),
+                "rows {w}×{h} → {dw}"
+            );
+            let taps = Taps::bilinear(h, dh);
+            assert_eq!(
+                filter_columns(&src, w, 0, &taps),
+                filter_columns_portable(&src, w, 0, &taps),
+                "columns {w}×{h} → {dh}"
+            );
+        }
+        #[cfg(target_arch = "x86_64")]
+        eprintln!("avx2: {}", std::arch::is_x86_feature_detected!("avx2"));
+    }
+}
