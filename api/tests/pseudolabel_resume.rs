@@ -97,6 +97,19 @@ fn command_with(dir: &Path, manifest: &Path, out: &Path, models: &[PathBuf]) -> 
     cmd
 }
 
+/// Labels written, kept and rejected (one per command of each labelled frame).
+fn label_count(out: &Path) -> usize {
+    ["labels.jsonl", "rejected.jsonl"]
+        .iter()
+        .map(|f| {
+            std::fs::read_to_string(out.join(f))
+                .unwrap()
+                .lines()
+                .count()
+        })
+        .sum()
+}
+
 fn journal_lines(out: &Path) -> usize {
     std::fs::read_to_string(out.join("journal.jsonl"))
         .map(|t| t.matches('\n').count())
@@ -184,6 +197,52 @@ fn killed_runs_resume_to_identical_output() {
             .collect();
     let unique: std::collections::HashSet<&String> = labels.iter().collect();
     assert_eq!(unique.len(), labels.len());
+}
+
+/// Two runs on one `--out`: the second is refused (exit 2) while the first holds it, and the first
+/// finishes unharmed; once it has exited the directory is free again (a resume, not a refusal).
+#[test]
+fn a_second_run_on_the_same_out_is_refused_while_the_first_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dataset(dir.path());
+    let out = dir.path().join("out");
+    let mut first = command(dir.path(), &manifest, &out)
+        .env("ANYD_PSEUDOLABEL_CHUNK_PAUSE_MS", "300")
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while journal_lines(&out) < 1 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(
+        journal_lines(&out) >= 1,
+        "the first run never finished a chunk"
+    );
+    let second = command(dir.path(), &manifest, &out).output().unwrap();
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("is in use by another anyd pseudolabel run"),
+        "{stderr}"
+    );
+    assert!(
+        first.try_wait().unwrap().is_none(),
+        "the first run must still be running when the second is refused"
+    );
+    assert_eq!(
+        first.wait().unwrap().code(),
+        Some(3),
+        "the first run finishes (partial)"
+    );
+    assert_eq!(label_count(&out), 96 * 3);
+    let again = command(dir.path(), &manifest, &out).output().unwrap();
+    assert_eq!(
+        again.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
 }
 
 #[test]
@@ -291,4 +350,159 @@ fn frames_without_gps_get_the_city_level_id_or_the_old_behaviour_with_a_warning(
         }
         assert_eq!(seen, 3 * 20, "20 frames without GPS, 3 labels each");
     }
+}
+
+/// A JPEG whose frame header claims `side`×`side` pixels: a few hundred bytes that, decoded,
+/// would take side²×3 bytes.
+fn jpeg_claiming(side: u16) -> Vec<u8> {
+    let img = image::RgbImage::from_pixel(16, 16, image::Rgb([90, 120, 150]));
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new(&mut bytes)
+        .encode_image(&img)
+        .unwrap();
+    // SOF0: FF C0, length (2), precision (1), height (2), width (2).
+    let sof = bytes.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+    bytes[sof + 5..sof + 7].copy_from_slice(&side.to_be_bytes());
+    bytes[sof + 7..sof + 9].copy_from_slice(&side.to_be_bytes());
+    bytes
+}
+
+/// A PNG whose header claims `side`×`side` pixels (with a correct header checksum).
+fn png_claiming(side: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_pixel(4, 4, image::Rgb([1, 2, 3]));
+    let mut bytes = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .unwrap();
+    // Signature (8), IHDR length (4), "IHDR" (4), width (4), height (4), … CRC after 13 bytes.
+    bytes[16..20].copy_from_slice(&side.to_be_bytes());
+    bytes[20..24].copy_from_slice(&side.to_be_bytes());
+    let crc = crc32(&bytes[12..29]);
+    bytes[29..33].copy_from_slice(&crc.to_be_bytes());
+    bytes
+}
+
+fn crc32(data: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in data {
+        crc ^= b as u32;
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+/// The peak resident memory (VmHWM) of a running process, bytes.
+fn peak_rss(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// Each kind of bad record fails alone, into `failed.jsonl` with its reason, and the job goes on
+/// to label the rest (exit 3), within a memory ceiling and a wall-clock bound: no abort, no OOM,
+/// no hang.
+#[test]
+fn hostile_records_fail_alone_in_bounded_memory_and_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dataset(dir.path());
+    std::fs::write(dir.path().join("MIA/huge.jpg"), jpeg_claiming(65_000)).unwrap();
+    std::fs::write(dir.path().join("MIA/huge.png"), png_claiming(1_000_000)).unwrap();
+    let good: Vec<String> = std::fs::read_to_string(&manifest)
+        .unwrap()
+        .lines()
+        .filter(|l| !l.contains("corrupt"))
+        .take(6)
+        .map(String::from)
+        .collect();
+    let hostile: [(&str, &str); 8] = [
+        ("not json at all", "not a manifest JSON object"),
+        (
+            r#"{"id": "f32-speed", "path": "MIA/0001.png", "city": "MIA", "speed": 1e39}"#,
+            "is not a finite 32-bit number",
+        ),
+        (
+            r#"{"id": "no-city", "path": "MIA/0001.png"}"#,
+            "has no `city`",
+        ),
+        (r#"{"id": "no-path", "city": "MIA"}"#, "has no `path`"),
+        (
+            r#"{"id": "text-file", "path": "MIA/notes.txt", "city": "MIA"}"#,
+            "unsupported file type",
+        ),
+        (
+            r#"{"id": "lat-word", "path": "MIA/0001.png", "city": "MIA", "lat": "north"}"#,
+            "\"north\" is not a number",
+        ),
+        (
+            r#"{"id": "huge-jpeg", "path": "MIA/huge.jpg", "city": "MIA"}"#,
+            "65000×65000, larger than the 8192 px per side allowed",
+        ),
+        (
+            r#"{"id": "huge-png", "path": "MIA/huge.png", "city": "MIA"}"#,
+            "1000000×1000000, larger than the 8192 px per side allowed",
+        ),
+    ];
+    let mut lines = good.clone();
+    lines.extend(hostile.iter().map(|(l, _)| l.to_string()));
+    let mixed = dir.path().join("hostile.jsonl");
+    std::fs::write(&mixed, lines.join("\n") + "\n").unwrap();
+
+    let out = dir.path().join("out");
+    let mut child = command(dir.path(), &mixed, &out)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let (deadline, mut peak) = (Instant::now() + Duration::from_secs(120), 0u64);
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        peak = peak.max(peak_rss(child.id()).unwrap_or(0));
+        if Instant::now() > deadline {
+            child.kill().unwrap();
+            panic!("the run did not finish in 120 s");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert_eq!(
+        status.code(),
+        Some(3),
+        "partial: the bad records failed, the rest labelled"
+    );
+    const CEILING: u64 = 1 << 30;
+    assert!(
+        peak < CEILING,
+        "peak resident memory {peak} bytes is over {CEILING}"
+    );
+
+    let failed: Vec<serde_json::Value> = std::fs::read_to_string(out.join("failed.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(failed.len(), hostile.len(), "{failed:#?}");
+    for (record, (line, reason)) in failed.iter().zip(&hostile) {
+        let got = record["reason"].as_str().unwrap();
+        assert!(
+            got.contains(reason),
+            "{line}: reason {got:?} lacks {reason:?}"
+        );
+    }
+    // Records name what the line says about itself, else its place in the manifest.
+    assert_eq!(
+        failed[0]["id"],
+        format!("{}:{}", mixed.display(), good.len() + 1)
+    );
+    assert_eq!(failed[2]["id"], "no-city");
+    assert_eq!(failed[2]["city"], "");
+    assert_eq!(label_count(&out), good.len() * 3);
 }

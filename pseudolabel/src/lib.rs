@@ -48,6 +48,7 @@ pub use eval::{evaluate, load_truth, Commanded, CoverageRow, EvalReport, TruthEn
 pub use filter::{decide, Calibration, Decision, Filter, FilterError, OUT_OF_DISTRIBUTION_FACTOR};
 pub use frames::{
     sample_indices, work_order, FrameKind, FramesError, Source, Video, VideoOptions, WorkItem,
+    MAX_FRAMES_PER_VIDEO,
 };
 pub use interface::{Axis, ChannelOrder, Interface, OutputLayout};
 pub use job::{merge, run, PipelineError, Progress, RunConfig, RunReport};
@@ -59,7 +60,7 @@ pub use model::{
 };
 pub use pixels::{
     decode, decode_draft, decode_within, draft_scale, load_image, model_input, resize_bilinear,
-    JpegDecoding, PixelError, PREPROCESSING_VERSION,
+    JpegDecoding, PixelError, MAX_IMAGE_SIDE, PREPROCESSING_VERSION,
 };
 pub use runtime::{init_runtime, RuntimeError};
 pub use schema::{

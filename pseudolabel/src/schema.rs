@@ -76,7 +76,11 @@ pub struct FailedRecord {
 }
 
 /// One finished chunk, as recorded in the journal.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+///
+/// The two hashes let a resumed run or a merge prove that the chunk files are still the ones that
+/// were written (a truncated or edited chunk is redone, never silently short). Journals written
+/// before they existed have none; their chunks are checked by record counts alone.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct JournalEntry {
     pub chunk: usize,
     /// Work items in the chunk.
@@ -84,6 +88,12 @@ pub struct JournalEntry {
     /// Label records (three per labelled frame).
     pub records: usize,
     pub failed: usize,
+    /// sha256 of the chunk's label file (`NNNNNN.jsonl`), hex.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub records_sha256: Option<String>,
+    /// sha256 of the chunk's failure file (`NNNNNN.failed.jsonl`), hex.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failed_sha256: Option<String>,
 }
 
 /// Identity of a run directory: resuming with other inputs or settings is refused.

@@ -133,6 +133,8 @@ fn run_writes_parquet_rows_equal_to_the_jsonl_with_typed_columns_and_footer() {
     assert_eq!(
         names(&c.out),
         [
+            // The run's lock (kept: removing it on exit would let a third run lock a stale file).
+            ".lock",
             "chunks",
             "failed.jsonl",
             "histogram.png",

@@ -358,11 +358,104 @@ fn shards_merged_equal_an_unsharded_run() {
         );
     }
 
-    // A shard that lost a chunk is refused as unfinished.
-    std::fs::remove_file(shard_dirs[1].join("chunks/000000.jsonl")).unwrap();
+    // A shard that lost a chunk, or holds a truncated one, is refused, naming the file.
+    let chunk = shard_dirs[1].join("chunks/000000.jsonl");
+    let bytes = std::fs::read(&chunk).unwrap();
+    std::fs::write(&chunk, &bytes[..bytes.len() / 2]).unwrap();
     let err = anyd_pseudolabel::merge(&shard_dirs, &dir.path().join("bad2"), &Filter::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("damaged chunk") && err.contains("000000.jsonl: sha256"),
+        "{err}"
+    );
+    std::fs::remove_file(&chunk).unwrap();
+    let err = anyd_pseudolabel::merge(&shard_dirs, &dir.path().join("bad3"), &Filter::default())
         .unwrap_err();
-    assert!(err.to_string().contains("unfinished"), "{err}");
+    assert!(err.to_string().contains("damaged chunk"), "{err}");
+}
+
+#[test]
+fn a_damaged_chunk_is_labelled_again_on_resume() {
+    let (dir, manifest) = setup();
+    let config = small_run(dir.path(), &manifest, "out");
+    let first = anyd_pseudolabel::run(&config).unwrap();
+    let outputs = [
+        "labels.jsonl",
+        "rejected.jsonl",
+        "failed.jsonl",
+        "summary.json",
+    ];
+    let read_all = || outputs.map(|f| std::fs::read(config.out.join(f)).unwrap());
+    let before = read_all();
+    let journal = config.out.join("journal.jsonl");
+    let journal_before = std::fs::read_to_string(&journal).unwrap();
+    assert!(
+        journal_before.contains("\"records_sha256\":\""),
+        "{journal_before}"
+    );
+
+    // Truncated, emptied, edited: each is found by its hash and that chunk alone is redone.
+    let chunks = config.out.join("chunks");
+    let truncate = |name: &str| {
+        let path = chunks.join(name);
+        let bytes = std::fs::read(&path).unwrap();
+        assert!(!bytes.is_empty(), "{name}");
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    };
+    truncate("000000.jsonl");
+    std::fs::write(chunks.join("000001.jsonl"), b"").unwrap();
+    // Still valid JSON with as many records, so only the hash can tell.
+    let edited = std::fs::read_to_string(chunks.join("000002.jsonl")).unwrap();
+    let edited = edited.replacen("\"score\":", "\"score\": ", 1);
+    std::fs::write(chunks.join("000002.jsonl"), edited).unwrap();
+    let n = summary_chunks(&config);
+    assert!(n >= 4, "the test needs four chunks, the run has {n}");
+    let again = anyd_pseudolabel::run(&config).unwrap();
+    assert_eq!(again.summary.throughput.resumed_chunks, n - 3);
+    assert_eq!(
+        read_all()[..3],
+        before[..3],
+        "outputs after redoing the damaged chunks"
+    );
+    assert_eq!(again.summary.labels, first.summary.labels);
+
+    // A journal from before the hashes: chunks are checked by their record counts.
+    let legacy: String = std::fs::read_to_string(&journal)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let o = v.as_object_mut().unwrap();
+            o.remove("records_sha256");
+            o.remove("failed_sha256");
+            format!("{v}\n")
+        })
+        .collect();
+    std::fs::write(&journal, legacy).unwrap();
+    truncate("000003.jsonl");
+    let legacy_run = anyd_pseudolabel::run(&config).unwrap();
+    assert_eq!(
+        legacy_run.summary.throughput.resumed_chunks,
+        summary_chunks(&config) - 1
+    );
+    assert_eq!(
+        read_all()[..3],
+        before[..3],
+        "outputs after redoing a legacy journal's chunk"
+    );
+}
+
+/// The number of chunks of a finished run.
+fn summary_chunks(config: &anyd_pseudolabel::RunConfig) -> usize {
+    std::fs::read_dir(config.out.join("chunks"))
+        .unwrap()
+        .filter(|e| {
+            let name = e.as_ref().unwrap().file_name();
+            let name = name.to_string_lossy();
+            name.ends_with(".jsonl") && !name.ends_with(".failed.jsonl")
+        })
+        .count()
 }
 
 #[test]

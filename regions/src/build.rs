@@ -50,6 +50,9 @@ pub struct BuildOptions {
     /// CSV columns named explicitly (`--columns`); other fields by alias. Recorded in the map's
     /// config when not empty.
     pub columns: ColumnMap,
+    /// Build from a city whose `fetch.json` says the fetch is unfinished (with a warning) instead
+    /// of refusing it ([`check_fetch_complete`]).
+    pub allow_incomplete: bool,
 }
 
 impl Default for BuildOptions {
@@ -62,6 +65,7 @@ impl Default for BuildOptions {
             cities: None,
             refine: Vec::new(),
             columns: ColumnMap::default(),
+            allow_incomplete: false,
         }
     }
 }
@@ -122,6 +126,47 @@ pub enum BuildError {
     Inconsistent(String),
     #[error("cannot refine {id}: {problem}")]
     Refine { id: String, problem: String },
+    #[error("{}: the fetch of {city} is unfinished ({done} of {tiles} tiles complete); run the same `anyd regions fetch` again to finish it, or pass --allow-incomplete to build from the traces there", path.display())]
+    IncompleteFetch {
+        path: std::path::PathBuf,
+        city: String,
+        done: usize,
+        tiles: usize,
+    },
+    #[error(transparent)]
+    FetchManifest(#[from] crate::fetch::FetchError),
+}
+
+/// Refuses (or, with `allow_incomplete`, warns about) a city whose traces come from a fetch that
+/// did not finish: its `fetch.json` says `"complete": false`, so whole tiles of the city may be
+/// missing and the regions would be fitted to part of it. A directory without `fetch.json` (traces
+/// from elsewhere) passes.
+pub fn check_fetch_complete(
+    traces_dir: &Path,
+    code: &str,
+    allow_incomplete: bool,
+) -> Result<(), BuildError> {
+    let path = traces_dir
+        .join(code)
+        .join(crate::fetch::FETCH_MANIFEST_FILE);
+    if !path.is_file() {
+        return Ok(());
+    }
+    let manifest = crate::fetch::FetchManifest::read(&path)?;
+    if manifest.complete {
+        return Ok(());
+    }
+    let err = BuildError::IncompleteFetch {
+        path,
+        city: code.to_string(),
+        done: manifest.tiles.iter().filter(|t| t.complete).count(),
+        tiles: manifest.tiles.len(),
+    };
+    if !allow_incomplete {
+        return Err(err);
+    }
+    tracing::warn!("{err} (building anyway: --allow-incomplete)");
+    Ok(())
 }
 
 /// One city's clustering, before ids are assigned: clusters in canonical (north→south) order.
@@ -227,6 +272,7 @@ fn build_city(
     opts: &BuildOptions,
 ) -> Result<CityClusters, BuildError> {
     let entry = table.require(code, "given")?;
+    check_fetch_complete(traces_dir, code, opts.allow_incomplete)?;
     let traces = read_city_with(traces_dir, entry, &opts.columns)?;
     let c = traces.counts;
     if traces.len() < opts.k {

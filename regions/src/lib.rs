@@ -35,7 +35,9 @@ mod project;
 mod sweep;
 
 pub use atomic::{is_atomic_temp, write_atomic, AtomicFile};
-pub use build::{build, BuildError, BuildOptions, BuildOutput, IdChange, Refine};
+pub use build::{
+    build, check_fetch_complete, BuildError, BuildOptions, BuildOutput, IdChange, Refine,
+};
 pub use city::{CityEntry, CityError, CityTable, DrivingSide, UnknownCity};
 pub use cluster::{
     silhouette_sampled, ClusterError, Clusterer, Clustering, GridKMeans, LinfaKMeans, Seeding,
@@ -54,8 +56,8 @@ pub use features::{feature_points, projected_positions};
 pub use fetch::{
     check_bbox, default_user_agent, fetch, page_points, parse_bbox, parse_page, plan_tiles,
     FetchConfig, FetchError, FetchEvent, FetchManifest, FetchProgress, FetchReport, PageError,
-    PageRecord, Tile, TileRecord, FETCH_MANIFEST_FILE, FETCH_MANIFEST_SCHEMA, MAX_PAGE_POINTS,
-    MAX_REQUEST_AREA_DEG2, MAX_RETRY_AFTER, OSM_API,
+    PageRecord, Tile, TileRecord, FETCH_MANIFEST_FILE, FETCH_MANIFEST_SCHEMA, MAX_BODY_BYTES,
+    MAX_PAGE_POINTS, MAX_REQUEST_AREA_DEG2, MAX_RETRY_AFTER, OSM_API,
 };
 pub use http::http_client;
 pub use hungarian::min_cost_assignment;

@@ -6,7 +6,7 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::build::{select_cities, BuildError};
+use crate::build::{check_fetch_complete, select_cities, BuildError};
 use crate::city::CityTable;
 use crate::cluster::{silhouette_sampled, Clusterer, GridKMeans};
 use crate::columns::ColumnMap;
@@ -29,6 +29,8 @@ pub struct SweepOptions {
     pub silhouette_sample: usize,
     /// CSV columns named explicitly (`--columns`); other fields by alias.
     pub columns: ColumnMap,
+    /// As [`BuildOptions::allow_incomplete`](crate::BuildOptions::allow_incomplete).
+    pub allow_incomplete: bool,
 }
 
 impl Default for SweepOptions {
@@ -41,6 +43,7 @@ impl Default for SweepOptions {
             cities: None,
             silhouette_sample: 2000,
             columns: ColumnMap::default(),
+            allow_incomplete: false,
         }
     }
 }
@@ -86,6 +89,7 @@ pub fn sweep(
         .par_iter()
         .map(|code| -> Result<Vec<SweepRow>, BuildError> {
             let entry = table.require(code, "given")?;
+            check_fetch_complete(traces_dir, code, opts.allow_incomplete)?;
             let traces = read_city_with(traces_dir, entry, &opts.columns)?;
             let max_k = opts.ks.iter().copied().max().unwrap_or(1);
             if traces.len() < max_k {

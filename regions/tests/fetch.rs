@@ -440,3 +440,126 @@ async fn default_page_size_reads_full_5000_point_pages() {
     assert_output_is_the_recording(&rec, out.path());
     osm.log(|log| assert_eq!(log.order.len(), 4));
 }
+
+/// A page body over `MAX_BODY_BYTES` is refused, whether the server declares its length or
+/// streams it without one, and the fetch stops naming the limit (a 64 MB body is not a page).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversized_bodies_are_refused_with_or_without_a_length() {
+    let rec = recording();
+    let huge = anyd_regions::MAX_BODY_BYTES + 1;
+    let faults = vec![(key(&rec, 0, 0), Fault::Huge(huge))];
+    let (base_url, _osm) = fetch_server::start(&rec, faults, Duration::ZERO).await;
+    let declared = FetchConfig {
+        max_in_flight: 1,
+        ..config(&base_url, &rec)
+    };
+    let out = tempfile::tempdir().unwrap();
+    let msg = run(&declared, &rec, out.path())
+        .await
+        .0
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains(&format!("the response body is {huge} bytes, over the")),
+        "{msg}"
+    );
+
+    // Chunked, no Content-Length, and it never ends: the reader stops at the limit.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(async move {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        while let Ok((mut socket, _)) = listener.accept().await {
+            tokio::spawn(async move {
+                let mut head = [0u8; 4096];
+                let _ = socket.read(&mut head).await;
+                let header = "HTTP/1.1 200 OK\r\nContent-Type: application/gpx+xml\r\nTransfer-Encoding: chunked\r\n\r\n";
+                if socket.write_all(header.as_bytes()).await.is_err() {
+                    return;
+                }
+                let chunk = format!("{:x}\r\n{}\r\n", 1 << 20, " ".repeat(1 << 20));
+                while socket.write_all(chunk.as_bytes()).await.is_ok() {}
+            });
+        }
+    });
+    let config = FetchConfig {
+        max_in_flight: 1,
+        ..config(&format!("http://{addr}"), &rec)
+    };
+    let out = tempfile::tempdir().unwrap();
+    let msg = run(&config, &rec, out.path())
+        .await
+        .0
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("the response body is over the 33554432 bytes a page may be"),
+        "{msg}"
+    );
+}
+
+/// A 429 to one worker holds back every worker for its Retry-After, not only the one that got it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_429_holds_back_every_worker() {
+    let rec = recording();
+    let limited = key(&rec, 0, 0);
+    let faults = vec![(limited.clone(), Fault::TooManyRequests("1"))];
+    let (base_url, osm) = fetch_server::start(&rec, faults, Duration::from_millis(5)).await;
+    let config = FetchConfig {
+        max_in_flight: 2,
+        ..config(&base_url, &rec)
+    };
+    let out = tempfile::tempdir().unwrap();
+    run(&config, &rec, out.path()).await.0.unwrap();
+    let arrivals = osm.log(|log| log.arrivals.clone());
+    let t429 = arrivals.iter().find(|(k, _)| *k == limited).unwrap().1;
+    // Requests already on their way when the 429 came back may land just after it.
+    let during: Vec<_> = arrivals
+        .iter()
+        .filter(|(_, t)| {
+            *t > t429 + Duration::from_millis(150) && *t < t429 + Duration::from_millis(900)
+        })
+        .map(|(k, _)| k.clone())
+        .collect();
+    assert!(
+        during.is_empty(),
+        "requests during the Retry-After: {during:?}"
+    );
+    assert_output_is_the_recording(&rec, out.path());
+}
+
+/// `regions build` refuses a city whose fetch did not finish, unless told to use it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unfinished_fetch_is_refused_by_build_unless_allowed() {
+    let rec = recording();
+    let faults = vec![(key(&rec, 5, 0), Fault::Status(400, "no"))];
+    let (base_url, _osm) = fetch_server::start(&rec, faults, Duration::ZERO).await;
+    let config = FetchConfig {
+        max_in_flight: 1,
+        ..config(&base_url, &rec)
+    };
+    let out = tempfile::tempdir().unwrap();
+    run(&config, &rec, out.path()).await.0.unwrap_err();
+    let table =
+        anyd_regions::CityTable::load(&anyd_regions::default_data_dir().join("cities.toml"))
+            .unwrap();
+    let opts = anyd_regions::BuildOptions {
+        cities: Some(vec!["NRU".into()]),
+        k: 2,
+        ..Default::default()
+    };
+    let err = anyd_regions::build(&table, out.path(), &opts, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("fetch.json: the fetch of NRU is unfinished (5 of 6 tiles complete)")
+            && err.contains("--allow-incomplete"),
+        "{err}"
+    );
+    let allowed = anyd_regions::BuildOptions {
+        allow_incomplete: true,
+        ..opts
+    };
+    let built = anyd_regions::build(&table, out.path(), &allowed, None).unwrap();
+    assert_eq!(built.map.cities.len(), 1);
+}

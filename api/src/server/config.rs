@@ -85,6 +85,16 @@ pub struct ServeConfig {
     pub bench_constant_route: bool,
 }
 
+/// Upper bounds of [`ServeConfig::validate`]: far above any useful setting, below where the value
+/// would overflow what it sizes.
+const MAX_BATCH_LIMIT: usize = 4096;
+const MAX_QUEUE_LIMIT: usize = 1 << 20;
+const MAX_LOOKUP_BATCH_LIMIT: usize = 10_000_000;
+const MAX_BYTES_LIMIT: usize = 1 << 32;
+const MAX_ORT_THREADS: usize = 1024;
+const MAX_WAIT_MS_LIMIT: u64 = 60_000;
+const MAX_REQUEST_TIMEOUT_S: f64 = 86_400.0;
+
 impl Default for ServeConfig {
     fn default() -> Self {
         let data = anyd_regions::default_data_dir();
@@ -186,23 +196,47 @@ impl ServeConfig {
                 message: message.to_owned(),
             })
         };
-        if self.max_batch == 0 {
-            return invalid("max_batch", "must be at least 1");
+        // Every number into the range the server can use: a value that passes here never
+        // overflows a Duration, an Instant or an allocation later.
+        let counts: [(&'static str, usize, usize); 7] = [
+            ("max_batch", self.max_batch, MAX_BATCH_LIMIT),
+            ("queue", self.queue, MAX_QUEUE_LIMIT),
+            (
+                "max_lookup_batch",
+                self.max_lookup_batch,
+                MAX_LOOKUP_BATCH_LIMIT,
+            ),
+            (
+                "max_frames_per_request",
+                self.max_frames_per_request,
+                MAX_BATCH_LIMIT,
+            ),
+            ("max_body_bytes", self.max_body_bytes, MAX_BYTES_LIMIT),
+            ("max_image_bytes", self.max_image_bytes, MAX_BYTES_LIMIT),
+            ("ort_threads", self.ort_threads.max(1), MAX_ORT_THREADS),
+        ];
+        for (field, value, max) in counts {
+            if !(1..=max).contains(&value) {
+                return invalid(field, &format!("must be between 1 and {max}, got {value}"));
+            }
         }
-        if self.queue == 0 {
-            return invalid("queue", "must be at least 1");
+        if self.max_wait_ms > MAX_WAIT_MS_LIMIT {
+            return invalid(
+                "max_wait_ms",
+                &format!(
+                    "must be at most {MAX_WAIT_MS_LIMIT} ms, got {}",
+                    self.max_wait_ms
+                ),
+            );
         }
-        if !(self.request_timeout_s.is_finite() && self.request_timeout_s > 0.0) {
-            return invalid("request_timeout_s", "must be a positive number of seconds");
-        }
-        if self.max_lookup_batch == 0 {
-            return invalid("max_lookup_batch", "must be at least 1");
-        }
-        if self.max_frames_per_request == 0 {
-            return invalid("max_frames_per_request", "must be at least 1");
-        }
-        if self.max_image_bytes == 0 || self.max_body_bytes == 0 {
-            return invalid("max_body_bytes", "limits must be at least 1 byte");
+        if !(self.request_timeout_s > 0.0 && self.request_timeout_s <= MAX_REQUEST_TIMEOUT_S) {
+            return invalid(
+                "request_timeout_s",
+                &format!(
+                    "must be a number of seconds above 0 and at most {MAX_REQUEST_TIMEOUT_S}, got {}",
+                    self.request_timeout_s
+                ),
+            );
         }
         if let Some(v) = self.filter_max_variance {
             if !(v.is_finite() && v >= 0.0) {
@@ -488,7 +522,10 @@ mod tests {
         let e = ServeConfig::from_toml_str("max_batch = 0")
             .unwrap_err()
             .to_string();
-        assert_eq!(e, "config field `max_batch`: must be at least 1");
+        assert_eq!(
+            e,
+            "config field `max_batch`: must be between 1 and 4096, got 0"
+        );
         let e = ServeConfig::from_toml_str("admin_token = \" \"")
             .unwrap_err()
             .to_string();
@@ -497,5 +534,59 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("absent.toml"), "{e}");
+    }
+
+    /// Values the types allow but the server cannot use (each panicked at start-up or on the
+    /// first request before they were checked: a Duration overflow, an Instant overflow, a
+    /// capacity overflow) are refused with the field and its range.
+    #[test]
+    fn out_of_range_numbers_are_refused_at_start_up() {
+        for (toml, field, range) in [
+            (
+                "request_timeout_s = 1e300",
+                "request_timeout_s",
+                "at most 86400",
+            ),
+            ("request_timeout_s = nan", "request_timeout_s", "above 0"),
+            (
+                "max_wait_ms = 9223372036854775807",
+                "max_wait_ms",
+                "at most 60000 ms",
+            ),
+            (
+                "max_batch = 9223372036854775807",
+                "max_batch",
+                "between 1 and 4096",
+            ),
+            (
+                "queue = 9223372036854775807",
+                "queue",
+                "between 1 and 1048576",
+            ),
+            (
+                "max_frames_per_request = 100000",
+                "max_frames_per_request",
+                "between 1 and 4096",
+            ),
+            (
+                "max_image_bytes = 0",
+                "max_image_bytes",
+                "between 1 and 4294967296",
+            ),
+            ("ort_threads = 100000", "ort_threads", "between 1 and 1024"),
+        ] {
+            let e = ServeConfig::from_toml_str(toml).unwrap_err().to_string();
+            assert!(
+                e.starts_with(&format!("config field `{field}`: must be")) && e.contains(range),
+                "{toml}: {e}"
+            );
+        }
+        // The edges themselves are usable.
+        ServeConfig::from_toml_str(
+            "request_timeout_s = 86400
+max_wait_ms = 60000
+queue = 1048576",
+        )
+        .unwrap();
     }
 }

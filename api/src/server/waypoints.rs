@@ -23,8 +23,6 @@ use super::models::{BranchStats, FrameInput, FrameStats, Models};
 use super::problem::ApiError;
 use super::state::{AppState, MapState};
 
-/// Largest accepted image side, pixels: bounds decoder memory whatever the file claims.
-const MAX_IMAGE_SIDE: u32 = 8192;
 /// Highest accepted speed, m/s (360 km/h).
 pub(super) const MAX_SPEED: f64 = 100.0;
 
@@ -377,7 +375,7 @@ fn decode_and_preprocess(
     let [h, w] = models.info.input_size;
     let rgb = models
         .jpeg_decoding
-        .decode(bytes, MAX_IMAGE_SIDE as usize, (h, w))
+        .decode(bytes, anyd_pseudolabel::MAX_IMAGE_SIDE, (h, w))
         .map_err(|e| not_image(e.to_string()))?;
     Ok(models.model_input(&rgb))
 }

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use anyd_regions::{resolve_columns, ColumnMap, MANIFEST_COLUMNS};
 
-use super::order::{ext_of, Entry, OrderBuilder, Series};
+use super::order::{ext_of, Entry, Found, OrderBuilder, Series};
 use super::FramesError;
 
 pub(super) fn read_manifest(
@@ -30,12 +30,15 @@ pub(super) fn read_manifest(
             if line.trim().is_empty() {
                 continue;
             }
-            let entry: Entry = serde_json::from_str(&line).map_err(|e| FramesError::Manifest {
-                path: path.to_path_buf(),
-                line: i + 1,
-                problem: format!("not a manifest JSON object: {e}"),
-            })?;
-            order.push(&base, path, i + 1, entry)?;
+            match serde_json::from_str::<Entry>(&line) {
+                Ok(entry) => order.push(&base, path, i + 1, entry)?,
+                Err(e) => order.push_unusable(
+                    path,
+                    i + 1,
+                    Found::in_json(&line),
+                    format!("not a manifest JSON object: {e}"),
+                ),
+            }
         }
     }
     Ok(())
@@ -55,8 +58,10 @@ fn read_csv_manifest(
         line,
         problem,
     };
+    // Flexible: a row with too few or too many cells is read, and fails alone if it lacks a field.
     let mut reader = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
+        .flexible(true)
         .from_reader(file);
     let header = reader
         .headers()
@@ -73,14 +78,25 @@ fn read_csv_manifest(
             canonical[i] = field.key;
         }
     }
-    reader.set_headers(csv::StringRecord::from(canonical));
+    let headers = csv::StringRecord::from(canonical);
+    reader.set_headers(headers.clone());
+    let byte_headers = headers.as_byte_record().clone();
     let speed_scale = found.get("speed").map_or(1.0, |f| f.scale);
-    for (i, row) in reader.deserialize::<Entry>().enumerate() {
-        let mut entry = row.map_err(|e| error(i + 2, e.to_string()))?;
-        if let Some(Series::One(v)) = entry.speed.as_mut() {
-            *v *= speed_scale;
+    for (i, row) in reader.byte_records().enumerate() {
+        // Only reading the file can fail here; a row whose cells are not an entry (bad UTF-8
+        // included) fails alone.
+        let row = row.map_err(|e| error(i + 2, e.to_string()))?;
+        match row.deserialize::<Entry>(Some(&byte_headers)) {
+            Ok(mut entry) => {
+                if let Some(Series::One(v)) = entry.speed.as_mut() {
+                    *v *= speed_scale;
+                }
+                order.push(base, path, i + 2, entry)?;
+            }
+            Err(e) => {
+                order.push_unusable(path, i + 2, Found::in_csv(&row, &headers), e.to_string());
+            }
         }
-        order.push(base, path, i + 2, entry)?;
     }
     Ok(())
 }
@@ -154,6 +170,46 @@ mod csv_manifest_tests {
             err.contains("--columns city=Stadt: no column \"Stadt\""),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_bad_row_fails_alone_and_the_rest_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.csv");
+        let mut text = b"path,city,speed\na.jpg,MIA,3\nb.jpg\nc.jpg,MIA,fast\n".to_vec();
+        text.extend_from_slice(b"d\xff.jpg,MIA,1\ne.jpg,PIT,2,extra\n");
+        std::fs::write(&path, text).unwrap();
+        let got = work_order(
+            &[Source::Manifest(path.clone())],
+            &VideoOptions::default(),
+            &ColumnMap::default(),
+        )
+        .unwrap();
+        let kinds: Vec<(&str, Option<&str>)> = got
+            .iter()
+            .map(|i| match &i.kind {
+                crate::frames::FrameKind::Broken { reason } => {
+                    (i.id.as_str(), Some(reason.as_str()))
+                }
+                _ => (i.id.as_str(), None),
+            })
+            .collect();
+        assert_eq!(kinds.len(), 5, "{kinds:?}");
+        assert_eq!(kinds[0], ("a.jpg", None));
+        assert!(
+            kinds[1]
+                .1
+                .unwrap()
+                .ends_with("m.csv:3: b.jpg: has no `city`"),
+            "{kinds:?}"
+        );
+        assert_eq!(kinds[1].0, "b.jpg");
+        assert!(
+            kinds[2].1.unwrap().contains("\"fast\" is not a number"),
+            "{kinds:?}"
+        );
+        assert!(kinds[3].1.unwrap().contains("m.csv:5:"), "{kinds:?}");
+        assert_eq!(kinds[4], ("e.jpg", None));
     }
 
     #[test]

@@ -12,7 +12,7 @@ mod order;
 mod probe;
 mod tree;
 
-pub use order::sample_indices;
+pub use order::{sample_indices, MAX_FRAMES_PER_VIDEO};
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

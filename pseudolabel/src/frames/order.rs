@@ -27,6 +27,41 @@ pub(super) struct Entry {
     pub(super) fps: Option<f64>,
 }
 
+/// What an unusable manifest line still says about itself, for its `failed.jsonl` record.
+#[derive(Debug, Clone, Default)]
+pub(super) struct Found {
+    pub(super) id: Option<String>,
+    pub(super) path: Option<String>,
+    pub(super) city: Option<String>,
+}
+
+impl Found {
+    /// The text fields of a JSON line that is not a valid entry (none when it is not an object).
+    pub(super) fn in_json(line: &str) -> Found {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap_or_default();
+        let text = |key: &str| v.get(key).and_then(|s| s.as_str()).map(str::to_string);
+        Found {
+            id: text("id").or_else(|| text("video")),
+            path: text("path"),
+            city: text("city"),
+        }
+    }
+
+    /// The non-empty cells of a CSV row under the entry's field names (`headers`).
+    pub(super) fn in_csv(row: &csv::ByteRecord, headers: &csv::StringRecord) -> Found {
+        let cell = |key: &str| {
+            let i = headers.iter().position(|h| h == key)?;
+            let text = String::from_utf8_lossy(row.get(i)?).into_owned();
+            (!text.is_empty()).then_some(text)
+        };
+        Found {
+            id: cell("id").or_else(|| cell("video")),
+            path: cell("path"),
+            city: cell("city"),
+        }
+    }
+}
+
 /// A timestamp: unix seconds, or (as text) any time [`anyd_regions::parse_time`] reads.
 fn seconds_or_time<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
     #[derive(Deserialize)]
@@ -117,7 +152,46 @@ impl OrderBuilder<'_> {
         new
     }
 
-    /// Adds one manifest entry (line `line` of `origin`; paths relative to `dir`).
+    /// A manifest line that gives no frame: one failed item, so the job goes on and
+    /// `failed.jsonl` says which line and why. `id`, `source` and `city` are what the line gives,
+    /// else its place (`manifest.jsonl:7`) and no city.
+    pub(super) fn push_unusable(
+        &mut self,
+        origin: &Path,
+        line: usize,
+        found: Found,
+        problem: String,
+    ) {
+        let place = format!("{}:{line}", origin.display());
+        let source = found.path.unwrap_or_else(|| place.clone());
+        let city = self.shared(found.city.as_deref().unwrap_or(""));
+        let id = found.id.unwrap_or_else(|| source.clone());
+        self.push_broken(
+            id,
+            source,
+            city,
+            format!("manifest line {place}: {problem}"),
+        );
+    }
+
+    /// One item that fails with `reason` when it is decoded (so in its place in the work order).
+    fn push_broken(&mut self, id: String, source: String, city: Arc<str>, reason: String) {
+        self.out.push(WorkItem {
+            seq: self.out.len(),
+            id,
+            source,
+            city,
+            lat: None,
+            lon: None,
+            speed: None,
+            command: None,
+            timestamp: None,
+            kind: FrameKind::Broken { reason },
+        });
+    }
+
+    /// Adds one manifest entry (line `line` of `origin`; paths relative to `dir`). A line that
+    /// names no usable frame becomes a failed item ([`Self::push_unusable`]).
     pub(super) fn push(
         &mut self,
         dir: &Arc<Path>,
@@ -125,25 +199,30 @@ impl OrderBuilder<'_> {
         line: usize,
         e: Entry,
     ) -> Result<(), FramesError> {
-        let manifest_error = |problem: String| FramesError::Manifest {
-            path: origin.to_path_buf(),
-            line,
-            problem,
+        let found = Found {
+            id: e.id.clone().or_else(|| e.video.clone()),
+            path: e.path.clone(),
+            city: e.city.clone(),
         };
-        let path = e
-            .path
-            .ok_or_else(|| manifest_error("has no `path`".into()))?;
+        let Some(path) = e.path else {
+            self.push_unusable(origin, line, found, "has no `path`".into());
+            return Ok(());
+        };
         let city = match e.city.as_deref() {
             Some(c) if !c.is_empty() => self.shared(c),
-            _ => return Err(manifest_error(format!("{path}: has no `city`"))),
+            _ => {
+                self.push_unusable(origin, line, found, format!("{path}: has no `city`"));
+                return Ok(());
+            }
         };
         let command = e.command.as_deref().map(|c| self.shared(c));
         let ext = ext_of(&path);
         let is_video = e.video.is_some() || VIDEO_EXTS.contains(&ext.as_str());
         if !is_video && !IMAGE_EXTS.contains(&ext.as_str()) {
-            return Err(manifest_error(format!(
-                "{path}: unsupported file type (images: JPEG/PNG, videos: MP4/MKV/WebM)"
-            )));
+            let problem =
+                format!("{path}: unsupported file type (images: JPEG/PNG, videos: MP4/MKV/WebM)");
+            self.push_unusable(origin, line, found, problem);
+            return Ok(());
         }
         if !is_video {
             let one = |s: &Option<Series>| match s {
@@ -174,21 +253,13 @@ impl OrderBuilder<'_> {
             Some(Series::Many(v)) => Some(v),
             _ => None,
         };
-        match probe(&full, self.video) {
-            Err(reason) => self.out.push(WorkItem {
-                seq: self.out.len(),
-                id,
-                source: path,
-                city,
-                lat: None,
-                lon: None,
-                speed: None,
-                command: None,
-                timestamp: None,
-                kind: FrameKind::Broken { reason },
-            }),
-            Ok((count, probed_fps)) => {
-                let fps = e.fps.unwrap_or(probed_fps);
+        let probed = probe(&full, self.video).and_then(|(count, probed_fps)| {
+            let fps = e.fps.unwrap_or(probed_fps);
+            check_sampling(count, fps, self.video.sample_rate).map(|()| (count, fps))
+        });
+        match probed {
+            Err(reason) => self.push_broken(id, path, city, reason),
+            Ok((count, fps)) => {
                 let v = Arc::new(Video {
                     id: id.clone(),
                     path: full,
@@ -225,6 +296,31 @@ impl OrderBuilder<'_> {
     }
 }
 
+/// The most frames one video may give the work order: bounds its memory (a few hundred bytes per
+/// frame) whatever a file's header claims. A million is 5.8 days of video sampled at 2/s.
+pub const MAX_FRAMES_PER_VIDEO: usize = 1_000_000;
+
+/// Why a video's sampling cannot be planned, if it cannot: a frame rate that is not a positive
+/// number (from the manifest's `fps` or the file), or more frames than [`MAX_FRAMES_PER_VIDEO`].
+fn check_sampling(count: usize, fps: f64, rate: f64) -> Result<(), String> {
+    if !(fps.is_finite() && fps > 0.0) {
+        return Err(format!("fps {fps} is not a positive number"));
+    }
+    let step = fps / rate;
+    let frames = if step <= 1.0 {
+        count as f64
+    } else {
+        (count as f64 / step).ceil()
+    };
+    if frames > MAX_FRAMES_PER_VIDEO as f64 {
+        return Err(format!(
+            "sampling {count} frames of {fps} fps at {rate}/s gives {frames} frames, more than \
+             the {MAX_FRAMES_PER_VIDEO} one video may give; lower --sample-rate or split the video"
+        ));
+    }
+    Ok(())
+}
+
 /// Source frame indices sampled at `rate` frames/s from a `fps` video of `count` frames: the frame
 /// nearest each multiple of `1/rate` seconds (0, 5, 10, … for 10 fps at 2/s).
 ///
@@ -235,10 +331,15 @@ impl OrderBuilder<'_> {
 /// assert_eq!(sample_indices(6, 25.0, 10.0), vec![0, 2, 5]);
 /// ```
 pub fn sample_indices(count: usize, fps: f64, rate: f64) -> Vec<usize> {
-    if count == 0 || fps.is_nan() || rate.is_nan() || fps <= 0.0 || rate <= 0.0 {
+    if count == 0 || !fps.is_finite() || !rate.is_finite() || fps <= 0.0 || rate <= 0.0 {
         return Vec::new();
     }
     let step = fps / rate;
+    // Sampling at least as fast as the video's frames takes every frame; looping over the sample
+    // times instead would take count/step steps (10¹² for fps 1e-9).
+    if step <= 1.0 {
+        return (0..count).collect();
+    }
     let mut out = Vec::new();
     let mut k = 0usize;
     loop {

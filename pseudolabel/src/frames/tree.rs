@@ -7,6 +7,10 @@ use super::order::{ext_of, Entry, OrderBuilder, IMAGE_EXTS, VIDEO_EXTS};
 use super::FramesError;
 
 /// Adds every image and video below `root`, in path order.
+///
+/// Symbolic links are followed (a city directory may be a link to another disk), but each
+/// directory is listed once, by device and inode: a link back up the tree is skipped with a
+/// warning instead of being walked until the path is too long.
 pub(super) fn walk_dir(
     root: &Path,
     city_component: usize,
@@ -14,20 +18,35 @@ pub(super) fn walk_dir(
 ) -> Result<(), FramesError> {
     let mut files = Vec::new();
     let mut stack = vec![root.to_path_buf()];
+    let mut listed = std::collections::HashSet::new();
     while let Some(dir) = stack.pop() {
-        let entries = std::fs::read_dir(&dir).map_err(|source| FramesError::Read {
+        let meta = std::fs::metadata(&dir).map_err(|source| FramesError::Read {
             path: dir.clone(),
             source,
         })?;
-        for e in entries {
-            let p = e
-                .map_err(|source| FramesError::Read {
-                    path: dir.clone(),
-                    source,
-                })?
-                .path();
+        if !listed.insert(directory_key(&meta)) {
+            tracing::warn!(
+                "{}: skipped, a directory already listed (a symbolic link loop?)",
+                dir.display()
+            );
+            continue;
+        }
+        let read_error = |source| FramesError::Read {
+            path: dir.clone(),
+            source,
+        };
+        let mut entries = std::fs::read_dir(&dir)
+            .map_err(read_error)?
+            .map(|e| e.map(|e| e.path()))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(read_error)?;
+        // Listed in name order, and walked depth first in that order: which of two paths to one
+        // directory is kept does not depend on the file system's listing order.
+        entries.sort();
+        let mut subdirs = Vec::new();
+        for p in entries {
             if p.is_dir() {
-                stack.push(p);
+                subdirs.push(p);
             } else {
                 let ext = ext_of(&p.to_string_lossy());
                 if IMAGE_EXTS.contains(&ext.as_str()) || VIDEO_EXTS.contains(&ext.as_str()) {
@@ -35,6 +54,7 @@ pub(super) fn walk_dir(
                 }
             }
         }
+        stack.extend(subdirs.into_iter().rev());
     }
     // Sorted, so the work order does not depend on the file system's listing order.
     files.sort();
@@ -66,4 +86,45 @@ pub(super) fn walk_dir(
         order.push(&base, root, i + 1, entry)?;
     }
     Ok(())
+}
+
+/// What identifies a directory however it is reached.
+#[cfg(unix)]
+fn directory_key(meta: &std::fs::Metadata) -> (u64, u64) {
+    use std::os::unix::fs::MetadataExt;
+    (meta.dev(), meta.ino())
+}
+
+/// Without inodes (not unix) no loop is detected: every directory is new.
+#[cfg(not(unix))]
+fn directory_key(_meta: &std::fs::Metadata) -> (u64, u64) {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    (0, NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frames::VideoOptions;
+
+    #[cfg(unix)]
+    #[test]
+    fn a_symlink_loop_is_listed_once_and_the_walk_ends() {
+        let dir = tempfile::tempdir().unwrap();
+        let mia = dir.path().join("MIA");
+        std::fs::create_dir_all(mia.join("day1")).unwrap();
+        std::fs::write(mia.join("day1/a.png"), b"x").unwrap();
+        // Two links back up the tree: walked naively, 2^40 paths before ELOOP.
+        std::os::unix::fs::symlink(dir.path(), mia.join("day1/up")).unwrap();
+        std::os::unix::fs::symlink(&mia, mia.join("day1/city")).unwrap();
+        // A link to a directory not otherwise reached is followed.
+        let other = tempfile::tempdir().unwrap();
+        std::fs::write(other.path().join("b.png"), b"x").unwrap();
+        std::os::unix::fs::symlink(other.path(), mia.join("linked")).unwrap();
+        let video = VideoOptions::default();
+        let mut order = OrderBuilder::new(&video);
+        walk_dir(dir.path(), 0, &mut order).unwrap();
+        let sources: Vec<&str> = order.out.iter().map(|i| i.source.as_str()).collect();
+        assert_eq!(sources, ["MIA/day1/a.png", "MIA/linked/b.png"]);
+    }
 }

@@ -136,8 +136,9 @@ fn decode_batch(
         let outcome = result.and_then(|pixels| {
             let (region, region_source) = region_of(item, index)?;
             let (speed, speed_imputed) = match item.speed {
-                Some(s) if s.is_finite() => (s as f32, false),
-                Some(s) => return Err(format!("speed {s} is not a number")),
+                // The models take f32: 1e39 is a finite f64 but an infinite f32.
+                Some(s) if (s as f32).is_finite() => (s as f32, false),
+                Some(s) => return Err(format!("speed {s} is not a finite 32-bit number")),
                 None => (config.default_speed, true),
             };
             Ok(Prepared {

@@ -38,17 +38,18 @@ impl<'a> Labeller<'a> {
     pub(super) fn new(
         config: &'a RunConfig,
         ensemble: &'a Ensemble,
+        region_inputs: Vec<i64>,
         index: &'a RegionIndex,
         items: &'a [WorkItem],
         journal: &'a mut Journal,
-    ) -> Result<Labeller<'a>, PipelineError> {
-        Ok(Labeller {
+    ) -> Labeller<'a> {
+        Labeller {
             config,
             ensemble,
             items,
             journal,
             vocabulary: &index.map().vocabulary,
-            region_inputs: ensemble.region_inputs(index.map())?,
+            region_inputs,
             models: ensemble.spec().model_hashes(),
             records: Vec::new(),
             failed: Vec::new(),
@@ -58,7 +59,7 @@ impl<'a> Labeller<'a> {
                 .ok()
                 .and_then(|v| v.parse::<u64>().ok())
                 .map(Duration::from_millis),
-        })
+        }
     }
 
     /// Runs the batch's frames through the ensemble and adds its records to the chunk; returns how
@@ -132,19 +133,16 @@ impl<'a> Labeller<'a> {
     /// always complete on disk.
     pub(super) fn finish_chunk(&mut self, chunk: usize) -> Result<(), PipelineError> {
         let out = &self.config.out;
-        write::write_atomic(
-            &run_dir::chunk_records(out, chunk),
-            &write::jsonl(&self.records),
-        )?;
-        write::write_atomic(
-            &run_dir::chunk_failed(out, chunk),
-            &write::jsonl(&self.failed),
-        )?;
+        let (records, failed) = (write::jsonl(&self.records), write::jsonl(&self.failed));
+        write::write_atomic(&run_dir::chunk_records(out, chunk), &records)?;
+        write::write_atomic(&run_dir::chunk_failed(out, chunk), &failed)?;
         self.journal.append(&JournalEntry {
             chunk,
             items: self.chunk_items,
             records: self.records.len(),
             failed: self.failed.len(),
+            records_sha256: Some(run_dir::sha256_hex(&records)),
+            failed_sha256: Some(run_dir::sha256_hex(&failed)),
         })?;
         self.records.clear();
         self.failed.clear();

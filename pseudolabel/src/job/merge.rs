@@ -76,9 +76,14 @@ pub fn merge(shards: &[PathBuf], out: &Path, filter: &Filter) -> Result<Summary,
     for (dir, m) in shards.iter().zip(&manifests) {
         let n = m.items.div_ceil(m.chunk_size);
         let (_, done) = Journal::open(&run_dir::journal(dir))?;
-        if let Some(c) = (0..n).find(|&c| !run_dir::is_finished(dir, &done, c)) {
+        for c in 0..n {
+            let problem = match run_dir::chunk_state(dir, &done, c) {
+                run_dir::ChunkState::Finished => continue,
+                run_dir::ChunkState::Unfinished => "is unfinished".to_string(),
+                run_dir::ChunkState::Damaged(why) => format!("has a damaged chunk ({why})"),
+            };
             return Err(PipelineError::Config(format!(
-                "{} (shard {}) is unfinished: chunk {c} of {n} is not done; run that shard again to finish it",
+                "{} (shard {}) {problem}: chunk {c} of {n} is not done; run that shard again to finish it",
                 dir.display(),
                 m.shard
             )));
@@ -129,10 +134,8 @@ pub fn merge(shards: &[PathBuf], out: &Path, filter: &Filter) -> Result<Summary,
         )));
     }
     drop(ids);
-    std::fs::create_dir_all(out).map_err(|source| WriteError::Io {
-        path: out.to_path_buf(),
-        source,
-    })?;
+    // Creates `out`; two merges into it at once would interleave their files.
+    let _lock = run_dir::lock(out)?;
     let elapsed = started.elapsed().as_secs_f64();
     let throughput = Throughput {
         frames: 0,

@@ -77,7 +77,7 @@ impl RunReport {
 pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     config.validate()?;
     let started = Instant::now();
-    let (map, ensemble) = load_models(config)?;
+    let (map, ensemble, region_inputs) = load_models(config)?;
     let (filter, calibration) = resolve_filter(config)?;
     tracing::info!(
         "ONNX Runtime: {}; batch size {}, decode threads {}, JPEG decoding {}",
@@ -88,6 +88,7 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     );
     let order = WorkOrder::read(config)?;
     let manifest = resume::identity(config, &order, &ensemble, &map);
+    let _lock = run_dir::lock(&config.out)?;
     resume::claim(&config.out, &manifest)?;
     let n_chunks = order.chunks();
     let (mut journal, pending) = resume::pending_chunks(&config.out, n_chunks)?;
@@ -96,7 +97,11 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     if let Some(warning) = map.city_level_warning() {
         tracing::warn!("{warning}");
     }
-    let frames = label(config, &ensemble, &index, &order, &pending, &mut journal)?;
+    let models = Models {
+        ensemble: &ensemble,
+        region_inputs,
+    };
+    let frames = label(config, models, &index, &order, &pending, &mut journal)?;
     let elapsed = started.elapsed().as_secs_f64();
     let throughput = Throughput {
         frames,
@@ -123,15 +128,23 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     })
 }
 
-/// Loads and checks the region map and the ensemble, before any frame is read.
-fn load_models(config: &RunConfig) -> Result<(RegionMap, Ensemble), PipelineError> {
+/// The ensemble and what it is fed for each region of the map (its region inputs, computed and
+/// checked once: [`Ensemble::region_inputs`]).
+struct Models<'a> {
+    ensemble: &'a Ensemble,
+    region_inputs: Vec<i64>,
+}
+
+/// Loads and checks the region map and the ensemble, before any frame is read; with the
+/// ensemble's input for each region of the map.
+fn load_models(config: &RunConfig) -> Result<(RegionMap, Ensemble, Vec<i64>), PipelineError> {
     let map = RegionMap::load(&config.region_map).map_err(|e| PipelineError::RegionMap {
         path: config.region_map.clone(),
         problem: e.to_string(),
     })?;
     let ensemble = Ensemble::open(&config.models, &config.ensemble)?;
-    ensemble.region_inputs(&map)?;
-    Ok((map, ensemble))
+    let region_inputs = ensemble.region_inputs(&map)?;
+    Ok((map, ensemble, region_inputs))
 }
 
 /// The run's filter with [`Filter::Calibrated`] resolved against the ensemble's `[calibration]`,
@@ -160,12 +173,13 @@ fn resolve_filter(config: &RunConfig) -> Result<(Filter, Option<Calibration>), P
 /// Returns the frames labelled.
 fn label(
     config: &RunConfig,
-    ensemble: &Ensemble,
+    models: Models<'_>,
     index: &RegionIndex,
     order: &WorkOrder,
     pending: &[usize],
     journal: &mut Journal,
 ) -> Result<usize, PipelineError> {
+    let ensemble = models.ensemble;
     let size = ensemble.spec().input_size;
     let pool = decode::decode_pool(config.decode_threads)?;
     let already: usize = (0..order.chunks())
@@ -173,7 +187,14 @@ fn label(
         .map(|c| order.chunk(c).len())
         .sum();
     let progress = ProgressReporter::new(config.progress, order.items.len(), already);
-    let mut labeller = infer::Labeller::new(config, ensemble, index, &order.items, journal)?;
+    let mut labeller = infer::Labeller::new(
+        config,
+        ensemble,
+        models.region_inputs,
+        index,
+        &order.items,
+        journal,
+    );
     let streams = VideoStreams::new(&config.video);
     let mut frames = 0usize;
     std::thread::scope(|scope| -> Result<(), PipelineError> {

@@ -6,7 +6,8 @@ use std::path::Path;
 use anyd_regions::RegionMap;
 
 use super::order::WorkOrder;
-use super::{run_dir, PipelineError, RunConfig};
+use super::run_dir::{self, ChunkState};
+use super::{PipelineError, RunConfig};
 use crate::ensemble::Ensemble;
 use crate::pixels::PREPROCESSING_VERSION;
 use crate::schema::{RunManifest, RUN_SCHEMA};
@@ -77,8 +78,19 @@ pub(super) fn pending_chunks(
     n_chunks: usize,
 ) -> Result<(Journal, Vec<usize>), PipelineError> {
     let (journal, done) = Journal::open(&run_dir::journal(out))?;
+    // Chunk n always holds the same frames, so a damaged chunk is simply labelled again.
     let pending: Vec<usize> = (0..n_chunks)
-        .filter(|&c| !run_dir::is_finished(out, &done, c))
+        .filter(|&c| match run_dir::chunk_state(out, &done, c) {
+            ChunkState::Finished => false,
+            ChunkState::Unfinished => true,
+            ChunkState::Damaged(why) => {
+                tracing::warn!(
+                    "chunk {c} of {} is damaged ({why}); labelling it again",
+                    out.display()
+                );
+                true
+            }
+        })
         .collect();
     let resumed = n_chunks - pending.len();
     if resumed > 0 {

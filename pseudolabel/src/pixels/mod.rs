@@ -36,6 +36,11 @@ pub use decoder::{decode, decode_draft, decode_within, draft_scale, JpegDecoding
 pub use resize::resize_bilinear;
 pub use tensor::{load_image, model_input};
 
+/// Largest image side, pixels, that `anyd pseudolabel run` and `anyd serve` decode: a header
+/// claiming more is refused before anything is allocated (a 6 KB file can claim 60,000² pixels).
+/// 8192² RGB is 192 MiB decoded.
+pub const MAX_IMAGE_SIDE: usize = 8192;
+
 /// Version of the frames → pixels path (decoding, resizing, video conversion): bumped whenever a
 /// change gives any frame other model inputs. 0: not recorded (older binaries: PIL-exact RGB and
 /// grayscale JPEGs and PNGs, ffmpeg-scaled video frames, CMYK JPEGs through the image crate);

@@ -49,7 +49,7 @@ pub fn load_image(
 ) -> Result<Vec<f32>, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
     let rgb = decoding
-        .decode(&bytes, usize::MAX, size)
+        .decode(&bytes, super::MAX_IMAGE_SIDE, size)
         .map_err(|e| format!("decoding {}: {e}", path.display()))?;
     Ok(model_input(&rgb, size))
 }

@@ -2,13 +2,29 @@
 
 use super::WriteError;
 
+/// The most panels drawn: the picture's size is bounded whatever the number of distinct cities a
+/// manifest names (each panel is 640×80 pixels; 10⁵ cities would have asked for 20 GB).
+pub(crate) const MAX_HISTOGRAM_PANELS: usize = 32;
+
 /// Draws one histogram panel of scores per city (log-spaced bins shared by all panels; the red line
-/// is the threshold), top to bottom in the order given, and returns the PNG bytes.
+/// is the threshold), top to bottom in the order given, and returns the PNG bytes. Past
+/// [`MAX_HISTOGRAM_PANELS`] cities, the last panel pools the scores of all the rest.
 pub(crate) fn histogram_png(
     cities: &[(String, Vec<f32>)],
     threshold: Option<f32>,
 ) -> Result<Vec<u8>, WriteError> {
     use tiny_skia::{Color, Paint, Pixmap, Rect, Transform};
+    let pooled;
+    let cities = if cities.len() > MAX_HISTOGRAM_PANELS {
+        let (shown, rest) = cities.split_at(MAX_HISTOGRAM_PANELS - 1);
+        let others = rest.iter().flat_map(|(_, v)| v.iter().copied()).collect();
+        let mut panels = shown.to_vec();
+        panels.push((format!("{} other cities", rest.len()), others));
+        pooled = panels;
+        &pooled[..]
+    } else {
+        cities
+    };
     const W: u32 = 640;
     const PANEL: u32 = 80;
     const BINS: usize = 64;
@@ -89,4 +105,24 @@ pub(crate) fn histogram_png(
     }
     pix.encode_png()
         .map_err(|e| WriteError::Invalid(format!("encoding histogram: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn many_cities_are_pooled_into_a_bounded_picture() {
+        let cities: Vec<(String, Vec<f32>)> = (0..100_000)
+            .map(|i| (format!("C{i}"), vec![0.01 + (i % 97) as f32 * 0.01]))
+            .collect();
+        let png = histogram_png(&cities, Some(0.3)).unwrap();
+        let img = image::load_from_memory(&png).unwrap();
+        assert_eq!(
+            (img.width(), img.height()),
+            (640, 80 * MAX_HISTOGRAM_PANELS as u32)
+        );
+        let few = histogram_png(&cities[..3], None).unwrap();
+        assert_eq!(image::load_from_memory(&few).unwrap().height(), 240);
+    }
 }

@@ -14,6 +14,10 @@ use super::{FetchConfig, FetchError};
 /// The longest `Retry-After` honoured; a longer one is cut to this so a fetch never stalls silently.
 pub const MAX_RETRY_AFTER: Duration = Duration::from_secs(15 * 60);
 
+/// The largest response body read: a full page of 5,000 points is about 1 MB of GPX, so anything
+/// near this is not a trackpoints page, and memory stays bounded whatever a server sends.
+pub const MAX_BODY_BYTES: usize = 32 << 20;
+
 /// How one attempt failed.
 pub(super) enum Failure {
     /// Worth another attempt; `retry_after` is the server's `Retry-After`, if any.
@@ -117,6 +121,8 @@ impl Client {
                 .unwrap_or_else(|| self.retry.backoff(attempt))
                 .min(MAX_RETRY_AFTER);
             tracing::debug!(%url, attempt, ?delay, %reason, "retrying");
+            // The server asked for less traffic (429, 5xx): every worker waits, not only this one.
+            self.limiter.hold(Instant::now() + delay).await;
             on_retry(attempt, delay, reason);
             tokio::time::sleep(delay).await;
             if stop.load(Ordering::SeqCst) {
@@ -170,12 +176,29 @@ async fn request(client: &reqwest::Client, url: &str) -> Result<Vec<u8>, Failure
         .get(reqwest::header::RETRY_AFTER)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| parse_retry_after(v, SystemTime::now()));
-    let body = response.bytes().await.map_err(|e| Failure::Retry {
-        reason: format!("HTTP {status}, reading the body: {}", error_chain(&e)),
-        retry_after: None,
+    let body = read_body(response).await.map_err(|e| match e {
+        BodyError::TooLarge(declared) => Failure::Refused {
+            status: status.as_u16(),
+            message: match declared {
+                Some(n) => format!(
+                    "the response body is {n} bytes, over the {MAX_BODY_BYTES} a page may be"
+                ),
+                None => {
+                    format!("the response body is over the {MAX_BODY_BYTES} bytes a page may be")
+                }
+            },
+        },
+        BodyError::Read(e) => Failure::Retry {
+            reason: format!("HTTP {status}, reading the body: {}", error_chain(&e)),
+            retry_after: None,
+        },
     });
+    let body = match body {
+        Err(refused @ Failure::Refused { .. }) => return Err(refused),
+        other => other,
+    };
     if status.is_success() {
-        return body.map(|b| b.to_vec());
+        return body;
     }
     let message = body
         .map(|b| short_message(&b))
@@ -190,6 +213,31 @@ async fn request(client: &reqwest::Client, url: &str) -> Result<Vec<u8>, Failure
         status: status.as_u16(),
         message,
     })
+}
+
+enum BodyError {
+    /// Over [`MAX_BODY_BYTES`], with the size the server declared, if it did.
+    TooLarge(Option<u64>),
+    Read(reqwest::Error),
+}
+
+/// The body, read chunk by chunk and abandoned past [`MAX_BODY_BYTES`] (a declared
+/// `Content-Length` over it is refused before reading).
+async fn read_body(mut response: reqwest::Response) -> Result<Vec<u8>, BodyError> {
+    if let Some(n) = response
+        .content_length()
+        .filter(|&n| n > MAX_BODY_BYTES as u64)
+    {
+        return Err(BodyError::TooLarge(Some(n)));
+    }
+    let mut body = Vec::new();
+    while let Some(chunk) = response.chunk().await.map_err(BodyError::Read)? {
+        if body.len() + chunk.len() > MAX_BODY_BYTES {
+            return Err(BodyError::TooLarge(None));
+        }
+        body.extend_from_slice(&chunk);
+    }
+    Ok(body)
 }
 
 /// The server's error text (OSM sends plain text such as "The maximum bbox size is 0.25…"), on one
@@ -251,6 +299,12 @@ impl RateLimiter {
             at
         };
         tokio::time::sleep_until(at).await;
+    }
+
+    /// No request starts before `until` (a back-off every worker shares).
+    async fn hold(&self, until: Instant) {
+        let mut next = self.next.lock().await;
+        *next = Some(next.map_or(until, |n| n.max(until)));
     }
 }
 

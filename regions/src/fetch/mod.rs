@@ -46,7 +46,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-pub use client::MAX_RETRY_AFTER;
+pub use client::{MAX_BODY_BYTES, MAX_RETRY_AFTER};
 pub use config::{default_user_agent, FetchConfig, OSM_API};
 pub use errors::{FetchError, PageError};
 pub use manifest::{

@@ -120,6 +120,8 @@ pub enum Fault {
     Slow(Duration),
     /// 503 with this `Retry-After` (an HTTP date, say).
     Unavailable(String),
+    /// 200 with a body of this many bytes (and its Content-Length).
+    Huge(usize),
 }
 
 pub type Key = (String, u32);
@@ -135,6 +137,8 @@ pub struct Log {
     pub order: Vec<Key>,
     /// User-Agent headers that did not name anyd.
     pub bad_user_agents: Vec<String>,
+    /// When each request arrived, in arrival order.
+    pub arrivals: Vec<(Key, std::time::Instant)>,
 }
 
 pub struct Osm {
@@ -220,6 +224,7 @@ async fn trackpoints(
         let mut log = osm.log.lock().unwrap();
         *log.requests.entry(key.clone()).or_default() += 1;
         log.order.push(key.clone());
+        log.arrivals.push((key.clone(), std::time::Instant::now()));
         if !user_agent.starts_with("anyd/") {
             log.bad_user_agents.push(user_agent.clone());
         }
@@ -278,6 +283,7 @@ async fn trackpoints(
             "Database offline for maintenance",
         )
             .into_response(),
+        Some(Fault::Huge(bytes)) => gpx(vec![b' '; bytes]),
         Some(Fault::Slow(wait)) => {
             tokio::time::sleep(wait).await;
             gpx(body.clone())

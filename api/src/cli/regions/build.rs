@@ -48,6 +48,11 @@ pub struct TraceInputArgs {
     /// vehicle_id/segment, and more (README, "CSV columns").
     #[arg(long, value_name = "FIELD=COLUMN,...", value_parser = parse_trace_columns)]
     pub columns: Option<ColumnMap>,
+    /// Use a city whose `anyd regions fetch` did not finish (its fetch.json says
+    /// "complete": false), with a warning. Without it such a city is refused: whole tiles of it
+    /// may be missing.
+    #[arg(long)]
+    pub allow_incomplete: bool,
 }
 
 /// `--columns` of `anyd regions build`/`sweep`, checked against the trace CSV fields.
@@ -134,6 +139,7 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         cities: args.input.city,
         refine,
         columns: args.input.columns.unwrap_or_default(),
+        allow_incomplete: args.input.allow_incomplete,
     };
     let out = build(&table, &traces, &opts, previous.as_ref())?;
     let hash = out.map.save(&args.out)?;

@@ -41,6 +41,7 @@ pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
         cities: args.input.city,
         silhouette_sample: args.silhouette_sample,
         columns: args.input.columns.unwrap_or_default(),
+        allow_incomplete: args.input.allow_incomplete,
     };
     let rows = sweep(&table, &traces, &opts)?;
     if args.json {
