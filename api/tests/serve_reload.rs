@@ -222,3 +222,58 @@ async fn shutdown_lets_in_flight_requests_finish() {
     let a = in_flight.await.unwrap();
     assert_eq!(a.status, 200, "{}", a.text);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reload_whose_caller_has_gone_still_excludes_the_next_one() {
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().unwrap();
+    let map_text = std::fs::read(example_map(dir.path())).unwrap();
+    // The map is a FIFO: a load blocks opening it until the test writes a map into it, so the
+    // test decides when each load ends.
+    let fifo = dir.path().join("map.fifo");
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(made.success());
+    let metrics = Arc::new(anyd::Metrics::new(Vec::<String>::new()));
+    let state = Arc::new(anyd::AppState::with_loaded(
+        config(fifo.clone(), dir.path().join("none")),
+        metrics,
+        Err("not loaded".into()),
+        Err("not loaded".into()),
+    ));
+    // The first reload's caller gives up (as a request that times out does).
+    let first = tokio::time::timeout(Duration::from_millis(300), state.reload()).await;
+    assert!(first.is_err(), "the first reload ended without its map");
+    let second = tokio::spawn({
+        let state = state.clone();
+        async move { state.reload().await }
+    });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let feed = |bytes: Vec<u8>| {
+        let fifo = fifo.clone();
+        std::thread::spawn(move || std::fs::write(fifo, bytes).unwrap())
+    };
+    // One map written: the first load, still running, reads it and installs generation 2.
+    feed(map_text.clone()).join().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while state.loaded().generation != 2 {
+        assert!(Instant::now() < deadline, "the first load never finished");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(
+        !second.is_finished(),
+        "the second reload loaded alongside the first instead of after it"
+    );
+    // The second load started only now, and waits for its own map.
+    feed(map_text).join().unwrap();
+    let report = tokio::time::timeout(Duration::from_secs(10), second)
+        .await
+        .expect("the second reload finishes")
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.generation, 3);
+    assert!(state.loaded().map.is_ok());
+}

@@ -257,13 +257,6 @@ async fn batches_answer_in_order_and_concurrent_frames_share_inference_calls() {
     server.shutdown().await.unwrap();
 }
 
-fn metric(text: &str, name: &str) -> f64 {
-    text.lines()
-        .find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')))
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap_or_else(|| panic!("metric {name} missing"))
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_frames_are_problems_naming_the_field() {
     let dir = tempfile::tempdir().unwrap();

@@ -31,7 +31,7 @@ pub enum Command {
     #[command(subcommand)]
     Pseudolabel(pseudolabel::PseudolabelCommand),
     /// Serve region lookups, waypoint predictions and region maps over HTTP.
-    Serve(serve::ServeArgs),
+    Serve(Box<serve::ServeArgs>),
     /// Run the whole pipeline on the embedded default data and print example queries.
     Demo(demo::DemoArgs),
 }
@@ -44,7 +44,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Regions(cmd) => regions::run(cmd),
         Command::Pseudolabel(cmd) => pseudolabel::run(cmd),
-        Command::Serve(args) => serve::run(args, cli.verbose),
+        Command::Serve(args) => serve::run(*args, cli.verbose),
         Command::Demo(args) => demo::run(args),
     }
 }

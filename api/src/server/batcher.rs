@@ -124,10 +124,20 @@ impl<I: Send + 'static, O: Send + 'static> Batcher<I, O> {
     }
 }
 
-fn run_batch<I, O, F>(predict: &F, jobs: Vec<Job<I, O>>, metrics: &Metrics)
+fn run_batch<I, O, F>(predict: &F, mut jobs: Vec<Job<I, O>>, metrics: &Metrics)
 where
     F: Fn(Vec<I>) -> Result<Vec<O>, String>,
 {
+    // Frames whose request has ended (timed out, disconnected) are not worth a model call.
+    let waiting = jobs.len();
+    jobs.retain(|j| !j.reply.is_closed());
+    let skipped = (waiting - jobs.len()) as u64;
+    metrics
+        .inference_skipped
+        .fetch_add(skipped, std::sync::atomic::Ordering::Relaxed);
+    if jobs.is_empty() {
+        return;
+    }
     let n = jobs.len();
     let (inputs, replies): (Vec<I>, Vec<_>) = jobs.into_iter().map(|j| (j.input, j.reply)).unzip();
     let started = Instant::now();

@@ -64,12 +64,30 @@ pub struct ServeConfig {
     pub request_timeout_s: f64,
     /// Largest request body, bytes.
     pub max_body_bytes: usize,
-    /// Largest decoded image, bytes (over it: 413).
+    /// Largest image file in a request, bytes: the JPEG or PNG as sent (after base64 decoding
+    /// in JSON), not its decoded pixels, which `max_pixels_per_request` and
+    /// `max_decoding_pixels` bound (over it: 413).
     pub max_image_bytes: usize,
     /// Most points in one `POST /v1/regions/lookup`.
     pub max_lookup_batch: usize,
     /// Most frames in one `POST /v1/waypoints/batch`.
     pub max_frames_per_request: usize,
+    /// Most pixels (width × height, as the image headers declare) of all the frames of one
+    /// request together (over it: 413).
+    pub max_pixels_per_request: usize,
+    /// Most pixels the whole server decodes at once; a frame waits for its pixels before its
+    /// decode starts, and a frame larger than this is refused (413).
+    pub max_decoding_pixels: usize,
+    /// Most requests served at once; more are answered 503 with `Retry-After` at once.
+    pub max_concurrent_requests: usize,
+    /// Most bytes of request bodies held at once, all requests together; a body that would go
+    /// over it is answered 503. At least `max_body_bytes`.
+    pub max_buffered_body_bytes: usize,
+    /// Most open connections; further clients wait in the listen backlog until one closes.
+    pub max_connections: usize,
+    /// Seconds a client has to send a whole request head, on a new connection or between the
+    /// requests of a kept-alive one; then the connection is closed.
+    pub header_read_timeout_s: f64,
     /// A branch's prediction passes the pseudo-label filter when its score (the ensemble variance
     /// averaged over the waypoints, m²) is at most this: the pseudo-labeller's `--max-variance`.
     /// `None`: the ensemble's calibrated default filter (`[calibration]` in its `ensemble.toml`,
@@ -94,6 +112,10 @@ const MAX_BYTES_LIMIT: usize = 1 << 32;
 const MAX_ORT_THREADS: usize = 1024;
 const MAX_WAIT_MS_LIMIT: u64 = 60_000;
 const MAX_REQUEST_TIMEOUT_S: f64 = 86_400.0;
+const MAX_CONNECTIONS_LIMIT: usize = 1 << 20;
+const MAX_PIXELS_LIMIT: usize = 1 << 40;
+const MAX_BUFFERED_BYTES_LIMIT: usize = 1 << 40;
+const MAX_HEADER_READ_TIMEOUT_S: f64 = 3_600.0;
 
 impl Default for ServeConfig {
     fn default() -> Self {
@@ -119,6 +141,12 @@ impl Default for ServeConfig {
             max_image_bytes: 8 << 20,
             max_lookup_batch: 100_000,
             max_frames_per_request: 64,
+            max_pixels_per_request: 128 << 20,
+            max_decoding_pixels: 128 << 20,
+            max_concurrent_requests: 512,
+            max_buffered_body_bytes: 256 << 20,
+            max_connections: 1024,
+            header_read_timeout_s: 10.0,
             filter_max_variance: None,
             admin_token: None,
             tile_url: None,
@@ -198,7 +226,7 @@ impl ServeConfig {
         };
         // Every number into the range the server can use: a value that passes here never
         // overflows a Duration, an Instant or an allocation later.
-        let counts: [(&'static str, usize, usize); 7] = [
+        let counts: [(&'static str, usize, usize); 12] = [
             ("max_batch", self.max_batch, MAX_BATCH_LIMIT),
             ("queue", self.queue, MAX_QUEUE_LIMIT),
             (
@@ -214,6 +242,31 @@ impl ServeConfig {
             ("max_body_bytes", self.max_body_bytes, MAX_BYTES_LIMIT),
             ("max_image_bytes", self.max_image_bytes, MAX_BYTES_LIMIT),
             ("ort_threads", self.ort_threads.max(1), MAX_ORT_THREADS),
+            (
+                "max_pixels_per_request",
+                self.max_pixels_per_request,
+                MAX_PIXELS_LIMIT,
+            ),
+            (
+                "max_decoding_pixels",
+                self.max_decoding_pixels,
+                MAX_PIXELS_LIMIT,
+            ),
+            (
+                "max_concurrent_requests",
+                self.max_concurrent_requests,
+                MAX_CONNECTIONS_LIMIT,
+            ),
+            (
+                "max_buffered_body_bytes",
+                self.max_buffered_body_bytes,
+                MAX_BUFFERED_BYTES_LIMIT,
+            ),
+            (
+                "max_connections",
+                self.max_connections,
+                MAX_CONNECTIONS_LIMIT,
+            ),
         ];
         for (field, value, max) in counts {
             if !(1..=max).contains(&value) {
@@ -235,6 +288,26 @@ impl ServeConfig {
                 &format!(
                     "must be a number of seconds above 0 and at most {MAX_REQUEST_TIMEOUT_S}, got {}",
                     self.request_timeout_s
+                ),
+            );
+        }
+        if self.max_buffered_body_bytes < self.max_body_bytes {
+            return invalid(
+                "max_buffered_body_bytes",
+                &format!(
+                    "must be at least max_body_bytes = {}, got {}: a body of the largest size could never be read",
+                    self.max_body_bytes, self.max_buffered_body_bytes
+                ),
+            );
+        }
+        if !(self.header_read_timeout_s > 0.0
+            && self.header_read_timeout_s <= MAX_HEADER_READ_TIMEOUT_S)
+        {
+            return invalid(
+                "header_read_timeout_s",
+                &format!(
+                    "must be a number of seconds above 0 and at most {MAX_HEADER_READ_TIMEOUT_S}, got {}",
+                    self.header_read_timeout_s
                 ),
             );
         }
@@ -309,7 +382,7 @@ pub struct ConfigArgs {
     /// Largest request body in bytes (then 413) [default: 33554432].
     #[arg(long, env = "ANYD_MAX_BODY_BYTES", value_name = "BYTES")]
     pub max_body_bytes: Option<usize>,
-    /// Largest image in bytes (then 413) [default: 8388608].
+    /// Largest image file in bytes, as sent (then 413); decoded pixels are bounded by --max-pixels-per-request and --max-decoding-pixels [default: 8388608].
     #[arg(long, env = "ANYD_MAX_IMAGE_BYTES", value_name = "BYTES")]
     pub max_image_bytes: Option<usize>,
     /// Most points in one POST /v1/regions/lookup (then 413) [default: 100000].
@@ -318,6 +391,24 @@ pub struct ConfigArgs {
     /// Most frames in one POST /v1/waypoints/batch (then 413) [default: 64].
     #[arg(long, env = "ANYD_MAX_FRAMES_PER_REQUEST", value_name = "N")]
     pub max_frames_per_request: Option<usize>,
+    /// Most pixels (width x height from the image headers) of one request's frames together (then 413) [default: 134217728].
+    #[arg(long, env = "ANYD_MAX_PIXELS_PER_REQUEST", value_name = "PIXELS")]
+    pub max_pixels_per_request: Option<usize>,
+    /// Most pixels decoded at once by the whole server: frames wait for them; a larger frame gets 413 [default: 134217728].
+    #[arg(long, env = "ANYD_MAX_DECODING_PIXELS", value_name = "PIXELS")]
+    pub max_decoding_pixels: Option<usize>,
+    /// Most requests served at once; more get 503 with Retry-After [default: 512].
+    #[arg(long, env = "ANYD_MAX_CONCURRENT_REQUESTS", value_name = "N")]
+    pub max_concurrent_requests: Option<usize>,
+    /// Most request-body bytes held at once by all requests; a body that would exceed it gets 503 [default: 268435456].
+    #[arg(long, env = "ANYD_MAX_BUFFERED_BODY_BYTES", value_name = "BYTES")]
+    pub max_buffered_body_bytes: Option<usize>,
+    /// Most open connections; more wait in the listen backlog [default: 1024].
+    #[arg(long, env = "ANYD_MAX_CONNECTIONS", value_name = "N")]
+    pub max_connections: Option<usize>,
+    /// Seconds a client has to send a whole request head (also the idle time allowed between requests on a connection) [default: 10].
+    #[arg(long, env = "ANYD_HEADER_READ_TIMEOUT_S", value_name = "SECONDS")]
+    pub header_read_timeout_s: Option<f64>,
     /// Pseudo-label filter (the pseudo-labeller's --max-variance): a branch passes when its score, the mean waypoint variance in m², is at most this [default: the ensemble's calibrated threshold, 0.5 without one].
     #[arg(long, env = "ANYD_FILTER_MAX_VARIANCE", value_name = "M2")]
     pub filter_max_variance: Option<f32>,
@@ -382,6 +473,12 @@ impl ConfigArgs {
             max_image_bytes,
             max_lookup_batch,
             max_frames_per_request,
+            max_pixels_per_request,
+            max_decoding_pixels,
+            max_concurrent_requests,
+            max_buffered_body_bytes,
+            max_connections,
+            header_read_timeout_s,
             log_format
         );
         if let Some(v) = self.filter_max_variance {

@@ -234,3 +234,22 @@ fn form_decoded(raw: &str) -> std::borrow::Cow<'_, str> {
     }
     std::borrow::Cow::Owned(String::from_utf8_lossy(&out).into_owned())
 }
+
+/// At most the first 80 bytes of `s` (cut at a character boundary, `…` when cut): a client's
+/// value quoted in an error, never the whole of a huge one.
+///
+/// ```
+/// assert_eq!(anyd::truncate("MIA"), "MIA");
+/// assert_eq!(anyd::truncate(&"é".repeat(100)).chars().count(), 41);
+/// ```
+pub fn truncate(s: &str) -> String {
+    const MAX: usize = 80;
+    if s.len() <= MAX {
+        return s.to_string();
+    }
+    let mut end = MAX;
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}…", &s[..end])
+}

@@ -116,6 +116,12 @@ pub struct Metrics {
     pub lookups: AtomicU64,
     pub lookup_misses: AtomicU64,
     pub frames_predicted: AtomicU64,
+    /// Frames dropped before inference because their request had ended.
+    pub inference_skipped: AtomicU64,
+    /// Images decoded for `/v1/waypoints*`.
+    pub images_decoded: AtomicU64,
+    /// Requests refused with 503 because a limit of concurrent work was reached.
+    pub overloaded: AtomicU64,
     pub reloads_ok: AtomicU64,
     pub reloads_failed: AtomicU64,
 }
@@ -147,6 +153,9 @@ impl Metrics {
             lookups: AtomicU64::new(0),
             lookup_misses: AtomicU64::new(0),
             frames_predicted: AtomicU64::new(0),
+            inference_skipped: AtomicU64::new(0),
+            images_decoded: AtomicU64::new(0),
+            overloaded: AtomicU64::new(0),
             reloads_ok: AtomicU64::new(0),
             reloads_failed: AtomicU64::new(0),
         }
@@ -236,7 +245,7 @@ impl Metrics {
         out.push_str("# TYPE anyd_inference_seconds histogram\n");
         self.inference_seconds
             .write(&mut out, "anyd_inference_seconds", "");
-        let counters: [(&str, &str, &AtomicU64); 8] = [
+        let counters: [(&str, &str, &AtomicU64); 11] = [
             (
                 "anyd_inference_errors_total",
                 "Ensemble calls that failed.",
@@ -251,6 +260,21 @@ impl Metrics {
                 "anyd_frames_predicted_total",
                 "Frames answered with waypoints.",
                 &self.frames_predicted,
+            ),
+            (
+                "anyd_inference_skipped_total",
+                "Frames not inferred because their request had ended (timeout, disconnect).",
+                &self.inference_skipped,
+            ),
+            (
+                "anyd_images_decoded_total",
+                "Images decoded for /v1/waypoints and /v1/waypoints/batch.",
+                &self.images_decoded,
+            ),
+            (
+                "anyd_overloaded_total",
+                "Requests refused with 503 at the limit of concurrent requests or buffered body bytes.",
+                &self.overloaded,
             ),
             (
                 "anyd_region_lookups_total",

@@ -18,9 +18,11 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::future::RouteFuture;
 use axum::routing::get;
 use axum::Router;
+use tokio::sync::OwnedSemaphorePermit;
 use tower::Layer as _;
 use tracing::Instrument as _;
 
+use super::admission::BodyCharge;
 use super::problem::{self, ApiError, RequestId, REQUEST_ID};
 use super::routes::{route_of, router, ROUTES};
 use super::state::AppState;
@@ -127,17 +129,28 @@ where
         let route = route_of(request.uri().path(), self.admin);
         let route_label = route.map_or("unmatched", |i| ROUTES[i].template());
         let method = request.method().clone();
-        // Inside the request-id scope and caught: the router may run a handler's first steps here.
         let bodiless = matches!(method, Method::GET | Method::HEAD);
-        let answer = REQUEST_ID.sync_scope(id, || {
-            std::panic::catch_unwind(AssertUnwindSafe(|| {
-                if bodiless {
-                    self.without_body.call(request)
-                } else {
-                    self.with_body.call(request)
-                }
-            }))
-        });
+        let admitted = self.admit(request, route, bodiless);
+        let answer = match admitted {
+            Ok((request, admitted)) => {
+                // Inside the request-id scope and caught: the router may run a handler's first
+                // steps here.
+                let routed = REQUEST_ID.sync_scope(id, || {
+                    std::panic::catch_unwind(AssertUnwindSafe(|| {
+                        if bodiless {
+                            self.without_body.call(request)
+                        } else {
+                            self.with_body.call(request)
+                        }
+                    }))
+                });
+                Answer::Routed(routed, admitted)
+            }
+            Err(refused) => {
+                self.state.metrics.overloaded.fetch_add(1, Relaxed);
+                Answer::Refused(refused)
+            }
+        };
         let state = self.state.clone();
         let timeout = self.timeout;
         Box::pin(async move {
@@ -146,14 +159,22 @@ where
             // request itself.
             let span =
                 tracing::debug_span!("request", id = %id, method = %method, route = route_label);
-            let mut response = REQUEST_ID
+            let (mut response, body_refused) = REQUEST_ID
                 .scope(id, async move {
-                    let answered = match answer {
-                        Ok(answer) => within(timeout, caught(answer)).await,
-                        Err(_) => Ok(Err(())),
+                    let (answered, admitted) = match answer {
+                        Answer::Routed(Ok(answer), admitted) => {
+                            (within(timeout, caught(answer)).await, admitted)
+                        }
+                        Answer::Routed(Err(_), admitted) => (Ok(Err(())), admitted),
+                        Answer::Refused(refused) => return (overloaded_response(refused), false),
                     };
+                    // The body was cut because the server's body budget was spent: whatever
+                    // the handler made of that, the answer is the 503.
+                    if let Some(refused) = admitted.body_refusal() {
+                        return (overloaded_response(refused), true);
+                    }
                     // Inside the request-id scope, so that problems made here name the request.
-                    match answered {
+                    let response = match answered {
                         Ok(Ok(Ok(response))) => problem::ensure_problem(response),
                         Ok(Ok(Err(never))) => match never {},
                         Ok(Err(())) => ApiError::internal("the handler panicked; this is a bug")
@@ -167,10 +188,14 @@ where
                             ),
                         )
                         .into_response(),
-                    }
+                    };
+                    (response, false)
                 })
                 .instrument(span)
                 .await;
+            if body_refused {
+                state.metrics.overloaded.fetch_add(1, Relaxed);
+            }
             let id_value = id_header.or_else(|| HeaderValue::from_bytes(id.as_bytes()).ok());
             if let Some(v) = id_value {
                 response.headers_mut().insert(REQUEST_ID_NAME, v);
@@ -191,6 +216,78 @@ where
             Ok(response)
         })
     }
+}
+
+/// What a request holds while it is served: its slot among the concurrent requests (none for
+/// the probes), and the bytes its body took from the body budget.
+struct Admitted {
+    _slot: Option<OwnedSemaphorePermit>,
+    body: Option<Arc<BodyCharge>>,
+}
+
+impl Admitted {
+    /// The 503 of a body cut because the body budget was spent.
+    fn body_refusal(&self) -> Option<ApiError> {
+        self.body
+            .as_ref()
+            .filter(|c| c.refused())
+            .map(|c| c.refusal())
+    }
+}
+
+/// A request routed (the router's future, or its panic) or refused before routing.
+enum Answer<F> {
+    Routed(std::thread::Result<F>, Admitted),
+    Refused(ApiError),
+}
+
+impl<S> Observe<S> {
+    /// Admits a request ([`super::admission`]): a slot among `max_concurrent_requests` (the
+    /// probes, which must answer under load, go without one) and, for a request that can have
+    /// a body, the body charged against `max_buffered_body_bytes`.
+    fn admit(
+        &self,
+        request: Request,
+        route: Option<usize>,
+        bodiless: bool,
+    ) -> Result<(Request, Admitted), ApiError> {
+        let admission = &self.state.admission;
+        let slot = match route.map(|i| &ROUTES[i]) {
+            Some(r) if r.is_probe() => None,
+            _ => Some(admission.request_slot()?),
+        };
+        if bodiless {
+            return Ok((
+                request,
+                Admitted {
+                    _slot: slot,
+                    body: None,
+                },
+            ));
+        }
+        let declared = request
+            .headers()
+            .get(axum::http::header::CONTENT_LENGTH)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse::<u64>().ok());
+        let (parts, body) = request.into_parts();
+        let (body, charge) = admission.charge_body(body, declared)?;
+        let admitted = Admitted {
+            _slot: slot,
+            body: Some(charge),
+        };
+        Ok((Request::from_parts(parts, body), admitted))
+    }
+}
+
+/// The 503 of a refused request, telling the client when to try again.
+fn overloaded_response(refused: ApiError) -> Response {
+    let mut response = refused.into_response();
+    response.headers_mut().insert(
+        axum::http::header::RETRY_AFTER,
+        HeaderValue::from_static("1"),
+    );
+    response
 }
 
 /// `x-request-id` as a header name, made once.

@@ -14,15 +14,19 @@
 //! # Ok(()) }
 //! ```
 
+mod admission;
 mod batcher;
 mod config;
 mod extract;
+mod json_body;
+mod listener;
 mod metrics;
 mod middleware;
 mod models;
 mod openapi;
 mod ops;
 mod page;
+mod points;
 mod problem;
 mod regions;
 mod routes;
@@ -33,17 +37,19 @@ use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::Arc;
 
-use axum::extract::Request;
-
+pub use admission::{overloaded, Admission, BodyCharge};
 pub use batcher::{BatchError, Batcher};
 pub use config::{ConfigArgs, ConfigError, LogFormat, ServeConfig};
-pub use extract::{check_lat_lon, PointQuery};
+pub use extract::{check_lat_lon, truncate, PointQuery};
+pub use json_body::JsonBody;
 pub use metrics::{Histogram, Metrics};
 pub use middleware::{service, Observe, REQUEST_ID_HEADER};
 pub use models::Models;
+pub use points::{parse_points, MAX_POINT_JSON_BYTES};
 pub use problem::ApiError;
 pub use routes::{openapi_document, router, Route, ROUTES};
 pub use state::{AppState, Loaded, MapState, ReloadReport};
+pub use waypoints::PixelBudget;
 
 /// Why the server could not start or stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -105,13 +111,10 @@ pub async fn spawn_with_state(state: Arc<AppState>) -> Result<RunningServer, Ser
         .map_err(|source| ServeError::Bind { addr, source })?;
     let addr = listener.local_addr()?;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let app = axum::ServiceExt::<Request>::into_make_service(service(state.clone()));
+    let app = service(state.clone());
+    let served = state.clone();
     let task = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                let _ = stopped.await;
-            })
-            .await
+        listener::serve_connections(listener, app, &served.config, stopped).await
     });
     tracing::info!(%addr, "anyd serving");
     Ok(RunningServer {

@@ -250,11 +250,11 @@ pub(super) fn waypoints(config: &ServeConfig) -> Value {
         "responses": {
             "200": ok_json("Ensemble statistics per command branch.", json!({"$ref": "#/components/schemas/Prediction"})),
             "400": problem("Body is not JSON / not readable multipart; coordinates out of range."),
-            "413": problem(&format!("Image over {} bytes or body over {} bytes.", config.max_image_bytes, config.max_body_bytes)),
+            "413": problem(&format!("Image over {} bytes or {} pixels, or body over {} bytes.", config.max_image_bytes, config.max_decoding_pixels.min(config.max_pixels_per_request), config.max_body_bytes)),
             "415": problem("Content-Type is neither application/json nor multipart/form-data."),
             "422": problem("A field is missing or invalid: image not a JPEG/PNG, unknown region id, point outside every city, ..."),
             "500": problem("The model call failed."),
-            "503": problem("No models or map are loaded, or the inference queue is full.")
+            "503": problem("No models or map are loaded, the inference queue is full, the server is at its limit of concurrent work (`overloaded`, with `Retry-After`), or the request timed out.")
         }
     })
 }
@@ -273,11 +273,11 @@ pub(super) fn waypoints_batch(config: &ServeConfig) -> Value {
                 "results": {"type": "array", "items": {"$ref": "#/components/schemas/FrameResult"}},
                 "models": {"$ref": "#/components/schemas/Models"}, "map_version": {"type": "string"}, "filter_max_variance": {"type": "number"} }})),
             "400": problem("Body is not JSON; coordinates out of range."),
-            "413": problem(&format!("More than {} frames, an image too large, or the body too large.", config.max_frames_per_request)),
+            "413": problem(&format!("More than {} frames, an image too large, more than {} pixels in all, or the body too large.", config.max_frames_per_request, config.max_pixels_per_request)),
             "415": problem("Content-Type is not application/json."),
             "422": problem("A frame is invalid; the title names it (frames[i].field)."),
             "500": problem("The model call failed."),
-            "503": problem("No models or map are loaded, or the inference queue is full.")
+            "503": problem("No models or map are loaded, the inference queue is full, the server is at its limit of concurrent work (`overloaded`, with `Retry-After`), or the request timed out.")
         }
     })
 }

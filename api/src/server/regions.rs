@@ -11,7 +11,9 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-use super::extract::{check_lat_lon, ApiJson, ApiPath, ApiQuery, PointQuery};
+use super::extract::{check_lat_lon, truncate, ApiPath, ApiQuery, PointQuery};
+use super::json_body::JsonBody;
+use super::points::parse_points;
 use super::problem::ApiError;
 use super::state::{AppState, MapState};
 
@@ -191,119 +193,11 @@ pub struct BatchQuery {
     within_m: Option<f64>,
 }
 
-/// Reads the points of a batch body: a JSON array of `{"lat", "lon"}` objects, or a GeoJSON
-/// FeatureCollection of Points (`coordinates: [lon, lat]`). Errors name the offending element.
-pub fn parse_points(body: &Value, max: usize) -> Result<Vec<(f64, f64)>, ApiError> {
-    let shape_error = || {
-        ApiError::unprocessable(
-            "invalid-body",
-            "Body must be a JSON array of {lat, lon} points or a GeoJSON FeatureCollection of Points",
-            "got neither an array nor an object with \"type\": \"FeatureCollection\"",
-        )
-    };
-    let too_large = |n: usize| {
-        ApiError::too_large(
-            "batch-too-large",
-            "Batch too large",
-            format!("{n} points; at most {max} per request"),
-        )
-    };
-    let number = |v: Option<&Value>, what: String| -> Result<f64, ApiError> {
-        v.and_then(Value::as_f64).ok_or_else(|| {
-            ApiError::unprocessable(
-                "invalid-point",
-                format!("{what} is missing or not a number"),
-                format!(
-                    "{what} = {}",
-                    v.map_or("(missing)".to_string(), |v| truncate(&v.to_string()))
-                ),
-            )
-        })
-    };
-    let mut points = Vec::new();
-    match body {
-        Value::Array(items) => {
-            if items.len() > max {
-                return Err(too_large(items.len()));
-            }
-            points.reserve(items.len());
-            for (i, item) in items.iter().enumerate() {
-                if !item.is_object() {
-                    return Err(ApiError::unprocessable(
-                        "invalid-point",
-                        format!("points[{i}] is not an object with lat and lon"),
-                        format!("points[{i}] = {}", truncate(&item.to_string())),
-                    ));
-                }
-                let lat = number(item.get("lat"), format!("points[{i}].lat"))?;
-                let lon = number(item.get("lon"), format!("points[{i}].lon"))?;
-                check_lat_lon(lat, lon, &format!("points[{i}]."))?;
-                points.push((lat, lon));
-            }
-        }
-        Value::Object(obj)
-            if obj.get("type").and_then(Value::as_str) == Some("FeatureCollection") =>
-        {
-            let features = obj
-                .get("features")
-                .and_then(Value::as_array)
-                .ok_or_else(|| {
-                    ApiError::unprocessable(
-                        "invalid-body",
-                        "FeatureCollection has no features array",
-                        "expected \"features\": [...]",
-                    )
-                })?;
-            if features.len() > max {
-                return Err(too_large(features.len()));
-            }
-            points.reserve(features.len());
-            for (i, f) in features.iter().enumerate() {
-                let geometry = f.get("geometry");
-                if geometry.and_then(|g| g.get("type")).and_then(Value::as_str) != Some("Point") {
-                    return Err(ApiError::unprocessable(
-                        "invalid-point",
-                        format!("features[{i}] is not a Point feature"),
-                        "every feature needs \"geometry\": {\"type\": \"Point\", \"coordinates\": [lon, lat]}",
-                    ));
-                }
-                let coords = geometry
-                    .and_then(|g| g.get("coordinates"))
-                    .and_then(Value::as_array);
-                let lon = number(
-                    coords.and_then(|c| c.first()),
-                    format!("features[{i}].geometry.coordinates[0]"),
-                )?;
-                let lat = number(
-                    coords.and_then(|c| c.get(1)),
-                    format!("features[{i}].geometry.coordinates[1]"),
-                )?;
-                check_lat_lon(lat, lon, &format!("features[{i}]."))?;
-                points.push((lat, lon));
-            }
-        }
-        _ => return Err(shape_error()),
-    }
-    Ok(points)
-}
-
-fn truncate(s: &str) -> String {
-    if s.len() <= 80 {
-        s.to_string()
-    } else {
-        let mut end = 80;
-        while !s.is_char_boundary(end) {
-            end -= 1;
-        }
-        format!("{}…", &s[..end])
-    }
-}
-
 /// `POST /v1/regions/lookup[?within_m=]`: answers in input order; `null` outside every city.
 pub async fn lookup_batch(
     State(state): State<Arc<AppState>>,
     ApiQuery(q): ApiQuery<BatchQuery>,
-    ApiJson(body): ApiJson<Value>,
+    JsonBody(body): JsonBody,
 ) -> Result<Response, ApiError> {
     let within = check_within(q.within_m)?;
     let map = current_map(&state)?;

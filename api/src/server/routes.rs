@@ -19,8 +19,8 @@ use super::{openapi, ops, page, regions, waypoints};
 pub const ROUTES: &[Route] = &[
     Route::get("/", |m| on(m, page::index), openapi::page),
     Route::get("/assets/{file}", |m| on(m, page::assets), openapi::asset),
-    Route::get("/healthz", |m| on(m, ops::healthz), openapi::healthz),
-    Route::get("/readyz", |m| on(m, ops::readyz), openapi::readyz),
+    Route::get("/healthz", |m| on(m, ops::healthz), openapi::healthz).probe(),
+    Route::get("/readyz", |m| on(m, ops::readyz), openapi::readyz).probe(),
     Route::get("/metrics", |m| on(m, ops::metrics), openapi::metrics),
     Route::document("/openapi.json", openapi::openapi),
     Route::get("/v1/region", |m| on(m, regions::region), openapi::region),
@@ -50,6 +50,9 @@ pub struct Route {
     answer: Answer,
     operation: Operation,
     admin_only: bool,
+    /// A health probe: answered even at the limit of concurrent requests, so that a busy
+    /// server is not taken for a dead one.
+    probe: bool,
     /// Where the template's `{param}` starts, if it has one (always its last segment: see
     /// [`Route::new`]).
     param_at: Option<usize>,
@@ -127,6 +130,7 @@ impl Route {
             answer,
             operation,
             admin_only: false,
+            probe: false,
             param_at,
         }
     }
@@ -154,6 +158,17 @@ impl Route {
     const fn admin_only(mut self) -> Self {
         self.admin_only = true;
         self
+    }
+
+    /// A health probe (see [`Route::is_probe`]).
+    const fn probe(mut self) -> Self {
+        self.probe = true;
+        self
+    }
+
+    /// Answered without a slot among `max_concurrent_requests`: the liveness and readiness probes.
+    pub fn is_probe(&self) -> bool {
+        self.probe
     }
 
     /// The path template as axum's router and `MatchedPath` spell it: the metrics' `route` label.

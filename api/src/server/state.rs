@@ -9,9 +9,11 @@ use anyd_regions::{RegionIndex, RegionMap};
 use arc_swap::ArcSwap;
 use serde::Serialize;
 
+use super::admission::Admission;
 use super::config::ServeConfig;
 use super::metrics::Metrics;
 use super::models::Models;
+use super::waypoints::PixelBudget;
 
 /// A region map with its lookup index.
 #[derive(Debug)]
@@ -122,8 +124,13 @@ pub struct AppState {
     pub config: ServeConfig,
     pub metrics: Arc<Metrics>,
     loaded: ArcSwap<Loaded>,
-    /// Serialises reloads, so two reloads never race to install their generation.
-    reloading: tokio::sync::Mutex<()>,
+    /// The pixels all requests together may be decoding at once (`max_decoding_pixels`).
+    pub pixel_budget: PixelBudget,
+    /// What a request must be admitted by: concurrent requests, buffered body bytes.
+    pub admission: Admission,
+    /// Serialises reloads, so two reloads never race to install their generation. Held by the
+    /// loading task itself, so a reload whose request has gone still excludes the next one.
+    reloading: Arc<tokio::sync::Mutex<()>>,
 }
 
 /// Loads the map of `config`, naming the file in the error.
@@ -163,6 +170,8 @@ impl AppState {
         models: Result<Arc<Models>, String>,
     ) -> Self {
         Self {
+            pixel_budget: PixelBudget::new(config.max_decoding_pixels),
+            admission: Admission::new(&config),
             config,
             metrics,
             loaded: ArcSwap::from_pointee(Loaded {
@@ -171,7 +180,7 @@ impl AppState {
                 generation: 1,
                 loaded_at: SystemTime::now(),
             }),
-            reloading: tokio::sync::Mutex::new(()),
+            reloading: Arc::new(tokio::sync::Mutex::new(())),
         }
     }
 
@@ -191,23 +200,28 @@ impl AppState {
     /// does not load, or models that do not load or do not match the new map, are refused and
     /// the old generation keeps serving. (Models that were missing before may stay missing.)
     pub async fn reload(self: &Arc<Self>) -> Result<ReloadReport, String> {
-        let _one_at_a_time = self.reloading.lock().await;
+        let one_at_a_time = self.reloading.clone().lock_owned().await;
         let state = self.clone();
-        // Loading reads files and builds ONNX sessions: keep it off the async workers.
-        let result = tokio::task::spawn_blocking(move || state.load_next())
-            .await
-            .map_err(|e| format!("the reload task failed: {e}"))?;
-        match &result {
-            Ok(report) => {
-                self.metrics.reloads_ok.fetch_add(1, Relaxed);
-                tracing::info!(generation = report.generation, map_version = ?report.map_version, "reloaded");
+        // Loading reads files and builds ONNX sessions: keep it off the async workers. The task
+        // holds the lock and counts the outcome: when the request that asked for the reload
+        // times out, loading goes on to its end, and the next reload waits for it.
+        tokio::task::spawn_blocking(move || {
+            let result = state.load_next();
+            drop(one_at_a_time);
+            match &result {
+                Ok(report) => {
+                    state.metrics.reloads_ok.fetch_add(1, Relaxed);
+                    tracing::info!(generation = report.generation, map_version = ?report.map_version, "reloaded");
+                }
+                Err(e) => {
+                    state.metrics.reloads_failed.fetch_add(1, Relaxed);
+                    tracing::warn!(error = %e, "reload refused; the old map and models keep serving");
+                }
             }
-            Err(e) => {
-                self.metrics.reloads_failed.fetch_add(1, Relaxed);
-                tracing::warn!(error = %e, "reload refused; the old map and models keep serving");
-            }
-        }
-        result
+            result
+        })
+        .await
+        .map_err(|e| format!("the reload task failed: {e}"))?
     }
 
     fn load_next(&self) -> Result<ReloadReport, String> {

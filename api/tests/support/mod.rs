@@ -203,12 +203,29 @@ impl Drop for ServeProcess {
 
 /// `VmRSS` of a process, KiB (0 when unreadable).
 pub fn rss_kib_of(pid: u32) -> u64 {
+    proc_status_kib(pid, "VmRSS:")
+}
+
+/// `VmHWM` of a process, its peak resident memory so far, KiB (0 when unreadable).
+pub fn peak_rss_kib_of(pid: u32) -> u64 {
+    proc_status_kib(pid, "VmHWM:")
+}
+
+fn proc_status_kib(pid: u32, field: &str) -> u64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))
         .ok()
         .and_then(|s| {
             s.lines()
-                .find_map(|l| l.strip_prefix("VmRSS:"))
+                .find_map(|l| l.strip_prefix(field))
                 .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
         })
         .unwrap_or(0)
+}
+
+/// The value of an unlabelled series in a Prometheus text exposition.
+pub fn metric(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("metric {name} missing"))
 }

@@ -36,6 +36,16 @@ pub(super) struct Found {
 }
 
 impl Found {
+    /// What a parsed entry that cannot be used gives (built only on that path: the good lines,
+    /// millions of them, copy nothing).
+    fn of(e: &Entry, path: Option<&str>) -> Found {
+        Found {
+            id: e.id.clone().or_else(|| e.video.clone()),
+            path: path.map(str::to_string),
+            city: e.city.clone(),
+        }
+    }
+
     /// The text fields of a JSON line that is not a valid entry (none when it is not an object).
     pub(super) fn in_json(line: &str) -> Found {
         let v: serde_json::Value = serde_json::from_str(line).unwrap_or_default();
@@ -197,21 +207,17 @@ impl OrderBuilder<'_> {
         dir: &Arc<Path>,
         origin: &Path,
         line: usize,
-        e: Entry,
+        mut e: Entry,
     ) -> Result<(), FramesError> {
-        let found = Found {
-            id: e.id.clone().or_else(|| e.video.clone()),
-            path: e.path.clone(),
-            city: e.city.clone(),
-        };
-        let Some(path) = e.path else {
-            self.push_unusable(origin, line, found, "has no `path`".into());
+        let Some(path) = e.path.take() else {
+            self.push_unusable(origin, line, Found::of(&e, None), "has no `path`".into());
             return Ok(());
         };
         let city = match e.city.as_deref() {
             Some(c) if !c.is_empty() => self.shared(c),
             _ => {
-                self.push_unusable(origin, line, found, format!("{path}: has no `city`"));
+                let problem = format!("{path}: has no `city`");
+                self.push_unusable(origin, line, Found::of(&e, Some(&path)), problem);
                 return Ok(());
             }
         };
@@ -221,7 +227,7 @@ impl OrderBuilder<'_> {
         if !is_video && !IMAGE_EXTS.contains(&ext.as_str()) {
             let problem =
                 format!("{path}: unsupported file type (images: JPEG/PNG, videos: MP4/MKV/WebM)");
-            self.push_unusable(origin, line, found, problem);
+            self.push_unusable(origin, line, Found::of(&e, Some(&path)), problem);
             return Ok(());
         }
         if !is_video {
@@ -306,11 +312,9 @@ fn check_sampling(count: usize, fps: f64, rate: f64) -> Result<(), String> {
     if !(fps.is_finite() && fps > 0.0) {
         return Err(format!("fps {fps} is not a positive number"));
     }
-    let step = fps / rate;
-    let frames = if step <= 1.0 {
-        count as f64
-    } else {
-        (count as f64 / step).ceil()
+    let frames = match sampling_step(fps, rate) {
+        None => count as f64,
+        Some(step) => (count as f64 / step).ceil(),
     };
     if frames > MAX_FRAMES_PER_VIDEO as f64 {
         return Err(format!(
@@ -319,6 +323,14 @@ fn check_sampling(count: usize, fps: f64, rate: f64) -> Result<(), String> {
         ));
     }
     Ok(())
+}
+
+/// The source frames between two samples, or `None` when sampling at `rate` is at least as fast
+/// as the video's `fps` and so takes every frame. (Looping over the sample times instead would
+/// take count/step steps: 10¹² for fps 1e-9.)
+fn sampling_step(fps: f64, rate: f64) -> Option<f64> {
+    let step = fps / rate;
+    (step > 1.0).then_some(step)
 }
 
 /// Source frame indices sampled at `rate` frames/s from a `fps` video of `count` frames: the frame
@@ -334,12 +346,9 @@ pub fn sample_indices(count: usize, fps: f64, rate: f64) -> Vec<usize> {
     if count == 0 || !fps.is_finite() || !rate.is_finite() || fps <= 0.0 || rate <= 0.0 {
         return Vec::new();
     }
-    let step = fps / rate;
-    // Sampling at least as fast as the video's frames takes every frame; looping over the sample
-    // times instead would take count/step steps (10¹² for fps 1e-9).
-    if step <= 1.0 {
+    let Some(step) = sampling_step(fps, rate) else {
         return (0..count).collect();
-    }
+    };
     let mut out = Vec::new();
     let mut k = 0usize;
     loop {

@@ -97,11 +97,15 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     if let Some(warning) = map.city_level_warning() {
         tracing::warn!("{warning}");
     }
-    let models = Models {
-        ensemble: &ensemble,
+    let frames = label(
+        config,
+        &ensemble,
         region_inputs,
-    };
-    let frames = label(config, models, &index, &order, &pending, &mut journal)?;
+        &index,
+        &order,
+        &pending,
+        &mut journal,
+    )?;
     let elapsed = started.elapsed().as_secs_f64();
     let throughput = Throughput {
         frames,
@@ -126,13 +130,6 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
         summary,
         out: config.out.clone(),
     })
-}
-
-/// The ensemble and what it is fed for each region of the map (its region inputs, computed and
-/// checked once: [`Ensemble::region_inputs`]).
-struct Models<'a> {
-    ensemble: &'a Ensemble,
-    region_inputs: Vec<i64>,
 }
 
 /// Loads and checks the region map and the ensemble, before any frame is read; with the
@@ -170,16 +167,17 @@ fn resolve_filter(config: &RunConfig) -> Result<(Filter, Option<Calibration>), P
 
 /// Labels the pending chunks: the decode threads decode them batch by batch ([`decode`]) while
 /// this thread runs each batch through the ensemble and writes each finished chunk ([`infer`]).
-/// Returns the frames labelled.
+/// `region_inputs` is what the ensemble is fed for each region of the map, computed and checked
+/// once ([`Ensemble::region_inputs`]). Returns the frames labelled.
 fn label(
     config: &RunConfig,
-    models: Models<'_>,
+    ensemble: &Ensemble,
+    region_inputs: Vec<i64>,
     index: &RegionIndex,
     order: &WorkOrder,
     pending: &[usize],
     journal: &mut Journal,
 ) -> Result<usize, PipelineError> {
-    let ensemble = models.ensemble;
     let size = ensemble.spec().input_size;
     let pool = decode::decode_pool(config.decode_threads)?;
     let already: usize = (0..order.chunks())
@@ -190,7 +188,7 @@ fn label(
     let mut labeller = infer::Labeller::new(
         config,
         ensemble,
-        models.region_inputs,
+        region_inputs,
         index,
         &order.items,
         journal,

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use super::PipelineError;
 use crate::schema::{JournalEntry, RunManifest};
-use crate::write::WriteError;
+use crate::write::{self, WriteError};
 
 /// The run's identity ([`RunManifest`]).
 pub(super) fn run_json(dir: &Path) -> PathBuf {
@@ -42,18 +42,14 @@ pub(super) struct RunLock {
 /// while the returned guard lives. The lock is the OS's advisory file lock on `dir/.lock`, which
 /// the OS drops when the process dies, so a killed run never leaves its directory held.
 pub(super) fn lock(dir: &Path) -> Result<RunLock, PipelineError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| PipelineError::Write(WriteError::Io { path, source })
-    };
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    std::fs::create_dir_all(dir).map_err(write::io(dir))?;
     let path = dir.join(".lock");
     let file = std::fs::OpenOptions::new()
         .create(true)
         .truncate(false)
         .write(true)
         .open(&path)
-        .map_err(io(&path))?;
+        .map_err(write::io(&path))?;
     match file.try_lock() {
         Ok(()) => Ok(RunLock { _file: file }),
         Err(std::fs::TryLockError::WouldBlock) => Err(PipelineError::Config(format!(
@@ -62,7 +58,7 @@ pub(super) fn lock(dir: &Path) -> Result<RunLock, PipelineError> {
             dir.display(),
             path.display()
         ))),
-        Err(std::fs::TryLockError::Error(e)) => Err(io(&path)(e)),
+        Err(std::fs::TryLockError::Error(e)) => Err(write::io(&path)(e).into()),
     }
 }
 

@@ -176,26 +176,26 @@ async fn request(client: &reqwest::Client, url: &str) -> Result<Vec<u8>, Failure
         .get(reqwest::header::RETRY_AFTER)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| parse_retry_after(v, SystemTime::now()));
-    let body = read_body(response).await.map_err(|e| match e {
-        BodyError::TooLarge(declared) => Failure::Refused {
-            status: status.as_u16(),
-            message: match declared {
-                Some(n) => format!(
-                    "the response body is {n} bytes, over the {MAX_BODY_BYTES} a page may be"
-                ),
-                None => {
-                    format!("the response body is over the {MAX_BODY_BYTES} bytes a page may be")
-                }
-            },
-        },
-        BodyError::Read(e) => Failure::Retry {
+    let body = match read_body(response).await {
+        Ok(body) => Ok(body),
+        // Too large is final, whatever the status: another try gets the same body.
+        Err(BodyError::TooLarge(declared)) => {
+            return Err(Failure::Refused {
+                status: status.as_u16(),
+                message: match declared {
+                    Some(n) => format!(
+                        "the response body is {n} bytes, over the {MAX_BODY_BYTES} a page may be"
+                    ),
+                    None => format!(
+                        "the response body is over the {MAX_BODY_BYTES} bytes a page may be"
+                    ),
+                },
+            })
+        }
+        Err(BodyError::Read(e)) => Err(Failure::Retry {
             reason: format!("HTTP {status}, reading the body: {}", error_chain(&e)),
             retry_after: None,
-        },
-    });
-    let body = match body {
-        Err(refused @ Failure::Refused { .. }) => return Err(refused),
-        other => other,
+        }),
     };
     if status.is_success() {
         return body;
