@@ -51,6 +51,20 @@ fn demo_runs_the_whole_pipeline_on_the_embedded_data() {
         "{stdout}"
     );
 
+    // The figures, each a PNG of a readable size.
+    for figure in [
+        "regions-MIA.png",
+        "pseudolabels/histogram.png",
+        "pseudolabels/kept_by_city.png",
+        "pseudolabels/eval_risk_coverage.png",
+    ] {
+        let bytes = std::fs::read(dir.path().join(figure))
+            .unwrap_or_else(|e| panic!("the demo drew no {figure}: {e}"));
+        let img = image::load_from_memory(&bytes).unwrap();
+        let (w, h) = (img.width(), img.height());
+        assert!(w >= 400 && h >= 300, "{figure} is {w}×{h}");
+    }
+
     // 2. Every sample frame and sampled video frame was labelled, none failed.
     let summary: serde_json::Value = serde_json::from_slice(
         &std::fs::read(dir.path().join("pseudolabels/summary.json")).unwrap(),

@@ -123,6 +123,7 @@ fn outputs(out: &Path) -> Vec<(String, Vec<u8>)> {
         "rejected.jsonl",
         "failed.jsonl",
         "histogram.png",
+        "kept_by_city.png",
         "labels.parquet",
         "rejected.parquet",
     ]

@@ -110,6 +110,30 @@ pub struct EvalReport {
     pub commanded_kept: Option<Commanded>,
 }
 
+impl EvalReport {
+    /// The risk–coverage figure of this evaluation (PNG): the ADE of the labels kept at each
+    /// threshold against the fraction kept, with the run's own kept labels marked (at
+    /// `threshold`, the run's `summary.json` threshold, when it had a single one).
+    pub fn risk_coverage_png(&self, threshold: Option<f32>) -> Result<Vec<u8>, WriteError> {
+        let run = RiskRow {
+            threshold: threshold.unwrap_or(f32::NAN),
+            coverage: self.overall.labels as f64 / self.all_labels.labels.max(1) as f64,
+            kept: self.overall.labels,
+            ade: self.overall.ade,
+            fde: self.overall.fde,
+        };
+        let title = format!(
+            "Risk–coverage of {} labels against {}",
+            self.all_labels.labels,
+            self.truth.file_name().map_or_else(
+                || self.truth.display().to_string(),
+                |f| f.to_string_lossy().into_owned()
+            )
+        );
+        crate::write::risk_coverage_png(&self.risk_coverage, Some(&run), None, &title)
+    }
+}
+
 /// ADE/FDE on the commanded branch, as `anyd_train.metrics.summary_commanded` and
 /// `risk_coverage` compute them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -139,6 +139,7 @@ fn run_writes_parquet_rows_equal_to_the_jsonl_with_typed_columns_and_footer() {
             "failed.jsonl",
             "histogram.png",
             "journal.jsonl",
+            "kept_by_city.png",
             "labels.jsonl",
             "labels.parquet",
             "rejected.jsonl",

@@ -350,6 +350,7 @@ fn shards_merged_equal_an_unsharded_run() {
         "rejected.jsonl",
         "failed.jsonl",
         "histogram.png",
+        "kept_by_city.png",
     ] {
         assert_eq!(
             std::fs::read(whole.out.join(f)).unwrap(),

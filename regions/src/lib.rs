@@ -62,9 +62,9 @@ pub use fetch::{
 pub use http::http_client;
 pub use hungarian::min_cost_assignment;
 pub use ingest::{
-    city_dirs, parse_time, read_city, read_city_with, read_csv, read_csv_with, read_gpx,
-    read_trace_file, read_trace_file_with, trace_files, CityTraces, IngestError, TraceFile,
-    TracePoint,
+    city_dirs, city_trace_points, parse_time, read_city, read_city_with, read_csv, read_csv_with,
+    read_gpx, read_trace_file, read_trace_file_with, trace_files, CityTraces, IngestError,
+    TraceFile, TracePoint,
 };
 pub use lookup::{RegionHit, RegionIndex, GRID_MARGIN_M2};
 pub use map::{

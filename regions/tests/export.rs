@@ -295,23 +295,20 @@ fn trace_points_are_grouped_by_region_and_capped() {
     assert_eq!(total, 5_000);
 }
 
-/// Premultiplied-alpha pixel → straight RGB.
-fn rgb(p: tiny_skia::PremultipliedColorU8) -> (u8, u8, u8) {
-    let c = p.demultiply();
-    (c.red(), c.green(), c.blue())
-}
-
 #[test]
-fn png_has_the_right_size_aspect_and_a_colour_per_cell() {
+fn png_has_the_right_size_aspect_a_colour_per_cell_and_its_text() {
     for k in [3, 10] {
         let map = table_map(k, false, 21);
         let city = map.city("WDC").unwrap();
         let size = 600;
         let png = render_png(&map, "WDC", None, PngOptions { size_px: size }).unwrap();
-        let image = tiny_skia::Pixmap::decode_png(&png).unwrap();
-        // Longer side of the map area = size - 2·margin; the legend strip adds 32 px below.
-        let (w, h) = (image.width() as f64 - 32.0, image.height() as f64 - 64.0);
-        assert_eq!(w.max(h), size as f64 - 32.0);
+        let image = image::load_from_memory(&png).unwrap().to_rgb8();
+        // The longer side of the plotting area is `size`; axes, title and legend frame it.
+        let (w, h) = (
+            (image.width() - PngOptions::FRAME_WIDTH) as f64,
+            (image.height() - PngOptions::FRAME_HEIGHT) as f64,
+        );
+        assert_eq!(w.max(h), size as f64);
         let proj = anyd_regions::LocalProjection::new(city.origin);
         let e = city.extent;
         let (x0, y0) = proj.to_xy(e.south, e.west);
@@ -325,7 +322,7 @@ fn png_has_the_right_size_aspect_and_a_colour_per_cell() {
 
         // Every cell's translucent fill colour (alpha 80 over white) appears in the picture.
         let pixels: std::collections::HashSet<(u8, u8, u8)> =
-            image.pixels().iter().map(|&p| rgb(p)).collect();
+            image.pixels().map(|p| (p.0[0], p.0[1], p.0[2])).collect();
         let cells = city_cells(&map, "WDC").unwrap();
         assert_eq!(cells.len(), k);
         for cell in &cells {
@@ -347,6 +344,23 @@ fn png_has_the_right_size_aspect_and_a_colour_per_cell() {
             );
         }
         assert!(pixels.len() > 2 * k, "{} distinct colours", pixels.len());
+        // Text: the title above the plot, the axis descriptions, the legend column.
+        let dark = |x0: u32, y0: u32, x1: u32, y1: u32| {
+            (y0..y1)
+                .flat_map(|y| (x0..x1).map(move |x| (x, y)))
+                .filter(|&(x, y)| image.get_pixel(x, y).0.iter().all(|&c| c < 90))
+                .count()
+        };
+        let (iw, ih) = (image.width(), image.height());
+        assert!(dark(0, 0, iw - 250, 40) > 200, "no title");
+        assert!(
+            dark(0, ih - 30, iw - 250, ih) > 100,
+            "no x axis description"
+        );
+        assert!(
+            dark(iw - 250, 40, iw, 40 + 22 * k as u32) > 100 * k,
+            "no legend rows"
+        );
     }
 }
 

@@ -88,8 +88,12 @@ fn real_traces_k3_and_k10_export_consistently() {
             }
 
             let png = render_png(&map, code, Some(&points), PngOptions { size_px: 800 }).unwrap();
-            let image = tiny_skia::Pixmap::decode_png(&png).unwrap();
-            assert_eq!(image.width().max(image.height() - 32), 800);
+            let image = image::load_from_memory(&png).unwrap();
+            assert_eq!(
+                (image.width() - PngOptions::FRAME_WIDTH)
+                    .max(image.height() - PngOptions::FRAME_HEIGHT),
+                800
+            );
             if let Some(dir) = &out {
                 std::fs::create_dir_all(dir).unwrap();
                 std::fs::write(dir.join(format!("{code}-k{k}.png")), &png).unwrap();

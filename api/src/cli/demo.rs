@@ -78,6 +78,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         sub(&["regions", "lookup", "--map", &map_arg, &lat, &lon])?;
     }
 
+    let map_png = args.out.join("regions-MIA.png");
+    let map_png_arg = map_png.display().to_string();
+    sub(&[
+        "regions",
+        "map",
+        "--map",
+        &map_arg,
+        "--city",
+        "MIA",
+        "--png",
+        &map_png_arg,
+    ])?;
+    println!("region map figure: {map_png_arg}");
+
     step(
         "2/3",
         "pseudo-labels: three-seed ensemble over the sample frames and videos",
@@ -111,6 +125,18 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         labels.join("rejected.jsonl").display(),
         labels.join("summary.json").display()
     );
+    println!(
+        "figures: {}  {}",
+        labels.join("histogram.png").display(),
+        labels.join("kept_by_city.png").display()
+    );
+    // The sample frames' held-back truth: how good the kept labels are, and the risk–coverage
+    // figure (eval_risk_coverage.png).
+    let truth = data.join("frames").join("truth.jsonl");
+    if truth.is_file() {
+        let truth_arg = truth.display().to_string();
+        sub(&["pseudolabel", "eval", "--labels", &truth_arg, &labels_arg])?;
+    }
 
     step("3/3", "the HTTP API over the map and the ensemble");
     let frame = first_sample_frame(&data)?;

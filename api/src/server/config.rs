@@ -97,11 +97,20 @@ pub struct ServeConfig {
     pub admin_token: Option<String>,
     /// Tile URL template for the map page (e.g. `https://tile.example/{z}/{x}/{y}.png`); none: plain background.
     pub tile_url: Option<String>,
+    /// The tile layer's attribution, shown in the map's corner (most tile servers require one).
+    pub tile_attribution: Option<String>,
+    /// GPS traces drawn on the map page: a directory with one sub-directory of `.gpx`/`.csv`
+    /// files per city (the layout of `data/traces`), read when the map is (re)loaded, at most
+    /// [`MAX_PAGE_TRACE_POINTS`] points per city; none, or a missing directory: no traces layer.
+    pub traces: Option<PathBuf>,
     /// Log line format.
     pub log_format: LogFormat,
     /// Adds `GET /bench/constant` (a constant answer: the benchmark's bare-axum peer).
     pub bench_constant_route: bool,
 }
+
+/// The most trace points per city kept for the map page (an even stride through them).
+pub const MAX_PAGE_TRACE_POINTS: usize = 50_000;
 
 /// Upper bounds of [`ServeConfig::validate`]: far above any useful setting, below where the value
 /// would overflow what it sizes.
@@ -150,6 +159,8 @@ impl Default for ServeConfig {
             filter_max_variance: None,
             admin_token: None,
             tile_url: None,
+            tile_attribution: None,
+            traces: Some(data.join("traces")),
             log_format: LogFormat::Text,
             bench_constant_route: false,
         }
@@ -423,6 +434,12 @@ pub struct ConfigArgs {
     /// Tile URL template for the map page, e.g. https://tile.example/{z}/{x}/{y}.png; unset: plain background.
     #[arg(long, env = "ANYD_TILE_URL", value_name = "URL")]
     pub tile_url: Option<String>,
+    /// Attribution text of the tile layer, shown on the map.
+    #[arg(long, env = "ANYD_TILE_ATTRIBUTION", value_name = "TEXT")]
+    pub tile_attribution: Option<String>,
+    /// GPS traces for the map page's traces layer: a directory of <CITY>/*.gpx|*.csv [default: data/traces].
+    #[arg(long, env = "ANYD_TRACES", value_name = "DIR")]
+    pub traces: Option<PathBuf>,
     /// Log format [default: text].
     #[arg(long, env = "ANYD_LOG_FORMAT", value_name = "FORMAT")]
     pub log_format: Option<LogFormat>,
@@ -492,6 +509,12 @@ impl ConfigArgs {
         }
         if let Some(v) = &self.tile_url {
             c.tile_url = Some(v.clone());
+        }
+        if let Some(v) = &self.tile_attribution {
+            c.tile_attribution = Some(v.clone());
+        }
+        if let Some(v) = &self.traces {
+            c.traces = Some(v.clone());
         }
         c.bench_constant_route |= self.bench_constant_route;
         c.validate()?;

@@ -224,9 +224,13 @@ pub(super) fn lookup_batch(config: &ServeConfig) -> Value {
 pub(super) fn city_geojson(_: &ServeConfig) -> Value {
     json!({
         "summary": "A city's region cells and centroids, GeoJSON (RFC 7946)", "operationId": "cityGeojson",
-        "parameters": [{ "name": "city", "in": "path", "required": true, "description": "City code, e.g. MIA.", "example": "MIA", "schema": { "type": "string" } }],
+        "parameters": [
+            { "name": "city", "in": "path", "required": true, "description": "City code, e.g. MIA.", "example": "MIA", "schema": { "type": "string" } },
+            { "name": "traces", "in": "query", "required": false, "description": "Also the configured trace points of the city, one MultiPoint per region (kind traces, sampled).", "schema": { "type": "boolean" } }
+        ],
         "responses": {
-            "200": { "description": "FeatureCollection: one Polygon per region cell and one Point per centroid; properties region, region_index, city.", "content": { "application/geo+json": { "schema": { "type": "object" } } } },
+            "200": { "description": "FeatureCollection: one Polygon per region cell and one Point per centroid; properties region, region_index, city; with traces=true, a MultiPoint of trace points per region.", "content": { "application/geo+json": { "schema": { "type": "object" } } } },
+            "400": problem("traces is not true or false."),
             "404": problem("Unknown city code."),
             "503": problem("No region map is loaded.")
         }

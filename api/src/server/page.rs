@@ -83,7 +83,17 @@ pub async fn assets(
     ApiPath(file): ApiPath<String>,
 ) -> Result<Response, ApiError> {
     if file == CONFIG_JSON {
-        return Ok(axum::Json(json!({ "tile_url": state.config.tile_url })).into_response());
+        let traces = state
+            .loaded()
+            .map
+            .as_ref()
+            .is_ok_and(|m| m.traces.iter().any(|t| !t.is_empty()));
+        return Ok(axum::Json(json!({
+            "tile_url": state.config.tile_url,
+            "tile_attribution": state.config.tile_attribution,
+            "traces": traces,
+        }))
+        .into_response());
     }
     let tile = state.config.tile_url.as_deref();
     match ASSETS.iter().find(|(name, _, _)| *name == file) {

@@ -188,6 +188,13 @@ impl<'a> PointAnswer<'a> {
     }
 }
 
+/// The query of `GET /v1/regions/{city}.geojson`.
+#[derive(Debug, Deserialize)]
+pub struct GeoJsonQuery {
+    /// Add the city's trace points (`kind: "traces"` features).
+    traces: Option<bool>,
+}
+
 #[derive(Debug, Deserialize)]
 pub struct BatchQuery {
     within_m: Option<f64>,
@@ -270,6 +277,7 @@ pub async fn regions(State(state): State<Arc<AppState>>) -> Result<Json<Value>, 
 pub async fn city_geojson(
     State(state): State<Arc<AppState>>,
     ApiPath(file): ApiPath<String>,
+    ApiQuery(q): ApiQuery<GeoJsonQuery>,
 ) -> Result<Response, ApiError> {
     let Some(code) = file.strip_suffix(".geojson") else {
         return Err(ApiError::not_found(
@@ -295,11 +303,15 @@ pub async fn city_geojson(
             ),
         ));
     };
-    // Cells and centroids only: the trace points are not part of the served map.
+    // Cells and centroids; with `?traces=true`, the configured trace points too (sampled).
+    let traces = q
+        .traces
+        .unwrap_or(false)
+        .then(|| map.traces.get(city).map(Vec::as_slice).unwrap_or(&[]));
     let geojson = anyd_regions::geojson_of(
         &map.index,
         city,
-        None,
+        traces,
         anyd_regions::GeoJsonOptions::default(),
     )
     .map_err(|e| ApiError::internal(format!("exporting {code}: {e}")))?;

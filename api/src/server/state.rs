@@ -5,12 +5,12 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::SystemTime;
 
-use anyd_regions::{RegionIndex, RegionMap};
+use anyd_regions::{LatLon, RegionIndex, RegionMap};
 use arc_swap::ArcSwap;
 use serde::Serialize;
 
 use super::admission::Admission;
-use super::config::ServeConfig;
+use super::config::{ServeConfig, MAX_PAGE_TRACE_POINTS};
 use super::metrics::Metrics;
 use super::models::Models;
 use super::waypoints::PixelBudget;
@@ -24,6 +24,8 @@ pub struct MapState {
     region_json: Vec<Option<RegionJson>>,
     /// `,"map_version":"…"}`: the answer's end.
     map_version_json: Box<str>,
+    /// Per city (by position): the trace points the map page draws (`ServeConfig::traces`).
+    pub traces: Vec<Vec<LatLon>>,
 }
 
 /// The JSON of one region's fixed fields, written once per map instead of once per request:
@@ -75,6 +77,7 @@ impl MapState {
             index,
             region_json,
             map_version_json,
+            traces: Vec::new(),
         }
     }
 
@@ -133,13 +136,37 @@ pub struct AppState {
     reloading: Arc<tokio::sync::Mutex<()>>,
 }
 
-/// Loads the map of `config`, naming the file in the error.
+/// Loads the map of `config`, naming the file in the error, with the page's trace points.
 pub fn load_map(config: &ServeConfig) -> Result<Arc<MapState>, String> {
     let map = RegionMap::load(&config.map).map_err(|e| e.to_string())?;
     if let Some(warning) = map.city_level_warning() {
         tracing::warn!("{}: {warning}", config.map.display());
     }
-    Ok(Arc::new(MapState::new(RegionIndex::new(&map))))
+    let mut state = MapState::new(RegionIndex::new(&map));
+    if let Some(root) = &config.traces {
+        state.traces = map
+            .cities
+            .iter()
+            .map(|c| page_traces(root, &c.code))
+            .collect();
+    }
+    Ok(Arc::new(state))
+}
+
+/// City `code`'s trace points under `root` for the map page, at most [`MAX_PAGE_TRACE_POINTS`]
+/// (an even stride). Traces that cannot be read leave the page without them, said in the log:
+/// they are a picture's background, not what the service serves.
+fn page_traces(root: &std::path::Path, code: &str) -> Vec<LatLon> {
+    match anyd_regions::city_trace_points(root, code) {
+        Ok(points) if points.len() > MAX_PAGE_TRACE_POINTS => (0..MAX_PAGE_TRACE_POINTS)
+            .map(|i| points[i * points.len() / MAX_PAGE_TRACE_POINTS])
+            .collect(),
+        Ok(points) => points,
+        Err(e) => {
+            tracing::warn!(city = code, error = %e, "map page: traces not read");
+            Vec::new()
+        }
+    }
 }
 
 impl AppState {

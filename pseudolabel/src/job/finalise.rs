@@ -45,13 +45,18 @@ pub(super) fn finalise(
     write_parquet_copies(out, filter, &decision, manifest)?;
 
     let mut cities = BTreeMap::new();
-    let mut per_city_scores: Vec<(String, Vec<f32>)> = Vec::new();
+    let mut per_city_scores: Vec<write::CityScores> = Vec::new();
     for (c, name) in scan.cities.iter().enumerate() {
         let idx: Vec<usize> = (0..scan.labels.len())
             .filter(|&i| scan.labels[i].1 as usize == c)
             .collect();
         let kept = idx.iter().filter(|&&i| decision.keep[i]).count();
         let scores: Vec<f32> = idx.iter().map(|&i| scan.labels[i].0).collect();
+        let threshold = decision
+            .city_thresholds
+            .iter()
+            .find(|(n, _)| n == name)
+            .and_then(|(_, t)| *t);
         cities.insert(
             name.clone(),
             CityCounts {
@@ -59,17 +64,19 @@ pub(super) fn finalise(
                 kept,
                 rejected: idx.len() - kept,
                 failed: scan.failed[c],
-                threshold: decision
-                    .city_thresholds
-                    .iter()
-                    .find(|(n, _)| n == name)
-                    .and_then(|(_, t)| *t),
+                threshold,
                 score_quantiles: score_quantiles(scores.clone()),
             },
         );
-        per_city_scores.push((name.clone(), scores));
+        per_city_scores.push(write::CityScores {
+            city: name.clone(),
+            scores,
+            kept,
+            rejected: idx.len() - kept,
+            threshold: threshold.or(decision.threshold),
+        });
     }
-    per_city_scores.sort_by(|a, b| a.0.cmp(&b.0));
+    per_city_scores.sort_by(|a, b| a.city.cmp(&b.city));
     let kept = decision.keep.iter().filter(|k| **k).count();
     let score_quantiles = score_quantiles(scan.labels.iter().map(|l| l.0).collect());
     let warnings: Vec<String> = ensemble_calibration
@@ -109,12 +116,45 @@ pub(super) fn finalise(
             .collect(),
         throughput,
     };
-    write::write_atomic(
-        &out.join("histogram.png"),
-        &write::histogram_png(&per_city_scores, decision.threshold)?,
-    )?;
+    write_figures(out, &per_city_scores, &summary)?;
     write::write_atomic(&out.join("summary.json"), &write::pretty_json(&summary))?;
     Ok(summary)
+}
+
+/// `histogram.png`, `kept_by_city.png`, and with a calibration `risk_coverage.png` (a run without
+/// one removes an earlier run's, which would describe another filter).
+fn write_figures(
+    out: &Path,
+    cities: &[write::CityScores],
+    summary: &Summary,
+) -> Result<(), PipelineError> {
+    write::write_atomic(&out.join("histogram.png"), &write::histogram_png(cities)?)?;
+    write::write_atomic(
+        &out.join("kept_by_city.png"),
+        &write::kept_by_city_png(cities)?,
+    )?;
+    let risk_coverage = out.join("risk_coverage.png");
+    match &summary.calibration {
+        Some(c) => {
+            let target = match &summary.filter {
+                Filter::Calibrate { target_ade, .. } => Some(*target_ade),
+                _ => None,
+            };
+            let title = format!(
+                "Risk–coverage on {} labelled labels (--calibrate)",
+                c.labels
+            );
+            let png =
+                write::risk_coverage_png(&c.risk_coverage, c.chosen.as_ref(), target, &title)?;
+            write::write_atomic(&risk_coverage, &png)?;
+        }
+        None => match std::fs::remove_file(&risk_coverage) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(write::io(&risk_coverage)(e).into()),
+        },
+    }
+    Ok(())
 }
 
 /// Per-label facts the filter and summary need, gathered in one pass over the chunks.

@@ -1,16 +1,16 @@
 //! Writing and reading a run's files: JSON lines, pretty JSON, the chunk journal (`journal`), the
-//! score histogram (`histogram`) and the Parquet copies of the label files (`parquet`). The records
+//! figures (`figures`: histogram, kept per city, risk–coverage) and the Parquet copies of the label files (`parquet`). The records
 //! themselves are in [`crate::schema`].
 //!
 //! Every file is written through [`anyd_regions::write_atomic`] / [`anyd_regions::AtomicFile`]
 //! (a temporary name in the same directory, fsynced and renamed), so a reader (or a resumed run)
 //! sees either the whole file or none of it.
 
-mod histogram;
+mod figures;
 mod journal;
 mod parquet;
 
-pub(crate) use histogram::histogram_png;
+pub(crate) use figures::{histogram_png, kept_by_city_png, risk_coverage_png, CityScores};
 pub(crate) use journal::Journal;
 pub use parquet::{
     jsonl_to_parquet, jsonl_to_parquet_with, FooterMetadata, LabelParquetWriter,

@@ -1,21 +1,28 @@
-//! A city's regions as a PNG picture: cells filled in translucent colours, cell borders, trace
-//! points coloured by region, centroids with their region number, and a legend of swatches.
+//! A city's regions as a PNG figure, in the look of a matplotlib map: axes in kilometres east and
+//! north of the city's origin (so the grid is the scale), a title with the city, its number of
+//! regions and the map version, the cells in translucent colours with their borders, each
+//! region's centroid and id, the trace points drawn faintly so that their density shows, and a
+//! legend with each region's colour, id and point count.
 //!
-//! Drawn in the city's metric projection, so the picture's aspect ratio is the city's in metres.
-//! Labels use a built-in 3×5 pixel digit font: no system fonts are needed.
+//! With traces, the cells are shaded by distance from the data: full colour within a buffer of
+//! [`BUFFER_CELLS`] grid cells (1/[`GRID`] of the extent each) around the points, faint beyond, so a
+//! small trace does not look like a big region. Drawn in the city's metric projection: the
+//! figure's aspect ratio is the city's in metres.
 
-use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Rect, Stroke, Transform};
+use anyd_plot::plotters::prelude::*;
+use anyd_plot::{font, short_number};
 
-use super::cells::cells_of;
+use super::cells::{cells_of, RegionCell};
 use super::{city_position, group_points, ExportError, Rgb};
 use crate::lookup::RegionIndex;
 use crate::map::{LatLon, RegionMap};
 use crate::project::LocalProjection;
 
-/// Picture settings.
+/// Figure settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PngOptions {
-    /// Pixels along the longer side of the city's extent (the legend adds a strip below).
+    /// Pixels along the longer side of the map's plotting area (axes, title and legend are added
+    /// around it: [`PngOptions::FRAME_WIDTH`], [`PngOptions::FRAME_HEIGHT`]).
     pub size_px: u32,
 }
 
@@ -27,12 +34,28 @@ impl Default for PngOptions {
 
 impl PngOptions {
     pub const MIN_SIZE: u32 = 64;
-    pub const MAX_SIZE: u32 = 8192;
+    pub const MAX_SIZE: u32 = 6144;
+    /// Pixels the figure is wider than its plotting area: the y axis and the legend column.
+    pub const FRAME_WIDTH: u32 = LEFT + RIGHT + LEGEND;
+    /// Pixels the figure is taller than its plotting area: the title and the x axis.
+    pub const FRAME_HEIGHT: u32 = TITLE + BOTTOM + TOP_GAP;
 }
 
-const MARGIN: f32 = 16.0;
-/// Size of one pixel of the digit font, in image pixels.
-const FONT_PX: f32 = 3.0;
+const LEFT: u32 = 72;
+const RIGHT: u32 = 16;
+const LEGEND: u32 = 250;
+const TITLE: u32 = 44;
+const TOP_GAP: u32 = 8;
+const BOTTOM: u32 = 52;
+/// The data buffer's grid: the extent in `GRID × GRID` cells.
+pub const GRID: usize = 96;
+/// Grid cells around a trace point that count as near the data.
+pub const BUFFER_CELLS: usize = 3;
+/// Cell fill opacity near the data (or everywhere, without traces), and far from it.
+const NEAR_ALPHA: f64 = 80.0 / 255.0;
+const FAR_ALPHA: f64 = 22.0 / 255.0;
+/// Legend rows the column has room for at 22 px each.
+const LEGEND_ROW: u32 = 22;
 
 /// The regions of city `code` of `map` (and the given trace points inside its extent) as PNG
 /// bytes.
@@ -42,8 +65,9 @@ const FONT_PX: f32 = 3.0;
 /// let map = RegionMap::example();
 /// let traces = [LatLon { lat: 25.9, lon: -80.2 }];
 /// let png = render_png(&map, "MIA", Some(&traces), PngOptions { size_px: 256 }).unwrap();
-/// let image = tiny_skia::Pixmap::decode_png(&png).unwrap();
-/// assert_eq!(image.height(), 256 + 32); // map + legend strip
+/// let image = image::load_from_memory(&png).unwrap();
+/// assert_eq!(image.width().max(image.height()) > 256, true);
+/// assert!(image.width() - PngOptions::FRAME_WIDTH == 256 || image.height() - PngOptions::FRAME_HEIGHT == 256);
 /// ```
 pub fn render_png(
     map: &RegionMap,
@@ -53,6 +77,15 @@ pub fn render_png(
 ) -> Result<Vec<u8>, ExportError> {
     let city = city_position(map, code)?;
     png_of(&RegionIndex::new(map), city, traces, options)
+}
+
+fn colour(c: Rgb) -> RGBColor {
+    RGBColor(c.0, c.1, c.2)
+}
+
+fn darker(c: Rgb) -> RGBColor {
+    let f = |v: u8| (v as f32 * 0.6) as u8;
+    RGBColor(f(c.0), f(c.1), f(c.2))
 }
 
 /// As [`render_png`], with an index already built and the city by position.
@@ -71,208 +104,218 @@ pub fn png_of(
         });
     }
     let cells = cells_of(index, city)?;
-    let c = &index.map().cities[city];
+    let map = index.map();
+    let c = &map.cities[city];
     let e = c.extent;
     let proj = LocalProjection::new(c.origin);
     let (xw, ys) = proj.to_xy(e.south, e.west);
     let (xe, yn) = proj.to_xy(e.north, e.east);
     let (w_m, h_m) = ((xe - xw).max(1.0), (yn - ys).max(1.0));
-    let inner = size as f64 - 2.0 * MARGIN as f64;
-    let scale = inner / w_m.max(h_m);
+    let scale = size as f64 / w_m.max(h_m);
     let map_w = (w_m * scale).round().max(1.0) as u32;
     let map_h = (h_m * scale).round().max(1.0) as u32;
-    let legend_h = 32u32;
-    let width = map_w + 2 * MARGIN as u32;
-    let height = map_h + 2 * MARGIN as u32 + legend_h;
-    let to_px = |x: f64, y: f64| {
-        (
-            MARGIN + ((x - xw) * scale) as f32,
-            MARGIN + ((yn - y) * scale) as f32,
-        )
-    };
-
-    let mut pixmap = Pixmap::new(width, height).ok_or(ExportError::Size {
-        size,
-        min: PngOptions::MIN_SIZE,
-        max: PngOptions::MAX_SIZE,
-    })?;
-    pixmap.fill(Color::WHITE);
-    let id = Transform::identity();
-
-    // Cells, translucent.
-    for cell in &cells {
-        if let Some(path) = ring_path(&cell.ring_xy, &to_px) {
-            pixmap.fill_path(&path, &paint(cell.colour, 80), FillRule::Winding, id, None);
-        }
-    }
-    // Trace points, one path per region.
-    if let Some(points) = traces {
-        let groups = group_points(index, city, &cells, points);
-        let r = (size as f32 / 700.0).max(1.0);
-        for (cell, group) in cells.iter().zip(&groups) {
-            let mut pb = PathBuilder::new();
-            for p in group {
-                let (x, y) = proj.to_xy(p.lat, p.lon);
-                let (px, py) = to_px(x, y);
-                pb.push_circle(px, py, r);
-            }
-            if let Some(path) = pb.finish() {
-                pixmap.fill_path(
-                    &path,
-                    &paint(darker(cell.colour), 200),
-                    FillRule::Winding,
-                    id,
-                    None,
-                );
-            }
-        }
-    }
-    // Borders.
-    let border = Stroke {
-        width: (size as f32 / 600.0).max(1.0),
-        ..Stroke::default()
-    };
-    for cell in &cells {
-        if let Some(path) = ring_path(&cell.ring_xy, &to_px) {
-            pixmap.stroke_path(&path, &paint(Rgb(0x33, 0x33, 0x33), 255), &border, id, None);
-        }
-    }
-    // Centroids (leaf regions): coloured dot with a dark ring, then the region number.
-    let dot = (size as f32 / 160.0).max(3.0);
-    for cell in &cells {
-        let (x, y) = proj.to_xy(cell.centroid.lat, cell.centroid.lon);
-        let (px, py) = to_px(x, y);
-        if let Some(circle) = PathBuilder::from_circle(px, py, dot) {
-            pixmap.fill_path(
-                &circle,
-                &paint(cell.colour, 255),
-                FillRule::Winding,
-                id,
-                None,
-            );
-            let ring = Stroke {
-                width: 1.5,
-                ..Stroke::default()
-            };
-            pixmap.stroke_path(&circle, &paint(Rgb(0, 0, 0), 255), &ring, id, None);
-        }
-        draw_label(
-            &mut pixmap,
-            &label(&c.code, &cell.id),
-            px + dot + 2.0,
-            py - dot,
-            true,
-        );
-    }
-    // Legend: one swatch per cell in order, with its number.
-    let mut lx = MARGIN;
-    let ly = height as f32 - legend_h as f32 + 4.0;
-    for cell in &cells {
-        let text = label(&c.code, &cell.id);
-        if lx + 20.0 + text_width(&text) > width as f32 {
-            break;
-        }
-        if let Some(rect) = Rect::from_xywh(lx, ly, 16.0, 16.0) {
-            pixmap.fill_rect(rect, &paint(cell.colour, 255), id, None);
-        }
-        draw_label(&mut pixmap, &text, lx + 19.0, ly, false);
-        lx += 19.0 + text_width(&text) + 10.0;
-    }
-    pixmap
-        .encode_png()
-        .map_err(|e| ExportError::Png(e.to_string()))
-}
-
-fn paint(c: Rgb, alpha: u8) -> Paint<'static> {
-    let mut p = Paint::default();
-    p.set_color_rgba8(c.0, c.1, c.2, alpha);
-    p.anti_alias = true;
-    p
-}
-
-fn darker(c: Rgb) -> Rgb {
-    let f = |v: u8| (v as f32 * 0.75) as u8;
-    Rgb(f(c.0), f(c.1), f(c.2))
-}
-
-fn ring_path(
-    ring: &[(f64, f64)],
-    to_px: &impl Fn(f64, f64) -> (f32, f32),
-) -> Option<tiny_skia::Path> {
-    let mut pb = PathBuilder::new();
-    for (i, &(x, y)) in ring.iter().enumerate() {
-        let (px, py) = to_px(x, y);
-        if i == 0 {
-            pb.move_to(px, py);
+    let (width, height) = (
+        map_w + PngOptions::FRAME_WIDTH,
+        map_h + PngOptions::FRAME_HEIGHT,
+    );
+    let km = |m: f64| m / 1000.0;
+    let groups = traces.map(|t| group_points(index, city, &cells, t));
+    let near = groups
+        .as_ref()
+        .map(|g| near_data(g, &proj, (xw, ys), (w_m, h_m)));
+    let regions = cells.len();
+    let hash = map
+        .content_hash
+        .strip_prefix("sha256:")
+        .unwrap_or(&map.content_hash);
+    let hash: String = hash.chars().take(12).collect();
+    let title = format!(
+        "{} ({}): {regions} region{} · map {hash}",
+        c.name,
+        c.code,
+        if regions == 1 { "" } else { "s" }
+    );
+    anyd_plot::png(width, height, |root| {
+        let (plot_area, legend_area) = root.split_horizontally(width - LEGEND);
+        let mut chart = ChartBuilder::on(&plot_area)
+            .caption(&title, font(18.0))
+            .margin_top(TOP_GAP)
+            .margin_right(RIGHT)
+            .x_label_area_size(BOTTOM)
+            .y_label_area_size(LEFT)
+            .build_cartesian_2d(km(xw)..km(xe), km(ys)..km(yn))?;
+        chart
+            .configure_mesh()
+            .light_line_style(BLACK.mix(0.05))
+            .bold_line_style(BLACK.mix(0.12))
+            .x_desc("km east of the city origin")
+            .y_desc("km north of the city origin")
+            .axis_desc_style(font(13.0))
+            .x_label_formatter(&|v| short_number(*v))
+            .y_label_formatter(&|v| short_number(*v))
+            .x_label_style(font(12.0))
+            .y_label_style(font(12.0))
+            .draw()?;
+        let ring = |cell: &RegionCell| -> Vec<(f64, f64)> {
+            cell.ring_xy.iter().map(|&(x, y)| (km(x), km(y))).collect()
+        };
+        // Cells: faint where there is no data near, full colour within the buffer around it.
+        let far = if near.is_some() {
+            FAR_ALPHA
         } else {
-            pb.line_to(px, py);
+            NEAR_ALPHA
+        };
+        for cell in &cells {
+            chart.draw_series([Polygon::new(
+                ring(cell),
+                colour(cell.colour).mix(far).filled(),
+            )])?;
+        }
+        if let Some(near) = &near {
+            let (gw, gh) = (w_m / GRID as f64, h_m / GRID as f64);
+            for gy in 0..GRID {
+                for gx in 0..GRID {
+                    if !near[gy * GRID + gx] {
+                        continue;
+                    }
+                    let (x0, y0) = (xw + gx as f64 * gw, ys + gy as f64 * gh);
+                    let at = proj.to_latlon(x0 + gw / 2.0, y0 + gh / 2.0);
+                    let Some(hit) = index.lookup_in_city(city, at.lat, at.lon) else {
+                        continue;
+                    };
+                    let Some(cell) = cells.iter().find(|c| c.region == hit.region) else {
+                        continue;
+                    };
+                    let tint = colour(cell.colour).mix(NEAR_ALPHA - FAR_ALPHA);
+                    chart.draw_series([Rectangle::new(
+                        [(km(x0), km(y0)), (km(x0 + gw), km(y0 + gh))],
+                        tint.filled(),
+                    )])?;
+                }
+            }
+        }
+        // Trace points, faint, so that where they pile up is darker.
+        if let Some(groups) = &groups {
+            let n: usize = groups.iter().map(Vec::len).sum();
+            let alpha = (2000.0 / n.max(1) as f64).clamp(0.08, 0.6);
+            for (cell, group) in cells.iter().zip(groups) {
+                let dot = darker(cell.colour).mix(alpha).filled();
+                chart.draw_series(group.iter().map(|p| {
+                    let (x, y) = proj.to_xy(p.lat, p.lon);
+                    Circle::new((km(x), km(y)), 1, dot)
+                }))?;
+            }
+        }
+        // Borders.
+        for cell in &cells {
+            let mut r = ring(cell);
+            r.push(r[0]);
+            chart.draw_series([PathElement::new(
+                r,
+                RGBColor(0x33, 0x33, 0x33).stroke_width(1),
+            )])?;
+        }
+        // Centroids and ids.
+        for cell in &cells {
+            let (x, y) = proj.to_xy(cell.centroid.lat, cell.centroid.lon);
+            let at = (km(x), km(y));
+            chart.draw_series([Circle::new(at, 5, colour(cell.colour).filled())])?;
+            chart.draw_series([Circle::new(at, 5, BLACK.stroke_width(1))])?;
+            chart.draw_series([
+                EmptyElement::at(at) + Text::new(cell.id.clone(), (8, -20), font(13.0))
+            ])?;
+        }
+        // Legend column: colour, id, points.
+        let rows = ((height.saturating_sub(TITLE + 40)) / LEGEND_ROW) as usize;
+        legend_area.draw(&Text::new(
+            "region   trace points",
+            (12, TITLE as i32),
+            font(13.0),
+        ))?;
+        for (i, cell) in cells.iter().take(rows.max(1)).enumerate() {
+            let y = (TITLE + 22 + i as u32 * LEGEND_ROW) as i32;
+            let more = i + 1 == rows && cells.len() > rows;
+            if more {
+                legend_area.draw(&Text::new(
+                    format!("… {} more regions", cells.len() - i),
+                    (12, y),
+                    font(12.0),
+                ))?;
+                break;
+            }
+            legend_area.draw(&Rectangle::new(
+                [(12, y), (28, y + 14)],
+                colour(cell.colour).mix(0.8).filled(),
+            ))?;
+            legend_area.draw(&Rectangle::new(
+                [(12, y), (28, y + 14)],
+                BLACK.stroke_width(1),
+            ))?;
+            legend_area.draw(&Text::new(cell.id.clone(), (36, y), font(12.0)))?;
+            legend_area.draw(&Text::new(thousands(cell.points), (140, y), font(12.0)))?;
+        }
+        if groups.is_none() {
+            let y = height as i32 - BOTTOM as i32;
+            legend_area.draw(&Text::new("no traces given:", (12, y), font(11.0)))?;
+            legend_area.draw(&Text::new(
+                "cells not shaded by data",
+                (12, y + 14),
+                font(11.0),
+            ))?;
+        }
+        Ok(())
+    })
+    .map_err(|e| ExportError::Png(e.to_string()))
+}
+
+/// `12345` → `12,345`.
+fn thousands(n: u64) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (i, ch) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(ch);
+    }
+    out
+}
+
+/// Which cells of the `GRID × GRID` grid over the extent are within [`BUFFER_CELLS`] of a trace
+/// point (row-major from the south-west corner).
+fn near_data(
+    groups: &[Vec<LatLon>],
+    proj: &LocalProjection,
+    (xw, ys): (f64, f64),
+    (w_m, h_m): (f64, f64),
+) -> Vec<bool> {
+    let mut occupied = vec![false; GRID * GRID];
+    for p in groups.iter().flatten() {
+        let (x, y) = proj.to_xy(p.lat, p.lon);
+        let gx = ((x - xw) / w_m * GRID as f64).floor();
+        let gy = ((y - ys) / h_m * GRID as f64).floor();
+        if (0.0..GRID as f64).contains(&gx) && (0.0..GRID as f64).contains(&gy) {
+            occupied[gy as usize * GRID + gx as usize] = true;
         }
     }
-    pb.close();
-    pb.finish()
-}
-
-/// The part of a region id after `<CODE>-` (`MIA-1.0` → `1.0`), which the digit font can draw.
-fn label(code: &str, id: &str) -> String {
-    id.strip_prefix(code)
-        .and_then(|s| s.strip_prefix('-'))
-        .unwrap_or(id)
-        .chars()
-        .filter(|ch| ch.is_ascii_digit() || *ch == '.' || *ch == '-')
-        .collect()
-}
-
-/// Rows of a 3×5 glyph, 3 bits each (MSB = left column).
-fn glyph(ch: char) -> [u8; 5] {
-    match ch {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '.' => [0, 0, 0, 0, 2],
-        '-' => [0, 0, 7, 0, 0],
-        _ => [0; 5],
-    }
-}
-
-fn text_width(text: &str) -> f32 {
-    text.chars().count() as f32 * 4.0 * FONT_PX
-}
-
-/// Draws `text` with its top-left at (x, y); `boxed` puts a white box behind it for contrast.
-fn draw_label(pixmap: &mut Pixmap, text: &str, x: f32, y: f32, boxed: bool) {
-    let id = Transform::identity();
-    if boxed {
-        if let Some(r) = Rect::from_xywh(
-            x - 2.0,
-            y - 2.0,
-            text_width(text) + 2.0,
-            5.0 * FONT_PX + 4.0,
-        ) {
-            pixmap.fill_rect(r, &paint(Rgb(255, 255, 255), 220), id, None);
-        }
-    }
-    let black = paint(Rgb(0, 0, 0), 255);
-    for (k, ch) in text.chars().enumerate() {
-        let gx = x + k as f32 * 4.0 * FONT_PX;
-        for (row, bits) in glyph(ch).iter().enumerate() {
-            for col in 0..3 {
-                if bits & (4 >> col) != 0 {
-                    let px = gx + col as f32 * FONT_PX;
-                    let py = y + row as f32 * FONT_PX;
-                    if let Some(r) = Rect::from_xywh(px, py, FONT_PX, FONT_PX) {
-                        pixmap.fill_rect(r, &black, id, None);
+    let mut near = vec![false; GRID * GRID];
+    let b = BUFFER_CELLS as isize;
+    for gy in 0..GRID as isize {
+        for gx in 0..GRID as isize {
+            if !occupied[gy as usize * GRID + gx as usize] {
+                continue;
+            }
+            for dy in -b..=b {
+                for dx in -b..=b {
+                    let (x, y) = (gx + dx, gy + dy);
+                    if (0..GRID as isize).contains(&x) && (0..GRID as isize).contains(&y) {
+                        near[y as usize * GRID + x as usize] = true;
                     }
                 }
             }
         }
     }
+    near
 }
 
 #[cfg(test)]
@@ -280,22 +323,37 @@ mod tests {
     use super::*;
 
     #[test]
-    fn labels_keep_what_the_font_draws() {
-        assert_eq!(label("MIA", "MIA-1.0"), "1.0");
-        assert_eq!(label("MIA", "MIA-12"), "12");
-        assert_eq!(label("MIA", "other-3"), "-3");
-        for ch in "0123456789.-".chars() {
-            assert_ne!(glyph(ch), [0; 5], "{ch}");
-        }
+    fn counts_are_grouped_by_thousands() {
+        assert_eq!(thousands(0), "0");
+        assert_eq!(thousands(999), "999");
+        assert_eq!(thousands(12_345), "12,345");
+        assert_eq!(thousands(1_234_567), "1,234,567");
     }
 
     #[test]
     fn sizes_out_of_range_are_rejected() {
         let map = RegionMap::example();
-        let err = render_png(&map, "MIA", None, PngOptions { size_px: 10 }).unwrap_err();
-        assert_eq!(
-            err.to_string(),
-            "image size 10 px: must be between 64 and 8192"
-        );
+        for size in [PngOptions::MIN_SIZE - 1, PngOptions::MAX_SIZE + 1] {
+            assert!(matches!(
+                render_png(&map, "MIA", None, PngOptions { size_px: size }),
+                Err(ExportError::Size { .. })
+            ));
+        }
+    }
+
+    #[test]
+    fn the_buffer_is_around_the_data_only() {
+        let map = RegionMap::example();
+        let c = &map.cities[0];
+        let proj = LocalProjection::new(c.origin);
+        let e = c.extent;
+        let (xw, ys) = proj.to_xy(e.south, e.west);
+        let (xe, yn) = proj.to_xy(e.north, e.east);
+        // One point in the south-west corner.
+        let corner = proj.to_latlon(xw + 1.0, ys + 1.0);
+        let near = near_data(&[vec![corner]], &proj, (xw, ys), (xe - xw, yn - ys));
+        let marked = near.iter().filter(|n| **n).count();
+        assert_eq!(marked, (BUFFER_CELLS + 1) * (BUFFER_CELLS + 1));
+        assert!(near[0] && !near[GRID * GRID - 1]);
     }
 }

@@ -11,6 +11,37 @@ use crate::columns::ColumnMap;
 use crate::fetch::FETCH_MANIFEST_FILE;
 use crate::map::InputFile;
 
+/// Every valid point of city `code`'s trace files under `root`: those of `root/<CODE>/`, or when
+/// there is no such directory, of `root` itself; none when `root` is no directory. For drawing
+/// (`regions map`, the map page), where file boundaries and times do not matter.
+///
+/// ```
+/// let root = anyd_regions::default_data_dir().join("traces");
+/// let points = anyd_regions::city_trace_points(&root, "MIA").unwrap();
+/// assert!(points.len() > 100);
+/// assert!(anyd_regions::city_trace_points(&root.join("none"), "MIA").unwrap().is_empty());
+/// ```
+pub fn city_trace_points(root: &Path, code: &str) -> Result<Vec<crate::map::LatLon>, IngestError> {
+    let city_dir = root.join(code);
+    let dir = if city_dir.is_dir() {
+        city_dir
+    } else if root.is_dir() {
+        root.to_path_buf()
+    } else {
+        return Ok(Vec::new());
+    };
+    let mut points = Vec::new();
+    for path in trace_files(&dir)? {
+        let name = path.display().to_string();
+        let (file, _) = read_trace_file(&path, &name)?;
+        points.extend(file.segments.iter().flatten().map(|p| crate::map::LatLon {
+            lat: p.lat,
+            lon: p.lon,
+        }));
+    }
+    Ok(points)
+}
+
 /// The trace files of a city directory, sorted by name: `*.gpx` and `*.csv`, not hidden.
 pub fn trace_files(dir: &Path) -> Result<Vec<PathBuf>, IngestError> {
     let mut files = Vec::new();

@@ -36,7 +36,8 @@ use crate::map::{InputFile, PointCounts};
 
 pub use csv_reader::{read_csv, read_csv_with};
 pub use dir::{
-    city_dirs, read_city, read_city_with, read_trace_file, read_trace_file_with, trace_files,
+    city_dirs, city_trace_points, read_city, read_city_with, read_trace_file, read_trace_file_with,
+    trace_files,
 };
 pub use gpx_reader::read_gpx;
 pub use timestamps::parse_time;

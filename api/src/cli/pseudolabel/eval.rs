@@ -19,6 +19,9 @@ pub struct EvalArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Where to draw the risk–coverage figure (PNG) [default: OUT/eval_risk_coverage.png].
+    #[arg(long, value_name = "FILE")]
+    pub plot: Option<PathBuf>,
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
@@ -29,10 +32,23 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
             args.labels.display()
         )
     })?;
+    let plot = args
+        .plot
+        .clone()
+        .unwrap_or_else(|| args.out.join("eval_risk_coverage.png"));
+    // The run's single threshold, if it had one, marks its kept labels on the figure.
+    let threshold = std::fs::read(args.out.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<anyd_pseudolabel::Summary>(&b).ok())
+        .and_then(|s| s.threshold);
+    let png = report.risk_coverage_png(threshold)?;
+    anyd_regions::write_atomic(&plot, &png)
+        .with_context(|| format!("writing the risk–coverage figure {}", plot.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(ExitCode::SUCCESS);
     }
+    println!("risk–coverage figure: {}", plot.display());
     let m = &report.overall;
     println!(
         "kept labels: {}  ADE {:.4} m  FDE {:.4} m",

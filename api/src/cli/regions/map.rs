@@ -1,11 +1,10 @@
 //! `anyd regions map`: a city's region cells (and trace points) as GeoJSON and/or a PNG picture.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyd_regions::{
-    cells_of, city_position, geojson_of, png_of, read_trace_file, trace_files, GeoJsonOptions,
-    LatLon, PngOptions, RegionIndex, RegionMap,
+    cells_of, city_position, geojson_of, png_of, GeoJsonOptions, PngOptions, RegionIndex, RegionMap,
 };
 use anyhow::{bail, Context};
 use clap::Args;
@@ -69,7 +68,7 @@ pub fn run(args: MapArgs) -> anyhow::Result<ExitCode> {
             .traces
             .clone()
             .unwrap_or_else(|| anyd_regions::default_data_dir().join("traces"));
-        let points = read_points(&root, &args.city)?;
+        let points = anyd_regions::city_trace_points(&root, &args.city)?;
         if points.is_empty() && explicit {
             bail!(
                 "no trace points for {} in {} (looked for .gpx/.csv files in {0}/ and in the directory itself)",
@@ -114,27 +113,6 @@ pub fn run(args: MapArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// Trace points of `code` under `root`: `root/<code>/` when it exists, else `root` itself.
-fn read_points(root: &Path, code: &str) -> anyhow::Result<Vec<LatLon>> {
-    let city_dir = root.join(code);
-    let dir = if city_dir.is_dir() {
-        city_dir
-    } else if root.is_dir() {
-        root.to_path_buf()
-    } else {
-        return Ok(Vec::new());
-    };
-    let mut points = Vec::new();
-    for path in trace_files(&dir)? {
-        let name = path.display().to_string();
-        let (file, _) = read_trace_file(&path, &name)?;
-        points.extend(file.segments.iter().flatten().map(|p| LatLon {
-            lat: p.lat,
-            lon: p.lon,
-        }));
-    }
-    Ok(points)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -175,7 +153,10 @@ mod tests {
         assert_eq!(traces, 2);
         let png =
             image::load_from_memory(&std::fs::read(dir.path().join("out.png")).unwrap()).unwrap();
-        assert_eq!(png.height(), 200 + 32);
+        assert_eq!(
+            (png.width() - PngOptions::FRAME_WIDTH).max(png.height() - PngOptions::FRAME_HEIGHT),
+            200
+        );
 
         // Unknown city: the error lists the map's codes.
         let err = run(MapArgs {
