@@ -141,7 +141,7 @@ fn write_figures(
                 _ => None,
             };
             let title = format!(
-                "Risk–coverage on {} labelled labels (--calibrate)",
+                "Risk–coverage of the {} labels of labelled frames (--calibrate)",
                 c.labels
             );
             let png =
