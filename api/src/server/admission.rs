@@ -13,7 +13,6 @@ use std::task::{Context, Poll};
 
 use axum::body::{Body, Bytes};
 use http_body::{Frame, SizeHint};
-use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::config::ServeConfig;
 use super::problem::ApiError;
@@ -23,14 +22,16 @@ use super::problem::ApiError;
 /// ```
 /// let config = anyd::ServeConfig { max_concurrent_requests: 1, ..Default::default() };
 /// let admission = anyd::Admission::new(&config);
-/// let first = admission.request_slot().unwrap();
-/// assert_eq!(admission.request_slot().unwrap_err().status, 503);
-/// drop(first);
-/// assert!(admission.request_slot().is_ok());
+/// admission.try_enter().unwrap();
+/// assert_eq!(admission.try_enter().unwrap_err().status, 503);
+/// admission.leave();
+/// assert!(admission.try_enter().is_ok());
 /// ```
 #[derive(Debug)]
 pub struct Admission {
-    requests: Arc<Semaphore>,
+    /// Requests being served. A plain counter, not a semaphore: tokio's semaphore takes a mutex
+    /// to give permits back, which the hot route measurably paid for on every request.
+    in_flight: AtomicUsize,
     max_requests: usize,
     body_bytes: Arc<BodyBudget>,
 }
@@ -69,7 +70,7 @@ pub fn overloaded(detail: String) -> ApiError {
 impl Admission {
     pub fn new(config: &ServeConfig) -> Self {
         Self {
-            requests: Arc::new(Semaphore::new(config.max_concurrent_requests)),
+            in_flight: AtomicUsize::new(0),
             max_requests: config.max_concurrent_requests,
             body_bytes: Arc::new(BodyBudget {
                 limit: config.max_buffered_body_bytes,
@@ -78,14 +79,23 @@ impl Admission {
         }
     }
 
-    /// A slot among `max_concurrent_requests`, held until the answer is made, or the 503.
-    pub fn request_slot(&self) -> Result<OwnedSemaphorePermit, ApiError> {
-        self.requests.clone().try_acquire_owned().map_err(|_| {
-            overloaded(format!(
-                "{} requests are being served (max_concurrent_requests)",
-                self.max_requests
-            ))
-        })
+    /// Takes a slot among `max_concurrent_requests`, or answers the 503. Every `Ok` must be
+    /// followed by one [`Admission::leave`] when the request is done.
+    pub fn try_enter(&self) -> Result<(), ApiError> {
+        let before = self.in_flight.fetch_add(1, Ordering::AcqRel);
+        if before < self.max_requests {
+            return Ok(());
+        }
+        self.in_flight.fetch_sub(1, Ordering::AcqRel);
+        Err(overloaded(format!(
+            "{} requests are being served (max_concurrent_requests)",
+            self.max_requests
+        )))
+    }
+
+    /// Gives back the slot of [`Admission::try_enter`].
+    pub fn leave(&self) {
+        self.in_flight.fetch_sub(1, Ordering::AcqRel);
     }
 
     /// A request body charged against `max_buffered_body_bytes` as it arrives; `declared` is its

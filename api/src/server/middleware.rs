@@ -18,7 +18,6 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::future::RouteFuture;
 use axum::routing::get;
 use axum::Router;
-use tokio::sync::OwnedSemaphorePermit;
 use tower::Layer as _;
 use tracing::Instrument as _;
 
@@ -130,8 +129,18 @@ where
         let route_label = route.map_or("unmatched", |i| ROUTES[i].template());
         let method = request.method().clone();
         let bodiless = matches!(method, Method::GET | Method::HEAD);
-        let admitted = self.admit(request, route, bodiless);
-        let answer = match admitted {
+        // The probes, which must answer under load, take no slot.
+        let probe = route.is_some_and(|i| ROUTES[i].is_probe());
+        let entered = if probe {
+            Ok(())
+        } else {
+            self.state.admission.try_enter()
+        };
+        let state = InFlight {
+            counted: !probe && entered.is_ok(),
+            state: self.state.clone(),
+        };
+        let answer = match entered.and_then(|()| self.admit_body(request, bodiless)) {
             Ok((request, admitted)) => {
                 // Inside the request-id scope and caught: the router may run a handler's first
                 // steps here.
@@ -151,7 +160,6 @@ where
                 Answer::Refused(refused)
             }
         };
-        let state = self.state.clone();
         let timeout = self.timeout;
         Box::pin(async move {
             // A debug span: handler events carry the request id when debugging, and the common
@@ -218,10 +226,30 @@ where
     }
 }
 
-/// What a request holds while it is served: its slot among the concurrent requests (none for
-/// the probes), and the bytes its body took from the body budget.
+/// The request's state, holding its slot among the concurrent requests (unless it is a probe)
+/// until the request is answered or dropped.
+struct InFlight {
+    state: Arc<AppState>,
+    counted: bool,
+}
+
+impl std::ops::Deref for InFlight {
+    type Target = AppState;
+    fn deref(&self) -> &AppState {
+        &self.state
+    }
+}
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        if self.counted {
+            self.state.admission.leave();
+        }
+    }
+}
+
+/// What a request's body holds while it is served: the bytes it took from the body budget.
 struct Admitted {
-    _slot: Option<OwnedSemaphorePermit>,
     body: Option<Arc<BodyCharge>>,
 }
 
@@ -242,28 +270,15 @@ enum Answer<F> {
 }
 
 impl<S> Observe<S> {
-    /// Admits a request ([`super::admission`]): a slot among `max_concurrent_requests` (the
-    /// probes, which must answer under load, go without one) and, for a request that can have
-    /// a body, the body charged against `max_buffered_body_bytes`.
-    fn admit(
+    /// Charges a request that can have a body against `max_buffered_body_bytes`
+    /// ([`super::admission`]).
+    fn admit_body(
         &self,
         request: Request,
-        route: Option<usize>,
         bodiless: bool,
     ) -> Result<(Request, Admitted), ApiError> {
-        let admission = &self.state.admission;
-        let slot = match route.map(|i| &ROUTES[i]) {
-            Some(r) if r.is_probe() => None,
-            _ => Some(admission.request_slot()?),
-        };
         if bodiless {
-            return Ok((
-                request,
-                Admitted {
-                    _slot: slot,
-                    body: None,
-                },
-            ));
+            return Ok((request, Admitted { body: None }));
         }
         let declared = request
             .headers()
@@ -271,11 +286,8 @@ impl<S> Observe<S> {
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.parse::<u64>().ok());
         let (parts, body) = request.into_parts();
-        let (body, charge) = admission.charge_body(body, declared)?;
-        let admitted = Admitted {
-            _slot: slot,
-            body: Some(charge),
-        };
+        let (body, charge) = self.state.admission.charge_body(body, declared)?;
+        let admitted = Admitted { body: Some(charge) };
         Ok((Request::from_parts(parts, body), admitted))
     }
 }
