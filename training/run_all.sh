@@ -23,12 +23,13 @@ VARIANT=${VARIANT:-hidden}
 BENCH=${BENCH:-$OUT/bench}
 RUNS=${RUNS:-$OUT/runs}
 FRAMES=${FRAMES:-30000}
-EPOCHS=${EPOCHS:-16}
-PATIENCE=${PATIENCE:-4}
-DROPOUT=${DROPOUT:-0.15}
+EPOCHS=${EPOCHS:-20}
+PATIENCE=${PATIENCE:-3}
+DROPOUT=${DROPOUT:-0.4}
 REGIONS=${REGIONS:-data/regions.json}
 RESULTS=${RESULTS:-training/results}
-TRAIN_FLAGS=(--epochs "$EPOCHS" --patience "$PATIENCE" --threads 1 --cache "$OUT/cache" ${TRAIN_EXTRA:-})
+# The region embedding at the planner's rate (AnyD's additive β path reads it directly, as concat does).
+TRAIN_FLAGS=(--epochs "$EPOCHS" --patience "$PATIENCE" --threads 1 --cache "$OUT/cache" --embedding-lr-scale 1.0 ${TRAIN_EXTRA:-})
 log() { echo "run_all: $*" >&2; }
 
 # 1. Benchmark (pure function of the seed and variant; skipped if already there).
@@ -46,7 +47,10 @@ if [ ! -f "$REGIONS" ]; then
 fi
 
 # 3. Training. Region dropout (the city-level id on a fraction of frames) for the region-aware
-# models; the planner ignores the region.
+# models, whose neighbourhood embeddings are their city's plus their own (train.py's default
+# --city-tie nested); the planner ignores the region.
+# TRAIN_EXTRA="--geo-residual image --no-geo-shift --city-tie none --embedding-lr-scale 0.1"
+# DROPOUT=0.15 EPOCHS=16 PATIENCE=4 gives the anyd ≤ 0.3 recipe (the last --embedding-lr-scale wins).
 train() { # name model seed [flags]
   local name=$1 model=$2 seed=$3
   shift 3
@@ -75,7 +79,7 @@ done
 # 5. Results (table2.json/.md, learning curves), the exported ensemble and its evaluation.
 if [ -z "${SKIP_EXPORT:-}" ]; then
   "$PY" -m anyd_train.report --bench "$BENCH" --runs "$RUNS" --eval "$OUT/eval-test-gps.json" \
-    --eval-city "$OUT/eval-test-city.json" --out "$RESULTS"
+    --eval-city "$OUT/eval-test-city.json" --epoch-cap "$EPOCHS" --out "$RESULTS"
   "$PY" -m anyd_train.export --ckpt "$RUNS/anyd-s0" --ckpt "$RUNS/anyd-s1" --ckpt "$RUNS/anyd-s2" \
     --regions "$REGIONS" --out-dir data/models
   "$PY" -m anyd_train.evaluate --data "$BENCH" --split test --cache "$OUT/cache" \

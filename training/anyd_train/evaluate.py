@@ -37,6 +37,16 @@ from .data import DataError, Split, _load_images, command_index, load_split, par
 from .regions import RegionMap, RegionMapError
 
 
+def manifest_region(region_map: RegionMap, city: str, lat, lon) -> int:
+    """A manifest frame's region as ``anyd pseudolabel run`` finds it: the map's region at the GPS
+    position (any city's), else — no GPS, or GPS outside every city's extent — the city-level id."""
+    if isinstance(lat, (int, float)) and isinstance(lon, (int, float)):
+        hit = region_map.lookup(float(lat), float(lon))
+        if hit is not None:
+            return hit
+    return region_map.city_region(city)
+
+
 def load_manifest(
     manifest: str | Path, truth: str | Path, region_map: RegionMap, size, cache_dir: str | Path | None = None
 ) -> Split:
@@ -67,7 +77,7 @@ def load_manifest(
         if not isinstance(speed, (int, float)):
             raise DataError(f"{where}: \"speed\" must be a number, got {speed!r}")
         try:
-            regions.append(region_map.region_of(city, rec.get("lat"), rec.get("lon")))
+            regions.append(manifest_region(region_map, city, rec.get("lat"), rec.get("lon")))
         except RegionMapError as err:
             raise DataError(f"{where}: {err}") from None
         ids.append(rec["id"])

@@ -50,6 +50,17 @@ class ModelConfig:
     planner_channels: int = 64
     branch_hidden: int = 128
     gate_init_std: float = 1e-3  # std of the geo readout's initial weights (bias 1: the gate starts at ≈ 1)
+    # Where the region enters the geo transformer (the defaults are the models of anyd ≤ 0.3, so their
+    # checkpoints load unchanged; ``anyd_train.train`` builds the new ones):
+    # "image": z_h = z_I + Attn_h (the region only steers which image tokens are read);
+    # "region": z_h = z_g + Attn_h, a decoder's query-stream residual, so the region reaches the readout.
+    geo_residual: str = "image"
+    geo_shift: bool = False  # FiLM: F_g = gate ⊗ F + β(e), an additive per-channel shift from the embedding (init 0)
+    # Ties between a city's rows of E (``city_mix``, a buffer of the checkpoint; see RegionEmbedding):
+    # "mix": the city-level row = its own + the trace-point-weighted mean of its neighbourhoods';
+    # "nested": each neighbourhood's row = its own + its city's (a hierarchical embedding).
+    city_tie: bool = False
+    city_tie_kind: str = "mix"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -100,6 +111,66 @@ def build_backbone(cfg: ModelConfig) -> nn.Module:
     raise ValueError(f"unknown backbone {cfg.backbone!r} (available: {', '.join(BACKBONES)})")
 
 
+GEO_RESIDUALS = ("image", "region")
+
+
+CITY_TIES = ("mix", "nested")
+
+
+class RegionEmbedding(nn.Module):
+    """E ∈ R^{G×C}, the region embedding, optionally with a city's rows tied together:
+    E_eff = E + M·E with ``city_mix`` M [G,G] from ``city_mix_matrix``. The lookup is E_eff[g] in
+    the exported graph too, so every caller that passes the city-level id (the Python evaluation,
+    ``anyd pseudolabel``, ``anyd serve``) gets the same answer.
+
+    >>> e = RegionEmbedding(3, 2, tied=True)
+    >>> with torch.no_grad():
+    ...     _ = e.weight.copy_(torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]))
+    ...     _ = e.city_mix.copy_(torch.tensor([[0, 0, 0], [0, 0, 0], [0.25, 0.75, 0]]))
+    >>> e(torch.tensor([2])).tolist()
+    [[0.25, 0.75]]
+    """
+
+    def __init__(self, n_regions: int, channels: int, tied: bool = False):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(n_regions, channels))  # nn.Embedding's init
+        if tied:
+            self.register_buffer("city_mix", torch.zeros(n_regions, n_regions))
+        else:
+            self.city_mix = None
+
+    def forward(self, region: torch.Tensor) -> torch.Tensor:
+        table = self.weight if self.city_mix is None else self.weight + self.city_mix @ self.weight
+        return F.embedding(region, table)
+
+
+def city_mix_matrix(region_map, n_regions: int, kind: str = "mix") -> torch.Tensor:
+    """M for ``RegionEmbedding``.
+
+    - ``mix``: each city-level id's row holds its top-level neighbourhoods' shares of the city's
+      trace points (``points`` in the map; equal shares where none are counted): the city's
+      embedding starts from, and moves with, the neighbourhoods it stands for;
+    - ``nested``: each region's row holds a 1 at its city-level id: a region's embedding is its
+      city's plus its own deviation, so the city's row learns from every frame of the city, and a
+      region seen a few hundred times deviates from its city only as far as its frames ask.
+    """
+    if kind not in CITY_TIES:
+        raise ValueError(f"city tie must be one of {', '.join(CITY_TIES)}, got {kind!r}")
+    m = torch.zeros(n_regions, n_regions)
+    for code, level in region_map.city_levels().items():
+        regions = region_map.city(code).regions
+        if kind == "nested":
+            for r in regions:
+                m[region_map.index[r.id], level] = 1.0
+            continue
+        tops = [r for r in regions if r.parent is None]
+        counts = torch.tensor([float(region_map.points.get(r.id, 0)) for r in tops])
+        weights = counts / counts.sum() if counts.sum() > 0 else torch.full((len(tops),), 1.0 / len(tops))
+        for r, w in zip(tops, weights.tolist()):
+            m[level, region_map.index[r.id]] = w
+    return m
+
+
 class GeoTransformer(nn.Module):
     """Geo-conditional transformer module (AnyD §3.2).
 
@@ -112,10 +183,13 @@ class GeoTransformer(nn.Module):
     modulate F channel-wise: F_g = Σ_h α̂_h ẑ_{h,2:C+1} ⊗ F.
     """
 
-    def __init__(self, channels: int, n_regions: int, d: int, heads: int, mlp_hidden: int, gate_init_std: float = 1e-3):
+    def __init__(self, channels: int, n_regions: int, d: int, heads: int, mlp_hidden: int, gate_init_std: float = 1e-3,
+                 residual: str = "image", shift: bool = False, city_tie: bool = False):
         super().__init__()
-        self.heads, self.d = heads, d
-        self.embedding = nn.Embedding(n_regions, channels)  # E ∈ R^{G×C}
+        if residual not in GEO_RESIDUALS:
+            raise ValueError(f"geo_residual must be one of {', '.join(GEO_RESIDUALS)}, got {residual!r}")
+        self.heads, self.d, self.residual = heads, d, residual
+        self.embedding = RegionEmbedding(n_regions, channels, city_tie)  # E ∈ R^{G×C}
         self.fc_image = nn.Linear(channels, channels)
         self.fc_region = nn.Linear(channels, channels)
         self.alpha = nn.Parameter(torch.randn(1, 1, d) * 0.02)
@@ -134,6 +208,14 @@ class GeoTransformer(nn.Module):
         # much gradient reaches the region path (E, FC(e), the queries) at the start: ∝ the weights.
         nn.init.normal_(self.readout.weight, std=gate_init_std)
         nn.init.ones_(self.readout.bias)
+        # FiLM's additive half, β = W·e straight from the region embedding: a region's rules (speed
+        # norms, turn rules) shift the trajectory directly, which the gate, reached only through
+        # the attention over image tokens, learns slowly. Zero at the start (the gate-only model);
+        # W's own gradient, e ⊗ ∂L/∂β, is not small, so it trains at the planner's rate.
+        self.shift = nn.Linear(channels, channels) if shift else None
+        if self.shift is not None:
+            nn.init.zeros_(self.shift.weight)
+            nn.init.zeros_(self.shift.bias)
 
     def tokens(self, values: torch.Tensor) -> torch.Tensor:
         t = values.unsqueeze(-1) * self.token_direction + self.token_position  # [N,C,d]
@@ -142,18 +224,23 @@ class GeoTransformer(nn.Module):
     def forward(self, feats: torch.Tensor, region: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         n, c = feats.shape[:2]
         z_i = self.tokens(self.fc_image(feats.mean((2, 3))))
-        z_g = self.tokens(self.fc_region(self.embedding(region)))
+        e = self.embedding(region)
+        z_g = self.tokens(self.fc_region(e))
         t, h, d = c + 1, self.heads, self.d
         q = self.q(self.ln_region(z_g)).view(n, t, h, d).transpose(1, 2)  # [N,H,T,d]
         kv = self.kv(self.ln_image(z_i)).view(n, t, 2, h, d).permute(2, 0, 3, 1, 4)  # [2,N,H,T,d]
         k, v = kv[0], kv[1]
         att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(d), -1)  # [N,H,T,T]
-        z = z_i.unsqueeze(1) + (att @ v) @ self.out  # per-head output projection, [N,H,T,d]
+        base = z_g if self.residual == "region" else z_i
+        z = base.unsqueeze(1) + (att @ v) @ self.out  # per-head output projection, [N,H,T,d]
         z = z + self.mlp(self.ln_mlp(z))
         s = self.readout(z).squeeze(-1)  # [N,H,C+1]
         weights = torch.softmax(s[..., 0], -1)  # α̂ [N,H]
         gate = (weights.unsqueeze(-1) * s[..., 1:]).sum(1)  # [N,C]
-        return feats * gate.view(n, c, 1, 1), weights
+        out = feats * gate.view(n, c, 1, 1)
+        if self.shift is not None:
+            out = out + self.shift(e).view(n, c, 1, 1)
+        return out, weights
 
 
 class Planner(nn.Module):
@@ -202,8 +289,9 @@ class DrivingModel(nn.Module):
         with torch.no_grad():
             spatial = tuple(self.backbone(torch.zeros(1, 3, *cfg.input_size)).shape[2:])
         c = cfg.channels
-        self.geo = GeoTransformer(c, cfg.n_regions, cfg.d_model, cfg.heads, cfg.mlp_hidden, cfg.gate_init_std) if cfg.kind == "anyd" else None
-        self.embedding = nn.Embedding(cfg.n_regions, c) if cfg.kind == "concat" else None
+        self.geo = GeoTransformer(c, cfg.n_regions, cfg.d_model, cfg.heads, cfg.mlp_hidden, cfg.gate_init_std,
+                                  cfg.geo_residual, cfg.geo_shift, cfg.city_tie) if cfg.kind == "anyd" else None
+        self.embedding = RegionEmbedding(cfg.n_regions, c, cfg.city_tie) if cfg.kind == "concat" else None
         self.planner = Planner(2 * c if cfg.kind == "concat" else c, spatial, cfg)
 
     def forward(self, image: torch.Tensor, speed: torch.Tensor, region: torch.Tensor) -> Output:
@@ -217,10 +305,19 @@ class DrivingModel(nn.Module):
         return Output(self.planner(feats, speed), weights)
 
 
-def build_model(cfg: ModelConfig, mean_waypoints: torch.Tensor | None = None) -> DrivingModel:
+    def region_embedding(self) -> RegionEmbedding | None:
+        return self.geo.embedding if self.geo is not None else self.embedding
+
+
+def build_model(cfg: ModelConfig, mean_waypoints: torch.Tensor | None = None, city_mix: torch.Tensor | None = None) -> DrivingModel:
+    """A new model; ``city_mix`` (``city_mix_matrix``) is required with ``cfg.city_tie`` on a
+    region-aware kind (a checkpoint brings its own)."""
     m = DrivingModel(cfg)
     if mean_waypoints is not None:
         m.planner.init_mean(mean_waypoints)
+    emb = m.region_embedding()
+    if emb is not None and emb.city_mix is not None and city_mix is not None:
+        emb.city_mix.copy_(city_mix)
     return m
 
 
@@ -228,4 +325,4 @@ def count_parameters(m: nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
 
 
-__all__ = ["ModelConfig", "DrivingModel", "GeoTransformer", "Planner", "SmallCNN", "Output", "build_model", "KINDS", "BACKBONES"]
+__all__ = ["ModelConfig", "DrivingModel", "GeoTransformer", "RegionEmbedding", "city_mix_matrix", "CITY_TIES", "Planner", "SmallCNN", "Output", "build_model", "KINDS", "BACKBONES"]

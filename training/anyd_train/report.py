@@ -45,7 +45,40 @@ def _scores(summary: dict) -> dict:
             "cities": {c: {"ade": round(v["ade"], 4), "fde": round(v["fde"], 4)} for c, v in sorted(summary["cities"].items())}}
 
 
-def build(bench: Path, runs: Path, eval_gps: dict, eval_city: dict | None, command: str) -> dict:
+LOW_SHOT = 2
+"""How many of the cities with the fewest labelled training frames the summary reports apart."""
+
+
+def _confidence(conf: dict) -> dict:
+    return {"spearman": round(conf["spearman"], 4), "ade_all": round(conf["ade_all"], 4),
+            "ratio_at_50": round(conf["ratio_at_50"], 4), "balanced_ade": round(conf["ensemble"]["ade"], 4),
+            "risk_coverage": conf["risk_coverage"]}
+
+
+def _low_shot(ds: dict, seeds: list[dict], planner: dict) -> dict:
+    """AnyD (mean of the seeds) against the planner in the cities with the fewest training frames."""
+    train = ds["counts"]["train"]
+    out = {}
+    for city in sorted(train, key=lambda c: train[c])[:LOW_SHOT]:
+        gps = statistics.mean(m["test"]["cities"][city]["ade"] for m in seeds)
+        entry = {"train_frames": train[city], "planner_ade": planner["test"]["cities"][city]["ade"],
+                 "anyd_ade_mean": round(gps, 4), "anyd_over_planner": round(gps / planner["test"]["cities"][city]["ade"], 4)}
+        if all("test_city_only" in m for m in seeds):
+            entry["anyd_city_only_ade_mean"] = round(statistics.mean(m["test_city_only"]["cities"][city]["ade"] for m in seeds), 4)
+        out[city] = entry
+    return out
+
+
+def _convergence(curve: list[dict], epoch_cap: int) -> dict:
+    """How a run ended: by patience (fewer epochs than the cap) or at the cap, with the relative
+    change of validation ADE over its last epoch and its last three (a flat curve: both small)."""
+    v = [r["val_ade"] for r in curve]
+    rel = lambda k: round(v[-1] / v[-1 - k] - 1, 4) if len(v) > k else None  # noqa: E731
+    return {"stopped_by": "patience" if len(v) < epoch_cap else "epoch_cap", "epochs_run": len(v), "epoch_cap": epoch_cap,
+            "best_val_ade": round(min(v), 4), "last_epoch_change": rel(1), "last_3_epochs_change": rel(3)}
+
+
+def build(bench: Path, runs: Path, eval_gps: dict, eval_city: dict | None, command: str, epoch_cap: int | None = None) -> dict:
     ds = json.loads((bench / "dataset.json").read_text())
     models = {}
     for name, summ in eval_gps["models"].items():
@@ -74,11 +107,19 @@ def build(bench: Path, runs: Path, eval_gps: dict, eval_city: dict | None, comma
         if city:
             summary["anyd_city_only_ade_mean"] = round(statistics.mean(city), 4)
             summary["city_only_over_gps"] = round(statistics.mean(city) / mean, 4)
+    planner = next((m for m in models.values() if m["model"] == "planner"), None)
+    if anyd and planner and "anyd_city_only_ade_mean" in summary:
+        summary["anyd_city_only_over_planner"] = round(summary["anyd_city_only_ade_mean"] / planner["test"]["ade"], 4)
+    if seeds and planner:
+        summary["low_shot"] = _low_shot(ds, seeds, planner)
     conf = eval_gps.get("confidence")
     if conf:
-        summary["ensemble"] = {"spearman": round(conf["spearman"], 4), "ade_all": round(conf["ade_all"], 4),
-                               "ratio_at_50": round(conf["ratio_at_50"], 4), "balanced_ade": round(conf["ensemble"]["ade"], 4),
-                               "risk_coverage": conf["risk_coverage"]}
+        summary["ensemble"] = _confidence(conf)
+    conf_city = (eval_city or {}).get("confidence")
+    if conf_city:
+        summary["ensemble_city_only"] = _confidence(conf_city)
+    if epoch_cap:
+        summary["convergence"] = {n: _convergence(_run_info(_run_dir(runs, n))["curve"], epoch_cap) for n in models}
     return {
         "schema": "anyd.table2/1",
         "command": command,
@@ -120,12 +161,25 @@ def markdown(t: dict) -> str:
                 lines.append(f"- AnyD / {base}: **{s[f'anyd_over_{base}']:.3f}×** ({base} {s[f'{base}_ade']:.3f}).")
         if "city_only_over_gps" in s:
             lines.append(f"- AnyD with the city only (every frame on its city-level id, as without GPS): "
-                         f"{s['anyd_city_only_ade_mean']:.3f}, {s['city_only_over_gps']:.3f}× the ADE with GPS.")
+                         f"{s['anyd_city_only_ade_mean']:.3f}, {s['city_only_over_gps']:.3f}× the ADE with GPS"
+                         + (f", **{s['anyd_city_only_over_planner']:.3f}×** the planner's." if "anyd_city_only_over_planner" in s else "."))
+        for city, e in s.get("low_shot", {}).items():
+            lines.append(f"- Low-shot {city} ({e['train_frames']} training frames): AnyD {e['anyd_ade_mean']:.3f} with GPS"
+                         + (f", {e['anyd_city_only_ade_mean']:.3f} city only" if "anyd_city_only_ade_mean" in e else "")
+                         + f"; planner {e['planner_ade']:.3f} ({e['anyd_over_planner']:.3f}×).")
     if "ensemble" in s:
         e = s["ensemble"]
         lines.append(f"- Three-seed ensemble: balanced ADE {e['balanced_ade']:.3f}; Spearman(variance, error) "
                      f"**{e['spearman']:.3f}**; the lowest-variance 50% have **{e['ratio_at_50']:.3f}×** the ADE of all "
                      f"({e['ade_all']:.3f} m over all frames).")
+    if "ensemble_city_only" in s:
+        e = s["ensemble_city_only"]
+        lines.append(f"- The same ensemble with the city only: balanced ADE {e['balanced_ade']:.3f}; Spearman(variance, error) "
+                     f"**{e['spearman']:.3f}**; the lowest-variance 50% have {e['ratio_at_50']:.3f}× the ADE of all.")
+    if "convergence" in s:
+        lines.append("- Convergence (validation ADE): " + "; ".join(
+            f"{n} {c['stopped_by'].replace('_', ' ')} after {c['epochs_run']} (last epoch {100 * c['last_epoch_change']:+.1f} %, "
+            f"last 3 {100 * (c['last_3_epochs_change'] or 0):+.1f} %)" for n, c in s["convergence"].items()) + ".")
     return "\n".join(lines) + "\n"
 
 
@@ -157,10 +211,11 @@ def main(argv=None) -> int:
     p.add_argument("--eval-city", help="evaluate --json of the runs with --region-source city")
     p.add_argument("--out", default="training/results")
     p.add_argument("--command", default="training/run_all.sh", help="the command recorded as the numbers' origin")
+    p.add_argument("--epoch-cap", type=int, help="the runs' --epochs: says whether each stopped by patience or at the cap")
     a = p.parse_args(argv)
     try:
         t = build(Path(a.bench), Path(a.runs), json.loads(Path(a.eval).read_text()),
-                  json.loads(Path(a.eval_city).read_text()) if a.eval_city else None, a.command)
+                  json.loads(Path(a.eval_city).read_text()) if a.eval_city else None, a.command, a.epoch_cap)
     except (OSError, KeyError, json.JSONDecodeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -37,7 +37,7 @@ from . import metrics
 from .data import DataError, Split, load_split
 from .losses import LossConfig, total_loss
 from .mobilenet import MobileNetWeightsError, imagenet_weights_path
-from .model import BACKBONES, KINDS, DrivingModel, ModelConfig, build_model, count_parameters
+from .model import BACKBONES, CITY_TIES, GEO_RESIDUALS, KINDS, DrivingModel, ModelConfig, build_model, city_mix_matrix, count_parameters
 from .regions import RegionMap, RegionMapError
 
 
@@ -80,8 +80,9 @@ def param_groups(model: DrivingModel, geo_lr_scale: float, embedding_lr_scale: f
     learning-rate factor; ``finetune`` retrains with the same groups."""
     groups: dict[str, list] = {}
     for name, param in model.named_parameters():
-        group = "geo.embedding" if name.startswith("geo.embedding.") else name.split(".")[0]
+        group = next((g for g in ("geo.embedding", "geo.shift") if name.startswith(g + ".")), name.split(".")[0])
         groups.setdefault(group, []).append(param)
+    # geo.shift (β = W·e, additive like concat's embedding) trains at the planner's rate.
     scale = {"geo": geo_lr_scale, "geo.embedding": geo_lr_scale}
     if embedding_lr_scale is not None:
         scale["geo.embedding"] = scale["embedding"] = embedding_lr_scale
@@ -143,6 +144,15 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="model input (frames are resized on load; the benchmark renders 96×160, so half)")
     p.add_argument("--gate-init-std", type=float, default=ModelConfig.gate_init_std,
                    help="std of the geo transformer's readout weights at init (the gate starts at 1 ± this)")
+    p.add_argument("--geo-residual", choices=GEO_RESIDUALS, default="region",
+                   help="the geo transformer's residual stream: 'region' (z_g + Attn, the default) or 'image' "
+                        "(z_I + Attn, anyd ≤ 0.3)")
+    p.add_argument("--no-geo-shift", action="store_true",
+                   help="gate only (anyd ≤ 0.3): no additive per-channel shift from the geo transformer")
+    p.add_argument("--city-tie", choices=(*CITY_TIES, "none"), default="nested",
+                   help="ties between a city's embedding rows: 'mix' (the city-level row = its own + the trace-weighted "
+                        "mean of its neighbourhoods'), 'nested' (each region's row = its own + its city's), "
+                        "'none' (free rows, anyd ≤ 0.3)")
     p.add_argument("--channels", type=int, default=ModelConfig.channels, help="C, channels of the backbone features")
     p.add_argument("--max-train", type=int, default=0, help="use at most this many training frames (0: all); "
                    "the subset is fixed (seed 0) so every model and seed sees the same frames")
@@ -183,9 +193,12 @@ def train(args: argparse.Namespace) -> dict:
         train_idx = np.sort(np.random.default_rng(0).permutation(len(train_idx))[: args.max_train])
 
     cfg = ModelConfig(kind=args.model, n_regions=len(region_map), input_size=size, channels=args.channels, backbone=args.backbone,
-                      gate_init_std=args.gate_init_std)
+                      gate_init_std=args.gate_init_std, geo_residual=args.geo_residual, geo_shift=not args.no_geo_shift,
+                      city_tie=args.city_tie != "none" and bool(region_map.city_levels()),
+                      city_tie_kind=args.city_tie if args.city_tie != "none" else "mix")
     mean_wp = torch.from_numpy(train_split.waypoints[train_idx].mean(0))
-    model = build_model(cfg, mean_wp)
+    city_mix = city_mix_matrix(region_map, len(region_map), cfg.city_tie_kind) if cfg.city_tie else None
+    model = build_model(cfg, mean_wp, city_mix)
     if cfg.backbone == "mobilenet_v2" and not args.no_pretrained:
         model.backbone.load_imagenet_weights()
     loss_cfg = LossConfig(lambda_cmd=args.lambda_cmd, lambda_geo=args.lambda_geo, supervise=args.supervise)

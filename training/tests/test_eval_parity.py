@@ -14,6 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import onnxruntime
 import pytest
 from conftest import anyd_binary as _anyd
@@ -101,3 +102,120 @@ def test_jpeg_frames_agree_on_every_number(tmp_path):
             assert a == b, name
         else:
             assert compare.difference(a, b, kind) <= 1e-4, f"{name}: rust {a} python {b}"
+
+
+def _city_only_manifest(tmp_path: Path) -> Path:
+    """The sample at the model size (PNG, so neither side resamples), with two frames in three
+    stripped of their GPS: every third frame has none at all (a city-tagged video frame), every
+    third has GPS outside every city of the map (0, 0: a bad fix), the rest keep theirs."""
+    frames = tmp_path / "frames"
+    with open(SAMPLE / "manifest.jsonl") as src, open(tmp_path / "manifest.jsonl", "w") as dst:
+        for n, line in enumerate(src):
+            rec = json.loads(line)
+            rel = rec["path"].rsplit(".", 1)[0] + ".png"
+            (frames / rel).parent.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(_decode(SAMPLE / rec["path"], (48, 80), rec["id"]).transpose(1, 2, 0)).save(frames / rel)
+            rec["path"] = f"frames/{rel}"
+            if n % 3 == 0:
+                rec.pop("lat"), rec.pop("lon")
+            elif n % 3 == 1:
+                rec["lat"], rec["lon"] = 0.0, 0.0
+            dst.write(json.dumps(rec) + "\n")
+    return tmp_path / "manifest.jsonl"
+
+
+def test_city_only_frames_get_the_same_labels_from_rust_and_python(tmp_path):
+    # A frame without GPS, or with GPS outside the map, is answered on its city-level id, whose
+    # embedding the exported graph ties to the city's neighbourhoods: `anyd pseudolabel run` and
+    # the Python reference (onnxruntime on the same pixels, anyd_train.evaluate's regions) must give
+    # the same region, mean waypoints and variance for every frame and command.
+    from types import SimpleNamespace
+
+    from anyd_train.regions import RegionMap
+
+    manifest = _city_only_manifest(tmp_path)
+    out = tmp_path / "run"
+    run = subprocess.run(
+        [str(_anyd()), "pseudolabel", "run", "--out", str(out), "--manifest", str(manifest), "--keep", "1.0",
+         "--model", str(REPO / "data" / "models"), "--regions", str(REPO / "data" / "regions.json"),
+         "--progress", "quiet"],
+        env=_env(), capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rust = [json.loads(line) for line in (out / "labels.jsonl").read_text().splitlines()]
+    args = SimpleNamespace(manifest=str(manifest), truth=str(SAMPLE / "truth.jsonl"), cache="", region_source="gps",
+                           regions=str(REPO / "data" / "regions.json"))
+    members, split = evaluate.ensemble_members(str(REPO / "data" / "models" / "ensemble.toml"), args)
+    mean, var = members.mean(0), members.var(0, ddof=0).sum(-1)  # [N,3,5,2], [N,3,5]
+    index = {fid: i for i, fid in enumerate(split.ids)}
+    levels = set(RegionMap.load(REPO / "data" / "regions.json").city_levels().values())
+    assert len(rust) == 3 * len(split)
+    sources = {}
+    for rec in rust:
+        i, b = index[rec["id"]], ("left", "forward", "right").index(rec["command"])
+        assert rec["region_index"] == split.region[i], rec["id"]
+        sources[rec["region_source"]] = sources.get(rec["region_source"], 0) + 1
+        if rec["region_source"] != "gps":
+            assert rec["region_index"] in levels, rec
+        assert np.abs(np.asarray(rec["waypoints"]) - mean[i, b]).max() <= 1e-3, rec["id"]
+        assert np.abs(np.asarray(rec["variance"]) - var[i, b]).max() <= 1e-4 + 1e-3 * var[i, b].max(), rec["id"]
+    # Both ways of lacking GPS occur, each on a third of the frames (× 3 commands).
+    assert sources["city"] == 3 * 110 and sources["city_gps_outside"] == 3 * 110, sources
+
+
+def test_city_only_frames_get_the_same_answer_from_anyd_serve_as_from_python(tmp_path):
+    # `anyd serve`'s `city` field (no lat/lon) and GPS outside the map with a city: the city-level
+    # id, through the same exported graph; the answer must equal the Python reference.
+    import base64
+    import socket
+    import time
+    import urllib.request
+    from types import SimpleNamespace
+
+    manifest = _city_only_manifest(tmp_path)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen(
+        [str(_anyd()), "serve", "--listen", f"127.0.0.1:{port}", "--map", str(REPO / "data" / "regions.json"),
+         "--models", str(REPO / "data" / "models")],
+        env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                with urllib.request.urlopen(f"{base}/readyz", timeout=1) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.1)
+        else:
+            pytest.fail(f"anyd serve did not become ready: {server.stderr.read() if server.poll() is not None else ''}")
+        records = [json.loads(line) for line in manifest.read_text().splitlines()]
+        args = SimpleNamespace(manifest=str(manifest), truth=str(SAMPLE / "truth.jsonl"), cache="",
+                               region_source="gps", regions=str(REPO / "data" / "regions.json"))
+        members, split = evaluate.ensemble_members(str(REPO / "data" / "models" / "ensemble.toml"), args)
+        mean, var = members.mean(0), members.var(0, ddof=0).sum(-1)
+        checked = 0
+        for i, rec in enumerate(records):
+            if "lat" in rec and rec["lat"] != 0.0:
+                continue  # a frame with real GPS: the GPS tests cover it
+            body = {"image": base64.b64encode((tmp_path / rec["path"]).read_bytes()).decode(), "speed": rec["speed"],
+                    "city": rec["city"]}
+            if "lat" in rec:
+                body["lat"], body["lon"] = rec["lat"], rec["lon"]
+            req = urllib.request.Request(f"{base}/v1/waypoints", json.dumps(body).encode(),
+                                         {"Content-Type": "application/json"})
+            with urllib.request.urlopen(req, timeout=30) as r:
+                answer = json.loads(r.read())
+            assert answer["region"]["id"] == rec["city"], answer["region"]
+            assert answer["region"]["source"] == ("city_gps_outside" if "lat" in rec else "city")
+            assert answer["region"]["index"] == split.region[i]
+            for b, name in enumerate(("left", "forward", "right")):
+                got = answer["branches"][name]
+                assert np.abs(np.asarray(got["waypoints"]) - mean[i, b]).max() <= 1e-3, (rec["id"], name)
+                assert np.abs(np.asarray(got["variance"]) - var[i, b]).max() <= 1e-4 + 1e-3 * var[i, b].max()
+            checked += 1
+        assert checked == 220
+    finally:
+        server.terminate()
+        server.wait(timeout=30)

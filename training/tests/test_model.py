@@ -99,3 +99,93 @@ def test_geo_contrastive_is_lower_when_same_region_weights_agree():
     assert geo_contrastive(clustered, region, 0.1) < geo_contrastive(mixed, region, 0.1) - 1.0
     # no anchor has a positive: nothing to contrast
     assert geo_contrastive(clustered, torch.arange(4), 0.1).item() == 0.0
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _committed_map():
+    from anyd_train.regions import RegionMap
+
+    return RegionMap.load(REPO / "data" / "regions.json")
+
+
+def test_mix_tie_gives_each_city_level_row_its_neighbourhoods_trace_shares():
+    from anyd_train.model import city_mix_matrix
+
+    rm = _committed_map()
+    m = city_mix_matrix(rm, len(rm), "mix")
+    for code, level in rm.city_levels().items():
+        tops = [r for r in rm.city(code).regions if r.parent is None]
+        total = sum(rm.points[r.id] for r in tops)
+        for r in tops:
+            assert m[level, rm.index[r.id]].item() == pytest.approx(rm.points[r.id] / total)
+        assert m[level].sum().item() == pytest.approx(1.0)
+    # Only city-level rows mix; a neighbourhood's row is its own.
+    neighbourhoods = [rm.index[r.id] for c in rm.cities.values() for r in c.regions]
+    assert m[neighbourhoods].abs().sum() == 0
+
+
+def test_nested_tie_adds_its_city_to_every_region_and_nothing_to_the_city():
+    from anyd_train.model import city_mix_matrix
+
+    rm = _committed_map()
+    m = city_mix_matrix(rm, len(rm), "nested")
+    levels = rm.city_levels()
+    for code, city in rm.cities.items():
+        for r in city.regions:
+            row = m[rm.index[r.id]]
+            assert row[levels[code]].item() == 1.0 and row.sum().item() == 1.0
+    assert m[list(levels.values())].abs().sum() == 0
+    with pytest.raises(ValueError, match="city tie must be one of"):
+        city_mix_matrix(rm, len(rm), "other")
+
+
+@pytest.mark.parametrize("kind", ["mix", "nested"])
+def test_a_tied_embedding_is_the_free_one_plus_the_mixture(kind):
+    from anyd_train.model import city_mix_matrix
+
+    rm = _committed_map()
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind="anyd", n_regions=len(rm), input_size=SIZE, geo_residual="region", geo_shift=True,
+                      city_tie=True, city_tie_kind=kind)
+    model = build_model(cfg, city_mix=city_mix_matrix(rm, len(rm), kind))
+    emb = model.geo.embedding
+    pit, pit0 = rm.city_levels()["PIT"], rm.index["PIT-0"]
+    got = emb(torch.tensor([pit, pit0]))
+    w = emb.weight.detach()
+    if kind == "mix":
+        want_city = w[pit] + sum(emb.city_mix[pit, rm.index[r]] * w[rm.index[r]] for r in ("PIT-0", "PIT-1", "PIT-2"))
+        want = torch.stack([want_city, w[pit0]])
+    else:
+        want = torch.stack([w[pit], w[pit0] + w[pit]])
+    assert torch.allclose(got, want, atol=1e-6)
+    # The buffer travels with the state dict: a model rebuilt from the config and loaded answers the same.
+    again = build_model(ModelConfig.from_dict(cfg.to_dict()))
+    again.load_state_dict(model.state_dict())
+    x = inputs()
+    region = torch.tensor([pit, pit0, rm.city_levels()["SGP"], rm.index["SGP-1"]])
+    assert torch.equal(model.eval()(x[0], x[1], region).waypoints, again.eval()(x[0], x[1], region).waypoints)
+
+
+def test_a_checkpoint_config_from_before_the_new_fields_builds_the_old_model():
+    old = {k: v for k, v in ModelConfig(kind="anyd", n_regions=5).to_dict().items()
+           if k not in ("geo_residual", "geo_shift", "city_tie", "city_tie_kind")}
+    model = build_model(ModelConfig.from_dict(old))
+    assert model.geo.residual == "image" and model.geo.shift is None and model.geo.embedding.city_mix is None
+    assert set(model.state_dict()) >= {"geo.embedding.weight", "geo.readout.weight"}
+
+
+def test_the_additive_shift_starts_at_zero_and_depends_on_the_region_once_trained():
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind="anyd", n_regions=5, input_size=SIZE, geo_residual="region", geo_shift=True)
+    model = build_model(cfg).eval()
+    plain = build_model(ModelConfig(kind="anyd", n_regions=5, input_size=SIZE, geo_residual="region"))
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("geo.shift.")})
+    x = inputs()
+    assert torch.equal(model(*x).waypoints, plain.eval()(*x).waypoints)  # β = 0 at the start
+    with torch.no_grad():
+        model.geo.shift.weight.normal_(0, 1.0)
+    a = model(x[0], x[1], torch.zeros(4, dtype=torch.long)).waypoints
+    b = model(x[0], x[1], torch.full((4,), 3, dtype=torch.long)).waypoints
+    assert (a - b).abs().max() > 1e-3
