@@ -5,6 +5,8 @@
 #   training/ssl.sh                                  # default size, outputs under .anyd/ssl
 #   training/ssl.sh --results training/results       # ... and the committed report
 #   training/ssl.sh --small --out /tmp/ssl-small     # the test suite's size
+#   training/ssl.sh --conditions fleet-web --results training/results   # the paper's setting (issue 22)
+#   training/ssl.sh --results training/results/ssl-same                 # the same-distribution setting
 set -euo pipefail
 cd "$(dirname "$0")/.."
 eval "$(bash scripts/setup.sh --env)"

@@ -29,25 +29,57 @@ fn schemathesis_bin() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("schemathesis"))
 }
 
-/// The checks every answer must pass: no 5xx (`not_a_server_error`); status code, content type,
-/// headers and body among those documented (the `*_conformance` checks); a request that breaks
-/// the schema is refused with a 4xx (`negative_data_rejection`); a method a path does not have
-/// gets 405 with an `Allow` header (`unsupported_method`, `allow_header_conformance`); the admin
-/// route refuses requests without the token (`ignored_auth`).
-///
-/// Left out: `positive_data_acceptance`, which expects every schema-valid request to succeed. A
-/// schema cannot say "a decodable JPEG" or "a point inside a city", so generated images and
-/// points are rightly refused with 422/404; the documented examples (real PNG, a point in Miami)
-/// are what reaches the successful answers, checked below through `/metrics`.
-const CHECKS: &str = "not_a_server_error,status_code_conformance,content_type_conformance,\
-response_headers_conformance,response_schema_conformance,negative_data_rejection,\
-missing_required_header,unsupported_method,allow_header_conformance,ignored_auth";
+/// Every check schemathesis has (`--checks all`), among them: no 5xx (`not_a_server_error`);
+/// status code, content type, headers and body among those documented (the `*_conformance`
+/// checks); a request that breaks the schema is refused with a 4xx (`negative_data_rejection`);
+/// a request the schema allows is accepted (`positive_data_acceptance`); a method a path does not
+/// have gets 405 with an `Allow` header (`unsupported_method`, `allow_header_conformance`); the
+/// admin route refuses requests without the token (`ignored_auth`); and the check of [`HOOKS`].
+const CHECKS: &str = "all";
 
-/// Schemathesis configuration: a batch over its documented `maxItems` is refused with 413
-/// (Content Too Large), which is the right answer, so it counts as a rejection.
-const CONFIG: &str = "[checks.negative_data_rejection]
+/// Schemathesis configuration.
+///
+/// A batch over its documented `maxItems` is refused with 413 (Content Too Large), which is the
+/// right answer, so it counts as a rejection.
+///
+/// A schema cannot say "a decodable JPEG", "a city or region id of the loaded map" or "a point
+/// inside a city", so a schema-valid frame may rightly get 422 for those: the waypoint routes
+/// also accept 422 for valid data, and [`HOOKS`] holds each such 422 to exactly those reasons.
+/// Any other 422 of a schema-valid frame (a field check the document does not express) fails.
+const CONFIG: &str = r#"[checks.negative_data_rejection]
 expected-statuses = [400, 401, 403, 404, 405, 406, 409, 413, 415, 422, 428, 429]
-";
+
+[[operations]]
+include-path-regex = "^/v1/waypoints"
+checks.positive_data_acceptance.expected-statuses = ["2xx", "3xx", "401", "403", "404", "409", "422", "429", "5xx"]
+"#;
+
+/// A schemathesis check (`SCHEMATHESIS_HOOKS`): a schema-valid request answered 422 was refused
+/// for what no schema can say (the problem types of the image's content and of the map's ids and
+/// cities), not for a rule the document leaves out.
+const HOOKS: &str = r#"
+import schemathesis
+
+CONTENT = {"invalid-image", "unknown-city", "unknown-region", "outside-cities"}
+
+
+@schemathesis.check
+def refused_only_for_what_no_schema_can_say(ctx, response, case):
+    meta = case.meta
+    if meta is None or not meta.generation.mode.is_positive or response.status_code != 422:
+        return None
+    try:
+        problem = response.json()
+    except Exception:
+        problem = {}
+    kind = str(problem.get("type", "")).rsplit("/", 1)[-1]
+    if kind not in CONTENT:
+        raise AssertionError(
+            "Schema-valid request refused for a rule the document does not state: "
+            f"{problem.get('title')!r} ({kind}): {problem.get('detail')!r}"
+        )
+    return None
+"#;
 
 /// `anyd_http_requests_total` per (route, status) from the Prometheus text.
 fn request_counts(metrics: &str) -> Vec<(String, u16, u64)> {
@@ -96,6 +128,8 @@ async fn schemathesis_finds_no_server_error_and_no_answer_off_the_schema() {
     let report = dir.path().join("report");
     let st_config = dir.path().join("schemathesis.toml");
     std::fs::write(&st_config, CONFIG).unwrap();
+    let hooks = dir.path().join("anyd_checks.py");
+    std::fs::write(&hooks, HOOKS).unwrap();
     let mut command = tokio::process::Command::new(&bin);
     command
         .arg("--config-file")
@@ -116,6 +150,7 @@ async fn schemathesis_finds_no_server_error_and_no_answer_off_the_schema() {
         .arg("--no-color")
         .arg("--report-dir")
         .arg(&report)
+        .env("SCHEMATHESIS_HOOKS", &hooks)
         .current_dir(dir.path())
         .stdin(Stdio::null())
         .kill_on_drop(true);

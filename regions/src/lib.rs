@@ -13,54 +13,85 @@
 //! ([`CityTable`]; stable ids via `hungarian` matching, [`build()`]) and `sweep` comparing K
 //! values ([`sweep()`]) → `lookup` ([`RegionIndex`]) → `export` (GeoJSON, PNG).
 //!
+//! **Cargo features.** `pipeline` (on by default) is everything but the map and its lookup: fetch,
+//! ingest, cluster, build, sweep, export, http and their dependencies (tokio, reqwest, linfa,
+//! plotters, …). Without it the crate is `map`, `lookup`, `project`, `coord` and `atomic` on
+//! serde/sha2: what the Python package `anyd` (python/) is built from, so its maturin build
+//! compiles a few crates rather than a second copy of the whole pipeline.
+//!
 //! Shared by all stages (and by the other crates): `coord` ([`valid_lat_lon`], the ±90/±180
-//! limits) and `atomic` ([`write_atomic`], [`AtomicFile`]: the workspace's one atomic write), and
-//! [`http_client`] (the one way to build an HTTP client: rustls with the ring provider).
+//! limits, [`CoordinateError`]: the message a refused coordinate gets) and `atomic`
+//! ([`write_atomic`], [`AtomicFile`]: the workspace's one atomic write), and [`http_client`]
+//! (the one way to build an HTTP client: rustls with the ring provider).
 
 mod atomic;
+#[cfg(feature = "pipeline")]
 mod build;
+#[cfg(feature = "pipeline")]
 mod city;
+#[cfg(feature = "pipeline")]
 mod cluster;
+#[cfg(feature = "pipeline")]
 mod columns;
 mod coord;
+#[cfg(feature = "pipeline")]
 mod export;
+#[cfg(feature = "pipeline")]
 mod features;
+#[cfg(feature = "pipeline")]
 mod fetch;
+#[cfg(feature = "pipeline")]
 mod http;
+#[cfg(feature = "pipeline")]
 mod hungarian;
+#[cfg(feature = "pipeline")]
 mod ingest;
 mod lookup;
 mod map;
 mod project;
+#[cfg(feature = "pipeline")]
 mod sweep;
 
 pub use atomic::{is_atomic_temp, write_atomic, AtomicFile};
+#[cfg(feature = "pipeline")]
 pub use build::{
     build, check_fetch_complete, BuildError, BuildOptions, BuildOutput, IdChange, Refine,
 };
+#[cfg(feature = "pipeline")]
 pub use city::{CityEntry, CityError, CityTable, DrivingSide, UnknownCity};
+#[cfg(feature = "pipeline")]
 pub use cluster::{
     silhouette_sampled, ClusterError, Clusterer, Clustering, GridKMeans, LinfaKMeans, Seeding,
     WeightedPoints,
 };
+#[cfg(feature = "pipeline")]
 pub use columns::{
     normalise_column, resolve_columns, ColumnError, ColumnField, ColumnMap, ColumnSchema,
     FoundColumn, ResolvedColumns, MANIFEST_COLUMNS, TRACE_COLUMNS,
 };
-pub use coord::{valid_lat_lon, LAT_LIMIT, LON_LIMIT};
+pub use coord::{
+    check_lat_lon, coordinate_text, parse_coordinate, valid_lat_lon, CoordinateAxis,
+    CoordinateError, LAT_LIMIT, LON_LIMIT,
+};
+#[cfg(feature = "pipeline")]
 pub use export::{
     cells_of, city_cells, city_geojson, city_position, geojson_of, palette_colour, png_of,
     render_png, ExportError, GeoJsonOptions, PngOptions, RegionCell, Rgb,
 };
+#[cfg(feature = "pipeline")]
 pub use features::{feature_points, projected_positions};
+#[cfg(feature = "pipeline")]
 pub use fetch::{
     check_bbox, default_user_agent, fetch, page_points, parse_bbox, parse_page, plan_tiles,
     FetchConfig, FetchError, FetchEvent, FetchManifest, FetchProgress, FetchReport, PageError,
     PageRecord, Tile, TileRecord, FETCH_MANIFEST_FILE, FETCH_MANIFEST_SCHEMA, MAX_BODY_BYTES,
     MAX_PAGE_POINTS, MAX_REQUEST_AREA_DEG2, MAX_RETRY_AFTER, OSM_API,
 };
+#[cfg(feature = "pipeline")]
 pub use http::http_client;
+#[cfg(feature = "pipeline")]
 pub use hungarian::min_cost_assignment;
+#[cfg(feature = "pipeline")]
 pub use ingest::{
     city_dirs, city_trace_points, parse_time, read_city, read_city_with, read_csv, read_csv_with,
     read_gpx, read_trace_file, read_trace_file_with, trace_files, CityTraces, IngestError,
@@ -72,6 +103,7 @@ pub use map::{
     Region, RegionMap, MAP_SCHEMA,
 };
 pub use project::{haversine_m, LocalProjection, EARTH_RADIUS_M};
+#[cfg(feature = "pipeline")]
 pub use sweep::{format_sweep_table, sweep, SweepOptions, SweepRow};
 
 use std::path::PathBuf;

@@ -258,7 +258,26 @@ impl RegionMap {
         })
     }
 
-    fn parse(text: &str) -> Result<RegionMap, MapProblem> {
+    /// Parses a region map like [`RegionMap::from_json`] (schema tag, shape, vocabulary) but
+    /// ignores its `content_hash`: for a writer that makes a map by hand (a test fixture, a
+    /// derived map) and then [`seal`](Self::seal)s it, or writes it with
+    /// [`to_json`](Self::to_json). Readers of map files use [`RegionMap::load`].
+    ///
+    /// ```
+    /// # use anyd_regions::RegionMap;
+    /// let edited = RegionMap::example().to_json().replace("\"Miami\"", "\"Miami-Dade\"");
+    /// assert!(RegionMap::from_json(&edited).is_err()); // the recorded hash no longer matches
+    /// let resealed = RegionMap::from_json_unsealed(&edited).unwrap().to_json();
+    /// assert_eq!(RegionMap::from_json(&resealed).unwrap().cities[0].name, "Miami-Dade");
+    /// ```
+    pub fn from_json_unsealed(text: &str) -> Result<RegionMap, MapError> {
+        Self::parse_unsealed(text).map_err(|problem| MapError::Invalid {
+            origin: "<json>".to_string(),
+            problem,
+        })
+    }
+
+    fn parse_unsealed(text: &str) -> Result<RegionMap, MapProblem> {
         // Check the schema tag before the shape, so a future version gets a version error rather
         // than a confusing "missing field".
         let value: serde_json::Value = serde_json::from_str(text)?;
@@ -270,6 +289,11 @@ impl RegionMap {
         }
         let map: RegionMap = serde_json::from_value(value)?;
         map.check_vocabulary().map_err(MapProblem::Vocabulary)?;
+        Ok(map)
+    }
+
+    fn parse(text: &str) -> Result<RegionMap, MapProblem> {
+        let map = Self::parse_unsealed(text)?;
         let computed = map.compute_content_hash();
         if computed != map.content_hash {
             return Err(MapProblem::ContentHash {

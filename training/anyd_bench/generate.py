@@ -42,6 +42,8 @@ from PIL import Image
 from . import COMMANDS, GENERATOR_VERSION, N_WAYPOINTS, WAYPOINT_STEP_S
 from .behaviour import DEFAULT_VARIANT, LOOKS, VARIANTS
 from .cities import PAPER_CITIES, CityTableError, default_cities_path, load_cities, select
+from .conditions import CONDITIONS, DEFAULT_CONDITIONS, describe, drive_rng
+from .conditions import draw as draw_conditions
 from .render import Camera, Renderer
 from .scene import DT, CityWorld, Drive, Frame
 from .traces import write_gpx
@@ -80,6 +82,7 @@ class Config:
     min_frames_per_city: int = 1
     variant: str = DEFAULT_VARIANT  # see behaviour.VARIANTS
     look: str | None = None  # behaviour.LOOKS; None: the variant's own
+    conditions: str = DEFAULT_CONDITIONS  # conditions.CONDITIONS: pixels only, never the truth
 
 
 def parse_fractions(text: str) -> dict:
@@ -199,6 +202,10 @@ def _prepare(cfg: Config):
         raise GenerateError(f"unknown --look {cfg.look!r}: expected one of {', '.join(LOOKS)}")
     if cfg.variant not in VARIANTS:
         raise GenerateError(f"unknown --variant {cfg.variant!r}: expected one of {', '.join(VARIANTS)}")
+    if cfg.conditions not in CONDITIONS:
+        raise GenerateError(f"unknown --conditions {cfg.conditions!r}: expected one of {', '.join(CONDITIONS)}")
+    if cfg.sample and cfg.conditions != DEFAULT_CONDITIONS:
+        raise GenerateError(f"--sample writes the committed sample, which has no --conditions {cfg.conditions}")
     if cfg.frames <= 0:
         raise GenerateError(f"--frames must be positive, got {cfg.frames}")
     fractions = {"sample": 1.0} if cfg.sample else dict(cfg.fractions)
@@ -236,13 +243,27 @@ def _city_frames(w: CityWorld, plan, seed: int, trace: list | None = None):
             trace.append((f"{w.city.code}-drive-{d_idx:05d}", pts))
 
 
-def manifest_record(fid: str, w: CityWorld, fr: Frame) -> dict:
-    """The frame's manifest line (conventions: id, path, city, lat, lon, speed, command, timestamp)."""
+def manifest_record(fid: str, w: CityWorld, fr: Frame, conditions=None) -> dict:
+    """The frame's manifest line (conventions: id, path, city, lat, lon, speed, command, timestamp;
+    with ``--conditions`` other than ``same``, the drive's ``conditions`` too)."""
     code = w.city.code
     lat, lon = w.city.to_latlon(*fr.xy)
-    return {"id": fid, "path": f"{code}/{fid}.jpg", "city": code, "lat": round(float(lat), 7),
-            "lon": round(float(lon), 7), "speed": round(fr.speed, 3), "command": fr.command,
-            "timestamp": round(fr.t, 1)}
+    rec = {"id": fid, "path": f"{code}/{fid}.jpg", "city": code, "lat": round(float(lat), 7),
+           "lon": round(float(lon), 7), "speed": round(fr.speed, 3), "command": fr.command,
+           "timestamp": round(fr.t, 1)}
+    if conditions is not None:
+        rec["conditions"] = conditions.as_dict()
+    return rec
+
+
+def drive_conditions(cfg_conditions: str, split: str, w: CityWorld, seed: int, drive_index: int):
+    """A drive's conditions (None for ``same``) and the renderer that shows them (None: the city's
+    default renderer). The draw has its own random stream: the driver's and the image jitter's
+    streams are those of ``same``, so the truth and the per-frame jitter are the same."""
+    cond = draw_conditions(cfg_conditions, split, w.city.code, drive_rng(seed, w.key, drive_index))
+    if cond is None:
+        return None, None
+    return cond, Renderer(w, cond.camera(), conditions=cond, effects_rng=drive_rng(seed, w.key, drive_index, 6))
 
 
 def simulate_labels(cfg: Config) -> dict:
@@ -256,8 +277,12 @@ def simulate_labels(cfg: Config) -> dict:
     _, worlds, plans, fractions = _prepare(cfg)
     out = {s: {"manifest": [], "truth": []} for s in fractions}
     for w in worlds:
-        for split, fid, _, fr in _city_frames(w, plans[w.city.code], cfg.seed):
-            out[split]["manifest"].append(manifest_record(fid, w, fr))
+        last, cond = None, None
+        for split, fid, drive, fr in _city_frames(w, plans[w.city.code], cfg.seed):
+            if drive is not last:
+                cond = draw_conditions(cfg.conditions, split, w.city.code, drive_rng(cfg.seed, w.key, drive.index))
+                last = drive
+            out[split]["manifest"].append(manifest_record(fid, w, fr, cond))
             out[split]["truth"].append(_truth(fid, w.city.code, fr))
     return out
 
@@ -298,9 +323,10 @@ def generate(cfg: Config, log=print) -> dict:
             if drive is not last_drive:
                 rng = np.random.default_rng([cfg.seed, w.key, drive.index, 1])
                 last_drive = drive
-            img = renderer.render(drive.area, fr, rng)
+                cond, cond_renderer = drive_conditions(cfg.conditions, split, w, cfg.seed, drive.index)
+            img = (cond_renderer or renderer).render(drive.area, fr, rng)
             Image.fromarray(img).save(folder / f"{fid}.jpg", quality=cfg.jpeg_quality)
-            man.write(manifest_record(fid, w, fr))
+            man.write(manifest_record(fid, w, fr, cond))
             tru.write(_truth(fid, code, fr))
             counts[split][code] = counts[split].get(code, 0) + 1
             commands[split][fr.command] += 1
@@ -308,12 +334,13 @@ def generate(cfg: Config, log=print) -> dict:
             vid = f"{code}-{v}"
             drive = Drive(w, cfg.seed, VIDEO_DRIVE_BASE + v)
             rng = np.random.default_rng([cfg.seed, w.key, VIDEO_DRIVE_BASE + v, 1])
+            cond, cond_renderer = drive_conditions(cfg.conditions, "videos", w, cfg.seed, VIDEO_DRIVE_BASE + v)
             vid_dir.mkdir(parents=True, exist_ok=True)
             writer = _Video(vid_dir / f"{vid}.mp4", cam)
             lats, lons, speeds, pts = [], [], [], []
             n = round(cfg.video_seconds * FPS)
             for k, fr in enumerate(drive.run(n, 1, TRACE_EVERY, pts)):
-                writer.write(renderer.render(drive.area, fr, rng))
+                writer.write((cond_renderer or renderer).render(drive.area, fr, rng))
                 lat, lon = city.to_latlon(*fr.xy)
                 lats.append(round(float(lat), 7))
                 lons.append(round(float(lon), 7))
@@ -321,8 +348,11 @@ def generate(cfg: Config, log=print) -> dict:
                 vtruth.write(_truth(f"{vid}#{k}", code, fr))
             writer.close()
             n_video_frames += n
-            vman.write({"video": vid, "path": f"{vid}.mp4", "city": code, "fps": FPS, "lat": lats, "lon": lons,
-                        "speed": speeds})
+            vrec = {"video": vid, "path": f"{vid}.mp4", "city": code, "fps": FPS, "lat": lats, "lon": lons,
+                    "speed": speeds}
+            if cond is not None:
+                vrec["conditions"] = cond.as_dict()
+            vman.write(vrec)
             tracks.append((f"{code}-video-{v}", pts))
         n_trace = round(cfg.trace_drives * w.rules.size / max_size) if cfg.trace_drives else 0
         if cfg.trace_drives:
@@ -384,6 +414,8 @@ def generate(cfg: Config, log=print) -> dict:
         "sha256": files,
         "rules": {w.city.code: _rules_summary(w) for w in worlds},
     }
+    if describe(cfg.conditions) is not None:  # absent: ``same`` (generator 2.0's bytes)
+        ds["conditions"] = describe(cfg.conditions)
     ds_path = (frames_dir if cfg.sample else out) / "dataset.json"
     ds_path.write_text(json.dumps(ds, indent=2) + "\n")
     if log:
@@ -460,6 +492,11 @@ def main(argv=None) -> int:
                    help="hidden (default): one look for every place, the place's rules unseen in the image; "
                         "painted: generator 1.x, per-city palettes and per-neighbourhood street layouts")
     p.add_argument("--look", choices=LOOKS, help="override the variant's palette (pixels only, never the truth)")
+    p.add_argument("--conditions", choices=CONDITIONS, default=DEFAULT_CONDITIONS,
+                   help="same (default): one camera, daylight, clear air everywhere; fleet-web: the labelled "
+                        "splits (train, val) from three fleets' rigs in daylight and clear air, the test split, "
+                        "pool and videos from the wide world (any light, haze or rain, camera mount, traffic); "
+                        "pixels only, the rules stay the variant's (training/anyd_bench/CONDITIONS.md)")
     a = p.parse_args(argv)
     try:
         if a.sample:
@@ -477,7 +514,7 @@ def main(argv=None) -> int:
             video_seconds=a.video_seconds if a.video_seconds is not None else (5.0 if a.sample else 10.0),
             cities_file=a.cities_file, sample=a.sample,
             trace_drives=48 if a.sample else 0, min_frames_per_city=10 if a.sample else 1,
-            variant=a.variant, look=a.look,
+            variant=a.variant, look=a.look, conditions=a.conditions,
         )
         if cfg.videos_per_city < 0 or cfg.video_seconds <= 0:
             raise GenerateError("--videos-per-city must be >= 0 and --video-seconds > 0")

@@ -12,6 +12,10 @@ Layout of ``--out``::
     truth.jsonl       one line per frame, id ``<video>#<frame index>`` (anyd's video frame ids)
     pool.json         what was asked, counts per city, sha256 of both JSONL files
 
+With ``--conditions fleet-web`` every clip is a drive of the wide world (any light, air, camera
+mount and traffic: ``CONDITIONS.md``), recorded in its manifest line's ``conditions``; the truth is
+the same as without.
+
 Every city gets the same number of frames (``--frames`` over the cities), whatever its share of
 the labelled splits: web videos can be collected for any city, and the low-shot cities are the
 ones a pool should fill. Clips are written at 2 frames/s by default, the rate ``anyd pseudolabel``
@@ -41,7 +45,8 @@ import numpy as np
 from . import GENERATOR_VERSION
 from .behaviour import DEFAULT_VARIANT, VARIANTS
 from .cities import PAPER_CITIES, CityTableError, load_cities, select
-from .generate import FPS, GenerateError, _Jsonl, _sha256, _truth, _Video
+from .conditions import CONDITIONS, DEFAULT_CONDITIONS, describe
+from .generate import FPS, GenerateError, _Jsonl, _sha256, _truth, _Video, drive_conditions
 from .render import Camera, Renderer
 from .scene import CityWorld, Drive
 
@@ -62,6 +67,7 @@ class PoolConfig:
     gps: bool = False
     variant: str = DEFAULT_VARIANT
     cities_file: str | None = None
+    conditions: str = DEFAULT_CONDITIONS  # the clips are the web's: the "pool" draw of conditions
 
     def validate(self) -> None:
         if self.frames <= 0:
@@ -72,6 +78,8 @@ class PoolConfig:
             raise GenerateError(f"--seconds {self.seconds} must give at least one frame at --fps {self.fps}")
         if self.variant not in VARIANTS:
             raise GenerateError(f"unknown --variant {self.variant!r}: expected one of {', '.join(VARIANTS)}")
+        if self.conditions not in CONDITIONS:
+            raise GenerateError(f"unknown --conditions {self.conditions!r}: expected one of {', '.join(CONDITIONS)}")
 
 
 def generate_pool(cfg: PoolConfig, log=print) -> dict:
@@ -100,10 +108,11 @@ def generate_pool(cfg: PoolConfig, log=print) -> dict:
             vid = f"{code}-{v}"
             drive = Drive(w, cfg.seed, POOL_DRIVE_BASE + v)
             rng = np.random.default_rng([cfg.seed, w.key, POOL_DRIVE_BASE + v, 1])
+            cond, cond_renderer = drive_conditions(cfg.conditions, "pool", w, cfg.seed, POOL_DRIVE_BASE + v)
             writer = _Video(out / f"{vid}.mp4", cam, fps=cfg.fps)
             lats, lons, speeds = [], [], []
             for k, fr in enumerate(drive.run(n, every)):
-                writer.write(renderer.render(drive.area, fr, rng))
+                writer.write((cond_renderer or renderer).render(drive.area, fr, rng))
                 lat, lon = city.to_latlon(*fr.xy)
                 lats.append(round(float(lat), 7))
                 lons.append(round(float(lon), 7))
@@ -111,6 +120,8 @@ def generate_pool(cfg: PoolConfig, log=print) -> dict:
                 tru.write(_truth(f"{vid}#{k}", code, fr))
             writer.close()
             rec = {"video": vid, "path": f"{vid}.mp4", "city": code, "fps": cfg.fps, "speed": speeds}
+            if cond is not None:
+                rec["conditions"] = cond.as_dict()
             gps_man.write({**rec, "lat": lats, "lon": lons})
             if cfg.gps:
                 rec["lat"], rec["lon"] = lats, lons
@@ -126,12 +137,15 @@ def generate_pool(cfg: PoolConfig, log=print) -> dict:
     info = {
         "schema": "anyd.pool/1",
         "generator": GENERATOR_VERSION,
-        "config": {k: v for k, v in asdict(cfg).items() if k != "out"},
+        # ``conditions`` only when not ``same``: the default pool.json keeps its bytes
+        "config": {k: v for k, v in asdict(cfg).items() if k != "out" and (k != "conditions" or v != DEFAULT_CONDITIONS)},
         "image": cam.as_dict(),
         "counts": counts,
         "clips": clips,
         "sha256": {name: _sha256(out / name) for name in ("manifest.jsonl", "manifest-gps.jsonl", "truth.jsonl")},
     }
+    if describe(cfg.conditions) is not None:
+        info["conditions"] = describe(cfg.conditions)
     (out / "pool.json").write_text(json.dumps(info, indent=2) + "\n")
     return info
 
@@ -156,9 +170,13 @@ def main(argv=None) -> int:
     p.add_argument("--gps", action="store_true", help="give each clip per-frame lat/lon (a second pool, with GPS)")
     p.add_argument("--variant", default=DEFAULT_VARIANT, choices=VARIANTS)
     p.add_argument("--cities-file", help="city table (default: the checkout's data/cities.toml)")
+    p.add_argument("--conditions", default=DEFAULT_CONDITIONS, choices=CONDITIONS,
+                   help="same (default): the benchmark's one camera in daylight; fleet-web: every clip from the "
+                        "wide world (anyd_bench.generate --conditions; CONDITIONS.md)")
     a = p.parse_args(argv)
     cfg = PoolConfig(out=a.out, frames=a.frames, seed=a.seed, cities=a.cities.split(","), fps=a.fps,
-                     seconds=a.seconds, gps=a.gps, variant=a.variant, cities_file=a.cities_file)
+                     seconds=a.seconds, gps=a.gps, variant=a.variant, cities_file=a.cities_file,
+                     conditions=a.conditions)
     try:
         generate_pool(cfg, log=lambda m: print(m, file=sys.stderr))
     except GenerateError as err:

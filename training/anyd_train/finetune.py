@@ -16,8 +16,17 @@ schedule is the same however many labels the filter kept. Without ``--pseudo`` (
 this continues supervised training under the same schedule: the control that separates the gain
 of the pseudo-labels from that of more steps.
 
+**The full budget** (``--epochs N``, the noisy-student recipe): instead of ``--steps``, N epochs of
+the CL run's length (its train split / ``--batch`` steps each), a linear warm-up over half an epoch
+then cosine to 0 (``anyd_train.train``'s schedule), the validation ADE after every epoch, the best
+epoch kept and ``--patience`` as in ``train``; with ``--augment`` every input of a batch, labelled
+and pseudo-labelled, is perturbed (``augment``: colour jitter, sensor noise, small shifts and zooms,
+none of which moves a BEV waypoint). A killed full-budget run started again with the same arguments
+resumes after its last epoch (``<out>/resume.pt``), to the same weights.
+
 Writes ``<out>/model.pt`` (the format of ``anyd_train.train``, evaluated by ``anyd_train.evaluate
---run``) and ``<out>/metrics.json``. Everything random derives from ``--seed``.
+--run``), ``<out>/metrics.json`` and, with ``--epochs``, ``<out>/log.jsonl``. Everything random
+derives from ``--seed``.
 """
 
 from __future__ import annotations
@@ -176,6 +185,55 @@ def read_jsonl_videos(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+AUGMENT = {"brightness": (0.7, 1.3), "contrast": (0.7, 1.3), "saturation": (0.7, 1.3), "channel_gain": (0.92, 1.08),
+           "noise_std": (0.0, 0.03), "shift_px": (3.0, 2.0), "zoom": (1.0, 1.1)}
+"""The input augmentation of ``--augment`` (per frame; the model's 48×80 input): brightness, contrast
+and saturation factors, a per-channel gain (a colour cast), Gaussian noise (std in [0, 1] units),
+a shift of up to ±3 px across and ±2 px up/down and a zoom of up to 10 % (the image edges
+repeated). A shift is a small change of the mount's yaw or pitch, a zoom one of its field of view:
+the car's path in its own frame is the same, so the waypoints stay the labels. No flip (it would
+mirror the path and the side of the road)."""
+
+
+def augment(image: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """``AUGMENT`` applied to a batch [N,3,H,W] in [0, 1], every frame its own draw from ``rng``.
+
+    >>> x = torch.rand(4, 3, 48, 80)
+    >>> y = augment(x, np.random.default_rng(0))
+    >>> tuple(y.shape), bool(y.min() >= 0 and y.max() <= 1), bool((y - x).abs().mean() > 0.01)
+    ((4, 3, 48, 80), True, True)
+    """
+    n, _, h, w = image.shape
+    a = AUGMENT
+
+    def u(key, size=(n,)):
+        lo, hi = a[key]
+        return torch.from_numpy(rng.uniform(lo, hi, size).astype(np.float32))
+
+    bright, contrast, sat = u("brightness"), u("contrast"), u("saturation")
+    gain = u("channel_gain", (n, 3))
+    noise_std = u("noise_std")
+    zoom = u("zoom")
+    sx, sy = a["shift_px"]
+    tx = torch.from_numpy(rng.uniform(-sx, sx, n).astype(np.float32)) * 2.0 / w
+    ty = torch.from_numpy(rng.uniform(-sy, sy, n).astype(np.float32)) * 2.0 / h
+    noise = torch.from_numpy(rng.standard_normal((n, 3, h, w)).astype(np.float32))
+    theta = torch.zeros(n, 2, 3)
+    theta[:, 0, 0] = 1.0 / zoom
+    theta[:, 1, 1] = 1.0 / zoom
+    theta[:, 0, 2] = tx
+    theta[:, 1, 2] = ty
+    grid = torch.nn.functional.affine_grid(theta, list(image.shape), align_corners=False)
+    x = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    x = x * bright[:, None, None, None]
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = mean + (x - mean) * contrast[:, None, None, None]
+    grey = x.mean(dim=1, keepdim=True)
+    x = grey + (x - grey) * sat[:, None, None, None]
+    x = x * gain[:, :, None, None] + noise * noise_std[:, None, None, None]
+    return x.clamp_(0.0, 1.0)
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m anyd_train.finetune", description=__doc__.split("\n\n")[0])
     p.add_argument("--init", required=True, help="run directory (or model.pt) to start from")
@@ -186,7 +244,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--labels", choices=("kept", "all"), default="kept",
                    help="which pseudo-labels: the filter's kept ones, or all (the unfiltered control)")
     p.add_argument("--pseudo-share", type=float, default=0.5, help="fraction of each batch that is pseudo-labelled")
-    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--steps", type=int, default=500, help="fixed-step recipe: this many steps (the paper's 500)")
+    p.add_argument("--epochs", type=int, default=0,
+                   help="full budget instead of --steps: this many epochs of the CL run's length, warm-up and "
+                        "cosine, best validation epoch kept (0: the fixed-step recipe)")
+    p.add_argument("--patience", type=int, default=0,
+                   help="with --epochs: stop after this many epochs without a 1%% better validation ADE (0: never)")
+    p.add_argument("--augment", action="store_true",
+                   help="perturb every input (colour, noise, small shifts and zooms: AUGMENT), the noisy student")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (cosine decay to 0 over --steps)")
     p.add_argument("--seed", type=int, default=0)
@@ -220,9 +285,15 @@ def finetune(args: argparse.Namespace) -> dict:
             raise DataError(f"{args.pseudo}: no {args.labels} pseudo-labels to train on")
     n_pseudo = round(args.batch * args.pseudo_share) if pseudo is not None else 0
     n_lab = args.batch - n_pseudo
+    if args.epochs < 0 or args.patience < 0:
+        raise DataError(f"--epochs and --patience must be >= 0, got {args.epochs} and {args.patience}")
+    steps_per_epoch = max(1, len(train_split) // args.batch)  # the CL run's epoch
+    total = steps_per_epoch * args.epochs if args.epochs else args.steps
+    warmup = max(1, min(steps_per_epoch // 2, total // 10)) if args.epochs else 0
     print(f"finetune {args.init} → {args.out}: {len(train_split)} labelled frames"
           + (f", {len(pseudo)} pseudo-labelled frames ({int(pseudo.mask.sum())} labels, {args.labels})" if pseudo else "")
-          + f"; {args.steps} steps of {n_lab}+{n_pseudo}", file=sys.stderr)
+          + (f"; {args.epochs} epochs × {steps_per_epoch} steps" if args.epochs else f"; {args.steps} steps")
+          + f" of {n_lab}+{n_pseudo}" + (", augmented" if args.augment else ""), file=sys.stderr)
 
     loss_cfg = LossConfig(**{k: v for k, v in init["loss"].items() if k in LossConfig.__dataclass_fields__})
     if loss_cfg.supervise != "all":
@@ -233,14 +304,18 @@ def finetune(args: argparse.Namespace) -> dict:
                           lr=args.lr, momentum=targs["momentum"], nesterov=True, weight_decay=targs["weight_decay"])
     rate = float(targs.get("region_dropout") or 0.0)
     rng = np.random.default_rng([args.seed, 2])
-    val0 = metrics.summary(predict(model, val_split), val_split.waypoints, val_split.command, val_split.cities)
-    model.train()
-    sums: dict[str, float] = {}
-    te = time.time()
-    for step in range(args.steps):
-        lr = args.lr * 0.5 * (1 + math.cos(math.pi * step / args.steps))
+    aug_rng = np.random.default_rng([args.seed, 3])  # its own stream: the batches are the same with or without
+
+    def lr_at(step: int) -> float:
+        if not args.epochs:  # the paper's recipe: cosine from the peak, no warm-up
+            return args.lr * 0.5 * (1 + math.cos(math.pi * step / args.steps))
+        if step < warmup:
+            return args.lr * (step + 1) / warmup
+        return args.lr * 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
+
+    def train_step(step: int, sums: dict) -> None:
         for g in opt.param_groups:
-            g["lr"] = lr * g["scale"]
+            g["lr"] = lr_at(step) * g["scale"]
         idx = np.sort(rng.choice(len(train_split), n_lab, replace=False))
         region = drop_regions(train_split, idx, rate, rng)  # the region dropout the model was trained with
         image, speed, region_t, command, truth = batch_tensors(train_split, idx, region)
@@ -250,6 +325,8 @@ def finetune(args: argparse.Namespace) -> dict:
             parts = zip((image, speed, region_t, command, truth), batch_tensors(pseudo, pidx))
             image, speed, region_t, command, truth = (torch.cat(pair) for pair in parts)
             mask = torch.cat([mask, torch.from_numpy(pseudo.mask[pidx])])
+        if args.augment:
+            image = augment(image, aug_rng)
         loss, parts = total_loss(model(image, speed, region_t), truth, command, region_t, loss_cfg, mask)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -258,27 +335,93 @@ def finetune(args: argparse.Namespace) -> dict:
         opt.step()
         for k, v in parts.items():
             sums[k] = sums.get(k, 0.0) + v
-    seconds = round(time.time() - te, 1)
-    val = metrics.summary(predict(model, val_split), val_split.waypoints, val_split.command, val_split.cities)
-    print(f"val ADE {val0['ade']:.3f} → {val['ade']:.3f} in {seconds}s", file=sys.stderr)
+
+    def validate() -> dict:
+        return metrics.summary(predict(model, val_split), val_split.waypoints, val_split.command, val_split.cities)
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    val0 = validate()
+    model.train()
+    sums: dict[str, float] = {}
+    te = time.time()
+    records: list[dict] = []
+    best_epoch = None
+    if not args.epochs:
+        for step in range(args.steps):
+            train_step(step, sums)
+        train_mean = {k: v / args.steps for k, v in sums.items()}
+        val = validate()
+    else:
+        run_args = {k: v for k, v in vars(args).items() if k not in ("threads",)}
+        resume_path = out / "resume.pt"
+        best, start = None, 0  # best: (val, epoch of the last 1 % improvement, weights, epoch)
+        if resume_path.is_file():
+            state = torch.load(resume_path, map_location="cpu", weights_only=False)
+            if state["args"] != run_args or state["data"] != [train_split.sha256, pseudo.sha256 if pseudo else None]:
+                raise DataError(f"{resume_path} is from another run (other arguments or data): remove {out} or "
+                                "choose another --out")
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+            rng.bit_generator.state, aug_rng.bit_generator.state = state["rng"], state["aug_rng"]
+            torch.set_rng_state(state["torch_rng"])
+            best, start, records = state["best"], state["epoch"], state["records"]
+            print(f"resuming {out} after epoch {start}", file=sys.stderr)
+        for epoch in range(start, args.epochs):
+            if args.patience and best is not None and epoch - best[1] >= args.patience:
+                print(f"validation ADE has not improved by 1% for {args.patience} epochs: stopping after epoch {epoch}",
+                      file=sys.stderr)
+                break
+            model.train()
+            t_ep, ep_sums = time.time(), {}
+            for s_ in range(steps_per_epoch):
+                train_step(epoch * steps_per_epoch + s_, ep_sums)
+            v = validate()
+            rec = {"epoch": epoch + 1, "seconds": round(time.time() - t_ep, 1),
+                   "train": {k: x / steps_per_epoch for k, x in ep_sums.items()}, "val_ade": v["ade"], "val_fde": v["fde"]}
+            records.append(rec)
+            print(f"epoch {epoch + 1}/{args.epochs}: loss {rec['train']['loss']:.3f} val ADE {v['ade']:.3f} "
+                  f"[{rec['seconds']}s]", file=sys.stderr)
+            if best is None or v["ade"] < best[0]["ade"]:
+                improved = best is None or v["ade"] < 0.99 * best[0]["ade"]
+                best = (v, epoch + 1 if improved else best[1], {k: x.clone() for k, x in model.state_dict().items()},
+                        epoch + 1)
+            atomic_save({"args": run_args, "data": [train_split.sha256, pseudo.sha256 if pseudo else None],
+                         "model": model.state_dict(), "optimizer": opt.state_dict(), "rng": rng.bit_generator.state,
+                         "aug_rng": aug_rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "best": best,
+                         "epoch": epoch + 1, "records": records}, resume_path)
+        with (out / "log.jsonl").open("w") as log:
+            for rec in records:
+                log.write(json.dumps(rec) + "\n")
+        val, _, state, best_epoch = best
+        model.load_state_dict(state)
+        n_ep = max(1, len(records))
+        train_mean = {k: sum(r["train"].get(k, 0.0) for r in records) / n_ep for k in records[-1]["train"]}
+    seconds = round(time.time() - te, 1) if not records else round(sum(r["seconds"] for r in records), 1)
+    print(f"val ADE {val0['ade']:.3f} → {val['ade']:.3f} in {seconds}s", file=sys.stderr)
+    curve = [r["val_ade"] for r in records]
     ckpt = dict(init)
     ckpt.update({
         "state_dict": {k: v.clone() for k, v in model.state_dict().items()},
         "val": val,
         "finetune": {
-            "init": str(args.init), "init_val": val0, "steps": args.steps, "batch": args.batch, "lr": args.lr,
+            "init": str(args.init), "init_val": val0, "steps": args.steps if not args.epochs else steps_per_epoch * len(records),
+            "epochs": args.epochs, "epochs_run": len(records), "best_epoch": best_epoch, "val_curve": curve,
+            # the plateau test of the README: the last epoch changed the validation ADE by under 1 %
+            "last_epoch_change": (curve[-1] / curve[-2] - 1.0) if len(curve) >= 2 else None,
+            "patience": args.patience, "augment": AUGMENT if args.augment else None,
+            "batch": args.batch, "lr": args.lr,
             "pseudo": args.pseudo if pseudo is not None else None, "labels": args.labels if pseudo is not None else None,
             "pseudo_share": n_pseudo / args.batch, "pseudo_frames": len(pseudo) if pseudo is not None else 0,
             "pseudo_labels": int(pseudo.mask.sum()) if pseudo is not None else 0,
             "pseudo_sha256": pseudo.sha256 if pseudo is not None else None, "seed": args.seed,
-            "train": {k: v / args.steps for k, v in sums.items()}, "seconds": seconds,
+            "train": train_mean, "seconds": seconds,
         },
         "seconds": round(time.time() - t0, 1),
     })
     atomic_save(ckpt, out / "model.pt")
     (out / "metrics.json").write_text(json.dumps({"val": val, **ckpt["finetune"]}, indent=2))
+    (out / "resume.pt").unlink(missing_ok=True)
     return ckpt
 
 

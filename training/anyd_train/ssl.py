@@ -5,13 +5,21 @@ are compared with CL on the test split.
     python -m anyd_train.ssl                      # the default size, outputs under .anyd/ssl
     python -m anyd_train.ssl --small --out DIR    # the test suite's size (minutes)
     training/ssl.sh                               # the same, with the checkout's environment
+    python -m anyd_train.ssl --conditions fleet-web   # the paper's setting: labelled fleets, a wider web
+                                                      # (anyd_bench/CONDITIONS.md), under .anyd/ssl-fleet-web
+
+``--conditions same`` (the default) is the same-distribution setting: every split and the pool from
+one distribution; ``fleet-web`` draws the labelled splits from three fleets' narrow slices and the
+pool and the test split from the wide world (the generator's flag, passed through to the
+benchmark and the pool).
 
 Steps (each writes files the next one reads; ``<out>/steps/<step>.json`` records a hash of its
 inputs, its outputs' hash and its wall time, and a step whose inputs are unchanged is skipped, so
 a run killed at any point and started again resumes):
 
 1. ``bench``: the labelled benchmark (``anyd_bench.generate``; the same call as ``run_all.sh``);
-   ``pool``: city-tagged clips without GPS (``anyd_bench.pool``), ``--pool-factor`` × the train split;
+   ``pool``: city-tagged clips without GPS (``anyd_bench.pool``), ``--pool-factor`` × the train split,
+   and the same clips with their GPS (``manifest-gps.jsonl``): the two pools of ``--pools``;
 2. ``regions``: the region map, ``anyd regions build`` (the embedded traces: ``data/regions.json``);
 3. ``cl-s<S>``: three supervised AnyD seeds on the train split (``anyd_train.train``, the recipe of
    ``run_all.sh``), then ``export``: the ONNX ensemble;
@@ -19,10 +27,20 @@ a run killed at any point and started again resumes):
    (the pool has none), target ADE = ``--target-ratio`` × the ADE of all their labels; the threshold
    is written into the ensemble's ``ensemble.toml`` (``[calibration]``), where it becomes
    ``anyd pseudolabel run``'s default filter; ``pseudolabel``: the pool, with that default filter;
-5. ``ft-<variant>-s<S>``: every CL seed retrained for ``--steps`` on top of itself, on labelled +
-   kept pseudo-labels (``ssl-filtered``), labelled + all pseudo-labels (``ssl-unfiltered``), and
-   labelled only (``cl-continued``, the control for the extra steps), same schedule for all;
-6. ``evaluate``: the test split; ``report``: ``<results>/ssl.json``, ``ssl.md`` and PNG plots.
+   with the GPS pool, ``calibrate-gps`` (the validation frames *with* their GPS, the same target
+   ratio; the threshold is passed as ``--max-variance``) and ``pseudolabel-gps``;
+5. ``ft-<model>-s<S>``: every CL seed retrained on top of itself by each student of ``--students``:
+   ``paper`` (the paper's recipe: ``--steps`` at ``--lr``) on labelled + kept pseudo-labels
+   (``ssl-filtered``), labelled + all pseudo-labels (``ssl-unfiltered``), and labelled only
+   (``cl-continued``, the control for the extra steps); ``full`` (the noisy student: the CL run's
+   budget, ``--full-epochs`` at ``--full-lr`` with warm-up, cosine, patience and the best validation
+   epoch, every input augmented) as ``full-ssl-filtered``, ``full-ssl-unfiltered`` and the control
+   ``full-cl-continued``; the GPS pool's models end in ``-gps`` (``FULL_GPS_VARIANTS`` for ``full``);
+6. ``evaluate``: the test split (with GPS and with the city only); with ``fleet-web``, ``slices``:
+   the test split by condition (``anyd_train.condition_slices``); ``report``: ``<results>/ssl.json``,
+   ``ssl.md`` and PNG plots. The report's main table is the best student's (lower mean validation
+   ADE of its ``ssl-filtered`` on the city-tagged pool: a rule on labelled data, fixed before any
+   result), the other student and the GPS pool beside it.
 """
 
 from __future__ import annotations
@@ -41,13 +59,55 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 VARIANTS = ("ssl-filtered", "ssl-unfiltered", "cl-continued")
 """The retrained models: kept pseudo-labels, all pseudo-labels, none (more supervised steps only)."""
+POOLS = ("city", "gps")
+"""The pools: city-tagged clips without GPS (``city``: each frame on its city-level id, the paper's
+web video) and the same clips with their GPS (``gps``: each frame on its neighbourhood)."""
+STUDENTS = ("paper", "full")
+"""``paper``: the paper's 500 steps at lr 1e-3; ``full``: the noisy student, the CL run's budget."""
+FULL_GPS_VARIANTS = ("ssl-filtered",)
+"""The full student on the GPS pool: filtered only (each full run costs a CL run)."""
+
+
+def model_name(student: str, pool: str | None, variant: str) -> str:
+    """A retrained model's run name without its seed: the paper student on the city-tagged pool
+    keeps the loop's first names (``ssl-filtered``…), the GPS pool adds ``-gps``, the full student
+    ``full-``; the control (``cl-continued``) has no pool.
+
+    >>> model_name("paper", "city", "ssl-filtered"), model_name("full", "gps", "ssl-filtered")
+    ('ssl-filtered', 'full-ssl-filtered-gps')
+    >>> model_name("full", None, "cl-continued")
+    'full-cl-continued'
+    """
+    base = variant if variant == "cl-continued" or pool == "city" else f"{variant}-{pool}"
+    return base if student == "paper" else f"full-{base}"
+
+
+def plan(students, pools) -> list[tuple[str, str | None, str]]:
+    """The retrained models as ``(student, pool, variant)``, the paper student first (short runs).
+
+    >>> [model_name(*m) for m in plan(["paper", "full"], ["city", "gps"])]  # doctest: +NORMALIZE_WHITESPACE
+    ['ssl-filtered', 'ssl-unfiltered', 'cl-continued', 'ssl-filtered-gps', 'ssl-unfiltered-gps',
+     'full-ssl-filtered', 'full-ssl-unfiltered', 'full-cl-continued', 'full-ssl-filtered-gps']
+    """
+    out = []
+    for st in STUDENTS:
+        if st not in students:
+            continue
+        for pool in POOLS:
+            if pool not in pools:
+                continue
+            variants = VARIANTS if pool == "city" else (("ssl-filtered", "ssl-unfiltered") if st == "paper"
+                                                         else FULL_GPS_VARIANTS)
+            out += [(st, None if v == "cl-continued" else pool, v) for v in variants]
+    return out
 
 SIZES = {
-    "default": {"frames": 30_000, "cities": None, "epochs": 16, "patience": 4, "pool_factor": 3.0,
+    "default": {"frames": 30_000, "cities": None, "epochs": 20, "patience": 3, "pool_factor": 3.0,
                 "clip_seconds": 60.0, "steps": 500},
-    "small": {"frames": 600, "cities": "PIT,SGP,MTV", "epochs": 1, "patience": 0, "pool_factor": 1.5,
+    "small": {"frames": 600, "cities": "PIT,SGP,MTV", "epochs": 3, "patience": 0, "pool_factor": 1.5,
               "clip_seconds": 10.0, "steps": 10},
 }
+"""``epochs`` and ``patience`` are CL's, and the full student's (``--full-epochs``, ``--full-patience``)."""
 
 
 class SslError(RuntimeError):
@@ -140,6 +200,8 @@ class Loop:
                "--videos-per-city", 0, "--variant", self.a.variant, "--overwrite"]
         if size["cities"]:
             cmd += ["--cities", size["cities"]]
+        if self.a.conditions != "same":  # absent for ``same``: the same-distribution run's stamps stay valid
+            cmd += ["--conditions", self.a.conditions]
         def body():
             if _same_benchmark(bench / "dataset.json", size, self.a):  # e.g. run_all.sh's, already there
                 self.log(f"bench: {bench} already holds this benchmark, reused")
@@ -157,6 +219,8 @@ class Loop:
         pool = self.out / "pool"
         cmd = [self.py, "-m", "anyd_bench.pool", "--out", pool, "--frames", frames, "--seed", self.a.seed,
                "--seconds", size["clip_seconds"], "--variant", self.a.variant, "--cities", ",".join(ds["cities"])]
+        if self.a.conditions != "same":
+            cmd += ["--conditions", self.a.conditions]
 
         def body():
             shutil.rmtree(pool, ignore_errors=True)
@@ -177,7 +241,7 @@ class Loop:
         size = SIZES[self.a.size]
         run = self.out / "runs" / f"cl-s{seed}"
         flags = ["--model", "anyd", "--seed", seed, "--epochs", size["epochs"], "--patience", size["patience"],
-                 "--region-dropout", self.a.region_dropout, "--threads", 1]
+                 "--region-dropout", self.a.region_dropout, "--embedding-lr-scale", 1.0, "--threads", 1]
         cmd = [self.py, "-m", "anyd_train.train", "--data", self.out / "bench", "--regions", self.out / "regions.json",
                "--out", run, "--cache", self.out / "cache", *flags]
 
@@ -223,30 +287,9 @@ class Loop:
     def calibrate(self, export_rec: dict, bench_rec: dict) -> dict:
         """The validation frames without GPS → target ADE → calibrated threshold → ensemble.toml."""
         d = self.out / "calib"
-        val = self.out / "bench" / "val"
 
         def body():
-            shutil.rmtree(d, ignore_errors=True)
-            d.mkdir(parents=True)
-            with (val / "manifest.jsonl").open() as src, (d / "manifest.jsonl").open("w") as dst:
-                for line in src:
-                    if line.strip():
-                        rec = json.loads(line)
-                        rec.pop("lat", None)
-                        rec.pop("lon", None)
-                        rec["path"] = os.path.relpath(val / rec["path"], d)
-                        dst.write(json.dumps(rec) + "\n")
-            self.run("calibrate", self.pseudolabel_cmd(d / "all", d / "manifest.jsonl", "--keep", "1"),
-                     log_file=d / "run.log")
-            report = self.pseudolabel_eval(d / "all", val / "labels.jsonl")
-            (d / "all-eval.json").write_text(json.dumps(report, indent=2) + "\n")
-            target = round(self.a.target_ratio * report["all_labels"]["ade"], 4)
-            self.run("calibrate", self.pseudolabel_cmd(d / "calibrated", d / "manifest.jsonl",
-                                                       "--calibrate", val / "labels.jsonl", "--target-ade", target),
-                     log_file=d / "run.log")
-            summary = json.loads((d / "calibrated" / "summary.json").read_text())
-            if summary.get("threshold") is None:
-                raise SslError(f"step calibrate: no threshold reaches the target ADE {target} m on {val}")
+            self._calibrate_in(d, gps=False)
             self.run("calibrate", [self.py, "-m", "anyd_train.export", "--calibration", d / "calibrated" / "summary.json",
                                    "--ensemble-toml", self.out / "models" / "ensemble.toml",
                                    "--calibration-source", f"validation split of {_shown(self.out / 'bench')}, without GPS"],
@@ -255,6 +298,45 @@ class Loop:
         return self.step("calibrate", {"export": export_rec["outputs"], "bench": bench_rec["outputs"],
                                        "ratio": self.a.target_ratio}, body,
                          lambda: {"ensemble.toml": sha256_file(self.out / "models" / "ensemble.toml")})
+
+    def calibrate_gps(self, export_rec: dict, bench_rec: dict) -> dict:
+        """The GPS pool's threshold: the validation frames *with* their GPS (the GPS pool's condition),
+        the same target ratio; kept in ``calib-gps/`` (the ensemble's default stays the city pool's)."""
+        d = self.out / "calib-gps"
+
+        def body():
+            self._calibrate_in(d, gps=True)
+
+        return self.step("calibrate-gps", {"export": export_rec["outputs"], "bench": bench_rec["outputs"],
+                                           "ratio": self.a.target_ratio}, body,
+                         lambda: {"summary.json": sha256_file(d / "calibrated" / "summary.json")})
+
+    def _calibrate_in(self, d: Path, gps: bool) -> float:
+        val = self.out / "bench" / "val"
+        name = "calibrate-gps" if gps else "calibrate"
+        shutil.rmtree(d, ignore_errors=True)
+        d.mkdir(parents=True)
+        with (val / "manifest.jsonl").open() as src, (d / "manifest.jsonl").open("w") as dst:
+            for line in src:
+                if line.strip():
+                    rec = json.loads(line)
+                    if not gps:
+                        rec.pop("lat", None)
+                        rec.pop("lon", None)
+                    rec["path"] = os.path.relpath(val / rec["path"], d)
+                    dst.write(json.dumps(rec) + "\n")
+        self.run(name, self.pseudolabel_cmd(d / "all", d / "manifest.jsonl", "--keep", "1"), log_file=d / "run.log")
+        report = self.pseudolabel_eval(d / "all", val / "labels.jsonl")
+        (d / "all-eval.json").write_text(json.dumps(report, indent=2) + "\n")
+        target = round(self.a.target_ratio * report["all_labels"]["ade"], 4)
+        self.run(name, self.pseudolabel_cmd(d / "calibrated", d / "manifest.jsonl",
+                                            "--calibrate", val / "labels.jsonl", "--target-ade", target),
+                 log_file=d / "run.log")
+        summary = json.loads((d / "calibrated" / "summary.json").read_text())
+        if summary.get("threshold") is None:
+            raise SslError(f"step {name}: no threshold reaches the target ADE {target} m on {val}"
+                           + (" with GPS" if gps else ""))
+        return target
 
     def pseudolabel_eval(self, run_dir: Path, truth: Path) -> dict:
         proc = subprocess.run([str(self.anyd), "pseudolabel", "eval", "--labels", str(truth), str(run_dir), "--json"],
@@ -275,20 +357,53 @@ class Loop:
         return self.step("pseudolabel", {"calibrate": calib_rec["outputs"], "pool": pool_rec["outputs"]}, body,
                          lambda: {f: sha256_file(d / f) for f in ("labels.jsonl", "rejected.jsonl", "failed.jsonl")})
 
-    def finetune(self, variant: str, seed: int, cl_rec: dict, pl_rec: dict) -> dict:
-        run = self.out / "runs" / f"{variant}-s{seed}"
-        flags = ["--steps", self.a.steps, "--lr", self.a.lr, "--seed", seed, "--threads", 1]
+    def pseudolabel_gps(self, calib_rec: dict, pool_rec: dict) -> dict:
+        """The same clips with their GPS (``manifest-gps.jsonl``), the GPS calibration's threshold."""
+        d = self.out / "pseudo-gps"
+
+        def body():
+            shutil.rmtree(d, ignore_errors=True)
+            threshold = json.loads((self.out / "calib-gps" / "calibrated" / "summary.json").read_text())["threshold"]
+            self.run("pseudolabel-gps", self.pseudolabel_cmd(d, self.out / "pool" / "manifest-gps.jsonl",
+                                                             "--max-variance", repr(float(threshold))),
+                     log_file=self.out / "pseudo-gps.log")
+            (self.out / "pseudo-gps-eval.json").write_text(
+                json.dumps(self.pseudolabel_eval(d, self.out / "pool" / "truth.jsonl"), indent=2) + "\n")
+
+        return self.step("pseudolabel-gps", {"calibrate": calib_rec["outputs"], "pool": pool_rec["outputs"]}, body,
+                         lambda: {f: sha256_file(d / f) for f in ("labels.jsonl", "rejected.jsonl", "failed.jsonl")})
+
+    def finetune(self, student: str, pool: str | None, variant: str, seed: int, cl_rec: dict,
+                 pl_recs: dict) -> dict:
+        """One retrained model (``model_name``): the paper's recipe or the full budget, on top of CL."""
+        name = model_name(student, pool, variant)
+        run = self.out / "runs" / f"{name}-s{seed}"
+        if student == "paper":  # the loop's first recipe: these flags (and so the stamps) as they were
+            flags = ["--steps", self.a.steps, "--lr", self.a.lr, "--seed", seed, "--threads", 1]
+        else:
+            flags = ["--epochs", self.a.full_epochs, "--patience", self.a.full_patience, "--lr", self.a.full_lr,
+                     "--augment", "--seed", seed, "--threads", 1]
         if variant != "cl-continued":
             flags += ["--pseudo-share", self.a.pseudo_share, "--labels", "kept" if variant == "ssl-filtered" else "all"]
         cmd = [self.py, "-m", "anyd_train.finetune", "--init", self.out / "runs" / f"cl-s{seed}", "--data",
                self.out / "bench", "--regions", self.out / "regions.json", "--out", run, "--cache", self.out / "cache",
                *flags]
         if variant != "cl-continued":
-            cmd += ["--pseudo", self.out / "pseudo", "--pool", self.out / "pool"]
-        inputs = {"cl": cl_rec["outputs"], "pseudo": pl_rec["outputs"] if variant != "cl-continued" else None,
+            cmd += ["--pseudo", self.out / ("pseudo" if pool == "city" else "pseudo-gps"), "--pool", self.out / "pool"]
+        inputs = {"cl": cl_rec["outputs"], "pseudo": pl_recs[pool]["outputs"] if variant != "cl-continued" else None,
                   "flags": [str(f) for f in flags]}
-        return self.step(f"ft-{variant}-s{seed}", inputs, lambda: self.run(variant, cmd, log_file=run.with_suffix(".log")),
-                         lambda: {"weights": _weights_sha(run / "model.pt")})
+
+        def body():
+            if student == "full":  # a full run killed mid-way resumes from its resume.pt, on the same inputs only
+                marker = run / "loop-inputs.json"
+                key = json.dumps(inputs, sort_keys=True)
+                if not marker.is_file() or marker.read_text() != key:
+                    shutil.rmtree(run, ignore_errors=True)
+                run.mkdir(parents=True, exist_ok=True)
+                marker.write_text(key)
+            self.run(name, cmd, log_file=run.with_suffix(".log"))
+
+        return self.step(f"ft-{name}-s{seed}", inputs, body, lambda: {"weights": _weights_sha(run / "model.pt")})
 
     def evaluate(self, recs: list[dict]) -> dict:
         """The test split with GPS (each frame's neighbourhood) and with the city only."""
@@ -304,8 +419,19 @@ class Loop:
         return self.step("evaluate", {"runs": [r["outputs"] for r in recs]}, body,
                          lambda: {p.name: sha256_file(p) for p in outs.values()})
 
+    def slices(self, eval_rec: dict) -> dict:
+        """The test split by condition (``fleet-web`` only): every model's ADE per light, weather,
+        camera mount and traffic bin."""
+        out = self.out / "slices-test.json"
+        runs = [a for name in self.run_names() for a in ("--run", f"{name}={self.out / 'runs' / name}")]
+        return self.step("slices", {"evaluate": eval_rec["outputs"]},
+                         lambda: self.run("slices", [self.py, "-m", "anyd_train.condition_slices", "--data",
+                                                     self.out / "bench", "--split", "test", "--cache", self.out / "cache",
+                                                     "--json", out, *runs], log_file=self.out / "slices.log"),
+                         lambda: {out.name: sha256_file(out)})
+
     def run_names(self) -> list[str]:
-        return [f"{v}-s{s}" for v in ("cl", *VARIANTS) for s in self.a.seeds]
+        return run_names(self.a)
 
     # -- the whole loop ----------------------------------------------------------------------
     def parallel(self, *calls):
@@ -329,10 +455,15 @@ class Loop:
         cl_recs, pool_rec = first + rest[:-1], rest[-1]
         export_rec = self.export(cl_recs, regions_rec)
         calib_rec = self.calibrate(export_rec, bench_rec)
-        pl_rec = self.pseudolabel(calib_rec, pool_rec)
-        jobs = [lambda v=v, s=s, c=c: self.finetune(v, s, c, pl_rec) for v in VARIANTS for s, c in zip(seeds, cl_recs)]
+        pl_recs = {"city": self.pseudolabel(calib_rec, pool_rec)}
+        if "gps" in self.a.pools:
+            pl_recs["gps"] = self.pseudolabel_gps(self.calibrate_gps(export_rec, bench_rec), pool_rec)
+        jobs = [lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs)
+                for m in plan(self.a.students, self.a.pools) for s, c in zip(seeds, cl_recs)]
         ft_recs = self.parallel(*jobs)
         eval_rec = self.evaluate(cl_recs + ft_recs)
+        if self.a.conditions != "same":
+            self.slices(eval_rec)
         from . import ssl_report
 
         report = ssl_report.build(self.out, self.a, self.run_names())
@@ -340,6 +471,11 @@ class Loop:
         self.log(f"report: {self.a.results}/ssl.json, ssl.md; this invocation took {time.time() - t0:.0f} s, "
                  f"the whole run's wall time (all invocations) is {report['wall_time']['total_s']:.0f} s")
         return report
+
+
+def run_names(a) -> list[str]:
+    """Every run the loop trains, CL first, in the order of ``plan``."""
+    return [f"{n}-s{s}" for n in ("cl", *(model_name(*m) for m in plan(a.students, a.pools))) for s in a.seeds]
 
 
 def _weights_sha(path: Path) -> str:
@@ -392,8 +528,9 @@ def _same_benchmark(path: Path, size: dict, a) -> bool:
         return False
     ds = json.loads(path.read_text())
     cities = size["cities"].split(",") if size["cities"] else None
+    conditions = (ds.get("conditions") or {}).get("name", "same")  # absent: same (generator 2.0's dataset.json)
     return (ds.get("generator") == _generator_version() and ds.get("seed") == a.seed and ds.get("frames") == size["frames"]
-            and ds.get("variant") == a.variant and ds.get("videos", {}).get("per_city") == 0
+            and ds.get("variant") == a.variant and conditions == a.conditions and ds.get("videos", {}).get("per_city") == 0
             and (cities is None or ds.get("cities") == cities) and ds.get("layout") == "splits")
 
 
@@ -422,7 +559,8 @@ def default_anyd() -> str | None:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m anyd_train.ssl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default=str(ROOT / ".anyd" / "ssl"), help="run directory (created; an existing one resumes)")
+    p.add_argument("--out", help="run directory (created; an existing one resumes) [default: .anyd/ssl; "
+                                 ".anyd/ssl-fleet-web with --conditions fleet-web]")
     p.add_argument("--results", help="where ssl.json, ssl.md and the plots go [default: <out>/results; "
                                      "training/results for the committed run]")
     p.add_argument("--small", action="store_true", help="the test suite's size: 3 cities, 600 frames, 1 epoch, minutes")
@@ -430,7 +568,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[0, 1, 2],
                    help="the CL seeds (the ensemble's members)")
     p.add_argument("--variant", default="hidden", help="benchmark variant (anyd_bench.generate --variant)")
-    p.add_argument("--region-dropout", type=float, default=0.15, help="CL's region dropout (run_all.sh's)")
+    p.add_argument("--conditions", default="same", choices=("same", "fleet-web"),
+                   help="same (default): the same-distribution setting; fleet-web: labelled splits from three "
+                        "fleets' narrow slices, pool and test from the wide world (anyd_bench.generate --conditions, "
+                        "training/anyd_bench/CONDITIONS.md)")
+    p.add_argument("--pools", type=lambda s: s.split(","), default=list(POOLS),
+                   help="pools to pseudo-label and train on: city (clips without GPS; required), gps (the same clips "
+                        "with GPS) [default: city,gps]")
+    p.add_argument("--students", type=lambda s: s.split(","), default=list(STUDENTS),
+                   help="paper (500 steps at lr 1e-3), full (the noisy student: CL's budget, augmented) "
+                        "[default: paper,full]")
+    p.add_argument("--full-epochs", type=int, help="the full student's epochs (CL's length) [default: CL's, 20; 1 with --small]")
+    p.add_argument("--full-patience", type=int, help="the full student's patience [default: CL's, 3; 0 with --small]")
+    p.add_argument("--full-lr", type=float, default=0.02, help="the full student's peak learning rate (CL's)")
+    p.add_argument("--region-dropout", type=float, default=0.4, help="CL's region dropout (run_all.sh's)")
     p.add_argument("--target-ratio", type=float, default=0.5,
                    help="calibration target: this × the ADE of all validation labels")
     p.add_argument("--steps", type=int, help="retraining steps [default: 500; 10 with --small]")
@@ -443,8 +594,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     a.size = "small" if a.small else "default"
     a.steps = a.steps if a.steps is not None else SIZES[a.size]["steps"]
+    a.full_epochs = a.full_epochs if a.full_epochs is not None else SIZES[a.size]["epochs"]
+    a.full_patience = a.full_patience if a.full_patience is not None else SIZES[a.size]["patience"]
     if len(a.seeds) < 2:
         p.error("--seeds needs at least two seeds (the ensemble's variance)")
+    if "city" not in a.pools or not set(a.pools) <= set(POOLS):
+        p.error(f"--pools: a comma-separated subset of {','.join(POOLS)} with city in it, got {','.join(a.pools)}")
+    if not a.students or not set(a.students) <= set(STUDENTS):
+        p.error(f"--students: a comma-separated subset of {','.join(STUDENTS)}, got {','.join(a.students)}")
+    if a.full_epochs < 1 or a.full_patience < 0:
+        p.error("--full-epochs must be >= 1 and --full-patience >= 0")
+    a.pools = [x for x in POOLS if x in a.pools]
+    a.students = [x for x in STUDENTS if x in a.students]
+    a.out = a.out or str(ROOT / ".anyd" / ("ssl" if a.conditions == "same" else f"ssl-{a.conditions}"))
     a.results = a.results or str(Path(a.out) / "results")
     argv = list(sys.argv[1:] if argv is None else argv)
     for i, v in enumerate(argv):  # the binary's path is the machine's, not the run's

@@ -24,14 +24,20 @@ def _jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
-def _models_table(eval_json: dict, seeds: list[int]) -> dict:
+def _models_table(eval_json: dict, seeds: list[int], names: dict[str, str] | None = None) -> dict:
+    """Mean over the seeds per model; ``names`` maps the table's roles (``MODELS``) to run names
+    (default: the roles themselves, the paper student on the city-tagged pool)."""
+    names = names or {m: m for m in MODELS}
     out = {}
     for m in MODELS:
-        runs = [eval_json["models"].get(f"{m}-s{s}") for s in seeds]
+        if m not in names:
+            continue
+        runs = [eval_json["models"].get(f"{names[m]}-s{s}") for s in seeds]
         if any(r is None for r in runs):
             continue
         cities = sorted(runs[0]["cities"])
         out[m] = {
+            "run": names[m],
             "ade": float(np.mean([r["ade"] for r in runs])),
             "fde": float(np.mean([r["fde"] for r in runs])),
             "ade_per_seed": [r["ade"] for r in runs],
@@ -43,29 +49,13 @@ def _models_table(eval_json: dict, seeds: list[int]) -> dict:
     return out
 
 
-def build(out: Path, args, run_names: list[str]) -> dict:
-    """Gather the loop's outputs under ``out`` into the report object."""
-    out = Path(out)
-    seeds = list(args.seeds)
-    ds = json.loads((out / "bench" / "dataset.json").read_text())
-    pool = json.loads((out / "pool" / "pool.json").read_text())
-    summary = json.loads((out / "pseudo" / "summary.json").read_text())
-    pl_eval = json.loads((out / "pseudo-eval.json").read_text())
-    cal = json.loads((out / "calib" / "calibrated" / "summary.json").read_text())
-    cal_all = json.loads((out / "calib" / "all-eval.json").read_text()) if (out / "calib" / "all-eval.json").is_file() else None
-    evals = {src: json.loads((out / f"eval-test-{src}.json").read_text()) for src in ("gps", "city")}
-    kept = _jsonl(out / "pseudo" / "labels.jsonl")
-    rejected = _jsonl(out / "pseudo" / "rejected.jsonl")
-    failed = _jsonl(out / "pseudo" / "failed.jsonl")
-    steps = {p.stem: json.loads(p.read_text()) for p in sorted((out / "steps").glob("*.json"))}
-
-    tables = {src: _models_table(e, seeds) for src, e in evals.items()}
-    cl = tables["gps"]["cl"]["ade"]
-    gains = {src: {m: 1.0 - t[m]["ade"] / t["cl"]["ade"] for m in t if m != "cl"} for src, t in tables.items()}
-    train_counts = ds["counts"]["train"]
-    per_city_gain = {c: 1.0 - tables["gps"]["ssl-filtered"]["cities"][c]["ade"] / v["ade"]
-                     for c, v in tables["gps"]["cl"]["cities"].items()}
-
+def _pseudo_block(out: Path, pseudo: str, eval_name: str, pool: dict) -> dict:
+    """What one pool's pseudo-labelling gave (``pseudo/`` or ``pseudo-gps/``)."""
+    summary = json.loads((out / pseudo / "summary.json").read_text())
+    pl_eval = json.loads((out / eval_name).read_text())
+    kept = _jsonl(out / pseudo / "labels.jsonl")
+    rejected = _jsonl(out / pseudo / "rejected.jsonl")
+    failed = _jsonl(out / pseudo / "failed.jsonl")
     by_city = {c: {"kept": 0, "rejected": 0} for c in pool["counts"]}
     by_command = {c: {"kept": 0, "rejected": 0} for c in COMMANDS}
     for recs, key in ((kept, "kept"), (rejected, "rejected")):
@@ -74,13 +64,102 @@ def build(out: Path, args, run_names: list[str]) -> dict:
             by_command[r["command"]][key] += 1
     for d in (*by_city.values(), *by_command.values()):
         d["kept_fraction"] = d["kept"] / max(1, d["kept"] + d["rejected"])
-    kept_frames = len({r["id"] for r in kept})
+    return {
+        "frames": summary["frames"], "labels": summary["labels"], "kept": summary["kept"],
+        "rejected": summary["rejected"], "failed": summary["failed"], "failed_records": len(failed),
+        "kept_frames": len({r["id"] for r in kept}), "threshold": summary["threshold"], "filter": summary["filter"],
+        "warnings": summary.get("warnings", []), "score_quantiles": summary["score_quantiles"],
+        "kept_ade": pl_eval["overall"]["ade"], "kept_fde": pl_eval["overall"]["fde"],
+        "all_ade": pl_eval["all_labels"]["ade"], "all_fde": pl_eval["all_labels"]["fde"],
+        "kept_over_all_ade": pl_eval["overall"]["ade"] / pl_eval["all_labels"]["ade"],
+        "by_city": by_city, "by_command": by_command,
+        "kept_ade_per_city": {c: m["ade"] for c, m in pl_eval["per_city"].items()},
+        "risk_coverage": pl_eval["risk_coverage"],
+    }
+
+
+def _calibration_block(d: Path) -> dict:
+    cal = json.loads((d / "calibrated" / "summary.json").read_text())
+    cal_all = json.loads((d / "all-eval.json").read_text()) if (d / "all-eval.json").is_file() else None
+    return {"target_ade": cal["filter"]["calibrate"]["target_ade"], "threshold": cal["threshold"],
+            "labels": cal["labels"], "kept": cal["kept"],
+            "all_labels_ade": cal_all["all_labels"]["ade"] if cal_all else None,
+            "kept_ade": (cal.get("calibration") or {}).get("chosen", {}).get("ade"),
+            "score_p50": cal["score_quantiles"].get("p50"), "score_p90": cal["score_quantiles"].get("p90")}
+
+
+def _val_ade(out: Path, name: str, seeds) -> float | None:
+    vals = []
+    for s in seeds:
+        p = out / "runs" / f"{name}-s{s}" / "metrics.json"
+        if not p.is_file():
+            return None
+        vals.append(json.loads(p.read_text())["val"]["ade"])
+    return float(np.mean(vals))
+
+
+def _retraining(out: Path, names: dict, seed) -> dict:
     ft = {}
-    for m in ("ssl-filtered", "ssl-unfiltered", "cl-continued"):
-        p = out / "runs" / f"{m}-s{seeds[0]}" / "metrics.json"
-        if p.is_file():
+    for m, name in names.items():
+        p = out / "runs" / f"{name}-s{seed}" / "metrics.json"
+        if m != "cl" and p.is_file():
             mt = json.loads(p.read_text())
-            ft[m] = {k: mt[k] for k in ("steps", "batch", "lr", "pseudo_share", "pseudo_frames", "pseudo_labels")}
+            ft[m] = {k: mt.get(k) for k in ("steps", "batch", "lr", "pseudo_share", "pseudo_frames", "pseudo_labels",
+                                            "epochs", "epochs_run", "best_epoch", "last_epoch_change", "augment")}
+    return ft
+
+
+def _student_pool(evals, out: Path, seeds, student: str, pool: str, available: set[str]) -> dict | None:
+    from .ssl import model_name
+
+    names = {"cl": "cl", "cl-continued": model_name(student, None, "cl-continued")}
+    for v in ("ssl-filtered", "ssl-unfiltered"):
+        names[v] = model_name(student, pool, v)
+    names = {m: n for m, n in names.items() if n in available}
+    if "ssl-filtered" not in names:
+        return None
+    tables = {src: _models_table(e, seeds, names) for src, e in evals.items()}
+    gains = {src: {m: 1.0 - t[m]["ade"] / t["cl"]["ade"] for m in t if m != "cl"} for src, t in tables.items()}
+    per_city = {c: 1.0 - tables["gps"]["ssl-filtered"]["cities"][c]["ade"] / v["ade"]
+                for c, v in tables["gps"]["cl"]["cities"].items()}
+    return {"runs": names, "test": {src: {"models": t, "gain_over_cl": gains[src]} for src, t in tables.items()},
+            "per_city_gain_ssl_filtered": per_city,
+            "val_ade": {m: _val_ade(out, n, seeds) for m, n in names.items()},
+            "retraining": _retraining(out, names, seeds[0])}
+
+
+def build(out: Path, args, run_names: list[str]) -> dict:
+    """Gather the loop's outputs under ``out`` into the report object."""
+    out = Path(out)
+    seeds = list(args.seeds)
+    students = list(getattr(args, "students", ["paper"]))
+    pools = list(getattr(args, "pools", ["city"]))
+    ds = json.loads((out / "bench" / "dataset.json").read_text())
+    pool = json.loads((out / "pool" / "pool.json").read_text())
+    evals = {src: json.loads((out / f"eval-test-{src}.json").read_text()) for src in ("gps", "city")}
+    steps = {p.stem: json.loads(p.read_text()) for p in sorted((out / "steps").glob("*.json"))}
+    available = {n.rsplit("-s", 1)[0] for n in run_names}
+
+    per_student = {}
+    for st in students:
+        per_student[st] = {"pools": {}}
+        for pl in pools:
+            block = _student_pool(evals, out, seeds, st, pl, available)
+            if block is not None:
+                per_student[st]["pools"][pl] = block
+    # the best student: the lower mean validation ADE of its ssl-filtered model on the city-tagged
+    # pool (labelled data only, a rule fixed before any result; ties: the first of STUDENTS)
+    val_of = {st: v["pools"]["city"]["val_ade"].get("ssl-filtered") for st, v in per_student.items()
+              if "city" in v["pools"]}
+    best = min((st for st in val_of if val_of[st] is not None), key=lambda st: val_of[st], default=students[0])
+    main_block = per_student[best]["pools"]["city"]
+    tables = {src: main_block["test"][src]["models"] for src in ("gps", "city")}
+    gains = {src: main_block["test"][src]["gain_over_cl"] for src in ("gps", "city")}
+    cl = tables["gps"]["cl"]["ade"]
+    train_counts = ds["counts"]["train"]
+
+    pseudo = _pseudo_block(out, "pseudo", "pseudo-eval.json", pool)
+    pseudo_gps = _pseudo_block(out, "pseudo-gps", "pseudo-gps-eval.json", pool) if "gps" in pools else None
 
     wall = {k: v["seconds"] for k, v in steps.items()}
     # steps ran side by side: the run's time is the union of their intervals, plus the recorded
@@ -93,48 +172,62 @@ def build(out: Path, args, run_names: list[str]) -> dict:
     for a, b in sorted(spans):
         total += max(0.0, b - max(a, end))
         end = max(end, b)
+    conditions = (ds.get("conditions") or {}).get("name", "same")
+    slices_path = out / "slices-test.json"
     report = {
         "schema": "anyd.ssl-report/1",
         "command": args.command,
+        "setting": {"conditions": conditions,
+                    "what": ("labelled splits from three fleets' narrow slices (one camera rig per city, daylight, "
+                             "clear air, the usual traffic), the pool and the test split from the wide world "
+                             "(training/anyd_bench/CONDITIONS.md)") if conditions == "fleet-web" else
+                            "every split and the pool from one distribution (the same-distribution setting)",
+                    "conditions_version": (ds.get("conditions") or {}).get("version")},
         "settings": {"size": args.size, "seed": args.seed, "seeds": seeds, "variant": args.variant,
-                     "region_dropout": args.region_dropout, "target_ratio": args.target_ratio, "steps": args.steps,
-                     "lr": args.lr, "pseudo_share": args.pseudo_share},
-        "benchmark": {"generator": ds["generator"], "labels_sha256": ds["labels_sha256"], "train": train_counts,
-                      "train_frames": sum(train_counts.values()), "test_frames": sum(ds["counts"]["test"].values())},
+                     "conditions": conditions, "region_dropout": args.region_dropout,
+                     "target_ratio": args.target_ratio, "steps": args.steps, "lr": args.lr,
+                     "pseudo_share": args.pseudo_share, "students": students, "pools": pools,
+                     "full_epochs": getattr(args, "full_epochs", None), "full_patience": getattr(args, "full_patience", None),
+                     "full_lr": getattr(args, "full_lr", None)},
+        "benchmark": {"generator": ds["generator"], "conditions": conditions, "labels_sha256": ds["labels_sha256"],
+                      "train": train_counts, "train_frames": sum(train_counts.values()),
+                      "test_frames": sum(ds["counts"]["test"].values())},
         "pool": {"frames": sum(pool["counts"].values()), "per_city": pool["counts"], "clips": sum(pool["clips"].values()),
                  "fps": pool["config"]["fps"], "gps": pool["config"]["gps"],
+                 "conditions": pool["config"].get("conditions", "same"),
                  "times_train_split": sum(pool["counts"].values()) / sum(train_counts.values())},
-        "calibration": {"target_ade": cal["filter"]["calibrate"]["target_ade"], "threshold": cal["threshold"],
-                        "labels": cal["labels"], "kept": cal["kept"],
-                        "all_labels_ade": cal_all["all_labels"]["ade"] if cal_all else None,
-                        "kept_ade": (cal.get("calibration") or {}).get("chosen", {}).get("ade"),
-                        "score_p50": cal["score_quantiles"].get("p50"), "score_p90": cal["score_quantiles"].get("p90")},
-        "pseudo_labels": {
-            "frames": summary["frames"], "labels": summary["labels"], "kept": summary["kept"],
-            "rejected": summary["rejected"], "failed": summary["failed"], "failed_records": len(failed),
-            "kept_frames": kept_frames, "threshold": summary["threshold"], "filter": summary["filter"],
-            "warnings": summary.get("warnings", []), "score_quantiles": summary["score_quantiles"],
-            "kept_ade": pl_eval["overall"]["ade"], "kept_fde": pl_eval["overall"]["fde"],
-            "all_ade": pl_eval["all_labels"]["ade"], "all_fde": pl_eval["all_labels"]["fde"],
-            "kept_over_all_ade": pl_eval["overall"]["ade"] / pl_eval["all_labels"]["ade"],
-            "by_city": by_city, "by_command": by_command,
-            "kept_ade_per_city": {c: m["ade"] for c, m in pl_eval["per_city"].items()},
-            "risk_coverage": pl_eval["risk_coverage"],
-        },
-        "retraining": ft,
-        "test": {src: {"models": t, "gain_over_cl": gains[src]} for src, t in tables.items()},
-        "per_city_gain_ssl_filtered": per_city_gain,
+        "calibration": _calibration_block(out / "calib"),
+        "pseudo_labels": pseudo,
+        "best_student": {"name": best, "pool": "city",
+                         "rule": "the lower mean validation ADE (over the seeds) of the student's ssl-filtered model "
+                                 "on the city-tagged pool",
+                         "val_ade_ssl_filtered": val_of},
+        "retraining": main_block["retraining"],
+        "test": main_block["test"],
+        "per_city_gain_ssl_filtered": main_block["per_city_gain_ssl_filtered"],
+        "students": per_student,
         "targets": {
             "ssl_filtered_gain_ge_8pct": gains["gps"].get("ssl-filtered", 0.0) >= 0.08,
-            "ssl_filtered_beats_unfiltered": tables["gps"]["ssl-filtered"]["ade"] < tables["gps"]["ssl-unfiltered"]["ade"],
-            "kept_ade_le_0_6_all": pl_eval["overall"]["ade"] <= 0.6 * pl_eval["all_labels"]["ade"],
+            "ssl_filtered_beats_unfiltered": ("ssl-unfiltered" in tables["gps"]
+                                              and tables["gps"]["ssl-filtered"]["ade"] < tables["gps"]["ssl-unfiltered"]["ade"]),
+            "kept_ade_le_0_6_all": pseudo["kept_ade"] <= 0.6 * pseudo["all_ade"],
         },
         "cl_ade": cl,
         "wall_time": {"steps_s": wall, "total_s": round(total, 1), "adopted": adopted,
                       "unknown": sorted(k for k, v in adopted.items() if v.get("seconds") is None)},
         "runs": run_names,
     }
+    if pseudo_gps is not None:
+        report["calibration_gps"] = _calibration_block(out / "calib-gps")
+        report["pseudo_labels_gps"] = pseudo_gps
+    if slices_path.is_file():
+        report["slices"] = json.loads(slices_path.read_text())
     return report
+
+
+def _change(ft: dict) -> str:
+    c = ft.get("last_epoch_change")
+    return "n/a" if c is None else f"{c * 100:+.1f} % val ADE"
 
 
 def _fmt_gain(g: float) -> str:
@@ -145,12 +238,18 @@ def markdown(r: dict) -> str:
     t, g = r["test"]["gps"]["models"], r["test"]["gps"]["gain_over_cl"]
     tc, gc = r["test"]["city"]["models"], r["test"]["city"]["gain_over_cl"]
     pl, cal, pool = r["pseudo_labels"], r["calibration"], r["pool"]
+    setting = r.get("setting", {"conditions": "same", "what": "every split and the pool from one distribution"})
+    best = r.get("best_student", {"name": "paper"})
     lines = [
         "# Semi-supervised AnyD: CL vs SSL on the benchmark",
         "",
+        f"Setting **{setting['conditions']}**: {setting['what']}.",
+        "",
         f"Made by `{r['command']}` ({r['wall_time']['total_s'] / 60:.0f} min wall time); every number "
         "is in [`ssl.json`](ssl.json). Test split, ADE / FDE (m) of the commanded branch, balanced over the cities, "
-        f"mean of {len(r['settings']['seeds'])} seeds (each SSL model is retrained on top of the CL model of its seed).",
+        f"mean of {len(r['settings']['seeds'])} seeds (each SSL model is retrained on top of the CL model of its seed). "
+        f"The table is the **{best['name']}** student's on the city-tagged pool (no GPS)"
+        + (f", chosen by {best['rule']}" if "rule" in best else "") + "; the other student and the GPS pool follow.",
         "",
         "| model | balanced ADE / FDE (GPS) | gain vs CL | per seed | city only (no GPS) | gain |",
         "|---|---|---|---|---|---|",
@@ -161,12 +260,28 @@ def markdown(r: dict) -> str:
         lines.append(f"| {LABELS[m]} | {t[m]['ade']:.3f} / {t[m]['fde']:.3f} | "
                      f"{'' if m == 'cl' else _fmt_gain(g[m])} | {' / '.join(f'{v:.3f}' for v in t[m]['ade_per_seed'])} | "
                      f"{tc[m]['ade']:.3f} | {'' if m == 'cl' else _fmt_gain(gc[m])} |")
+    if r.get("students"):
+        lines += ["", "## Students and pools", "",
+                  "| student | pool | model | run | val ADE | test ADE (GPS) | gain vs CL | city only | gain |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for st, sv in r["students"].items():
+            for pname, pv in sv["pools"].items():
+                for m in MODELS:
+                    tm = pv["test"]["gps"]["models"].get(m)
+                    if tm is None:
+                        continue
+                    tcm = pv["test"]["city"]["models"][m]
+                    gm, gcm = pv["test"]["gps"]["gain_over_cl"], pv["test"]["city"]["gain_over_cl"]
+                    va = pv["val_ade"].get(m)
+                    lines.append(f"| {st} | {pname} | {m} | `{tm['run']}` | {'' if va is None else f'{va:.3f}'} | "
+                                 f"{tm['ade']:.3f} | {'' if m == 'cl' else _fmt_gain(gm[m])} | {tcm['ade']:.3f} | "
+                                 f"{'' if m == 'cl' else _fmt_gain(gcm[m])} |")
     lines += ["", "Per city (ADE, GPS), with the labelled training frames and the pool frames per city:", "",
               "| city | train | pool | kept labels | CL | CL+steps | SSL-unfiltered | SSL-filtered | gain |",
               "|---|---|---|---|---|---|---|---|---|"]
     train = r["benchmark"]["train"]
     for c in sorted(t["cl"]["cities"], key=lambda c: train.get(c, 0)):
-        row = [t[m]["cities"][c]["ade"] for m in MODELS]
+        row = [t[m]["cities"][c]["ade"] if m in t else float("nan") for m in MODELS]
         bc = pl["by_city"].get(c, {"kept_fraction": 0.0})
         lines.append(f"| {c} | {train.get(c, 0)} | {pool['per_city'].get(c, 0)} | {bc['kept_fraction']:.0%} | "
                      + " | ".join(f"{v:.3f}" for v in row) + f" | {_fmt_gain(r['per_city_gain_ssl_filtered'][c])} |")
@@ -191,14 +306,42 @@ def markdown(r: dict) -> str:
     ]
     if pl["warnings"]:
         lines.append("- Warnings of the run: " + "; ".join(pl["warnings"]))
-    ft = r["retraining"].get("ssl-filtered", {})
-    if ft:
-        lines += ["", "## Retraining", "",
-                  f"{ft['steps']} steps of {ft['batch']} frames, lr {ft['lr']} (cosine to 0), on top of each CL seed; "
-                  f"{ft['pseudo_share']:.0%} of each batch pseudo-labelled for the SSL models "
-                  f"(filtered: {ft['pseudo_frames']} frames, {ft['pseudo_labels']} labels; unfiltered: "
-                  f"{r['retraining'].get('ssl-unfiltered', {}).get('pseudo_labels', 0)} labels); a branch whose label "
-                  "the filter rejected is masked out of the loss."]
+    pg = r.get("pseudo_labels_gps")
+    if pg:
+        cg = r["calibration_gps"]
+        lines += [f"- The same clips **with GPS** (each frame on its neighbourhood): threshold {cg['threshold']:.6g} m² "
+                  f"calibrated on the validation split with GPS (target ADE {cg['target_ade']} m); {pg['kept']} of "
+                  f"{pg['labels']} labels kept ({pg['kept'] / max(1, pg['labels']):.1%}), kept ADE {pg['kept_ade']:.4f} m "
+                  f"vs {pg['all_ade']:.4f} m for all ({pg['kept_over_all_ade']:.2f}×)."]
+    for st, sv in (r.get("students") or {"paper": {"pools": {"city": {"retraining": r["retraining"]}}}}).items():
+        ft = sv["pools"].get("city", {}).get("retraining", {})
+        f1 = ft.get("ssl-filtered")
+        if not f1:
+            continue
+        if not f1.get("epochs"):
+            what = f"{f1['steps']} steps of {f1['batch']} frames, lr {f1['lr']} (cosine to 0)"
+        else:
+            runs = ", ".join(f"{m} {v['epochs_run']} epochs (best {v['best_epoch']}, last epoch {_change(v)})"
+                             for m, v in ft.items())
+            what = (f"up to {f1['epochs']} epochs of CL's length ({f1['batch']} frames a step), lr {f1['lr']} with "
+                    f"warm-up and cosine, the best validation epoch kept, inputs augmented; seed {r['settings']['seeds'][0]}: "
+                    + runs)
+        lines += ["", f"## Retraining: the {st} student", "",
+                  f"{what}; on top of each CL seed; {f1['pseudo_share']:.0%} of each batch pseudo-labelled for the SSL "
+                  f"models (filtered: {f1['pseudo_frames']} frames, {f1['pseudo_labels']} labels; unfiltered: "
+                  f"{ft.get('ssl-unfiltered', {}).get('pseudo_labels', 0)} labels); a branch whose label the filter "
+                  "rejected is masked out of the loss."]
+    sl = r.get("slices")
+    if sl:
+        names = [n for n in sl["models"] if n.endswith(f"-s{r['settings']['seeds'][0]}")]
+        lines += ["", f"## The test split by condition (seed {r['settings']['seeds'][0]}, ADE with GPS)", "",
+                  "| condition | bin | frames | " + " | ".join(n.rsplit("-s", 1)[0] for n in names) + " |",
+                  "|---|---|---|" + "---|" * len(names)]
+        first = sl["models"][names[0]]["slices"] if names else {}
+        for cond, bins in first.items():
+            for b, v in bins.items():
+                lines.append(f"| {cond} | {b} | {v['frames']} | "
+                             + " | ".join(f"{sl['models'][n]['slices'][cond][b]['ade']:.3f}" for n in names) + " |")
     lines += ["", "## Targets", ""]
     lines += [f"- {k}: {'met' if v else 'NOT met'}" for k, v in r["targets"].items()]
     lines += ["", "## Wall time", "", "| step | s |", "|---|---|"]
@@ -282,10 +425,11 @@ def main(argv=None) -> int:
     p.add_argument("--results", required=True)
     a = p.parse_args(argv)
     settings = argparse.Namespace(**json.loads((Path(a.out) / "settings.json").read_text()))
-    from .ssl import VARIANTS
+    from .ssl import run_names
 
-    names = [f"{v}-s{s}" for v in ("cl", *VARIANTS) for s in settings.seeds]
-    write(build(Path(a.out), settings, names), Path(a.results))
+    settings.students = getattr(settings, "students", ["paper"])  # a run from before the students
+    settings.pools = getattr(settings, "pools", ["city"])
+    write(build(Path(a.out), settings, run_names(settings)), Path(a.results))
     return 0
 
 

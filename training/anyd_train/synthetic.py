@@ -11,10 +11,10 @@ the image as a bright stripe, and the region (a lateral offset), so every input 
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
+import anyd
 import numpy as np
 from PIL import Image
 
@@ -31,7 +31,8 @@ SPAN_DEG = 0.05
 def write_region_map(path: str | Path, city_level: bool = True) -> dict:
     """Write a two-city, two-regions-per-city map in schema ``anyd.regions/1``, with the cities'
     city-level ids after the regions as ``anyd regions build`` writes them (``city_level=False``:
-    without, as maps from before anyd 0.2); returns it."""
+    without, as maps from before anyd 0.2); returns it. A dict edited afterwards opens as a map
+    only once resealed: ``json.loads(anyd.seal(json.dumps(raw)))`` (``seal`` below)."""
     cities, vocab = [], []
     for code, (lat, lon, _) in CITIES.items():
         regions = []
@@ -48,11 +49,17 @@ def write_region_map(path: str | Path, city_level: bool = True) -> dict:
     if city_level:
         vocab += list(CITIES)
     body = {"schema": "anyd.regions/1", "generator": "anyd_train.synthetic", "config": {"seed": 0, "n_runs": 1, "features": "position"},
-            "inputs": [], "cities": cities, "vocabulary": vocab}
-    body["content_hash"] = "sha256:" + hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+            "inputs": [], "cities": cities, "vocabulary": vocab, "content_hash": ""}
+    # sealed by anyd (the Rust map's rounding and content hash), so it opens like a built map
+    text = anyd.seal(json.dumps(body))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(body, indent=2))
-    return body
+    Path(path).write_text(text)
+    return json.loads(text)
+
+
+def seal(raw: dict) -> dict:
+    """``raw`` (a region map edited by hand) with its content hash recomputed by ``anyd.seal``."""
+    return json.loads(anyd.seal(json.dumps(raw)))
 
 
 def trajectory(command: int, speed: float, curvature: float, offset: float) -> np.ndarray:

@@ -95,7 +95,8 @@ def test_ensemble_export_and_metadata_only_rewrite(trained, tmp_path, capsys):
     assert "max abs diff" in capsys.readouterr().err
 
     raw = json.loads((root / "regions.json").read_text())
-    raw["content_hash"] = "sha256:" + "ab" * 32
+    raw["generator"] = "a rebuild with the same vocabulary"  # another map, so another content hash
+    raw = synthetic.seal(raw)
     (tmp_path / "rebuilt.json").write_text(json.dumps(raw))
     assert export_main(["--regions", str(tmp_path / "rebuilt.json"), "--metadata-only", str(tmp_path / members[0])]) == 0
     meta = {p.key: p.value for p in onnx.load(str(tmp_path / members[0])).metadata_props}
@@ -107,7 +108,7 @@ def test_export_refuses_a_map_with_another_vocabulary(trained, tmp_path, capsys)
     raw = json.loads((root / "regions.json").read_text())
     raw["cities"] = raw["cities"][:1]
     raw["vocabulary"] = raw["vocabulary"][:2] + ["AAA"]
-    (tmp_path / "other.json").write_text(json.dumps(raw))
+    (tmp_path / "other.json").write_text(json.dumps(synthetic.seal(raw)))
     code = export_main(["--ckpt", str(runs[0]), "--regions", str(tmp_path / "other.json"), "--out", str(tmp_path / "m.onnx")])
     err = capsys.readouterr().err
     assert code == 2 and "region vocabulary (6 ids) does not match region map" in err

@@ -30,7 +30,8 @@ def test_doc_examples():
     import doctest
     import importlib
 
-    for name in ("cities", "behaviour", "scene", "render", "traces", "generate", "geo_need", "probe"):
+    for name in ("cities", "behaviour", "scene", "render", "traces", "generate", "geo_need", "probe", "conditions",
+                 "pool"):
         mod = importlib.import_module(f"anyd_bench.{name}")
         result = doctest.testmod(mod)
         assert result.attempted > 0 and result.failed == 0, name
@@ -318,3 +319,178 @@ def test_committed_sample_is_complete_and_reproducible(tmp_path):
     for c in PAPER_CITIES:
         rel = f"traces/{c}/sim-drives.gpx"
         assert (tmp_path / rel).read_bytes() == (DATA / rel).read_bytes(), rel
+
+
+# -- --conditions fleet-web: the labelled fleets and the wide world (CONDITIONS.md) ------------------
+
+def _fleet_web_pair(tmp_path_factory, **kw):
+    base = dict(frames=150, seed=5, cities=["PIT", "SGP", "MTV"], videos_per_city=1, video_seconds=1.0, **kw)
+    out_same, out_fw = tmp_path_factory.mktemp("same"), tmp_path_factory.mktemp("fleetweb")
+    ds_same = generate(Config(out=str(out_same), **base), log=None)
+    ds_fw = generate(Config(out=str(out_fw), conditions="fleet-web", **base), log=None)
+    return out_same, ds_same, out_fw, ds_fw
+
+
+@pytest.fixture(scope="module")
+def fleet_web(tmp_path_factory):
+    return _fleet_web_pair(tmp_path_factory)
+
+
+def _without_conditions(recs):
+    return [{k: v for k, v in r.items() if k != "conditions"} for r in recs]
+
+
+def test_fleet_web_changes_the_pixels_and_not_the_truth(fleet_web):
+    out_same, ds_same, out_fw, ds_fw = fleet_web
+    for rel in ("train/labels.jsonl", "val/labels.jsonl", "test/labels.jsonl", "pool_truth.jsonl",
+                "videos/truth.jsonl"):
+        assert (out_same / rel).read_bytes() == (out_fw / rel).read_bytes(), rel
+    assert ds_same["labels_sha256"] == ds_fw["labels_sha256"]
+    assert ds_same["rules"] == ds_fw["rules"] and ds_same["counts"] == ds_fw["counts"]
+    assert "conditions" not in ds_same and ds_fw["conditions"]["name"] == "fleet-web"
+    differ = total = 0
+    for split in ("train", "val", "test", "pool"):
+        man_same = read_jsonl(out_same / split / "manifest.jsonl")
+        man_fw = read_jsonl(out_fw / split / "manifest.jsonl")
+        # the manifests differ by the conditions only (so the image caches, keyed by manifest, differ too)
+        assert _without_conditions(man_fw) == man_same
+        assert all("conditions" in m for m in man_fw) and not any("conditions" in m for m in man_same)
+        for m in man_fw:
+            a = np.asarray(Image.open(out_same / split / m["path"]), float)
+            b = np.asarray(Image.open(out_fw / split / m["path"]), float)
+            total += 1
+            differ += np.abs(a - b).mean() > 2.0
+    assert differ > 0.95 * total, (differ, total)
+    vids = read_jsonl(out_fw / "videos" / "manifest.jsonl")
+    assert all(v["conditions"]["fleet"] == "web" for v in vids)
+    assert _without_conditions(vids) == read_jsonl(out_same / "videos" / "manifest.jsonl")
+
+
+def test_fleet_web_same_seed_same_bytes(fleet_web, tmp_path):
+    _, _, out_fw, ds_fw = fleet_web
+    again = tmp_path / "again"
+    cfg = Config(out=str(again), frames=150, seed=5, cities=["PIT", "SGP", "MTV"], videos_per_city=1,
+                 video_seconds=1.0, conditions="fleet-web")
+    assert generate(cfg, log=None) == ds_fw
+    files = sorted(p.relative_to(out_fw) for p in out_fw.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
+    for f in files:
+        assert (out_fw / f).read_bytes() == (again / f).read_bytes(), f
+
+
+def test_fleet_web_labelled_splits_are_narrow_fleets_and_the_rest_the_wide_world():
+    from anyd_bench.conditions import FLEET_DRAW, FLEETS, WIDE, fleet_of
+
+    recs = simulate_labels(Config(out="", frames=6000, seed=2, conditions="fleet-web"))
+    fields = ("cam_height_m", "cam_pitch_deg", "cam_hfov_deg")
+    for split in ("train", "val"):
+        for m in recs[split]["manifest"]:
+            c, rig = m["conditions"], FLEETS[fleet_of(m["city"])]
+            assert c["fleet"] == fleet_of(m["city"]) and (c["light"], c["weather"]) == ("day", "clear")
+            assert all(c[f] == rig[f] for f in fields), m
+            assert c["traffic"] == 1.0 and c["rain"] == 0.0 and c["haze_m"] == 160.0
+            assert FLEET_DRAW["illum"][0] <= c["illum"] <= FLEET_DRAW["illum"][1]
+        # one rig per city
+        assert len({(m["city"], *(m["conditions"][f] for f in fields)) for m in recs[split]["manifest"]}) \
+            == len({m["city"] for m in recs[split]["manifest"]})
+    for split in ("test", "pool"):
+        conds = [m["conditions"] for m in recs[split]["manifest"]]
+        assert all(c["fleet"] == "web" for c in conds)
+        for f in fields:
+            lo, hi = WIDE[f]
+            vals = [c[f] for c in conds]
+            assert lo <= min(vals) and max(vals) <= hi and max(vals) - min(vals) > 0.6 * (hi - lo), f
+        assert {c["light"] for c in conds} == {"day", "dusk", "night"}
+        assert {c["weather"] for c in conds} == {"clear", "haze", "rain"}
+        traffic = [c["traffic"] for c in conds]
+        assert min(traffic) < 0.5 and max(traffic) > 2.0
+        # one draw per drive: the frames of a drive (consecutive timestamps of a city) share it
+        by_drive = {}
+        for m in recs[split]["manifest"]:
+            by_drive.setdefault((m["city"], m["timestamp"] // 600), set()).add(json.dumps(m["conditions"]))
+        assert all(len(v) == 1 for v in by_drive.values())
+    # every fleet's rig lies inside the wide world: the test split covers the labelled slice too
+    for rig in FLEETS.values():
+        assert all(WIDE[f][0] <= rig[f] <= WIDE[f][1] for f in fields)
+    # the truth is that of the default conditions, frame for frame
+    same = simulate_labels(Config(out="", frames=6000, seed=2))
+    for split in recs:
+        assert recs[split]["truth"] == same[split]["truth"]
+        assert _without_conditions(recs[split]["manifest"]) == same[split]["manifest"]
+
+
+def test_identity_conditions_render_the_default_frame_bit_for_bit():
+    """The conditions path only adds effects: at the default camera, daylight 1.0 at 6500 K, clear
+    160 m air and the usual traffic it is the default renderer, bit for bit."""
+    from anyd_bench.conditions import DriveConditions
+    from anyd_bench.render import HAZE_M, Camera, Renderer
+
+    table = load_cities()
+    cam = Camera()
+    ident = DriveConditions("web", "day", 1.0, 6500.0, "clear", HAZE_M, 0.0, 1.0, cam.height, cam.pitch, cam.hfov)
+    for code, variant in (("PIT", "hidden"), ("SGP", "painted")):
+        w = CityWorld(table[code], table, variant=variant)
+        plain, lit = Renderer(w, cam), Renderer(w, ident.camera(), conditions=ident)
+        for i in range(3):
+            d = Drive(w, 0, i)
+            r0, r1 = np.random.default_rng([i, 1]), np.random.default_rng([i, 1])
+            for fr in d.run(4, 10):
+                assert np.array_equal(plain.render(d.area, fr, r0), lit.render(d.area, fr, r1))
+
+
+def test_conditions_show_in_the_pixels():
+    """Night is dark, haze lowers the contrast, a wide lens sees more of the road."""
+    from dataclasses import replace as dc_replace
+
+    from anyd_bench.conditions import DriveConditions
+    from anyd_bench.render import HAZE_M, Camera, Renderer
+
+    table = load_cities()
+    w = CityWorld(table["PIT"], table)
+    cam = Camera()
+    day = DriveConditions("web", "day", 1.0, 6500.0, "clear", HAZE_M, 0.0, 1.0, cam.height, cam.pitch, cam.hfov)
+    variants = {"day": day, "night": dc_replace(day, light="night", illum=0.08, kelvin=3500.0),
+                "haze": dc_replace(day, weather="haze", haze_m=35.0),
+                "rain": dc_replace(day, weather="rain", haze_m=80.0, rain=1.0)}
+    imgs = {k: [] for k in variants}
+    for i in range(3):
+        d = Drive(w, 1, i)
+        for fr in d.run(3, 10):
+            for k, c in variants.items():
+                r = Renderer(w, c.camera(), conditions=c, effects_rng=np.random.default_rng(i))
+                imgs[k].append(r.render(d.area, fr, np.random.default_rng([i, 1])).astype(float))
+    mean = {k: np.mean(v) for k, v in imgs.items()}
+    far = slice(40, 48)  # the rows just below the horizon: the road 20 m and more ahead, where the air shows
+    std = {k: np.mean([im[far].std() for im in v]) for k, v in imgs.items()}
+    assert mean["night"] < 0.6 * mean["day"]
+    assert std["haze"] < 0.7 * std["day"], std
+    diff = np.mean([np.abs(a - b).mean() for a, b in zip(imgs["rain"], imgs["day"])])
+    assert diff > 5.0
+
+
+def test_fleet_web_pool_clips_are_the_wide_world_with_the_same_truth(tmp_path):
+    from anyd_bench.pool import PoolConfig, generate_pool
+
+    a = generate_pool(PoolConfig(out=str(tmp_path / "same"), frames=12, seed=1, cities=["PIT", "SGP"], seconds=3),
+                      log=None)
+    b = generate_pool(PoolConfig(out=str(tmp_path / "fw"), frames=12, seed=1, cities=["PIT", "SGP"], seconds=3,
+                                 conditions="fleet-web"), log=None)
+    assert "conditions" not in a and "conditions" not in a["config"]
+    assert b["conditions"]["name"] == "fleet-web" and b["config"]["conditions"] == "fleet-web"
+    assert (tmp_path / "same" / "truth.jsonl").read_bytes() == (tmp_path / "fw" / "truth.jsonl").read_bytes()
+    for name in ("manifest.jsonl", "manifest-gps.jsonl"):
+        fw = read_jsonl(tmp_path / "fw" / name)
+        assert all(m["conditions"]["fleet"] == "web" for m in fw)
+        assert _without_conditions(fw) == read_jsonl(tmp_path / "same" / name)
+    clips = sorted(p.name for p in (tmp_path / "fw").glob("*.mp4"))
+    assert clips and any((tmp_path / "same" / c).read_bytes() != (tmp_path / "fw" / c).read_bytes() for c in clips)
+
+
+def test_unknown_conditions_and_a_fleet_web_sample_are_refused(tmp_path, capsys):
+    with pytest.raises(GenerateError, match="unknown --conditions 'dusk'"):
+        simulate_labels(Config(out="", frames=100, cities=["PIT"], conditions="dusk"))
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x"), "--frames", "50", "--conditions", "fog"])
+    assert "invalid choice: 'fog'" in capsys.readouterr().err
+    assert main(["--sample", "--out", str(tmp_path / "s"), "--conditions", "fleet-web"]) == 2
+    assert "--sample" in capsys.readouterr().err

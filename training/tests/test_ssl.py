@@ -25,7 +25,9 @@ from conftest import anyd_binary as _anyd
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "training"))
 
-from anyd_train.ssl import SIZES  # noqa: E402
+from anyd_train.ssl import SIZES, model_name, plan  # noqa: E402
+
+MODELS = [model_name(*m) for m in plan(["paper", "full"], ["city", "gps"])]
 
 
 def _ssl(out: Path, *extra) -> subprocess.CompletedProcess:
@@ -49,10 +51,11 @@ def loop(tmp_path_factory):
 def test_every_step_writes_its_files_and_the_report_is_complete(loop):
     out, proc = loop
     steps = sorted(p.stem for p in (out / "steps").glob("*.json"))
-    expected = {"bench", "pool", "regions", "export", "calibrate", "pseudolabel", "evaluate",
-                *(f"cl-s{s}" for s in range(3)),
-                *(f"ft-{v}-s{s}" for v in ("ssl-filtered", "ssl-unfiltered", "cl-continued") for s in range(3))}
+    expected = {"bench", "pool", "regions", "export", "calibrate", "pseudolabel", "calibrate-gps", "pseudolabel-gps",
+                "evaluate", *(f"cl-s{s}" for s in range(3)), *(f"ft-{m}-s{s}" for m in MODELS for s in range(3))}
     assert set(steps) == expected
+    assert {"ssl-filtered", "ssl-unfiltered", "cl-continued", "ssl-filtered-gps", "full-ssl-filtered",
+            "full-cl-continued", "full-ssl-filtered-gps"} <= set(MODELS)
     res = out / "results"
     for f in ("ssl.json", "ssl.md", "ssl_cities.png", "ssl_risk_coverage.png", "ssl_kept.png"):
         assert (res / f).is_file() and (res / f).stat().st_size > 0, f
@@ -67,6 +70,19 @@ def test_every_step_writes_its_files_and_the_report_is_complete(loop):
     assert max(steps_s) <= r["wall_time"]["total_s"] <= sum(steps_s) + 1e-6
     assert "SSL-filtered" in (res / "ssl.md").read_text()
     assert (res / "ssl_cities.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # both students and both pools beside the main table, which is the best student's (by validation)
+    assert r["setting"]["conditions"] == "same" and r["benchmark"]["conditions"] == "same"
+    best = r["best_student"]
+    vals = best["val_ade_ssl_filtered"]
+    assert set(vals) == {"paper", "full"} and best["name"] == min(vals, key=vals.get)
+    assert r["test"] == r["students"][best["name"]]["pools"]["city"]["test"]
+    for st in ("paper", "full"):
+        for pool in ("city", "gps"):
+            t = r["students"][st]["pools"][pool]["test"]["gps"]["models"]
+            assert {"cl", "cl-continued", "ssl-filtered"} <= set(t), (st, pool)
+            assert t["ssl-filtered"]["run"] == model_name(st, pool, "ssl-filtered")
+    assert r["students"]["full"]["pools"]["city"]["test"]["gps"]["models"]["cl-continued"]["run"] == "full-cl-continued"
+    assert r["pseudo_labels_gps"]["labels"] == 3 * r["pseudo_labels_gps"]["frames"]
 
 
 def test_no_pool_frame_is_lost_or_labelled_twice(loop):
@@ -111,6 +127,36 @@ def test_the_calibrated_threshold_is_the_ensembles_default_filter(loop):
     assert json.loads((out / "runs" / "cl-continued-s0" / "metrics.json").read_text())["pseudo_labels"] == 0
 
 
+def test_the_gps_pool_is_labelled_on_the_neighbourhoods_with_its_own_threshold(loop):
+    out, _ = loop
+    cal = json.loads((out / "calib-gps" / "calibrated" / "summary.json").read_text())
+    summary = json.loads((out / "pseudo-gps" / "summary.json").read_text())
+    assert summary["filter"] == {"max_variance": pytest.approx(cal["threshold"], rel=1e-6)}
+    kept, rejected = _jsonl(out / "pseudo-gps" / "labels.jsonl"), _jsonl(out / "pseudo-gps" / "rejected.jsonl")
+    truth_ids = {r["id"] for r in _jsonl(out / "pool" / "truth.jsonl")}
+    assert {r["id"] for r in kept + rejected} == truth_ids and len(kept) + len(rejected) == 3 * len(truth_ids)
+    assert all(r["region_source"] == "gps" for r in kept + rejected)
+    # the ensemble's default filter is still the city pool's
+    with (out / "models" / "ensemble.toml").open("rb") as f:
+        ens = tomllib.load(f)
+    city_cal = json.loads((out / "calib" / "calibrated" / "summary.json").read_text())
+    assert ens["calibration"]["max_variance"] == pytest.approx(city_cal["threshold"])
+    ft = json.loads((out / "runs" / "ssl-filtered-gps-s0" / "metrics.json").read_text())
+    assert ft["pseudo_labels"] == summary["kept"] and ft["pseudo"].endswith("pseudo-gps")
+
+
+def test_the_full_budget_students_are_augmented_and_keep_their_best_epoch(loop):
+    out, _ = loop
+    for name in ("full-ssl-filtered", "full-cl-continued", "full-ssl-filtered-gps"):
+        mt = json.loads((out / "runs" / f"{name}-s0" / "metrics.json").read_text())
+        assert mt["epochs"] == SIZES["small"]["epochs"] and mt["augment"] and mt["best_epoch"] >= 1, name
+        assert mt["lr"] == 0.02 and len(mt["val_curve"]) == mt["epochs_run"]
+        assert not (out / "runs" / f"{name}-s0" / "resume.pt").exists()
+    kept = json.loads((out / "pseudo" / "summary.json").read_text())["kept"]
+    assert json.loads((out / "runs" / "full-ssl-filtered-s0" / "metrics.json").read_text())["pseudo_labels"] == kept
+    assert json.loads((out / "runs" / "full-cl-continued-s0" / "metrics.json").read_text())["pseudo_labels"] == 0
+
+
 def test_a_rerun_skips_every_step_and_a_redone_step_gives_the_same_bytes(loop):
     out, _ = loop
     report = (out / "results" / "ssl.json").read_bytes()
@@ -133,3 +179,44 @@ def test_a_rerun_skips_every_step_and_a_redone_step_gives_the_same_bytes(loop):
     assert (out / "pseudo" / "labels.jsonl").read_bytes() == labels
     assert json.loads((out / "steps" / "ft-ssl-filtered-s1.json").read_text())["outputs"] == model_stamp
     assert (out / "eval-test-gps.json").read_bytes() == evaluation
+
+
+def test_the_conditions_reach_the_generator_only_when_not_same(tmp_path, monkeypatch):
+    """``--conditions fleet-web`` is passed to the benchmark and the pool; ``same`` keeps the loop's
+    first commands (and so the stamps of a same-distribution run made before the flag)."""
+    from anyd_train import ssl
+
+    seen = {}
+
+    def fake_step(self, name, inputs, body, outputs):
+        seen[(self.a.conditions, name)] = inputs["cmd"]
+        return {"outputs": {}}
+
+    monkeypatch.setattr(ssl.Loop, "step", fake_step)
+    for cond in ("same", "fleet-web"):
+        a = ssl.parse_args(["--out", str(tmp_path / cond), "--conditions", cond, "--anyd", "/bin/true"])
+        loop = ssl.Loop(a)
+        (loop.out / "bench").mkdir(parents=True)
+        (loop.out / "bench" / "dataset.json").write_text(json.dumps({"counts": {"train": {"PIT": 10}}, "cities": ["PIT"]}))
+        loop.bench()
+        loop.pool({})
+    bench = tmp_path / "same" / "bench"
+    assert seen[("same", "bench")] == ["-m", "anyd_bench.generate", "--out", str(bench), "--frames", "30000", "--seed",
+                                       "0", "--videos-per-city", "0", "--variant", "hidden", "--overwrite"]
+    assert "--conditions" not in seen[("same", "pool")]
+    for step in ("bench", "pool"):
+        cmd = seen[("fleet-web", step)]
+        assert cmd[cmd.index("--conditions") + 1] == "fleet-web", step
+    assert ssl.parse_args(["--conditions", "fleet-web"]).out.endswith(".anyd/ssl-fleet-web")
+    assert ssl.parse_args([]).out.endswith(".anyd/ssl")
+    # a benchmark is reused only under its own conditions
+    ds = tmp_path / "dataset.json"
+    base = {"generator": ssl._generator_version(), "seed": 0, "frames": 30000, "variant": "hidden",
+            "videos": {"per_city": 0}, "layout": "splits"}
+    ds.write_text(json.dumps(base))
+    same, fw = ssl.parse_args([]), ssl.parse_args(["--conditions", "fleet-web"])
+    assert ssl._same_benchmark(ds, SIZES["default"], same) and not ssl._same_benchmark(ds, SIZES["default"], fw)
+    ds.write_text(json.dumps({**base, "conditions": {"name": "fleet-web"}}))
+    assert ssl._same_benchmark(ds, SIZES["default"], fw) and not ssl._same_benchmark(ds, SIZES["default"], same)
+    with pytest.raises(SystemExit):
+        ssl.parse_args(["--pools", "gps"])

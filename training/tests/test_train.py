@@ -120,7 +120,7 @@ def test_trainer_refuses_a_vocabulary_that_does_not_match_the_map(bench, tmp_pat
     bad.write_text(json.dumps(raw))
     code, err = _run_main(bench / "bench", bad, tmp_path, capsys)
     assert code == 2
-    assert "region vocabulary does not match the map's regions" in err and "BBB-1" in err and "CCC-0" in err
+    assert "inconsistent vocabulary" in err and "BBB-1" in err
 
 
 def test_trainer_refuses_a_map_of_another_schema(bench, tmp_path, capsys):
@@ -129,7 +129,7 @@ def test_trainer_refuses_a_map_of_another_schema(bench, tmp_path, capsys):
     bad = tmp_path / "regions.json"
     bad.write_text(json.dumps(raw))
     code, err = _run_main(bench / "bench", bad, tmp_path, capsys)
-    assert code == 2 and "schema is 'anyd.regions/9', expected 'anyd.regions/1'" in err
+    assert code == 2 and 'unknown schema "anyd.regions/9" (this build reads "anyd.regions/1")' in err
 
 
 def test_bad_waypoints_name_the_record(bench, tmp_path):

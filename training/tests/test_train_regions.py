@@ -1,8 +1,7 @@
-"""The trainer's region-map reader: validation, nearest-centroid lookup with refinements, and
-agreement with `anyd regions lookup` on the committed map."""
+"""The trainer's region-map adapter (over the `anyd` package): validation, nearest-centroid lookup
+with refinements, and agreement with `anyd regions lookup` on the committed map."""
 
 import json
-import math
 import shutil
 import subprocess
 import sys
@@ -43,7 +42,7 @@ def test_unknown_position_uses_the_city_level_id(raw):
 def test_without_city_level_ids_an_unknown_position_uses_the_region_nearest_the_city_origin(tmp_path):
     raw = synthetic.write_region_map(tmp_path / "old.json", city_level=False)
     raw["cities"][1]["regions"][1]["centroid"]["lon"] -= 0.02  # BBB-1 is now nearer the origin
-    m = RegionMap(raw)
+    m = RegionMap(synthetic.seal(raw))
     assert m.city_level("BBB") is None and m.city_levels() == {}
     assert m.vocabulary[m.region_of("BBB", None, None)] == "BBB-1"
     assert m.city_region("BBB") == m.index["BBB-1"]
@@ -57,7 +56,7 @@ def test_lookup_descends_into_refinements(raw):
         {"id": "AAA-1.1", "parent": "AAA-1", "centroid": {"lat": lat - 0.01, "lon": lon + 0.025}, "points": 1},
     ]
     raw["vocabulary"] += ["AAA-1.0", "AAA-1.1"]
-    m = RegionMap(raw)
+    m = RegionMap(synthetic.seal(raw))
     assert m.vocabulary[m.region_of("AAA", lat + 0.005, lon + 0.02)] == "AAA-1.0"
     assert m.vocabulary[m.region_of("AAA", lat - 0.005, lon + 0.02)] == "AAA-1.1"
     # a child that is nearer than its parent's sibling is only reachable through its parent
@@ -66,19 +65,23 @@ def test_lookup_descends_into_refinements(raw):
 
 def test_retired_ids_keep_their_vocabulary_slot(raw):
     raw["vocabulary"].append("AAA-2")
-    with pytest.raises(RegionMapError, match="neither a region, nor retired, nor a city code: \\['AAA-2'\\]"):
+    with pytest.raises(RegionMapError, match='vocabulary id "AAA-2" belongs to no city \\(neither a region, nor retired, nor a city code\\)'):
         RegionMap(raw)
     raw["cities"][0]["retired"] = ["AAA-2"]
-    m = RegionMap(raw)
+    m = RegionMap(synthetic.seal(raw))
     assert len(m) == 7 and m.index["AAA-2"] == 6
 
 
-def test_projection_is_the_conventions_equirectangular(raw):
-    city = RegionMap(raw).city("AAA")
-    x, y = city.project(city.origin_lat + 0.01, city.origin_lon + 0.01)
-    r = 6_371_008.8
-    assert y == pytest.approx(r * math.radians(0.01))
-    assert x == pytest.approx(r * math.radians(0.01) * math.cos(math.radians(city.origin_lat)))
+def test_a_map_edited_by_hand_or_of_another_schema_is_refused(raw, tmp_path):
+    edited = dict(raw, generator="by hand")
+    with pytest.raises(RegionMapError, match="content hash mismatch"):
+        RegionMap(edited, "edited.json")
+    (tmp_path / "future.json").write_text(json.dumps(dict(raw, schema="anyd.regions/2")))
+    with pytest.raises(RegionMapError, match=r'future.json: unknown schema "anyd.regions/2" \(this build reads "anyd.regions/1"\)'):
+        RegionMap.load(tmp_path / "future.json")
+    with pytest.raises(RegionMapError, match="reading region map .*missing.json"):
+        RegionMap.load(tmp_path / "missing.json")
+    assert RegionMap(synthetic.seal(edited)).content_hash != raw["content_hash"]
 
 
 def test_checkpoint_vocabulary_mismatch_names_the_first_difference(raw):
@@ -112,8 +115,9 @@ def test_lookup_agrees_with_the_anyd_cli_on_the_committed_map():
     rng = np.random.default_rng(0)
     points = []
     for city in m.cities.values():
+        west, south, east, north = city.extent
         points += [(r.lat, r.lon) for r in city.regions]
-        points += [(rng.uniform(city.south, city.north), rng.uniform(city.west, city.east)) for _ in range(8)]
+        points += [(rng.uniform(south, north), rng.uniform(west, east)) for _ in range(8)]
     # one process for all points: `-` reads lat,lon lines from stdin, one JSON answer per line
     proc = subprocess.run([str(exe), "regions", "lookup", "--map", str(map_path), "--json", "-"],
                           input="".join(f"{lat!r},{lon!r}\n" for lat, lon in points), capture_output=True, text=True, timeout=120)

@@ -8,6 +8,8 @@ use anyd_pseudolabel::{EnsembleOptions, GraphOptimization, JpegDecoding};
 use clap::{Args, ValueEnum};
 use serde::{Deserialize, Serialize};
 
+use crate::flags::{integer, number, MAX_VARIANCE_M2, MIN_SECONDS};
+
 /// Log line format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -113,7 +115,8 @@ pub struct ServeConfig {
 pub const MAX_PAGE_TRACE_POINTS: usize = 50_000;
 
 /// Upper bounds of [`ServeConfig::validate`]: far above any useful setting, below where the value
-/// would overflow what it sizes.
+/// would overflow what it sizes. The value parsers of [`ConfigArgs`] ([`crate::flags`]) check the
+/// same ranges, so a bad flag or `ANYD_*` value is a usage error naming the flag.
 const MAX_BATCH_LIMIT: usize = 4096;
 const MAX_QUEUE_LIMIT: usize = 1 << 20;
 const MAX_LOOKUP_BATCH_LIMIT: usize = 10_000_000;
@@ -293,11 +296,11 @@ impl ServeConfig {
                 ),
             );
         }
-        if !(self.request_timeout_s > 0.0 && self.request_timeout_s <= MAX_REQUEST_TIMEOUT_S) {
+        if !(MIN_SECONDS..=MAX_REQUEST_TIMEOUT_S).contains(&self.request_timeout_s) {
             return invalid(
                 "request_timeout_s",
                 &format!(
-                    "must be a number of seconds above 0 and at most {MAX_REQUEST_TIMEOUT_S}, got {}",
+                    "must be a number of seconds from {MIN_SECONDS} to {MAX_REQUEST_TIMEOUT_S}, got {}",
                     self.request_timeout_s
                 ),
             );
@@ -311,20 +314,21 @@ impl ServeConfig {
                 ),
             );
         }
-        if !(self.header_read_timeout_s > 0.0
-            && self.header_read_timeout_s <= MAX_HEADER_READ_TIMEOUT_S)
-        {
+        if !(MIN_SECONDS..=MAX_HEADER_READ_TIMEOUT_S).contains(&self.header_read_timeout_s) {
             return invalid(
                 "header_read_timeout_s",
                 &format!(
-                    "must be a number of seconds above 0 and at most {MAX_HEADER_READ_TIMEOUT_S}, got {}",
+                    "must be a number of seconds from {MIN_SECONDS} to {MAX_HEADER_READ_TIMEOUT_S}, got {}",
                     self.header_read_timeout_s
                 ),
             );
         }
         if let Some(v) = self.filter_max_variance {
-            if !(v.is_finite() && v >= 0.0) {
-                return invalid("filter_max_variance", "must be a finite number >= 0");
+            if !(0.0..=MAX_VARIANCE_M2).contains(&f64::from(v)) {
+                return invalid(
+                    "filter_max_variance",
+                    &format!("must be a variance in m² from 0 to {MAX_VARIANCE_M2}, got {v}"),
+                );
             }
         }
         if self
@@ -363,17 +367,17 @@ pub struct ConfigArgs {
     /// ONNX Runtime shared library (libonnxruntime.so) [default: $ORT_DYLIB_PATH].
     #[arg(long, env = "ANYD_ORT_LIBRARY", value_name = "FILE")]
     pub ort_library: Option<PathBuf>,
-    /// Most frames in one ONNX Runtime call [default: 32].
-    #[arg(long, env = "ANYD_MAX_BATCH", value_name = "N")]
+    /// Most frames in one ONNX Runtime call [range: 1 to 4096] [default: 32].
+    #[arg(long, env = "ANYD_MAX_BATCH", value_name = "N", value_parser = integer::<usize>(1, MAX_BATCH_LIMIT as u64))]
     pub max_batch: Option<usize>,
-    /// Milliseconds the first frame of a batch waits for more frames [default: 2].
-    #[arg(long, env = "ANYD_MAX_WAIT_MS", value_name = "MS")]
+    /// Milliseconds the first frame of a batch waits for more frames [range: 0 to 60000] [default: 2].
+    #[arg(long, env = "ANYD_MAX_WAIT_MS", value_name = "MS", value_parser = integer::<u64>(0, MAX_WAIT_MS_LIMIT))]
     pub max_wait_ms: Option<u64>,
-    /// Frames queued for inference before new requests get 503 [default: 1024].
-    #[arg(long, env = "ANYD_QUEUE", value_name = "N")]
+    /// Frames queued for inference before new requests get 503 [range: 1 to 1048576] [default: 1024].
+    #[arg(long, env = "ANYD_QUEUE", value_name = "N", value_parser = integer::<usize>(1, MAX_QUEUE_LIMIT as u64))]
     pub queue: Option<usize>,
-    /// ONNX Runtime intra-op threads per ensemble member; 0: ONNX Runtime's choice, one per core [default: 1].
-    #[arg(long, env = "ANYD_ORT_THREADS", value_name = "N")]
+    /// ONNX Runtime intra-op threads per ensemble member; 0: ONNX Runtime's choice, one per core [range: 0 to 1024] [default: 1].
+    #[arg(long, env = "ANYD_ORT_THREADS", value_name = "N", value_parser = integer::<usize>(0, MAX_ORT_THREADS as u64))]
     pub ort_threads: Option<usize>,
     /// Run the ensemble members one after another instead of side by side (--sequential-members, or =true/=false) [default: false].
     #[arg(long, env = "ANYD_SEQUENTIAL_MEMBERS", value_name = "BOOL", num_args = 0..=1, require_equals = true, default_missing_value = "true")]
@@ -387,41 +391,41 @@ pub struct ConfigArgs {
     /// How uploaded JPEGs are decoded: exact (the training code's PIL pixels) or draft (libjpeg shrinks large pictures while decoding, as PIL's Image.draft: less CPU, other pixels) [default: exact].
     #[arg(long, env = "ANYD_JPEG_DECODING", value_name = "MODE", value_parser = str::parse::<JpegDecoding>)]
     pub jpeg_decoding: Option<JpegDecoding>,
-    /// Longest time one request may take, seconds (then 503) [default: 30].
-    #[arg(long, env = "ANYD_REQUEST_TIMEOUT_S", value_name = "SECONDS")]
+    /// Longest time one request may take, seconds (then 503) [range: 0.001 to 86400] [default: 30].
+    #[arg(long, env = "ANYD_REQUEST_TIMEOUT_S", value_name = "SECONDS", value_parser = number::<f64>(MIN_SECONDS, MAX_REQUEST_TIMEOUT_S))]
     pub request_timeout_s: Option<f64>,
-    /// Largest request body in bytes (then 413) [default: 33554432].
-    #[arg(long, env = "ANYD_MAX_BODY_BYTES", value_name = "BYTES")]
+    /// Largest request body in bytes (then 413) [range: 1 to 4294967296] [default: 33554432].
+    #[arg(long, env = "ANYD_MAX_BODY_BYTES", value_name = "BYTES", value_parser = integer::<usize>(1, MAX_BYTES_LIMIT as u64))]
     pub max_body_bytes: Option<usize>,
-    /// Largest image file in bytes, as sent (then 413); decoded pixels are bounded by --max-pixels-per-request and --max-decoding-pixels [default: 8388608].
-    #[arg(long, env = "ANYD_MAX_IMAGE_BYTES", value_name = "BYTES")]
+    /// Largest image file in bytes, as sent (then 413); decoded pixels are bounded by --max-pixels-per-request and --max-decoding-pixels [range: 1 to 4294967296] [default: 8388608].
+    #[arg(long, env = "ANYD_MAX_IMAGE_BYTES", value_name = "BYTES", value_parser = integer::<usize>(1, MAX_BYTES_LIMIT as u64))]
     pub max_image_bytes: Option<usize>,
-    /// Most points in one POST /v1/regions/lookup (then 413) [default: 100000].
-    #[arg(long, env = "ANYD_MAX_LOOKUP_BATCH", value_name = "N")]
+    /// Most points in one POST /v1/regions/lookup (then 413) [range: 1 to 10000000] [default: 100000].
+    #[arg(long, env = "ANYD_MAX_LOOKUP_BATCH", value_name = "N", value_parser = integer::<usize>(1, MAX_LOOKUP_BATCH_LIMIT as u64))]
     pub max_lookup_batch: Option<usize>,
-    /// Most frames in one POST /v1/waypoints/batch (then 413) [default: 64].
-    #[arg(long, env = "ANYD_MAX_FRAMES_PER_REQUEST", value_name = "N")]
+    /// Most frames in one POST /v1/waypoints/batch (then 413) [range: 1 to 4096] [default: 64].
+    #[arg(long, env = "ANYD_MAX_FRAMES_PER_REQUEST", value_name = "N", value_parser = integer::<usize>(1, MAX_BATCH_LIMIT as u64))]
     pub max_frames_per_request: Option<usize>,
-    /// Most pixels (width x height from the image headers) of one request's frames together (then 413) [default: 134217728].
-    #[arg(long, env = "ANYD_MAX_PIXELS_PER_REQUEST", value_name = "PIXELS")]
+    /// Most pixels (width x height from the image headers) of one request's frames together (then 413) [range: 1 to 1099511627776] [default: 134217728].
+    #[arg(long, env = "ANYD_MAX_PIXELS_PER_REQUEST", value_name = "PIXELS", value_parser = integer::<usize>(1, MAX_PIXELS_LIMIT as u64))]
     pub max_pixels_per_request: Option<usize>,
-    /// Most pixels decoded at once by the whole server: frames wait for them; a larger frame gets 413 [default: 134217728].
-    #[arg(long, env = "ANYD_MAX_DECODING_PIXELS", value_name = "PIXELS")]
+    /// Most pixels decoded at once by the whole server: frames wait for them; a larger frame gets 413 [range: 1 to 1099511627776] [default: 134217728].
+    #[arg(long, env = "ANYD_MAX_DECODING_PIXELS", value_name = "PIXELS", value_parser = integer::<usize>(1, MAX_PIXELS_LIMIT as u64))]
     pub max_decoding_pixels: Option<usize>,
-    /// Most requests served at once; more get 503 with Retry-After [default: 512].
-    #[arg(long, env = "ANYD_MAX_CONCURRENT_REQUESTS", value_name = "N")]
+    /// Most requests served at once; more get 503 with Retry-After [range: 1 to 1048576] [default: 512].
+    #[arg(long, env = "ANYD_MAX_CONCURRENT_REQUESTS", value_name = "N", value_parser = integer::<usize>(1, MAX_CONNECTIONS_LIMIT as u64))]
     pub max_concurrent_requests: Option<usize>,
-    /// Most request-body bytes held at once by all requests; a body that would exceed it gets 503 [default: 268435456].
-    #[arg(long, env = "ANYD_MAX_BUFFERED_BODY_BYTES", value_name = "BYTES")]
+    /// Most request-body bytes held at once by all requests; a body that would exceed it gets 503 [range: 1 to 1099511627776, and at least --max-body-bytes] [default: 268435456].
+    #[arg(long, env = "ANYD_MAX_BUFFERED_BODY_BYTES", value_name = "BYTES", value_parser = integer::<usize>(1, MAX_BUFFERED_BYTES_LIMIT as u64))]
     pub max_buffered_body_bytes: Option<usize>,
-    /// Most open connections; more wait in the listen backlog [default: 1024].
-    #[arg(long, env = "ANYD_MAX_CONNECTIONS", value_name = "N")]
+    /// Most open connections; more wait in the listen backlog [range: 1 to 1048576] [default: 1024].
+    #[arg(long, env = "ANYD_MAX_CONNECTIONS", value_name = "N", value_parser = integer::<usize>(1, MAX_CONNECTIONS_LIMIT as u64))]
     pub max_connections: Option<usize>,
-    /// Seconds a client has to send a whole request head (also the idle time allowed between requests on a connection) [default: 10].
-    #[arg(long, env = "ANYD_HEADER_READ_TIMEOUT_S", value_name = "SECONDS")]
+    /// Seconds a client has to send a whole request head (also the idle time allowed between requests on a connection) [range: 0.001 to 3600] [default: 10].
+    #[arg(long, env = "ANYD_HEADER_READ_TIMEOUT_S", value_name = "SECONDS", value_parser = number::<f64>(MIN_SECONDS, MAX_HEADER_READ_TIMEOUT_S))]
     pub header_read_timeout_s: Option<f64>,
-    /// Pseudo-label filter (the pseudo-labeller's --max-variance): a branch passes when its score, the mean waypoint variance in m², is at most this [default: the ensemble's calibrated threshold, 0.5 without one].
-    #[arg(long, env = "ANYD_FILTER_MAX_VARIANCE", value_name = "M2")]
+    /// Pseudo-label filter (the pseudo-labeller's --max-variance): a branch passes when its score, the mean waypoint variance in m², is at most this [range: 0 to 1000000] [default: the ensemble's calibrated threshold, 0.5 without one].
+    #[arg(long, env = "ANYD_FILTER_MAX_VARIANCE", value_name = "M2", value_parser = number::<f32>(0.0, MAX_VARIANCE_M2))]
     pub filter_max_variance: Option<f32>,
     /// Bearer token for /v1/admin/* (reload); unset: admin routes are off.
     #[arg(
@@ -665,9 +669,23 @@ mod tests {
             (
                 "request_timeout_s = 1e300",
                 "request_timeout_s",
-                "at most 86400",
+                "from 0.001 to 86400",
             ),
-            ("request_timeout_s = nan", "request_timeout_s", "above 0"),
+            (
+                "request_timeout_s = nan",
+                "request_timeout_s",
+                "from 0.001 to 86400",
+            ),
+            (
+                "header_read_timeout_s = 1e-30",
+                "header_read_timeout_s",
+                "from 0.001 to 3600",
+            ),
+            (
+                "filter_max_variance = inf",
+                "filter_max_variance",
+                "from 0 to 1000000",
+            ),
             (
                 "max_wait_ms = 9223372036854775807",
                 "max_wait_ms",

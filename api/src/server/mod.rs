@@ -47,6 +47,7 @@ pub use middleware::{service, Observe, REQUEST_ID_HEADER};
 pub use models::Models;
 pub use points::{parse_points, MAX_POINT_JSON_BYTES};
 pub use problem::ApiError;
+pub use regions::MAX_WITHIN_M;
 pub use routes::{openapi_document, router, Route, ROUTES};
 pub use state::{AppState, Loaded, MapState, ReloadReport};
 pub use waypoints::PixelBudget;

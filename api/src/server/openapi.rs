@@ -72,10 +72,39 @@ const EXAMPLE_PNG_BASE64: &str = "iVBORw0KGgoAAAANSUhEUgAAABAAAAAMCAIAAADkharWAA
 const EXAMPLE_LAT: f64 = 25.76;
 const EXAMPLE_LON: f64 = -80.19;
 
+/// Where a frame was taken, as the handlers require it: lat and lon (and perhaps a city, used when
+/// the point is outside every city), or a region id alone, or a city code alone. `absent` is the
+/// schema of a field the alternative leaves out: `{"type": "null"}` in JSON (where null means not
+/// given), `false` (no such field) in a form.
+fn place_alternatives(absent: Value, number: Value, string: Value) -> Value {
+    let only = |required: &[&str], given: &[(&str, &Value)], left_out: &[&str]| {
+        let mut properties = serde_json::Map::new();
+        for (name, schema) in given {
+            properties.insert(name.to_string(), (*schema).clone());
+        }
+        for name in left_out {
+            properties.insert(name.to_string(), absent.clone());
+        }
+        json!({ "required": required, "properties": properties })
+    };
+    json!([
+        only(
+            &["lat", "lon"],
+            &[("lat", &number), ("lon", &number)],
+            &["region"]
+        ),
+        only(&["region"], &[("region", &string)], &["lat", "lon", "city"]),
+        only(&["city"], &[("city", &string)], &["lat", "lon", "region"]),
+    ])
+}
+
+/// What the `oneOf` of a frame says, for its description.
+const PLACE_RULE: &str = "Give exactly one of: lat and lon (with city optional, used when the point is outside every city), region alone, or city alone.";
+
 /// One frame of a JSON waypoints request.
 fn frame(config: &ServeConfig) -> Value {
     let props = json!({
-        "image": { "type": "string", "minLength": 1, "contentEncoding": "base64", "description": format!("JPEG or PNG bytes, base64 (a data: URL prefix is accepted); at most {} bytes decoded.", config.max_image_bytes) },
+        "image": { "type": "string", "minLength": 1, "format": "byte", "contentEncoding": "base64", "description": format!("JPEG or PNG bytes, base64 (standard alphabet, padded; a data: URL prefix is accepted); at most {} bytes decoded.", config.max_image_bytes) },
         "speed": { "type": "number", "minimum": 0, "maximum": whole(MAX_SPEED), "description": "Ego speed, m/s." },
         "command": command_or_null(),
         "lat": or_null(body_coordinate(LAT_LIMIT), "number"),
@@ -84,8 +113,15 @@ fn frame(config: &ServeConfig) -> Value {
         "region": { "type": ["string", "null"], "description": "Region id (e.g. MIA-1, or a city-level id such as MIA) instead of lat/lon." },
         "city": { "type": ["string", "null"], "description": "City code (e.g. MIA): alone, the city-level region (a frame without GPS); with lat/lon, used when the point is outside every city." }
     });
-    // The handlers refuse unknown fields (a typo must not silently drop a setting).
-    json!({ "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": props })
+    // The handlers refuse unknown fields (a typo must not silently drop a setting), and a frame
+    // that names no place or two.
+    let place = place_alternatives(
+        json!({"type": "null"}),
+        json!({"type": "number"}),
+        json!({"type": "string"}),
+    );
+    json!({ "type": "object", "required": ["image", "speed"], "additionalProperties": false, "properties": props,
+            "oneOf": place, "description": PLACE_RULE })
 }
 
 fn example_frame() -> Value {
@@ -244,7 +280,8 @@ pub(super) fn waypoints(config: &ServeConfig) -> Value {
         "speed": {"type": "number", "minimum": 0, "maximum": whole(MAX_SPEED)}, "command": {"type": "string", "enum": commands()},
         "lat": body_coordinate(LAT_LIMIT), "lon": body_coordinate(LON_LIMIT),
         "within_m": {"type": "number", "minimum": 0}, "region": {"type": "string", "maxLength": 256},
-        "city": {"type": "string", "maxLength": 256} } });
+        "city": {"type": "string", "maxLength": 256} },
+        "oneOf": place_alternatives(json!(false), json!({}), json!({})), "description": PLACE_RULE });
     json!({
         "summary": "Predict waypoints for one frame", "operationId": "waypoints",
         "requestBody": { "required": true, "content": {

@@ -18,7 +18,7 @@ use super::problem::ApiError;
 use super::state::{AppState, MapState};
 
 /// Largest accepted `within_m`: half the Earth's circumference.
-pub(super) const MAX_WITHIN_M: f64 = 20_037_508.0;
+pub const MAX_WITHIN_M: f64 = 20_037_508.0;
 
 /// The map of the current generation, or 503 naming why there is none.
 pub fn current_map(state: &AppState) -> Result<Arc<MapState>, ApiError> {

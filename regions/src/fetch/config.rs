@@ -93,6 +93,13 @@ impl FetchConfig {
                 self.requests_per_second
             ));
         }
+        // The limiter waits 1/rate seconds between requests: that must be a Duration.
+        if Duration::try_from_secs_f64(1.0 / self.requests_per_second).is_err() {
+            return bad(&format!(
+                "rate {} requests/s is too low: the wait between two requests overflows",
+                self.requests_per_second
+            ));
+        }
         check_tile_size(self.tile_size_deg)?;
         if self.page_size == 0 {
             return bad("page size must be at least 1");
@@ -129,12 +136,14 @@ mod tests {
             ..FetchConfig::default()
         };
         assert!(config.validate().is_err());
-        assert!(FetchConfig {
-            requests_per_second: 0.0,
-            ..FetchConfig::default()
+        for rate in [0.0, 1e-30, f64::NAN] {
+            assert!(FetchConfig {
+                requests_per_second: rate,
+                ..FetchConfig::default()
+            }
+            .validate()
+            .is_err());
         }
-        .validate()
-        .is_err());
         assert!(FetchConfig {
             base_url: "ftp://x".into(),
             ..FetchConfig::default()

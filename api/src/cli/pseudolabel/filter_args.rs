@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use anyd::flags::{number, MAX_VARIANCE_M2};
 use anyd_pseudolabel::{format_risk_coverage, Filter, Summary};
 use clap::{Args, ValueEnum};
 
@@ -15,14 +16,16 @@ pub enum KeepScope {
 
 #[derive(Debug, Args)]
 pub struct FilterArgs {
-    /// Keep labels whose score (mean per-waypoint variance across the models, m²) is at most V.
-    #[arg(long, value_name = "V", conflicts_with_all = ["keep", "calibrate"])]
+    /// Keep labels whose score (mean per-waypoint variance across the models, m²) is at most V
+    /// [range: 0 to 1000000].
+    #[arg(long, value_name = "V", conflicts_with_all = ["keep", "calibrate"],
+          value_parser = number::<f32>(0.0, MAX_VARIANCE_M2))]
     pub max_variance: Option<f32>,
     /// Keep the lowest-variance fraction of labels (0..1). Without a filter flag, `run` keeps the
     /// labels under the threshold calibrated into the ensemble (the [calibration] table of its
     /// ensemble.toml, written by `python -m anyd_train.export --calibration`); an ensemble without
-    /// one, and `merge`, keep the lowest-variance half (--keep 0.5).
-    #[arg(long, value_name = "FRACTION", conflicts_with = "calibrate")]
+    /// one, and `merge`, keep the lowest-variance half (--keep 0.5) [range: 0 to 1].
+    #[arg(long, value_name = "FRACTION", conflicts_with = "calibrate", value_parser = number::<f64>(0.0, 1.0))]
     pub keep: Option<f64>,
     /// With --keep: the fraction applies over all labels or within each city.
     #[arg(
@@ -38,8 +41,8 @@ pub struct FilterArgs {
     /// risk–coverage table.
     #[arg(long, value_name = "LABELLED.jsonl", requires = "target_ade")]
     pub calibrate: Option<PathBuf>,
-    /// Target ADE in metres for --calibrate.
-    #[arg(long, value_name = "M", requires = "calibrate")]
+    /// Target ADE in metres for --calibrate [range: 0.001 to 1000].
+    #[arg(long, value_name = "M", requires = "calibrate", value_parser = number::<f64>(0.001, 1000.0))]
     pub target_ade: Option<f64>,
 }
 

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyd::flags::{integer, number};
 use anyd_pseudolabel::{
     EnsembleOptions, GraphOptimization, JpegDecoding, Progress, RunConfig, Shard, Source,
 };
@@ -11,6 +12,9 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 
 use super::filter_args::{self, FilterArgs};
+
+/// Most decode or ONNX Runtime threads a flag takes.
+const MAX_THREADS: u64 = 1024;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ProgressArg {
@@ -56,26 +60,26 @@ pub struct RunArgs {
     /// Directory tree of images/videos, the city taken from a path component. Repeatable.
     #[arg(long = "frames-dir", value_name = "DIR")]
     pub frames_dirs: Vec<PathBuf>,
-    /// Which directory level below --frames-dir names the city (0 = DIR/<CITY>/...).
-    #[arg(long, value_name = "N", default_value_t = 0)]
+    /// Which directory level below --frames-dir names the city (0 = DIR/<CITY>/...) [range: 0 to 64].
+    #[arg(long, value_name = "N", default_value_t = 0, value_parser = integer::<usize>(0, 64))]
     pub city_component: usize,
     /// Region map the models were trained on [default: <data>/regions.json].
     #[arg(long, value_name = "PATH")]
     pub regions: Option<PathBuf>,
     #[command(flatten)]
     pub filter: FilterArgs,
-    /// Frames per inference batch.
-    #[arg(long, value_name = "N", default_value_t = 32)]
+    /// Frames per inference batch [range: 1 to 4096].
+    #[arg(long, value_name = "N", default_value_t = 32, value_parser = integer::<usize>(1, 4096))]
     pub batch_size: usize,
-    /// Frames per chunk, the unit of resumption (changing it starts a new run).
-    #[arg(long, value_name = "N", default_value_t = 256)]
+    /// Frames per chunk, the unit of resumption (changing it starts a new run) [range: 1 to 1048576].
+    #[arg(long, value_name = "N", default_value_t = 256, value_parser = integer::<usize>(1, 1 << 20))]
     pub chunk_size: usize,
-    /// Decode/resize threads [default: number of CPUs].
-    #[arg(long, value_name = "N")]
+    /// Decode/resize threads [range: 1 to 1024] [default: number of CPUs].
+    #[arg(long, value_name = "N", value_parser = integer::<usize>(1, MAX_THREADS))]
     pub threads: Option<usize>,
     /// ONNX Runtime intra-op threads per model [default: 1 when the members run side by side, else
-    /// ONNX Runtime's choice (one per CPU)].
-    #[arg(long, value_name = "N")]
+    /// ONNX Runtime's choice (one per CPU)] [range: 1 to 1024].
+    #[arg(long, value_name = "N", value_parser = integer::<usize>(1, MAX_THREADS))]
     pub ort_threads: Option<usize>,
     /// Run the ensemble members one after another instead of side by side (one thread each).
     #[arg(long)]
@@ -87,8 +91,8 @@ pub struct RunArgs {
     /// ONNX Runtime graph optimisation: disable, basic, extended, layout or all.
     #[arg(long, value_name = "LEVEL", default_value = "all")]
     pub graph_optimization: GraphOptimization,
-    /// Speed (m/s) for frames without one; their labels say speed_imputed.
-    #[arg(long, value_name = "M/S", default_value_t = 8.0)]
+    /// Speed (m/s) for frames without one; their labels say speed_imputed [range: 0 to 100].
+    #[arg(long, value_name = "M/S", default_value_t = 8.0, value_parser = number::<f32>(0.0, 100.0))]
     pub default_speed: f32,
     /// How JPEG frames are decoded: "exact" gives the training code's pixels (PIL's full decode,
     /// then its bilinear resize); "draft" lets libjpeg shrink the picture by 1/2, 1/4 or 1/8 while
@@ -96,8 +100,8 @@ pub struct RunArgs {
     /// input, at the cost of pixels the models were not trained on.
     #[arg(long, value_name = "MODE", default_value = "exact", value_parser = str::parse::<JpegDecoding>)]
     pub jpeg_decoding: JpegDecoding,
-    /// Video frames sampled per second (2 = the 0.5 s waypoint step).
-    #[arg(long, value_name = "FPS", default_value_t = 2.0)]
+    /// Video frames sampled per second (2 = the 0.5 s waypoint step) [range: 0.001 to 1000].
+    #[arg(long, value_name = "FPS", default_value_t = 2.0, value_parser = number::<f64>(0.001, 1000.0))]
     pub sample_rate: f64,
     /// The ffmpeg program used for videos (ffprobe is found next to it).
     #[arg(

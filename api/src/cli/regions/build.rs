@@ -3,11 +3,16 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyd::flags::integer;
 use anyd_regions::{
     build, BuildOptions, CityTable, ColumnMap, Features, IdChange, Refine, RegionMap, TRACE_COLUMNS,
 };
 use anyhow::Context;
 use clap::{Args, ValueEnum};
+
+/// Most regions per city, and most K-means runs, a flag of `build` or `sweep` takes.
+pub const MAX_K: u64 = 1000;
+pub const MAX_RUNS: u64 = 1000;
 
 /// What K-means clusters per point.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -82,14 +87,14 @@ impl TraceInputArgs {
 pub struct BuildArgs {
     #[command(flatten)]
     pub input: TraceInputArgs,
-    /// Regions (clusters) per city.
-    #[arg(long, default_value_t = 3)]
+    /// Regions (clusters) per city [range: 1 to 1000].
+    #[arg(long, default_value_t = 3, value_parser = integer::<usize>(1, MAX_K))]
     pub k: usize,
     /// Random seed of the k-means++ initialisation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// K-means runs from different seeds; the lowest inertia wins.
-    #[arg(long, default_value_t = 4)]
+    /// K-means runs from different seeds; the lowest inertia wins [range: 1 to 1000].
+    #[arg(long, default_value_t = 4, value_parser = integer::<usize>(1, MAX_RUNS))]
     pub runs: usize,
     /// Per-point features to cluster.
     #[arg(long, value_enum, default_value_t = FeaturesArg::Position)]
@@ -102,8 +107,8 @@ pub struct BuildArgs {
     /// Repeatable.
     #[arg(long, value_name = "ID[:K]")]
     pub refine: Vec<String>,
-    /// K for --refine entries without :K.
-    #[arg(long, default_value_t = 3)]
+    /// K for --refine entries without :K [range: 1 to 1000].
+    #[arg(long, default_value_t = 3, value_parser = integer::<usize>(1, MAX_K))]
     pub refine_k: usize,
     /// Where to write the map (atomically).
     #[arg(long, value_name = "FILE")]
@@ -123,7 +128,11 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
             Some((id, k)) => Ok(Refine {
                 id: id.to_string(),
                 k: k.parse()
-                    .with_context(|| format!("--refine {r}: K {k:?} is not a number"))?,
+                    .ok()
+                    .filter(|k| (1..=MAX_K).contains(k))
+                    .with_context(|| {
+                        format!("--refine {r}: K {k:?} is not a whole number from 1 to {MAX_K}")
+                    })? as usize,
             }),
             None => Ok(Refine {
                 id: r.clone(),

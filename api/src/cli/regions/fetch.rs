@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
+use anyd::flags::{integer, number, MIN_SECONDS};
 use anyd_regions::{
     fetch, parse_bbox, CityTable, Extent, FetchConfig, FetchEvent, FetchProgress, MAX_PAGE_POINTS,
     OSM_API,
@@ -30,26 +31,27 @@ pub struct FetchArgs {
     /// OSM API root (a mirror, or a local server in tests).
     #[arg(long, value_name = "URL", default_value = OSM_API)]
     pub base_url: String,
-    /// Requests started per second at most, retries included.
-    #[arg(long, value_name = "R", default_value_t = 1.0)]
+    /// Requests started per second at most, retries included [range: 0.001 to 1000].
+    #[arg(long, value_name = "R", default_value_t = 1.0, value_parser = number::<f64>(0.001, 1000.0))]
     pub rate: f64,
-    /// Requests in flight at most (the OSM usage policy asks for no more than 2).
-    #[arg(long, value_name = "N", default_value_t = 2)]
+    /// Requests in flight at most (the OSM usage policy asks for no more than 2) [range: 1 to 64].
+    #[arg(long, value_name = "N", default_value_t = 2, value_parser = integer::<usize>(1, 64))]
     pub max_in_flight: usize,
-    /// Retries of a page after its first attempt.
-    #[arg(long, value_name = "N", default_value_t = 5)]
+    /// Retries of a page after its first attempt [range: 0 to 100].
+    #[arg(long, value_name = "N", default_value_t = 5, value_parser = integer::<u32>(0, 100))]
     pub retries: u32,
-    /// Whole-request timeout in seconds.
-    #[arg(long, value_name = "SECS", default_value_t = 120.0)]
+    /// Whole-request timeout in seconds [range: 0.001 to 86400].
+    #[arg(long, value_name = "SECS", default_value_t = 120.0, value_parser = number::<f64>(MIN_SECONDS, 86_400.0))]
     pub timeout: f64,
-    /// Tile side in degrees, at most 0.5 (0.25 square degrees per request).
-    #[arg(long, value_name = "DEG", default_value_t = 0.5)]
+    /// Tile side in degrees, at most 0.5 (0.25 square degrees per request) [range: 0.001 to 0.5].
+    #[arg(long, value_name = "DEG", default_value_t = 0.5, value_parser = number::<f64>(0.001, 0.5))]
     pub tile_size: f64,
-    /// Points per page of the server; only a server other than OSM's (a test server) differs.
-    #[arg(long, value_name = "N", default_value_t = MAX_PAGE_POINTS, hide = true)]
+    /// Points per page of the server; only a server other than OSM's (a test server) differs
+    /// [range: 1 to 1000000].
+    #[arg(long, value_name = "N", default_value_t = MAX_PAGE_POINTS, hide = true, value_parser = integer::<usize>(1, 1_000_000))]
     pub page_size: usize,
-    /// First backoff between retries in seconds, doubled per retry up to 60 s.
-    #[arg(long, value_name = "SECS", default_value_t = 1.0, hide = true)]
+    /// First backoff between retries in seconds, doubled per retry up to 60 s [range: 0 to 3600].
+    #[arg(long, value_name = "SECS", default_value_t = 1.0, hide = true, value_parser = number::<f64>(0.0, 3600.0))]
     pub backoff: f64,
 }
 

@@ -7,6 +7,8 @@ use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use anyd::flags::number;
+use anyd::MAX_WITHIN_M;
 use anyd_regions::{RegionHit, RegionIndex, RegionMap, LAT_LIMIT, LON_LIMIT};
 use anyhow::{bail, Context};
 use clap::Args;
@@ -24,8 +26,9 @@ pub struct LookupArgs {
     /// Longitude in degrees.
     #[arg(value_name = "LON", allow_negative_numbers = true)]
     pub lon: Option<String>,
-    /// Outside every city, fall back to the nearest city whose extent is within this many metres.
-    #[arg(long, value_name = "M")]
+    /// Outside every city, fall back to the nearest city whose extent is within this many metres
+    /// [range: 0 to 20037508, half the Earth's circumference].
+    #[arg(long, value_name = "M", value_parser = number::<f64>(0.0, MAX_WITHIN_M))]
     pub within_m: Option<f64>,
     /// Print JSON instead of text.
     #[arg(long)]
@@ -33,11 +36,6 @@ pub struct LookupArgs {
 }
 
 pub fn run(args: LookupArgs) -> anyhow::Result<ExitCode> {
-    if let Some(m) = args.within_m {
-        if m.is_nan() || m < 0.0 {
-            bail!("invalid --within-m {m}: must be a distance in metres, >= 0");
-        }
-    }
     let map_path = args
         .map
         .clone()

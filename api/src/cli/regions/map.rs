@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyd::flags::integer;
 use anyd_regions::{
     cells_of, city_position, geojson_of, png_of, GeoJsonOptions, PngOptions, RegionIndex, RegionMap,
 };
@@ -30,11 +31,14 @@ pub struct MapArgs {
     /// Draw no trace points.
     #[arg(long, conflicts_with = "traces")]
     pub no_traces: bool,
-    /// PNG pixels along the longer side of the city.
-    #[arg(long, value_name = "PX", default_value_t = PngOptions::default().size_px)]
+    /// PNG pixels along the longer side of the city [range: 64 to 6144].
+    #[arg(long, value_name = "PX", default_value_t = PngOptions::default().size_px,
+          value_parser = integer::<u32>(PngOptions::MIN_SIZE.into(), PngOptions::MAX_SIZE.into()))]
     pub size: u32,
-    /// At most this many trace points per region in the GeoJSON (evenly sampled).
-    #[arg(long, value_name = "N", default_value_t = GeoJsonOptions::default().max_points_per_region)]
+    /// At most this many trace points per region in the GeoJSON (evenly sampled) [range: 0 to
+    /// 10000000].
+    #[arg(long, value_name = "N", default_value_t = GeoJsonOptions::default().max_points_per_region,
+          value_parser = integer::<usize>(0, 10_000_000))]
     pub max_points: usize,
 }
 
@@ -50,16 +54,6 @@ pub fn run(args: MapArgs) -> anyhow::Result<ExitCode> {
     let city = city_position(&map, &args.city)
         .with_context(|| format!("region map {}", map_path.display()))?;
     let index = RegionIndex::new(&map);
-    // Check the size before reading traces, so a typo fails fast.
-    if !(PngOptions::MIN_SIZE..=PngOptions::MAX_SIZE).contains(&args.size) {
-        bail!(
-            "invalid --size {}: must be between {} and {} px",
-            args.size,
-            PngOptions::MIN_SIZE,
-            PngOptions::MAX_SIZE
-        );
-    }
-
     let traces = if args.no_traces {
         None
     } else {

@@ -2,10 +2,11 @@
 
 use std::process::ExitCode;
 
+use anyd::flags::integer;
 use anyd_regions::{format_sweep_table, sweep, SweepOptions};
 use clap::Args;
 
-use super::build::{FeaturesArg, TraceInputArgs};
+use super::build::{FeaturesArg, TraceInputArgs, MAX_K, MAX_RUNS};
 
 /// Cluster each city for several K and print inertia, silhouette (on a fixed-seed sample) and
 /// cluster sizes, to choose K (the paper compared K = 1, 3, 10).
@@ -13,18 +14,19 @@ use super::build::{FeaturesArg, TraceInputArgs};
 pub struct SweepArgs {
     #[command(flatten)]
     pub input: TraceInputArgs,
-    /// K values to compare (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "1,3,5,10")]
+    /// K values to compare (comma-separated) [range: 1 to 1000 each].
+    #[arg(long, value_delimiter = ',', default_value = "1,3,5,10", value_parser = integer::<usize>(1, MAX_K))]
     pub k: Vec<usize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// K-means runs per K; the lowest inertia wins.
-    #[arg(long, default_value_t = 4)]
+    /// K-means runs per K; the lowest inertia wins [range: 1 to 1000].
+    #[arg(long, default_value_t = 4, value_parser = integer::<usize>(1, MAX_RUNS))]
     pub runs: usize,
     #[arg(long, value_enum, default_value_t = FeaturesArg::Position)]
     pub features: FeaturesArg,
-    /// Points sampled for the silhouette (its cost grows with the square).
-    #[arg(long, default_value_t = 2000)]
+    /// Points sampled for the silhouette (its cost grows with the square; 0: no silhouette)
+    /// [range: 0 to 100000].
+    #[arg(long, default_value_t = 2000, value_parser = integer::<usize>(0, 100_000))]
     pub silhouette_sample: usize,
     /// Print JSON (an array of rows) instead of a table.
     #[arg(long)]
