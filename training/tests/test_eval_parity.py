@@ -44,14 +44,19 @@ def _env() -> dict:
     return env
 
 
-def _both(manifest: Path, truth: Path, tmp: Path) -> tuple[dict, dict]:
-    out = tmp / "run"
+def _pseudolabel_run(manifest: Path, out: Path) -> None:
+    """`anyd pseudolabel run` with the committed ensemble and map, every label kept."""
     run = subprocess.run(
         [str(_anyd()), "pseudolabel", "run", "--out", str(out), "--manifest", str(manifest), "--keep", "1.0",
          "--model", str(REPO / "data" / "models"), "--regions", str(REPO / "data" / "regions.json"),
          "--progress", "quiet"],
         env=_env(), capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
+
+
+def _both(manifest: Path, truth: Path, tmp: Path) -> tuple[dict, dict]:
+    out = tmp / "run"
+    _pseudolabel_run(manifest, out)
     ev = subprocess.run([str(_anyd()), "pseudolabel", "eval", "--labels", str(truth), "--json", str(out)],
                         env=_env(), capture_output=True, text=True)
     assert ev.returncode == 0, ev.stderr
@@ -135,12 +140,7 @@ def test_city_only_frames_get_the_same_labels_from_rust_and_python(tmp_path):
 
     manifest = _city_only_manifest(tmp_path)
     out = tmp_path / "run"
-    run = subprocess.run(
-        [str(_anyd()), "pseudolabel", "run", "--out", str(out), "--manifest", str(manifest), "--keep", "1.0",
-         "--model", str(REPO / "data" / "models"), "--regions", str(REPO / "data" / "regions.json"),
-         "--progress", "quiet"],
-        env=_env(), capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr
+    _pseudolabel_run(manifest, out)
     rust = [json.loads(line) for line in (out / "labels.jsonl").read_text().splitlines()]
     args = SimpleNamespace(manifest=str(manifest), truth=str(SAMPLE / "truth.jsonl"), cache="", region_source="gps",
                            regions=str(REPO / "data" / "regions.json"))
