@@ -71,11 +71,8 @@ class Renderer:
     def __init__(self, world: CityWorld, camera: Camera = Camera(), conditions=None, effects_rng=None):
         self.world, self.cam = world, camera
         self.pal = world.rules.palette
-        self.haze_m = HAZE_M
-        self.traffic = 1.0
         # boxes are culled outside the horizontal field of view (|X| < depth·tan(hfov/2)); exactly 1 at 90°
         self.tan_half = 1.0 if camera.hfov == 90.0 else math.tan(math.radians(camera.hfov / 2))
-        self.cond = conditions
         c = camera
         f, th = c.f, math.radians(c.pitch)
         self.cx, self.cy = (c.w - 1) / 2, (c.h - 1) / 2
@@ -90,19 +87,20 @@ class Renderer:
         gx, gy = (t * dx)[self.ground], (t * dy)[self.ground]
         self.gX, self.gY = gx, gy
         self.gdist = np.hypot(gx, gy)
-        self.haze_g = (1.0 - np.exp(-self.gdist / HAZE_M))[:, None]
         self.cos_th, self.sin_th = math.cos(th), math.sin(th)
-        # sky: gradient over elevation, horizon haze below it (ground past MAX_GROUND_M too)
-        elev = np.clip(-dz / np.sqrt(dx * dx + dy * dy + dz * dz), -1, 1)
-        a = np.clip(-elev / 0.5, 0.0, 1.0)[..., None] ** 0.7
-        top, hor = np.array(self.pal.sky_top, float), np.array(self.pal.sky_horizon, float)
-        self.sky = (hor + (top - hor) * a).astype(np.float32)
         self.gidx = np.flatnonzero(self.ground)
         # a fixed bank of sensor-noise fields: drawing 15k normals per frame would double the cost
         bank = np.random.default_rng(12345).normal(0.0, 3.0, (8, c.h, c.w, 1))
         self.noise = bank.astype(np.float32)
-        if conditions is not None:
-            self._setup_conditions(conditions, effects_rng, dx, dy, dz)
+        if conditions is None:
+            # The hidden variant's own: daylight 1.0 at 6500 K, clear 160 m air, the usual traffic,
+            # this camera. With them every effect below is × 1 or + 0, so the frame is bit for bit
+            # what a renderer without conditions drew (test_identity_conditions_…).
+            from .conditions import DriveConditions
+
+            conditions = DriveConditions("default", "day", 1.0, 6500.0, "clear", HAZE_M, 0.0, 1.0,
+                                         camera.height, camera.pitch, camera.hfov)
+        self._setup_conditions(conditions, effects_rng, dx, dy, dz)
 
     def _setup_conditions(self, cond, effects_rng, dx, dy, dz):
         """Light, air and traffic of a drive: precomputed per-pixel illumination, sky and airlight."""
@@ -235,39 +233,9 @@ class Renderer:
         return np.concatenate(geoms), np.concatenate(cols), np.concatenate(glow)
 
     def render(self, area: Area, fr: Frame, rng: np.random.Generator) -> np.ndarray:
-        """The frame's RGB image, uint8 [H, W, 3]."""
-        if self.cond is not None:
-            return self._render_conditions(area, fr, rng)
-        cam, pal = self.cam, self.pal
-        px, py = fr.pos
-        hx, hy = fr.heading
-        # ground points: ego (X right, Y forward) → world; right = (hy, -hx)
-        wx = px + self.gX * hy + self.gY * hx
-        wy = py - self.gX * hx + self.gY * hy
-        idx = self._classify(area, wx, wy)
-        colours = np.array([pal.ground, pal.sidewalk, pal.kerb, pal.road, pal.marking, pal.centre], float)
-        haze = np.array(pal.sky_horizon, float)
-        ground = colours[idx]
-        ground += (haze - ground) * self.haze_g
-        img = self.sky.copy()
-        img.reshape(-1, 3)[self.gidx] = ground
-        boxes, box_cols, _ = self._boxes(area, fr)
-        if len(boxes):
-            self._paint(img, boxes, box_cols, px, py, hx, hy, haze)
-        # exposure, colour cast and sensor noise: mild, per frame
-        gain = np.float32(rng.uniform(0.9, 1.1))
-        cast = rng.normal(0.0, 4.0, 3).astype(np.float32)
-        k = int(rng.integers(len(self.noise)))
-        noise = np.roll(self.noise[k], int(rng.integers(cam.w)), axis=1)
-        img *= gain
-        img += cast
-        img += noise
-        np.clip(img, 0, 255, out=img)
-        return img.astype(np.uint8)
-
-    def _render_conditions(self, area: Area, fr: Frame, rng: np.random.Generator) -> np.ndarray:
-        """``render`` under the drive's conditions: lit surfaces, glowing lamps, the drive's air,
-        rain; then the same per-frame jitter (same draws from ``rng``), scaled by the camera gain."""
+        """The frame's RGB image, uint8 [H, W, 3], under the drive's conditions: lit surfaces, glowing
+        lamps, the drive's air, rain; then a mild per-frame exposure, colour cast and sensor noise
+        (drawn from ``rng``), scaled by the camera gain."""
         cam, pal = self.cam, self.pal
         px, py = fr.pos
         hx, hy = fr.heading
@@ -315,7 +283,7 @@ class Renderer:
         img += soft * blur
         img += add[..., None]
 
-    def _paint(self, img, a, col, px, py, hx, hy, haze, glow=None):
+    def _paint(self, img, a, col, px, py, hx, hy, haze, glow):
         cam = self.cam
         sx = np.array([-1, 1, -1, 1, -1, 1, -1, 1], float)
         sy = np.array([-1, -1, 1, 1, -1, -1, 1, 1], float)
@@ -340,10 +308,10 @@ class Renderer:
         v0 = np.clip(np.floor(v.min(1) + 0.5), 0, cam.h).astype(int)
         v1 = np.clip(np.ceil(v.max(1) + 0.5), 0, cam.h).astype(int)
         d = depth.mean(1)
-        if glow is not None:  # lit by the ambient light and the headlights' beam; the lamps glow on their own
-            beam = np.clip(1.0 - np.abs(X).min(1) / (0.5 * d + 1.5), 0.0, 1.0)
-            lit = (self.illum + self.head * np.exp(-d / HEADLIGHT_M) * beam)[:, None] * self.wb
-            col = np.where(glow[ok][:, None], col, col * lit)
+        # lit by the ambient light and the headlights' beam; the lamps glow on their own
+        beam = np.clip(1.0 - np.abs(X).min(1) / (0.5 * d + 1.5), 0.0, 1.0)
+        lit = (self.illum + self.head * np.exp(-d / HEADLIGHT_M) * beam)[:, None] * self.wb
+        col = np.where(glow[ok][:, None], col, col * lit)
         fog = (1.0 - np.exp(-d / self.haze_m))[:, None]
         col = col + (haze - col) * fog
         for k in np.argsort(-d, kind="stable"):
