@@ -68,19 +68,25 @@ def _both(manifest: Path, truth: Path, tmp: Path) -> tuple[dict, dict]:
     return json.loads(ev.stdout), json.loads(py_json.read_text())
 
 
-def test_same_pixels_agree_on_every_number(tmp_path):
-    # PIL-resized PNGs at the model size: neither side resizes or decodes lossy data, so any
-    # difference is ONNX Runtime arithmetic or a metric definition.
+def _png_sample(tmp_path: Path, edit=lambda n, rec: None) -> Path:
+    """The sample as PIL-resized PNGs at the model size (so neither side resizes or decodes lossy
+    data) with its manifest, each record passed through ``edit(n, rec)`` first."""
     frames = tmp_path / "frames"
     with open(SAMPLE / "manifest.jsonl") as src, open(tmp_path / "manifest.jsonl", "w") as dst:
-        for line in src:
+        for n, line in enumerate(src):
             rec = json.loads(line)
             rel = rec["path"].rsplit(".", 1)[0] + ".png"
             (frames / rel).parent.mkdir(parents=True, exist_ok=True)
             Image.fromarray(_decode(SAMPLE / rec["path"], (48, 80), rec["id"]).transpose(1, 2, 0)).save(frames / rel)
             rec["path"] = f"frames/{rel}"
+            edit(n, rec)
             dst.write(json.dumps(rec) + "\n")
-    rust, py = _both(tmp_path / "manifest.jsonl", SAMPLE / "truth.jsonl", tmp_path)
+    return tmp_path / "manifest.jsonl"
+
+
+def test_same_pixels_agree_on_every_number(tmp_path):
+    # Same pixels on both sides: any difference is ONNX Runtime arithmetic or a metric definition.
+    rust, py = _both(_png_sample(tmp_path), SAMPLE / "truth.jsonl", tmp_path)
     rows = list(_compare_module().rows(rust, py))
     assert rust["commanded"]["frames"] == 330
     assert len(rust["commanded"]["cities"]) == 11
@@ -109,43 +115,41 @@ def test_jpeg_frames_agree_on_every_number(tmp_path):
             assert compare.difference(a, b, kind) <= 1e-4, f"{name}: rust {a} python {b}"
 
 
-def _city_only_manifest(tmp_path: Path) -> Path:
+@pytest.fixture(scope="module")
+def city_only(tmp_path_factory):
     """The sample at the model size (PNG, so neither side resamples), with two frames in three
     stripped of their GPS: every third frame has none at all (a city-tagged video frame), every
-    third has GPS outside every city of the map (0, 0: a bad fix), the rest keep theirs."""
-    frames = tmp_path / "frames"
-    with open(SAMPLE / "manifest.jsonl") as src, open(tmp_path / "manifest.jsonl", "w") as dst:
-        for n, line in enumerate(src):
-            rec = json.loads(line)
-            rel = rec["path"].rsplit(".", 1)[0] + ".png"
-            (frames / rel).parent.mkdir(parents=True, exist_ok=True)
-            Image.fromarray(_decode(SAMPLE / rec["path"], (48, 80), rec["id"]).transpose(1, 2, 0)).save(frames / rel)
-            rec["path"] = f"frames/{rel}"
-            if n % 3 == 0:
-                rec.pop("lat"), rec.pop("lon")
-            elif n % 3 == 1:
-                rec["lat"], rec["lon"] = 0.0, 0.0
-            dst.write(json.dumps(rec) + "\n")
-    return tmp_path / "manifest.jsonl"
+    third has GPS outside every city of the map (0, 0: a bad fix), the rest keep theirs; and the
+    Python reference on it: the split (regions as anyd_train.evaluate finds them), the members'
+    mean [N,3,5,2] and variance [N,3,5]."""
+    from types import SimpleNamespace
+
+    def strip_gps(n, rec):
+        if n % 3 == 0:
+            rec.pop("lat"), rec.pop("lon")
+        elif n % 3 == 1:
+            rec["lat"], rec["lon"] = 0.0, 0.0
+
+    tmp_path = tmp_path_factory.mktemp("city-only")
+    manifest = _png_sample(tmp_path, strip_gps)
+    args = SimpleNamespace(manifest=str(manifest), truth=str(SAMPLE / "truth.jsonl"), cache="", region_source="gps",
+                           regions=str(REPO / "data" / "regions.json"))
+    members, split = evaluate.ensemble_members(str(REPO / "data" / "models" / "ensemble.toml"), args)
+    return SimpleNamespace(manifest=manifest, dir=tmp_path, split=split, mean=members.mean(0),
+                           var=members.var(0, ddof=0).sum(-1))
 
 
-def test_city_only_frames_get_the_same_labels_from_rust_and_python(tmp_path):
+def test_city_only_frames_get_the_same_labels_from_rust_and_python(city_only, tmp_path):
     # A frame without GPS, or with GPS outside the map, is answered on its city-level id, whose
     # embedding the exported graph ties to the city's neighbourhoods: `anyd pseudolabel run` and
     # the Python reference (onnxruntime on the same pixels, anyd_train.evaluate's regions) must give
     # the same region, mean waypoints and variance for every frame and command.
-    from types import SimpleNamespace
-
     from anyd_train.regions import RegionMap
 
-    manifest = _city_only_manifest(tmp_path)
     out = tmp_path / "run"
-    _pseudolabel_run(manifest, out)
+    _pseudolabel_run(city_only.manifest, out)
     rust = [json.loads(line) for line in (out / "labels.jsonl").read_text().splitlines()]
-    args = SimpleNamespace(manifest=str(manifest), truth=str(SAMPLE / "truth.jsonl"), cache="", region_source="gps",
-                           regions=str(REPO / "data" / "regions.json"))
-    members, split = evaluate.ensemble_members(str(REPO / "data" / "models" / "ensemble.toml"), args)
-    mean, var = members.mean(0), members.var(0, ddof=0).sum(-1)  # [N,3,5,2], [N,3,5]
+    split, mean, var = city_only.split, city_only.mean, city_only.var
     index = {fid: i for i, fid in enumerate(split.ids)}
     levels = set(RegionMap.load(REPO / "data" / "regions.json").city_levels().values())
     assert len(rust) == 3 * len(split)
@@ -162,16 +166,14 @@ def test_city_only_frames_get_the_same_labels_from_rust_and_python(tmp_path):
     assert sources["city"] == 3 * 110 and sources["city_gps_outside"] == 3 * 110, sources
 
 
-def test_city_only_frames_get_the_same_answer_from_anyd_serve_as_from_python(tmp_path):
+def test_city_only_frames_get_the_same_answer_from_anyd_serve_as_from_python(city_only):
     # `anyd serve`'s `city` field (no lat/lon) and GPS outside the map with a city: the city-level
     # id, through the same exported graph; the answer must equal the Python reference.
     import base64
     import socket
     import time
     import urllib.request
-    from types import SimpleNamespace
 
-    manifest = _city_only_manifest(tmp_path)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -190,16 +192,13 @@ def test_city_only_frames_get_the_same_answer_from_anyd_serve_as_from_python(tmp
                 time.sleep(0.1)
         else:
             pytest.fail(f"anyd serve did not become ready: {server.stderr.read() if server.poll() is not None else ''}")
-        records = [json.loads(line) for line in manifest.read_text().splitlines()]
-        args = SimpleNamespace(manifest=str(manifest), truth=str(SAMPLE / "truth.jsonl"), cache="",
-                               region_source="gps", regions=str(REPO / "data" / "regions.json"))
-        members, split = evaluate.ensemble_members(str(REPO / "data" / "models" / "ensemble.toml"), args)
-        mean, var = members.mean(0), members.var(0, ddof=0).sum(-1)
+        records = [json.loads(line) for line in city_only.manifest.read_text().splitlines()]
+        split, mean, var = city_only.split, city_only.mean, city_only.var
         checked = 0
         for i, rec in enumerate(records):
             if "lat" in rec and rec["lat"] != 0.0:
                 continue  # a frame with real GPS: the GPS tests cover it
-            body = {"image": base64.b64encode((tmp_path / rec["path"]).read_bytes()).decode(), "speed": rec["speed"],
+            body = {"image": base64.b64encode((city_only.dir / rec["path"]).read_bytes()).decode(), "speed": rec["speed"],
                     "city": rec["city"]}
             if "lat" in rec:
                 body["lat"], body["lon"] = rec["lat"], rec["lon"]
