@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# lat/lon -> region lookups/s: the Rust RegionIndex (criterion, regions/benches/lookup.rs) against
+# lat/lon -> region lookups/s: the Rust RegionIndex (criterion, bench/benches/lookup.rs) against
 # a scipy cKDTree batch query of the same 1 M points (bench/lookup_peer.py), side by side, both
 # single-threaded (pinned to one CPU when taskset exists). Prints both rates and the ratio.
 set -euo pipefail
@@ -11,7 +11,7 @@ if command -v taskset >/dev/null; then pin=(taskset -c "${BENCH_CPU:-0}"); fi
 target="${CARGO_TARGET_DIR:-$PWD/target}"
 
 # Build first (not pinned), then run the bench executable itself: no cargo lock waits while timing.
-exe=$(cargo bench -p anyd-regions --bench lookup --no-run --message-format=json |
+exe=$(cargo bench -p anyd-bench --bench lookup --no-run --message-format=json |
   "$python" -c 'import json, sys
 for line in sys.stdin:
     m = json.loads(line)

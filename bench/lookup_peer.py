@@ -1,4 +1,4 @@
-"""Peer for `regions/benches/lookup.rs`: scipy cKDTree nearest-centroid queries of the same points.
+"""Peer for `bench/benches/lookup.rs`: scipy cKDTree nearest-centroid queries of the same points.
 
 Reads what the Rust bench wrote (little-endian f64 (lat, lon) pairs): `points.f64` (1 M query
 points), `centroids.f64` (11 cities x K=10, in vocabulary order) and `answers.i64` (the Rust

@@ -13,7 +13,7 @@ points, side by side in one process, one thread each: prints each rate and the r
   the faster int API.
 
 Points: ``N`` (default 1 M) from a fixed seed, 90 % uniform over a random city's extent, 10 %
-anywhere on Earth (the mix of ``regions/benches/lookup.rs``). Each timing is the best of
+anywhere on Earth (the mix of ``bench/benches/lookup.rs``). Each timing is the best of
 ``--repeat`` runs (h3: of ``max(1, repeat // 2)``).
 
     python bench/lookup_py.py [--map data/regions.json] [--n 1000000] [--repeat 5] [--json]

@@ -11,6 +11,8 @@
 #     (anyd-regions without its `pipeline` feature: ~50 small crates (PyO3, rust-numpy, serde),
 #     not a second build of the workspace) and installed into ./.venv; skipped while the installed
 #     one was built from the same sources (a stamp of their hash in .venv).
+# --system installs the Debian packages only (what `cargo build` needs: scripts/test.sh starts the
+# test build after it, beside the rest of the set-up).
 # Prints nothing else to stdout but `export` lines when sourced through `eval "$(scripts/setup.sh --env)"`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,11 +21,13 @@ root=$(pwd)
 want_training=0
 want_test=0
 only_env=0
+only_system=0
 for a in "$@"; do
   case "$a" in
     --training) want_training=1 ;;
     --test) want_test=1 ;;
     --env) only_env=1 ;;
+    --system) only_system=1 ;;
     *) echo "setup.sh: unknown option $a" >&2; exit 2 ;;
   esac
 done
@@ -60,6 +64,7 @@ if [ "$only_env" = 0 ]; then
     quiet $SUDO apt-get update -qq
     quiet env DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
   fi
+  if [ "$only_system" = 1 ]; then exit 0; fi
 
   stamp=.venv/.anyd-requirements
   reqs=training/requirements-runtime.txt

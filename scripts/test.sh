@@ -5,9 +5,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SECONDS=0
-echo "== setup (scripts/setup.sh; installers' output in .anyd/setup.log)"
-bash scripts/setup.sh --training --test >/dev/null
-eval "$(bash scripts/setup.sh --env)"
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 # A one-off build (CI, a fresh clone) gains nothing from incremental state but its disk space; and
 # CI's verdict should depend on the commit alone, so its property tests run from a fixed seed
@@ -21,9 +18,31 @@ export NO_PROXY="${NO_PROXY:+$NO_PROXY,}127.0.0.1,localhost,::1"
 export no_proxy="$NO_PROXY"
 # Each phase's wall time, so a slow CI run shows where its minutes went.
 phase() { echo "== $1 (at ${SECONDS}s)"; }
-phase "cargo test (workspace)"
 # anyd-py (python/) is the Python extension: built and installed by setup.sh, tested by pytest below.
-cargo test --workspace --exclude anyd-py --locked
+# anyd-bench (bench/) holds the criterion benchmarks, which `cargo test` does not run.
+cargo_test=(cargo test --workspace --exclude anyd-py --exclude anyd-bench --locked)
+
+phase "setup (scripts/setup.sh; installers' output in .anyd/setup.log)"
+bash scripts/setup.sh --system --test >/dev/null
+# The Rust test build needs nothing from PyPI or npm: it compiles while the rest of the set-up
+# downloads and installs (on a fresh clone, about two minutes of pip that leave the CPUs idle).
+# The wheel build of setup.sh waits for it on cargo's lock of target/.
+mkdir -p .anyd
+build_log=.anyd/test-build.log
+"${cargo_test[@]}" --no-run >"$build_log" 2>&1 &
+build=$!
+trap 'kill "$build" 2>/dev/null || true' EXIT
+bash scripts/setup.sh --training --test >/dev/null
+eval "$(bash scripts/setup.sh --env)"
+phase "cargo test build (started beside the set-up; its output in $build_log)"
+if ! wait "$build"; then
+  tail -n 40 "$build_log" >&2
+  echo "test.sh: the cargo test build failed; its whole output is in $build_log" >&2
+  exit 1
+fi
+trap - EXIT
+phase "cargo test (workspace)"
+"${cargo_test[@]}"
 phase "pytest (training/)"
 (cd training && "$ANYD_PYTHON" -m pytest -q tests)
 phase "pytest (python/: the anyd package)"

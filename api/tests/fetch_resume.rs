@@ -30,24 +30,28 @@ fn fetch_command(rec: &Recording, base_url: &str, out: &Path, rate: &str) -> Com
     cmd
 }
 
-/// Every file of a directory, by name.
-fn contents(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+/// Every file of a directory whose name `keep` accepts, by name. Names are filtered before any
+/// file is read: while a fetch runs, its temporary `.part` files are renamed away at any moment.
+fn contents_where(dir: &Path, keep: impl Fn(&str) -> bool) -> BTreeMap<String, Vec<u8>> {
     std::fs::read_dir(dir)
         .unwrap()
-        .map(|e| {
-            let e = e.unwrap();
-            (
-                e.file_name().into_string().unwrap(),
-                std::fs::read(e.path()).unwrap(),
-            )
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|name| keep(name))
+        .map(|name| {
+            let body = std::fs::read(dir.join(&name)).unwrap();
+            (name, body)
         })
         .collect()
 }
 
+/// Every file of a directory, by name.
+fn contents(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    contents_where(dir, |_| true)
+}
+
+/// The cached pages: a `.gpx` name appears only by the rename that completes a page's write.
 fn pages_on_disk(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    let mut files = contents(dir);
-    files.retain(|name, _| name.ends_with(".gpx"));
-    files
+    contents_where(dir, |name| name.ends_with(".gpx"))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -17,7 +17,6 @@ from __future__ import annotations
 from collections import defaultdict
 
 import numpy as np
-from scipy.stats import spearmanr
 
 COVERAGES = (0.10, 0.25, 0.50, 0.75, 1.00)
 
@@ -93,4 +92,8 @@ def risk_coverage(variance: np.ndarray, error: np.ndarray, coverages=COVERAGES) 
 
 
 def spearman(variance: np.ndarray, error: np.ndarray) -> float:
+    # Imported here: scipy.stats is 0.8 s of every trainer process's start (train, finetune, the
+    # loop's steps), and only the evaluations rank variance against error.
+    from scipy.stats import spearmanr
+
     return float(spearmanr(variance, error).statistic)

@@ -103,11 +103,12 @@ def plan(students, pools) -> list[tuple[str, str | None, str]]:
 
 SIZES = {
     "default": {"frames": 30_000, "cities": None, "epochs": 20, "patience": 3, "pool_factor": 3.0,
-                "clip_seconds": 60.0, "steps": 500},
+                "clip_seconds": 60.0, "steps": 500, "seeds": [0, 1, 2]},
     "small": {"frames": 600, "cities": "PIT,SGP,MTV", "epochs": 3, "patience": 0, "pool_factor": 1.5,
-              "clip_seconds": 10.0, "steps": 10},
+              "clip_seconds": 10.0, "steps": 10, "seeds": [0, 1, 2]},
 }
-"""``epochs`` and ``patience`` are CL's, and the full student's (``--full-epochs``, ``--full-patience``)."""
+"""``epochs`` and ``patience`` are CL's, and the full student's (``--full-epochs``, ``--full-patience``);
+``seeds`` CL's (``--seeds``)."""
 
 
 class SslError(RuntimeError):
@@ -563,10 +564,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                                  ".anyd/ssl-fleet-web with --conditions fleet-web]")
     p.add_argument("--results", help="where ssl.json, ssl.md and the plots go [default: <out>/results; "
                                      "training/results for the committed run]")
-    p.add_argument("--small", action="store_true", help="the test suite's size: 3 cities, 600 frames, 1 epoch, minutes")
+    p.add_argument("--small", action="store_true",
+                   help="the test suite's size: 3 cities, 600 frames, 3 epochs, minutes")
     p.add_argument("--seed", type=int, default=0, help="benchmark and pool seed")
-    p.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[0, 1, 2],
-                   help="the CL seeds (the ensemble's members)")
+    p.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")],
+                   help="the CL seeds (the ensemble's members) [default: 0,1,2]")
     p.add_argument("--variant", default="hidden", help="benchmark variant (anyd_bench.generate --variant)")
     p.add_argument("--conditions", default="same", choices=("same", "fleet-web"),
                    help="same (default): the same-distribution setting; fleet-web: labelled splits from three "
@@ -594,6 +596,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     a.size = "small" if a.small else "default"
     a.steps = a.steps if a.steps is not None else SIZES[a.size]["steps"]
+    a.seeds = a.seeds if a.seeds is not None else list(SIZES[a.size]["seeds"])
     a.full_epochs = a.full_epochs if a.full_epochs is not None else SIZES[a.size]["epochs"]
     a.full_patience = a.full_patience if a.full_patience is not None else SIZES[a.size]["patience"]
     if len(a.seeds) < 2:
