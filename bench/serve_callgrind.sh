@@ -71,7 +71,8 @@ print(f"  ratio constant / region: {c / r:.3f}  (region costs {r - c:.0f} Ir mor
 parts = [
     # The request middleware: the from_fn layer before this change, the Observe service after.
     ("middleware and everything inside it", r"server/mod\.rs:<axum::middleware::from_fn::FromFn|Observe<S> as tower_service::Service"),
-    ("handler regions::region", r"server/regions\.rs:<F as axum::handler::Handler"),
+    ("handler regions::region (through the router)", r"server/regions\.rs:<F as axum::handler::Handler"),
+    ("regions::region_now (answered at once)", r"anyd::server::regions::region_now\b"),
     ("query parse (PointQuery::parse)", r"PointQuery::parse"),
     ("lookup", r"anyd::server::regions::look\b"),
     ("answer JSON (point_answer_json)", r"point_answer_json"),

@@ -104,7 +104,7 @@ where
 {
     type Response = Response;
     type Error = Infallible;
-    type Future = Pin<Box<dyn Future<Output = Result<Response, Infallible>> + Send>>;
+    type Future = ObserveFuture;
 
     fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
         // The router is always ready.
@@ -115,7 +115,7 @@ where
         if let Some(bench) = &mut self.bench_constant {
             if request.uri().path() == "/bench/constant" {
                 let answer = bench.call(request);
-                return Box::pin(answer);
+                return ObserveFuture(Pending(Box::pin(answer)));
             }
         }
         let started = Instant::now();
@@ -140,8 +140,35 @@ where
             counted: !probe && entered.is_ok(),
             state: self.state.clone(),
         };
+        let done = Done {
+            started,
+            id,
+            id_header,
+            route,
+            route_label,
+            method,
+        };
         let answer = match entered.and_then(|()| self.admit_body(request, bodiless)) {
             Ok((request, admitted)) => {
+                if let Some(now) = route.and_then(|i| ROUTES[i].answer_now(&done.method)) {
+                    // Answered here and now: no router, no handler future, no box. The same
+                    // scope, span and catch as a routed answer; nothing to time out.
+                    let span = done.span();
+                    let response = span.in_scope(|| {
+                        REQUEST_ID.sync_scope(id, || {
+                            match std::panic::catch_unwind(AssertUnwindSafe(|| {
+                                now(&self.state, &request)
+                            })) {
+                                Ok(response) => problem::ensure_problem(response),
+                                Err(_) => panicked(),
+                            }
+                        })
+                    });
+                    drop((request, admitted));
+                    let response = done.finish(&state, response, false);
+                    drop(state); // the slot is given back once the request is answered
+                    return ObserveFuture(Ready(Some(response)));
+                }
                 // Inside the request-id scope and caught: the router may run a handler's first
                 // steps here.
                 let routed = REQUEST_ID.sync_scope(id, || {
@@ -161,13 +188,9 @@ where
             }
         };
         let timeout = self.timeout;
-        Box::pin(async move {
-            // A debug span: handler events carry the request id when debugging, and the common
-            // case (info level) pays nothing for it; the one line per request below names the
-            // request itself.
-            let span =
-                tracing::debug_span!("request", id = %id, method = %method, route = route_label);
-            let (mut response, body_refused) = REQUEST_ID
+        ObserveFuture(Pending(Box::pin(async move {
+            let span = done.span();
+            let (response, body_refused) = REQUEST_ID
                 .scope(id, async move {
                     let (answered, admitted) = match answer {
                         Answer::Routed(Ok(answer), admitted) => {
@@ -185,8 +208,7 @@ where
                     let response = match answered {
                         Ok(Ok(Ok(response))) => problem::ensure_problem(response),
                         Ok(Ok(Err(never))) => match never {},
-                        Ok(Err(())) => ApiError::internal("the handler panicked; this is a bug")
-                            .into_response(),
+                        Ok(Err(())) => panicked(),
                         Err(_) => ApiError::unavailable(
                             "timeout",
                             "Request timed out",
@@ -201,29 +223,90 @@ where
                 })
                 .instrument(span)
                 .await;
-            if body_refused {
-                state.metrics.overloaded.fetch_add(1, Relaxed);
-            }
-            let id_value = id_header.or_else(|| HeaderValue::from_bytes(id.as_bytes()).ok());
-            if let Some(v) = id_value {
-                response.headers_mut().insert(REQUEST_ID_NAME, v);
-            }
-            let status = response.status();
-            let elapsed = started.elapsed();
-            state.metrics.observe_route(route, status.as_u16(), elapsed);
-            let code = status.as_u16();
-            if status.is_server_error() {
-                let ms = elapsed.as_secs_f64() * 1e3;
-                tracing::warn!(%id, %method, route = route_label, status = code, ms, "answered");
-            } else if status.is_client_error() {
-                let ms = elapsed.as_secs_f64() * 1e3;
-                tracing::info!(%id, %method, route = route_label, status = code, ms, "answered");
-            } else {
-                tracing::debug!(%id, %method, route = route_label, status = code, ms = elapsed.as_secs_f64() * 1e3, "answered");
-            }
-            Ok(response)
-        })
+            Ok(done.finish(&state, response, body_refused))
+        })))
     }
+}
+
+/// The future of [`Observe`]: an answer made at once (a route
+/// [`answered_at_once`](super::routes::Route::answered_at_once)), or one still being made.
+pub struct ObserveFuture(ObserveState);
+
+enum ObserveState {
+    Ready(Option<Response>),
+    Pending(Pin<Box<dyn Future<Output = Result<Response, Infallible>> + Send>>),
+}
+use ObserveState::{Pending, Ready};
+
+impl Future for ObserveFuture {
+    type Output = Result<Response, Infallible>;
+
+    fn poll(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Self::Output> {
+        match &mut self.0 {
+            Ready(response) => Poll::Ready(Ok(response
+                .take()
+                .expect("ObserveFuture polled after it completed"))),
+            Pending(future) => future.as_mut().poll(cx),
+        }
+    }
+}
+
+/// What the middleware does with every answer, however it was made: the request id on it, the
+/// metrics, the log line.
+struct Done {
+    started: Instant,
+    id: RequestId,
+    /// The client's own `x-request-id`, when it was a plain one (echoed as it came).
+    id_header: Option<HeaderValue>,
+    route: Option<usize>,
+    route_label: &'static str,
+    method: Method,
+}
+
+impl Done {
+    /// A debug span: handler events carry the request id when debugging, and the common case
+    /// (info level) pays nothing for it; the one line per request ([`Done::finish`]) names the
+    /// request itself.
+    fn span(&self) -> tracing::Span {
+        tracing::debug_span!("request", id = %self.id, method = %self.method, route = self.route_label)
+    }
+
+    fn finish(self, state: &AppState, mut response: Response, body_refused: bool) -> Response {
+        let Done {
+            started,
+            id,
+            id_header,
+            route,
+            route_label,
+            method,
+        } = self;
+        if body_refused {
+            state.metrics.overloaded.fetch_add(1, Relaxed);
+        }
+        let id_value = id_header.or_else(|| HeaderValue::from_bytes(id.as_bytes()).ok());
+        if let Some(v) = id_value {
+            response.headers_mut().insert(REQUEST_ID_NAME, v);
+        }
+        let status = response.status();
+        let elapsed = started.elapsed();
+        state.metrics.observe_route(route, status.as_u16(), elapsed);
+        let code = status.as_u16();
+        if status.is_server_error() {
+            let ms = elapsed.as_secs_f64() * 1e3;
+            tracing::warn!(%id, %method, route = route_label, status = code, ms, "answered");
+        } else if status.is_client_error() {
+            let ms = elapsed.as_secs_f64() * 1e3;
+            tracing::info!(%id, %method, route = route_label, status = code, ms, "answered");
+        } else {
+            tracing::debug!(%id, %method, route = route_label, status = code, ms = elapsed.as_secs_f64() * 1e3, "answered");
+        }
+        response
+    }
+}
+
+/// The 500 of a handler that panicked.
+fn panicked() -> Response {
+    ApiError::internal("the handler panicked; this is a bug").into_response()
 }
 
 /// The request's state, holding its slot among the concurrent requests (unless it is a probe)
@@ -342,4 +425,86 @@ async fn caught<F: Future>(future: F) -> Result<F::Output, ()> {
         }
     })
     .await
+}
+
+#[cfg(test)]
+mod tests {
+    use axum::body::Body;
+    use axum::http::header::CONTENT_TYPE;
+    use tower::{Service as _, ServiceExt as _};
+
+    use super::*;
+    use crate::ServeConfig;
+
+    async fn parts(response: Response) -> (u16, Option<HeaderValue>, Vec<u8>) {
+        let status = response.status().as_u16();
+        let content_type = response.headers().get(CONTENT_TYPE).cloned();
+        let body = axum::body::to_bytes(response.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        (status, content_type, body.to_vec())
+    }
+
+    /// A route answered at once by the middleware gives the router's own answer, byte for byte,
+    /// for answers, bad queries, points outside the map and a server without a map.
+    #[tokio::test]
+    async fn answers_at_once_are_the_routers_answers() {
+        let region = route_of("/v1/region", false).unwrap();
+        assert!(ROUTES[region].answer_now(&Method::GET).is_some());
+        assert!(ROUTES[region].answer_now(&Method::HEAD).is_none());
+        let map = anyd_regions::default_data_dir().join("regions.json");
+        let mut statuses = std::collections::BTreeSet::new();
+        for map in [map, "/nonexistent.json".into()] {
+            let config = ServeConfig {
+                map,
+                ..Default::default()
+            };
+            let state = crate::load_state(config).await.unwrap();
+            let mut service = service(state.clone());
+            let routed = router(state);
+            for query in [
+                "lat=25.7617&lon=-80.1918",
+                "lon=-80.1918&lat=25.7617&within_m=5000&x=1",
+                "lat=%32%35.7617&lon=-80.1918",
+                "lat=0&lon=0",
+                "lat=0&lon=0&within_m=1e3",
+                "lat=91&lon=0",
+                "lat=NaN&lon=1",
+                "lat=25.76&lon=-80.19&within_m=-1",
+                "lat=1",
+                "",
+                "lat=1&lat=2&lon=3",
+            ] {
+                let uri = format!("/v1/region?{query}");
+                let request = || {
+                    Request::get(&uri)
+                        .header(REQUEST_ID_HEADER, "same-id")
+                        .body(Body::empty())
+                        .unwrap()
+                };
+                let at_once = service
+                    .ready()
+                    .await
+                    .unwrap()
+                    .call(request())
+                    .await
+                    .unwrap();
+                assert_eq!(at_once.headers()[REQUEST_ID_HEADER], "same-id");
+                let id = RequestId::plain(b"same-id").unwrap();
+                let by_router = REQUEST_ID
+                    .scope(id, async {
+                        problem::ensure_problem(routed.clone().oneshot(request()).await.unwrap())
+                    })
+                    .await;
+                let (at_once, by_router) = (parts(at_once).await, parts(by_router).await);
+                assert_eq!(at_once, by_router, "{uri}");
+                statuses.insert(at_once.0);
+            }
+        }
+        // Every kind of answer was compared.
+        assert_eq!(
+            statuses.into_iter().collect::<Vec<_>>(),
+            [200, 400, 404, 503]
+        );
+    }
 }

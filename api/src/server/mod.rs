@@ -43,7 +43,7 @@ pub use config::{ConfigArgs, ConfigError, LogFormat, ServeConfig};
 pub use extract::{check_lat_lon, truncate, PointQuery};
 pub use json_body::JsonBody;
 pub use metrics::{Histogram, Metrics};
-pub use middleware::{service, Observe, REQUEST_ID_HEADER};
+pub use middleware::{service, Observe, ObserveFuture, REQUEST_ID_HEADER};
 pub use models::Models;
 pub use points::{parse_points, MAX_POINT_JSON_BYTES};
 pub use problem::ApiError;

@@ -77,17 +77,29 @@ fn look(map: &MapState, lat: f64, lon: f64, within_m: Option<f64>) -> Option<Reg
     }
 }
 
-/// `GET /v1/region?lat=&lon=[&within_m=]`
+/// `GET /v1/region?lat=&lon=[&within_m=]`, as a handler of the router (which serves `HEAD`): the
+/// answer is [`region_now`]'s.
+pub async fn region(State(state): State<Arc<AppState>>, request: Request) -> Response {
+    region_now(&state, &request)
+}
+
+/// `GET /v1/region?lat=&lon=[&within_m=]`, answered at once: the middleware calls it directly for
+/// a `GET` (the route table's [`answered_at_once`](super::routes::Route::answered_at_once)), without
+/// a second match of the path by the router or a handler future, as it awaits nothing.
 ///
 /// The hot route, so it avoids per-request work that the others allow themselves: the query is
 /// parsed by hand ([`PointQuery::parse`]), the map is borrowed rather than reference-counted, and
 /// the answer is written from JSON prepared when the map was loaded ([`MapState::new`]), with only
 /// the numbers formatted per request.
-pub async fn region(
-    State(state): State<Arc<AppState>>,
-    request: Request,
-) -> Result<Response, ApiError> {
-    let q = PointQuery::parse(request.uri().query())?;
+pub fn region_now(state: &AppState, request: &Request) -> Response {
+    match region_answer(state, request.uri().query()) {
+        Ok(response) => response,
+        Err(problem) => problem.into_response(),
+    }
+}
+
+fn region_answer(state: &AppState, query: Option<&str>) -> Result<Response, ApiError> {
+    let q = PointQuery::parse(query)?;
     check_lat_lon(q.lat, q.lon, "")?;
     let within = check_within(q.within_m)?;
     let loaded = state.current();

@@ -5,6 +5,8 @@
 
 use std::sync::Arc;
 
+use axum::extract::Request;
+use axum::response::Response;
 use axum::routing::{on, MethodFilter, MethodRouter};
 use axum::{Json, Router};
 use serde_json::Value;
@@ -23,7 +25,8 @@ pub const ROUTES: &[Route] = &[
     Route::get("/readyz", |m| on(m, ops::readyz), openapi::readyz).probe(),
     Route::get("/metrics", |m| on(m, ops::metrics), openapi::metrics),
     Route::document("/openapi.json", openapi::openapi),
-    Route::get("/v1/region", |m| on(m, regions::region), openapi::region),
+    Route::get("/v1/region", |m| on(m, regions::region), openapi::region)
+        .answered_at_once(regions::region_now),
     Route::get("/v1/regions", |m| on(m, regions::regions), openapi::regions),
     Route::post("/v1/regions/lookup", |m| on(m, regions::lookup_batch), openapi::lookup_batch),
     // axum's router cannot match a parameter followed by a suffix, so the handler matches the
@@ -41,6 +44,9 @@ type Mount = fn(MethodFilter) -> MethodRouter<Arc<AppState>>;
 /// A route's OpenAPI operation object, for a configuration (some limits are configured).
 type Operation = fn(&ServeConfig) -> Value;
 
+/// A route's answer computed at once, without awaiting: see [`Route::answered_at_once`].
+pub type AnswerNow = fn(&AppState, &Request) -> Response;
+
 /// One route of the service.
 #[derive(Debug, Clone, Copy)]
 pub struct Route {
@@ -56,6 +62,8 @@ pub struct Route {
     /// Where the template's `{param}` starts, if it has one (always its last segment: see
     /// [`Route::new`]).
     param_at: Option<usize>,
+    /// The answer of the route's method without the router (see [`Route::answered_at_once`]).
+    now: Option<AnswerNow>,
 }
 
 /// How a route answers.
@@ -132,6 +140,7 @@ impl Route {
             admin_only: false,
             probe: false,
             param_at,
+            now: None,
         }
     }
 
@@ -158,6 +167,25 @@ impl Route {
     const fn admin_only(mut self) -> Self {
         self.admin_only = true;
         self
+    }
+
+    /// A route whose handler awaits nothing: the middleware, which has matched the path already
+    /// ([`route_of`]), calls `now` directly for the route's own method, rather than have the router
+    /// match it again, set its extensions and run a handler future. `now` must answer as the
+    /// mounted handler does (the handler calls it); `HEAD` still goes through the router.
+    const fn answered_at_once(mut self, now: AnswerNow) -> Self {
+        assert!(
+            matches!(self.method, Method::Get),
+            "only GET routes answer at once"
+        );
+        self.now = Some(now);
+        self
+    }
+
+    /// The answer at once for a request of `method`, if this route has one (see
+    /// [`Route::answered_at_once`]).
+    pub fn answer_now(&self, method: &axum::http::Method) -> Option<AnswerNow> {
+        self.now.filter(|_| *method == axum::http::Method::GET)
     }
 
     /// A health probe (see [`Route::is_probe`]).
