@@ -2,7 +2,8 @@
 //!
 //! The test walks the real clap command tree of the `anyd` binary, finds every flag of every
 //! subcommand whose value is a number (from the type its value parser produces), and runs the real
-//! binary with each of 0, -1, NaN, inf, 1e30 and 1e-30 in turn, the subcommand's required arguments
+//! binary with each of 0, -1, NaN, inf, 1e30 and 1e-30 in turn (as `--flag=value`, and -1 also as
+//! `--flag -1`, which clap reads as a flag unless told otherwise), the subcommand's required arguments
 //! filled with harmless values (temp paths, a loopback address with port 0, a closed loopback
 //! port for URLs). Each run must either run — any exit code but a panic's 101 and no "panicked"
 //! on stderr; a command still running after a short wait (`serve`) is killed and counts as
@@ -38,6 +39,10 @@ const VALUES: [(&str, bool); 6] = [
     ("1e30", true),
     ("1e-30", false),
 ];
+
+/// The values also given as the next argument (`--flag -1`), where clap would take a value that
+/// starts with `-` for a flag of its own unless told otherwise.
+const SPACED: [&str; 1] = ["-1"];
 
 /// How long a run may go on before it is killed and counted as running.
 const RUN_WAIT: Duration = Duration::from_secs(5);
@@ -218,11 +223,21 @@ fn companions(flag: &str, dir: &Path) -> Vec<String> {
     }
 }
 
-/// The full argument list of one run of `flag=value` on `leaf`.
-fn arguments(leaf: &Leaf, flag: &str, value: &str, dir: &Path) -> Result<Vec<String>, String> {
+/// The full argument list of one run of `--flag=value` (`--flag value` when `spaced`) on `leaf`.
+fn arguments(
+    leaf: &Leaf,
+    flag: &str,
+    value: &str,
+    spaced: bool,
+    dir: &Path,
+) -> Result<Vec<String>, String> {
     let name = leaf.path.join(" ");
     let mut args = leaf.path.clone();
-    args.push(format!("--{flag}={value}"));
+    if spaced {
+        args.extend([format!("--{flag}"), value.to_string()]);
+    } else {
+        args.push(format!("--{flag}={value}"));
+    }
     args.extend(companions(flag, dir));
     let extras = extras(&name, dir);
     for (long, value) in &extras {
@@ -377,17 +392,27 @@ fn every_numeric_flag_takes_odd_numbers_without_a_panic() {
         flag: &'a str,
         value: &'static str,
         must_refuse: bool,
+        spaced: bool,
     }
     let cases: Vec<Case> = leaves
         .iter()
         .flat_map(|leaf| {
             leaf.numeric.iter().flat_map(move |flag| {
-                VALUES.iter().map(move |&(value, must_refuse)| Case {
+                let joined = VALUES.iter().map(move |&(value, must_refuse)| Case {
                     leaf,
                     flag,
                     value,
                     must_refuse,
-                })
+                    spaced: false,
+                });
+                let spaced = SPACED.iter().map(move |&value| Case {
+                    leaf,
+                    flag,
+                    value,
+                    must_refuse: VALUES.iter().any(|&(v, refuse)| v == value && refuse),
+                    spaced: true,
+                });
+                joined.chain(spaced)
             })
         })
         .collect();
@@ -401,12 +426,13 @@ fn every_numeric_flag_takes_odd_numbers_without_a_panic() {
                 while let Some(case) = cases.get(next.fetch_add(1, Ordering::Relaxed)) {
                 let dir = tempfile::tempdir().unwrap();
                 let shown = format!(
-                    "anyd {} --{}={}",
+                    "anyd {} --{}{}{}",
                     case.leaf.path.join(" "),
                     case.flag,
+                    if case.spaced { " " } else { "=" },
                     case.value
                 );
-                let args = match arguments(case.leaf, case.flag, case.value, dir.path()) {
+                let args = match arguments(case.leaf, case.flag, case.value, case.spaced, dir.path()) {
                     Ok(args) => args,
                     Err(e) => {
                         failures.lock().unwrap().push(e);

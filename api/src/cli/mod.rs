@@ -36,6 +36,32 @@ pub enum Command {
     Demo(demo::DemoArgs),
 }
 
+/// The command line `main` parses: [`Cli`]'s, with every option's value allowed to be a negative
+/// number, so that `--rate -1` reaches the flag's own validation (exit 2, naming `--rate`)
+/// rather than clap's "unexpected argument '-1'".
+pub fn command() -> clap::Command {
+    negative_values(<Cli as clap::CommandFactory>::command())
+}
+
+fn negative_values(mut command: clap::Command) -> clap::Command {
+    let options: Vec<clap::Id> = command
+        .get_arguments()
+        .filter(|a| a.get_long().is_some() && a.get_action().takes_values())
+        .map(|a| a.get_id().clone())
+        .collect();
+    for id in options {
+        command = command.mut_arg(id, |a| a.allow_negative_numbers(true));
+    }
+    let subcommands: Vec<String> = command
+        .get_subcommands()
+        .map(|s| s.get_name().to_owned())
+        .collect();
+    for name in subcommands {
+        command = command.mut_subcommand(name, negative_values);
+    }
+    command
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     // `serve` picks its log format from its configuration, so it sets up logging itself.
     if !matches!(cli.command, Command::Serve(_)) {
