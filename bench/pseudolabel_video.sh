@@ -11,7 +11,9 @@
 # anyd labelled exactly the frames the full ffmpeg run produced.
 #
 #   bench/pseudolabel_video.sh [REPEAT=3]
-# Env: MODELS (default data/models), REGIONS (default data/regions.json),
+#   CASE=short bench/pseudolabel_video.sh   # 30 clips of 8–50 s at 720p, as a pool of dash-cam files
+#                                           # is: the fixed cost per clip counts (issue 24)
+# Env: CASE (long, the default: the four clips below; short), MODELS (default data/models), REGIONS (default data/regions.json),
 #      ANYD (binary; default: target/release/anyd, built here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,15 +23,31 @@ PY=${ANYD_PYTHON:-.venv/bin/python}
 MODELS=${MODELS:-data/models}
 REGIONS=${REGIONS:-data/regions.json}
 FFMPEG=${ANYD_FFMPEG:-ffmpeg}
+CASE=${CASE:-long}
 work=.anyd/bench-video
-clips=$work/clips
 mkdir -p "$work"
 
 # name  size       seconds  city  bit rate (a dash-cam's: 8 Mbit/s at 720p, 16 at 1080p)
-CLIPS="c720a 1280x720 60 MIA 8M
+case "$CASE" in
+  long)
+    clips=$work/clips
+    CLIPS="c720a 1280x720 60 MIA 8M
 c720b 1280x720 30 PIT 8M
 c1080a 1920x1080 40 ATX 16M
 c1080b 1920x1080 20 MIA 16M"
+    ;;
+  short)
+    # 30 clips, 8 to 50 s (8 + 17·i mod 43), 870 s in all, cities in turn.
+    clips=$work/clips-short
+    CLIPS=$(for i in $(seq 0 29); do
+      cities=(MIA PIT ATX SGP)
+      printf 'd720-%02d 1280x720 %d %s 8M\n' "$i" $((8 + (17 * i) % 43)) "${cities[$((i % 4))]}"
+    done)
+    ;;
+  *) echo "bench: CASE must be long or short, not $CASE" >&2; exit 2 ;;
+esac
+described=$(awk '{n++; s += $3; if (!min || $3 < min) min = $3; if ($3 > max) max = $3; sizes[$2] = 1}
+  END {for (z in sizes) zs = zs (zs ? "+" : "") z; printf "%d clips of %d-%d s (%d s in all), %s", n, min, max, s, zs}' <<< "$CLIPS")
 
 if [ ! -f "$clips/manifest.jsonl" ]; then
   echo "bench: making the clips in $clips (once)" >&2
@@ -103,7 +121,7 @@ summary = json.load(open(sys.argv[1]))
 frames_full = int(sys.argv[2])
 anyd, full, scaled = (statistics.median(float(t) for t in a.split()) for a in sys.argv[3:6])
 frames = summary["frames"] - summary["failed"]
-print(f"clips: 1280x720 x 60 s and 30 s, 1920x1080 x 40 s and 20 s at 25 fps (H.264), sampled at 2 frames/s;"
+print(f"case $CASE: $described at 25 fps (H.264), sampled at 2 frames/s;"
       f" cpus: $(nproc); median of $REPEAT; load: $(cut -d' ' -f1-3 /proc/loadavg)")
 print(f"anyd pseudolabel run   {anyd:6.2f} s   {frames} frames labelled")
 print(f"ffmpeg full-size rgb   {full:6.2f} s   {frames_full} frames   full/anyd   = {full / anyd:.2f}  (target >= 0.8)")
