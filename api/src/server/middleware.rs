@@ -272,24 +272,21 @@ impl Done {
     }
 
     fn finish(self, state: &AppState, mut response: Response, body_refused: bool) -> Response {
-        let Done {
-            started,
-            id,
-            id_header,
-            route,
-            route_label,
-            method,
-        } = self;
+        let (id, method, route_label) = (self.id, &self.method, self.route_label);
         if body_refused {
             state.metrics.overloaded.fetch_add(1, Relaxed);
         }
-        let id_value = id_header.or_else(|| HeaderValue::from_bytes(id.as_bytes()).ok());
+        let id_value = self
+            .id_header
+            .or_else(|| HeaderValue::from_bytes(id.as_bytes()).ok());
         if let Some(v) = id_value {
             response.headers_mut().insert(REQUEST_ID_NAME, v);
         }
         let status = response.status();
-        let elapsed = started.elapsed();
-        state.metrics.observe_route(route, status.as_u16(), elapsed);
+        let elapsed = self.started.elapsed();
+        state
+            .metrics
+            .observe_route(self.route, status.as_u16(), elapsed);
         let code = status.as_u16();
         if status.is_server_error() {
             let ms = elapsed.as_secs_f64() * 1e3;
