@@ -3,8 +3,11 @@
 #   rust   `anyd pseudolabel run` (release): read + decode + resize + 3-model ensemble + write
 #   bound  the same ensemble run by ort on pre-built tensors of the same batch size (no I/O)
 #   python bench/pseudolabel_py.py: PIL + numpy + onnxruntime doing the same work
-# Prints frames/s, the ratios rust/bound (target >= 0.8) and rust/python (target >= 2), and the
-# ONNX Runtime settings each contender used. The bound gets the same ONNX Runtime flags as the
+# Prints frames/s, the ratios rust/bound (target >= 0.9) and rust/python (target >= 2), and the
+# ONNX Runtime settings each contender used. rust's frames/s count its whole run up to the last
+# label (loading the models included; the filtering and final files after it are not); the bound
+# is printed twice: its steady state (after loading and a warm-up batch: the ratio the targets
+# were set on) and from its start (loading and the first batch counted, as in rust's). The bound gets the same ONNX Runtime flags as the
 # pipeline (ORT_FLAGS, default: none = the pipeline's defaults), so it measures the models as the
 # pipeline runs them. The Python peer is a straightforward onnxruntime user: default SessionOptions
 # except intra_op_num_threads = the CPU count (what onnxruntime picks anyway), members in turn.
@@ -87,6 +90,7 @@ bound = json.load(open(sys.argv[2]))
 python = json.loads(sys.argv[3])
 print(f"frames: $N (size factors $SCALES${DRAFT:+, draft JPEG decoding})  batch: $BATCH  cpus: $CPUS  models: $MODELS  load: $(cut -d' ' -f1-3 /proc/loadavg)")
 print(f"rust end-to-end   {rust:10.1f} frames/s   {sys.argv[4]}")
-print(f"ort bound         {bound['frames_per_s']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s']:.2f}  (target >= 0.8)   ONNX Runtime: {bound['ort']}")
+print(f"ort bound         {bound['frames_per_s']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s']:.2f}  (target >= 0.9)   ONNX Runtime: {bound['ort']}")
+print(f"  from its start  {bound['frames_per_s_from_start']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s_from_start']:.2f}  (loading {bound['load_seconds']:.3f} s + first batch {bound['warm_up_seconds']:.3f} s counted, as in rust's)")
 print(f"python pipeline   {python['frames_per_s']:10.1f} frames/s   rust/python = {rust / python['frames_per_s']:.2f}  (target >= 2)     onnxruntime: {python['ort']}")
 PYEOF

@@ -50,13 +50,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             (None, true) => None,
         },
     };
+    // Loading (the runtime and the sessions) and the first batch are timed apart from the rest:
+    // `seconds` is the steady state (after a warm-up batch), `seconds_from_start` what a job that
+    // labels `frames` frames spends in ONNX Runtime from its start: the load, the warm-up batch as
+    // its first batch, and the loop up to the same frame count.
+    let loading = Instant::now();
     let ensemble = Ensemble::open(&models, &options)?;
+    let load_seconds = loading.elapsed().as_secs_f64();
     let (pixels, speed, region) = synthetic::inputs(ensemble.spec(), batch);
     let per = ensemble.spec().pixels_per_frame();
+    let warming = Instant::now();
     ensemble.predict_batch(&pixels, &speed, &region)?; // warm-up
+    let warm_up_seconds = warming.elapsed().as_secs_f64();
     let start = Instant::now();
     let mut done = 0usize;
     let mut checksum = 0f64;
+    let from_start_after = frames.saturating_sub(batch);
+    let mut from_start = (from_start_after == 0).then_some(load_seconds + warm_up_seconds);
     while done < frames {
         let n = batch.min(frames - done);
         let stats = ensemble.predict_batch(&pixels[..n * per], &speed[..n], &region[..n])?;
@@ -65,11 +75,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .map(|s| s.branches[1].score as f64)
             .sum::<f64>();
         done += n;
+        if from_start.is_none() && done >= from_start_after {
+            from_start = Some(load_seconds + warm_up_seconds + start.elapsed().as_secs_f64());
+        }
     }
     let secs = start.elapsed().as_secs_f64();
+    let from_start = from_start.expect("set once the loop reaches frames - batch");
     println!(
         "{}",
         serde_json::json!({"frames": done, "seconds": secs, "frames_per_s": done as f64 / secs,
+            "load_seconds": load_seconds, "warm_up_seconds": warm_up_seconds,
+            "seconds_from_start": from_start, "frames_per_s_from_start": done as f64 / from_start,
             "batch_size": batch, "ort": options.describe(), "checksum": checksum})
     );
     Ok(())

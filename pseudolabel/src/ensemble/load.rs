@@ -3,6 +3,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
+use ort::environment::Environment;
+use ort::session::Session;
 use sha2::{Digest, Sha256};
 
 use super::members::{ensemble_file_of, member_files, EnsembleFile};
@@ -64,14 +66,23 @@ impl Ensemble {
             });
         }
         let env = runtime::environment()?;
+        // Reading, hashing and building each member's session (graph optimisation included) are
+        // independent and most of a job's start: side by side, one thread per member. The checks
+        // between members then run in the members' order, so errors do not depend on timing.
+        let opened: Vec<Result<(Session, String), ModelError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = paths
+                .iter()
+                .map(|path| scope.spawn(move || open_member(path, options, env)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                .collect()
+        });
         let mut members = Vec::with_capacity(paths.len());
         let mut specs: Vec<MemberSpec> = Vec::with_capacity(paths.len());
-        for path in paths {
-            let bytes = std::fs::read(path).map_err(|source| ModelError::Read {
-                path: path.clone(),
-                source,
-            })?;
-            let sha256 = format!("sha256:{}", hex::encode(Sha256::digest(&bytes)));
+        for (path, opened) in paths.iter().zip(opened) {
+            let (session, sha256) = opened?;
             if let Some(twin) = specs.iter().find(|s| s.info.sha256 == sha256) {
                 return Err(ModelError::Ensemble {
                     source_desc: desc(),
@@ -82,11 +93,6 @@ impl Ensemble {
                     ),
                 });
             }
-            let session = options
-                .session_builder(env)
-                .map_err(|e| ort_err(path, e))?
-                .commit_from_memory(&bytes)
-                .map_err(|e| ort_err(path, e))?;
             let spec = model::read_spec(&session, path, sha256, interface.as_ref())?;
             if let Some(reference) = specs.first() {
                 if let Some((what, detail)) = model::compare(reference, &spec) {
@@ -141,6 +147,25 @@ impl Ensemble {
             region_bound,
         })
     }
+}
+
+/// Reads a member's file and builds its session; with the file's `sha256:` hash.
+fn open_member(
+    path: &Path,
+    options: &EnsembleOptions,
+    env: &Environment,
+) -> Result<(Session, String), ModelError> {
+    let bytes = std::fs::read(path).map_err(|source| ModelError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let sha256 = format!("sha256:{}", hex::encode(Sha256::digest(&bytes)));
+    let session = options
+        .session_builder(env)
+        .map_err(|e| ort_err(path, e))?
+        .commit_from_memory(&bytes)
+        .map_err(|e| ort_err(path, e))?;
+    Ok((session, sha256))
 }
 
 fn ort_err(path: &Path, e: impl std::fmt::Display) -> ModelError {

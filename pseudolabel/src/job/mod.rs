@@ -1,5 +1,5 @@
 //! The batch job: work order → chunks of decoded frames (thread pool) → batched ensemble
-//! inference → chunk files + journal → filtered outputs.
+//! inference → records, chunk files + journal (writer thread) → filtered outputs.
 //!
 //! Crash safety: chunk `n` always holds the same frames (the work order is deterministic), each
 //! finished chunk is renamed into place before the journal records it, and the final files are
@@ -8,9 +8,9 @@
 //!
 //! [`run`] reads as the table of contents of a run; the files follow it: `config` (the settings
 //! and their checks), `order` (the shard's work items, in chunks), `resume` (`run.json` and the
-//! journal; the directory's file names are in `run_dir`), `decode` and `infer` (the two threads of
-//! labelling, with `progress`), `chunks` (reading the chunk files back), `finalise` (filter and
-//! outputs); [`merge`] finalises the shards of one job together.
+//! journal; the directory's file names are in `run_dir`), `decode`, `infer` and `records` (the three
+//! stages of labelling, each on its own threads, with `progress`), `chunks` (reading the chunk files
+//! back), `finalise` (filter and outputs); [`merge`] finalises the shards of one job together.
 
 mod chunks;
 mod config;
@@ -20,6 +20,7 @@ mod infer;
 mod merge;
 mod order;
 mod progress;
+mod records;
 mod resume;
 mod run_dir;
 
@@ -78,6 +79,10 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     config.validate()?;
     let started = Instant::now();
     let (map, ensemble, region_inputs) = load_models(config)?;
+    tracing::debug!(
+        "region map and ensemble loaded in {:.3} s",
+        started.elapsed().as_secs_f64()
+    );
     let (filter, calibration) = resolve_filter(config)?;
     tracing::info!(
         "ONNX Runtime: {}; batch size {}, decode threads {}, JPEG decoding {}",
@@ -97,6 +102,10 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     if let Some(warning) = map.city_level_warning() {
         tracing::warn!("{warning}");
     }
+    tracing::debug!(
+        "labelling starts {:.3} s into the run",
+        started.elapsed().as_secs_f64()
+    );
     let frames = label(
         config,
         &ensemble,
@@ -165,10 +174,17 @@ fn resolve_filter(config: &RunConfig) -> Result<(Filter, Option<Calibration>), P
     Ok((config.filter.resolve(calibration.as_ref()), calibration))
 }
 
-/// Labels the pending chunks: the decode threads decode them batch by batch ([`decode`]) while
-/// this thread runs each batch through the ensemble and writes each finished chunk ([`infer`]).
-/// `region_inputs` is what the ensemble is fed for each region of the map, computed and checked
-/// once ([`Ensemble::region_inputs`]). Returns the frames labelled.
+/// How many decoded batches may wait for the models: enough for the decode threads, which run
+/// below the models' priority ([`decode`]), to work ahead in the members' idle moments; few
+/// enough that memory stays a few batches of model inputs.
+const DECODED_AHEAD: usize = 4;
+
+/// Labels the pending chunks in three stages, each on its own threads and joined by bounded
+/// queues: the decode threads decode them batch by batch ([`decode`]), this thread runs each batch
+/// through the ensemble ([`infer`]), and the writer thread turns the results into records and
+/// writes each finished chunk ([`records`]). `region_inputs` is what the ensemble is fed for each
+/// region of the map, computed and checked once ([`Ensemble::region_inputs`]). Returns the frames
+/// labelled.
 fn label(
     config: &RunConfig,
     ensemble: &Ensemble,
@@ -185,35 +201,62 @@ fn label(
         .map(|c| order.chunk(c).len())
         .sum();
     let progress = ProgressReporter::new(config.progress, order.items.len(), already);
-    let mut labeller = infer::Labeller::new(
+    let mut writer = records::ChunkWriter::new(
         config,
-        ensemble,
-        region_inputs,
+        ensemble.spec().model_hashes(),
         index,
         &order.items,
         journal,
     );
     let streams = VideoStreams::new(&config.video);
+    // Bounded queues, so memory does not grow with the manifest: at most `DECODED_AHEAD` decoded
+    // batches wait for the models, and at most a chunk's worth of labelled batches for the writer,
+    // so a chunk's fsyncs never hold up inference.
+    let (decoded_tx, decoded_rx) = sync_channel(DECODED_AHEAD);
+    let (labelled_tx, labelled_rx) =
+        sync_channel::<infer::LabelledBatch>(config.chunk_size.div_ceil(config.batch_size));
     let mut frames = 0usize;
-    std::thread::scope(|scope| -> Result<(), PipelineError> {
-        // Bounded: at most two decoded batches wait for the inference thread, so memory does not
-        // grow with the manifest.
-        let (tx, rx) = sync_channel(2);
-        let (pool, streams) = (&pool, &streams);
+    let (inferred, written) = std::thread::scope(|scope| {
+        let (pool, streams, progress) = (&pool, &streams, &progress);
         let producer = scope.spawn(move || {
-            decode::decode_chunks(config, order, pending, size, index, streams, pool, tx)
+            decode::decode_chunks(
+                config, order, pending, size, index, streams, pool, decoded_tx,
+            )
         });
-        for batch in rx {
-            let failed = labeller.label(&batch)?;
-            frames += batch.items;
-            progress.advance(batch.items, failed);
-            if batch.last_of_chunk {
-                labeller.finish_chunk(batch.chunk)?;
+        let writer = std::thread::Builder::new()
+            .name("anyd-write".into())
+            .spawn_scoped(scope, move || -> Result<(), PipelineError> {
+                for labelled in labelled_rx {
+                    let (items, failed) = (labelled.batch.items, labelled.batch.failed.len());
+                    writer.add(labelled)?;
+                    progress.advance(items, failed);
+                }
+                Ok(())
+            })
+            .map_err(|e| PipelineError::Config(format!("starting the writer thread: {e}")))?;
+        // An error here drops both ends this thread holds: the decode thread stops at its next
+        // send, and the writer finishes the batches it has and writes no partial chunk.
+        let inferred = (|| -> Result<(), PipelineError> {
+            for batch in decoded_rx {
+                let items = batch.items;
+                if labelled_tx
+                    .send(infer::infer(ensemble, &region_inputs, batch)?)
+                    .is_err()
+                {
+                    break; // the writer stopped on an error, which it returns
+                }
+                frames += items;
             }
-        }
+            Ok(())
+        })();
+        drop(labelled_tx);
+        let written = writer.join().expect("the writer thread does not panic");
         producer.join().expect("the decode thread does not panic");
-        Ok(())
+        Ok::<_, PipelineError>((inferred, written))
     })?;
+    // The writer's error first: when it stopped, inference stopped because of it.
+    written?;
+    inferred?;
     progress.finish();
     Ok(frames)
 }
