@@ -130,8 +130,9 @@ pub struct WorkItem {
     pub kind: FrameKind,
 }
 
-/// Expands sources into the work order. Videos are probed (frame count, fps) here, so a missing
-/// ffmpeg is reported before any frame is processed; an unreadable video becomes one broken item.
+/// Expands sources into the work order. Videos are probed (frame count, fps) here, several at a
+/// time, so a missing ffmpeg is reported before any frame is processed; an unreadable video
+/// becomes one broken item.
 ///
 /// Manifests are read line by line straight into work items, and items share their directory,
 /// city and command strings, so the order costs about 200 bytes per frame (a 1M-line manifest:
@@ -153,7 +154,7 @@ pub fn work_order(
             } => tree::walk_dir(root, *city_component, &mut order)?,
         }
     }
-    let out = order.out;
+    let out = order.finish();
     let mut seen = HashMap::with_capacity(out.len());
     for (i, item) in out.iter().enumerate() {
         if let Some(first) = seen.insert(item.id.as_str(), i) {

@@ -132,13 +132,39 @@ pub(super) fn ext_of(path: &str) -> String {
         .to_ascii_lowercase()
 }
 
-/// The work order as it is read: entries in, items out.
+/// The work order as it is read: entries in, items out ([`OrderBuilder::finish`]).
 pub(super) struct OrderBuilder<'a> {
     video: &'a VideoOptions,
-    pub(super) out: Vec<WorkItem>,
+    /// Images and failed lines; each video's frames go in at its place when it has been probed.
+    out: Vec<WorkItem>,
+    /// Videos waiting for their probe, in manifest order.
+    videos: Vec<PendingVideo>,
     checked_ffmpeg: bool,
     /// One shared copy of each city and command string.
     strings: std::collections::HashSet<Arc<str>>,
+}
+
+/// What probing a video gives: its frame count and fps, or why it cannot be used.
+type Probed = Result<(usize, f64), String>;
+
+/// A video entry whose frames are known once ffprobe has counted them.
+struct PendingVideo {
+    /// Where its frames go: before the item that is `at` in `out` (images and failures only).
+    at: usize,
+    id: String,
+    /// The path as written in the source.
+    path: String,
+    full: std::path::PathBuf,
+    city: Arc<str>,
+    command: Option<Arc<str>>,
+    entry: Entry,
+}
+
+/// How many ffprobe processes run at once. Each spends most of its time starting and reading the
+/// file, not computing, so more than the cores; few enough not to flood a disk.
+fn probe_threads(videos: usize) -> usize {
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    (2 * cores).clamp(1, 16).min(videos.max(1))
 }
 
 impl<'a> OrderBuilder<'a> {
@@ -146,9 +172,132 @@ impl<'a> OrderBuilder<'a> {
         OrderBuilder {
             video,
             out: Vec::new(),
+            videos: Vec::new(),
             checked_ffmpeg: false,
             strings: std::collections::HashSet::new(),
         }
+    }
+
+    /// The work order: the videos probed side by side ([`probe_threads`] at once; one at a
+    /// time, a pool of thousands of short clips spent minutes in ffprobe before its first frame),
+    /// their frames put in at their places, and every item numbered in order.
+    pub(super) fn finish(self) -> Vec<WorkItem> {
+        let OrderBuilder {
+            video: options,
+            out: rest,
+            videos,
+            ..
+        } = self;
+        if videos.is_empty() {
+            return rest;
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let mut probed: Vec<(usize, Probed)> = std::thread::scope(|scope| {
+            let workers: Vec<_> = (0..probe_threads(videos.len()))
+                .map(|_| {
+                    scope.spawn(|| {
+                        let mut done = Vec::new();
+                        loop {
+                            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            let Some(v) = videos.get(i) else { break done };
+                            let result = probe(&v.full, options).and_then(|(count, fps)| {
+                                let fps = v.entry.fps.unwrap_or(fps);
+                                check_sampling(count, fps, options.sample_rate)
+                                    .map(|()| (count, fps))
+                            });
+                            done.push((i, result));
+                        }
+                    })
+                })
+                .collect();
+            workers
+                .into_iter()
+                .flat_map(|w| w.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                .collect()
+        });
+        probed.sort_unstable_by_key(|(i, _)| *i);
+        let mut out = Vec::with_capacity(rest.len());
+        let mut rest = rest.into_iter();
+        let mut taken = 0usize;
+        for (v, (_, result)) in videos.into_iter().zip(probed) {
+            out.extend(rest.by_ref().take(v.at - taken));
+            taken = v.at;
+            push_video(&mut out, v, result, options);
+        }
+        out.extend(rest);
+        for (seq, item) in out.iter_mut().enumerate() {
+            item.seq = seq;
+        }
+        out
+    }
+}
+
+/// A probed video's items: one per sampled frame, or one broken item when it cannot be read.
+fn push_video(out: &mut Vec<WorkItem>, v: PendingVideo, probed: Probed, options: &VideoOptions) {
+    let PendingVideo {
+        id,
+        path,
+        full,
+        city,
+        command,
+        entry: e,
+        ..
+    } = v;
+    let (count, fps) = match probed {
+        Ok(p) => p,
+        Err(reason) => {
+            out.push(broken_item(id, path, city, reason));
+            return;
+        }
+    };
+    let series = |s: Option<Series>| match s {
+        Some(Series::Many(v)) => Some(v),
+        _ => None,
+    };
+    let v = Arc::new(Video {
+        id: id.clone(),
+        path: full,
+        source: path.clone(),
+        fps,
+        frames: count,
+        lat: series(e.lat),
+        lon: series(e.lon),
+        speed: series(e.speed),
+    });
+    for index in sample_indices(count, fps, options.sample_rate) {
+        let at =
+            |s: &Option<Vec<Option<f64>>>| s.as_ref().and_then(|v| v.get(index).copied().flatten());
+        out.push(WorkItem {
+            seq: 0, // numbered by `finish`
+            id: format!("{id}#{index}"),
+            source: format!("{path}#{index}"),
+            city: city.clone(),
+            lat: at(&v.lat),
+            lon: at(&v.lon),
+            speed: at(&v.speed),
+            command: command.clone(),
+            timestamp: e.timestamp.map(|t| t + index as f64 / fps),
+            kind: FrameKind::VideoFrame {
+                video: v.clone(),
+                index,
+            },
+        });
+    }
+}
+
+/// An item that fails with `reason` when it is decoded (so in its place in the work order).
+fn broken_item(id: String, source: String, city: Arc<str>, reason: String) -> WorkItem {
+    WorkItem {
+        seq: 0, // numbered by `finish`
+        id,
+        source,
+        city,
+        lat: None,
+        lon: None,
+        speed: None,
+        command: None,
+        timestamp: None,
+        kind: FrameKind::Broken { reason },
     }
 }
 
@@ -186,18 +335,7 @@ impl OrderBuilder<'_> {
 
     /// One item that fails with `reason` when it is decoded (so in its place in the work order).
     fn push_broken(&mut self, id: String, source: String, city: Arc<str>, reason: String) {
-        self.out.push(WorkItem {
-            seq: self.out.len(),
-            id,
-            source,
-            city,
-            lat: None,
-            lon: None,
-            speed: None,
-            command: None,
-            timestamp: None,
-            kind: FrameKind::Broken { reason },
-        });
+        self.out.push(broken_item(id, source, city, reason));
     }
 
     /// Adds one manifest entry (line `line` of `origin`; paths relative to `dir`). A line that
@@ -236,7 +374,7 @@ impl OrderBuilder<'_> {
                 _ => None,
             };
             self.out.push(WorkItem {
-                seq: self.out.len(),
+                seq: 0, // numbered by `finish`
                 id: e.id.unwrap_or_else(|| path.clone()),
                 lat: one(&e.lat),
                 lon: one(&e.lon),
@@ -254,50 +392,21 @@ impl OrderBuilder<'_> {
             self.checked_ffmpeg = true;
         }
         let full = dir.join(&path);
-        let id = e.video.or(e.id).unwrap_or_else(|| path.clone());
-        let series = |s: Option<Series>| match s {
-            Some(Series::Many(v)) => Some(v),
-            _ => None,
-        };
-        let probed = probe(&full, self.video).and_then(|(count, probed_fps)| {
-            let fps = e.fps.unwrap_or(probed_fps);
-            check_sampling(count, fps, self.video.sample_rate).map(|()| (count, fps))
+        let id = e
+            .video
+            .take()
+            .or(e.id.take())
+            .unwrap_or_else(|| path.clone());
+        // Probed with the others in `finish`; its frames go in here.
+        self.videos.push(PendingVideo {
+            at: self.out.len(),
+            id,
+            path,
+            full,
+            city,
+            command,
+            entry: e,
         });
-        match probed {
-            Err(reason) => self.push_broken(id, path, city, reason),
-            Ok((count, fps)) => {
-                let v = Arc::new(Video {
-                    id: id.clone(),
-                    path: full,
-                    source: path.clone(),
-                    fps,
-                    frames: count,
-                    lat: series(e.lat),
-                    lon: series(e.lon),
-                    speed: series(e.speed),
-                });
-                for index in sample_indices(count, fps, self.video.sample_rate) {
-                    let at = |s: &Option<Vec<Option<f64>>>| {
-                        s.as_ref().and_then(|v| v.get(index).copied().flatten())
-                    };
-                    self.out.push(WorkItem {
-                        seq: self.out.len(),
-                        id: format!("{id}#{index}"),
-                        source: format!("{path}#{index}"),
-                        city: city.clone(),
-                        lat: at(&v.lat),
-                        lon: at(&v.lon),
-                        speed: at(&v.speed),
-                        command: command.clone(),
-                        timestamp: e.timestamp.map(|t| t + index as f64 / fps),
-                        kind: FrameKind::VideoFrame {
-                            video: v.clone(),
-                            index,
-                        },
-                    });
-                }
-            }
-        }
         Ok(())
     }
 }
@@ -363,4 +472,79 @@ pub fn sample_indices(count: usize, fps: f64, rate: f64) -> Vec<usize> {
         k += 1;
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::PathBuf;
+
+    fn entry(json: serde_json::Value) -> Entry {
+        serde_json::from_value(json).unwrap()
+    }
+
+    /// Videos probed side by side land where their lines are, numbered with everything else,
+    /// with the frames probing each on its own gives.
+    #[test]
+    fn videos_probed_together_keep_their_places() {
+        let video = VideoOptions::default();
+        let data: Arc<Path> =
+            Arc::from(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/videos"));
+        let origin = Path::new("manifest.jsonl");
+        let lines = [
+            serde_json::json!({"path": "a.jpg", "city": "MIA"}),
+            serde_json::json!({"path": "MIA-0.mp4", "city": "MIA"}),
+            serde_json::json!({"path": "b.jpg", "city": "MIA"}),
+            serde_json::json!({"path": "missing.mp4", "city": "PIT"}),
+            serde_json::json!({"path": "PIT-0.mp4", "city": "PIT"}),
+            serde_json::json!({"path": "SGP-0.mp4", "city": "SGP"}),
+            serde_json::json!({"path": "c.jpg", "city": "SGP"}),
+        ];
+        let mut order = OrderBuilder::new(&video);
+        for (i, line) in lines.iter().enumerate() {
+            if let Err(e) = order.push(&data, origin, i + 1, entry(line.clone())) {
+                eprintln!("skipped: {e}"); // no ffmpeg here (scripts/setup.sh installs it)
+                return;
+            }
+        }
+        let out = order.finish();
+        assert!(out.iter().enumerate().all(|(i, item)| item.seq == i));
+        // Each line's items, by the source they name, in manifest order.
+        let mut blocks: Vec<(String, usize)> = Vec::new();
+        for item in &out {
+            let line = item.source.split('#').next().unwrap().to_string();
+            match blocks.last_mut() {
+                Some((l, n)) if *l == line => *n += 1,
+                _ => blocks.push((line, 1)),
+            }
+        }
+        let names: Vec<&str> = blocks.iter().map(|(l, _)| l.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "a.jpg",
+                "MIA-0.mp4",
+                "b.jpg",
+                "missing.mp4",
+                "PIT-0.mp4",
+                "SGP-0.mp4",
+                "c.jpg"
+            ]
+        );
+        for (name, n) in &blocks {
+            let want = match name.strip_suffix(".mp4") {
+                Some("missing") => 1,
+                Some(_) => {
+                    let (count, fps) = probe(&data.join(name), &video).unwrap();
+                    sample_indices(count, fps, video.sample_rate).len()
+                }
+                None => 1,
+            };
+            assert_eq!(*n, want, "{name}");
+        }
+        let missing = out.iter().find(|i| i.source == "missing.mp4").unwrap();
+        assert!(
+            matches!(&missing.kind, FrameKind::Broken { reason } if reason.contains("does not exist"))
+        );
+    }
 }

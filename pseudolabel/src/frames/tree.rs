@@ -124,7 +124,8 @@ mod tests {
         let video = VideoOptions::default();
         let mut order = OrderBuilder::new(&video);
         walk_dir(dir.path(), 0, &mut order).unwrap();
-        let sources: Vec<&str> = order.out.iter().map(|i| i.source.as_str()).collect();
+        let out = order.finish();
+        let sources: Vec<&str> = out.iter().map(|i| i.source.as_str()).collect();
         assert_eq!(sources, ["MIA/day1/a.png", "MIA/linked/b.png"]);
     }
 }
