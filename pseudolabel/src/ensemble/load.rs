@@ -68,7 +68,8 @@ impl Ensemble {
         let env = runtime::environment()?;
         // Reading, hashing and building each member's session (graph optimisation included) are
         // independent and most of a job's start: side by side, one thread per member. The checks
-        // between members then run in the members' order, so errors do not depend on timing.
+        // between members then run in the members' order, so errors do not depend on timing. (All
+        // members' file bytes are in memory at once while their sessions are built.)
         let opened: Vec<Result<(Session, String), ModelError>> = std::thread::scope(|scope| {
             let handles: Vec<_> = paths
                 .iter()

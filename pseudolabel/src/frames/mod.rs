@@ -134,7 +134,8 @@ pub struct WorkItem {
 /// time, so a missing ffmpeg is reported before any frame is processed; an unreadable video
 /// becomes one broken item.
 ///
-/// Manifests are read line by line straight into work items, and items share their directory,
+/// Manifests are read line by line straight into work items (a video's frames once it is probed,
+/// after the last line), and items share their directory,
 /// city and command strings, so the order costs about 200 bytes per frame (a 1M-line manifest:
 /// ~0.2 GB) rather than a parsed copy of the manifest plus the items.
 ///

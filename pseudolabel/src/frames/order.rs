@@ -188,9 +188,6 @@ impl<'a> OrderBuilder<'a> {
             videos,
             ..
         } = self;
-        if videos.is_empty() {
-            return rest;
-        }
         let next = std::sync::atomic::AtomicUsize::new(0);
         let mut probed: Vec<(usize, Probed)> = std::thread::scope(|scope| {
             let workers: Vec<_> = (0..probe_threads(videos.len()))

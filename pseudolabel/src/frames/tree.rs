@@ -125,6 +125,7 @@ mod tests {
         let mut order = OrderBuilder::new(&video);
         walk_dir(dir.path(), 0, &mut order).unwrap();
         let out = order.finish();
+        assert!(out.iter().enumerate().all(|(i, item)| item.seq == i));
         let sources: Vec<&str> = out.iter().map(|i| i.source.as_str()).collect();
         assert_eq!(sources, ["MIA/day1/a.png", "MIA/linked/b.png"]);
     }

@@ -254,9 +254,18 @@ fn label(
         producer.join().expect("the decode thread does not panic");
         Ok::<_, PipelineError>((inferred, written))
     })?;
-    // The writer's error first: when it stopped, inference stopped because of it.
-    written?;
-    inferred?;
+    // The writer's error first: when it stopped, inference stopped because of it. Both failing on
+    // their own (a model error, then a full disk) is rare; the other error is logged then.
+    match (inferred, written) {
+        (Err(infer), Err(write)) => {
+            tracing::error!("inference failed too: {infer}");
+            return Err(write);
+        }
+        (inferred, written) => {
+            written?;
+            inferred?;
+        }
+    }
     progress.finish();
     Ok(frames)
 }
