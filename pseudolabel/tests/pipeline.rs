@@ -67,7 +67,10 @@ fn run_labels_frames_and_videos_and_records_failures() {
     seqs.dedup();
     seqs.extend(failed.iter().map(|f| f.seq));
     seqs.sort_unstable();
-    assert_eq!(seqs, (0..DATASET_LABELLED + DATASET_FAILED).collect::<Vec<_>>());
+    assert_eq!(
+        seqs,
+        (0..DATASET_LABELLED + DATASET_FAILED).collect::<Vec<_>>()
+    );
     // Every labelled frame has exactly three records, one per command, in order.
     let mut per_frame: HashMap<&str, Vec<&str>> = HashMap::new();
     for r in &labels {
