@@ -125,6 +125,9 @@ fi
 lib=$(ls "$root"/.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | head -n1 || true)
 if [ -z "$lib" ]; then
   log "libonnxruntime.so not found under .venv: run scripts/setup.sh without --env first"
+  # `eval "$(scripts/setup.sh --env)"` ignores this script's exit status; a `false` on stdout is
+  # what stops a caller under `set -e` (and leaves an interactive shell open)
+  echo false
   exit 1
 fi
 echo "export ORT_DYLIB_PATH=$lib"

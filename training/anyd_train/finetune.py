@@ -14,7 +14,9 @@ each frame's region input is the one the pseudo-labeller used (``region_index``:
 for clips without GPS). Each batch holds ``--pseudo-share`` of pseudo-labelled frames, so the
 schedule is the same however many labels the filter kept. Without ``--pseudo`` (or with share 0)
 this continues supervised training under the same schedule: the control that separates the gain
-of the pseudo-labels from that of more steps.
+of the pseudo-labels from that of more steps. With ``--pseudo-added K`` instead, every batch is the
+control's own (the same labelled frames, region dropout and augmentation, drawn from the same
+streams) with K pseudo-labelled frames added: the pseudo-labels are then the only difference.
 
 **The full budget** (``--epochs N``, the noisy-student recipe): instead of ``--steps``, N epochs of
 the CL run's length (its train split / ``--batch`` steps each), a linear warm-up over half an epoch
@@ -243,7 +245,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--pool", help="the clips the pseudo-labels are of (manifest.jsonl + *.mp4)")
     p.add_argument("--labels", choices=("kept", "all"), default="kept",
                    help="which pseudo-labels: the filter's kept ones, or all (the unfiltered control)")
-    p.add_argument("--pseudo-share", type=float, default=0.5, help="fraction of each batch that is pseudo-labelled")
+    p.add_argument("--pseudo-share", type=float,
+                   help="fraction of each batch of --batch frames that is pseudo-labelled [default: 0.5]")
+    p.add_argument("--pseudo-added", type=int, default=0, metavar="K",
+                   help="instead of --pseudo-share: K pseudo-labelled frames added to every batch of --batch labelled "
+                        "ones, which are then the control's own batches (0: --pseudo-share)")
     p.add_argument("--steps", type=int, default=500, help="fixed-step recipe: this many steps (the paper's 500)")
     p.add_argument("--epochs", type=int, default=0,
                    help="full budget instead of --steps: this many epochs of the CL run's length, warm-up and "
@@ -264,8 +270,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 def finetune(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     seed_everything(args.seed)
-    if not 0.0 <= args.pseudo_share < 1.0:
-        raise DataError(f"--pseudo-share must be in [0, 1), got {args.pseudo_share}")
+    if args.pseudo_added and args.pseudo_share is not None:
+        raise DataError("--pseudo-share and --pseudo-added exclude each other: give one")
+    if args.pseudo_added < 0:
+        raise DataError(f"--pseudo-added must be >= 0, got {args.pseudo_added}")
+    share = 0.5 if args.pseudo_share is None else args.pseudo_share
+    if not 0.0 <= share < 1.0:
+        raise DataError(f"--pseudo-share must be in [0, 1), got {share}")
     if args.steps < 1 or args.batch < 2:
         raise DataError(f"--steps must be >= 1 and --batch >= 2, got {args.steps} and {args.batch}")
     t0 = time.time()
@@ -277,14 +288,15 @@ def finetune(args: argparse.Namespace) -> dict:
     train_split = load_split(args.data, "train", region_map, size, cache)
     val_split = load_split(args.data, "val", region_map, size, cache)
     pseudo = None
-    if args.pseudo and args.pseudo_share > 0:
+    if args.pseudo and (share > 0 or args.pseudo_added):
         if not args.pool:
             raise DataError("--pseudo needs --pool (the clips the labels are of)")
         pseudo = load_pseudo(args.pseudo, args.pool, args.labels, size, cache)
         if len(pseudo) == 0:
             raise DataError(f"{args.pseudo}: no {args.labels} pseudo-labels to train on")
-    n_pseudo = round(args.batch * args.pseudo_share) if pseudo is not None else 0
-    n_lab = args.batch - n_pseudo
+    added = bool(args.pseudo_added) and pseudo is not None
+    n_pseudo = (args.pseudo_added if added else round(args.batch * share)) if pseudo is not None else 0
+    n_lab = args.batch if added else args.batch - n_pseudo
     if args.epochs < 0 or args.patience < 0:
         raise DataError(f"--epochs and --patience must be >= 0, got {args.epochs} and {args.patience}")
     steps_per_epoch = max(1, len(train_split) // args.batch)  # the CL run's epoch
@@ -305,6 +317,10 @@ def finetune(args: argparse.Namespace) -> dict:
     rate = float(targs.get("region_dropout") or 0.0)
     rng = np.random.default_rng([args.seed, 2])
     aug_rng = np.random.default_rng([args.seed, 3])  # its own stream: the batches are the same with or without
+    # --pseudo-added draws and perturbs the pseudo-labelled frames from streams of their own, so the
+    # labelled part of every batch (its frames, their region dropout and augmentation) is the control's
+    pseudo_rng = np.random.default_rng([args.seed, 4]) if added else rng
+    pseudo_aug_rng = np.random.default_rng([args.seed, 5]) if added else aug_rng
 
     def lr_at(step: int) -> float:
         if not args.epochs:  # the paper's recipe: cosine from the peak, no warm-up
@@ -320,12 +336,17 @@ def finetune(args: argparse.Namespace) -> dict:
         region = drop_regions(train_split, idx, rate, rng)  # the region dropout the model was trained with
         image, speed, region_t, command, truth = batch_tensors(train_split, idx, region)
         mask = torch.ones(n_lab, len(COMMANDS))
+        if added and args.augment:
+            image = augment(image, aug_rng)
         if n_pseudo:
-            pidx = np.sort(rng.choice(len(pseudo), n_pseudo, replace=len(pseudo) < n_pseudo))
-            parts = zip((image, speed, region_t, command, truth), batch_tensors(pseudo, pidx))
+            pidx = np.sort(pseudo_rng.choice(len(pseudo), n_pseudo, replace=len(pseudo) < n_pseudo))
+            p_image, *p_rest = batch_tensors(pseudo, pidx)
+            if added and args.augment:
+                p_image = augment(p_image, pseudo_aug_rng)
+            parts = zip((image, speed, region_t, command, truth), (p_image, *p_rest))
             image, speed, region_t, command, truth = (torch.cat(pair) for pair in parts)
             mask = torch.cat([mask, torch.from_numpy(pseudo.mask[pidx])])
-        if args.augment:
+        if args.augment and not added:
             image = augment(image, aug_rng)
         loss, parts = total_loss(model(image, speed, region_t), truth, command, region_t, loss_cfg, mask)
         opt.zero_grad(set_to_none=True)
@@ -412,7 +433,8 @@ def finetune(args: argparse.Namespace) -> dict:
             "patience": args.patience, "augment": AUGMENT if args.augment else None,
             "batch": args.batch, "lr": args.lr,
             "pseudo": args.pseudo if pseudo is not None else None, "labels": args.labels if pseudo is not None else None,
-            "pseudo_share": n_pseudo / args.batch, "pseudo_frames": len(pseudo) if pseudo is not None else 0,
+            "pseudo_share": n_pseudo / (n_lab + n_pseudo), "pseudo_added": n_pseudo if added else 0,
+            "labelled_per_step": n_lab, "pseudo_frames": len(pseudo) if pseudo is not None else 0,
             "pseudo_labels": int(pseudo.mask.sum()) if pseudo is not None else 0,
             "pseudo_sha256": pseudo.sha256 if pseudo is not None else None, "seed": args.seed,
             "train": train_mean, "seconds": seconds,

@@ -36,6 +36,10 @@ a run killed at any point and started again resumes):
    budget, ``--full-epochs`` at ``--full-lr`` with warm-up, cosine, patience and the best validation
    epoch, every input augmented) as ``full-ssl-filtered``, ``full-ssl-unfiltered`` and the control
    ``full-cl-continued``; the GPS pool's models end in ``-gps`` (``FULL_GPS_VARIANTS`` for ``full``);
+   ``full-added`` (not in the default; the city-tagged pool only): the full student with the
+   control's batches untouched and ``natural_added`` pseudo-labelled frames added to each, the
+   kept labels' share of labelled ∪ kept (``full-added-ssl-filtered``, and
+   ``full-added-ssl-unfiltered`` with as many frames, unfiltered); its control is ``full-cl-continued``;
 6. ``evaluate``: the test split (with GPS and with the city only); with ``fleet-web``, ``slices``:
    the test split by condition (``anyd_train.condition_slices``); ``report``: ``<results>/ssl.json``,
    ``ssl.md`` and PNG plots. The report's main table is the best student's (lower mean validation
@@ -62,8 +66,14 @@ VARIANTS = ("ssl-filtered", "ssl-unfiltered", "cl-continued")
 POOLS = ("city", "gps")
 """The pools: city-tagged clips without GPS (``city``: each frame on its city-level id, the paper's
 web video) and the same clips with their GPS (``gps``: each frame on its neighbourhood)."""
-STUDENTS = ("paper", "full")
-"""``paper``: the paper's 500 steps at lr 1e-3; ``full``: the noisy student, the CL run's budget."""
+STUDENTS = ("paper", "full", "full-added")
+"""``paper``: the paper's 500 steps at lr 1e-3; ``full``: the noisy student, the CL run's budget, half
+of each batch pseudo-labelled; ``full-added``: the same budget, each of the control's batches with
+pseudo-labelled frames added (``natural_added``)."""
+ADDED_BATCH = 64
+"""``full-added``'s labelled frames per batch, passed as ``--batch`` (finetune's default, the control's)."""
+DEFAULT_STUDENTS = ("paper", "full")
+"""The loop's students unless ``--students`` says otherwise (the setting issue 22 fixed)."""
 FULL_GPS_VARIANTS = ("ssl-filtered",)
 """The full student on the GPS pool: filtered only (each full run costs a CL run)."""
 
@@ -75,11 +85,18 @@ def model_name(student: str, pool: str | None, variant: str) -> str:
 
     >>> model_name("paper", "city", "ssl-filtered"), model_name("full", "gps", "ssl-filtered")
     ('ssl-filtered', 'full-ssl-filtered-gps')
-    >>> model_name("full", None, "cl-continued")
+    >>> model_name("full", None, "cl-continued"), model_name("full-added", "city", "ssl-filtered")
+    ('full-cl-continued', 'full-added-ssl-filtered')
+
+    ``full-added``'s control is ``full``'s: the same command, trained once.
+
+    >>> model_name("full-added", None, "cl-continued")
     'full-cl-continued'
     """
-    base = variant if variant == "cl-continued" or pool == "city" else f"{variant}-{pool}"
-    return base if student == "paper" else f"full-{base}"
+    if variant == "cl-continued":
+        return variant if student == "paper" else "full-cl-continued"
+    base = variant if pool == "city" else f"{variant}-{pool}"
+    return base if student == "paper" else f"{student}-{base}"
 
 
 def plan(students, pools) -> list[tuple[str, str | None, str]]:
@@ -88,18 +105,37 @@ def plan(students, pools) -> list[tuple[str, str | None, str]]:
     >>> [model_name(*m) for m in plan(["paper", "full"], ["city", "gps"])]  # doctest: +NORMALIZE_WHITESPACE
     ['ssl-filtered', 'ssl-unfiltered', 'cl-continued', 'ssl-filtered-gps', 'ssl-unfiltered-gps',
      'full-ssl-filtered', 'full-ssl-unfiltered', 'full-cl-continued', 'full-ssl-filtered-gps']
+    >>> [model_name(*m) for m in plan(["full", "full-added"], ["city"])]  # the shared control once
+    ['full-ssl-filtered', 'full-ssl-unfiltered', 'full-cl-continued', 'full-added-ssl-filtered', 'full-added-ssl-unfiltered']
     """
-    out = []
+    out, names = [], set()
     for st in STUDENTS:
         if st not in students:
             continue
         for pool in POOLS:
-            if pool not in pools:
+            if pool not in pools or (st == "full-added" and pool != "city"):
                 continue
             variants = VARIANTS if pool == "city" else (("ssl-filtered", "ssl-unfiltered") if st == "paper"
                                                          else FULL_GPS_VARIANTS)
-            out += [(st, None if v == "cl-continued" else pool, v) for v in variants]
+            for v in variants:
+                m = (st, None if v == "cl-continued" else pool, v)
+                if model_name(*m) not in names:
+                    names.add(model_name(*m))
+                    out.append(m)
     return out
+
+
+def natural_added(batch: int, kept_frames: int, labelled_frames: int) -> int:
+    """``full-added``'s pseudo-labelled frames per batch of ``batch`` labelled ones: the batch then
+    holds labelled and kept frames in the proportion of their counts, as a draw from labelled ∪ kept
+    would (at least one).
+
+    >>> natural_added(64, 4243, 17315)
+    16
+    """
+    if labelled_frames <= 0:
+        raise SslError("natural_added: the labelled split has no frames")
+    return max(1, round(batch * kept_frames / labelled_frames))
 
 SIZES = {
     "default": {"frames": 30_000, "cities": None, "epochs": 20, "patience": 3, "pool_factor": 3.0,
@@ -385,7 +421,9 @@ class Loop:
             flags = ["--epochs", self.a.full_epochs, "--patience", self.a.full_patience, "--lr", self.a.full_lr,
                      "--augment", "--seed", seed, "--threads", 1]
         if variant != "cl-continued":
-            flags += ["--pseudo-share", self.a.pseudo_share, "--labels", "kept" if variant == "ssl-filtered" else "all"]
+            share = (["--batch", ADDED_BATCH, "--pseudo-added", self.added_per_batch()] if student == "full-added"
+                     else ["--pseudo-share", self.a.pseudo_share])
+            flags += [*share, "--labels", "kept" if variant == "ssl-filtered" else "all"]
         cmd = [self.py, "-m", "anyd_train.finetune", "--init", self.out / "runs" / f"cl-s{seed}", "--data",
                self.out / "bench", "--regions", self.out / "regions.json", "--out", run, "--cache", self.out / "cache",
                *flags]
@@ -395,7 +433,7 @@ class Loop:
                   "flags": [str(f) for f in flags]}
 
         def body():
-            if student == "full":  # a full run killed mid-way resumes from its resume.pt, on the same inputs only
+            if student != "paper":  # a full run killed mid-way resumes from its resume.pt, on the same inputs only
                 marker = run / "loop-inputs.json"
                 key = json.dumps(inputs, sort_keys=True)
                 if not marker.is_file() or marker.read_text() != key:
@@ -405,6 +443,15 @@ class Loop:
             self.run(name, cmd, log_file=run.with_suffix(".log"))
 
         return self.step(f"ft-{name}-s{seed}", inputs, body, lambda: {"weights": _weights_sha(run / "model.pt")})
+
+    def added_per_batch(self) -> int:
+        """``natural_added`` for this run: the frames with a kept label (``pseudo/labels.jsonl``)
+        against the labelled train split."""
+        kept = {json.loads(line)["id"] for line in (self.out / "pseudo" / "labels.jsonl").read_text().splitlines()
+                if line.strip()}
+        manifest = self.out / "bench" / "train" / "manifest.jsonl"
+        labelled = sum(1 for line in manifest.read_text().splitlines() if line.strip())
+        return natural_added(ADDED_BATCH, len(kept), labelled)
 
     def evaluate(self, recs: list[dict]) -> dict:
         """The test split with GPS (each frame's neighbourhood) and with the city only."""
@@ -577,9 +624,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--pools", type=lambda s: s.split(","), default=list(POOLS),
                    help="pools to pseudo-label and train on: city (clips without GPS; required), gps (the same clips "
                         "with GPS) [default: city,gps]")
-    p.add_argument("--students", type=lambda s: s.split(","), default=list(STUDENTS),
-                   help="paper (500 steps at lr 1e-3), full (the noisy student: CL's budget, augmented) "
-                        "[default: paper,full]")
+    p.add_argument("--students", type=lambda s: s.split(","), default=list(DEFAULT_STUDENTS),
+                   help="paper (500 steps at lr 1e-3), full (the noisy student: CL's budget, augmented, half of "
+                        "each batch pseudo-labelled), full-added (the same, pseudo-labelled frames added to the "
+                        "control's batches at the kept labels' natural share; city pool only) [default: paper,full]")
     p.add_argument("--full-epochs", type=int, help="the full student's epochs (CL's length) [default: CL's, 20; 1 with --small]")
     p.add_argument("--full-patience", type=int, help="the full student's patience [default: CL's, 3; 0 with --small]")
     p.add_argument("--full-lr", type=float, default=0.02, help="the full student's peak learning rate (CL's)")

@@ -105,7 +105,7 @@ def _retraining(out: Path, names: dict, seed) -> dict:
         if m != "cl" and p.is_file():
             mt = json.loads(p.read_text())
             ft[m] = {k: mt.get(k) for k in ("steps", "batch", "lr", "pseudo_share", "pseudo_frames", "pseudo_labels",
-                                            "epochs", "epochs_run", "best_epoch", "last_epoch_change", "augment")}
+                                            "pseudo_added", "labelled_per_step", "epochs", "epochs_run", "best_epoch", "last_epoch_change", "augment")}
     return ft
 
 
@@ -326,9 +326,12 @@ def markdown(r: dict) -> str:
             what = (f"up to {f1['epochs']} epochs of CL's length ({f1['batch']} frames a step), lr {f1['lr']} with "
                     f"warm-up and cosine, the best validation epoch kept, inputs augmented; seed {r['settings']['seeds'][0]}: "
                     + runs)
+        share = (f"{f1['pseudo_added']} pseudo-labelled frames added to each of the control's batches of "
+                 f"{f1['batch']} labelled ones ({f1['pseudo_share']:.0%} of the batch) for the SSL models"
+                 if f1.get("pseudo_added") else f"{f1['pseudo_share']:.0%} of each batch pseudo-labelled for the SSL models")
         lines += ["", f"## Retraining: the {st} student", "",
-                  f"{what}; on top of each CL seed; {f1['pseudo_share']:.0%} of each batch pseudo-labelled for the SSL "
-                  f"models (filtered: {f1['pseudo_frames']} frames, {f1['pseudo_labels']} labels; unfiltered: "
+                  f"{what}; on top of each CL seed; {share} "
+                  f"(filtered: {f1['pseudo_frames']} frames, {f1['pseudo_labels']} labels; unfiltered: "
                   f"{ft.get('ssl-unfiltered', {}).get('pseudo_labels', 0)} labels); a branch whose label the filter "
                   "rejected is masked out of the loss."]
     sl = r.get("slices")

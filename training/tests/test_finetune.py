@@ -93,3 +93,60 @@ def test_the_fixed_step_recipe_has_no_epochs(cl, tmp_path):
     ft = ckpt["finetune"]
     assert ft["steps"] == 4 and ft["epochs"] == 0 and ft["val_curve"] == [] and ft["augment"] is None
     assert not (tmp_path / "steps" / "log.jsonl").exists()
+
+
+def _fake_pool(n: int):
+    """A pseudo-labelled set of ``n`` frames in place of decoded clips: every branch labelled."""
+    rng = np.random.default_rng(7)
+
+    def load(pseudo_dir, pool_dir, which, size, cache_dir=None):
+        return finetune.PseudoSet([f"clip#{i}" for i in range(n)], ["PIT"] * n,
+                                  rng.integers(0, 255, (n, 3, *size), dtype=np.uint8), np.zeros(n, np.int64),
+                                  np.full(n, 5.0, np.float32), np.zeros(n, np.int64),
+                                  rng.normal(0, 1, (n, 3, finetune.N_WAYPOINTS, 2)).astype(np.float32),
+                                  np.ones((n, 3), np.float32), f"fake-{which}")
+
+    return load
+
+
+def _training_inputs(monkeypatch, args) -> list[torch.Tensor]:
+    """The image batches the model is trained on (not the validation passes)."""
+    seen: list[torch.Tensor] = []
+    real = finetune.load_checkpoint
+
+    def load_with_hook(path):
+        model, init = real(path)
+        model.register_forward_pre_hook(lambda m, inputs: seen.append(inputs[0].clone()) if m.training else None)
+        return model, init
+
+    monkeypatch.setattr(finetune, "load_checkpoint", load_with_hook)
+    finetune.finetune(args)
+    monkeypatch.setattr(finetune, "load_checkpoint", real)
+    return seen
+
+
+def test_added_pseudo_labels_leave_the_controls_batches_as_they_were(cl, tmp_path, monkeypatch):
+    control = _training_inputs(monkeypatch, _args(cl, tmp_path / "control", "--epochs", "1", "--augment"))
+    monkeypatch.setattr(finetune, "load_pseudo", _fake_pool(10))
+    pseudo = ["--pseudo", str(tmp_path / "labels"), "--pool", str(tmp_path / "clips")]
+    added = _training_inputs(monkeypatch, _args(cl, tmp_path / "added", "--epochs", "1", "--augment", *pseudo,
+                                                "--pseudo-added", "5"))
+    assert len(control) == len(added) == 96 // 16
+    for c, a in zip(control, added):
+        assert c.shape[0] == 16 and a.shape[0] == 16 + 5
+        assert torch.equal(a[:16], c)  # the control's frames, region dropout and augmentation
+    metrics = json.loads((tmp_path / "added" / "metrics.json").read_text())
+    assert metrics["pseudo_added"] == 5 and metrics["labelled_per_step"] == 16
+    assert metrics["pseudo_share"] == pytest.approx(5 / 21)
+    # the share recipe, by contrast, takes its pseudo-labelled frames out of the batch
+    shared = _training_inputs(monkeypatch, _args(cl, tmp_path / "shared", "--epochs", "1", *pseudo,
+                                                 "--pseudo-share", "0.25"))
+    assert all(b.shape[0] == 16 for b in shared)
+    assert json.loads((tmp_path / "shared" / "metrics.json").read_text())["labelled_per_step"] == 12
+
+
+def test_pseudo_share_and_pseudo_added_exclude_each_other(cl, tmp_path):
+    with pytest.raises(finetune.DataError, match="exclude each other"):
+        finetune.finetune(_args(cl, tmp_path / "x", "--pseudo-share", "0.5", "--pseudo-added", "4"))
+    with pytest.raises(finetune.DataError, match="--pseudo-added must be >= 0"):
+        finetune.finetune(_args(cl, tmp_path / "x", "--pseudo-added", "-1"))

@@ -220,3 +220,27 @@ def test_the_conditions_reach_the_generator_only_when_not_same(tmp_path, monkeyp
     assert ssl._same_benchmark(ds, SIZES["default"], fw) and not ssl._same_benchmark(ds, SIZES["default"], same)
     with pytest.raises(SystemExit):
         ssl.parse_args(["--pools", "gps"])
+
+
+def test_the_added_student_trains_beside_the_shared_control(loop):
+    """``--students ...,full-added`` on a finished loop: only its SSL models are trained (the control
+    is ``full-cl-continued``, already there), with ``natural_added`` frames added to 64 labelled."""
+    from anyd_train.ssl import natural_added
+
+    out, _ = loop
+    proc = _ssl(out, "--students", "paper,full,full-added")
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    for s in range(3):
+        assert f"ft-full-cl-continued-s{s}: inputs unchanged, skipped" in proc.stderr
+        assert f"ft-full-added-ssl-filtered-s{s}: running" in proc.stderr
+    kept = {r["id"] for r in _jsonl(out / "pseudo" / "labels.jsonl")}
+    train = len(_jsonl(out / "bench" / "train" / "manifest.jsonl"))
+    for variant in ("ssl-filtered", "ssl-unfiltered"):
+        m = json.loads((out / "runs" / f"full-added-{variant}-s0" / "metrics.json").read_text())
+        assert m["pseudo_added"] == natural_added(64, len(kept), train) and m["labelled_per_step"] == 64
+        assert m["labels"] == ("kept" if variant == "ssl-filtered" else "all") and m["augment"]
+    r = json.loads((out / "results" / "ssl.json").read_text())
+    block = r["students"]["full-added"]["pools"]
+    assert set(block) == {"city"} and block["city"]["runs"]["cl-continued"] == "full-cl-continued"
+    assert block["city"]["test"]["gps"]["models"]["cl-continued"] == \
+        r["students"]["full"]["pools"]["city"]["test"]["gps"]["models"]["cl-continued"]
