@@ -9,7 +9,10 @@
 # is printed twice: its steady state (after loading and a warm-up batch: the ratio the targets
 # were set on) and from its start (loading and the first batch counted, as in rust's). The bound gets the same ONNX Runtime flags as the
 # pipeline (ORT_FLAGS, default: none = the pipeline's defaults), so it measures the models as the
-# pipeline runs them. The Python peer is a straightforward onnxruntime user: default SessionOptions
+# pipeline runs them. It runs one batch at a time (the bound the target was set on) and, on a
+# second line, with as many batches in flight as the pipeline (`ort_bound --lanes pipeline`,
+# EnsembleOptions::batches_in_flight), which keeps the cores busy at every batch's end: rust/that
+# is the share of the models' own best the pipeline reaches. The Python peer is a straightforward onnxruntime user: default SessionOptions
 # except intra_op_num_threads = the CPU count (what onnxruntime picks anyway), members in turn.
 #
 #   bench/pseudolabel.sh [N_FRAMES=5000] [BATCH=32]
@@ -79,18 +82,22 @@ rust=$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["throughput
 rust_ort=$(grep -o 'ONNX Runtime: .*' "$work/rust.log" | head -1 | sed 's/\x1b\[[0-9;]*m//g')
 
 target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" $ORT_FLAGS > "$work/bound.json"
+target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" --lanes pipeline $ORT_FLAGS \
+  > "$work/bound-lanes.json"
 python=$("$PY" bench/pseudolabel_py.py --manifest "$frames/manifest.jsonl" --ensemble "$MODELS/ensemble.toml" \
   --regions "$REGIONS" --out "$work/python-labels.jsonl" --batch-size "$BATCH" --threads "$PY_THREADS" \
   ${DRAFT:+--draft})
 
-"$PY" - "$rust" "$work/bound.json" "$python" "$rust_ort" <<PYEOF
+"$PY" - "$rust" "$work/bound.json" "$python" "$rust_ort" "$work/bound-lanes.json" <<PYEOF
 import json, sys
 rust = float(sys.argv[1])
 bound = json.load(open(sys.argv[2]))
 python = json.loads(sys.argv[3])
+lanes = json.load(open(sys.argv[5]))
 print(f"frames: $N (size factors $SCALES${DRAFT:+, draft JPEG decoding})  batch: $BATCH  cpus: $CPUS  models: $MODELS  load: $(cut -d' ' -f1-3 /proc/loadavg)")
 print(f"rust end-to-end   {rust:10.1f} frames/s   {sys.argv[4]}")
 print(f"ort bound         {bound['frames_per_s']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s']:.2f}  (target >= 0.9)   ONNX Runtime: {bound['ort']}")
 print(f"  from its start  {bound['frames_per_s_from_start']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s_from_start']:.2f}  (loading {bound['load_seconds']:.3f} s + first batch {bound['warm_up_seconds']:.3f} s counted, as in rust's)")
+print(f"ort, {lanes['lanes']} in flight {lanes['frames_per_s']:8.1f} frames/s   rust/that   = {rust / lanes['frames_per_s']:.2f}  (as many batches at once as rust; from its start {rust / lanes['frames_per_s_from_start']:.2f})")
 print(f"python pipeline   {python['frames_per_s']:10.1f} frames/s   rust/python = {rust / python['frames_per_s']:.2f}  (target >= 2)     onnxruntime: {python['ort']}")
 PYEOF

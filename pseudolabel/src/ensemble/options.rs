@@ -65,6 +65,25 @@ impl EnsembleOptions {
         }
     }
 
+    /// How many batches a job runs through the ensemble at once. With the members side by side, a
+    /// batch's last member to finish runs alone while the others' cores wait for the next batch;
+    /// a second batch in flight gives those cores its members (each member's session still takes
+    /// one batch at a time, so at most one thread per member runs). Members in turn already use
+    /// every core on one batch: one then.
+    ///
+    /// ```
+    /// use anyd_pseudolabel::EnsembleOptions;
+    /// assert_eq!(EnsembleOptions::default().batches_in_flight(), 2);
+    /// assert_eq!(EnsembleOptions::ort_defaults().batches_in_flight(), 1);
+    /// ```
+    pub fn batches_in_flight(&self) -> usize {
+        if self.sequential_members {
+            1
+        } else {
+            2
+        }
+    }
+
     /// One line for logs and benchmark output, e.g.
     /// `members in parallel, intra-op threads 1, spinning off, graph optimisation all`.
     pub fn describe(&self) -> String {

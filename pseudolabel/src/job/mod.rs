@@ -27,8 +27,11 @@ mod run_dir;
 pub use config::{Progress, RunConfig};
 pub use merge::merge;
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::mpsc::sync_channel;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyd_regions::{RegionIndex, RegionMap};
@@ -85,9 +88,10 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     );
     let (filter, calibration) = resolve_filter(config)?;
     tracing::info!(
-        "ONNX Runtime: {}; batch size {}, decode threads {}, JPEG decoding {}",
+        "ONNX Runtime: {}; batch size {}, batches in flight {}, decode threads {}, JPEG decoding {}",
         ensemble.options().describe(),
         config.batch_size,
+        ensemble.options().batches_in_flight(),
         config.decode_threads,
         config.jpeg_decoding
     );
@@ -180,11 +184,14 @@ fn resolve_filter(config: &RunConfig) -> Result<(Filter, Option<Calibration>), P
 const DECODED_AHEAD: usize = 4;
 
 /// Labels the pending chunks in three stages, each on its own threads and joined by bounded
-/// queues: the decode threads decode them batch by batch ([`decode`]), this thread runs each batch
-/// through the ensemble ([`infer`]), and the writer thread turns the results into records and
-/// writes each finished chunk ([`records`]). `region_inputs` is what the ensemble is fed for each
-/// region of the map, computed and checked once ([`Ensemble::region_inputs`]). Returns the frames
-/// labelled.
+/// queues: the decode threads decode them batch by batch ([`decode`]), the inference lanes run
+/// each batch through the ensemble ([`infer`]; [`EnsembleOptions::batches_in_flight`] lanes, each
+/// taking the next decoded batch), and the writer thread puts the results back in work order,
+/// turns them into records and writes each finished chunk ([`records`]). `region_inputs` is what
+/// the ensemble is fed for each region of the map, computed and checked once
+/// ([`Ensemble::region_inputs`]). Returns the frames labelled.
+///
+/// [`EnsembleOptions::batches_in_flight`]: crate::EnsembleOptions::batches_in_flight
 fn label(
     config: &RunConfig,
     ensemble: &Ensemble,
@@ -213,11 +220,20 @@ fn label(
     // batches wait for the models, and at most a chunk's worth of labelled batches for the writer,
     // so a chunk's fsyncs never hold up inference.
     let (decoded_tx, decoded_rx) = sync_channel(DECODED_AHEAD);
-    let (labelled_tx, labelled_rx) =
-        sync_channel::<infer::LabelledBatch>(config.chunk_size.div_ceil(config.batch_size));
-    let mut frames = 0usize;
+    let (labelled_tx, labelled_rx) = sync_channel::<(usize, infer::LabelledBatch)>(
+        config.chunk_size.div_ceil(config.batch_size),
+    );
+    let lanes = ensemble.options().batches_in_flight();
+    // The lanes share the decoded queue, each batch numbered as it is taken (so the writer can put
+    // them back in order); the last lane to finish drops it, which stops the decode thread.
+    let decoded = Arc::new(Mutex::new(NumberedBatches {
+        rx: decoded_rx,
+        next: 0,
+    }));
+    let stop = AtomicBool::new(false);
     let (inferred, written) = std::thread::scope(|scope| {
         let (pool, streams, progress) = (&pool, &streams, &progress);
+        let (region_inputs, stop) = (&region_inputs, &stop);
         let producer = scope.spawn(move || {
             decode::decode_chunks(
                 config, order, pending, size, index, streams, pool, decoded_tx,
@@ -226,46 +242,161 @@ fn label(
         let writer = std::thread::Builder::new()
             .name("anyd-write".into())
             .spawn_scoped(scope, move || -> Result<(), PipelineError> {
-                for labelled in labelled_rx {
-                    let (items, failed) = (labelled.batch.items, labelled.batch.failed.len());
-                    writer.add(labelled)?;
-                    progress.advance(items, failed);
+                // Batches finish out of order across lanes: each waits here for the ones before it.
+                let mut in_order = InOrder::default();
+                for (n, labelled) in labelled_rx {
+                    in_order.put(n, labelled);
+                    while let Some(labelled) = in_order.next_ready() {
+                        let (items, failed) = (labelled.batch.items, labelled.batch.failed.len());
+                        writer.add(labelled)?;
+                        progress.advance(items, failed);
+                    }
                 }
                 Ok(())
             })
             .map_err(|e| PipelineError::Config(format!("starting the writer thread: {e}")))?;
-        // An error here drops both ends this thread holds: the decode thread stops at its next
-        // send, and the writer finishes the batches it has and writes no partial chunk.
-        let inferred = (|| -> Result<(), PipelineError> {
-            for batch in decoded_rx {
-                let items = batch.items;
-                if labelled_tx
-                    .send(infer::infer(ensemble, &region_inputs, batch)?)
-                    .is_err()
-                {
-                    break; // the writer stopped on an error, which it returns
+        let mut lane_handles = Vec::with_capacity(lanes);
+        for lane in 0..lanes {
+            let (decoded, labelled_tx) = (Arc::clone(&decoded), labelled_tx.clone());
+            let handle = std::thread::Builder::new()
+                .name(format!("anyd-infer-{lane}"))
+                .spawn_scoped(scope, move || {
+                    infer_lane(ensemble, region_inputs, &decoded, &labelled_tx, stop)
+                });
+            match handle {
+                Ok(h) => lane_handles.push(h),
+                Err(e) => {
+                    stop.store(true, Ordering::Relaxed);
+                    tracing::error!("starting inference lane {lane}: {e}");
                 }
-                frames += items;
             }
+        }
+        // Only the lanes hold the queues' ends now: when they stop, the decode thread stops at its
+        // next send, and the writer finishes the batches it has in order and writes no partial chunk.
+        drop((decoded, labelled_tx));
+        let mut frames = 0usize;
+        let mut inferred: Result<(), PipelineError> = if lane_handles.len() < lanes {
+            Err(PipelineError::Config(
+                "an inference lane did not start".into(),
+            ))
+        } else {
             Ok(())
-        })();
-        drop(labelled_tx);
+        };
+        for h in lane_handles {
+            match h.join().expect("an inference lane does not panic") {
+                Ok(n) => frames += n,
+                Err(e) if inferred.is_ok() => inferred = Err(e),
+                Err(e) => tracing::error!("another inference lane failed too: {e}"),
+            }
+        }
         let written = writer.join().expect("the writer thread does not panic");
         producer.join().expect("the decode thread does not panic");
-        Ok::<_, PipelineError>((inferred, written))
+        Ok::<_, PipelineError>((inferred.map(|()| frames), written))
     })?;
     // The writer's error first: when it stopped, inference stopped because of it. Both failing on
     // their own (a model error, then a full disk) is rare; the other error is logged then.
     match (inferred, written) {
         (Err(infer), Err(write)) => {
             tracing::error!("inference failed too: {infer}");
-            return Err(write);
+            Err(write)
         }
         (inferred, written) => {
             written?;
-            inferred?;
+            let frames = inferred?;
+            progress.finish();
+            Ok(frames)
         }
     }
-    progress.finish();
+}
+
+/// Numbered items put back in their order: `next_ready` gives item 0, 1, 2… as soon as each and
+/// all before it are in.
+struct InOrder<T> {
+    waiting: BTreeMap<usize, T>,
+    next: usize,
+}
+
+impl<T> Default for InOrder<T> {
+    fn default() -> Self {
+        InOrder {
+            waiting: BTreeMap::new(),
+            next: 0,
+        }
+    }
+}
+
+impl<T> InOrder<T> {
+    fn put(&mut self, n: usize, item: T) {
+        self.waiting.insert(n, item);
+    }
+
+    fn next_ready(&mut self) -> Option<T> {
+        let item = self.waiting.remove(&self.next)?;
+        self.next += 1;
+        Some(item)
+    }
+}
+
+/// The decoded queue as the lanes share it: the receiver, and the number the next batch taken
+/// gets (its place in work order).
+struct NumberedBatches {
+    rx: Receiver<decode::DecodedBatch>,
+    next: usize,
+}
+
+/// One inference lane: takes the next decoded batch, runs it through the ensemble and sends it on
+/// numbered, until the queue ends, the writer stops, or another lane failed (`stop`). Returns the
+/// frames it labelled.
+fn infer_lane(
+    ensemble: &Ensemble,
+    region_inputs: &[i64],
+    decoded: &Mutex<NumberedBatches>,
+    labelled_tx: &std::sync::mpsc::SyncSender<(usize, infer::LabelledBatch)>,
+    stop: &AtomicBool,
+) -> Result<usize, PipelineError> {
+    let mut frames = 0usize;
+    while !stop.load(Ordering::Relaxed) {
+        let (n, batch) = {
+            let mut queue = decoded.lock().unwrap_or_else(|p| p.into_inner());
+            let Ok(batch) = queue.rx.recv() else { break };
+            queue.next += 1;
+            (queue.next - 1, batch)
+        };
+        let items = batch.items;
+        let labelled = match infer::infer(ensemble, region_inputs, batch) {
+            Ok(labelled) => labelled,
+            Err(e) => {
+                stop.store(true, Ordering::Relaxed);
+                return Err(e);
+            }
+        };
+        if labelled_tx.send((n, labelled)).is_err() {
+            break; // the writer stopped on an error, which it returns
+        }
+        frames += items;
+    }
     Ok(frames)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::InOrder;
+
+    #[test]
+    fn batches_finished_out_of_order_come_out_in_order() {
+        let mut q = InOrder::default();
+        q.put(1, "b");
+        assert_eq!(q.next_ready(), None, "0 is not in yet");
+        q.put(0, "a");
+        q.put(3, "d");
+        assert_eq!(
+            (q.next_ready(), q.next_ready(), q.next_ready()),
+            (Some("a"), Some("b"), None)
+        );
+        q.put(2, "c");
+        assert_eq!(
+            (q.next_ready(), q.next_ready(), q.next_ready()),
+            (Some("c"), Some("d"), None)
+        );
+    }
 }
