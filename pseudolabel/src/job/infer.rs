@@ -1,4 +1,4 @@
-//! Inference, on the job's thread: each decoded batch through the ensemble. The statistics go on
+//! Inference, on the inference lanes: each decoded batch through the ensemble. The statistics go on
 //! with the batch to the writer thread ([`super::records`]), so the models never wait for a
 //! chunk's records to be built, serialised and made durable.
 
