@@ -295,8 +295,13 @@ def finetune(args: argparse.Namespace) -> dict:
         if len(pseudo) == 0:
             raise DataError(f"{args.pseudo}: no {args.labels} pseudo-labels to train on")
     added = bool(args.pseudo_added) and pseudo is not None
-    n_pseudo = (args.pseudo_added if added else round(args.batch * share)) if pseudo is not None else 0
-    n_lab = args.batch if added else args.batch - n_pseudo
+    if pseudo is None:
+        n_lab, n_pseudo = args.batch, 0
+    elif added:  # on top of the control's batch
+        n_lab, n_pseudo = args.batch, args.pseudo_added
+    else:  # a share of the batch
+        n_pseudo = round(args.batch * share)
+        n_lab = args.batch - n_pseudo
     if args.epochs < 0 or args.patience < 0:
         raise DataError(f"--epochs and --patience must be >= 0, got {args.epochs} and {args.patience}")
     steps_per_epoch = max(1, len(train_split) // args.batch)  # the CL run's epoch

@@ -447,10 +447,10 @@ class Loop:
     def added_per_batch(self) -> int:
         """``natural_added`` for this run: the frames with a kept label (``pseudo/labels.jsonl``)
         against the labelled train split."""
-        kept = {json.loads(line)["id"] for line in (self.out / "pseudo" / "labels.jsonl").read_text().splitlines()
-                if line.strip()}
-        manifest = self.out / "bench" / "train" / "manifest.jsonl"
-        labelled = sum(1 for line in manifest.read_text().splitlines() if line.strip())
+        from .data import read_jsonl
+
+        kept = {r["id"] for r in read_jsonl(self.out / "pseudo" / "labels.jsonl")}
+        labelled = len(read_jsonl(self.out / "bench" / "train" / "manifest.jsonl"))
         return natural_added(ADDED_BATCH, len(kept), labelled)
 
     def evaluate(self, recs: list[dict]) -> dict:

@@ -239,6 +239,8 @@ def test_the_added_student_trains_beside_the_shared_control(loop):
         m = json.loads((out / "runs" / f"full-added-{variant}-s0" / "metrics.json").read_text())
         assert m["pseudo_added"] == natural_added(64, len(kept), train) and m["labelled_per_step"] == 64
         assert m["labels"] == ("kept" if variant == "ssl-filtered" else "all") and m["augment"]
+        control = json.loads((out / "runs" / "full-cl-continued-s0" / "metrics.json").read_text())
+        assert m["labelled_per_step"] == control["labelled_per_step"] == control["batch"]  # the control's batch
     r = json.loads((out / "results" / "ssl.json").read_text())
     block = r["students"]["full-added"]["pools"]
     assert set(block) == {"city"} and block["city"]["runs"]["cl-continued"] == "full-cl-continued"
