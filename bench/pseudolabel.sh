@@ -26,6 +26,8 @@
 #      pipeline's own default), ORT_FLAGS (extra `anyd pseudolabel run` ONNX Runtime flags for rust
 #      and bound, e.g. "--sequential-members --ort-threads 2 --ort-spinning" = onnxruntime's defaults),
 #      PY_THREADS (the Python peer's intra_op_num_threads; default: the CPU count),
+#      ROUNDS (alternating rust / bound rounds, default 3: the ratios printed are the rounds'
+#      medians; ROUNDS=1 is the single pass of earlier versions),
 #      SCALES (frame size factors, default 1), DRAFT=1 (rust --jpeg-decoding draft and the Python
 #      peer's Image.draft: both shrink large JPEGs while decoding; the bound has no decoding).
 set -euo pipefail
@@ -53,6 +55,8 @@ fi
 CITIES=${CITIES:-}
 REGIONS=${REGIONS:-data/regions.json}
 SCALES=${SCALES:-1}
+ROUNDS=${ROUNDS:-3}
+case "$ROUNDS" in ""|*[!0-9]*|0) echo "bench: ROUNDS must be a whole number >= 1, not $ROUNDS" >&2; exit 2 ;; esac
 # DRAFT=1 turns draft decoding on; unset, empty or 0 leaves it off.
 case "${DRAFT:-0}" in 0|"") DRAFT= ;; 1) DRAFT=1 ;; *) echo "bench: DRAFT must be 0 or 1, not $DRAFT" >&2; exit 2 ;; esac
 
@@ -72,32 +76,56 @@ bin=target/release/anyd
 # Warm the page cache so the first contender does not pay for cold reads.
 cat "$frames"/*/*.jpg > /dev/null
 
-rm -rf "$work/out"
-"$bin" pseudolabel run --out "$work/out" --model "$MODELS" --manifest "$frames/manifest.jsonl" \
-  --regions "$REGIONS" --batch-size "$BATCH" ${THREADS:+--threads "$THREADS"} $ORT_FLAGS \
-  ${DRAFT:+--jpeg-decoding draft} \
-  --progress log 2> "$work/rust.log" || { rc=$?; [ $rc = 3 ] || { cat "$work/rust.log" >&2; exit $rc; }; }
-rust=$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["throughput"]["frames_per_s"])' "$work/out/summary.json")
+# The pipeline and the bound run in ROUNDS alternating rounds (odd rounds rust first, even rounds
+# the bound first): this machine's speed drifts by 20-30 % within a minute, so one pair measures
+# the drift as much as the pipeline. The ratios are each round's, and the summary is their
+# median. ROUNDS=1 is the single pass of earlier versions (rust, then the bound).
+run_rust() {
+  rm -rf "$work/out"
+  "$bin" pseudolabel run --out "$work/out" --model "$MODELS" --manifest "$frames/manifest.jsonl" \
+    --regions "$REGIONS" --batch-size "$BATCH" ${THREADS:+--threads "$THREADS"} $ORT_FLAGS \
+    ${DRAFT:+--jpeg-decoding draft} \
+    --progress log 2> "$work/rust.log" || { rc=$?; [ $rc = 3 ] || { cat "$work/rust.log" >&2; exit $rc; }; }
+  "$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["throughput"]["frames_per_s"])' "$work/out/summary.json" \
+    >> "$work/rust.txt"
+}
+run_bound() {
+  target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" $ORT_FLAGS >> "$work/bound.jsonl"
+  target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" --lanes pipeline $ORT_FLAGS \
+    >> "$work/bound-lanes.jsonl"
+}
+rm -f "$work/rust.txt" "$work/bound.jsonl" "$work/bound-lanes.jsonl"
+for round in $(seq 1 "$ROUNDS"); do
+  if [ $((round % 2)) = 1 ]; then run_rust; run_bound; else run_bound; run_rust; fi
+done
 # The pipeline logs the settings it ran with ("ONNX Runtime: ..., decode threads N").
 rust_ort=$(grep -o 'ONNX Runtime: .*' "$work/rust.log" | head -1 | sed 's/\x1b\[[0-9;]*m//g')
 
-target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" $ORT_FLAGS > "$work/bound.json"
-target/release/examples/ort_bound --model "$MODELS" --frames "$N" --batch-size "$BATCH" --lanes pipeline $ORT_FLAGS \
-  > "$work/bound-lanes.json"
 python=$("$PY" bench/pseudolabel_py.py --manifest "$frames/manifest.jsonl" --ensemble "$MODELS/ensemble.toml" \
   --regions "$REGIONS" --out "$work/python-labels.jsonl" --batch-size "$BATCH" --threads "$PY_THREADS" \
   ${DRAFT:+--draft})
 
-"$PY" - "$rust" "$work/bound.json" "$python" "$rust_ort" "$work/bound-lanes.json" <<PYEOF
-import json, sys
-rust = float(sys.argv[1])
-bound = json.load(open(sys.argv[2]))
+"$PY" - "$work/rust.txt" "$work/bound.jsonl" "$python" "$rust_ort" "$work/bound-lanes.jsonl" <<PYEOF
+import json, statistics, sys
+rusts = [float(l) for l in open(sys.argv[1])]
+bounds = [json.loads(l) for l in open(sys.argv[2])]
 python = json.loads(sys.argv[3])
-lanes = json.load(open(sys.argv[5]))
+laness = [json.loads(l) for l in open(sys.argv[5])]
+med = statistics.median
+def ratios(key, of):
+    return [r / b[key] for r, b in zip(rusts, of)]
 print(f"frames: $N (size factors $SCALES${DRAFT:+, draft JPEG decoding})  batch: $BATCH  cpus: $CPUS  models: $MODELS  load: $(cut -d' ' -f1-3 /proc/loadavg)")
+if len(rusts) > 1:
+    for i, (r, b, l) in enumerate(zip(rusts, bounds, laness)):
+        print(f"  round {i + 1} ({'rust' if i % 2 == 0 else 'bound'} first): rust {r:.1f}, bound {b['frames_per_s']:.1f} "
+              f"(from its start {b['frames_per_s_from_start']:.1f}), {l['lanes']} in flight {l['frames_per_s']:.1f} frames/s: "
+              f"rust/bound {r / b['frames_per_s']:.3f}")
+    print(f"medians of {len(rusts)} alternating rounds:")
+rust = med(rusts)
+bound, lanes = bounds[-1], laness[-1]
 print(f"rust end-to-end   {rust:10.1f} frames/s   {sys.argv[4]}")
-print(f"ort bound         {bound['frames_per_s']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s']:.2f}  (target >= 0.9)   ONNX Runtime: {bound['ort']}")
-print(f"  from its start  {bound['frames_per_s_from_start']:10.1f} frames/s   rust/bound  = {rust / bound['frames_per_s_from_start']:.2f}  (loading {bound['load_seconds']:.3f} s + first batch {bound['warm_up_seconds']:.3f} s counted, as in rust's)")
-print(f"ort, {lanes['lanes']} in flight {lanes['frames_per_s']:8.1f} frames/s   rust/that   = {rust / lanes['frames_per_s']:.2f}  (as many batches at once as rust; from its start {rust / lanes['frames_per_s_from_start']:.2f})")
+print(f"ort bound         {med(b['frames_per_s'] for b in bounds):10.1f} frames/s   rust/bound  = {med(ratios('frames_per_s', bounds)):.2f}  (target >= 0.9)   ONNX Runtime: {bound['ort']}")
+print(f"  from its start  {med(b['frames_per_s_from_start'] for b in bounds):10.1f} frames/s   rust/bound  = {med(ratios('frames_per_s_from_start', bounds)):.2f}  (loading {med(b['load_seconds'] for b in bounds):.3f} s + first batch {med(b['warm_up_seconds'] for b in bounds):.3f} s counted, as in rust's)")
+print(f"ort, {lanes['lanes']} in flight {med(l['frames_per_s'] for l in laness):8.1f} frames/s   rust/that   = {med(ratios('frames_per_s', laness)):.2f}  (as many batches at once as rust; from its start {med(ratios('frames_per_s_from_start', laness)):.2f})")
 print(f"python pipeline   {python['frames_per_s']:10.1f} frames/s   rust/python = {rust / python['frames_per_s']:.2f}  (target >= 2)     onnxruntime: {python['ort']}")
 PYEOF

@@ -120,10 +120,9 @@ pub fn resize_bilinear(src: &RgbImage, width: u32, height: u32) -> RgbImage {
     if sw * sh == 0 || dw * dh == 0 {
         return RgbImage::new(width, height);
     }
-    let horizontal = (sw != dw).then(|| Taps::bilinear(sw, dw));
-    let vertical = (sh != dh).then(|| Taps::bilinear(sh, dh));
+    let plan = Plan::cached((sw, sh), (dw, dh));
     let src = src.as_raw();
-    let out = match (&horizontal, &vertical) {
+    let out = match (&plan.horizontal, &plan.vertical) {
         (None, None) => src.clone(),
         (Some(h), None) => filter_rows(src, sw, 0..sh, h),
         (None, Some(v)) => filter_columns(src, sw, 0, v),
@@ -139,6 +138,58 @@ pub fn resize_bilinear(src: &RgbImage, width: u32, height: u32) -> RgbImage {
     RgbImage::from_raw(width, height, out).expect("3·w·h bytes")
 }
 
+/// Both passes' weights for one source size and one target size. A run resizes thousands of
+/// frames of a few sizes, and the weights cost about as much as a pass (`Taps::bilinear`'s
+/// floating point), so each thread keeps the last plan it made.
+struct Plan {
+    source: (usize, usize),
+    target: (usize, usize),
+    horizontal: Option<RowWindows>,
+    vertical: Option<Taps>,
+}
+
+thread_local! {
+    static LAST_PLAN: std::cell::RefCell<Option<std::rc::Rc<Plan>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+impl Plan {
+    fn new((sw, sh): (usize, usize), (dw, dh): (usize, usize)) -> Plan {
+        Plan {
+            source: (sw, sh),
+            target: (dw, dh),
+            horizontal: (sw != dw)
+                .then(|| RowWindows::new(&Taps::bilinear(sw, dw), sw, has_avx2())),
+            vertical: (sh != dh).then(|| Taps::bilinear(sh, dh)),
+        }
+    }
+
+    /// This thread's plan for the sizes, made when they differ from the last call's.
+    fn cached(source: (usize, usize), target: (usize, usize)) -> std::rc::Rc<Plan> {
+        LAST_PLAN.with(|last| {
+            let mut last = last.borrow_mut();
+            match &*last {
+                Some(plan) if plan.source == source && plan.target == target => plan.clone(),
+                _ => {
+                    let plan = std::rc::Rc::new(Plan::new(source, target));
+                    *last = Some(plan.clone());
+                    plan
+                }
+            }
+        })
+    }
+}
+
+/// Whether this CPU runs the AVX2 builds of the passes.
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// Runs `$call` (an `#[inline(always)]` function of plain integer code) compiled for AVX2 when the
 /// CPU has it, else as built (baseline x86-64 has no 32-bit SIMD multiply). The code is the same
 /// either way, and integer arithmetic gives the same bytes whatever instructions compute it
@@ -151,7 +202,7 @@ macro_rules! with_avx2 {
             unsafe fn avx2<T>(f: impl FnOnce() -> T) -> T {
                 f()
             }
-            if std::arch::is_x86_feature_detected!("avx2") {
+            if has_avx2() {
                 // SAFETY: a `target_feature` function may be called once the CPU is known to
                 // have the feature, which the line above checks.
                 return unsafe { avx2(|| $call) };
@@ -161,17 +212,171 @@ macro_rules! with_avx2 {
     }};
 }
 
-/// The horizontal pass over `rows` of an RGB8 image `width` pixels wide.
+/// The horizontal pass's windows for one source width and output width: each output pixel's
+/// first source byte and its weights, every window the same length (`taps`).
 ///
-/// Every output pixel gets the same number of taps (the widest window, `ksize` at most): windows
-/// near the right edge are moved left and windows are padded with zero weights. Integer sums do
-/// not depend on the order or on added zeros, so the result is Pillow's, and the inner loop has a
-/// fixed length with one bounds check per pixel (~10 % faster than each window's own length). The
-/// pass stays integer code the compiler schedules itself (16-bit SIMD weights, Pillow-SIMD's
-/// trick, would not give Pillow's bytes); on x86-64 CPUs with AVX2 the same code is compiled for
-/// AVX2 ([`with_avx2`]), 1.3–1.7× faster here.
-fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &Taps) -> Vec<u8> {
+/// Windows near the right edge are moved left and padded with zero weights: integer sums do not
+/// depend on the order or on added zeros, so the result is Pillow's, and the inner loop has a
+/// fixed length. For the AVX2 kernel ([`rows_avx2`]) the length is rounded up to a multiple of 4
+/// (when the source is that wide), and each group of 4 weights is also kept spread out as that
+/// kernel multiplies them (`lanes`).
+struct RowWindows {
+    taps: usize,
+    start: Vec<usize>,
+    weights: Vec<i32>,
+    /// Per output pixel and group of 4 taps: `[w0 w0 w0 0 w1 w1 w1 0 w2 w2 w2 0 w3 w3 w3 0]`,
+    /// one weight per byte of the 4 pixels' R, G, B (empty unless `taps` is a multiple of 4
+    /// and the kernel can run).
+    lanes: Vec<i32>,
+}
+
+impl RowWindows {
+    fn new(h: &Taps, width: usize, simd: bool) -> RowWindows {
+        let out_width = h.first.len();
+        let widest = h.count.iter().copied().max().unwrap_or(0).min(width);
+        let simd = simd && widest.next_multiple_of(4) <= width;
+        let taps = if simd {
+            widest.next_multiple_of(4)
+        } else {
+            widest
+        };
+        let mut start = Vec::with_capacity(out_width);
+        let mut weights = vec![0i32; out_width * taps];
+        for (x, padded) in weights.chunks_exact_mut(taps.max(1)).enumerate() {
+            let s = h.first[x].min(width - taps);
+            let shift = h.first[x] - s;
+            padded[shift..shift + h.count[x]].copy_from_slice(h.weights(x));
+            start.push(s * 3);
+        }
+        let lanes = if simd {
+            weights
+                .iter()
+                .flat_map(|&w| [w, w, w, 0])
+                .collect::<Vec<i32>>()
+        } else {
+            Vec::new()
+        };
+        RowWindows {
+            taps,
+            start,
+            weights,
+            lanes,
+        }
+    }
+}
+
+/// The horizontal pass over `rows` of an RGB8 image `width` pixels wide: the explicit AVX2 kernel
+/// when the windows were made for it, else plain integer code the compiler schedules itself
+/// (compiled for AVX2 too where the CPU has it, [`with_avx2`]).
+fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &RowWindows) -> Vec<u8> {
+    #[cfg(target_arch = "x86_64")]
+    if !h.lanes.is_empty() && has_avx2() {
+        let mut out = vec![0u8; rows.len() * h.start.len() * 3];
+        // SAFETY: the CPU has AVX2 (checked on the line above).
+        unsafe { rows_avx2(src, width, rows, h, &mut out) };
+        return out;
+    }
     with_avx2!(filter_rows_portable(src, width, rows, h))
+}
+
+/// [`filter_rows`] with AVX2 instructions, 4 taps at a time: the 12 bytes of 4 source pixels are
+/// spread to 32-bit lanes (one pixel's R, G, B and a zero per 128 bits), multiplied by their
+/// weights (`RowWindows::lanes`) and added up; the two halves of the sum are the output pixel's
+/// R, G, B. The same integer sums as Pillow's (32-bit, no overflow: 255 × 2^22 × taps stays
+/// below 2^31 for the up-to-2^22 bilinear weights, which sum to 2^22), so the same bytes;
+/// `pixels::resize::tests::avx2_and_portable_passes_agree` compares it with the portable pass.
+/// 16-bit weights (Pillow-SIMD's trick) would be faster and would not give Pillow's bytes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn rows_avx2(
+    src: &[u8],
+    width: usize,
+    rows: std::ops::Range<usize>,
+    h: &RowWindows,
+    out: &mut [u8],
+) {
+    // The group count as a constant for the common sizes (up to a 3.5× shrink), so the loop
+    // over groups unrolls.
+    match h.taps / 4 {
+        1 => rows_kernel::<1>(src, width, rows, h, out),
+        2 => rows_kernel::<2>(src, width, rows, h, out),
+        _ => rows_kernel::<0>(src, width, rows, h, out),
+    }
+}
+
+/// [`rows_avx2`] with `G` groups of 4 taps (0: as many as `h` has).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn rows_kernel<const G: usize>(
+    src: &[u8],
+    width: usize,
+    rows: std::ops::Range<usize>,
+    h: &RowWindows,
+    out: &mut [u8],
+) {
+    use std::arch::x86_64::*;
+    let groups = if G > 0 { G } else { h.taps / 4 };
+    let out_width = h.start.len();
+    assert_eq!(
+        h.lanes.len(),
+        out_width * groups * 16,
+        "weights of every window"
+    );
+    assert!(
+        h.start.iter().all(|&s| s + 12 * groups <= width * 3),
+        "windows inside the row"
+    );
+    // Bytes R G B of pixels 0..4 to 16 bytes with a zero after each pixel.
+    let spread = _mm_setr_epi8(0, 1, 2, -1, 3, 4, 5, -1, 6, 7, 8, -1, 9, 10, 11, -1);
+    let half = _mm_set1_epi32(1 << (PRECISION_BITS - 1));
+    for (y, out_row) in rows.zip(out.chunks_exact_mut(out_width * 3)) {
+        let row = &src[y * width * 3..(y + 1) * width * 3];
+        // A group's load takes 16 bytes for its 12: the 4 after a row's last window are the
+        // next row's, except in the image's last row, whose windows are copied out first.
+        let room = src.len() - (y + 1) * width * 3 >= 4;
+        for (x, px) in out_row.chunks_exact_mut(3).enumerate() {
+            let mut acc = _mm256_setzero_si256();
+            for g in 0..groups {
+                let at = h.start[x] + 12 * g;
+                let bytes = if room {
+                    // SAFETY: `at + 12 <= row.len()` (asserted above for every window) and at
+                    // least 4 bytes of `src` follow the row, so the 16 bytes are in `src`.
+                    unsafe { _mm_loadu_si128(row.as_ptr().add(at).cast()) }
+                } else {
+                    let mut b = [0u8; 16];
+                    b[..12].copy_from_slice(&row[at..at + 12]);
+                    // SAFETY: reads the 16 bytes of `b`.
+                    unsafe { _mm_loadu_si128(b.as_ptr().cast()) }
+                };
+                let b = _mm_shuffle_epi8(bytes, spread);
+                let taps01 = _mm256_cvtepu8_epi32(b);
+                let taps23 = _mm256_cvtepu8_epi32(_mm_unpackhi_epi64(b, b));
+                let w = (x * groups + g) * 16;
+                // SAFETY: `w + 16 <= lanes.len()` (asserted above).
+                let (w01, w23) = unsafe {
+                    let p = h.lanes.as_ptr().add(w);
+                    (
+                        _mm256_loadu_si256(p.cast()),
+                        _mm256_loadu_si256(p.add(8).cast()),
+                    )
+                };
+                acc = _mm256_add_epi32(acc, _mm256_mullo_epi32(taps01, w01));
+                acc = _mm256_add_epi32(acc, _mm256_mullo_epi32(taps23, w23));
+            }
+            let sum = _mm_add_epi32(
+                _mm_add_epi32(
+                    _mm256_castsi256_si128(acc),
+                    _mm256_extracti128_si256::<1>(acc),
+                ),
+                half,
+            );
+            // `to_u8`: shift, then saturate to 0..=255 through 16 bits.
+            let v = _mm_srai_epi32::<{ PRECISION_BITS as i32 }>(sum);
+            let v = _mm_packus_epi16(_mm_packs_epi32(v, v), _mm_setzero_si128());
+            let rgb = (_mm_cvtsi128_si32(v) as u32).to_le_bytes();
+            px.copy_from_slice(&rgb[..3]);
+        }
+    }
 }
 
 #[inline(always)]
@@ -179,25 +384,17 @@ fn filter_rows_portable(
     src: &[u8],
     width: usize,
     rows: std::ops::Range<usize>,
-    h: &Taps,
+    h: &RowWindows,
 ) -> Vec<u8> {
-    let out_width = h.first.len();
-    let taps = h.count.iter().copied().max().unwrap_or(0).min(width);
-    let mut start = Vec::with_capacity(out_width);
-    let mut weights = vec![0i32; out_width * taps];
-    for (x, padded) in weights.chunks_exact_mut(taps.max(1)).enumerate() {
-        let s = h.first[x].min(width - taps);
-        let shift = h.first[x] - s;
-        padded[shift..shift + h.count[x]].copy_from_slice(h.weights(x));
-        start.push(s * 3);
-    }
+    let out_width = h.start.len();
+    let taps = h.taps;
     let mut out = vec![0u8; rows.len() * out_width * 3];
     let pass = RowPass {
         src,
         width,
         out_width,
-        start: &start,
-        weights: &weights,
+        start: &h.start,
+        weights: &h.weights,
     };
     // The tap count as a literal for the common sizes (up to a 3.5× shrink): `run` is inlined
     // into each arm, so its inner loop is unrolled with no bounds checks; 2.3× faster on
@@ -325,10 +522,25 @@ mod tests {
             let src: Vec<u8> = (0..w * h * 3).map(|_| next(256) as u8).collect();
             let (dw, dh) = (1 + next(200), 1 + next(200));
             let taps = Taps::bilinear(w, dw);
+            let (plain, simd) = (
+                RowWindows::new(&taps, w, false),
+                RowWindows::new(&taps, w, true),
+            );
+            // Some passes over a band of rows, as when only the rows a vertical pass reads are
+            // filtered (the kernel reads 4 bytes past a window: here into the next row, or
+            // at the image's end, not).
+            let rows = if next(2) == 0 { 0..h } else { next(h)..h };
+            let want = filter_rows_portable(&src, w, rows.clone(), &plain);
             assert_eq!(
-                filter_rows(&src, w, 0..h, &taps),
-                filter_rows_portable(&src, w, 0..h, &taps),
-                "rows {w}×{h} → {dw}"
+                filter_rows(&src, w, rows.clone(), &plain),
+                want,
+                "rows {w}×{h} → {dw}, compiled for AVX2"
+            );
+            assert_eq!(
+                filter_rows(&src, w, rows, &simd),
+                want,
+                "rows {w}×{h} → {dw}, the AVX2 kernel ({} taps)",
+                simd.taps
             );
             let taps = Taps::bilinear(h, dh);
             assert_eq!(
