@@ -81,23 +81,7 @@ impl RunReport {
 pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     config.validate()?;
     let started = Instant::now();
-    // The work order (reading the manifest, probing its videos) and the models (building their
-    // sessions) need nothing from each other, so they are read side by side; a model error
-    // still comes first.
-    let (models, order) = std::thread::scope(|scope| {
-        let order = std::thread::Builder::new()
-            .name("anyd-order".into())
-            .spawn_scoped(scope, || WorkOrder::read(config));
-        let models = load_models(config);
-        let order = match order {
-            Ok(handle) => handle
-                .join()
-                .expect("reading the work order does not panic"),
-            Err(_) => WorkOrder::read(config),
-        };
-        (models, order)
-    });
-    let (map, ensemble, region_inputs) = models?;
+    let (map, ensemble, region_inputs) = load_models(config)?;
     tracing::debug!(
         "region map and ensemble loaded in {:.3} s",
         started.elapsed().as_secs_f64()
@@ -111,7 +95,7 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
         config.decode_threads,
         config.jpeg_decoding
     );
-    let order = order?;
+    let order = WorkOrder::read(config)?;
     let manifest = resume::identity(config, &order, &ensemble, &map);
     let _lock = run_dir::lock(&config.out)?;
     resume::claim(&config.out, &manifest)?;
