@@ -126,40 +126,30 @@ impl<T: FromStr + Into<f64> + Copy> Number<T> {
 }
 
 // Both go through clap's own parser for `Fn(&str) -> Result<T, String>`, so that their errors read
-// like every other invalid value: "invalid value 'X' for '--flag <V>': must be ...".
-impl<T> TypedValueParser for Integer<T>
-where
-    T: TryFrom<u64> + Clone + Send + Sync + 'static,
-{
-    type Value = T;
+// like every other invalid value: "invalid value 'X' for '--flag <V>': must be ...". One body for
+// both: they differ only in their bounds.
+macro_rules! value_parser_by_check {
+    ($parser:ident where T: $($bound:tt)+) => {
+        impl<T> TypedValueParser for $parser<T>
+        where
+            T: $($bound)+ + Send + Sync + 'static,
+        {
+            type Value = T;
 
-    fn parse_ref(
-        &self,
-        cmd: &clap::Command,
-        arg: Option<&clap::Arg>,
-        value: &OsStr,
-    ) -> Result<T, clap::Error> {
-        let this = *self;
-        (move |text: &str| this.check(text)).parse_ref(cmd, arg, value)
-    }
+            fn parse_ref(
+                &self,
+                cmd: &clap::Command,
+                arg: Option<&clap::Arg>,
+                value: &OsStr,
+            ) -> Result<T, clap::Error> {
+                let this = *self;
+                (move |text: &str| this.check(text)).parse_ref(cmd, arg, value)
+            }
+        }
+    };
 }
-
-impl<T> TypedValueParser for Number<T>
-where
-    T: FromStr + Into<f64> + Copy + Send + Sync + 'static,
-{
-    type Value = T;
-
-    fn parse_ref(
-        &self,
-        cmd: &clap::Command,
-        arg: Option<&clap::Arg>,
-        value: &OsStr,
-    ) -> Result<T, clap::Error> {
-        let this = *self;
-        (move |text: &str| this.check(text)).parse_ref(cmd, arg, value)
-    }
-}
+value_parser_by_check!(Integer where T: TryFrom<u64> + Clone);
+value_parser_by_check!(Number where T: FromStr + Into<f64> + Copy);
 
 #[cfg(test)]
 mod tests {

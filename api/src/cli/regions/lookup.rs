@@ -9,7 +9,7 @@ use std::process::ExitCode;
 
 use anyd::flags::number;
 use anyd::MAX_WITHIN_M;
-use anyd_regions::{RegionHit, RegionIndex, RegionMap, LAT_LIMIT, LON_LIMIT};
+use anyd_regions::{parse_coordinate, CoordinateAxis, RegionHit, RegionIndex, RegionMap};
 use anyhow::{bail, Context};
 use clap::Args;
 use serde_json::json;
@@ -55,8 +55,8 @@ pub fn run(args: LookupArgs) -> anyhow::Result<ExitCode> {
     let Some(lon) = &args.lon else {
         bail!("missing LON: give `LAT LON`, or `-` to read lat,lon lines from stdin");
     };
-    let lat = parse_coordinate("latitude", &args.lat, LAT_LIMIT)?;
-    let lon = parse_coordinate("longitude", lon, LON_LIMIT)?;
+    let lat = parse_coordinate(CoordinateAxis::Latitude, &args.lat)?;
+    let lon = parse_coordinate(CoordinateAxis::Longitude, lon)?;
     let hit = lookup(&index, lat, lon, args.within_m);
     let mut out = std::io::stdout().lock();
     match hit {
@@ -112,18 +112,6 @@ fn no_region_message(lat: f64, lon: f64, map: &Path, within_m: Option<f64>) -> S
     msg
 }
 
-/// A coordinate from the command line or a stdin line, with an error naming what is wrong.
-fn parse_coordinate(what: &str, text: &str, limit: f64) -> anyhow::Result<f64> {
-    let value: f64 = text
-        .trim()
-        .parse()
-        .map_err(|_| anyhow::anyhow!("invalid {what} {text:?}: not a number"))?;
-    if !(-limit..=limit).contains(&value) {
-        bail!("invalid {what} {text:?}: must be within [-{limit}, {limit}] degrees");
-    }
-    Ok(value)
-}
-
 fn hit_json(index: &RegionIndex, lat: f64, lon: f64, hit: &RegionHit) -> serde_json::Value {
     json!({
         "lat": lat,
@@ -156,8 +144,9 @@ fn lookup_stream(
         }
         let mut fields = line.split(',');
         let parsed = match (fields.next(), fields.next()) {
-            (Some(lat), Some(lon)) => parse_coordinate("latitude", lat, LAT_LIMIT)
-                .and_then(|lat| Ok((lat, parse_coordinate("longitude", lon, LON_LIMIT)?))),
+            (Some(lat), Some(lon)) => parse_coordinate(CoordinateAxis::Latitude, lat)
+                .and_then(|lat| Ok((lat, parse_coordinate(CoordinateAxis::Longitude, lon)?)))
+                .map_err(anyhow::Error::from),
             _ => Err(anyhow::anyhow!("expected `lat,lon`, got {line:?}")),
         };
         match parsed {
@@ -237,11 +226,13 @@ mod tests {
 
     #[test]
     fn coordinates_out_of_range_are_rejected_by_name() {
-        let err = parse_coordinate("latitude", "95", LAT_LIMIT).unwrap_err();
+        // The shared parser (anyd_regions::parse_coordinate), as both of this command's
+        // inputs use it.
+        let err = parse_coordinate(CoordinateAxis::Latitude, "95").unwrap_err();
         assert!(err.to_string().contains("invalid latitude \"95\""));
-        assert!(parse_coordinate("longitude", "NaN", LON_LIMIT).is_err());
+        assert!(parse_coordinate(CoordinateAxis::Longitude, "NaN").is_err());
         assert_eq!(
-            parse_coordinate("longitude", " -80.19", LON_LIMIT).unwrap(),
+            parse_coordinate(CoordinateAxis::Longitude, " -80.19").unwrap(),
             -80.19
         );
     }
