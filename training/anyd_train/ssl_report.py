@@ -323,7 +323,9 @@ def markdown(r: dict) -> str:
         else:
             runs = ", ".join(f"{m} {v['epochs_run']} epochs (best {v['best_epoch']}, last epoch {_change(v)})"
                              for m, v in ft.items())
-            what = (f"up to {f1['epochs']} epochs of CL's length ({f1['batch']} frames a step), lr {f1['lr']} with "
+            # With added pseudo-labels the batch is the control's labelled one, and the SSL steps are larger.
+            step = f"{f1['batch']} labelled frames a step" if f1.get("pseudo_added") else f"{f1['batch']} frames a step"
+            what = (f"up to {f1['epochs']} epochs of CL's length ({step}), lr {f1['lr']} with "
                     f"warm-up and cosine, the best validation epoch kept, inputs augmented; seed {r['settings']['seeds'][0]}: "
                     + runs)
         share = (f"{f1['pseudo_added']} pseudo-labelled frames added to each of the control's batches of "
