@@ -60,6 +60,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from anyd_train.preload import run_module
+
 ROOT = Path(__file__).resolve().parents[2]
 VARIANTS = ("ssl-filtered", "ssl-unfiltered", "cl-continued")
 """The retrained models: kept pseudo-labels, all pseudo-labels, none (more supervised steps only)."""
@@ -224,10 +226,14 @@ class Loop:
         with log_file.open("a") as lf:
             lf.write(f"$ {' '.join(cmd)}\n")
             lf.flush()
-            proc = subprocess.run(cmd, cwd=cwd or ROOT, env=self.env, stdout=lf, stderr=subprocess.STDOUT)
-        if proc.returncode != 0:
+            if cmd[:2] == [self.py, "-m"]:  # a Python step: forked with torch already imported (preload.py)
+                returncode = run_module(cmd[2], cmd[3:], cwd=cwd or ROOT, env=self.env, log_file=log_file)
+            else:
+                returncode = subprocess.run(cmd, cwd=cwd or ROOT, env=self.env, stdout=lf,
+                                            stderr=subprocess.STDOUT).returncode
+        if returncode != 0:
             tail = "\n".join(log_file.read_text(errors="replace").strip().splitlines()[-15:])
-            raise SslError(f"step {name}: `{' '.join(cmd)}` exited with {proc.returncode} (log: {log_file}):\n{tail}")
+            raise SslError(f"step {name}: `{' '.join(cmd)}` exited with {returncode} (log: {log_file}):\n{tail}")
 
     # -- the steps ---------------------------------------------------------------------------
     def bench(self) -> dict:

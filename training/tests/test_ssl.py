@@ -181,6 +181,27 @@ def test_a_rerun_skips_every_step_and_a_redone_step_gives_the_same_bytes(loop):
     assert (out / "eval-test-gps.json").read_bytes() == evaluation
 
 
+def test_a_forked_step_trains_the_same_weights_as_its_command_run_by_hand(loop, tmp_path):
+    """The loop forks its Python steps from a process that imported torch once (preload.py); the
+    command line its log begins with, run in a fresh interpreter, gives the same weights."""
+    import torch
+
+    out, _ = loop
+    log = out / "runs" / "ssl-filtered-s0.log"
+    cmd = log.read_text().splitlines()[0]
+    argv = cmd[2:].split(" ")
+    assert cmd.startswith("$ ") and argv[1:3] == ["-m", "anyd_train.finetune"], cmd
+    argv[argv.index("--out") + 1] = str(tmp_path / "by-hand")
+    env = dict(os.environ, PYTHONPATH=str(REPO / "training"))
+    proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    forked = torch.load(out / "runs" / "ssl-filtered-s0" / "model.pt", map_location="cpu", weights_only=False)
+    by_hand = torch.load(tmp_path / "by-hand" / "model.pt", map_location="cpu", weights_only=False)
+    assert forked["state_dict"].keys() == by_hand["state_dict"].keys()
+    for k, v in forked["state_dict"].items():
+        assert torch.equal(v, by_hand["state_dict"][k]), k
+
+
 def test_the_conditions_reach_the_generator_only_when_not_same(tmp_path, monkeypatch):
     """``--conditions fleet-web`` is passed to the benchmark and the pool; ``same`` keeps the loop's
     first commands (and so the stamps of a same-distribution run made before the flag)."""
