@@ -9,7 +9,7 @@
 #   MAP=other.json bench/lookup_py.sh
 #
 # It uses the anyd installed in .venv (scripts/setup.sh --training or --test builds it in the dev
-# profile, dependencies at opt-level 2 and the binding at 3); RELEASE=1 first builds and installs a
+# profile, dependencies at opt-level 1 and the binding at 3); RELEASE=1 first builds and installs a
 # release wheel (a second build of the dependencies, a few minutes), which the next scripts/setup.sh
 # replaces with the dev build again.
 set -euo pipefail

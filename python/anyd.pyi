@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: Final[str]
-#: ``"debug"`` (the dev profile scripts/setup.sh builds with: dependencies at opt-level 2, this
+#: ``"debug"`` (the dev profile scripts/setup.sh builds with: dependencies at opt-level 1, this
 #: package's own code at 3) or ``"release"``.
 BUILD_PROFILE: Final[str]
 #: The schema tag every map has: ``"anyd.regions/1"``.

@@ -107,7 +107,7 @@ if [ "$only_env" = 0 ]; then
       rm -rf "$wheels"
       start=$SECONDS
       # The dev profile shares target/debug with `cargo test`; Cargo.toml optimises this crate at
-      # opt-level 3 and its dependencies at 2 in that profile (anyd.BUILD_PROFILE says "debug").
+      # opt-level 3 and its dependencies at 1 in that profile (anyd.BUILD_PROFILE says "debug").
       quiet .venv/bin/maturin build --locked --manifest-path python/Cargo.toml --profile dev --interpreter .venv/bin/python \
         --out "$wheels"
       quiet .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps --force-reinstall "$wheels"/anyd-*.whl

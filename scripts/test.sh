@@ -43,8 +43,10 @@ fi
 trap - EXIT
 phase "cargo test (workspace)"
 "${cargo_test[@]}"
-phase "pytest (training/)"
-(cd training && "$ANYD_PYTHON" -m pytest -q tests)
+phase "pytest (training/, two workers)"
+# Two workers, each taking whole files (a file's module fixtures, e.g. test_ssl's loop, run once):
+# the SSL loop's two training queues leave gaps that the other files fill (220 s -> about 175 s).
+(cd training && "$ANYD_PYTHON" -m pytest -q -n 2 --dist loadfile tests)
 phase "pytest (python/: the anyd package)"
 "$ANYD_PYTHON" -m pytest -q python/tests
 phase "done"

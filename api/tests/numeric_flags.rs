@@ -47,8 +47,10 @@ const SPACED: [&str; 1] = ["-1"];
 /// How long a run may go on before it is killed and counted as running.
 const RUN_WAIT: Duration = Duration::from_secs(5);
 
-/// Runs at once (the machine may have two cores; most runs end at parsing, in milliseconds).
-const WORKERS: usize = 4;
+/// Runs at once. Most end at parsing, in milliseconds; the rest (`serve`) sit idle until
+/// `RUN_WAIT` kills them, so even two cores are mostly waiting: 4 workers took 17 s, 16 take 7 s
+/// (and 12 s of CPU).
+const WORKERS: usize = 16;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Kind {
