@@ -25,14 +25,13 @@ cargo_test=(cargo test --workspace --exclude anyd-py --exclude anyd-bench --lock
 phase "setup (scripts/setup.sh; installers' output in .anyd/setup.log)"
 bash scripts/setup.sh --system --test >/dev/null
 # The Rust test build needs nothing from PyPI or npm: it compiles while the rest of the set-up
-# downloads and installs (on a fresh clone, about two minutes of pip that leave the CPUs idle).
-# The wheel build of setup.sh waits for it on cargo's lock of target/.
+# downloads and installs (on a fresh clone, about four minutes of pip, mostly waiting on the network).
 mkdir -p .anyd
 build_log=.anyd/test-build.log
 "${cargo_test[@]}" --no-run >"$build_log" 2>&1 &
 build=$!
 trap 'kill "$build" 2>/dev/null || true' EXIT
-bash scripts/setup.sh --training --test >/dev/null
+bash scripts/setup.sh --training --test --without-package >/dev/null
 eval "$(bash scripts/setup.sh --env)"
 phase "cargo test build (started beside the set-up; its output in $build_log)"
 if ! wait "$build"; then
@@ -41,8 +40,21 @@ if ! wait "$build"; then
   exit 1
 fi
 trap - EXIT
-phase "cargo test (workspace)"
+# Only pytest needs the Python package: its build (about 50 s on 2 cores) runs beside `cargo test`,
+# whose test binaries leave a core idle much of the time (cargo holds target/'s lock only while
+# it builds).
+package_log=.anyd/package-build.log
+bash scripts/setup.sh --training --test >/dev/null 2>"$package_log" &
+package=$!
+trap 'kill "$package" 2>/dev/null || true' EXIT
+phase "cargo test (workspace; the Python package builds beside it, its output in $package_log)"
 "${cargo_test[@]}"
+if ! wait "$package"; then
+  cat "$package_log" >&2
+  echo "test.sh: building the Python package failed (scripts/setup.sh --training --test)" >&2
+  exit 1
+fi
+trap - EXIT
 phase "pytest (training/, two workers)"
 # Two workers, each taking whole files (a file's module fixtures, e.g. test_ssl's loop, run once):
 # the SSL loop's two training queues leave gaps that the other files fill (220 s -> about 175 s).
