@@ -40,6 +40,11 @@ a run killed at any point and started again resumes):
    control's batches untouched and ``natural_added`` pseudo-labelled frames added to each, the
    kept labels' share of labelled ∪ kept (``full-added-ssl-filtered``, and
    ``full-added-ssl-unfiltered`` with as many frames, unfiltered); its control is ``full-cl-continued``;
+   ``round2`` (not in the default; the city-tagged pool only): the noisy student's second round, the
+   full-added recipe taught by the control: ``export-round2`` makes the three ``full-cl-continued``
+   seeds an ensemble, ``calibrate-round2`` and ``pseudolabel-round2`` label the pool with it as
+   ``calibrate`` and ``pseudolabel`` do with CL's, and each CL seed is retrained on its kept labels
+   (``round2-ssl-filtered``, ``round2-ssl-unfiltered``); the control is again ``full-cl-continued``;
 6. ``evaluate``: the test split (with GPS and with the city only); with ``fleet-web``, ``slices``:
    the test split by condition (``anyd_train.condition_slices``); ``report``: ``<results>/ssl.json``,
    ``ssl.md`` and PNG plots. The report's main table is the best student's (lower mean validation
@@ -68,10 +73,16 @@ VARIANTS = ("ssl-filtered", "ssl-unfiltered", "cl-continued")
 POOLS = ("city", "gps")
 """The pools: city-tagged clips without GPS (``city``: each frame on its city-level id, the paper's
 web video) and the same clips with their GPS (``gps``: each frame on its neighbourhood)."""
-STUDENTS = ("paper", "full", "full-added")
+STUDENTS = ("paper", "full", "full-added", "round2")
 """``paper``: the paper's 500 steps at lr 1e-3; ``full``: the noisy student, the CL run's budget, half
 of each batch pseudo-labelled; ``full-added``: the same budget, each of the control's batches with
-pseudo-labelled frames added (``natural_added``)."""
+pseudo-labelled frames added (``natural_added``); ``round2``: ``full-added``'s recipe on the labels
+of a second teacher, the ensemble of the three ``full-cl-continued`` seeds (``TEACHER``)."""
+TEACHER = {"cl": "cl", "round2": "full-cl-continued"}
+"""The run whose seeds pseudo-label the pool for a student: CL for every student but ``round2``."""
+PSEUDO_DIRS = {"city": "pseudo", "gps": "pseudo-gps", "round2": "pseudo-round2"}
+"""Where each set of pseudo-labels is (``anyd pseudolabel run --out``): CL's on the two pools, and
+the second teacher's on the city-tagged pool."""
 ADDED_BATCH = 64
 """``full-added``'s labelled frames per batch, passed as ``--batch`` (finetune's default, the control's)."""
 DEFAULT_STUDENTS = ("paper", "full")
@@ -90,10 +101,10 @@ def model_name(student: str, pool: str | None, variant: str) -> str:
     >>> model_name("full", None, "cl-continued"), model_name("full-added", "city", "ssl-filtered")
     ('full-cl-continued', 'full-added-ssl-filtered')
 
-    ``full-added``'s control is ``full``'s: the same command, trained once.
+    ``full-added``'s control is ``full``'s: the same command, trained once; so is ``round2``'s.
 
-    >>> model_name("full-added", None, "cl-continued")
-    'full-cl-continued'
+    >>> model_name("full-added", None, "cl-continued"), model_name("round2", None, "cl-continued")
+    ('full-cl-continued', 'full-cl-continued')
     """
     if variant == "cl-continued":
         return variant if student == "paper" else "full-cl-continued"
@@ -109,13 +120,15 @@ def plan(students, pools) -> list[tuple[str, str | None, str]]:
      'full-ssl-filtered', 'full-ssl-unfiltered', 'full-cl-continued', 'full-ssl-filtered-gps']
     >>> [model_name(*m) for m in plan(["full", "full-added"], ["city"])]  # the shared control once
     ['full-ssl-filtered', 'full-ssl-unfiltered', 'full-cl-continued', 'full-added-ssl-filtered', 'full-added-ssl-unfiltered']
+    >>> [model_name(*m) for m in plan(["round2"], ["city", "gps"])]  # the control is also the teacher
+    ['round2-ssl-filtered', 'round2-ssl-unfiltered', 'full-cl-continued']
     """
     out, names = [], set()
     for st in STUDENTS:
         if st not in students:
             continue
         for pool in POOLS:
-            if pool not in pools or (st == "full-added" and pool != "city"):
+            if pool not in pools or (st in ("full-added", "round2") and pool != "city"):
                 continue
             variants = VARIANTS if pool == "city" else (("ssl-filtered", "ssl-unfiltered") if st == "paper"
                                                          else FULL_GPS_VARIANTS)
@@ -128,16 +141,17 @@ def plan(students, pools) -> list[tuple[str, str | None, str]]:
 
 
 def natural_added(batch: int, kept_frames: int, labelled_frames: int) -> int:
-    """``full-added``'s pseudo-labelled frames per batch of ``batch`` labelled ones: the batch then
-    holds labelled and kept frames in the proportion of their counts, as a draw from labelled ∪ kept
-    would (at least one).
+    """``full-added``'s and ``round2``'s pseudo-labelled frames per batch of ``batch`` labelled ones:
+    the batch then holds labelled and kept frames in the proportion of their counts, as a draw from
+    labelled ∪ kept would (at least one, and at most ``batch``: a step then costs at most twice the
+    control's, a bound set before any run of ``round2``).
 
-    >>> natural_added(64, 4243, 17315)
-    16
+    >>> natural_added(64, 4243, 17315), natural_added(64, 50000, 17315)
+    (16, 64)
     """
     if labelled_frames <= 0:
         raise SslError("natural_added: the labelled split has no frames")
-    return max(1, round(batch * kept_frames / labelled_frames))
+    return min(batch, max(1, round(batch * kept_frames / labelled_frames)))
 
 SIZES = {
     "default": {"frames": 30_000, "cities": None, "epochs": 20, "patience": 3, "pool_factor": 3.0,
@@ -310,37 +324,46 @@ class Loop:
         inputs = {"bench": bench_rec["outputs"], "regions": regions_rec["outputs"], "flags": [str(f) for f in flags]}
         return self.step(f"cl-s{seed}", inputs, body, lambda: {"weights": _weights_sha(run / "model.pt")})
 
-    def export(self, cl_recs: list[dict], regions_rec: dict) -> dict:
-        models = self.out / "models"
+    def export(self, cl_recs: list[dict], regions_rec: dict, teacher: str = "cl") -> dict:
+        """The teacher's seeds as an ONNX ensemble: ``models/`` (CL, step ``export``) or
+        ``models-round2/`` (``full-cl-continued``, step ``export-round2``)."""
+        suffix = "" if teacher == "cl" else "-round2"
+        models = self.out / f"models{suffix}"
         cmd = [self.py, "-m", "anyd_train.export", "--regions", self.out / "regions.json", "--out-dir", models]
         for s in self.a.seeds:
-            cmd += ["--ckpt", self.out / "runs" / f"cl-s{s}"]
+            cmd += ["--ckpt", self.out / "runs" / f"{TEACHER[teacher]}-s{s}"]
 
         def body():
             shutil.rmtree(models, ignore_errors=True)
-            self.run("export", cmd, log_file=self.out / "export.log")
+            self.run(f"export{suffix}", cmd, log_file=self.out / f"export{suffix}.log")
 
-        return self.step("export", {"cl": [r["outputs"] for r in cl_recs], "regions": regions_rec["outputs"]}, body,
-                         lambda: {"ensemble": sha256_tree(sorted(models.glob("*.onnx")))})
+        inputs = {"cl": [r["outputs"] for r in cl_recs], "regions": regions_rec["outputs"]}  # CL's stamp as it was
+        if teacher != "cl":
+            inputs["teacher"] = TEACHER[teacher]
+        return self.step(f"export{suffix}", inputs, body, lambda: {"ensemble": sha256_tree(sorted(models.glob("*.onnx")))})
 
-    def pseudolabel_cmd(self, out: Path, manifest: Path, *filter_flags) -> list:
-        return [self.anyd, "pseudolabel", "run", "--out", out, "--model", self.out / "models",
+    def pseudolabel_cmd(self, out: Path, manifest: Path, *filter_flags, models: str = "models") -> list:
+        return [self.anyd, "pseudolabel", "run", "--out", out, "--model", self.out / models,
                 "--regions", self.out / "regions.json", "--manifest", manifest, "--progress", "log", *filter_flags]
 
-    def calibrate(self, export_rec: dict, bench_rec: dict) -> dict:
-        """The validation frames without GPS → target ADE → calibrated threshold → ensemble.toml."""
-        d = self.out / "calib"
+    def calibrate(self, export_rec: dict, bench_rec: dict, teacher: str = "cl") -> dict:
+        """The validation frames without GPS → target ADE → calibrated threshold → the teacher's
+        ensemble.toml (``calib/`` for CL, ``calib-round2/`` for the second teacher)."""
+        suffix = "" if teacher == "cl" else "-round2"
+        d, models = self.out / f"calib{suffix}", f"models{suffix}"
 
         def body():
-            self._calibrate_in(d, gps=False)
-            self.run("calibrate", [self.py, "-m", "anyd_train.export", "--calibration", d / "calibrated" / "summary.json",
-                                   "--ensemble-toml", self.out / "models" / "ensemble.toml",
-                                   "--calibration-source", f"validation split of {_shown(self.out / 'bench')}, without GPS"],
+            self._calibrate_in(d, gps=False, models=models)
+            self.run(f"calibrate{suffix}", [self.py, "-m", "anyd_train.export", "--calibration",
+                                            d / "calibrated" / "summary.json",
+                                            "--ensemble-toml", self.out / models / "ensemble.toml",
+                                            "--calibration-source",
+                                            f"validation split of {_shown(self.out / 'bench')}, without GPS"],
                      log_file=d / "run.log")
 
-        return self.step("calibrate", {"export": export_rec["outputs"], "bench": bench_rec["outputs"],
-                                       "ratio": self.a.target_ratio}, body,
-                         lambda: {"ensemble.toml": sha256_file(self.out / "models" / "ensemble.toml")})
+        return self.step(f"calibrate{suffix}", {"export": export_rec["outputs"], "bench": bench_rec["outputs"],
+                                                "ratio": self.a.target_ratio}, body,
+                         lambda: {"ensemble.toml": sha256_file(self.out / models / "ensemble.toml")})
 
     def calibrate_gps(self, export_rec: dict, bench_rec: dict) -> dict:
         """The GPS pool's threshold: the validation frames *with* their GPS (the GPS pool's condition),
@@ -354,9 +377,9 @@ class Loop:
                                            "ratio": self.a.target_ratio}, body,
                          lambda: {"summary.json": sha256_file(d / "calibrated" / "summary.json")})
 
-    def _calibrate_in(self, d: Path, gps: bool) -> float:
+    def _calibrate_in(self, d: Path, gps: bool, models: str = "models") -> float:
         val = self.out / "bench" / "val"
-        name = "calibrate-gps" if gps else "calibrate"
+        name = "calibrate-gps" if gps else "calibrate" if models == "models" else "calibrate-round2"
         shutil.rmtree(d, ignore_errors=True)
         d.mkdir(parents=True)
         with (val / "manifest.jsonl").open() as src, (d / "manifest.jsonl").open("w") as dst:
@@ -368,12 +391,13 @@ class Loop:
                         rec.pop("lon", None)
                     rec["path"] = os.path.relpath(val / rec["path"], d)
                     dst.write(json.dumps(rec) + "\n")
-        self.run(name, self.pseudolabel_cmd(d / "all", d / "manifest.jsonl", "--keep", "1"), log_file=d / "run.log")
+        self.run(name, self.pseudolabel_cmd(d / "all", d / "manifest.jsonl", "--keep", "1", models=models),
+                 log_file=d / "run.log")
         report = self.pseudolabel_eval(d / "all", val / "labels.jsonl")
         (d / "all-eval.json").write_text(json.dumps(report, indent=2) + "\n")
         target = round(self.a.target_ratio * report["all_labels"]["ade"], 4)
         self.run(name, self.pseudolabel_cmd(d / "calibrated", d / "manifest.jsonl",
-                                            "--calibrate", val / "labels.jsonl", "--target-ade", target),
+                                            "--calibrate", val / "labels.jsonl", "--target-ade", target, models=models),
                  log_file=d / "run.log")
         summary = json.loads((d / "calibrated" / "summary.json").read_text())
         if summary.get("threshold") is None:
@@ -388,16 +412,20 @@ class Loop:
             raise SslError(f"anyd pseudolabel eval {run_dir}: {proc.stderr.strip()}")
         return json.loads(proc.stdout)
 
-    def pseudolabel(self, calib_rec: dict, pool_rec: dict) -> dict:
-        d = self.out / "pseudo"
+    def pseudolabel(self, calib_rec: dict, pool_rec: dict, teacher: str = "cl") -> dict:
+        """The city-tagged pool with the teacher's calibrated default filter: ``pseudo/`` (CL) or
+        ``pseudo-round2/``; ``<dir>-eval.json`` against the held-back truth."""
+        suffix = "" if teacher == "cl" else "-round2"
+        d = self.out / f"pseudo{suffix}"
 
         def body():
-            self.run("pseudolabel", self.pseudolabel_cmd(d, self.out / "pool" / "manifest.jsonl"),
-                     log_file=self.out / "pseudo.log")
-            (self.out / "pseudo-eval.json").write_text(
+            self.run(f"pseudolabel{suffix}", self.pseudolabel_cmd(d, self.out / "pool" / "manifest.jsonl",
+                                                                  models=f"models{suffix}"),
+                     log_file=self.out / f"pseudo{suffix}.log")
+            (self.out / f"pseudo{suffix}-eval.json").write_text(
                 json.dumps(self.pseudolabel_eval(d, self.out / "pool" / "truth.jsonl"), indent=2) + "\n")
 
-        return self.step("pseudolabel", {"calibrate": calib_rec["outputs"], "pool": pool_rec["outputs"]}, body,
+        return self.step(f"pseudolabel{suffix}", {"calibrate": calib_rec["outputs"], "pool": pool_rec["outputs"]}, body,
                          lambda: {f: sha256_file(d / f) for f in ("labels.jsonl", "rejected.jsonl", "failed.jsonl")})
 
     def pseudolabel_gps(self, calib_rec: dict, pool_rec: dict) -> dict:
@@ -426,16 +454,17 @@ class Loop:
         else:
             flags = ["--epochs", self.a.full_epochs, "--patience", self.a.full_patience, "--lr", self.a.full_lr,
                      "--augment", "--seed", seed, "--threads", 1]
+        labels = "round2" if student == "round2" else pool  # the key of pl_recs and PSEUDO_DIRS
         if variant != "cl-continued":
-            share = (["--batch", ADDED_BATCH, "--pseudo-added", self.added_per_batch()] if student == "full-added"
-                     else ["--pseudo-share", self.a.pseudo_share])
+            share = (["--batch", ADDED_BATCH, "--pseudo-added", self.added_per_batch(PSEUDO_DIRS[labels])]
+                     if student in ("full-added", "round2") else ["--pseudo-share", self.a.pseudo_share])
             flags += [*share, "--labels", "kept" if variant == "ssl-filtered" else "all"]
         cmd = [self.py, "-m", "anyd_train.finetune", "--init", self.out / "runs" / f"cl-s{seed}", "--data",
                self.out / "bench", "--regions", self.out / "regions.json", "--out", run, "--cache", self.out / "cache",
                *flags]
         if variant != "cl-continued":
-            cmd += ["--pseudo", self.out / ("pseudo" if pool == "city" else "pseudo-gps"), "--pool", self.out / "pool"]
-        inputs = {"cl": cl_rec["outputs"], "pseudo": pl_recs[pool]["outputs"] if variant != "cl-continued" else None,
+            cmd += ["--pseudo", self.out / PSEUDO_DIRS[labels], "--pool", self.out / "pool"]
+        inputs = {"cl": cl_rec["outputs"], "pseudo": pl_recs[labels]["outputs"] if variant != "cl-continued" else None,
                   "flags": [str(f) for f in flags]}
 
         def body():
@@ -450,12 +479,12 @@ class Loop:
 
         return self.step(f"ft-{name}-s{seed}", inputs, body, lambda: {"weights": _weights_sha(run / "model.pt")})
 
-    def added_per_batch(self) -> int:
-        """``natural_added`` for this run: the frames with a kept label (``pseudo/labels.jsonl``)
+    def added_per_batch(self, pseudo: str = "pseudo") -> int:
+        """``natural_added`` for this run: the frames with a kept label (``<pseudo>/labels.jsonl``)
         against the labelled train split."""
         from .data import read_jsonl
 
-        kept = {r["id"] for r in read_jsonl(self.out / "pseudo" / "labels.jsonl")}
+        kept = {r["id"] for r in read_jsonl(self.out / pseudo / "labels.jsonl")}
         labelled = len(read_jsonl(self.out / "bench" / "train" / "manifest.jsonl"))
         return natural_added(ADDED_BATCH, len(kept), labelled)
 
@@ -512,9 +541,20 @@ class Loop:
         pl_recs = {"city": self.pseudolabel(calib_rec, pool_rec)}
         if "gps" in self.a.pools:
             pl_recs["gps"] = self.pseudolabel_gps(self.calibrate_gps(export_rec, bench_rec), pool_rec)
+        models = plan(self.a.students, self.a.pools)
+        # round2's SSL models wait for their teacher, the control's three seeds
+        taught = [m for m in models if m[0] == "round2" and m[2] != "cl-continued"]
         jobs = [lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs)
-                for m in plan(self.a.students, self.a.pools) for s, c in zip(seeds, cl_recs)]
+                for m in models if m not in taught for s, c in zip(seeds, cl_recs)]
         ft_recs = self.parallel(*jobs)
+        if taught:
+            control = [self.stamp_path(f"ft-full-cl-continued-s{s}") for s in seeds]
+            teacher_recs = [json.loads(p.read_text()) for p in control]
+            export2 = self.export(teacher_recs, regions_rec, teacher="round2")
+            pl_recs["round2"] = self.pseudolabel(self.calibrate(export2, bench_rec, teacher="round2"), pool_rec,
+                                                 teacher="round2")
+            ft_recs += self.parallel(*[lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs)
+                                       for m in taught for s, c in zip(seeds, cl_recs)])
         eval_rec = self.evaluate(cl_recs + ft_recs)
         if self.a.conditions != "same":
             self.slices(eval_rec)
@@ -633,7 +673,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--students", type=lambda s: s.split(","), default=list(DEFAULT_STUDENTS),
                    help="paper (500 steps at lr 1e-3), full (the noisy student: CL's budget, augmented, half of "
                         "each batch pseudo-labelled), full-added (the same, pseudo-labelled frames added to the "
-                        "control's batches at the kept labels' natural share; city pool only) [default: paper,full]")
+                        "control's batches at the kept labels' natural share; city pool only), round2 (full-added's "
+                        "recipe on the labels of the full control's three seeds as the teacher; city pool only) "
+                        "[default: paper,full]")
     p.add_argument("--full-epochs", type=int, help="the full student's epochs (CL's length) [default: CL's, 20; 1 with --small]")
     p.add_argument("--full-patience", type=int, help="the full student's patience [default: CL's, 3; 0 with --small]")
     p.add_argument("--full-lr", type=float, default=0.02, help="the full student's peak learning rate (CL's)")

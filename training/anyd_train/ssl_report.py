@@ -110,7 +110,7 @@ def _retraining(out: Path, names: dict, seed) -> dict:
 
 
 def _student_pool(evals, out: Path, seeds, student: str, pool: str, available: set[str]) -> dict | None:
-    from .ssl import model_name
+    from .ssl import TEACHER, model_name
 
     names = {"cl": "cl", "cl-continued": model_name(student, None, "cl-continued")}
     for v in ("ssl-filtered", "ssl-unfiltered"):
@@ -122,7 +122,8 @@ def _student_pool(evals, out: Path, seeds, student: str, pool: str, available: s
     gains = {src: {m: 1.0 - t[m]["ade"] / t["cl"]["ade"] for m in t if m != "cl"} for src, t in tables.items()}
     per_city = {c: 1.0 - tables["gps"]["ssl-filtered"]["cities"][c]["ade"] / v["ade"]
                 for c, v in tables["gps"]["cl"]["cities"].items()}
-    return {"runs": names, "test": {src: {"models": t, "gain_over_cl": gains[src]} for src, t in tables.items()},
+    return {"runs": names, "teacher": TEACHER.get(student, "cl"),
+            "test": {src: {"models": t, "gain_over_cl": gains[src]} for src, t in tables.items()},
             "per_city_gain_ssl_filtered": per_city,
             "val_ade": {m: _val_ade(out, n, seeds) for m, n in names.items()},
             "retraining": _retraining(out, names, seeds[0])}
@@ -160,6 +161,9 @@ def build(out: Path, args, run_names: list[str]) -> dict:
 
     pseudo = _pseudo_block(out, "pseudo", "pseudo-eval.json", pool)
     pseudo_gps = _pseudo_block(out, "pseudo-gps", "pseudo-gps-eval.json", pool) if "gps" in pools else None
+    pseudo_round2 = (_pseudo_block(out, "pseudo-round2", "pseudo-round2-eval.json", pool)
+                     if "round2" in per_student and (out / "pseudo-round2" / "summary.json").is_file() else None)
+    main_pseudo = pseudo_round2 if best == "round2" and pseudo_round2 else pseudo  # the best student's labels
 
     wall = {k: v["seconds"] for k, v in steps.items()}
     # steps ran side by side: the run's time is the union of their intervals, plus the recorded
@@ -210,7 +214,9 @@ def build(out: Path, args, run_names: list[str]) -> dict:
             "ssl_filtered_gain_ge_8pct": gains["gps"].get("ssl-filtered", 0.0) >= 0.08,
             "ssl_filtered_beats_unfiltered": ("ssl-unfiltered" in tables["gps"]
                                               and tables["gps"]["ssl-filtered"]["ade"] < tables["gps"]["ssl-unfiltered"]["ade"]),
-            "kept_ade_le_0_6_all": pseudo["kept_ade"] <= 0.6 * pseudo["all_ade"],
+            "kept_ade_le_0_6_all": main_pseudo["kept_ade"] <= 0.6 * main_pseudo["all_ade"],
+            "ssl_filtered_beats_cl_continued": ("cl-continued" in tables["gps"]
+                                                and tables["gps"]["ssl-filtered"]["ade"] < tables["gps"]["cl-continued"]["ade"]),
         },
         "cl_ade": cl,
         "wall_time": {"steps_s": wall, "total_s": round(total, 1), "adopted": adopted,
@@ -220,6 +226,9 @@ def build(out: Path, args, run_names: list[str]) -> dict:
     if pseudo_gps is not None:
         report["calibration_gps"] = _calibration_block(out / "calib-gps")
         report["pseudo_labels_gps"] = pseudo_gps
+    if pseudo_round2 is not None:
+        report["calibration_round2"] = _calibration_block(out / "calib-round2")
+        report["pseudo_labels_round2"] = pseudo_round2
     if slices_path.is_file():
         report["slices"] = json.loads(slices_path.read_text())
     return report
@@ -280,9 +289,11 @@ def markdown(r: dict) -> str:
               "| city | train | pool | kept labels | CL | CL+steps | SSL-unfiltered | SSL-filtered | gain |",
               "|---|---|---|---|---|---|---|---|---|"]
     train = r["benchmark"]["train"]
+    main_pl = r.get("pseudo_labels_round2") if best["name"] == "round2" else None
+    main_pl = main_pl or pl  # the kept labels of the table's student
     for c in sorted(t["cl"]["cities"], key=lambda c: train.get(c, 0)):
         row = [t[m]["cities"][c]["ade"] if m in t else float("nan") for m in MODELS]
-        bc = pl["by_city"].get(c, {"kept_fraction": 0.0})
+        bc = main_pl["by_city"].get(c, {"kept_fraction": 0.0})
         lines.append(f"| {c} | {train.get(c, 0)} | {pool['per_city'].get(c, 0)} | {bc['kept_fraction']:.0%} | "
                      + " | ".join(f"{v:.3f}" for v in row) + f" | {_fmt_gain(r['per_city_gain_ssl_filtered'][c])} |")
     lines += [
@@ -313,6 +324,16 @@ def markdown(r: dict) -> str:
                   f"calibrated on the validation split with GPS (target ADE {cg['target_ade']} m); {pg['kept']} of "
                   f"{pg['labels']} labels kept ({pg['kept'] / max(1, pg['labels']):.1%}), kept ADE {pg['kept_ade']:.4f} m "
                   f"vs {pg['all_ade']:.4f} m for all ({pg['kept_over_all_ade']:.2f}×)."]
+    p2 = r.get("pseudo_labels_round2")
+    if p2:
+        c2 = r["calibration_round2"]
+        lines += [f"- The second teacher (the `round2` student's: the three `full-cl-continued` seeds), the same "
+                  f"pool and calibration rule: target ADE {c2['target_ade']} m → threshold {c2['threshold']:.6g} m²; "
+                  f"**{p2['kept']}** of {p2['labels']} labels kept ({p2['kept'] / max(1, p2['labels']):.1%}, "
+                  f"{p2['kept_frames']} frames), kept ADE **{p2['kept_ade']:.4f} m** vs {p2['all_ade']:.4f} m for all "
+                  f"({p2['kept_over_all_ade']:.2f}×)."]
+        if p2["warnings"]:
+            lines.append("- Warnings of the second teacher's run: " + "; ".join(p2["warnings"]))
     for st, sv in (r.get("students") or {"paper": {"pools": {"city": {"retraining": r["retraining"]}}}}).items():
         ft = sv["pools"].get("city", {}).get("retraining", {})
         f1 = ft.get("ssl-filtered")
@@ -331,8 +352,10 @@ def markdown(r: dict) -> str:
         share = (f"{f1['pseudo_added']} pseudo-labelled frames added to each of the control's batches of "
                  f"{f1['batch']} labelled ones ({f1['pseudo_share']:.0%} of the batch) for the SSL models"
                  if f1.get("pseudo_added") else f"{f1['pseudo_share']:.0%} of each batch pseudo-labelled for the SSL models")
+        teacher = sv["pools"].get("city", {}).get("teacher", "cl")
+        taught = "" if teacher == "cl" else f", on the labels of the `{teacher}` ensemble"
         lines += ["", f"## Retraining: the {st} student", "",
-                  f"{what}; on top of each CL seed; {share} "
+                  f"{what}; on top of each CL seed{taught}; {share} "
                   f"(filtered: {f1['pseudo_frames']} frames, {f1['pseudo_labels']} labels; unfiltered: "
                   f"{ft.get('ssl-unfiltered', {}).get('pseudo_labels', 0)} labels); a branch whose label the filter "
                   "rejected is masked out of the loss."]

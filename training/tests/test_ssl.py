@@ -267,3 +267,43 @@ def test_the_added_student_trains_beside_the_shared_control(loop):
     assert set(block) == {"city"} and block["city"]["runs"]["cl-continued"] == "full-cl-continued"
     assert block["city"]["test"]["gps"]["models"]["cl-continued"] == \
         r["students"]["full"]["pools"]["city"]["test"]["gps"]["models"]["cl-continued"]
+
+
+def test_the_second_round_is_taught_by_the_full_control(loop):
+    """``--students ...,round2`` on a finished loop: the control's three seeds are exported as the
+    second teacher, calibrated and run on the pool as CL's ensemble was, and each CL seed is
+    retrained on those labels with full-added's recipe; the control itself is not trained again."""
+    import tomllib
+
+    from anyd_train.ssl import natural_added
+
+    out, _ = loop
+    proc = _ssl(out, "--students", "paper,full,round2")
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    for step in ("export-round2", "calibrate-round2", "pseudolabel-round2"):
+        assert f"{step}: running" in proc.stderr
+    for s in range(3):
+        assert f"ft-full-cl-continued-s{s}: inputs unchanged, skipped" in proc.stderr
+        assert f"ft-round2-ssl-filtered-s{s}: running" in proc.stderr
+    # the teacher's members are the control's seeds: their validation ADE travels in the ONNX metadata
+    import onnx
+
+    toml = tomllib.loads((out / "models-round2" / "ensemble.toml").read_text())
+    threshold = json.loads((out / "calib-round2" / "calibrated" / "summary.json").read_text())["threshold"]
+    assert toml["calibration"]["max_variance"] == pytest.approx(threshold, rel=1e-6)
+    for s in range(3):
+        meta = {p.key: p.value for p in onnx.load(out / "models-round2" / f"anyd-seed{s}.onnx").metadata_props}
+        control = json.loads((out / "runs" / f"full-cl-continued-s{s}" / "metrics.json").read_text())
+        assert meta["anyd.val_ade"] == f"{control['val']['ade']:.4f}"
+    kept = {r["id"] for r in _jsonl(out / "pseudo-round2" / "labels.jsonl")}
+    assert kept != {r["id"] for r in _jsonl(out / "pseudo" / "labels.jsonl")}  # another teacher, other labels
+    train = len(_jsonl(out / "bench" / "train" / "manifest.jsonl"))
+    m = json.loads((out / "runs" / "round2-ssl-filtered-s0" / "metrics.json").read_text())
+    assert m["pseudo"] == str(out / "pseudo-round2") and m["labels"] == "kept" and m["augment"]
+    assert m["pseudo_added"] == natural_added(64, len(kept), train) and m["labelled_per_step"] == 64
+    r = json.loads((out / "results" / "ssl.json").read_text())
+    block = r["students"]["round2"]["pools"]
+    assert set(block) == {"city"} and block["city"]["teacher"] == "full-cl-continued"
+    assert block["city"]["runs"]["cl-continued"] == "full-cl-continued"
+    assert r["pseudo_labels_round2"]["kept_frames"] == len(kept)
+    assert "The second teacher" in (out / "results" / "ssl.md").read_text()
