@@ -43,8 +43,9 @@ a run killed at any point and started again resumes):
    ``round2`` (not in the default; the city-tagged pool only): the noisy student's second round, the
    full-added recipe taught by the control: ``export-round2`` makes the three ``full-cl-continued``
    seeds an ensemble, ``calibrate-round2`` and ``pseudolabel-round2`` label the pool with it as
-   ``calibrate`` and ``pseudolabel`` do with CL's, and each CL seed is retrained on its kept labels
-   (``round2-ssl-filtered``, ``round2-ssl-unfiltered``); the control is again ``full-cl-continued``;
+   ``calibrate`` and ``pseudolabel`` do with CL's, and each CL seed is retrained on its labels
+   (``round2-ssl-filtered`` the kept ones, ``round2-ssl-unfiltered`` all); the control is again
+   ``full-cl-continued``;
 6. ``evaluate``: the test split (with GPS and with the city only); with ``fleet-web``, ``slices``:
    the test split by condition (``anyd_train.condition_slices``); ``report``: ``<results>/ssl.json``,
    ``ssl.md`` and PNG plots. The report's main table is the best student's (lower mean validation
@@ -419,6 +420,8 @@ class Loop:
         d = self.out / f"pseudo{suffix}"
 
         def body():
+            if self.stamp_path(f"pseudolabel{suffix}").is_file():  # labelled by another teacher: start over
+                shutil.rmtree(d, ignore_errors=True)  # (without a stamp, a killed run resumes its chunks)
             self.run(f"pseudolabel{suffix}", self.pseudolabel_cmd(d, self.out / "pool" / "manifest.jsonl",
                                                                   models=f"models{suffix}"),
                      log_file=self.out / f"pseudo{suffix}.log")
@@ -548,7 +551,7 @@ class Loop:
                 for m in models if m not in taught for s, c in zip(seeds, cl_recs)]
         ft_recs = self.parallel(*jobs)
         if taught:
-            control = [self.stamp_path(f"ft-full-cl-continued-s{s}") for s in seeds]
+            control = [self.stamp_path(f"ft-{model_name('round2', None, 'cl-continued')}-s{s}") for s in seeds]
             teacher_recs = [json.loads(p.read_text()) for p in control]
             export2 = self.export(teacher_recs, regions_rec, teacher="round2")
             pl_recs["round2"] = self.pseudolabel(self.calibrate(export2, bench_rec, teacher="round2"), pool_rec,

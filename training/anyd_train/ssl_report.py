@@ -331,7 +331,8 @@ def markdown(r: dict) -> str:
                   f"pool and calibration rule: target ADE {c2['target_ade']} m → threshold {c2['threshold']:.6g} m²; "
                   f"**{p2['kept']}** of {p2['labels']} labels kept ({p2['kept'] / max(1, p2['labels']):.1%}, "
                   f"{p2['kept_frames']} frames), kept ADE **{p2['kept_ade']:.4f} m** vs {p2['all_ade']:.4f} m for all "
-                  f"({p2['kept_over_all_ade']:.2f}×)."]
+                  f"({p2['kept_over_all_ade']:.2f}×; with `round2` as the table's student, this is the ratio "
+                  "the target below checks; the plots show CL's labels)."]
         if p2["warnings"]:
             lines.append("- Warnings of the second teacher's run: " + "; ".join(p2["warnings"]))
     for st, sv in (r.get("students") or {"paper": {"pools": {"city": {"retraining": r["retraining"]}}}}).items():
