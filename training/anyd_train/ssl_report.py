@@ -239,6 +239,13 @@ def _change(ft: dict) -> str:
     return "n/a" if c is None else f"{c * 100:+.1f} % val ADE"
 
 
+def _kept_vs_all(p: dict, frames: bool = False) -> str:
+    """One pool's kept labels against all of them, for ``ssl.md``; the caller closes the bracket."""
+    share = f"{p['kept'] / max(1, p['labels']):.1%}" + (f", {p['kept_frames']} frames" if frames else "")
+    return (f"{p['kept']} of {p['labels']} labels kept ({share}), kept ADE {p['kept_ade']:.4f} m "
+            f"vs {p['all_ade']:.4f} m for all ({p['kept_over_all_ade']:.2f}×")
+
+
 def _fmt_gain(g: float) -> str:
     return f"{g * 100:+.1f} %"
 
@@ -321,17 +328,14 @@ def markdown(r: dict) -> str:
     if pg:
         cg = r["calibration_gps"]
         lines += [f"- The same clips **with GPS** (each frame on its neighbourhood): threshold {cg['threshold']:.6g} m² "
-                  f"calibrated on the validation split with GPS (target ADE {cg['target_ade']} m); {pg['kept']} of "
-                  f"{pg['labels']} labels kept ({pg['kept'] / max(1, pg['labels']):.1%}), kept ADE {pg['kept_ade']:.4f} m "
-                  f"vs {pg['all_ade']:.4f} m for all ({pg['kept_over_all_ade']:.2f}×)."]
+                  f"calibrated on the validation split with GPS (target ADE {cg['target_ade']} m); "
+                  + _kept_vs_all(pg) + ")."]
     p2 = r.get("pseudo_labels_round2")
     if p2:
         c2 = r["calibration_round2"]
         lines += [f"- The second teacher (the `round2` student's: the three `full-cl-continued` seeds), the same "
                   f"pool and calibration rule: target ADE {c2['target_ade']} m → threshold {c2['threshold']:.6g} m²; "
-                  f"**{p2['kept']}** of {p2['labels']} labels kept ({p2['kept'] / max(1, p2['labels']):.1%}, "
-                  f"{p2['kept_frames']} frames), kept ADE **{p2['kept_ade']:.4f} m** vs {p2['all_ade']:.4f} m for all "
-                  f"({p2['kept_over_all_ade']:.2f}×; with `round2` as the table's student, this is the ratio "
+                  + _kept_vs_all(p2, frames=True) + "; with `round2` as the table's student, this is the ratio "
                   "the target below checks; the plots show CL's labels)."]
         if p2["warnings"]:
             lines.append("- Warnings of the second teacher's run: " + "; ".join(p2["warnings"]))
