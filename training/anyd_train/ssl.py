@@ -81,7 +81,10 @@ pseudo-labelled frames added (``natural_added``); ``round2``: ``full-added``'s r
 of a second teacher, the ensemble of the three ``full-cl-continued`` seeds (``TEACHER``)."""
 TEACHER = {"cl": "cl", "round2": "full-cl-continued"}
 """The run whose seeds pseudo-label the pool for a student: CL for every student but ``round2``."""
-PSEUDO_DIRS = {"city": "pseudo", "gps": "pseudo-gps", "round2": "pseudo-round2"}
+TEACHER_SUFFIX = {"cl": "", "round2": "-round2"}
+"""What a teacher's step names and directories end with: ``export``, ``models/``… for CL;
+``export-round2``, ``models-round2/``… for the second teacher."""
+PSEUDO_DIRS = {"city": "pseudo", "gps": "pseudo-gps", "round2": f"pseudo{TEACHER_SUFFIX['round2']}"}
 """Where each set of pseudo-labels is (``anyd pseudolabel run --out``): CL's on the two pools, and
 the second teacher's on the city-tagged pool."""
 ADDED_BATCH = 64
@@ -328,7 +331,7 @@ class Loop:
     def export(self, cl_recs: list[dict], regions_rec: dict, teacher: str = "cl") -> dict:
         """The teacher's seeds as an ONNX ensemble: ``models/`` (CL, step ``export``) or
         ``models-round2/`` (``full-cl-continued``, step ``export-round2``)."""
-        suffix = "" if teacher == "cl" else "-round2"
+        suffix = TEACHER_SUFFIX[teacher]
         models = self.out / f"models{suffix}"
         cmd = [self.py, "-m", "anyd_train.export", "--regions", self.out / "regions.json", "--out-dir", models]
         for s in self.a.seeds:
@@ -350,11 +353,11 @@ class Loop:
     def calibrate(self, export_rec: dict, bench_rec: dict, teacher: str = "cl") -> dict:
         """The validation frames without GPS → target ADE → calibrated threshold → the teacher's
         ensemble.toml (``calib/`` for CL, ``calib-round2/`` for the second teacher)."""
-        suffix = "" if teacher == "cl" else "-round2"
+        suffix = TEACHER_SUFFIX[teacher]
         d, models = self.out / f"calib{suffix}", f"models{suffix}"
 
         def body():
-            self._calibrate_in(d, gps=False, models=models)
+            self._calibrate_in(d, f"calibrate{suffix}", gps=False, models=models)
             self.run(f"calibrate{suffix}", [self.py, "-m", "anyd_train.export", "--calibration",
                                             d / "calibrated" / "summary.json",
                                             "--ensemble-toml", self.out / models / "ensemble.toml",
@@ -372,15 +375,15 @@ class Loop:
         d = self.out / "calib-gps"
 
         def body():
-            self._calibrate_in(d, gps=True)
+            self._calibrate_in(d, "calibrate-gps", gps=True)
 
         return self.step("calibrate-gps", {"export": export_rec["outputs"], "bench": bench_rec["outputs"],
                                            "ratio": self.a.target_ratio}, body,
                          lambda: {"summary.json": sha256_file(d / "calibrated" / "summary.json")})
 
-    def _calibrate_in(self, d: Path, gps: bool, models: str = "models") -> float:
+    def _calibrate_in(self, d: Path, name: str, gps: bool, models: str = "models") -> float:
+        """Calibrate the ensemble in ``models`` on the validation split, in ``d``, for step ``name``."""
         val = self.out / "bench" / "val"
-        name = "calibrate-gps" if gps else "calibrate" if models == "models" else "calibrate-round2"
         shutil.rmtree(d, ignore_errors=True)
         d.mkdir(parents=True)
         with (val / "manifest.jsonl").open() as src, (d / "manifest.jsonl").open("w") as dst:
@@ -416,7 +419,7 @@ class Loop:
     def pseudolabel(self, calib_rec: dict, pool_rec: dict, teacher: str = "cl") -> dict:
         """The city-tagged pool with the teacher's calibrated default filter: ``pseudo/`` (CL) or
         ``pseudo-round2/``; ``<dir>-eval.json`` against the held-back truth."""
-        suffix = "" if teacher == "cl" else "-round2"
+        suffix = TEACHER_SUFFIX[teacher]
         d = self.out / f"pseudo{suffix}"
 
         def body():
@@ -547,12 +550,11 @@ class Loop:
         models = plan(self.a.students, self.a.pools)
         # round2's SSL models wait for their teacher, the control's three seeds
         taught = [m for m in models if m[0] == "round2" and m[2] != "cl-continued"]
-        jobs = [lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs)
-                for m in models if m not in taught for s, c in zip(seeds, cl_recs)]
-        ft_recs = self.parallel(*jobs)
+        first = [(m, s, c) for m in models if m not in taught for s, c in zip(seeds, cl_recs)]
+        ft_recs = self.parallel(*[lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs) for m, s, c in first])
         if taught:
-            control = [self.stamp_path(f"ft-{model_name('round2', None, 'cl-continued')}-s{s}") for s in seeds]
-            teacher_recs = [json.loads(p.read_text()) for p in control]
+            by_run = {(model_name(*m), s): rec for (m, s, _), rec in zip(first, ft_recs)}
+            teacher_recs = [by_run[(TEACHER["round2"], s)] for s in seeds]
             export2 = self.export(teacher_recs, regions_rec, teacher="round2")
             pl_recs["round2"] = self.pseudolabel(self.calibrate(export2, bench_rec, teacher="round2"), pool_rec,
                                                  teacher="round2")

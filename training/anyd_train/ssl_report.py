@@ -78,6 +78,11 @@ def _pseudo_block(out: Path, pseudo: str, eval_name: str, pool: dict) -> dict:
     }
 
 
+def _labels_of(student: str, cl: dict, round2: dict | None) -> dict:
+    """The pseudo-label block a student trained on: the second teacher's for ``round2``, else CL's."""
+    return round2 if student == "round2" and round2 else cl
+
+
 def _calibration_block(d: Path) -> dict:
     cal = json.loads((d / "calibrated" / "summary.json").read_text())
     cal_all = json.loads((d / "all-eval.json").read_text()) if (d / "all-eval.json").is_file() else None
@@ -163,7 +168,7 @@ def build(out: Path, args, run_names: list[str]) -> dict:
     pseudo_gps = _pseudo_block(out, "pseudo-gps", "pseudo-gps-eval.json", pool) if "gps" in pools else None
     pseudo_round2 = (_pseudo_block(out, "pseudo-round2", "pseudo-round2-eval.json", pool)
                      if "round2" in per_student and (out / "pseudo-round2" / "summary.json").is_file() else None)
-    main_pseudo = pseudo_round2 if best == "round2" and pseudo_round2 else pseudo  # the best student's labels
+    main_pseudo = _labels_of(best, pseudo, pseudo_round2)
 
     wall = {k: v["seconds"] for k, v in steps.items()}
     # steps ran side by side: the run's time is the union of their intervals, plus the recorded
@@ -296,8 +301,7 @@ def markdown(r: dict) -> str:
               "| city | train | pool | kept labels | CL | CL+steps | SSL-unfiltered | SSL-filtered | gain |",
               "|---|---|---|---|---|---|---|---|---|"]
     train = r["benchmark"]["train"]
-    main_pl = r.get("pseudo_labels_round2") if best["name"] == "round2" else None
-    main_pl = main_pl or pl  # the kept labels of the table's student
+    main_pl = _labels_of(best["name"], pl, r.get("pseudo_labels_round2"))
     for c in sorted(t["cl"]["cities"], key=lambda c: train.get(c, 0)):
         row = [t[m]["cities"][c]["ade"] if m in t else float("nan") for m in MODELS]
         bc = main_pl["by_city"].get(c, {"kept_fraction": 0.0})
