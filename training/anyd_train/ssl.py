@@ -89,8 +89,10 @@ PSEUDO_DIRS = {"city": "pseudo", "gps": "pseudo-gps", "round2": f"pseudo{TEACHER
 the second teacher's on the city-tagged pool."""
 ADDED_BATCH = 64
 """``full-added``'s labelled frames per batch, passed as ``--batch`` (finetune's default, the control's)."""
-DEFAULT_STUDENTS = ("paper", "full")
-"""The loop's students unless ``--students`` says otherwise (the setting issue 22 fixed)."""
+DEFAULT_STUDENTS = ("paper", "round2")
+"""The loop's students unless ``--students`` says otherwise: the paper's recipe and the second round
+(with its control, ``full-cl-continued``), the student with the lowest validation ADE in the committed
+reports; ``full`` and ``full-added`` cost as much again and stay reachable by name."""
 FULL_GPS_VARIANTS = ("ssl-filtered",)
 """The full student on the GPS pool: filtered only (each full run costs a CL run)."""
 
@@ -550,7 +552,10 @@ class Loop:
         models = plan(self.a.students, self.a.pools)
         # round2's SSL models wait for their teacher, the control's three seeds
         taught = [m for m in models if m[0] == "round2" and m[2] != "cl-continued"]
-        first = [(m, s, c) for m in models if m not in taught for s, c in zip(seeds, cl_recs)]
+        # the teacher's seeds first: the short paper runs then fill the queue beside its last seed
+        first = sorted((m for m in models if m not in taught),
+                       key=lambda m: not (taught and model_name(*m) == TEACHER["round2"]))
+        first = [(m, s, c) for m in first for s, c in zip(seeds, cl_recs)]
         ft_recs = self.parallel(*[lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs) for m, s, c in first])
         if taught:
             by_run = {(model_name(*m), s): rec for (m, s, _), rec in zip(first, ft_recs)}
@@ -680,7 +685,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "each batch pseudo-labelled), full-added (the same, pseudo-labelled frames added to the "
                         "control's batches at the kept labels' natural share; city pool only), round2 (full-added's "
                         "recipe on the labels of the full control's three seeds as the teacher; city pool only) "
-                        "[default: paper,full]")
+                        "[default: paper,round2]")
     p.add_argument("--full-epochs", type=int, help="the full student's epochs (CL's length) [default: CL's, 20; 1 with --small]")
     p.add_argument("--full-patience", type=int, help="the full student's patience [default: CL's, 3; 0 with --small]")
     p.add_argument("--full-lr", type=float, default=0.02, help="the full student's peak learning rate (CL's)")

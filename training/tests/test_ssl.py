@@ -27,10 +27,15 @@ sys.path.insert(0, str(REPO / "training"))
 
 from anyd_train.ssl import SIZES, model_name, plan  # noqa: E402
 
-MODELS = [model_name(*m) for m in plan(["paper", "full"], ["city", "gps"])]
+STUDENTS = "paper,full"
+"""The fixture's students (the default, paper,round2, is asserted by name below; round2 is added to a
+finished loop in its own test)."""
+MODELS = [model_name(*m) for m in plan(STUDENTS.split(","), ["city", "gps"])]
 
 
 def _ssl(out: Path, *extra) -> subprocess.CompletedProcess:
+    if "--students" not in extra:
+        extra = ("--students", STUDENTS, *extra)
     env = dict(os.environ, PYTHONPATH=str(REPO / "training"))
     return subprocess.run([sys.executable, "-m", "anyd_train.ssl", "--small", "--out", str(out), "--anyd", str(_anyd()),
                            *extra], env=env, capture_output=True, text=True, timeout=1200)
@@ -230,6 +235,7 @@ def test_the_conditions_reach_the_generator_only_when_not_same(tmp_path, monkeyp
         assert cmd[cmd.index("--conditions") + 1] == "fleet-web", step
     assert ssl.parse_args(["--conditions", "fleet-web"]).out.endswith(".anyd/ssl-fleet-web")
     assert ssl.parse_args([]).out.endswith(".anyd/ssl")
+    assert ssl.parse_args([]).students == ["paper", "round2"]  # the default loop (README, issue 22)
     # a benchmark is reused only under its own conditions
     ds = tmp_path / "dataset.json"
     base = {"generator": ssl._generator_version(), "seed": 0, "frames": 30000, "variant": "hidden",
