@@ -29,18 +29,20 @@ a run killed at any point and started again resumes):
    ``anyd pseudolabel run``'s default filter; ``pseudolabel``: the pool, with that default filter;
    with the GPS pool, ``calibrate-gps`` (the validation frames *with* their GPS, the same target
    ratio; the threshold is passed as ``--max-variance``) and ``pseudolabel-gps``;
-5. ``ft-<model>-s<S>``: every CL seed retrained on top of itself by each student of ``--students``:
+5. ``ft-<model>-s<S>``: every CL seed retrained on top of itself by each student of ``--students``
+   (``DEFAULT_STUDENTS``: ``paper`` and ``round2``):
    ``paper`` (the paper's recipe: ``--steps`` at ``--lr``) on labelled + kept pseudo-labels
    (``ssl-filtered``), labelled + all pseudo-labels (``ssl-unfiltered``), and labelled only
    (``cl-continued``, the control for the extra steps); ``full`` (the noisy student: the CL run's
    budget, ``--full-epochs`` at ``--full-lr`` with warm-up, cosine, patience and the best validation
    epoch, every input augmented) as ``full-ssl-filtered``, ``full-ssl-unfiltered`` and the control
-   ``full-cl-continued``; the GPS pool's models end in ``-gps`` (``FULL_GPS_VARIANTS`` for ``full``);
+   ``full-cl-continued`` (not in the default, which trains only its control, for ``round2``); the
+   GPS pool's models end in ``-gps`` (``FULL_GPS_VARIANTS`` for ``full``);
    ``full-added`` (not in the default; the city-tagged pool only): the full student with the
    control's batches untouched and ``natural_added`` pseudo-labelled frames added to each, the
    kept labels' share of labelled ∪ kept (``full-added-ssl-filtered``, and
    ``full-added-ssl-unfiltered`` with as many frames, unfiltered); its control is ``full-cl-continued``;
-   ``round2`` (not in the default; the city-tagged pool only): the noisy student's second round, the
+   ``round2`` (in the default; the city-tagged pool only): the noisy student's second round, the
    full-added recipe taught by the control: ``export-round2`` makes the three ``full-cl-continued``
    seeds an ensemble, ``calibrate-round2`` and ``pseudolabel-round2`` label the pool with it as
    ``calibrate`` and ``pseudolabel`` do with CL's, and each CL seed is retrained on its labels
@@ -50,7 +52,7 @@ a run killed at any point and started again resumes):
    the test split by condition (``anyd_train.condition_slices``); ``report``: ``<results>/ssl.json``,
    ``ssl.md`` and PNG plots. The report's main table is the best student's (lower mean validation
    ADE of its ``ssl-filtered`` on the city-tagged pool: a rule on labelled data, fixed before any
-   result), the other student and the GPS pool beside it.
+   result), the other students and the GPS pool beside it.
 """
 
 from __future__ import annotations

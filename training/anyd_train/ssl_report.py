@@ -79,7 +79,8 @@ def _pseudo_block(out: Path, pseudo: str, eval_name: str, pool: dict) -> dict:
 
 
 def _labels_of(student: str, cl: dict, round2: dict | None) -> dict:
-    """The pseudo-label block a student trained on: the second teacher's for ``round2``, else CL's."""
+    """The block (pseudo-labels, calibration) of the teacher a student learnt from: the second
+    teacher's for ``round2``, else CL's."""
     return round2 if student == "round2" and round2 else cl
 
 
@@ -414,19 +415,23 @@ def plots(r: dict, results: Path) -> None:
     fig.savefig(results / "ssl_cities.png")
     plt.close(fig)
 
-    pl = r["pseudo_labels"]
+    # the table student's teacher: its labels, its calibration
+    best = r["best_student"]["name"]
+    pl = _labels_of(best, r["pseudo_labels"], r.get("pseudo_labels_round2"))
+    calibration = _labels_of(best, r["calibration"], r.get("calibration_round2"))
+    teacher = r["students"][best]["pools"]["city"].get("teacher", "cl")
     rows = pl["risk_coverage"]
     fig, ax = plt.subplots(figsize=(6, 4.2), dpi=110)
     ax.plot([x["coverage"] for x in rows], [x["ade"] for x in rows], marker=".", label="pool labels, lowest score first")
     cov = pl["kept"] / max(1, pl["labels"])
     ax.axvline(cov, color="tab:red", ls="--", label=f"calibrated threshold {pl['threshold']:.4g} m² ({cov:.0%} kept)")
     ax.axhline(pl["all_ade"], color="grey", ls=":", label=f"all labels: ADE {pl['all_ade']:.3f} m")
-    ax.axhline(r["calibration"]["target_ade"], color="tab:orange", ls="-.",
-               label=f"calibration target ADE {r['calibration']['target_ade']:.3f} m (validation frames)")
+    ax.axhline(calibration["target_ade"], color="tab:orange", ls="-.",
+               label=f"calibration target ADE {calibration['target_ade']:.3f} m (validation frames)")
     ax.plot([cov], [pl["kept_ade"]], "o", color="tab:red", label=f"kept: ADE {pl['kept_ade']:.3f} m")
     ax.set_xlabel("coverage (fraction of labels kept)")
     ax.set_ylabel("ADE of kept labels vs held-back truth (m)")
-    ax.set_title("Risk–coverage of the pool's pseudo-labels")
+    ax.set_title(f"Risk–coverage of the pool's pseudo-labels (teacher: {teacher})")
     ax.set_xlim(0, 1)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
@@ -441,7 +446,7 @@ def plots(r: dict, results: Path) -> None:
     ax.set_ylim(0, 1)
     ax.set_xlabel("city (fewest labelled frames first)")
     ax.set_ylabel("fraction of pool labels kept")
-    ax.set_title(f"Kept pseudo-labels per city (threshold {pl['threshold']:.4g} m²)")
+    ax.set_title(f"Kept pseudo-labels per city (teacher: {teacher}, threshold {pl['threshold']:.4g} m²)")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(results / "ssl_kept.png")
