@@ -2,6 +2,10 @@
 plots, from the files the loop's steps wrote (it runs nothing itself).
 
     python -m anyd_train.ssl_report --out .anyd/ssl --results training/results
+    python -m anyd_train.ssl_report --merge A/ssl.json B/ssl.json --results training/results
+
+``--merge`` puts the reports of several runs of one setting (different students, the same CL)
+into one, checking that the models they share are the same.
 """
 
 from __future__ import annotations
@@ -135,6 +139,35 @@ def _student_pool(evals, out: Path, seeds, student: str, pool: str, available: s
             "retraining": _retraining(out, names, seeds[0])}
 
 
+def _best_student(per_student: dict, order: list[str]) -> tuple[str, dict]:
+    """The report's main student: the lower mean validation ADE of its ssl-filtered model on the
+    city-tagged pool (labelled data only, a rule fixed before any result; ties: the first of
+    ``order``). Returns it and every student's measure."""
+    val_of = {st: v["pools"]["city"]["val_ade"].get("ssl-filtered") for st, v in per_student.items()
+              if "city" in v["pools"]}
+    best = min((st for st in order if val_of.get(st) is not None), key=lambda st: val_of[st], default=order[0])
+    return best, val_of
+
+
+def _best_block(best: str, val_of: dict) -> dict:
+    return {"name": best, "pool": "city",
+            "rule": "the lower mean validation ADE (over the seeds) of the student's ssl-filtered model "
+                    "on the city-tagged pool",
+            "val_ade_ssl_filtered": val_of}
+
+
+def _targets(main_block: dict, main_pseudo: dict) -> dict:
+    """The issue's targets that one report can check, on its main student's block."""
+    t = main_block["test"]["gps"]["models"]
+    gain = main_block["test"]["gps"]["gain_over_cl"]
+    return {
+        "ssl_filtered_gain_ge_8pct": gain.get("ssl-filtered", 0.0) >= 0.08,
+        "ssl_filtered_beats_unfiltered": "ssl-unfiltered" in t and t["ssl-filtered"]["ade"] < t["ssl-unfiltered"]["ade"],
+        "kept_ade_le_0_6_all": main_pseudo["kept_ade"] <= 0.6 * main_pseudo["all_ade"],
+        "ssl_filtered_beats_cl_continued": "cl-continued" in t and t["ssl-filtered"]["ade"] < t["cl-continued"]["ade"],
+    }
+
+
 def build(out: Path, args, run_names: list[str]) -> dict:
     """Gather the loop's outputs under ``out`` into the report object."""
     out = Path(out)
@@ -154,15 +187,9 @@ def build(out: Path, args, run_names: list[str]) -> dict:
             block = _student_pool(evals, out, seeds, st, pl, available)
             if block is not None:
                 per_student[st]["pools"][pl] = block
-    # the best student: the lower mean validation ADE of its ssl-filtered model on the city-tagged
-    # pool (labelled data only, a rule fixed before any result; ties: the first of STUDENTS)
-    val_of = {st: v["pools"]["city"]["val_ade"].get("ssl-filtered") for st, v in per_student.items()
-              if "city" in v["pools"]}
-    best = min((st for st in val_of if val_of[st] is not None), key=lambda st: val_of[st], default=students[0])
+    best, val_of = _best_student(per_student, students)
     main_block = per_student[best]["pools"]["city"]
-    tables = {src: main_block["test"][src]["models"] for src in ("gps", "city")}
-    gains = {src: main_block["test"][src]["gain_over_cl"] for src in ("gps", "city")}
-    cl = tables["gps"]["cl"]["ade"]
+    cl = main_block["test"]["gps"]["models"]["cl"]["ade"]
     train_counts = ds["counts"]["train"]
 
     pseudo = _pseudo_block(out, "pseudo", "pseudo-eval.json", pool)
@@ -208,22 +235,12 @@ def build(out: Path, args, run_names: list[str]) -> dict:
                  "times_train_split": sum(pool["counts"].values()) / sum(train_counts.values())},
         "calibration": _calibration_block(out / "calib"),
         "pseudo_labels": pseudo,
-        "best_student": {"name": best, "pool": "city",
-                         "rule": "the lower mean validation ADE (over the seeds) of the student's ssl-filtered model "
-                                 "on the city-tagged pool",
-                         "val_ade_ssl_filtered": val_of},
+        "best_student": _best_block(best, val_of),
         "retraining": main_block["retraining"],
         "test": main_block["test"],
         "per_city_gain_ssl_filtered": main_block["per_city_gain_ssl_filtered"],
         "students": per_student,
-        "targets": {
-            "ssl_filtered_gain_ge_8pct": gains["gps"].get("ssl-filtered", 0.0) >= 0.08,
-            "ssl_filtered_beats_unfiltered": ("ssl-unfiltered" in tables["gps"]
-                                              and tables["gps"]["ssl-filtered"]["ade"] < tables["gps"]["ssl-unfiltered"]["ade"]),
-            "kept_ade_le_0_6_all": main_pseudo["kept_ade"] <= 0.6 * main_pseudo["all_ade"],
-            "ssl_filtered_beats_cl_continued": ("cl-continued" in tables["gps"]
-                                                and tables["gps"]["ssl-filtered"]["ade"] < tables["gps"]["cl-continued"]["ade"]),
-        },
+        "targets": _targets(main_block, main_pseudo),
         "cl_ade": cl,
         "wall_time": {"steps_s": wall, "total_s": round(total, 1), "adopted": adopted,
                       "unknown": sorted(k for k, v in adopted.items() if v.get("seconds") is None)},
@@ -238,6 +255,106 @@ def build(out: Path, args, run_names: list[str]) -> dict:
     if slices_path.is_file():
         report["slices"] = json.loads(slices_path.read_text())
     return report
+
+
+# What every merged report must share: the same benchmark, pool, calibration and recipe, so that its
+# CL seeds (and any run two reports both hold) are the same models.
+_SHARED = ("setting", "benchmark", "pool", "calibration")
+_SHARED_SETTINGS = ("size", "seed", "seeds", "variant", "conditions", "region_dropout", "target_ratio",
+                    "steps", "lr", "pseudo_share", "full_epochs", "full_patience", "full_lr")
+
+
+def _without_paths(pl: dict) -> dict:
+    """A pseudo-label block without its warnings, which name the run's own directory."""
+    return {k: v for k, v in pl.items() if k != "warnings"}
+
+
+def merge(reports: list[tuple[str, dict]], command: str) -> dict:
+    """One report from the reports of several loop runs of one setting (``--merge``): every student
+    and pool beside each other, the main table chosen by the same rule as ``build``.
+
+    Refuses (``ValueError`` naming the field and the two reports) unless the runs share the
+    benchmark, the pool, the calibration and the recipe's settings, CL's pseudo-labels, and every
+    model that two of them hold has the same test table in both: the runs are deterministic, so
+    this holds when they trained the same models. A student's pool held by several reports keeps
+    the block of the last one named (``report`` in the block says which).
+    """
+    if not reports:
+        raise ValueError("--merge needs at least one ssl.json")
+    first_name, first = reports[0]
+
+    def same(what: str, a, b, name: str) -> None:
+        if a != b:
+            raise ValueError(f"{name} and {first_name} differ in {what}: they are not runs of one setting "
+                             "with the same models, and cannot be merged")
+
+    per_student: dict[str, dict] = {}
+    order: list[str] = []
+    pools: list[str] = []
+    tables: dict[tuple[str, str], tuple[str, dict]] = {}  # (region source, run) -> (report, table)
+    extra: dict[str, dict] = {}
+    slices: dict[str, dict] = {}
+    sources = []
+    for name, r in reports:
+        for k in _SHARED:
+            same(k, r[k], first[k], name)
+        for k in _SHARED_SETTINGS:
+            same(f"settings.{k}", r["settings"].get(k), first["settings"].get(k), name)
+        same("pseudo_labels", _without_paths(r["pseudo_labels"]), _without_paths(first["pseudo_labels"]), name)
+        for st, sv in r["students"].items():
+            for pname, pv in sv["pools"].items():
+                for src, block in pv["test"].items():
+                    for m, t in block["models"].items():
+                        key = (src, t["run"])  # a run's name is unique over the students and pools
+                        if key in tables:
+                            same(f"the test table of {t['run']} ({src}, student {st})", t, tables[key][1], name)
+                        tables[key] = (name, t)
+                pools += [pname] if pname not in pools else []
+            order += [st] if st not in order else []
+            merged = per_student.setdefault(st, {"pools": {}})
+            merged.update({k: v for k, v in sv.items() if k != "pools"})
+            merged["pools"].update({pname: {**pv, "report": name} for pname, pv in sv["pools"].items()})
+        for k in ("calibration_gps", "pseudo_labels_gps", "calibration_round2", "pseudo_labels_round2"):
+            if k in r:
+                if k in extra:
+                    same(k, _without_paths(r[k]), _without_paths(extra[k]), name)
+                extra[k] = r[k]
+        for run, v in r.get("slices", {}).get("models", {}).items():
+            if run in slices:
+                same(f"the condition slices of {run}", v, slices[run], name)
+            slices[run] = v
+        sources.append({"report": name, "command": r["command"], "total_s": r["wall_time"]["total_s"],
+                        "students": {st: list(sv["pools"]) for st, sv in r["students"].items()}})
+
+    best, val_of = _best_student(per_student, order)
+    main_block = per_student[best]["pools"]["city"]
+    main_pseudo = _labels_of(best, first["pseudo_labels"], extra.get("pseudo_labels_round2"))
+    report = {
+        "schema": first["schema"],
+        "command": command,
+        "merged_from": sources,
+        "setting": first["setting"],
+        "settings": {**first["settings"], "students": order, "pools": pools},
+        "benchmark": first["benchmark"],
+        "pool": first["pool"],
+        "calibration": first["calibration"],
+        "pseudo_labels": first["pseudo_labels"],
+        "best_student": _best_block(best, val_of),
+        "retraining": main_block["retraining"],
+        "test": main_block["test"],
+        "per_city_gain_ssl_filtered": main_block["per_city_gain_ssl_filtered"],
+        "students": per_student,
+        "targets": _targets(main_block, main_pseudo),
+        "cl_ade": main_block["test"]["gps"]["models"]["cl"]["ade"],
+        # each run's own steps are in its report; their times are not one run's
+        "wall_time": {"steps_s": {}, "total_s": None, "adopted": {}, "unknown": []},
+        "runs": sorted({run for _, r in reports for run in r["runs"]}),
+        **extra,
+    }
+    if slices:
+        report["slices"] = {**first.get("slices", {}), "models": slices}
+    return report
+
 
 
 def _change(ft: dict) -> str:
@@ -267,11 +384,14 @@ def markdown(r: dict) -> str:
         "",
         f"Setting **{setting['conditions']}**: {setting['what']}.",
         "",
-        f"Made by `{r['command']}` ({r['wall_time']['total_s'] / 60:.0f} min wall time); every number "
-        "is in [`ssl.json`](ssl.json). Test split, ADE / FDE (m) of the commanded branch, balanced over the cities, "
+        (f"Assembled by `{r['command']}` from the reports of {len(r['merged_from'])} runs of the loop (each "
+         "run's command and wall time are at the end)" if r.get("merged_from") else
+         f"Made by `{r['command']}` ({r['wall_time']['total_s'] / 60:.0f} min wall time)")
+        + "; every number is in [`ssl.json`](ssl.json). Test split, ADE / FDE (m) of the commanded branch, "
+        "balanced over the cities, "
         f"mean of {len(r['settings']['seeds'])} seeds (each SSL model is retrained on top of the CL model of its seed). "
         f"The table is the **{best['name']}** student's on the city-tagged pool (no GPS)"
-        + (f", chosen by {best['rule']}" if "rule" in best else "") + "; the other student and the GPS pool follow.",
+        + (f", chosen by {best['rule']}" if "rule" in best else "") + "; the other students and pools follow.",
         "",
         "| model | balanced ADE / FDE (GPS) | gain vs CL | per seed | city only (no GPS) | gain |",
         "|---|---|---|---|---|---|",
@@ -341,7 +461,7 @@ def markdown(r: dict) -> str:
         lines += [f"- The second teacher (the `round2` student's: the three `full-cl-continued` seeds), the same "
                   f"pool and calibration rule: target ADE {c2['target_ade']} m → threshold {c2['threshold']:.6g} m²; "
                   + _kept_vs_all(p2, frames=True) + "; with `round2` as the table's student, this is the ratio "
-                  "the target below checks; the plots show CL's labels)."]
+                  "the target below checks and the plots show)."]
         if p2["warnings"]:
             lines.append("- Warnings of the second teacher's run: " + "; ".join(p2["warnings"]))
     for st, sv in (r.get("students") or {"paper": {"pools": {"city": {"retraining": r["retraining"]}}}}).items():
@@ -382,6 +502,17 @@ def markdown(r: dict) -> str:
                              + " | ".join(f"{sl['models'][n]['slices'][cond][b]['ade']:.3f}" for n in names) + " |")
     lines += ["", "## Targets", ""]
     lines += [f"- {k}: {'met' if v else 'NOT met'}" for k, v in r["targets"].items()]
+    if r.get("merged_from"):
+        lines += ["", "## The runs merged", "",
+                  "The CL seeds, CL's pseudo-labels and every model two runs both hold are checked to be the same "
+                  "in each (the merge refuses otherwise); each run's step times are in its own report.", "",
+                  "| report | command | students (pools) | wall time |", "|---|---|---|---|"]
+        lines += [f"| `{m['report']}` | `{m['command']}` | "
+                  + ", ".join(f"{st} ({', '.join(p)})" for st, p in m["students"].items())
+                  + f" | {m['total_s'] / 60:.0f} min |" for m in r["merged_from"]]
+        lines += ["", "Plots: [per-city ADE](ssl_cities.png), [pool risk–coverage](ssl_risk_coverage.png), "
+                  "[kept fraction per city](ssl_kept.png).", ""]
+        return "\n".join(lines)
     lines += ["", "## Wall time", "", "| step | s |", "|---|---|"]
     lines += [f"| {k} | {'(reused, time unknown)' if v is None else f'{v:.0f}'}"
               f"{' (reused)' if k in r['wall_time']['adopted'] and v is not None else ''} |"
@@ -463,9 +594,30 @@ def write(r: dict, results: Path) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m anyd_train.ssl_report", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True, help="the loop's --out (its settings.json says how it ran)")
-    p.add_argument("--results", required=True)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--out", help="the loop's --out (its settings.json says how it ran)")
+    src.add_argument("--merge", nargs="+", metavar="SSL_JSON",
+                     help="instead: the ssl.json of several runs of one setting, merged into one report (a "
+                          "student's pool in several keeps the last one's block; refused unless the models they "
+                          "share agree)")
+    p.add_argument("--results", required=True, help="the folder for ssl.json, ssl.md and the plots")
     a = p.parse_args(argv)
+    if a.merge:
+        reports = []
+        for f in a.merge:
+            try:
+                reports.append((f, json.loads(Path(f).read_text())))
+            except (OSError, json.JSONDecodeError) as e:
+                p.error(f"--merge {f}: {e}")
+        command = " ".join(["python -m anyd_train.ssl_report --merge", *a.merge, "--results", a.results])
+        try:
+            report = merge(reports, command)
+        except ValueError as e:
+            p.error(f"--merge: {e}")
+        except KeyError as e:
+            p.error(f"--merge: a report lacks the field {e} of an ssl.json (anyd.ssl-report/1)")
+        write(report, Path(a.results))
+        return 0
     settings = argparse.Namespace(**json.loads((Path(a.out) / "settings.json").read_text()))
     from .ssl import run_names
 
