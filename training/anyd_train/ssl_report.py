@@ -149,11 +149,20 @@ def _best_student(per_student: dict, order: list[str]) -> tuple[str, dict]:
     return best, val_of
 
 
-def _best_block(best: str, val_of: dict) -> dict:
-    return {"name": best, "pool": "city",
-            "rule": "the lower mean validation ADE (over the seeds) of the student's ssl-filtered model "
-                    "on the city-tagged pool",
-            "val_ade_ssl_filtered": val_of}
+def _main_table(best: str, val_of: dict, main_block: dict, main_pseudo: dict) -> dict:
+    """The report's top-level blocks, in the layout every ``ssl.json`` keeps: the main student's
+    city-tagged pool (``main_block``), its targets and the rule that picked it."""
+    return {
+        "best_student": {"name": best, "pool": "city",
+                         "rule": "the lower mean validation ADE (over the seeds) of the student's ssl-filtered "
+                                 "model on the city-tagged pool",
+                         "val_ade_ssl_filtered": val_of},
+        "retraining": main_block["retraining"],
+        "test": main_block["test"],
+        "per_city_gain_ssl_filtered": main_block["per_city_gain_ssl_filtered"],
+        "targets": _targets(main_block, main_pseudo),
+        "cl_ade": main_block["test"]["gps"]["models"]["cl"]["ade"],
+    }
 
 
 def _targets(main_block: dict, main_pseudo: dict) -> dict:
@@ -189,7 +198,6 @@ def build(out: Path, args, run_names: list[str]) -> dict:
                 per_student[st]["pools"][pl] = block
     best, val_of = _best_student(per_student, students)
     main_block = per_student[best]["pools"]["city"]
-    cl = main_block["test"]["gps"]["models"]["cl"]["ade"]
     train_counts = ds["counts"]["train"]
 
     pseudo = _pseudo_block(out, "pseudo", "pseudo-eval.json", pool)
@@ -235,13 +243,8 @@ def build(out: Path, args, run_names: list[str]) -> dict:
                  "times_train_split": sum(pool["counts"].values()) / sum(train_counts.values())},
         "calibration": _calibration_block(out / "calib"),
         "pseudo_labels": pseudo,
-        "best_student": _best_block(best, val_of),
-        "retraining": main_block["retraining"],
-        "test": main_block["test"],
-        "per_city_gain_ssl_filtered": main_block["per_city_gain_ssl_filtered"],
         "students": per_student,
-        "targets": _targets(main_block, main_pseudo),
-        "cl_ade": cl,
+        **_main_table(best, val_of, main_block, main_pseudo),
         "wall_time": {"steps_s": wall, "total_s": round(total, 1), "adopted": adopted,
                       "unknown": sorted(k for k, v in adopted.items() if v.get("seconds") is None)},
         "runs": run_names,
@@ -339,13 +342,8 @@ def merge(reports: list[tuple[str, dict]], command: str) -> dict:
         "pool": first["pool"],
         "calibration": first["calibration"],
         "pseudo_labels": first["pseudo_labels"],
-        "best_student": _best_block(best, val_of),
-        "retraining": main_block["retraining"],
-        "test": main_block["test"],
-        "per_city_gain_ssl_filtered": main_block["per_city_gain_ssl_filtered"],
         "students": per_student,
-        "targets": _targets(main_block, main_pseudo),
-        "cl_ade": main_block["test"]["gps"]["models"]["cl"]["ade"],
+        **_main_table(best, val_of, main_block, main_pseudo),
         # each run's own steps are in its report; their times are not one run's
         "wall_time": {"steps_s": {}, "total_s": None, "adopted": {}, "unknown": []},
         "runs": sorted({run for _, r in reports for run in r["runs"]}),
