@@ -286,9 +286,9 @@ def merge(reports: list[tuple[str, dict]], command: str) -> dict:
         raise ValueError("--merge needs at least one ssl.json")
     first_name, first = reports[0]
 
-    def same(what: str, a, b, name: str) -> None:
+    def same(what: str, a, b, name: str, other: str = first_name) -> None:
         if a != b:
-            raise ValueError(f"{name} and {first_name} differ in {what}: they are not runs of one setting "
+            raise ValueError(f"{name} and {other} differ in {what}: they are not runs of one setting "
                              "with the same models, and cannot be merged")
 
     per_student: dict[str, dict] = {}
@@ -296,9 +296,13 @@ def merge(reports: list[tuple[str, dict]], command: str) -> dict:
     pools: list[str] = []
     tables: dict[tuple[str, str], tuple[str, dict]] = {}  # (region source, run) -> (report, table)
     extra: dict[str, dict] = {}
-    slices: dict[str, dict] = {}
+    extra_from: dict[str, str] = {}
+    slices: dict[str, tuple[str, dict]] = {}  # run -> (report, its condition slices)
     sources = []
     for name, r in reports:
+        if r.get("merged_from"):
+            raise ValueError(f"{name} is itself a merge: name the reports it was made of "
+                             f"({', '.join(m['report'] for m in r['merged_from'])})")
         for k in _SHARED:
             same(k, r[k], first[k], name)
         for k in _SHARED_SETTINGS:
@@ -310,7 +314,8 @@ def merge(reports: list[tuple[str, dict]], command: str) -> dict:
                     for m, t in block["models"].items():
                         key = (src, t["run"])  # a run's name is unique over the students and pools
                         if key in tables:
-                            same(f"the test table of {t['run']} ({src}, student {st})", t, tables[key][1], name)
+                            same(f"the test table of {t['run']} ({src}, student {st})", t, tables[key][1], name,
+                                 tables[key][0])
                         tables[key] = (name, t)
                 pools += [pname] if pname not in pools else []
             order += [st] if st not in order else []
@@ -320,12 +325,12 @@ def merge(reports: list[tuple[str, dict]], command: str) -> dict:
         for k in ("calibration_gps", "pseudo_labels_gps", "calibration_round2", "pseudo_labels_round2"):
             if k in r:
                 if k in extra:
-                    same(k, _without_paths(r[k]), _without_paths(extra[k]), name)
-                extra[k] = r[k]
+                    same(k, _without_paths(r[k]), _without_paths(extra[k]), name, extra_from[k])
+                extra[k], extra_from[k] = r[k], name
         for run, v in r.get("slices", {}).get("models", {}).items():
             if run in slices:
-                same(f"the condition slices of {run}", v, slices[run], name)
-            slices[run] = v
+                same(f"the condition slices of {run}", v, slices[run][1], name, slices[run][0])
+            slices[run] = (name, v)
         sources.append({"report": name, "command": r["command"], "total_s": r["wall_time"]["total_s"],
                         "students": {st: list(sv["pools"]) for st, sv in r["students"].items()}})
 
@@ -350,9 +355,8 @@ def merge(reports: list[tuple[str, dict]], command: str) -> dict:
         **extra,
     }
     if slices:
-        report["slices"] = {**first.get("slices", {}), "models": slices}
+        report["slices"] = {**first.get("slices", {}), "models": {run: v for run, (_, v) in slices.items()}}
     return report
-
 
 
 def _change(ft: dict) -> str:

@@ -72,8 +72,21 @@ def test_runs_whose_shared_models_differ_are_refused():
         ssl_report.merge([(RUNS[1], a), ("edited.json", bad)], "merge")
     control = copy.deepcopy(b)
     control["students"]["round2"]["pools"]["city"]["test"]["city"]["models"]["cl-continued"]["ade"] += 0.001
-    with pytest.raises(ValueError, match="the test table of full-cl-continued"):
+    with pytest.raises(ValueError, match=r"edited\.json and .*ssl-added/ssl\.json differ in the test table of "
+                                         "full-cl-continued"):
         ssl_report.merge([(RUNS[1], a), ("edited.json", control)], "merge")
+    # named against the report that holds the model: the paper runs are not in the first report here
+    paper = copy.deepcopy(a)
+    paper["students"]["paper"]["pools"]["city"]["test"]["gps"]["models"]["cl-continued"]["ade"] += 0.001
+    with pytest.raises(ValueError, match=r"edited\.json and .*ssl-added/ssl\.json differ in the test table of "
+                                         r"cl-continued \(gps, student paper\)"):
+        ssl_report.merge([(RUNS[2], b), (RUNS[1], a), ("edited.json", paper)], "merge")
+
+
+def test_a_merged_report_is_not_merged_again():
+    with pytest.raises(ValueError, match="training/results/ssl.json is itself a merge: name the reports"):
+        ssl_report.merge([(RUNS[2], _load(RUNS[2])), ("training/results/ssl.json", _load("training/results/ssl.json"))],
+                         "merge")
 
 
 def test_reports_of_another_setting_are_refused():
