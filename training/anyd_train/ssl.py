@@ -681,13 +681,13 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "training/anyd_bench/CONDITIONS.md)")
     p.add_argument("--pools", type=lambda s: s.split(","), default=list(POOLS),
                    help="pools to pseudo-label and train on: city (clips without GPS; required), gps (the same clips "
-                        "with GPS) [default: city,gps]")
+                        f"with GPS) [default: {','.join(POOLS)}]")
     p.add_argument("--students", type=lambda s: s.split(","), default=list(DEFAULT_STUDENTS),
                    help="paper (500 steps at lr 1e-3), full (the noisy student: CL's budget, augmented, half of "
                         "each batch pseudo-labelled), full-added (the same, pseudo-labelled frames added to the "
                         "control's batches at the kept labels' natural share; city pool only), round2 (full-added's "
                         "recipe on the labels of the full control's three seeds as the teacher; city pool only) "
-                        "[default: paper,round2]")
+                        f"[default: {','.join(DEFAULT_STUDENTS)}]")
     p.add_argument("--full-epochs", type=int, help="the full student's epochs (CL's length) [default: CL's, 20; 1 with --small]")
     p.add_argument("--full-patience", type=int, help="the full student's patience [default: CL's, 3; 0 with --small]")
     p.add_argument("--full-lr", type=float, default=0.02, help="the full student's peak learning rate (CL's)")

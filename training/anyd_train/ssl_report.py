@@ -149,9 +149,13 @@ def _best_student(per_student: dict, order: list[str]) -> tuple[str, dict]:
     return best, val_of
 
 
-def _main_table(best: str, val_of: dict, main_block: dict, main_pseudo: dict) -> dict:
-    """The report's top-level blocks, in the layout every ``ssl.json`` keeps: the main student's
-    city-tagged pool (``main_block``), its targets and the rule that picked it."""
+def _main_table(per_student: dict, order: list[str], pseudo: dict, pseudo_round2: dict | None) -> dict:
+    """The report's top-level blocks, in the layout every ``ssl.json`` keeps: the main student
+    (``_best_student``), its city-tagged pool's tables, and its targets, the kept-labels one on its
+    teacher's labels (CL's ``pseudo`` or ``pseudo_round2``)."""
+    best, val_of = _best_student(per_student, order)
+    main_block = per_student[best]["pools"]["city"]
+    main_pseudo = _labels_of(best, pseudo, pseudo_round2)
     return {
         "best_student": {"name": best, "pool": "city",
                          "rule": "the lower mean validation ADE (over the seeds) of the student's ssl-filtered "
@@ -196,15 +200,12 @@ def build(out: Path, args, run_names: list[str]) -> dict:
             block = _student_pool(evals, out, seeds, st, pl, available)
             if block is not None:
                 per_student[st]["pools"][pl] = block
-    best, val_of = _best_student(per_student, students)
-    main_block = per_student[best]["pools"]["city"]
     train_counts = ds["counts"]["train"]
 
     pseudo = _pseudo_block(out, "pseudo", "pseudo-eval.json", pool)
     pseudo_gps = _pseudo_block(out, "pseudo-gps", "pseudo-gps-eval.json", pool) if "gps" in pools else None
     pseudo_round2 = (_pseudo_block(out, "pseudo-round2", "pseudo-round2-eval.json", pool)
                      if "round2" in per_student and (out / "pseudo-round2" / "summary.json").is_file() else None)
-    main_pseudo = _labels_of(best, pseudo, pseudo_round2)
 
     wall = {k: v["seconds"] for k, v in steps.items()}
     # steps ran side by side: the run's time is the union of their intervals, plus the recorded
@@ -244,7 +245,7 @@ def build(out: Path, args, run_names: list[str]) -> dict:
         "calibration": _calibration_block(out / "calib"),
         "pseudo_labels": pseudo,
         "students": per_student,
-        **_main_table(best, val_of, main_block, main_pseudo),
+        **_main_table(per_student, students, pseudo, pseudo_round2),
         "wall_time": {"steps_s": wall, "total_s": round(total, 1), "adopted": adopted,
                       "unknown": sorted(k for k, v in adopted.items() if v.get("seconds") is None)},
         "runs": run_names,
@@ -334,9 +335,6 @@ def merge(reports: list[tuple[str, dict]], command: str) -> dict:
         sources.append({"report": name, "command": r["command"], "total_s": r["wall_time"]["total_s"],
                         "students": {st: list(sv["pools"]) for st, sv in r["students"].items()}})
 
-    best, val_of = _best_student(per_student, order)
-    main_block = per_student[best]["pools"]["city"]
-    main_pseudo = _labels_of(best, first["pseudo_labels"], extra.get("pseudo_labels_round2"))
     report = {
         "schema": first["schema"],
         "command": command,
@@ -348,7 +346,7 @@ def merge(reports: list[tuple[str, dict]], command: str) -> dict:
         "calibration": first["calibration"],
         "pseudo_labels": first["pseudo_labels"],
         "students": per_student,
-        **_main_table(best, val_of, main_block, main_pseudo),
+        **_main_table(per_student, order, first["pseudo_labels"], extra.get("pseudo_labels_round2")),
         # each run's own steps are in its report; their times are not one run's
         "wall_time": {"steps_s": {}, "total_s": None, "adopted": {}, "unknown": []},
         "runs": sorted({run for _, r in reports for run in r["runs"]}),
@@ -512,14 +510,13 @@ def markdown(r: dict) -> str:
         lines += [f"| `{m['report']}` | `{m['command']}` | "
                   + ", ".join(f"{st} ({', '.join(p)})" for st, p in m["students"].items())
                   + f" | {m['total_s'] / 60:.0f} min |" for m in r["merged_from"]]
-        lines += ["", "Plots: [per-city ADE](ssl_cities.png), [pool risk–coverage](ssl_risk_coverage.png), "
-                  "[kept fraction per city](ssl_kept.png).", ""]
-        return "\n".join(lines)
-    lines += ["", "## Wall time", "", "| step | s |", "|---|---|"]
-    lines += [f"| {k} | {'(reused, time unknown)' if v is None else f'{v:.0f}'}"
-              f"{' (reused)' if k in r['wall_time']['adopted'] and v is not None else ''} |"
-              for k, v in r["wall_time"]["steps_s"].items()]
-    lines += [f"| **whole run** (steps side by side counted once) | {r['wall_time']['total_s']:.0f} |", "",
+    else:
+        lines += ["", "## Wall time", "", "| step | s |", "|---|---|"]
+        lines += [f"| {k} | {'(reused, time unknown)' if v is None else f'{v:.0f}'}"
+                  f"{' (reused)' if k in r['wall_time']['adopted'] and v is not None else ''} |"
+                  for k, v in r["wall_time"]["steps_s"].items()]
+        lines += [f"| **whole run** (steps side by side counted once) | {r['wall_time']['total_s']:.0f} |"]
+    lines += ["",
               "Plots: [per-city ADE](ssl_cities.png), [pool risk–coverage](ssl_risk_coverage.png), "
               "[kept fraction per city](ssl_kept.png).", ""]
     return "\n".join(lines)
