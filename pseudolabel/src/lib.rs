@@ -51,7 +51,7 @@ pub use frames::{
     MAX_FRAMES_PER_VIDEO,
 };
 pub use interface::{Axis, ChannelOrder, Interface, OutputLayout};
-pub use job::{merge, run, PipelineError, Progress, RunConfig, RunReport};
+pub use job::{merge, recorded_shard, run, PipelineError, Progress, RunConfig, RunReport};
 pub use metrics::{
     ade_fde, format_risk_coverage, risk_coverage, ErrorMetrics, Path5, RiskRow, Scored,
 };

@@ -60,22 +60,32 @@ impl Shard {
 
     /// The shard of a Kubernetes Indexed Job (`JOB_COMPLETION_INDEX` of `JOB_COMPLETIONS`) or a
     /// Slurm array (`SLURM_ARRAY_TASK_ID` of `SLURM_ARRAY_TASK_COUNT`), if either is set.
-    pub fn from_env() -> Result<Option<Shard>, String> {
-        Self::from_vars(|k| std::env::var(k).ok())
+    /// `recorded` is the shard that the run directory already holds, if any ([`Shard::from_vars`]).
+    pub fn from_env(recorded: Option<Shard>) -> Result<Option<Shard>, String> {
+        Self::from_vars(|k| std::env::var(k).ok(), recorded)
     }
 
     /// [`Shard::from_env`] over any variable lookup.
     ///
+    /// A task resubmitted alone (`sbatch --array=2`) sees its own index but a count of 1: when the
+    /// run directory already records a shard with this index, that shard is resumed, whatever the
+    /// count variable says now.
+    ///
     /// ```
     /// use anyd_pseudolabel::Shard;
     /// let vars = |k: &str| match k {
-    ///     "JOB_COMPLETION_INDEX" => Some("2".to_string()),
-    ///     "JOB_COMPLETIONS" => Some("5".to_string()),
+    ///     "SLURM_ARRAY_TASK_ID" => Some("2".to_string()),
+    ///     "SLURM_ARRAY_TASK_COUNT" => Some("1".to_string()),
     ///     _ => None,
     /// };
-    /// assert_eq!(Shard::from_vars(vars).unwrap(), Some(Shard { index: 2, count: 5 }));
+    /// assert!(Shard::from_vars(vars, None).is_err());
+    /// let recorded = Shard { index: 2, count: 4 };
+    /// assert_eq!(Shard::from_vars(vars, Some(recorded)).unwrap(), Some(recorded));
     /// ```
-    pub fn from_vars(get: impl Fn(&str) -> Option<String>) -> Result<Option<Shard>, String> {
+    pub fn from_vars(
+        get: impl Fn(&str) -> Option<String>,
+        recorded: Option<Shard>,
+    ) -> Result<Option<Shard>, String> {
         for (i_key, n_key) in [
             ("JOB_COMPLETION_INDEX", "JOB_COMPLETIONS"),
             ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT"),
@@ -90,9 +100,22 @@ impl Shard {
                     .trim()
                     .parse()
                     .map_err(|_| format!("{n_key}={n:?} is not a number"))?;
-                return Shard::new(index, count)
-                    .map(Some)
-                    .map_err(|e| format!("{i_key}/{n_key}: {e}"));
+                if let Some(r) = recorded.filter(|r| r.index == index) {
+                    if r.count != count {
+                        tracing::info!(
+                            "{i_key}={index} of {n_key}={count}: resuming shard {r} as recorded \
+                             in the run directory"
+                        );
+                    }
+                    return Ok(Some(r));
+                }
+                return Shard::new(index, count).map(Some).map_err(|e| {
+                    format!(
+                        "{i_key}={index} of {n_key}={count}: {e} (a task resubmitted alone resumes \
+                         the shard its --out directory records; for a new directory pass --shard \
+                         {index}/N)"
+                    )
+                });
             }
         }
         Ok(None)

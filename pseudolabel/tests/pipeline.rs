@@ -351,9 +351,30 @@ fn shards_merged_equal_an_unsharded_run() {
     .unwrap_err();
     assert!(err.to_string().contains("appears twice"), "{err}");
 
+    // A directory that is not there is named as such (not as a file being written).
+    let err = anyd_pseudolabel::merge(
+        &[shard_dirs[0].clone(), dir.path().join("no-such-shard")],
+        &dir.path().join("bad"),
+        &Filter::Calibrated,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("shard directory")
+            && err.contains("no-such-shard")
+            && err.contains("does not exist"),
+        "{err}"
+    );
+
+    // A plain merge (no filter flag) takes the filter the shards ran with.
     let merged = dir.path().join("merged");
-    let s = anyd_pseudolabel::merge(&shard_dirs, &merged, &Filter::default()).unwrap();
+    let s = anyd_pseudolabel::merge(&shard_dirs, &merged, &Filter::Calibrated).unwrap();
     assert_eq!(s.frames, DATASET_LABELLED);
+    let whole_summary: anyd_pseudolabel::Summary =
+        serde_json::from_slice(&std::fs::read(whole.out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s.filter, whole_summary.filter);
+    assert_eq!(s.threshold, whole_summary.threshold);
+    assert_eq!(s.ensemble_calibration, whole_summary.ensemble_calibration);
     for f in [
         "labels.jsonl",
         "rejected.jsonl",
@@ -367,6 +388,34 @@ fn shards_merged_equal_an_unsharded_run() {
             "{f}"
         );
     }
+
+    // An explicit filter replaces the shards' own.
+    let s = anyd_pseudolabel::merge(
+        &shard_dirs,
+        &dir.path().join("max"),
+        &Filter::MaxVariance(0.0),
+    )
+    .unwrap();
+    assert_eq!(s.filter, Filter::MaxVariance(0.0));
+
+    // Shards finalised with different filters are refused by a plain merge, naming both.
+    let mut relabelled = small_run(dir.path(), &manifest, "shard2");
+    relabelled.shard = anyd_pseudolabel::Shard::new(2, 3).unwrap();
+    relabelled.filter = Filter::Keep {
+        fraction: 0.25,
+        per_city: false,
+    };
+    anyd_pseudolabel::run(&relabelled).unwrap();
+    let err = anyd_pseudolabel::merge(&shard_dirs, &dir.path().join("mixed"), &Filter::Calibrated)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("different filters")
+            && err.contains("shard0")
+            && err.contains("shard2")
+            && err.contains("--keep 0.25"),
+        "{err}"
+    );
 
     // A shard that lost a chunk, or holds a truncated one, is refused, naming the file.
     let chunk = shard_dirs[1].join("chunks/000000.jsonl");

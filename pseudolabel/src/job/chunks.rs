@@ -48,7 +48,7 @@ impl DirStream<'_> {
                 (run_dir::chunk_records(self.dir, chunk), false),
                 (run_dir::chunk_failed(self.dir, chunk), true),
             ] {
-                let text = std::fs::read_to_string(&path).map_err(|source| WriteError::Io {
+                let text = std::fs::read_to_string(&path).map_err(|source| WriteError::Read {
                     path: path.clone(),
                     source,
                 })?;

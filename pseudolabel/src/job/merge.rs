@@ -10,7 +10,7 @@ use serde::Deserialize;
 use super::chunks::{for_each_line, parse_line};
 use super::finalise::finalise;
 use super::{run_dir, PipelineError};
-use crate::filter::Filter;
+use crate::filter::{Calibration, Filter};
 use crate::model::COMMANDS;
 use crate::schema::{Summary, Throughput};
 use crate::shard::Shard;
@@ -19,6 +19,11 @@ use crate::write::{Journal, WriteError};
 /// `anyd pseudolabel merge`: checks that shard directories are the complete, finished shards of one
 /// job (same job hash, every shard index once, every chunk journaled, no frame id twice, item counts
 /// adding up) and writes the filtered outputs over all of them to `out`.
+///
+/// [`Filter::Calibrated`] here means the filter the shards ran with (each shard's `summary.json`;
+/// they must agree), so that shards merged without a filter flag give the labels of one unsharded
+/// run: a fraction or a calibration is applied again over all shards, as one run would. Any other
+/// filter replaces theirs.
 pub fn merge(shards: &[PathBuf], out: &Path, filter: &Filter) -> Result<Summary, PipelineError> {
     let started = Instant::now();
     if shards.is_empty() {
@@ -29,6 +34,24 @@ pub fn merge(shards: &[PathBuf], out: &Path, filter: &Filter) -> Result<Summary,
     filter.validate()?;
     let mut manifests = Vec::new();
     for dir in shards {
+        if !dir.is_dir() {
+            return Err(PipelineError::Config(format!(
+                "shard directory {} does not exist{}",
+                dir.display(),
+                if dir.exists() {
+                    " (it is not a directory)"
+                } else {
+                    ""
+                }
+            )));
+        }
+        if !run_dir::run_json(dir).is_file() {
+            return Err(PipelineError::Config(format!(
+                "{} is not a shard's run directory: it has no run.json (was it the --out of `anyd \
+                 pseudolabel run`, and did that run start?)",
+                dir.display()
+            )));
+        }
         let (path, manifest) = run_dir::read_manifest(dir)?;
         manifests.push(manifest.map_err(|e| {
             PipelineError::Config(format!("{}: not a run manifest: {e}", path.display()))
@@ -134,6 +157,7 @@ pub fn merge(shards: &[PathBuf], out: &Path, filter: &Filter) -> Result<Summary,
         )));
     }
     drop(ids);
+    let (filter, calibration) = shards_filter(shards, filter)?;
     // Creates `out`; two merges into it at once would interleave their files.
     let _lock = run_dir::lock(out)?;
     let elapsed = started.elapsed().as_secs_f64();
@@ -146,10 +170,81 @@ pub fn merge(shards: &[PathBuf], out: &Path, filter: &Filter) -> Result<Summary,
     finalise(
         shards,
         out,
-        &filter.resolve(None),
-        None,
+        &filter,
+        calibration.as_ref(),
         throughput,
         &n_chunks,
         first,
     )
+}
+
+/// The filter of a merge and the ensemble's calibration, from the shards' `summary.json`: with
+/// [`Filter::Calibrated`] (no filter flag) the filter every shard ran with, which must be the same
+/// in all of them; otherwise `requested`. Each shard's summary is written when its run finishes.
+fn shards_filter(
+    shards: &[PathBuf],
+    requested: &Filter,
+) -> Result<(Filter, Option<Calibration>), PipelineError> {
+    let mut ran: Vec<(&PathBuf, Filter, Option<Calibration>)> = Vec::new();
+    for dir in shards {
+        let path = dir.join("summary.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            PipelineError::Config(format!(
+                "{} has no summary.json ({e}): its run did not finish; run that shard again to \
+                 finish it",
+                dir.display()
+            ))
+        })?;
+        let summary: Summary = serde_json::from_str(&text).map_err(|e| {
+            PipelineError::Config(format!("{}: not a run summary: {e}", path.display()))
+        })?;
+        ran.push((dir, summary.filter, summary.ensemble_calibration));
+    }
+    let (first_dir, first_filter, first_calibration) = &ran[0];
+    for (dir, f, c) in &ran[1..] {
+        if c != first_calibration {
+            return Err(PipelineError::Config(format!(
+                "{} and {} were labelled by ensembles with different calibrations",
+                first_dir.display(),
+                dir.display()
+            )));
+        }
+        if *requested == Filter::Calibrated && f != first_filter {
+            return Err(PipelineError::Config(format!(
+                "the shards ran with different filters: {} with {}, {} with {}; merge them with \
+                 an explicit filter flag (--max-variance, --keep or --calibrate)",
+                first_dir.display(),
+                describe(first_filter),
+                dir.display(),
+                describe(f)
+            )));
+        }
+    }
+    let filter = match requested {
+        Filter::Calibrated => first_filter.clone(),
+        other => other.clone(),
+    };
+    Ok((
+        filter.resolve(first_calibration.as_ref()),
+        first_calibration.clone(),
+    ))
+}
+
+/// A filter in the words of its flag, for error messages.
+fn describe(filter: &Filter) -> String {
+    match filter {
+        Filter::Calibrated => "the ensemble's calibrated threshold".into(),
+        Filter::MaxVariance(v) => format!("--max-variance {v}"),
+        Filter::Keep { fraction, per_city } => format!(
+            "--keep {fraction}{}",
+            if *per_city { " --per city" } else { "" }
+        ),
+        Filter::Calibrate {
+            labelled,
+            target_ade,
+        } => format!(
+            "--calibrate {} --target-ade {target_ade}",
+            labelled.display()
+        ),
+    }
 }

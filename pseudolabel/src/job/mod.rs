@@ -26,6 +26,7 @@ mod run_dir;
 
 pub use config::{Progress, RunConfig};
 pub use merge::merge;
+pub use resume::recorded_shard;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;

@@ -11,6 +11,7 @@ use super::{PipelineError, RunConfig};
 use crate::ensemble::Ensemble;
 use crate::pixels::PREPROCESSING_VERSION;
 use crate::schema::{RunManifest, RUN_SCHEMA};
+use crate::shard::Shard;
 use crate::write::{self, Journal, WriteError};
 
 /// The identity of this run: its inputs and every setting that changes its labels.
@@ -40,6 +41,18 @@ pub(super) fn identity(
     };
     manifest.job = manifest.job_hash();
     manifest
+}
+
+/// The shard that the run directory `out` already holds (its `run.json`), if it holds one: what a
+/// task resubmitted alone resumes ([`Shard::from_env`]).
+///
+/// ```
+/// let dir = tempfile::tempdir().unwrap();
+/// assert_eq!(anyd_pseudolabel::recorded_shard(dir.path()), None);
+/// ```
+pub fn recorded_shard(out: &Path) -> Option<Shard> {
+    let (_, manifest) = run_dir::read_manifest(out).ok()?;
+    manifest.ok()?.shard.parse().ok()
 }
 
 /// Makes `out` the directory of this run: writes its `run.json`, or checks that the one there is

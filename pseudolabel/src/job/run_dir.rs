@@ -128,7 +128,7 @@ pub(super) fn read_manifest(
     dir: &Path,
 ) -> Result<(PathBuf, Result<RunManifest, serde_json::Error>), WriteError> {
     let path = run_json(dir);
-    let text = std::fs::read_to_string(&path).map_err(|source| WriteError::Io {
+    let text = std::fs::read_to_string(&path).map_err(|source| WriteError::Read {
         path: path.clone(),
         source,
     })?;

@@ -31,6 +31,11 @@ pub enum WriteError {
         path: PathBuf,
         source: std::io::Error,
     },
+    #[error("reading {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}:{line}: {problem}")]
     Parse {
         path: PathBuf,

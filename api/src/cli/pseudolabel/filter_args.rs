@@ -23,8 +23,9 @@ pub struct FilterArgs {
     pub max_variance: Option<f32>,
     /// Keep the lowest-variance fraction of labels (0..1). Without a filter flag, `run` keeps the
     /// labels under the threshold calibrated into the ensemble (the [calibration] table of its
-    /// ensemble.toml, written by `python -m anyd_train.export --calibration`); an ensemble without
-    /// one, and `merge`, keep the lowest-variance half (--keep 0.5) [range: 0 to 1].
+    /// ensemble.toml, written by `python -m anyd_train.export --calibration`), and an ensemble
+    /// without one the lowest-variance half (--keep 0.5); `merge` applies the filter its shards ran
+    /// with, over all of them [range: 0 to 1].
     #[arg(long, value_name = "FRACTION", conflicts_with = "calibrate", value_parser = number::<f64>(0.0, 1.0))]
     pub keep: Option<f64>,
     /// With --keep: the fraction applies over all labels or within each city.

@@ -10,7 +10,9 @@ use super::filter_args::{self, FilterArgs};
 
 /// Join the shard directories of one job (`run --shard I/N`) into one output, after checking they
 /// are the same job, every shard is present once and finished, and no frame is missing or
-/// duplicated. The filter applies over all shards (a --keep fraction is global, not per shard).
+/// duplicated. Without a filter flag it applies the filter the shards ran with (they must agree),
+/// so the merged labels are those of one unsharded run; a filter flag replaces it. Either way the
+/// filter applies over all shards (a --keep fraction is global, not per shard).
 #[derive(Debug, Args)]
 pub struct MergeArgs {
     /// Output directory for the merged labels.jsonl + labels.parquet, rejected.jsonl + rejected.parquet,

@@ -119,6 +119,11 @@ pub struct RunArgs {
     /// Progress display.
     #[arg(long, value_enum, default_value = "auto")]
     pub progress: ProgressArg,
+    /// Exit 0 rather than 3 when some frames failed (each is listed, with why, in failed.jsonl):
+    /// for schedulers that would retry a non-zero exit (a Kubernetes Job, `sbatch --requeue`),
+    /// where a finished shard with failed frames is a finished shard.
+    #[arg(long)]
+    pub failed_frames_ok: bool,
 }
 
 /// `--columns` of `anyd pseudolabel run`, checked against the CSV manifest fields.
@@ -174,7 +179,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     config.video.ffmpeg = args.ffmpeg.clone();
     config.shard = match args.shard {
         Some(s) => s,
-        None => Shard::from_env()
+        None => Shard::from_env(anyd_pseudolabel::recorded_shard(&config.out))
             .map_err(anyhow::Error::msg)
             .context("shard from the environment")?
             .unwrap_or_default(),
@@ -193,7 +198,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         report.out.display()
     );
     filter_args::warn(&report.summary);
-    Ok(if report.partial() {
+    Ok(if report.partial() && !args.failed_frames_ok {
         ExitCode::from(super::EXIT_PARTIAL)
     } else {
         ExitCode::SUCCESS
