@@ -9,8 +9,8 @@
 # the embedded models and region map (data/models, data/regions.json, data/cities.toml) under
 # /usr/share/anyd, an unprivileged user (uid 10001) and /tmp. Debian's buildah assembles it
 # (storage driver vfs, so it needs no kernel overlay support) and writes it with `buildah commit
-# oci-archive:FILE`; its layer and config carry fixed timestamps (SOURCE_DATE_EPOCH, default the last
-# commit's time), so the same binary and libraries give the same digest.
+# oci-archive:FILE`, gzip-compressed; its files, layer and config carry one fixed timestamp
+# (SOURCE_DATE_EPOCH, default the last commit's time) rather than the time of the build.
 #
 # Load it anywhere with `skopeo copy oci-archive:FILE docker://REGISTRY/anyd:TAG` or
 # `podman load -i FILE`; deploy/README.md says how to run it. Prints the image's digest, its
@@ -38,11 +38,11 @@ build_log=.anyd/image-build.log
 : > "$build_log"
 
 # buildah and skopeo are Debian's; the ONNX Runtime library comes from setup.sh's .venv.
-if ! command -v buildah >/dev/null; then
-  log "installing Debian's buildah"
+if ! command -v buildah >/dev/null || ! command -v skopeo >/dev/null; then
+  log "installing Debian's buildah and skopeo"
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
   $SUDO apt-get update -qq >>"$build_log" 2>&1
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends buildah >>"$build_log" 2>&1
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends buildah skopeo >>"$build_log" 2>&1
 fi
 bash scripts/setup.sh
 eval "$(bash scripts/setup.sh --env)"
@@ -122,7 +122,7 @@ buildah --storage-driver vfs config \
   --label "org.opencontainers.image.revision=$(git rev-parse HEAD 2>/dev/null || echo unknown)" \
   "$ctr"
 rm -f "$out"
-buildah --storage-driver vfs commit --quiet --timestamp "$epoch" --rm "$ctr" "oci-archive:$out:$tag" >>"$build_log"
+buildah --storage-driver vfs commit --quiet --disable-compression=false --timestamp "$epoch" --rm "$ctr" "oci-archive:$out:$tag" >>"$build_log"
 ctr=""
 
 digest=$(skopeo inspect --format '{{.Digest}}' "oci-archive:$out" 2>/dev/null || true)

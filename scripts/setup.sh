@@ -2,7 +2,8 @@
 # Installs everything anyd needs on a fresh machine, idempotently, from the package registries only:
 #   - Debian: ffmpeg (video decoding for `anyd pseudolabel`); cmake + nasm (the turbojpeg crate builds
 #     libjpeg-turbo 3.x, Pillow's JPEG decoder, from its bundled source: Debian's 2.1.5 lacks the
-#     tj3 API it binds); with --test also chromium (the map page's browser test)
+#     tj3 API it binds); with --test also chromium (the map page's browser test) and slurm-wlm +
+#     munge (the Slurm array test)
 #   - PyPI, into ./.venv: onnxruntime (its wheel ships libonnxruntime.so, which ort loads at run time),
 #     numpy/Pillow/scikit-learn/scipy/h3 (benchmark peers, test oracles), pytest, maturin; torch+onnx
 #     with --training.
@@ -60,6 +61,9 @@ if [ "$only_env" = 0 ]; then
   if [ "$want_test" = 1 ]; then
     # The map page's browser test drives Debian's Chromium.
     command -v chromium >/dev/null 2>&1 || missing+=(chromium)
+    # deploy/tests/test_slurm.py runs the sharded job on a one-node Slurm cluster (scripts/slurm.sh).
+    command -v slurmctld >/dev/null 2>&1 || missing+=(slurm-wlm)
+    command -v munged >/dev/null 2>&1 || missing+=(munge)
   fi
   if [ "${#missing[@]}" -gt 0 ]; then
     log "installing Debian packages: ${missing[*]}"

@@ -2,9 +2,28 @@
 # The whole test suite, from a fresh clone: installs what the tests need (scripts/setup.sh, which also
 # builds the Python package anyd), then runs the Rust workspace's tests (unit, integration, end-to-end,
 # doc tests), the Python training tests and the anyd package's tests.
+#
+# --image instead builds the OCI image (scripts/image.sh: a release build, a few minutes) and runs
+# the tests of the image alone (deploy/tests/test_image.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SECONDS=0
+case "${1:-}" in
+  "") ;;
+  --image)
+    bash scripts/setup.sh --system --test >/dev/null
+    bash scripts/setup.sh --test --without-package >/dev/null
+    eval "$(bash scripts/setup.sh --env)"
+    echo "== image (scripts/image.sh; its build output in .anyd/image-build.log)"
+    bash scripts/image.sh --out .anyd/anyd.oci.tar >/dev/null
+    echo "== pytest (deploy/tests/test_image.py, at ${SECONDS}s)"
+    # The host's side of the comparisons runs the same release binary as the image.
+    ANYD_IMAGE="$PWD/.anyd/anyd.oci.tar" ANYD_BIN=target/release/anyd "$ANYD_PYTHON" -m pytest -q deploy/tests/test_image.py
+    echo "== done (at ${SECONDS}s)"
+    exit 0
+    ;;
+  *) echo "test.sh: unknown option $1 (none runs the whole suite; --image the image's tests)" >&2; exit 2 ;;
+esac
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 # A one-off build (CI, a fresh clone) gains nothing from incremental state but its disk space; and
 # CI's verdict should depend on the commit alone, so its property tests run from a fixed seed
@@ -61,4 +80,6 @@ phase "pytest (training/, two workers)"
 (cd training && "$ANYD_PYTHON" -m pytest -q -n 2 --dist loadfile tests)
 phase "pytest (python/: the anyd package)"
 "$ANYD_PYTHON" -m pytest -q python/tests
+phase "pytest (deploy/: a real Slurm array, the Kubernetes manifests; the image's tests run with --image)"
+ANYD_BIN=target/debug/anyd "$ANYD_PYTHON" -m pytest -q deploy/tests
 phase "done"

@@ -46,11 +46,30 @@ def in_image(ctr: str, *cmd: str, mounts: tuple[tuple[Path, str], ...] = (), che
     return p
 
 
+def image_files() -> set[str]:
+    """The paths in the image's layers (an OCI archive: index → manifest → gzipped layer tars)."""
+    with tarfile.open(IMAGE) as t:
+        blob = lambda digest: t.extractfile("blobs/sha256/" + digest.split(":", 1)[1])  # noqa: E731
+        index = json.load(t.extractfile("index.json"))
+        manifest = json.load(blob(index["manifests"][0]["digest"]))
+        files = set()
+        for layer in manifest["layers"]:
+            with tarfile.open(fileobj=blob(layer["digest"]), mode="r:*") as lt:
+                files |= {n.lstrip("./") for n in lt.getnames()}
+    return files
+
+
 def test_archive_is_small_and_holds_only_the_job():
     assert Path(IMAGE).stat().st_size < MAX_ARCHIVE_BYTES
-    with tarfile.open(IMAGE) as t:
-        names = t.getnames()
-    assert "index.json" in names and "oci-layout" in names
+    files = image_files()
+    for f in ("usr/local/bin/anyd", "usr/bin/ffmpeg", "usr/bin/ffprobe", "usr/share/anyd/regions.json",
+              "usr/share/anyd/models/ensemble.toml"):
+        assert f in files, f
+    assert any(f.startswith("usr/lib/anyd/libonnxruntime.so") for f in files)
+    # No shell, no package manager: only the programs the job runs.
+    assert not {"bin/sh", "usr/bin/sh", "bin/bash", "usr/bin/apt", "usr/bin/dpkg"} & files
+    assert {f for f in files if f.startswith(("usr/bin/", "usr/local/bin/")) and not f.endswith("/")} == {
+        "usr/bin/ffmpeg", "usr/bin/ffprobe", "usr/local/bin/anyd"}
 
 
 def test_lookup_in_the_image_matches_the_host(container):
