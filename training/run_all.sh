@@ -14,22 +14,29 @@
 #
 # Two training queues run side by side with one thread each (the same CPU as one 2-thread run,
 # better used: small convolutions do not scale across threads).
+#
+# The recipe (frames, epochs, patience, region dropout, rates) is anyd_train/recipe.py's, the one
+# home it shares with anyd_train.train's defaults and the SSL loop; FRAMES, EPOCHS, PATIENCE and
+# DROPOUT in the environment override it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 export PYTHONPATH=training${PYTHONPATH:+:$PYTHONPATH}
+recipe=$("$PY" -m anyd_train.recipe --shell)
+eval "$recipe"
 OUT=${OUT:-.anyd}
 VARIANT=${VARIANT:-hidden}
 BENCH=${BENCH:-$OUT/bench}
 RUNS=${RUNS:-$OUT/runs}
-FRAMES=${FRAMES:-30000}
-EPOCHS=${EPOCHS:-20}
-PATIENCE=${PATIENCE:-3}
-DROPOUT=${DROPOUT:-0.4}
+FRAMES=${FRAMES:-$RECIPE_FRAMES}
+EPOCHS=${EPOCHS:-$RECIPE_EPOCHS}
+PATIENCE=${PATIENCE:-$RECIPE_PATIENCE}
+DROPOUT=${DROPOUT:-$RECIPE_REGION_DROPOUT}
 REGIONS=${REGIONS:-data/regions.json}
 RESULTS=${RESULTS:-training/results}
-# The region embedding at the planner's rate (AnyD's additive β path reads it directly, as concat does).
-TRAIN_FLAGS=(--epochs "$EPOCHS" --patience "$PATIENCE" --threads 1 --cache "$OUT/cache" --embedding-lr-scale 1.0 ${TRAIN_EXTRA:-})
+# On the command line, so that each run's log and checkpoint say what it was trained with (the
+# rates and the batch are the recipe's through anyd_train.train's defaults).
+TRAIN_FLAGS=(--epochs "$EPOCHS" --patience "$PATIENCE" --threads 1 --cache "$OUT/cache" ${TRAIN_EXTRA:-})
 log() { echo "run_all: $*" >&2; }
 
 # 1. Benchmark (pure function of the seed and variant; skipped if already there).
@@ -48,9 +55,9 @@ fi
 
 # 3. Training. Region dropout (the city-level id on a fraction of frames) for the region-aware
 # models, whose neighbourhood embeddings are their city's plus their own (train.py's default
-# --city-tie nested); the planner ignores the region.
+# --city-tie nested); the planner ignores the region (--region-dropout 0: its record says so).
 # TRAIN_EXTRA="--geo-residual image --no-geo-shift --city-tie none --embedding-lr-scale 0.1"
-# DROPOUT=0.15 EPOCHS=16 PATIENCE=4 gives the anyd ≤ 0.3 recipe (the last --embedding-lr-scale wins).
+# DROPOUT=0.15 EPOCHS=16 PATIENCE=4 gives the anyd ≤ 0.3 recipe.
 train() { # name model seed [flags]
   local name=$1 model=$2 seed=$3
   shift 3
@@ -62,7 +69,7 @@ train() { # name model seed [flags]
 mkdir -p "$RUNS"
 ( train anyd-s0 anyd 0 --region-dropout "$DROPOUT"; train anyd-s1 anyd 1 --region-dropout "$DROPOUT" ) &
 qa=$!
-( train anyd-s2 anyd 2 --region-dropout "$DROPOUT"; train planner-s0 planner 0; train concat-s0 concat 0 --region-dropout "$DROPOUT" ) &
+( train anyd-s2 anyd 2 --region-dropout "$DROPOUT"; train planner-s0 planner 0 --region-dropout 0; train concat-s0 concat 0 --region-dropout "$DROPOUT" ) &
 qb=$!
 wait $qa
 wait $qb

@@ -2,7 +2,9 @@
 baselines, the trainer, the evaluation and the ONNX export of the three-seed ensemble.
 
 Modules follow the data's path: ``regions`` (region map reader) → ``data`` (frames, labels, region
-index per frame) → ``model`` / ``losses`` → ``train`` → ``evaluate`` / ``export``.
+index per frame) → ``model`` / ``losses`` → ``engine`` (the epoch loop and a run's checkpoints, which
+the commands ``train`` and ``finetune`` share; their defaults are ``recipe``'s) → ``evaluate`` /
+``export``.
 """
 
 # One home for the command names: the benchmark (the lower layer: ``anyd_train`` runs it, never the

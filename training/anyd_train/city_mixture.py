@@ -20,7 +20,7 @@ from .regions import RegionMap
 
 
 def compare(run: str, data: str, split_name: str, cache: str | None) -> dict:
-    from .train import load_checkpoint, predict
+    from .engine import load_checkpoint, predict
 
     model, ckpt = load_checkpoint(run)
     rm = RegionMap.load(ckpt["args"]["regions"])

@@ -124,7 +124,7 @@ def evaluate_run(spec: str, args) -> tuple[str, dict, np.ndarray, Split]:
     if not rest:
         raise ValueError(f"--run {spec!r}: expected NAME=RUN_DIR[@REGIONS_JSON]")
     run, _, map_path = rest.partition("@")
-    from .train import load_checkpoint, predict  # torch: only for PyTorch checkpoints
+    from .engine import load_checkpoint, predict  # torch: only for PyTorch checkpoints
 
     model, ckpt = load_checkpoint(run)
     map_path = map_path or ckpt["args"]["regions"]
@@ -167,7 +167,7 @@ def ensemble_members(spec: str, args) -> tuple[np.ndarray, Split]:
                 out.append(sess.run(["waypoints"], feed)[0])
             preds.append(np.concatenate(out))
         return np.stack(preds), split
-    from .train import load_checkpoint, predict
+    from .engine import load_checkpoint, predict
 
     preds, split = [], None
     for run in spec.split(","):

@@ -35,7 +35,7 @@ from onnx import TensorProto, helper
 from . import COMMANDS, N_WAYPOINTS, WAYPOINT_STEP_S
 from .model import MEAN, STD, DrivingModel
 from .regions import RegionMap, RegionMapError
-from .train import load_checkpoint
+from .engine import load_checkpoint
 
 OPSET = 17
 MAX_ABS_DIFF = 1e-4

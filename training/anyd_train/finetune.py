@@ -20,8 +20,8 @@ streams) with K pseudo-labelled frames added: the pseudo-labels are then the onl
 
 **The full budget** (``--epochs N``, the noisy-student recipe): instead of ``--steps``, N epochs of
 the CL run's length (its train split / ``--batch`` steps each), a linear warm-up over half an epoch
-then cosine to 0 (``anyd_train.train``'s schedule), the validation ADE after every epoch, the best
-epoch kept and ``--patience`` as in ``train``; with ``--augment`` every input of a batch, labelled
+then cosine to 0, the validation ADE after every epoch, the best epoch kept and ``--patience``: the
+epoch loop of ``anyd_train.train``, both ``anyd_train.engine``'s; with ``--augment`` every input of a batch, labelled
 and pseudo-labelled, is perturbed (``augment``: colour jitter, sensor noise, small shifts and zooms,
 none of which moves a BEV waypoint). A killed full-budget run started again with the same arguments
 resumes after its last epoch (``<out>/resume.pt``), to the same weights.
@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import math
 import os
 import shutil
 import subprocess
@@ -49,11 +48,12 @@ import numpy as np
 import torch
 from PIL import Image
 
-from . import COMMANDS, N_WAYPOINTS, metrics
+from . import COMMANDS, N_WAYPOINTS, metrics  # noqa: F401 - metrics: tests patch finetune.metrics.summary
 from .data import DataError, load_split
-from .losses import LossConfig, total_loss
+from .engine import Engine, Part, Schedule, atomic_save, batch_tensors, drop_regions, load_checkpoint, seed_everything, warmup_steps
+from .losses import LossConfig
+from .recipe import DEFAULT as RECIPE
 from .regions import RegionMap, RegionMapError
-from .train import atomic_save, batch_tensors, drop_regions, load_checkpoint, param_groups, predict, seed_everything
 
 
 @dataclass
@@ -246,11 +246,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--labels", choices=("kept", "all"), default="kept",
                    help="which pseudo-labels: the filter's kept ones, or all (the unfiltered control)")
     p.add_argument("--pseudo-share", type=float,
-                   help="fraction of each batch of --batch frames that is pseudo-labelled [default: 0.5]")
+                   help=f"fraction of each batch of --batch frames that is pseudo-labelled [default: {RECIPE.pseudo_share}]")
     p.add_argument("--pseudo-added", type=int, default=0, metavar="K",
                    help="instead of --pseudo-share: K pseudo-labelled frames added to every batch of --batch labelled "
                         "ones, which are then the control's own batches (0: --pseudo-share)")
-    p.add_argument("--steps", type=int, default=500, help="fixed-step recipe: this many steps (the paper's 500)")
+    p.add_argument("--steps", type=int, default=RECIPE.steps, help="fixed-step recipe: this many steps (the paper's 500)")
     p.add_argument("--epochs", type=int, default=0,
                    help="full budget instead of --steps: this many epochs of the CL run's length, warm-up and "
                         "cosine, best validation epoch kept (0: the fixed-step recipe)")
@@ -258,8 +258,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="with --epochs: stop after this many epochs without a 1%% better validation ADE (0: never)")
     p.add_argument("--augment", action="store_true",
                    help="perturb every input (colour, noise, small shifts and zooms: AUGMENT), the noisy student")
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (cosine decay to 0 over --steps)")
+    p.add_argument("--batch", type=int, default=RECIPE.batch, help="labelled frames per step; an epoch is the train "
+                   "split / this (the CL run's, at the recipe's batch)")
+    p.add_argument("--lr", type=float, default=RECIPE.ft_lr,
+                   help="peak learning rate (cosine decay to 0 over --steps; the paper's 1e-3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True)
     p.add_argument("--threads", type=int, default=1)
@@ -274,7 +276,7 @@ def finetune(args: argparse.Namespace) -> dict:
         raise DataError("--pseudo-share and --pseudo-added exclude each other: give one")
     if args.pseudo_added < 0:
         raise DataError(f"--pseudo-added must be >= 0, got {args.pseudo_added}")
-    share = 0.5 if args.pseudo_share is None else args.pseudo_share
+    share = RECIPE.pseudo_share if args.pseudo_share is None else args.pseudo_share
     if not 0.0 <= share < 1.0:
         raise DataError(f"--pseudo-share must be in [0, 1), got {share}")
     if args.steps < 1 or args.batch < 2:
@@ -306,7 +308,6 @@ def finetune(args: argparse.Namespace) -> dict:
         raise DataError(f"--epochs and --patience must be >= 0, got {args.epochs} and {args.patience}")
     steps_per_epoch = max(1, len(train_split) // args.batch)  # the CL run's epoch
     total = steps_per_epoch * args.epochs if args.epochs else args.steps
-    warmup = max(1, min(steps_per_epoch // 2, total // 10)) if args.epochs else 0
     print(f"finetune {args.init} → {args.out}: {len(train_split)} labelled frames"
           + (f", {len(pseudo)} pseudo-labelled frames ({int(pseudo.mask.sum())} labels, {args.labels})" if pseudo else "")
           + (f"; {args.epochs} epochs × {steps_per_epoch} steps" if args.epochs else f"; {args.steps} steps")
@@ -315,10 +316,12 @@ def finetune(args: argparse.Namespace) -> dict:
     loss_cfg = LossConfig(**{k: v for k, v in init["loss"].items() if k in LossConfig.__dataclass_fields__})
     if loss_cfg.supervise != "all":
         raise DataError("pseudo-labels give all three branches: the --init model must be trained with supervise=all")
-    targs = init["args"]
-    groups, scale = param_groups(model, targs["geo_lr_scale"], targs.get("embedding_lr_scale"))
-    opt = torch.optim.SGD([{"params": ps, "scale": scale.get(g, 1.0)} for g, ps in groups.items()],
-                          lr=args.lr, momentum=targs["momentum"], nesterov=True, weight_decay=targs["weight_decay"])
+    targs = init["args"]  # the CL run's optimiser: its momentum, weight decay, groups and clip
+    schedule = Schedule(args.lr, total, warmup_steps(steps_per_epoch, total) if args.epochs else 0)
+    engine = Engine(model, lr=args.lr, momentum=targs["momentum"], weight_decay=targs["weight_decay"],
+                    geo_lr_scale=targs["geo_lr_scale"], embedding_lr_scale=targs.get("embedding_lr_scale"),
+                    clip=targs["clip"], schedule=schedule, loss_cfg=loss_cfg, val_split=val_split,
+                    augment=augment if args.augment else None)
     rate = float(targs.get("region_dropout") or 0.0)
     rng = np.random.default_rng([args.seed, 2])
     aug_rng = np.random.default_rng([args.seed, 3])  # its own stream: the batches are the same with or without
@@ -327,98 +330,39 @@ def finetune(args: argparse.Namespace) -> dict:
     pseudo_rng = np.random.default_rng([args.seed, 4]) if added else rng
     pseudo_aug_rng = np.random.default_rng([args.seed, 5]) if added else aug_rng
 
-    def lr_at(step: int) -> float:
-        if not args.epochs:  # the paper's recipe: cosine from the peak, no warm-up
-            return args.lr * 0.5 * (1 + math.cos(math.pi * step / args.steps))
-        if step < warmup:
-            return args.lr * (step + 1) / warmup
-        return args.lr * 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
-
-    def train_step(step: int, sums: dict) -> None:
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step) * g["scale"]
-        idx = np.sort(rng.choice(len(train_split), n_lab, replace=False))
-        region = drop_regions(train_split, idx, rate, rng)  # the region dropout the model was trained with
-        image, speed, region_t, command, truth = batch_tensors(train_split, idx, region)
-        mask = torch.ones(n_lab, len(COMMANDS))
-        if added and args.augment:
-            image = augment(image, aug_rng)
-        if n_pseudo:
+    def batches(epoch: int):
+        """Every step its own draw: ``n_lab`` labelled frames (with the CL run's region dropout) and
+        ``n_pseudo`` pseudo-labelled ones; added frames are a part of their own, a share is one part."""
+        while True:
+            idx = np.sort(rng.choice(len(train_split), n_lab, replace=False))
+            region = drop_regions(train_split, idx, rate, rng)  # the region dropout the model was trained with
+            lab = Part(*batch_tensors(train_split, idx, region), torch.ones(n_lab, len(COMMANDS)), aug_rng)
+            if not n_pseudo:
+                yield [lab]
+                continue
             pidx = np.sort(pseudo_rng.choice(len(pseudo), n_pseudo, replace=len(pseudo) < n_pseudo))
-            p_image, *p_rest = batch_tensors(pseudo, pidx)
-            if added and args.augment:
-                p_image = augment(p_image, pseudo_aug_rng)
-            parts = zip((image, speed, region_t, command, truth), (p_image, *p_rest))
-            image, speed, region_t, command, truth = (torch.cat(pair) for pair in parts)
-            mask = torch.cat([mask, torch.from_numpy(pseudo.mask[pidx])])
-        if args.augment and not added:
-            image = augment(image, aug_rng)
-        loss, parts = total_loss(model(image, speed, region_t), truth, command, region_t, loss_cfg, mask)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        for ps in groups.values():
-            torch.nn.utils.clip_grad_norm_(ps, targs["clip"])
-        opt.step()
-        for k, v in parts.items():
-            sums[k] = sums.get(k, 0.0) + v
-
-    def validate() -> dict:
-        return metrics.summary(predict(model, val_split), val_split.waypoints, val_split.command, val_split.cities)
+            extra = Part(*batch_tensors(pseudo, pidx), torch.from_numpy(pseudo.mask[pidx]), pseudo_aug_rng)
+            yield [lab, extra] if added else [lab.cat(extra)]
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    val0 = validate()
-    model.train()
-    sums: dict[str, float] = {}
+    val0 = engine.validate()
     te = time.time()
     records: list[dict] = []
     best_epoch = None
     if not args.epochs:
-        for step in range(args.steps):
-            train_step(step, sums)
+        sums = engine.train_steps(args.steps, batches)
         train_mean = {k: v / args.steps for k, v in sums.items()}
-        val = validate()
+        val = engine.validate()
     else:
         run_args = {k: v for k, v in vars(args).items() if k not in ("threads",)}
-        resume_path = out / "resume.pt"
-        best, start = None, 0  # best: (val, epoch of the last 1 % improvement, weights, epoch)
-        if resume_path.is_file():
-            state = torch.load(resume_path, map_location="cpu", weights_only=False)
-            if state["args"] != run_args or state["data"] != [train_split.sha256, pseudo.sha256 if pseudo else None]:
-                raise DataError(f"{resume_path} is from another run (other arguments or data): remove {out} or "
-                                "choose another --out")
-            model.load_state_dict(state["model"])
-            opt.load_state_dict(state["optimizer"])
-            rng.bit_generator.state, aug_rng.bit_generator.state = state["rng"], state["aug_rng"]
-            torch.set_rng_state(state["torch_rng"])
-            best, start, records = state["best"], state["epoch"], state["records"]
-            print(f"resuming {out} after epoch {start}", file=sys.stderr)
-        for epoch in range(start, args.epochs):
-            if args.patience and best is not None and epoch - best[1] >= args.patience:
-                print(f"validation ADE has not improved by 1% for {args.patience} epochs: stopping after epoch {epoch}",
-                      file=sys.stderr)
-                break
-            model.train()
-            t_ep, ep_sums = time.time(), {}
-            for s_ in range(steps_per_epoch):
-                train_step(epoch * steps_per_epoch + s_, ep_sums)
-            v = validate()
-            rec = {"epoch": epoch + 1, "seconds": round(time.time() - t_ep, 1),
-                   "train": {k: x / steps_per_epoch for k, x in ep_sums.items()}, "val_ade": v["ade"], "val_fde": v["fde"]}
-            records.append(rec)
-            print(f"epoch {epoch + 1}/{args.epochs}: loss {rec['train']['loss']:.3f} val ADE {v['ade']:.3f} "
-                  f"[{rec['seconds']}s]", file=sys.stderr)
-            if best is None or v["ade"] < best[0]["ade"]:
-                improved = best is None or v["ade"] < 0.99 * best[0]["ade"]
-                best = (v, epoch + 1 if improved else best[1], {k: x.clone() for k, x in model.state_dict().items()},
-                        epoch + 1)
-            atomic_save({"args": run_args, "data": [train_split.sha256, pseudo.sha256 if pseudo else None],
-                         "model": model.state_dict(), "optimizer": opt.state_dict(), "rng": rng.bit_generator.state,
-                         "aug_rng": aug_rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "best": best,
-                         "epoch": epoch + 1, "records": records}, resume_path)
-        with (out / "log.jsonl").open("w") as log:
-            for rec in records:
-                log.write(json.dumps(rec) + "\n")
+        rngs = {"rng": rng, "aug_rng": aug_rng}
+        if added:  # their streams are their own: a resumed run restores them too
+            rngs.update(pseudo_rng=pseudo_rng, pseudo_aug_rng=pseudo_aug_rng)
+        best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, out=out,
+                                   identity={"args": run_args,
+                                             "data": [train_split.sha256, pseudo.sha256 if pseudo else None]},
+                                   rngs=rngs)
         val, _, state, best_epoch = best
         model.load_state_dict(state)
         n_ep = max(1, len(records))

@@ -24,7 +24,7 @@ from sklearn.preprocessing import StandardScaler
 
 from .data import Split, load_split
 from .regions import RegionMap
-from .train import load_checkpoint
+from .engine import load_checkpoint
 
 
 def palette(split: Split) -> np.ndarray:

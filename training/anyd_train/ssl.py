@@ -22,7 +22,9 @@ a run killed at any point and started again resumes):
    and the same clips with their GPS (``manifest-gps.jsonl``): the two pools of ``--pools``;
 2. ``regions``: the region map, ``anyd regions build`` (the embedded traces: ``data/regions.json``);
 3. ``cl-s<S>``: three supervised AnyD seeds on the train split (``anyd_train.train``, the recipe of
-   ``run_all.sh``), then ``export``: the ONNX ensemble;
+   ``run_all.sh``: ``anyd_train.recipe``, whose sizes, rates and budgets are every default of this
+   loop too; a CL step's stamp holds its resolved arguments, so a changed recipe re-runs it and what
+   depends on it), then ``export``: the ONNX ensemble;
 4. ``calibrate``: ``anyd pseudolabel run --calibrate`` on the validation frames *without their GPS*
    (the pool has none), target ADE = ``--target-ratio`` × the ADE of all their labels; the threshold
    is written into the ensemble's ``ensemble.toml`` (``[calibration]``), where it becomes
@@ -68,84 +70,17 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from anyd_train import ssl_report
 from anyd_train.preload import run_module
+from anyd_train.recipe import DEFAULT as RECIPE
+from anyd_train.recipe import SIZES, Recipe
+from anyd_train.ssl_names import (  # noqa: F401 - the loop's names, also read as ssl.<NAME> (the README)
+    DEFAULT_STUDENTS, FULL_GPS_VARIANTS, POOLS, PSEUDO_DIRS, STUDENTS, TEACHER, TEACHER_SUFFIX, VARIANTS, model_name, plan,
+    run_names)
 
 ROOT = Path(__file__).resolve().parents[2]
-VARIANTS = ("ssl-filtered", "ssl-unfiltered", "cl-continued")
-"""The retrained models: kept pseudo-labels, all pseudo-labels, none (more supervised steps only)."""
-POOLS = ("city", "gps")
-"""The pools: city-tagged clips without GPS (``city``: each frame on its city-level id, the paper's
-web video) and the same clips with their GPS (``gps``: each frame on its neighbourhood)."""
-STUDENTS = ("paper", "full", "full-added", "round2")
-"""``paper``: the paper's 500 steps at lr 1e-3; ``full``: the noisy student, the CL run's budget, half
-of each batch pseudo-labelled; ``full-added``: the same budget, each of the control's batches with
-pseudo-labelled frames added (``natural_added``); ``round2``: ``full-added``'s recipe on the labels
-of a second teacher, the ensemble of the three ``full-cl-continued`` seeds (``TEACHER``)."""
-TEACHER = {"cl": "cl", "round2": "full-cl-continued"}
-"""The run whose seeds pseudo-label the pool for a student: CL for every student but ``round2``."""
-TEACHER_SUFFIX = {"cl": "", "round2": "-round2"}
-"""What a teacher's step names and directories end with: ``export``, ``models/``… for CL;
-``export-round2``, ``models-round2/``… for the second teacher."""
-PSEUDO_DIRS = {"city": "pseudo", "gps": "pseudo-gps", "round2": f"pseudo{TEACHER_SUFFIX['round2']}"}
-"""Where each set of pseudo-labels is (``anyd pseudolabel run --out``): CL's on the two pools, and
-the second teacher's on the city-tagged pool."""
-ADDED_BATCH = 64
-"""``full-added``'s labelled frames per batch, passed as ``--batch`` (finetune's default, the control's)."""
-DEFAULT_STUDENTS = ("paper", "round2")
-"""The loop's students unless ``--students`` says otherwise: the paper's recipe and the second round
-(with its control, ``full-cl-continued``), the student with the lowest validation ADE in the committed
-reports; ``full`` and ``full-added`` cost as much again and stay reachable by name."""
-FULL_GPS_VARIANTS = ("ssl-filtered",)
-"""The full student on the GPS pool: filtered only (each full run costs a CL run)."""
-
-
-def model_name(student: str, pool: str | None, variant: str) -> str:
-    """A retrained model's run name without its seed: the paper student on the city-tagged pool
-    keeps the loop's first names (``ssl-filtered``…), the GPS pool adds ``-gps``, the full student
-    ``full-``; the control (``cl-continued``) has no pool.
-
-    >>> model_name("paper", "city", "ssl-filtered"), model_name("full", "gps", "ssl-filtered")
-    ('ssl-filtered', 'full-ssl-filtered-gps')
-    >>> model_name("full", None, "cl-continued"), model_name("full-added", "city", "ssl-filtered")
-    ('full-cl-continued', 'full-added-ssl-filtered')
-
-    ``full-added``'s control is ``full``'s: the same command, trained once; so is ``round2``'s.
-
-    >>> model_name("full-added", None, "cl-continued"), model_name("round2", None, "cl-continued")
-    ('full-cl-continued', 'full-cl-continued')
-    """
-    if variant == "cl-continued":
-        return variant if student == "paper" else "full-cl-continued"
-    base = variant if pool == "city" else f"{variant}-{pool}"
-    return base if student == "paper" else f"{student}-{base}"
-
-
-def plan(students, pools) -> list[tuple[str, str | None, str]]:
-    """The retrained models as ``(student, pool, variant)``, the paper student first (short runs).
-
-    >>> [model_name(*m) for m in plan(["paper", "full"], ["city", "gps"])]  # doctest: +NORMALIZE_WHITESPACE
-    ['ssl-filtered', 'ssl-unfiltered', 'cl-continued', 'ssl-filtered-gps', 'ssl-unfiltered-gps',
-     'full-ssl-filtered', 'full-ssl-unfiltered', 'full-cl-continued', 'full-ssl-filtered-gps']
-    >>> [model_name(*m) for m in plan(["full", "full-added"], ["city"])]  # the shared control once
-    ['full-ssl-filtered', 'full-ssl-unfiltered', 'full-cl-continued', 'full-added-ssl-filtered', 'full-added-ssl-unfiltered']
-    >>> [model_name(*m) for m in plan(["round2"], ["city", "gps"])]  # the control is also the teacher
-    ['round2-ssl-filtered', 'round2-ssl-unfiltered', 'full-cl-continued']
-    """
-    out, names = [], set()
-    for st in STUDENTS:
-        if st not in students:
-            continue
-        for pool in POOLS:
-            if pool not in pools or (st in ("full-added", "round2") and pool != "city"):
-                continue
-            variants = VARIANTS if pool == "city" else (("ssl-filtered", "ssl-unfiltered") if st == "paper"
-                                                         else FULL_GPS_VARIANTS)
-            for v in variants:
-                m = (st, None if v == "cl-continued" else pool, v)
-                if model_name(*m) not in names:
-                    names.add(model_name(*m))
-                    out.append(m)
-    return out
+ADDED_BATCH = RECIPE.batch
+"""``full-added``'s labelled frames per batch, passed as ``--batch`` (the control's: finetune's default)."""
 
 
 def natural_added(batch: int, kept_frames: int, labelled_frames: int) -> int:
@@ -160,15 +95,6 @@ def natural_added(batch: int, kept_frames: int, labelled_frames: int) -> int:
     if labelled_frames <= 0:
         raise SslError("natural_added: the labelled split has no frames")
     return min(batch, max(1, round(batch * kept_frames / labelled_frames)))
-
-SIZES = {
-    "default": {"frames": 30_000, "cities": None, "epochs": 20, "patience": 3, "pool_factor": 3.0,
-                "clip_seconds": 60.0, "steps": 500, "seeds": [0, 1, 2]},
-    "small": {"frames": 600, "cities": "PIT,SGP,MTV", "epochs": 3, "patience": 0, "pool_factor": 1.5,
-              "clip_seconds": 10.0, "steps": 10, "seeds": [0, 1, 2]},
-}
-"""``epochs`` and ``patience`` are CL's, and the full student's (``--full-epochs``, ``--full-patience``);
-``seeds`` CL's (``--seeds``)."""
 
 
 class SslError(RuntimeError):
@@ -261,10 +187,10 @@ class Loop:
     def bench(self) -> dict:
         size = SIZES[self.a.size]
         bench = self.out / "bench"
-        cmd = [self.py, "-m", "anyd_bench.generate", "--out", bench, "--frames", size["frames"], "--seed", self.a.seed,
+        cmd = [self.py, "-m", "anyd_bench.generate", "--out", bench, "--frames", size.frames, "--seed", self.a.seed,
                "--videos-per-city", 0, "--variant", self.a.variant, "--overwrite"]
-        if size["cities"]:
-            cmd += ["--cities", size["cities"]]
+        if size.cities:
+            cmd += ["--cities", size.cities]
         if self.a.conditions != "same":  # absent for ``same``: the same-distribution run's stamps stay valid
             cmd += ["--conditions", self.a.conditions]
         def body():
@@ -280,10 +206,10 @@ class Loop:
         size = SIZES[self.a.size]
         ds = json.loads((self.out / "bench" / "dataset.json").read_text())
         n_train = sum(ds["counts"]["train"].values())
-        frames = round(size["pool_factor"] * n_train)
+        frames = round(size.pool_factor * n_train)
         pool = self.out / "pool"
         cmd = [self.py, "-m", "anyd_bench.pool", "--out", pool, "--frames", frames, "--seed", self.a.seed,
-               "--seconds", size["clip_seconds"], "--variant", self.a.variant, "--cities", ",".join(ds["cities"])]
+               "--seconds", size.clip_seconds, "--variant", self.a.variant, "--cities", ",".join(ds["cities"])]
         if self.a.conditions != "same":
             cmd += ["--conditions", self.a.conditions]
 
@@ -305,13 +231,17 @@ class Loop:
     def cl(self, seed: int, bench_rec: dict, regions_rec: dict) -> dict:
         size = SIZES[self.a.size]
         run = self.out / "runs" / f"cl-s{seed}"
-        flags = ["--model", "anyd", "--seed", seed, "--epochs", size["epochs"], "--patience", size["patience"],
-                 "--region-dropout", self.a.region_dropout, "--embedding-lr-scale", 1.0, "--threads", 1]
+        # the loop's size and region dropout; the rest of the recipe is anyd_train.train's defaults
+        flags = ["--model", "anyd", "--seed", seed, "--epochs", size.epochs, "--patience", size.patience,
+                 "--region-dropout", self.a.region_dropout, "--threads", 1]
         cmd = [self.py, "-m", "anyd_train.train", "--data", self.out / "bench", "--regions", self.out / "regions.json",
                "--out", run, "--cache", self.out / "cache", *flags]
 
         def body():
-            if self.stamp_path(f"cl-s{seed}").is_file():  # trained on other inputs: start over
+            # stamped on other inputs (or by a loop whose stamps held its flags, not the resolved
+            # arguments): start over, unless the run there is this very command on this data
+            if (self.stamp_path(f"cl-s{seed}").is_file()
+                    and _same_run(run / "model.pt", cmd[3:], self.out / "bench", self.out / "regions.json") is not None):
                 shutil.rmtree(run, ignore_errors=True)
             # a finished run of the same command on the same data (e.g. run_all.sh's) is reused
             for cand in [run] + ([Path(self.a.reuse_runs) / f"anyd-s{seed}"] if self.a.reuse_runs else []):
@@ -329,7 +259,9 @@ class Loop:
             run.mkdir(parents=True, exist_ok=True)
             self.run(f"cl-s{seed}", cmd, log_file=run.with_suffix(".log"))
 
-        inputs = {"bench": bench_rec["outputs"], "regions": regions_rec["outputs"], "flags": [str(f) for f in flags]}
+        # the arguments as anyd_train.train resolves them: a changed recipe (its defaults) re-runs CL, and
+        # so everything trained on top of it (a retraining's own implicit default, --batch, is the recipe's too)
+        inputs = {"bench": bench_rec["outputs"], "regions": regions_rec["outputs"], "args": _train_args(cmd[3:])}
         return self.step(f"cl-s{seed}", inputs, body, lambda: {"weights": _weights_sha(run / "model.pt")})
 
     def export(self, cl_recs: list[dict], regions_rec: dict, teacher: str = "cl") -> dict:
@@ -570,18 +502,11 @@ class Loop:
         eval_rec = self.evaluate(cl_recs + ft_recs)
         if self.a.conditions != "same":
             self.slices(eval_rec)
-        from . import ssl_report
-
         report = ssl_report.build(self.out, self.a, self.run_names())
         ssl_report.write(report, Path(self.a.results))
         self.log(f"report: {self.a.results}/ssl.json, ssl.md; this invocation took {time.time() - t0:.0f} s, "
                  f"the whole run's wall time (all invocations) is {report['wall_time']['total_s']:.0f} s")
         return report
-
-
-def run_names(a) -> list[str]:
-    """Every run the loop trains, CL first, in the order of ``plan``."""
-    return [f"{n}-s{s}" for n in ("cl", *(model_name(*m) for m in plan(a.students, a.pools))) for s in a.seeds]
 
 
 def _weights_sha(path: Path) -> str:
@@ -601,6 +526,19 @@ def _ckpt_seconds(path: Path) -> float:
     return float(torch.load(path, map_location="cpu", weights_only=False)["seconds"])
 
 
+_WHERE = ("data", "regions", "out", "cache", "threads")
+"""``anyd_train.train``'s arguments that say where a run reads and writes (and how fast), not what it trains."""
+
+
+def _train_args(train_argv: list) -> dict:
+    """The arguments ``anyd_train.train`` resolves ``train_argv`` to (its defaults are the recipe's),
+    ``_WHERE`` aside: what a checkpoint records of the command that trained it."""
+    from .train import parse_args
+
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(parse_args([str(a) for a in train_argv])).items()
+            if k not in _WHERE}
+
+
 def _same_run(ckpt_path: Path, train_argv: list, bench: Path, regions: Path) -> str | None:
     """None when ``ckpt_path`` is a finished ``anyd_train.train`` run of ``train_argv`` (paths
     aside) on this benchmark's train split and this region map; else why not."""
@@ -609,13 +547,10 @@ def _same_run(ckpt_path: Path, train_argv: list, bench: Path, regions: Path) -> 
     import torch
 
     from .regions import RegionMap
-    from .train import parse_args
 
     ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    paths = ("data", "regions", "out", "cache", "threads")
-    want = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(parse_args([str(a) for a in train_argv])).items()
-            if k not in paths}
-    have = {k: v for k, v in ckpt.get("args", {}).items() if k not in paths}
+    want = _train_args(train_argv)
+    have = {k: v for k, v in ckpt.get("args", {}).items() if k not in _WHERE}
     if want != have:
         diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
         return f"other training arguments ({', '.join(diff)})"
@@ -628,14 +563,14 @@ def _same_run(ckpt_path: Path, train_argv: list, bench: Path, regions: Path) -> 
     return None
 
 
-def _same_benchmark(path: Path, size: dict, a) -> bool:
+def _same_benchmark(path: Path, size: Recipe, a) -> bool:
     """Whether ``dataset.json`` describes the benchmark this run asks for (a pure function of these)."""
     if not path.is_file():
         return False
     ds = json.loads(path.read_text())
-    cities = size["cities"].split(",") if size["cities"] else None
+    cities = size.cities.split(",") if size.cities else None
     conditions = (ds.get("conditions") or {}).get("name", "same")  # absent: same (generator 2.0's dataset.json)
-    return (ds.get("generator") == _generator_version() and ds.get("seed") == a.seed and ds.get("frames") == size["frames"]
+    return (ds.get("generator") == _generator_version() and ds.get("seed") == a.seed and ds.get("frames") == size.frames
             and ds.get("variant") == a.variant and conditions == a.conditions and ds.get("videos", {}).get("per_city") == 0
             and (cities is None or ds.get("cities") == cities) and ds.get("layout") == "splits")
 
@@ -665,15 +600,16 @@ def default_anyd() -> str | None:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m anyd_train.ssl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    d, sm = SIZES["default"], SIZES["small"]  # the recipe's two sizes: the defaults below are theirs
     p.add_argument("--out", help="run directory (created; an existing one resumes) [default: .anyd/ssl; "
                                  ".anyd/ssl-fleet-web with --conditions fleet-web]")
     p.add_argument("--results", help="where ssl.json, ssl.md and the plots go [default: <out>/results; "
                                      "training/results for the committed run]")
     p.add_argument("--small", action="store_true",
-                   help="the test suite's size: 3 cities, 600 frames, 3 epochs, minutes")
+                   help=f"the test suite's size: cities {sm.cities}, {sm.frames} frames, {sm.epochs} epochs, minutes")
     p.add_argument("--seed", type=int, default=0, help="benchmark and pool seed")
     p.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")],
-                   help="the CL seeds (the ensemble's members) [default: 0,1,2]")
+                   help=f"the CL seeds (the ensemble's members) [default: {','.join(map(str, d.seeds))}]")
     p.add_argument("--variant", default="hidden", help="benchmark variant (anyd_bench.generate --variant)")
     p.add_argument("--conditions", default="same", choices=("same", "fleet-web"),
                    help="same (default): the same-distribution setting; fleet-web: labelled splits from three "
@@ -683,30 +619,36 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="pools to pseudo-label and train on: city (clips without GPS; required), gps (the same clips "
                         f"with GPS) [default: {','.join(POOLS)}]")
     p.add_argument("--students", type=lambda s: s.split(","), default=list(DEFAULT_STUDENTS),
-                   help="paper (500 steps at lr 1e-3), full (the noisy student: CL's budget, augmented, half of "
-                        "each batch pseudo-labelled), full-added (the same, pseudo-labelled frames added to the "
+                   help=f"paper ({d.steps} steps at lr {d.ft_lr}), full (the noisy student: CL's budget, augmented, "
+                        "half of each batch pseudo-labelled), full-added (the same, pseudo-labelled frames added to the "
                         "control's batches at the kept labels' natural share; city pool only), round2 (full-added's "
                         "recipe on the labels of the full control's three seeds as the teacher; city pool only) "
                         f"[default: {','.join(DEFAULT_STUDENTS)}]")
-    p.add_argument("--full-epochs", type=int, help="the full student's epochs (CL's length) [default: CL's, 20; 1 with --small]")
-    p.add_argument("--full-patience", type=int, help="the full student's patience [default: CL's, 3; 0 with --small]")
-    p.add_argument("--full-lr", type=float, default=0.02, help="the full student's peak learning rate (CL's)")
-    p.add_argument("--region-dropout", type=float, default=0.4, help="CL's region dropout (run_all.sh's)")
-    p.add_argument("--target-ratio", type=float, default=0.5,
-                   help="calibration target: this × the ADE of all validation labels")
-    p.add_argument("--steps", type=int, help="retraining steps [default: 500; 10 with --small]")
-    p.add_argument("--lr", type=float, default=1e-3, help="retraining peak learning rate (the paper's 1e-3)")
-    p.add_argument("--pseudo-share", type=float, default=0.5, help="share of pseudo-labelled frames in a batch")
+    p.add_argument("--full-epochs", type=int,
+                   help=f"the full student's epochs (CL's length) [default: CL's, {d.epochs}; {sm.epochs} with --small]")
+    p.add_argument("--full-patience", type=int,
+                   help=f"the full student's patience [default: CL's, {d.patience}; {sm.patience} with --small]")
+    p.add_argument("--full-lr", type=float, help=f"the full student's peak learning rate [default: CL's, {d.lr}]")
+    p.add_argument("--region-dropout", type=float, help=f"CL's region dropout [default: {d.region_dropout}]")
+    p.add_argument("--target-ratio", type=float,
+                   help=f"calibration target: this × the ADE of all validation labels [default: {d.target_ratio}]")
+    p.add_argument("--steps", type=int, help=f"retraining steps [default: {d.steps}; {sm.steps} with --small]")
+    p.add_argument("--lr", type=float, help=f"retraining peak learning rate [default: the paper's, {d.ft_lr}]")
+    p.add_argument("--pseudo-share", type=float,
+                   help=f"share of pseudo-labelled frames in a batch [default: {d.pseudo_share}]")
     p.add_argument("--reuse-runs", help="a runs directory (run_all.sh's .anyd/runs) whose anyd-s<S> runs are reused "
                                         "as CL when trained by the same command on the same data")
     p.add_argument("--jobs", type=int, default=2, help="steps run side by side (one thread each)")
     p.add_argument("--anyd", default=default_anyd(), help="the anyd binary [default: target/release/anyd, else debug]")
     a = p.parse_args(argv)
     a.size = "small" if a.small else "default"
-    a.steps = a.steps if a.steps is not None else SIZES[a.size]["steps"]
-    a.seeds = a.seeds if a.seeds is not None else list(SIZES[a.size]["seeds"])
-    a.full_epochs = a.full_epochs if a.full_epochs is not None else SIZES[a.size]["epochs"]
-    a.full_patience = a.full_patience if a.full_patience is not None else SIZES[a.size]["patience"]
+    size = SIZES[a.size]
+    for arg, field in (("steps", "steps"), ("full_epochs", "epochs"), ("full_patience", "patience"), ("full_lr", "lr"),
+                       ("region_dropout", "region_dropout"), ("target_ratio", "target_ratio"), ("lr", "ft_lr"),
+                       ("pseudo_share", "pseudo_share")):
+        if getattr(a, arg) is None:
+            setattr(a, arg, getattr(size, field))
+    a.seeds = a.seeds if a.seeds is not None else list(size.seeds)
     if len(a.seeds) < 2:
         p.error("--seeds needs at least two seeds (the ensemble's variance)")
     if "city" not in a.pools or not set(a.pools) <= set(POOLS):

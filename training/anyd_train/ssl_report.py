@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from . import COMMANDS
+from .ssl_names import DEFAULT_STUDENTS, STUDENTS_BEFORE_THE_FLAG, TEACHER, model_name, run_names
 
 MODELS = ("cl", "cl-continued", "ssl-unfiltered", "ssl-filtered")
 LABELS = {"cl": "CL (supervised)", "cl-continued": "CL + same steps, labelled only",
@@ -120,8 +121,6 @@ def _retraining(out: Path, names: dict, seed) -> dict:
 
 
 def _student_pool(evals, out: Path, seeds, student: str, pool: str, available: set[str]) -> dict | None:
-    from .ssl import TEACHER, model_name
-
     names = {"cl": "cl", "cl-continued": model_name(student, None, "cl-continued")}
     for v in ("ssl-filtered", "ssl-unfiltered"):
         names[v] = model_name(student, pool, v)
@@ -185,7 +184,7 @@ def build(out: Path, args, run_names: list[str]) -> dict:
     """Gather the loop's outputs under ``out`` into the report object."""
     out = Path(out)
     seeds = list(args.seeds)
-    students = list(getattr(args, "students", ["paper"]))
+    students = list(getattr(args, "students", None) or DEFAULT_STUDENTS)
     pools = list(getattr(args, "pools", ["city"]))
     ds = json.loads((out / "bench" / "dataset.json").read_text())
     pool = json.loads((out / "pool" / "pool.json").read_text())
@@ -618,9 +617,8 @@ def main(argv=None) -> int:
         write(report, Path(a.results))
         return 0
     settings = argparse.Namespace(**json.loads((Path(a.out) / "settings.json").read_text()))
-    from .ssl import run_names
-
-    settings.students = getattr(settings, "students", ["paper"])  # a run from before the students
+    # a run from before --students trained the paper's student alone (its settings.json names none)
+    settings.students = getattr(settings, "students", None) or list(STUDENTS_BEFORE_THE_FLAG)
     settings.pools = getattr(settings, "pools", ["city"])
     write(build(Path(a.out), settings, run_names(settings)), Path(a.results))
     return 0

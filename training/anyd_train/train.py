@@ -7,7 +7,9 @@ Writes ``<out>/model.pt`` (checkpoint: config, weights, region vocabulary and ma
 training-data hash, validation metrics), ``<out>/metrics.json`` and ``<out>/log.jsonl``.
 SGD with Nesterov momentum, linear warm-up then cosine decay; the epoch with the best balanced
 validation ADE is kept, and ``--patience`` stops a run whose validation ADE has plateaued.
-Everything random derives from ``--seed``, so a rerun reproduces the run.
+Everything random derives from ``--seed``, so a rerun reproduces the run. The defaults are the
+recipe (``anyd_train.recipe``: Table 2's, ``run_all.sh``'s and the SSL loop's CL runs); the epoch
+loop is ``anyd_train.engine``'s, which ``finetune`` shares.
 
 **Region dropout** (``--region-dropout``): on that fraction of training frames the region input is
 the frame's city-level id (the city code in the map's vocabulary) instead of its neighbourhood, so
@@ -22,9 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
-import random
 import sys
 import time
 from dataclasses import asdict
@@ -33,96 +32,30 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import metrics
-from .data import DataError, Split, load_split
-from .losses import LossConfig, total_loss
+from .data import DataError, load_split
+from .engine import Engine, Part, Profile, Schedule, atomic_save, batch_tensors, drop_regions, phase, seed_everything, warmup_steps
+from .losses import LossConfig
 from .mobilenet import MobileNetWeightsError, imagenet_weights_path
-from .model import BACKBONES, CITY_TIES, GEO_RESIDUALS, KINDS, DrivingModel, ModelConfig, build_model, city_mix_matrix, count_parameters
+from .model import BACKBONES, CITY_TIES, GEO_RESIDUALS, KINDS, ModelConfig, build_model, city_mix_matrix, count_parameters
+from .recipe import DEFAULT as RECIPE
 from .regions import RegionMap, RegionMapError
 
 
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
+def _lr_scale(value: str) -> float | None:
+    """``--embedding-lr-scale``: a factor, or ``module`` (None: the embedding at its module's rate)."""
+    return None if value == "module" else float(value)
 
 
-def batch_tensors(split: Split, idx: np.ndarray, region: np.ndarray | None = None):
-    """Tensors of frames ``idx``; ``region`` replaces the split's region inputs when given."""
-    return (
-        torch.from_numpy(split.images[idx]).float().div_(255.0),
-        torch.from_numpy(split.speed[idx]),
-        torch.from_numpy(split.region[idx] if region is None else region),
-        torch.from_numpy(split.command[idx]),
-        torch.from_numpy(split.waypoints[idx]),
-    )
+class _ShowDefaults(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows the defaults (most are the recipe's, written nowhere here), where there is one."""
 
-
-def drop_regions(split: Split, idx: np.ndarray, rate: float, rng: np.random.Generator) -> np.ndarray:
-    """The batch's region inputs with a ``rate`` fraction replaced by the frame's city-level id.
-
-    >>> from types import SimpleNamespace
-    >>> sp = SimpleNamespace(region=np.array([0, 1, 2, 3]), city_level=np.array([9, 9, 8, 8]))
-    >>> drop_regions(sp, np.arange(4), 1.0, np.random.default_rng(0)).tolist()
-    [9, 9, 8, 8]
-    >>> drop_regions(sp, np.arange(4), 0.0, np.random.default_rng(0)).tolist()
-    [0, 1, 2, 3]
-    """
-    region = split.region[idx].copy()
-    if rate > 0:
-        drop = rng.random(len(idx)) < rate
-        region[drop] = split.city_level[idx][drop]
-    return region
-
-
-def param_groups(model: DrivingModel, geo_lr_scale: float, embedding_lr_scale: float | None):
-    """The parameters per top-level module (the region embedding on its own) and each group's
-    learning-rate factor; ``finetune`` retrains with the same groups."""
-    groups: dict[str, list] = {}
-    for name, param in model.named_parameters():
-        group = next((g for g in ("geo.embedding", "geo.shift") if name.startswith(g + ".")), name.split(".")[0])
-        groups.setdefault(group, []).append(param)
-    # geo.shift (β = W·e, additive like concat's embedding) trains at the planner's rate.
-    scale = {"geo": geo_lr_scale, "geo.embedding": geo_lr_scale}
-    if embedding_lr_scale is not None:
-        scale["geo.embedding"] = scale["embedding"] = embedding_lr_scale
-    return groups, scale
-
-
-def atomic_save(obj, path: Path) -> None:
-    """torch.save through a temporary file in the same directory: a kill leaves the old file whole."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-@torch.no_grad()
-def predict(model: DrivingModel, split: Split, batch: int = 256) -> np.ndarray:
-    """[N,3,5,2] waypoints for every frame of ``split`` (eval mode)."""
-    model.eval()
-    out = []
-    for s in range(0, len(split), batch):
-        idx = np.arange(s, min(s + batch, len(split)))
-        image, speed, region, _, _ = batch_tensors(split, idx)
-        out.append(model(image, speed, region).waypoints.numpy())
-    return np.concatenate(out)
-
-
-def load_checkpoint(path: str | Path) -> tuple[DrivingModel, dict]:
-    path = Path(path)
-    if path.is_dir():
-        path = path / "model.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    model = build_model(ModelConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["state_dict"])
-    model.eval()
-    return model, ckpt
+    def _get_help_string(self, action):
+        return action.help if action.default is None or action.default is False else super()._get_help_string(action)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m anyd_train.train", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m anyd_train.train", description=__doc__.split("\n\n")[0],
+                                formatter_class=_ShowDefaults)
     p.add_argument("--data", required=True, help="benchmark directory with train/ and val/ splits")
     p.add_argument("--regions", required=True, help="region map (regions.json) giving each frame's region index")
     p.add_argument("--model", choices=KINDS, default="anyd")
@@ -131,15 +64,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-pretrained", action="store_true", help="mobilenet_v2 from random weights instead of ImageNet's")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run directory to write")
-    p.add_argument("--epochs", type=int, default=3)
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--lr", type=float, default=0.02)
-    p.add_argument("--momentum", type=float, default=0.9)
-    p.add_argument("--geo-lr-scale", type=float, default=0.1, help="learning-rate factor of the geo transformer")
-    p.add_argument("--embedding-lr-scale", type=float, default=None,
-                   help="learning-rate factor of the region embedding E (default: that of its module)")
-    p.add_argument("--clip", type=float, default=10.0, help="gradient-norm clip, per parameter group")
-    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--epochs", type=int, default=RECIPE.epochs, help="at most this many epochs")
+    p.add_argument("--batch", type=int, default=RECIPE.batch, help="frames per step")
+    p.add_argument("--lr", type=float, default=RECIPE.lr, help="peak learning rate (warm-up, then cosine to 0)")
+    p.add_argument("--momentum", type=float, default=RECIPE.momentum, help="Nesterov momentum")
+    p.add_argument("--geo-lr-scale", type=float, default=RECIPE.geo_lr_scale, help="learning-rate factor of the geo transformer")
+    p.add_argument("--embedding-lr-scale", type=_lr_scale, default=RECIPE.embedding_lr_scale,
+                   help="learning-rate factor of the region embedding E and the shift β ('module': that of its module, "
+                        "the default before the recipe)")
+    p.add_argument("--clip", type=float, default=RECIPE.clip, help="gradient-norm clip, per parameter group")
+    p.add_argument("--weight-decay", type=float, default=RECIPE.weight_decay, help="SGD's weight decay")
     p.add_argument("--input-size", type=int, nargs=2, default=(48, 80), metavar=("H", "W"),
                    help="model input (frames are resized on load; the benchmark renders 96×160, so half)")
     p.add_argument("--gate-init-std", type=float, default=ModelConfig.gate_init_std,
@@ -159,17 +93,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--supervise", choices=("all", "command"), default="all")
     p.add_argument("--lambda-cmd", type=float, default=LossConfig.lambda_cmd)
     p.add_argument("--lambda-geo", type=float, default=LossConfig.lambda_geo)
-    p.add_argument("--region-dropout", type=float, default=0.0,
+    p.add_argument("--region-dropout", type=float, default=RECIPE.region_dropout,
                    help="fraction of training frames whose region input is their city-level id (0: none); "
                         "needs a map with city-level ids")
-    p.add_argument("--patience", type=int, default=0,
+    p.add_argument("--patience", type=int, default=RECIPE.patience,
                    help="stop after this many epochs without a 1%% better validation ADE (0: run every epoch)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--cache", default=".anyd/cache", help="where decoded images are cached ('' for none)")
     return p.parse_args(argv)
 
 
-def train(args: argparse.Namespace) -> dict:
+def train(args: argparse.Namespace, profile: Profile | None = None) -> dict:
+    """Train the run ``args`` asks for (``parse_args``); ``profile`` times the engine's phases."""
     torch.set_num_threads(args.threads)
     seed_everything(args.seed)
     out = Path(args.out)
@@ -179,15 +114,17 @@ def train(args: argparse.Namespace) -> dict:
     size = tuple(args.input_size)
     cache = args.cache or None
     t0 = time.time()
-    train_split = load_split(args.data, "train", region_map, size, cache)
-    val_split = load_split(args.data, "val", region_map, size, cache)
+    with phase(profile, "load"):
+        train_split = load_split(args.data, "train", region_map, size, cache)
+        val_split = load_split(args.data, "val", region_map, size, cache)
     print(f"loaded {len(train_split)} train / {len(val_split)} val frames in {time.time() - t0:.0f}s", file=sys.stderr)
 
     if not 0.0 <= args.region_dropout <= 1.0:
         raise DataError(f"--region-dropout must be in [0, 1], got {args.region_dropout}")
     if args.region_dropout > 0 and (train_split.city_level < 0).any():
         raise RegionMapError(f"--region-dropout {args.region_dropout}: region map {args.regions} has no city-level "
-                             "ids (built before anyd 0.2); rebuild it with `anyd regions build`")
+                             "ids (built before anyd 0.2); rebuild it with `anyd regions build`, or train with "
+                             "--region-dropout 0")
     train_idx = np.arange(len(train_split))
     if args.max_train and args.max_train < len(train_idx):
         train_idx = np.sort(np.random.default_rng(0).permutation(len(train_idx))[: args.max_train])
@@ -202,93 +139,30 @@ def train(args: argparse.Namespace) -> dict:
     if cfg.backbone == "mobilenet_v2" and not args.no_pretrained:
         model.backbone.load_imagenet_weights()
     loss_cfg = LossConfig(lambda_cmd=args.lambda_cmd, lambda_geo=args.lambda_geo, supervise=args.supervise)
-    # One parameter group per top-level module (backbone, geo, embedding, planner). The geo
-    # transformer's output gates every channel of F, so at the planner's step size it jolts the
-    # whole network: it gets a smaller learning rate, and each group is clipped on its own so its
-    # large gradients do not shrink everyone else's steps (both measured: bc 10.5 vs 11.2 after
-    # 120 steps on the benchmark).
-    # The region embedding gets its own group (``--embedding-lr-scale``): inside the geo transformer
-    # its gradient passes through the near-identity readout, so it is tiny at the start.
-    groups, scale = param_groups(model, args.geo_lr_scale, args.embedding_lr_scale)
-    opt = torch.optim.SGD([{"params": ps, "name": g, "scale": scale.get(g, 1.0)} for g, ps in groups.items()],
-                          lr=args.lr, momentum=args.momentum, nesterov=True, weight_decay=args.weight_decay)
     steps_per_epoch = max(1, len(train_idx) // args.batch)
     total = steps_per_epoch * args.epochs
-    warmup = max(1, min(steps_per_epoch // 2, total // 10))
-
-    def lr_at(step: int) -> float:
-        if step < warmup:
-            return args.lr * (step + 1) / warmup
-        return args.lr * 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
+    engine = Engine(model, lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay,
+                    geo_lr_scale=args.geo_lr_scale, embedding_lr_scale=args.embedding_lr_scale, clip=args.clip,
+                    schedule=Schedule(args.lr, total, warmup_steps(steps_per_epoch, total)), loss_cfg=loss_cfg,
+                    val_split=val_split, profile=profile)
 
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
     drop_rng = np.random.default_rng([args.seed, 1])  # its own stream: the data order is the same with or without dropout
-    best = None
-    step = 0
-    start_epoch = 0
-    records: list[dict] = []
-    resume_path = out / "resume.pt"
-    run_args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in ("threads",)}
-    if resume_path.is_file():
-        state = torch.load(resume_path, map_location="cpu", weights_only=False)
-        if state["args"] != run_args or state["train_data_sha256"] != train_split.sha256:
-            raise DataError(f"{resume_path} is from another run (other arguments or training data): "
-                            f"remove {out} or choose another --out")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        rng.bit_generator.state = state["rng"]
-        drop_rng.bit_generator.state = state["drop_rng"]
-        torch.set_rng_state(state["torch_rng"])
-        best, step, start_epoch, records = state["best"], state["step"], state["epoch"], state["records"]
-        print(f"resuming {out} after epoch {start_epoch}", file=sys.stderr)
-    log = (out / "log.jsonl").open("w")
-    for rec in records:
-        log.write(json.dumps(rec) + "\n")
-    log.flush()
-    print(f"{cfg.architecture}: {count_parameters(model)} parameters, {steps_per_epoch} steps/epoch × {args.epochs}", file=sys.stderr)
-    for epoch in range(start_epoch, args.epochs):
-        if args.patience and best is not None and epoch - best[1] >= args.patience:
-            print(f"validation ADE has not improved by 1% for {args.patience} epochs: stopping after epoch {epoch}",
-                  file=sys.stderr)
-            break
-        model.train()
+
+    def batches(epoch: int):
+        """An epoch: a permutation of the training frames in batches of ``--batch`` (the rest left out)."""
         perm = rng.permutation(train_idx)
-        sums: dict[str, float] = {}
-        te = time.time()
         for s in range(steps_per_epoch):
             idx = np.sort(perm[s * args.batch : (s + 1) * args.batch])
             region = drop_regions(train_split, idx, args.region_dropout, drop_rng) if args.region_dropout else None
-            image, speed, region, command, truth = batch_tensors(train_split, idx, region)
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step) * g["scale"]
-            loss, parts = total_loss(model(image, speed, region), truth, command, region, loss_cfg)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            for ps in groups.values():
-                torch.nn.utils.clip_grad_norm_(ps, args.clip)
-            opt.step()
-            step += 1
-            for k, v in parts.items():
-                sums[k] = sums.get(k, 0.0) + v
-        train_parts = {k: v / steps_per_epoch for k, v in sums.items()}
-        val = metrics.summary(predict(model, val_split), val_split.waypoints, val_split.command, val_split.cities)
-        rec = {"epoch": epoch + 1, "seconds": round(time.time() - te, 1), "train": train_parts, "val_ade": val["ade"], "val_fde": val["fde"]}
-        log.write(json.dumps(rec) + "\n")
-        log.flush()
-        records.append(rec)
-        print(f"epoch {epoch + 1}/{args.epochs}: loss {train_parts['loss']:.3f} (bc {train_parts['bc']:.3f}) "
-              f"val ADE {val['ade']:.3f} FDE {val['fde']:.3f} [{rec['seconds']}s]", file=sys.stderr)
-        if best is None or val["ade"] < best[0]["ade"]:
-            # the best epoch, but "plateau" is counted from the last 1% improvement
-            improved = best is None or val["ade"] < 0.99 * best[0]["ade"]
-            best = (val, epoch + 1 if improved else best[1], {k: v.clone() for k, v in model.state_dict().items()},
-                    epoch + 1)
-        atomic_save({"args": run_args, "train_data_sha256": train_split.sha256, "model": model.state_dict(),
-                     "optimizer": opt.state_dict(), "rng": rng.bit_generator.state,
-                     "drop_rng": drop_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                     "best": best, "step": step, "epoch": epoch + 1, "records": records}, resume_path)
-    log.close()
+            yield [Part(*batch_tensors(train_split, idx, region))]
+
+    run_args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in ("threads",)}
+    print(f"{cfg.architecture}: {count_parameters(model)} parameters, {steps_per_epoch} steps/epoch × {args.epochs}", file=sys.stderr)
+    best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, out=out,
+                               identity={"args": run_args, "train_data_sha256": train_split.sha256},
+                               rngs={"rng": rng, "drop_rng": drop_rng})
 
     val, _, state, best_epoch = best
     ckpt = {
@@ -310,7 +184,7 @@ def train(args: argparse.Namespace) -> dict:
     atomic_save(ckpt, out / "model.pt")
     (out / "metrics.json").write_text(json.dumps({k: ckpt[k] for k in ("seed", "epoch", "epochs_run", "val", "train_frames",
                                                                         "seconds", "train_seconds", "train_data_sha256")}, indent=2))
-    resume_path.unlink(missing_ok=True)
+    (out / "resume.pt").unlink(missing_ok=True)
     print(f"saved {out / 'model.pt'} (best epoch {best_epoch}: val ADE {val['ade']:.3f} FDE {val['fde']:.3f}, {ckpt['seconds']}s)", file=sys.stderr)
     return ckpt
 

@@ -16,7 +16,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from anyd_train import synthetic  # noqa: E402
 from anyd_train.export import example_inputs, export_checkpoint, main as export_main  # noqa: E402
 from anyd_train.regions import RegionMap  # noqa: E402
-from anyd_train.train import load_checkpoint, parse_args, train  # noqa: E402
+from anyd_train.engine import load_checkpoint  # noqa: E402
+from anyd_train.train import parse_args, train  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = {"anyd.schema", "anyd.region_vocabulary", "anyd.region_map_hash", "anyd.input_size", "anyd.channel_order",

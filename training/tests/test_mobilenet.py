@@ -17,7 +17,8 @@ from anyd_train.export import export_checkpoint  # noqa: E402
 from anyd_train.mobilenet import MobileNetV2Backbone, MobileNetWeightsError, imagenet_weights_path, load_imagenet  # noqa: E402
 from anyd_train.model import MEAN, STD, ModelConfig, build_model  # noqa: E402
 from anyd_train.regions import RegionMap  # noqa: E402
-from anyd_train.train import load_checkpoint, main, parse_args, train  # noqa: E402
+from anyd_train.engine import load_checkpoint  # noqa: E402
+from anyd_train.train import main, parse_args, train  # noqa: E402
 
 try:
     WEIGHTS = imagenet_weights_path()
@@ -91,7 +92,9 @@ def trained(tmp_path_factory):
     out = root / "run"
     args = parse_args(["--data", str(root / "bench"), "--regions", str(root / "regions.json"), "--out", str(out),
                        "--input-size", *SIZE, "--batch", "16", "--cache", "", "--model", "anyd",
-                       "--backbone", "mobilenet_v2", "--epochs", "6", "--lr", "0.02"])
+                       "--backbone", "mobilenet_v2", "--epochs", "6", "--lr", "0.02",
+                       # the defaults before the recipe, which this test was written against
+                       "--patience", "0", "--region-dropout", "0", "--embedding-lr-scale", "module"])
     return root, out, train(args)
 
 

@@ -25,7 +25,8 @@ from conftest import anyd_binary as _anyd
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "training"))
 
-from anyd_train.ssl import SIZES, model_name, plan  # noqa: E402
+from anyd_train.recipe import SIZES  # noqa: E402
+from anyd_train.ssl_names import model_name, plan  # noqa: E402
 
 STUDENTS = "paper,full"
 """The fixture's students (the default, paper,round2, is asserted by name below; round2 is added to a
@@ -96,7 +97,7 @@ def test_no_pool_frame_is_lost_or_labelled_twice(loop):
     truth_ids = [r["id"] for r in _jsonl(out / "pool" / "truth.jsonl")]
     assert len(truth_ids) == len(set(truth_ids)) == sum(pool["counts"].values())
     ds = json.loads((out / "bench" / "dataset.json").read_text())
-    factor = SIZES["small"]["pool_factor"]
+    factor = SIZES["small"].pool_factor
     assert sum(pool["counts"].values()) == round(factor * sum(ds["counts"]["train"].values()))
     manifest = _jsonl(out / "pool" / "manifest.jsonl")
     assert all("lat" not in m and "lon" not in m for m in manifest), "the default pool has no GPS"
@@ -154,7 +155,7 @@ def test_the_full_budget_students_are_augmented_and_keep_their_best_epoch(loop):
     out, _ = loop
     for name in ("full-ssl-filtered", "full-cl-continued", "full-ssl-filtered-gps"):
         mt = json.loads((out / "runs" / f"{name}-s0" / "metrics.json").read_text())
-        assert mt["epochs"] == SIZES["small"]["epochs"] and mt["augment"] and mt["best_epoch"] >= 1, name
+        assert mt["epochs"] == SIZES["small"].epochs and mt["augment"] and mt["best_epoch"] >= 1, name
         assert mt["lr"] == 0.02 and len(mt["val_curve"]) == mt["epochs_run"]
         assert not (out / "runs" / f"{name}-s0" / "resume.pt").exists()
     kept = json.loads((out / "pseudo" / "summary.json").read_text())["kept"]
@@ -313,3 +314,28 @@ def test_the_second_round_is_taught_by_the_full_control(loop):
     assert block["city"]["runs"]["cl-continued"] == "full-cl-continued"
     assert r["pseudo_labels_round2"]["kept_frames"] == len(kept)
     assert "The second teacher" in (out / "results" / "ssl.md").read_text()
+
+
+def test_the_loop_reads_the_recipe_and_a_changed_recipe_re_runs_cl(tmp_path, monkeypatch):
+    """The loop's defaults are the recipe's (``anyd_train.recipe``), and CL's stamp holds the arguments
+    ``anyd_train.train`` resolves its command to: a recipe value the command leaves to train.py's
+    defaults (here the learning rate) still changes the stamp, so the step runs again."""
+    import dataclasses
+
+    from anyd_train import ssl, train
+    from anyd_train.recipe import DEFAULT, SMALL
+
+    a, small = ssl.parse_args([]), ssl.parse_args(["--small"])
+    assert (a.region_dropout, a.full_lr, a.lr, a.steps, a.pseudo_share, a.target_ratio, a.full_epochs) == \
+        (DEFAULT.region_dropout, DEFAULT.lr, DEFAULT.ft_lr, DEFAULT.steps, DEFAULT.pseudo_share, DEFAULT.target_ratio,
+         DEFAULT.epochs)
+    assert (small.steps, small.full_epochs, small.full_patience) == (SMALL.steps, SMALL.epochs, SMALL.patience)
+    seen = []
+    monkeypatch.setattr(ssl.Loop, "step", lambda self, name, inputs, body, outputs: seen.append(inputs) or {})
+    loop = ssl.Loop(ssl.parse_args(["--out", str(tmp_path), "--anyd", "/bin/true"]))
+    loop.cl(0, {"outputs": {}}, {"outputs": {}})
+    monkeypatch.setattr(train, "RECIPE", dataclasses.replace(DEFAULT, lr=DEFAULT.lr / 2))
+    loop.cl(0, {"outputs": {}}, {"outputs": {}})
+    assert seen[0]["args"]["lr"] == DEFAULT.lr and seen[1]["args"]["lr"] == DEFAULT.lr / 2
+    assert (seen[0]["args"]["epochs"], seen[0]["args"]["embedding_lr_scale"]) == (DEFAULT.epochs, DEFAULT.embedding_lr_scale)
+    assert "out" not in seen[0]["args"] and "threads" not in seen[0]["args"]

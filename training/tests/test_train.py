@@ -12,9 +12,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from anyd_train import synthetic  # noqa: E402
 from anyd_train.data import DataError, load_split  # noqa: E402
 from anyd_train.regions import RegionMap  # noqa: E402
-from anyd_train.train import load_checkpoint, main, parse_args, predict, train  # noqa: E402
+from anyd_train.engine import load_checkpoint, predict  # noqa: E402
+from anyd_train.recipe import DEFAULT as RECIPE  # noqa: E402
+from anyd_train.train import main, parse_args, train  # noqa: E402
 
 SIZE = ["32", "56"]
+BEFORE_THE_RECIPE = ["--patience", "0", "--region-dropout", "0", "--embedding-lr-scale", "module"]
+"""train.py's defaults before they were the recipe's, which these tests were written against (a
+test's own flags come after them, and the last wins)."""
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +32,7 @@ def bench(tmp_path_factory):
 
 def run_args(bench, out, *extra):
     return parse_args(["--data", str(bench / "bench"), "--regions", str(bench / "regions.json"), "--out", str(out),
-                       "--input-size", *SIZE, "--batch", "16", "--cache", "", *extra])
+                       "--input-size", *SIZE, "--batch", "16", "--cache", "", *BEFORE_THE_RECIPE, *extra])
 
 
 def test_tiny_training_run_lowers_the_loss_and_beats_the_mean_trajectory(bench, tmp_path):
@@ -178,7 +183,8 @@ def test_a_killed_run_resumes_to_the_same_result(bench, tmp_path):
     import torch
 
     args = ["--data", str(bench / "bench"), "--regions", str(bench / "regions.json"), "--input-size", *SIZE,
-            "--batch", "8", "--cache", "", "--model", "anyd", "--epochs", "4", "--threads", "1", "--region-dropout", "0.2"]
+            "--batch", "8", "--cache", "", *BEFORE_THE_RECIPE, "--model", "anyd", "--epochs", "4", "--threads", "1",
+            "--region-dropout", "0.2"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     whole = tmp_path / "whole"
     subprocess.run([sys.executable, "-m", "anyd_train.train", *args, "--out", str(whole)], env=env, check=True,
@@ -216,3 +222,14 @@ def test_patience_stops_a_plateaued_run(bench, tmp_path):
     # lr 0 never improves by 1% after epoch 1 (batch-norm statistics still move a little): epochs 2 and 3
     # are the patience, then it stops
     assert ckpt["epochs_run"] == 3 and ckpt["epoch"] <= 3
+
+
+def test_the_defaults_are_the_recipe():
+    """A plain ``python -m anyd_train.train`` trains the recipe's run (Table 2's, run_all.sh's, the SSL
+    loop's CL): its defaults are read from ``anyd_train.recipe``, not written again."""
+    a = parse_args(["--data", "d", "--regions", "r", "--out", "o"])
+    for k in ("epochs", "patience", "region_dropout", "embedding_lr_scale", "lr", "batch", "momentum", "weight_decay",
+              "geo_lr_scale", "clip"):
+        assert getattr(a, k) == getattr(RECIPE, k), k
+    # the embedding at its module's rate, the default before the recipe, is still reachable
+    assert parse_args(["--data", "d", "--regions", "r", "--out", "o", "--embedding-lr-scale", "module"]).embedding_lr_scale is None
