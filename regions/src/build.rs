@@ -211,6 +211,23 @@ fn cluster_subset(
             })?
         }
     };
+    // K-means cannot split identical points: K clusters over fewer distinct locations would give
+    // empty regions sharing a centroid. Build the regions the data supports, and say so.
+    let distinct = distinct_points(&subset, k);
+    if distinct < k {
+        tracing::warn!(
+            "city {code}: {what} {} points at only {distinct} distinct location{}, fewer than K = \
+             {k}: building {distinct} region{} instead of {k}",
+            subset.len(),
+            if distinct == 1 { "" } else { "s" },
+            if distinct == 1 { "" } else { "s" },
+            what = match members {
+                None => "its traces hold",
+                Some(_) => "the refined region holds",
+            },
+        );
+    }
+    let k = distinct.min(k);
     let clusterer = GridKMeans {
         n_runs: opts.n_runs,
         ..GridKMeans::default()
@@ -265,6 +282,20 @@ fn cluster_subset(
     ))
 }
 
+/// The number of distinct points (by their exact coordinates), counted up to `at_most`: enough to
+/// tell whether K clusters can be told apart, without hashing every point of a large city.
+fn distinct_points(points: &WeightedPoints, at_most: usize) -> usize {
+    let mut seen = std::collections::HashSet::with_capacity(at_most.min(points.len()));
+    for i in 0..points.len() {
+        let key: Vec<u64> = points.point(i).iter().map(|v| v.to_bits()).collect();
+        seen.insert(key);
+        if seen.len() >= at_most {
+            break;
+        }
+    }
+    seen.len()
+}
+
 fn build_city(
     table: &CityTable,
     traces_dir: &Path,
@@ -307,7 +338,8 @@ fn build_city(
         name: entry.name.clone(),
         extent: entry.extent,
         origin: entry.center,
-        k: opts.k,
+        // Fewer than asked when the traces hold fewer distinct locations (`cluster_subset`).
+        k: members.len(),
         features: opts.features,
         points: c,
         inertia,

@@ -178,6 +178,34 @@ fn fewer_points_than_k_names_city_and_numbers() {
 }
 
 #[test]
+fn fewer_distinct_locations_than_k_builds_the_regions_they_support() {
+    let s = Setup::new();
+    // 500 identical points, and the same with a second location: K-means cannot make 3 regions.
+    s.write(
+        "MIA/a.csv",
+        &format!("lat,lon\n{}", "25.75,-80.2\n".repeat(500)),
+    );
+    let map = s.build(&opts(3), None).unwrap();
+    let mia = map.city("MIA").unwrap();
+    assert_eq!((mia.k, mia.regions.len()), (1, 1));
+    assert_eq!(mia.regions[0].points, 500);
+    assert!((mia.regions[0].centroid.lat - 25.75).abs() < 1e-9);
+    assert_eq!(map.vocabulary, ["MIA-0", "MIA"]);
+    s.write(
+        "MIA/b.csv",
+        &format!("lat,lon\n{}", "25.80,-80.1\n".repeat(20)),
+    );
+    let map = s.build(&opts(3), None).unwrap();
+    let mia = map.city("MIA").unwrap();
+    assert_eq!((mia.k, mia.regions.len()), (2, 2));
+    let mut sizes: Vec<u64> = mia.regions.iter().map(|r| r.points).collect();
+    sizes.sort();
+    assert_eq!(sizes, [20, 500]);
+    // Distinct centroids: no two regions at one place.
+    assert!((mia.regions[0].centroid.lat - mia.regions[1].centroid.lat).abs() > 0.04);
+}
+
+#[test]
 fn truncated_gpx_names_file_and_line() {
     let s = Setup::new();
     let path = s.write(
