@@ -32,10 +32,14 @@ MAX_ARCHIVE_BYTES = 400 * 10**6
 @pytest.fixture(scope="module")
 def container():
     ctr = subprocess.run([*BUILDAH, "from", "--quiet", f"oci-archive:{IMAGE}"], capture_output=True, text=True, check=True).stdout.strip()
+    image = subprocess.run([*BUILDAH, "inspect", "--format", "{{.FromImageID}}", ctr], capture_output=True, text=True).stdout.strip()
     try:
         yield ctr
     finally:
+        # The container and the copy of the image that `buildah from` stored (hundreds of MB).
         subprocess.run([*BUILDAH, "rm", ctr], capture_output=True, check=False)
+        if image:
+            subprocess.run([*BUILDAH, "rmi", image], capture_output=True, check=False)
 
 
 def in_image(ctr: str, *cmd: str, mounts: tuple[tuple[Path, str], ...] = (), check: bool = True) -> subprocess.CompletedProcess:
