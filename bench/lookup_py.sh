@@ -2,7 +2,7 @@
 # lat/lon -> region lookups/s from Python: the `anyd` package's vectorised RegionMap.lookup_many
 # against scipy's cKDTree (nearest centroid) and h3-py's latlng_to_cell, on the same N NumPy points
 # (default 1 M), side by side in one run, one thread each (pinned to one CPU when taskset exists);
-# prints each rate and the ratios (bench/lookup_py.py). Targets: >= 10 M points/s, >= 10x cKDTree.
+# prints each rate and the ratios (bench/lookup_py.py). Targets: >= 50 M points/s, >= 10x cKDTree.
 #
 #   bench/lookup_py.sh                 # 1 M points, best of 5
 #   N=10000 REPEAT=2 bench/lookup_py.sh

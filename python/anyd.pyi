@@ -10,10 +10,25 @@ array(['MIA-1'], dtype=object)
 
 from os import PathLike
 from pathlib import Path
-from typing import Any, Final, final
+from typing import Any, Final, TypedDict, final
 
 import numpy as np
 import numpy.typing as npt
+
+__all__ = [
+    "RegionMapError",
+    "RegionMap",
+    "City",
+    "Region",
+    "Hit",
+    "Lookups",
+    "seal",
+    "MAP_SCHEMA",
+    "LAT_LIMIT",
+    "LON_LIMIT",
+    "__version__",
+    "BUILD_PROFILE",
+]
 
 __version__: Final[str]
 #: ``"debug"`` (the dev profile scripts/setup.sh builds with: dependencies at opt-level 1, this
@@ -111,15 +126,17 @@ class Hit:
         """True when the point is outside every city and the nearest city within ``within_m`` was used."""
     @property
     def city_level(self) -> bool:
-        """True for the city-level id of ``city_region``, False for a neighbourhood."""
+        """True for the city-level id (``city_region``, or a point of a known city without a
+        position), False for a neighbourhood."""
 
 @final
 class Lookups:
     """The answers of ``RegionMap.lookup_many``, one per point, as NumPy arrays of the input's shape.
 
-    ``index``, ``distance_m``, ``city`` and ``fallback`` are made by the lookup; ``ids`` and
-    ``city_codes`` are computed from ``index`` and ``city`` when read (a NumPy ``take`` from the
-    vocabulary), so a caller that only needs indices pays nothing for them.
+    ``index``, ``distance_m``, ``city``, ``fallback`` and ``city_level`` are made by the lookup
+    (or are the arrays given as ``out``); ``ids`` and ``city_codes`` are computed from ``index``
+    and ``city`` when read (a NumPy ``take`` from the vocabulary), so a caller that only needs
+    indices pays nothing for them.
     """
 
     @property
@@ -127,7 +144,8 @@ class Lookups:
         """Vocabulary index per point, -1 where the point has no region."""
     @property
     def distance_m(self) -> npt.NDArray[np.float64]:
-        """Distance to the region's centroid per point, metres; NaN where no region."""
+        """Distance to the region's centroid per point, metres; NaN where no region, 0 for a
+        city-level id."""
     @property
     def city(self) -> npt.NDArray[np.int64]:
         """Position of the point's city in ``RegionMap.city_codes``, -1 where none."""
@@ -135,12 +153,25 @@ class Lookups:
     def fallback(self) -> npt.NDArray[np.bool_]:
         """Whether the point was placed by the ``within_m`` fallback."""
     @property
+    def city_level(self) -> npt.NDArray[np.bool_]:
+        """Whether the answer is the city-level id of the point's city: a point of a known city
+        without a position (NaN lat or lon)."""
+    @property
     def ids(self) -> npt.NDArray[np.object_]:
         """Region id (str) per point, None where the point has no region: ``vocabulary[index]``."""
     @property
     def city_codes(self) -> npt.NDArray[np.object_]:
         """City code (str) per point, None where the point is in no city."""
     def __len__(self) -> int: ...
+
+class _LookupsOut(TypedDict, total=False):
+    """The ``out`` argument of ``RegionMap.lookup_many``: arrays for some or all fields."""
+
+    index: npt.NDArray[np.int64]
+    distance_m: npt.NDArray[np.float64]
+    city: npt.NDArray[np.int64]
+    fallback: npt.NDArray[np.bool_]
+    city_level: npt.NDArray[np.bool_]
 
 @final
 class RegionMap:
@@ -209,26 +240,40 @@ class RegionMap:
         city goes to the nearest city whose extent is within that many metres (``fallback``).
         With ``city``: the point is taken to be in that city, whatever its extent.
 
-        An invalid coordinate (NaN, infinite, beyond ±90 / ±180) raises RegionMapError with the
-        CLI's message, e.g. ``invalid latitude "95": must be within [-90, 90] degrees``; so does
-        an unknown city.
+        NaN lat or lon is no position: None, or with ``city`` that city's ``city_region`` (the
+        city-level id, ``city_level`` True), as ``lookup_many`` answers it. A value beyond ±90 /
+        ±180 (infinities included) raises RegionMapError with the CLI's message, e.g.
+        ``invalid latitude "95": must be within [-90, 90] degrees``; so does an unknown city.
         """
     def lookup_many(
         self,
-        lat: npt.NDArray[np.float64] | npt.ArrayLike,
-        lon: npt.NDArray[np.float64] | npt.ArrayLike,
+        lat: npt.ArrayLike,
+        lon: npt.ArrayLike,
         city: str | npt.ArrayLike | None = None,
         *,
         within_m: float | None = None,
+        out: _LookupsOut | None = None,
     ) -> Lookups:
-        """The regions of many points: ``lat`` and ``lon`` are float64 arrays of one shape (an
-        ndarray of another dtype is a TypeError; lists are converted). ``city`` is None (each
-        point's city from the extents, as ``lookup``), a code for all points, or an array of
-        codes of the points' shape. Runs without the GIL and makes no Python object per point.
+        """The regions of many points: ``lat`` and ``lon`` are arrays of one shape and any real
+        dtype (float16/32/64, signed or unsigned integers, either byte order, any strides), read
+        where they lie: C-contiguous float64 without any conversion, others converted a chunk at
+        a time; lists and scalars go through ``numpy.asarray``. ``city`` is None (each point's
+        city from the extents, as ``lookup``), a code for all points, or an array of codes of the
+        points' shape. Runs without the GIL and makes no Python object per point.
 
-        Every coordinate is checked first: the first invalid one raises RegionMapError
-        ``point {i}: invalid latitude "NaN": …`` (i = flat index); mismatched shapes raise
-        RegionMapError too.
+        NaN lat or lon is no position (a gap in a GPS column): index -1, or where the point's
+        city is given, the city's ``city_region`` (its city-level id, ``city_level`` True,
+        distance 0), as the pseudo-labeller places a frame without GPS. A value beyond ±90 / ±180
+        (infinities included) raises RegionMapError naming the first such point,
+        ``point {i}: invalid latitude "95": …`` (i = flat index in C order; N-d arrays also get
+        the N-d index); mismatched shapes raise RegionMapError too.
+
+        ``out``: arrays of the points' shape for some or all fields (``index``, ``city``: int64;
+        ``distance_m``: float64; ``fallback``, ``city_level``: bool; any strides), written in
+        place and returned in the ``Lookups``, so a loop over chunks allocates nothing. A wrong
+        dtype is a TypeError; a wrong shape, a read-only array or one sharing memory with an
+        input or another output a ValueError. After an error, ``out`` may hold the answers of
+        the points before the refused one.
         """
     def city_region(self, city: str) -> Hit:
         """The region of a frame whose city is known but not its position (no GPS): the

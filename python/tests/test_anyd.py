@@ -79,7 +79,7 @@ def test_docstrings_and_the_typed_stub_ship_with_the_package():
                 anyd.RegionMap.city_region, anyd.Lookups, anyd.seal, anyd.RegionMapError):
         assert obj.__doc__ and len(obj.__doc__) > 40, obj
     assert "without the GIL" in " ".join(anyd.RegionMap.lookup_many.__doc__.split())
-    assert str(inspect.signature(anyd.RegionMap.lookup_many)) == "(self, /, lat, lon, city=None, *, within_m=None)"
+    assert str(inspect.signature(anyd.RegionMap.lookup_many)) == "(self, /, lat, lon, city=None, *, within_m=None, out=None)"
     package = Path(anyd.__file__).parent
     assert (package / "py.typed").is_file() and (package / "__init__.pyi").is_file()
     assert "def lookup_many(" in (package / "__init__.pyi").read_text()
@@ -161,13 +161,13 @@ def test_a_city_without_gps_gets_its_city_level_id(region_map, tmp_path):
 
 def test_bad_dtypes_shapes_and_coordinates_are_refused_with_the_cli_messages(region_map):
     lat, lon = np.array([25.76, 25.77, 25.78]), np.array([-80.19, -80.2, -80.21])
-    for bad in (lat.astype(np.float32), lat.astype(np.int64), lat.astype(object), lat.astype(">f8")):
-        with pytest.raises(TypeError, match=re.escape(f"lat must be an array of float64 (native byte order), got dtype {bad.dtype}; "
+    for bad in (lat.astype(object), lat.astype(np.complex128), lat > 0, lat.astype("datetime64[s]"), lat.astype(str)):
+        with pytest.raises(TypeError, match=re.escape(f"lat must be an array of real numbers (a float or integer dtype), got dtype {bad.dtype}; "
                                                        "convert it with lat.astype(numpy.float64)")):
             region_map.lookup_many(bad, lon)
-    with pytest.raises(TypeError, match="lon must be an array of float64"):
-        region_map.lookup_many(lat, lon.astype(np.float32))
-    with pytest.raises(TypeError, match="lat must be a NumPy array of float64"):
+    with pytest.raises(TypeError, match="lon must be an array of real numbers"):
+        region_map.lookup_many(lat, lon.astype(object))
+    with pytest.raises(TypeError, match="lat must be a NumPy array of real numbers \\(or a sequence of numbers\\): ValueError: could not convert string to float"):
         region_map.lookup_many(["north", "south", "east"], lon)
     assert (region_map.lookup_many(lat.tolist(), lon.tolist()).index == region_map.lookup_many(lat, lon).index).all()
     with pytest.raises(anyd.RegionMapError, match=r"lat and lon have different shapes: \(3,\) and \(2,\)"):
@@ -175,9 +175,10 @@ def test_bad_dtypes_shapes_and_coordinates_are_refused_with_the_cli_messages(reg
     with pytest.raises(anyd.RegionMapError, match=r"lat and lon have different shapes: \(3,\) and \(1, 3\)"):
         region_map.lookup_many(lat, lon[None, :])
 
-    # NaN, infinities and out-of-range values: the message of `anyd regions lookup` for the same numbers
-    for bad_lat, bad_lon, typed in [(np.nan, -80.2, "NaN,-80.2"), (95.0, -80.2, "95,-80.2"), (25.7, 181.0, "25.7,181"),
-                                    (-np.inf, -80.2, "-inf,-80.2"), (25.7, -180.5, "25.7,-180.5")]:
+    # Infinities and out-of-range values: the message of `anyd regions lookup` for the same numbers
+    # (NaN is no position: test_numpy_input.py; the CLI refuses a typed "NaN")
+    for bad_lat, bad_lon, typed in [(95.0, -80.2, "95,-80.2"), (25.7, 181.0, "25.7,181"), (-np.inf, -80.2, "-inf,-80.2"),
+                                    (25.7, -180.5, "25.7,-180.5"), (1e300, -80.2, "1e300,-80.2")]:
         proc = cli("regions", "lookup", "--map", str(MAP), "--json", "-", stdin=f"25.7,-80.2\n{typed}\n")
         assert proc.returncode == 2, proc.stderr
         cli_error = json.loads(proc.stdout.splitlines()[1])["error"]  # "line 2: invalid latitude …"
@@ -193,8 +194,8 @@ def test_bad_dtypes_shapes_and_coordinates_are_refused_with_the_cli_messages(reg
         assert str(err.value) == message
         single = cli("regions", "lookup", "--map", str(MAP), "--", *typed.split(","))
         assert single.returncode == 2 and message in single.stderr, single.stderr
-    with pytest.raises(anyd.RegionMapError, match=r'point 1: invalid latitude "NaN"'):
-        region_map.lookup_many(np.array([1.0, np.nan]), np.zeros(2), "MIA")
+    with pytest.raises(anyd.RegionMapError, match=r'point 1: invalid latitude "inf"'):
+        region_map.lookup_many(np.array([1.0, np.inf]), np.zeros(2), "MIA")
 
 
 def test_any_shape_and_memory_layout_gives_the_flat_answers(region_map):

@@ -404,3 +404,263 @@ fn a_vocabulary_id_of_no_city_is_refused() {
     let err = map.check_vocabulary().unwrap_err();
     assert!(err.contains("\"NYC\" belongs to no city"), "{err}");
 }
+
+/// Splitmix64: reproducible points without a dependency the crate's lean build lacks.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [lo, hi).
+    fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// The answer of a lookup written from its definition, without the index: the first city in map
+/// order whose extent contains the point, replaced by a later one only if its origin is strictly
+/// nearer (each city in its own projection); then the nearest top-level centroid, and the nearest
+/// child per level below it, a tie going to the earlier region in map order. Returns (city,
+/// vocabulary index, distance), with the index's arithmetic so distances agree to the bit.
+fn brute_force(map: &RegionMap, lat: f64, lon: f64) -> Option<(usize, usize, f64)> {
+    if !((-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon)) {
+        return None;
+    }
+    let mut city: Option<(usize, f64)> = None;
+    for (i, c) in map.cities.iter().enumerate() {
+        if !c.extent.contains(lat, lon) {
+            continue;
+        }
+        let (x, y) = LocalProjection::new(c.origin).to_xy(lat, lon);
+        let d2 = x * x + y * y;
+        if city.is_none_or(|(_, best)| d2 < best) {
+            city = Some((i, d2));
+        }
+    }
+    brute_force_in_city(map, city?.0, lat, lon)
+}
+
+fn brute_force_in_city(
+    map: &RegionMap,
+    city: usize,
+    lat: f64,
+    lon: f64,
+) -> Option<(usize, usize, f64)> {
+    let c = &map.cities[city];
+    let proj = LocalProjection::new(c.origin);
+    let (x, y) = proj.to_xy(lat, lon);
+    let d2 = |r: &Region| {
+        let (cx, cy) = proj.to_xy(r.centroid.lat, r.centroid.lon);
+        let (dx, dy) = (x - cx, y - cy);
+        dx * dx + dy * dy
+    };
+    let mut parent: Option<&str> = None;
+    let mut found: Option<&Region> = None;
+    loop {
+        let mut best: Option<(&Region, f64)> = None;
+        for r in c.regions.iter().filter(|r| r.parent.as_deref() == parent) {
+            let d = d2(r);
+            if best.is_none_or(|(_, bd)| d < bd) {
+                best = Some((r, d));
+            }
+        }
+        let Some((r, _)) = best else { break };
+        found = Some(r);
+        parent = Some(&r.id);
+    }
+    let r = found?;
+    let index = map.vocabulary.iter().position(|v| *v == r.id)?;
+    Some((city, index, d2(r).sqrt()))
+}
+
+/// Points where the index has to be exact: on and beside every perpendicular bisector of two
+/// sibling centroids (from 1e-9 m to 2 m off it, inside and beyond the grid's margin), on and
+/// beside the extent edges, and on the lines of the 1° and 1/8° world grid through each extent.
+fn hard_points(map: &RegionMap, rng: &mut Rng) -> Vec<(f64, f64)> {
+    let mut points = Vec::new();
+    for c in &map.cities {
+        let proj = LocalProjection::new(c.origin);
+        let e = c.extent;
+        for a in &c.regions {
+            for b in c
+                .regions
+                .iter()
+                .filter(|b| b.parent == a.parent && b.id > a.id)
+            {
+                let (ax, ay) = proj.to_xy(a.centroid.lat, a.centroid.lon);
+                let (bx, by) = proj.to_xy(b.centroid.lat, b.centroid.lon);
+                let (mx, my) = ((ax + bx) / 2.0, (ay + by) / 2.0);
+                let len = ((bx - ax).powi(2) + (by - ay).powi(2)).sqrt();
+                let (ux, uy) = ((bx - ax) / len, (by - ay) / len);
+                for _ in 0..40 {
+                    let t = rng.uniform(-30_000.0, 30_000.0);
+                    for off in [
+                        0.0, 1e-9, -1e-9, 1e-6, -1e-6, 1e-3, -1e-3, 0.5, -0.5, 2.0, -2.0,
+                    ] {
+                        let p = proj.to_latlon(mx - uy * t + ux * off, my + ux * t + uy * off);
+                        points.push((p.lat, p.lon));
+                    }
+                }
+            }
+        }
+        for _ in 0..200 {
+            let (lat, lon) = (rng.uniform(e.south, e.north), rng.uniform(e.west, e.east));
+            for d in [0.0, 1e-12, -1e-12, 1e-7] {
+                points.extend([
+                    (e.south - d, lon),
+                    (e.north + d, lon),
+                    (lat, e.west - d),
+                    (lat, e.east + d),
+                ]);
+            }
+        }
+        for k in 0..=80 {
+            let lat = (e.south * 8.0).floor() / 8.0 + k as f64 / 8.0;
+            let lon = (e.west * 8.0).floor() / 8.0 + k as f64 / 8.0;
+            for d in [0.0, 1e-12, -1e-12] {
+                points.push((lat + d, rng.uniform(e.west, e.east)));
+                points.push((rng.uniform(e.south, e.north), lon + d));
+            }
+        }
+    }
+    points
+}
+
+/// Random points in and around every city (its extent grown by half on each side) and anywhere.
+fn random_points(map: &RegionMap, rng: &mut Rng, per_city: usize) -> Vec<(f64, f64)> {
+    let mut points = Vec::new();
+    for c in &map.cities {
+        let e = c.extent;
+        let (dlat, dlon) = ((e.north - e.south) / 2.0, (e.east - e.west) / 2.0);
+        for _ in 0..per_city {
+            points.push((
+                rng.uniform(e.south - dlat, e.north + dlat),
+                rng.uniform(e.west - dlon, e.east + dlon),
+            ));
+        }
+    }
+    for _ in 0..per_city {
+        points.push((rng.uniform(-90.0, 90.0), rng.uniform(-180.0, 180.0)));
+    }
+    points
+}
+
+fn assert_index_is_brute_force(map: &RegionMap, points: &[(f64, f64)]) {
+    let index = RegionIndex::new(map);
+    let (mut inside, mut near_border) = (0, 0);
+    for &(lat, lon) in points {
+        let want = brute_force(map, lat, lon);
+        let got = index
+            .lookup(lat, lon)
+            .map(|h| (h.city, h.region, h.distance_m));
+        assert_eq!(got, want, "lookup({lat}, {lon})");
+        inside += usize::from(got.is_some());
+        for city in 0..map.cities.len() {
+            let got = index
+                .lookup_in_city(city, lat, lon)
+                .map(|h| (h.city, h.region, h.distance_m));
+            let want = if (-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon) {
+                brute_force_in_city(map, city, lat, lon)
+            } else {
+                None
+            };
+            assert_eq!(got, want, "lookup_in_city({city}, {lat}, {lon})");
+        }
+        // Second-nearest top-level centroid within 1 m of the nearest's distance: a border point.
+        if let Some((city, _, _)) = want {
+            let c = &map.cities[city];
+            let proj = LocalProjection::new(c.origin);
+            let (x, y) = proj.to_xy(lat, lon);
+            let mut d: Vec<f64> = c
+                .regions
+                .iter()
+                .filter(|r| r.parent.is_none())
+                .map(|r| {
+                    let (cx, cy) = proj.to_xy(r.centroid.lat, r.centroid.lon);
+                    ((x - cx).powi(2) + (y - cy).powi(2)).sqrt()
+                })
+                .collect();
+            d.sort_by(f64::total_cmp);
+            near_border += usize::from(d.len() > 1 && d[1] - d[0] < 1.0);
+        }
+    }
+    // Both kinds are there: the test would not notice a grid that is wrong only on borders.
+    assert!(inside > points.len() / 5, "{inside} of {}", points.len());
+    assert!(near_border > 1000, "{near_border}");
+}
+
+#[test]
+fn lookup_is_the_brute_force_nearest_centroid_on_the_embedded_map() {
+    let map = RegionMap::from_json(include_str!("../../data/regions.json")).unwrap();
+    let mut rng = Rng(35);
+    let mut points = random_points(&map, &mut rng, 20_000);
+    points.extend(hard_points(&map, &mut rng));
+    assert_index_is_brute_force(&map, &points);
+}
+
+#[test]
+fn lookup_is_the_brute_force_nearest_centroid_with_many_regions_refinements_and_overlaps() {
+    // Three overlapping cities (one inside another) with 12 top-level regions each, two of them
+    // refined twice, and a far city whose extent straddles a 1° line.
+    let mut rng = Rng(36);
+    let mut cities = Vec::new();
+    let specs = [
+        ("AAA", [-80.5, 25.5, -80.0, 26.0]),
+        ("BBB", [-80.2, 25.7, -79.6, 26.1]),
+        ("CCC", [-80.35, 25.6, -80.15, 25.8]),
+        ("DDD", [10.9, 47.9, 11.4, 48.3]),
+    ];
+    for (code, [w, s, e, n]) in specs {
+        let extent = Extent {
+            west: w,
+            south: s,
+            east: e,
+            north: n,
+        };
+        let origin = LatLon {
+            lat: (s + n) / 2.0,
+            lon: (w + e) / 2.0,
+        };
+        let mut regions: Vec<Region> = (0..12)
+            .map(|j| {
+                region(
+                    &format!("{code}-{j}"),
+                    None,
+                    rng.uniform(s, n),
+                    rng.uniform(w, e),
+                )
+            })
+            .collect();
+        for parent in [format!("{code}-3"), format!("{code}-7")] {
+            for j in 0..4 {
+                let id = format!("{parent}.{j}");
+                regions.push(region(
+                    &id,
+                    Some(&parent),
+                    rng.uniform(s, n),
+                    rng.uniform(w, e),
+                ));
+                for k in 0..3 {
+                    let child = format!("{id}.{k}");
+                    regions.push(region(
+                        &child,
+                        Some(&id),
+                        rng.uniform(s, n),
+                        rng.uniform(w, e),
+                    ));
+                }
+            }
+        }
+        cities.push(city(code, extent, origin, regions));
+    }
+    let map = map_of(cities);
+    let mut points = random_points(&map, &mut rng, 30_000);
+    points.extend(hard_points(&map, &mut rng));
+    assert_index_is_brute_force(&map, &points);
+}

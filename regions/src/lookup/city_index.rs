@@ -33,7 +33,8 @@ pub(super) struct CityIndex {
     grid: Grid,
 }
 
-/// Leaf region (layout index) of each cell of a grid over the city extent, or [`Grid::MIXED`].
+/// A grid over the city extent: per cell, the leaf region (layout index) when the whole cell lies
+/// in one leaf's cell, else the few top-level regions that can be nearest somewhere in it.
 #[derive(Debug, Clone, Default)]
 struct Grid {
     west: f64,
@@ -43,24 +44,71 @@ struct Grid {
     per_deg_lat: f64,
     nx: usize,
     ny: usize,
-    /// Row-major, `ny × nx`.
-    leaf: Vec<u16>,
+    /// Row-major, `ny × nx`: a leaf's layout index (`< CANDIDATES`), `CANDIDATES | k` for the
+    /// top-level candidates `spans[k]`, or [`Grid::SCAN`]. u16 keeps all cities' grids in L2.
+    cell: Vec<u16>,
+    /// `(start, len)` into `candidates`; deduplicated (a border between two regions has one set).
+    spans: Vec<(u32, u32)>,
+    /// Top-level layout indices, ascending within a span (the scan's order, so its tie-breaking).
+    candidates: Vec<u32>,
+}
+
+/// What the grid knows about a point's cell.
+enum Cell<'a> {
+    /// The leaf region (layout index) of every point of the cell.
+    Leaf(usize),
+    /// The top-level regions that can be nearest in the cell, ascending.
+    Candidates(&'a [u32]),
+    /// Nothing: scan every top-level region (outside the grid, or a cell beyond the encoding).
+    Scan,
 }
 
 impl Grid {
-    const MIXED: u16 = u16::MAX;
+    /// Set on a cell holding a candidate span index rather than a leaf.
+    const CANDIDATES: u16 = 0x8000;
+    /// A cell without information: the exact scan of every top-level region.
+    const SCAN: u16 = u16::MAX;
     /// Cells along the longer side of the extent (in metres).
     const MAX_CELLS: usize = 128;
+
+    #[inline]
+    fn cell(&self, lat: f64, lon: f64) -> Cell<'_> {
+        let fx = (lon - self.west) * self.per_deg_lon;
+        let fy = (lat - self.south) * self.per_deg_lat;
+        // Also false for NaN; the east/north edges themselves take the exact path.
+        if !(fx >= 0.0 && fy >= 0.0 && fx < self.nx as f64 && fy < self.ny as f64) {
+            return Cell::Scan;
+        }
+        // In range, so `as u32` (fewer instructions than `as usize`) is the floor.
+        let at = fy as u32 as usize * self.nx + fx as u32 as usize;
+        let Some(&c) = self.cell.get(at) else {
+            return Cell::Scan;
+        };
+        if c < Self::CANDIDATES {
+            return Cell::Leaf(c as usize);
+        }
+        if c == Self::SCAN {
+            return Cell::Scan;
+        }
+        let (start, len) = self.spans[(c & !Self::CANDIDATES) as usize];
+        Cell::Candidates(&self.candidates[start as usize..(start + len) as usize])
+    }
 }
 
-/// How much farther (squared metres) every competing centroid must be at a grid cell's corners
-/// for the cell to be labelled: far above the rounding of squared distances (~1e-6 m² at 100 km).
+/// How much farther (squared metres) a region must be at a grid cell's corners than another to
+/// be ruled out in the cell: far above the rounding of squared distances (~1e-6 m² at 100 km).
 pub const GRID_MARGIN_M2: f64 = 1.0;
 
 impl CityIndex {
     #[inline]
     pub(super) fn project(&self, lat: f64, lon: f64) -> (f64, f64) {
         self.proj.to_xy(lat, lon)
+    }
+
+    #[inline]
+    fn d2(&self, x: f64, y: f64, i: usize) -> f64 {
+        let (dx, dy) = (x - self.xs[i], y - self.ys[i]);
+        dx * dx + dy * dy
     }
 
     /// Index (in layout order) of the nearest node among `start .. start + len`; `len > 0`.
@@ -89,47 +137,52 @@ impl CityIndex {
             return None;
         }
         let (x, y) = self.project(lat, lon);
-        let leaf = match self.grid_leaf(lat, lon) {
-            Some(leaf) => leaf,
-            None => self.descend_leaf(x, y),
+        let leaf = match self.grid.cell(lat, lon) {
+            Cell::Leaf(leaf) => leaf,
+            Cell::Candidates(top) => self.descend_from_candidates(x, y, top),
+            Cell::Scan => self.descend_leaf(x, y),
         };
-        let node = self.nodes[leaf];
-        let (dx, dy) = (x - self.xs[leaf], y - self.ys[leaf]);
-        Some((node.vocab, (dx * dx + dy * dy).sqrt()))
+        Some((self.nodes[leaf].vocab, self.d2(x, y, leaf).sqrt()))
     }
 
-    /// The grid's label for a point, if its grid cell lies in one region (`None` outside the grid).
+    /// The exact descent with the top level restricted to `top` (ascending layout indices, among
+    /// them the nearest): the same leaf as [`descend_leaf`](Self::descend_leaf).
     #[inline]
-    fn grid_leaf(&self, lat: f64, lon: f64) -> Option<usize> {
-        let g = &self.grid;
-        let fx = (lon - g.west) * g.per_deg_lon;
-        let fy = (lat - g.south) * g.per_deg_lat;
-        // Also false for NaN; the east/north edges themselves take the exact path.
-        if !(fx >= 0.0 && fy >= 0.0 && fx < g.nx as f64 && fy < g.ny as f64) {
-            return None;
+    fn descend_from_candidates(&self, x: f64, y: f64, top: &[u32]) -> usize {
+        let mut best = top[0] as usize;
+        let mut best_d2 = self.d2(x, y, best);
+        for &t in &top[1..] {
+            let d2 = self.d2(x, y, t as usize);
+            // Strict `<` in ascending order: the scan's tie-breaking.
+            if d2 < best_d2 {
+                best_d2 = d2;
+                best = t as usize;
+            }
         }
-        let leaf = *g.leaf.get(fy as usize * g.nx + fx as usize)?;
-        (leaf != Grid::MIXED).then_some(leaf as usize)
+        self.descend_below(x, y, best)
     }
 
     /// Exact descent: leaf layout index of the nearest centroid per level.
     #[inline]
     fn descend_leaf(&self, x: f64, y: f64) -> usize {
-        let (mut start, mut len) = (0usize, self.n_top as usize);
+        let (top, _) = self.nearest(x, y, 0, self.n_top as usize);
+        self.descend_below(x, y, top)
+    }
+
+    /// From node `i` down: nearest child per level until a leaf.
+    #[inline]
+    fn descend_below(&self, x: f64, y: f64, mut i: usize) -> usize {
         loop {
-            let (i, _) = self.nearest(x, y, start, len);
             let node = self.nodes[i];
             if node.n_children == 0 {
                 return i;
             }
-            start = node.first_child as usize;
-            len = node.n_children as usize;
+            (i, _) = self.nearest(x, y, node.first_child as usize, node.n_children as usize);
         }
     }
 
-    /// Exact descent with its margin: (leaf layout index, smallest gap between the best and second-best squared
-    /// distance over the levels — infinite where a level has one region).
-    #[inline]
+    /// Exact descent with its margin: (leaf layout index, smallest gap between the best and
+    /// second-best squared distance over the levels — infinite where a level has one region).
     fn descend(&self, x: f64, y: f64) -> (usize, f64) {
         let (mut start, mut len) = (0usize, self.n_top as usize);
         let mut gap = f64::INFINITY;
@@ -138,7 +191,7 @@ impl CityIndex {
             if len > 1 {
                 let second = (start..start + len)
                     .filter(|&j| j != i)
-                    .map(|j| (x - self.xs[j]).powi(2) + (y - self.ys[j]).powi(2))
+                    .map(|j| self.d2(x, y, j))
                     .fold(f64::INFINITY, f64::min);
                 gap = gap.min(second - d2);
             }
@@ -151,9 +204,16 @@ impl CityIndex {
         }
     }
 
-    /// Label the grid over `extent` (`[w, s, e, n]`, finite, non-empty).
+    /// Build the grid over `extent` (`[w, s, e, n]`, finite, non-empty).
+    ///
+    /// A cell gets a leaf if its four corners descend to the same leaf with every competing
+    /// centroid at least [`GRID_MARGIN_M2`] farther: the difference of two squared distances is
+    /// linear in the point, so its minimum over the cell is at a corner, and cells are convex.
+    /// Otherwise it gets the top-level regions `t` not ruled out by a reference region `r` (the
+    /// nearest to the corners on the whole): `t` is ruled out where `d²(t) − d²(r)` exceeds the
+    /// margin at all four corners, so `r` is nearer than `t` everywhere in the cell.
     pub(super) fn build_grid(&mut self, e: [f64; 4]) {
-        if self.n_top == 0 || self.nodes.len() >= Grid::MIXED as usize {
+        if self.n_top == 0 {
             return;
         }
         let (w_m, h_m) = (
@@ -168,28 +228,66 @@ impl CityIndex {
             ((w_m / longer * Grid::MAX_CELLS as f64).ceil() as usize).clamp(1, Grid::MAX_CELLS);
         let ny =
             ((h_m / longer * Grid::MAX_CELLS as f64).ceil() as usize).clamp(1, Grid::MAX_CELLS);
-        // Corner (i, j) of the grid, descended exactly.
-        let corner = |i: usize, j: usize| {
-            let lon = e[0] + (e[2] - e[0]) * i as f64 / nx as f64;
+        let n_top = self.n_top as usize;
+        let leaves_fit = self.nodes.len() < Grid::CANDIDATES as usize;
+        // One row of corners: per corner its exact descent and its top-level squared distances.
+        let corner_row = |j: usize| {
             let lat = e[1] + (e[3] - e[1]) * j as f64 / ny as f64;
-            let (x, y) = self.project(lat, lon);
-            self.descend(x, y)
-        };
-        let corners: Vec<(usize, f64)> = (0..=ny)
-            .flat_map(|j| (0..=nx).map(move |i| (i, j)))
-            .map(|(i, j)| corner(i, j))
-            .collect();
-        let at = |i: usize, j: usize| corners[j * (nx + 1) + i];
-        let mut leaf = vec![Grid::MIXED; nx * ny];
-        for j in 0..ny {
-            for i in 0..nx {
-                let c = [at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1)];
-                let same = c.iter().all(|&(l, _)| l == c[0].0);
-                let clear = c.iter().all(|&(_, gap)| gap > GRID_MARGIN_M2);
-                if same && clear {
-                    leaf[j * nx + i] = c[0].0 as u16;
-                }
+            let mut descents = Vec::with_capacity(nx + 1);
+            let mut d2 = Vec::with_capacity((nx + 1) * n_top);
+            for i in 0..=nx {
+                let lon = e[0] + (e[2] - e[0]) * i as f64 / nx as f64;
+                let (x, y) = self.project(lat, lon);
+                descents.push(self.descend(x, y));
+                d2.extend((0..n_top).map(|t| self.d2(x, y, t)));
             }
+            (descents, d2)
+        };
+        let mut cell = vec![Grid::SCAN; nx * ny];
+        let mut spans: Vec<(u32, u32)> = Vec::new();
+        let mut candidates: Vec<u32> = Vec::new();
+        let mut span_of: HashMap<Vec<u32>, u16> = HashMap::new();
+        let mut set: Vec<u32> = Vec::with_capacity(n_top);
+        let mut below = corner_row(0);
+        for j in 0..ny {
+            let above = corner_row(j + 1);
+            for i in 0..nx {
+                let corners = [(&below, i), (&below, i + 1), (&above, i), (&above, i + 1)];
+                let descents = corners.map(|(row, i)| row.0[i]);
+                let same = descents.iter().all(|&(l, _)| l == descents[0].0);
+                let clear = descents.iter().all(|&(_, gap)| gap > GRID_MARGIN_M2);
+                if same && clear && leaves_fit {
+                    cell[j * nx + i] = descents[0].0 as u16;
+                    continue;
+                }
+                let d2 = corners.map(|(row, i)| &row.1[i * n_top..(i + 1) * n_top]);
+                let r = (0..n_top)
+                    .min_by(|&a, &b| {
+                        let (sa, sb) = (
+                            d2.iter().map(|d| d[a]).sum::<f64>(),
+                            d2.iter().map(|d| d[b]).sum::<f64>(),
+                        );
+                        sa.total_cmp(&sb)
+                    })
+                    .unwrap_or(0);
+                set.clear();
+                set.extend(
+                    (0..n_top)
+                        .filter(|&t| t == r || d2.iter().any(|d| d[t] - d[r] <= GRID_MARGIN_M2))
+                        .map(|t| t as u32),
+                );
+                let next = spans.len();
+                if let Some(&k) = span_of.get(&set) {
+                    cell[j * nx + i] = Grid::CANDIDATES | k;
+                } else if next < (Grid::SCAN & !Grid::CANDIDATES) as usize {
+                    spans.push((candidates.len() as u32, set.len() as u32));
+                    candidates.extend_from_slice(&set);
+                    span_of.insert(set.clone(), next as u16);
+                    cell[j * nx + i] = Grid::CANDIDATES | next as u16;
+                }
+                // else: more distinct sets than the encoding holds; the cell scans.
+            }
+            below = above;
         }
         self.grid = Grid {
             west: e[0],
@@ -198,7 +296,9 @@ impl CityIndex {
             per_deg_lat: ny as f64 / (e[3] - e[1]),
             nx,
             ny,
-            leaf,
+            cell,
+            spans,
+            candidates,
         };
     }
 }
@@ -337,27 +437,44 @@ mod tests {
         map.cities[0].regions = regions;
         let index = RegionIndex::new(&map);
         let city = &index.cities[0];
-        let labelled = city.grid.leaf.iter().filter(|&&l| l != Grid::MIXED).count();
-        assert!(
-            labelled * 10 > city.grid.leaf.len() * 8,
-            "{labelled} of {}",
-            city.grid.leaf.len()
-        );
-        let mut via_grid = 0;
+        let cells = city.grid.cell.len();
+        let labelled = city
+            .grid
+            .cell
+            .iter()
+            .filter(|&&c| c < Grid::CANDIDATES)
+            .count();
+        assert!(labelled * 10 > cells * 8, "{labelled} of {cells}");
+        assert!(!city.grid.cell.contains(&Grid::SCAN));
+        let (mut via_leaf, mut via_candidates, mut compared) = (0, 0, 0);
         for _ in 0..200_000 {
             let p = point(&mut rng);
             let (x, y) = city.project(p.lat, p.lon);
             let exact = city.descend_leaf(x, y);
-            if let Some(leaf) = city.grid_leaf(p.lat, p.lon) {
-                assert_eq!(leaf, exact, "{p:?}");
-                via_grid += 1;
+            match city.grid.cell(p.lat, p.lon) {
+                Cell::Leaf(leaf) => {
+                    assert_eq!(leaf, exact, "{p:?}");
+                    via_leaf += 1;
+                }
+                Cell::Candidates(top) => {
+                    assert!(top.windows(2).all(|w| w[0] < w[1]), "{top:?}");
+                    assert_eq!(city.descend_from_candidates(x, y, top), exact, "{p:?}");
+                    via_candidates += 1;
+                    compared += top.len();
+                }
+                Cell::Scan => panic!("{p:?} is inside the grid"),
             }
             assert_eq!(
                 index.lookup(p.lat, p.lon).unwrap().region,
                 city.nodes[exact].vocab
             );
         }
-        assert!(via_grid > 150_000, "{via_grid}");
+        assert!(via_leaf > 150_000, "{via_leaf}");
+        // A border cell compares a few of the 10 top-level centroids, not all of them.
+        assert!(
+            via_candidates > 0 && compared < 3 * via_candidates,
+            "{compared} / {via_candidates}"
+        );
         // Corners and edges of the extent, where the grid index is clamped or absent.
         for (lat, lon) in [
             (e.south, e.west),

@@ -23,20 +23,26 @@
 //!    Voronoi cell that [`city_cells`](crate::city_cells) draws. If that region has refinements
 //!    (`parent: Some(..)`), descend: nearest among its children, recursively; the deepest wins.
 //!
-//! Everything is precomputed in [`RegionIndex::new`]: extents as flat degree arrays, projection
-//! constants, centroids as flat metre arrays with each node's children contiguous, and per city a
-//! grid over the extent (up to 128 × 128 cells) labelled with the leaf region when the whole grid
-//! cell lies in that region's cell. A lookup is then a branch-free scan of the city extents, one
-//! grid read and one distance; only points in grid cells that straddle a region border fall back
-//! to the exact scan of the K centroids per level. The grid answer is the scan's answer: a cell is
-//! labelled only if its four corners descend to the same leaf with every competing centroid at
-//! least [`GRID_MARGIN_M2`] farther (in squared metres) — the difference of two squared distances
-//! is linear in the point, so its minimum over a rectangle is at a corner, and regions are convex.
+//! Everything is precomputed in [`RegionIndex::new`]: extents as flat degree arrays, a 1° grid
+//! over the globe naming the cities whose extent meets each cell (per 1/8° sub-cell where several
+//! do), projection constants,
+//! centroids as flat metre arrays with each node's children contiguous, and per city a grid over
+//! the extent (up to 128 × 128 cells). A grid cell that lies wholly in one leaf region's cell is
+//! labelled with that leaf; a cell on a border lists the top-level regions that can be nearest
+//! somewhere in it (usually two). A lookup is then one world-grid read and one or two extent
+//! tests, one city-grid read and one distance (a few on borders); only points outside the city
+//! grid (its east and north edges) scan all K centroids per level. The grid answer is the scan's
+//! answer: the difference of two squared distances is linear in the point, so its minimum over a
+//! rectangle is at a corner; a cell is labelled only if its four corners descend to the same leaf
+//! with every competing centroid at least [`GRID_MARGIN_M2`] farther (in squared metres), and a
+//! region is left out of a border cell's list only if another is nearer by that margin at all
+//! four corners. Lists keep the map's order, so ties break as in the scan.
 //!
-//! `mod.rs` holds the cross-city part (which city, fallbacks, the public API); `city_index` one
-//! city's region tree and grid.
+//! `mod.rs` holds the cross-city part (which city, fallbacks, the public API); `world_grid` the
+//! cities per cell of the globe; `city_index` one city's region tree and grid.
 
 mod city_index;
+mod world_grid;
 
 use std::collections::HashMap;
 
@@ -46,6 +52,7 @@ use crate::coord::valid_lat_lon;
 use crate::map::{LatLon, RegionMap};
 use crate::project::haversine_m;
 use city_index::{build_city, CityIndex};
+use world_grid::{Cities, WorldGrid};
 
 pub use city_index::GRID_MARGIN_M2;
 
@@ -84,13 +91,12 @@ pub struct RegionHit {
 #[derive(Debug, Clone)]
 pub struct RegionIndex {
     map: RegionMap,
-    /// City extents (degrees), one array per side for a branch-free scan. A city that can never
-    /// match (bad extent, no usable region) has an empty rectangle: west = +inf, east = -inf.
-    west: Vec<f64>,
-    south: Vec<f64>,
-    east: Vec<f64>,
-    north: Vec<f64>,
+    /// City extents `[west, south, east, north]` (degrees). A city that can never match (bad
+    /// extent, no usable region) has an empty rectangle: west = +inf, east = -inf.
+    extents: Vec<[f64; 4]>,
     cities: Vec<CityIndex>,
+    /// The cities whose extent meets each 1° cell (1/8° sub-cell) of the globe.
+    world: WorldGrid,
     vocab_index: HashMap<String, usize>,
     city_by_code: HashMap<String, usize>,
 }
@@ -120,7 +126,7 @@ impl RegionIndex {
             f64::NEG_INFINITY,
         ];
         let mut cities = Vec::with_capacity(map.cities.len());
-        let (mut west, mut south, mut east, mut north) = (vec![], vec![], vec![], vec![]);
+        let mut extents = Vec::with_capacity(map.cities.len());
         for c in &map.cities {
             let e = c.extent;
             let ok = [e.west, e.south, e.east, e.north]
@@ -136,19 +142,15 @@ impl RegionIndex {
             } else {
                 EMPTY
             };
-            west.push(ext[0]);
-            south.push(ext[1]);
-            east.push(ext[2]);
-            north.push(ext[3]);
+            extents.push(ext);
             cities.push(city);
         }
+        let world = WorldGrid::new(extents.iter().copied());
         Self {
             map: map.clone(),
-            west,
-            south,
-            east,
-            north,
+            extents,
             cities,
+            world,
             vocab_index,
             city_by_code,
         }
@@ -219,7 +221,7 @@ impl RegionIndex {
         }
         let mut best: Option<(usize, f64)> = None;
         for i in 0..self.cities.len() {
-            let e = [self.west[i], self.south[i], self.east[i], self.north[i]];
+            let e = self.extents[i];
             // Cities that can never match have an empty extent (west > east); `clamp` needs
             // min <= max anyway.
             if e[0] > e[2] || e[1] > e[3] {
@@ -324,42 +326,44 @@ impl RegionIndex {
     /// Index of the city containing a (valid) point; nearest origin among overlapping ones.
     #[inline]
     fn containing_city(&self, lat: f64, lon: f64) -> Option<usize> {
-        let n = self.cities.len();
-        let (w, s, e, no) = (
-            &self.west[..n],
-            &self.south[..n],
-            &self.east[..n],
-            &self.north[..n],
-        );
+        match self.world.cities(lat, lon) {
+            Cities::None => None,
+            Cities::One(i) => self.extent_contains(i, lat, lon).then_some(i),
+            Cities::Many(list) => self.nearest_origin(list, lat, lon),
+        }
+    }
+
+    #[inline]
+    fn extent_contains(&self, i: usize, lat: f64, lon: f64) -> bool {
+        let [w, s, e, n] = self.extents[i];
+        (lon >= w) & (lat >= s) & (lon <= e) & (lat <= n)
+    }
+
+    /// Among the cities `list` (ascending), the first containing the point, replaced by a later
+    /// one only if its origin is strictly nearer: the answer of a scan of all cities in map order.
+    fn nearest_origin(&self, list: &[u32], lat: f64, lon: f64) -> Option<usize> {
         let mut found: Option<usize> = None;
         let mut found_d2 = f64::NAN; // computed only when a second city contains the point
-        for start in (0..n).step_by(64) {
-            let end = (start + 64).min(n);
-            // Branch-free: a bit per city of this chunk (random points defeat branch prediction).
-            let mut mask = 0u64;
-            for i in start..end {
-                let inside = (lon >= w[i]) & (lat >= s[i]) & (lon <= e[i]) & (lat <= no[i]);
-                mask |= (inside as u64) << (i - start);
+        for &i in list {
+            let i = i as usize;
+            if !self.extent_contains(i, lat, lon) {
+                continue;
             }
-            while mask != 0 {
-                let i = start + mask.trailing_zeros() as usize;
-                mask &= mask - 1;
-                let Some(f) = found else {
-                    found = Some(i);
-                    continue;
-                };
-                let origin_d2 = |c: usize| {
-                    let (x, y) = self.cities[c].project(lat, lon);
-                    x * x + y * y
-                };
-                if found_d2.is_nan() {
-                    found_d2 = origin_d2(f);
-                }
-                let d2 = origin_d2(i);
-                if d2 < found_d2 {
-                    found = Some(i);
-                    found_d2 = d2;
-                }
+            let Some(f) = found else {
+                found = Some(i);
+                continue;
+            };
+            let origin_d2 = |c: usize| {
+                let (x, y) = self.cities[c].project(lat, lon);
+                x * x + y * y
+            };
+            if found_d2.is_nan() {
+                found_d2 = origin_d2(f);
+            }
+            let d2 = origin_d2(i);
+            if d2 < found_d2 {
+                found = Some(i);
+                found_d2 = d2;
             }
         }
         found
