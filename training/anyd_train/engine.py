@@ -6,13 +6,20 @@ A run is a model, SGD with Nesterov momentum over one parameter group per module
 its own norm, each at its own learning-rate factor), a ``Schedule`` and a source of batches; the
 two commands differ only in their arguments and in how they build a batch. ``Engine.fit`` runs the
 epochs: the optimiser steps, the augmentation hook, the validation ADE after every epoch, the best
-epoch kept, ``patience``, and after every epoch the whole state written atomically to
-``<out>/resume.pt``, so a killed run started again continues there and ends with the same weights
-as an uninterrupted one.
+epoch kept, the stopping rule (``stop_reason``: patience, or a flat validation curve, or the epoch
+cap), and after every epoch the whole state written atomically to ``<out>/resume.pt``, so a killed
+run started again continues there and ends with the same weights as an uninterrupted one.
+
+**Speed** (``Speed``; every switch measured side by side by ``anyd_train.speed_ab``): the
+evaluation batch, BF16 autocast of the training forward pass (the cores have AVX-512 BF16; the
+waypoint heads stay FP32, ``model.Fp32Linear``), ``channels_last`` and ``torch.compile``. The
+recipe (``anyd_train.recipe``) turns on the ones that kept a run's validation ADE within the
+seeds' noise.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import math
@@ -89,14 +96,25 @@ def atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
+EVAL_BATCH = 64
+"""Frames per forward pass of ``predict`` (it was 256). Measured by ``anyd_train.speed_ab --what eval``
+(AnyD, the 456 validation frames of a 3000-frame benchmark, one thread, 8 interleaved rounds on the
+loaded 2-core machine, medians of the per-round ratios): batch 64 takes 0.52× the time of 256 (128:
+0.55×, 32: 0.55×; 512 and 1024 took 1.29× and 1.34× in a first round): a smaller batch's activations
+stay in the cache. Each frame's prediction is its own (eval-mode batch norm), so the numbers are
+the same up to float rounding."""
+
+
 @torch.no_grad()
-def predict(model: DrivingModel, split: Split, batch: int = 256) -> np.ndarray:
-    """[N,3,5,2] waypoints for every frame of ``split`` (eval mode)."""
+def predict(model: DrivingModel, split: Split, batch: int = EVAL_BATCH, channels_last: bool = False) -> np.ndarray:
+    """[N,3,5,2] waypoints for every frame of ``split`` (eval mode, FP32)."""
     model.eval()
     out = []
     for s in range(0, len(split), batch):
         idx = np.arange(s, min(s + batch, len(split)))
         image, speed, region, _, _ = batch_tensors(split, idx)
+        if channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
         out.append(model(image, speed, region).waypoints.numpy())
     return np.concatenate(out)
 
@@ -113,6 +131,77 @@ def load_checkpoint(path: str | Path) -> tuple[DrivingModel, dict]:
     model.load_state_dict(ckpt["state_dict"])
     model.eval()
     return model, ckpt
+
+
+def improved(ade: float, reference: float | None) -> bool:
+    """Whether ``ade`` is a 1 % improvement on ``reference`` (the ADE of the last such epoch)."""
+    return reference is None or ade < 0.99 * reference
+
+
+def stop_reason(curve: list[float], last_improved: int, *, patience: int, flat: float, epochs: int) -> str | None:
+    """Why a run whose validation ADE after each epoch so far is ``curve`` stops now, or None.
+
+    ``patience``: ``patience`` epochs have passed since ``last_improved``, the last epoch that was a
+    1 % improvement on the one before it that was (0: never). ``flat``: the curve moved less than
+    this fraction over the last three epochs (``|v[-1] / v[-4] - 1|``, the report's
+    ``last_3_epochs_change``), and its last value is within that fraction of the best, so that an
+    epoch back at the level of a spike three epochs before is not taken for a plateau (0: never).
+    ``epoch_cap``: ``epochs`` have run.
+
+    >>> stop_reason([1.0, 0.9, 0.8], 3, patience=3, flat=0.005, epochs=20) is None
+    True
+    >>> stop_reason([1.0, 0.8, 0.799, 0.798, 0.797], 2, patience=3, flat=0.005, epochs=20)
+    'patience'
+    >>> stop_reason([1.0, 0.8, 0.799, 0.798, 0.797], 2, patience=0, flat=0.005, epochs=20)
+    'flat'
+    >>> stop_reason([0.8, 0.9, 0.7, 0.801], 3, patience=0, flat=0.005, epochs=20) is None  # a spike, not flat
+    True
+    >>> stop_reason([1.0, 0.9, 0.8], 3, patience=3, flat=0.005, epochs=3)
+    'epoch_cap'
+    """
+    if patience and len(curve) - last_improved >= patience:
+        return "patience"
+    if flat and len(curve) >= 4 and abs(curve[-1] / curve[-4] - 1) < flat and curve[-1] <= (1 + flat) * min(curve):
+        return "flat"
+    if len(curve) >= epochs:
+        return "epoch_cap"
+    return None
+
+
+STOP_MESSAGES = {"patience": "validation ADE has not improved by 1% for {patience} epochs",
+                 "flat": "validation ADE moved less than {flat:.1%} over the last three epochs (flat)",
+                 "epoch_cap": "the epoch cap ({epochs}) is reached"}
+
+
+@dataclass(frozen=True)
+class Speed:
+    """How the engine computes, not what it trains (each switch A/B-measured by ``anyd_train.speed_ab``).
+
+    ``bf16``: the training forward pass under ``torch.autocast("cpu", torch.bfloat16)`` (the loss, the
+    backward's accumulation, the optimiser and every evaluation stay FP32; the waypoint heads too,
+    ``model.Fp32Linear``); ``channels_last``: the model and its image batches in NHWC;
+    ``compile``: ``torch.compile`` of the training forward pass (inductor's C++ backend: g++, offline);
+    ``eval_batch``: ``predict``'s batch."""
+
+    bf16: bool = False
+    channels_last: bool = False
+    compile: bool = False
+    eval_batch: int = EVAL_BATCH
+
+
+def add_speed_args(p: argparse.ArgumentParser, recipe) -> None:
+    """``Speed``'s switches on a command line (``train``, ``finetune``), ``recipe``'s values by default."""
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=recipe.bf16,
+                   help="BF16 autocast of the training forward pass (AVX-512 BF16 cores); evaluation stays FP32")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=recipe.channels_last,
+                   help="the model and its image batches in NHWC")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=recipe.compile,
+                   help="torch.compile the training forward pass (a minute or more of compiling first)")
+    p.add_argument("--eval-batch", type=int, default=recipe.eval_batch, help="frames per forward pass of the validation")
+
+
+def speed_of(args: argparse.Namespace) -> Speed:
+    return Speed(bf16=args.bf16, channels_last=args.channels_last, compile=args.compile, eval_batch=args.eval_batch)
 
 
 def warmup_steps(steps_per_epoch: int, total: int) -> int:
@@ -206,9 +295,14 @@ class Engine:
     def __init__(self, model: DrivingModel, *, lr: float, momentum: float, weight_decay: float, geo_lr_scale: float,
                  embedding_lr_scale: float | None, clip: float, schedule: Schedule, loss_cfg: LossConfig,
                  val_split: Split, augment: Callable[[torch.Tensor, np.random.Generator], torch.Tensor] | None = None,
-                 profile: Profile | None = None):
+                 profile: Profile | None = None, speed: Speed = Speed()):
         self.model, self.schedule, self.clip, self.loss_cfg = model, schedule, clip, loss_cfg
-        self.val_split, self.augment, self.profile = val_split, augment, profile
+        self.val_split, self.augment, self.profile, self.speed = val_split, augment, profile, speed
+        if speed.channels_last:  # the parameters' layout only: state_dict() is the same tensors, the same values
+            model.to(memory_format=torch.channels_last)
+        # the compiled forward shares the model's parameters; checkpoints keep saving self.model's
+        # state_dict, so their keys do not change (no "_orig_mod." prefix)
+        self.forward = torch.compile(model) if speed.compile else model
         # One parameter group per top-level module (backbone, geo, embedding, planner). The geo
         # transformer's output gates every channel of F, so at the planner's step size it jolts the
         # whole network: it gets a smaller learning rate, and each group is clipped on its own so its
@@ -236,9 +330,13 @@ class Engine:
             image = torch.cat(images)
             speed, region, command, truth = (torch.cat(t) for t in zip(*(p._tensors()[1:] for p in parts)))
             mask = None if parts[0].mask is None else torch.cat([p.mask for p in parts])
-        with phase(self.profile, "forward"):
-            out = self.model(image, speed, region)
-        with phase(self.profile, "loss"):
+        if self.speed.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        with phase(self.profile, "forward"), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.speed.bf16):
+            out = self.forward(image, speed, region)
+        with phase(self.profile, "loss"):  # FP32: the waypoints are FP32 (Fp32Linear), α̂ is cast back
+            if out.head_weights is not None and out.head_weights.dtype != torch.float32:
+                out = out._replace(head_weights=out.head_weights.float())
             loss, loss_parts = total_loss(out, truth, command, region, self.loss_cfg, mask)
         with phase(self.profile, "backward"):
             self.opt.zero_grad(set_to_none=True)
@@ -266,11 +364,14 @@ class Engine:
         """``metrics.summary`` of the model on the validation split."""
         with phase(self.profile, "evaluate"):
             v = self.val_split
-            return metrics.summary(predict(self.model, v), v.waypoints, v.command, v.cities)
+            pred = predict(self.model, v, self.speed.eval_batch, self.speed.channels_last)
+            return metrics.summary(pred, v.waypoints, v.command, v.cities)
 
     def fit(self, epochs: int, steps_per_epoch: int, batches: Batches, *, patience: int, out: Path, identity: dict,
-            rngs: dict[str, np.random.Generator]) -> tuple[tuple, list[dict]]:
-        """Epochs of ``steps_per_epoch`` steps from ``batches``, resumable in ``out``.
+            rngs: dict[str, np.random.Generator], flat: float = 0.0) -> tuple[tuple, list[dict]]:
+        """Epochs of ``steps_per_epoch`` steps from ``batches``, resumable in ``out``, until
+        ``stop_reason`` says stop (``patience``, ``flat``, or ``epochs``, the cap); why is left in
+        ``self.stopped_by``.
 
         ``identity``: what makes a resume file this run's (its arguments, its data's hashes), stored
         in it and compared on resumption; ``rngs``: the run's random streams by name, restored with it.
@@ -292,14 +393,17 @@ class Engine:
             best, start, records = state["best"], state["epoch"], state["records"]
             print(f"resuming {out} after epoch {start}", file=sys.stderr)
         self.step_count = start * steps_per_epoch
+        self.stopped_by = None
+        rule = dict(patience=patience, flat=flat, epochs=epochs)
         with (out / "log.jsonl").open("w") as log:
             for rec in records:
                 log.write(json.dumps(rec) + "\n")
             log.flush()
+            # a run killed after its last epoch's resume.pt stops where it had stopped
+            if records:
+                self.stopped_by = stop_reason([r["val_ade"] for r in records], best[1], **rule)
             for epoch in range(start, epochs):
-                if patience and best is not None and epoch - best[1] >= patience:
-                    print(f"validation ADE has not improved by 1% for {patience} epochs: stopping after epoch {epoch}",
-                          file=sys.stderr)
+                if self.stopped_by is not None:
                     break
                 self.model.train()
                 sums: dict[str, float] = {}
@@ -320,12 +424,20 @@ class Engine:
                 print(f"epoch {epoch + 1}/{epochs}: loss {train_parts['loss']:.3f} (bc {train_parts['bc']:.3f}) "
                       f"val ADE {val['ade']:.3f} FDE {val['fde']:.3f} [{rec['seconds']}s]", file=sys.stderr)
                 if best is None or val["ade"] < best[0]["ade"]:
-                    # the best epoch, but "plateau" is counted from the last 1% improvement
-                    improved = best is None or val["ade"] < 0.99 * best[0]["ade"]
-                    best = (val, epoch + 1 if improved else best[1],
+                    # the best epoch; patience counts from the last epoch that improved by 1 % on the
+                    # previous such epoch (not on the running best: a curve falling 0.8 % an epoch is
+                    # still learning, and must not run out of patience)
+                    ref = None if best is None else records[best[1] - 1]["val_ade"]
+                    best = (val, epoch + 1 if improved(val["ade"], ref) else best[1],
                             {k: v.clone() for k, v in self.model.state_dict().items()}, epoch + 1)
                 atomic_save({**identity, "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                              **{name: rng.bit_generator.state for name, rng in rngs.items()},
                              "torch_rng": torch.get_rng_state(), "best": best, "step": self.step_count,
                              "epoch": epoch + 1, "records": records}, resume_path)
+                self.stopped_by = stop_reason([r["val_ade"] for r in records], best[1], **rule)
+                if self.stopped_by is not None and self.stopped_by != "epoch_cap":
+                    print(f"{STOP_MESSAGES[self.stopped_by].format(**rule)}: stopping after epoch {epoch + 1}",
+                          file=sys.stderr)
+        if self.stopped_by is None:  # epochs ≤ start: nothing left to run
+            self.stopped_by = "epoch_cap"
         return best, records

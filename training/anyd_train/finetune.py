@@ -50,7 +50,8 @@ from PIL import Image
 
 from . import COMMANDS, N_WAYPOINTS, metrics  # noqa: F401 - metrics: tests patch finetune.metrics.summary
 from .data import DataError, load_split
-from .engine import Engine, Part, Schedule, atomic_save, batch_tensors, drop_regions, load_checkpoint, seed_everything, warmup_steps
+from .engine import (Engine, Part, Schedule, add_speed_args, atomic_save, batch_tensors, drop_regions, load_checkpoint,
+                     seed_everything, speed_of, warmup_steps)
 from .losses import LossConfig
 from .recipe import DEFAULT as RECIPE
 from .regions import RegionMap, RegionMapError
@@ -256,6 +257,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "cosine, best validation epoch kept (0: the fixed-step recipe)")
     p.add_argument("--patience", type=int, default=0,
                    help="with --epochs: stop after this many epochs without a 1%% better validation ADE (0: never)")
+    p.add_argument("--flat", type=float, default=0.0,
+                   help="with --epochs: stop once validation ADE moved less than this fraction over the last three "
+                        "epochs (0: never; the SSL loop passes the recipe's)")
+    add_speed_args(p, RECIPE)
     p.add_argument("--augment", action="store_true",
                    help="perturb every input (colour, noise, small shifts and zooms: AUGMENT), the noisy student")
     p.add_argument("--batch", type=int, default=RECIPE.batch, help="labelled frames per step; an epoch is the train "
@@ -321,7 +326,7 @@ def finetune(args: argparse.Namespace) -> dict:
     engine = Engine(model, lr=args.lr, momentum=targs["momentum"], weight_decay=targs["weight_decay"],
                     geo_lr_scale=targs["geo_lr_scale"], embedding_lr_scale=targs.get("embedding_lr_scale"),
                     clip=targs["clip"], schedule=schedule, loss_cfg=loss_cfg, val_split=val_split,
-                    augment=augment if args.augment else None)
+                    augment=augment if args.augment else None, speed=speed_of(args))
     rate = float(targs.get("region_dropout") or 0.0)
     rng = np.random.default_rng([args.seed, 2])
     aug_rng = np.random.default_rng([args.seed, 3])  # its own stream: the batches are the same with or without
@@ -359,7 +364,7 @@ def finetune(args: argparse.Namespace) -> dict:
         rngs = {"rng": rng, "aug_rng": aug_rng}
         if added:  # their streams are their own: a resumed run restores them too
             rngs.update(pseudo_rng=pseudo_rng, pseudo_aug_rng=pseudo_aug_rng)
-        best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, out=out,
+        best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, flat=args.flat, out=out,
                                    identity={"args": run_args,
                                              "data": [train_split.sha256, pseudo.sha256 if pseudo else None]},
                                    rngs=rngs)
@@ -377,6 +382,7 @@ def finetune(args: argparse.Namespace) -> dict:
         "finetune": {
             "init": str(args.init), "init_val": val0, "steps": args.steps if not args.epochs else steps_per_epoch * len(records),
             "epochs": args.epochs, "epochs_run": len(records), "best_epoch": best_epoch, "val_curve": curve,
+            "stopped_by": engine.stopped_by if args.epochs else None, "flat": args.flat,
             # the plateau test of the README: the last epoch changed the validation ADE by under 1 %
             "last_epoch_change": (curve[-1] / curve[-2] - 1.0) if len(curve) >= 2 else None,
             "patience": args.patience, "augment": AUGMENT if args.augment else None,

@@ -82,6 +82,19 @@ class Output(NamedTuple):
     head_weights: torch.Tensor | None  # [N,H] α̂ (anyd only), the input of the geo contrastive loss
 
 
+class Fp32Linear(nn.Linear):
+    """A linear layer that stays FP32 under CPU autocast (``engine.Speed.bf16``). The waypoint heads
+    are one: they regress metres directly (their bias is the mean path, up to 26 m ahead), and BF16's
+    8-bit mantissa would round a 26 m output to 0.125 m steps, a quarter of the ADE the runs reach.
+    Without autocast (evaluation, export) it is ``nn.Linear``: the same parameters, the same keys."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_autocast_enabled("cpu"):
+            with torch.autocast("cpu", enabled=False):
+                return super().forward(x.float())
+        return super().forward(x)
+
+
 def conv_bn(cin: int, cout: int, k: int, stride: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
@@ -256,7 +269,7 @@ class Planner(nn.Module):
         )
         flat = cfg.planner_channels * spatial[0] * spatial[1]
         self.branches = nn.ModuleList(
-            nn.Sequential(nn.Linear(flat, cfg.branch_hidden), nn.ReLU(inplace=True), nn.Linear(cfg.branch_hidden, N_WAYPOINTS * 2))
+            nn.Sequential(nn.Linear(flat, cfg.branch_hidden), nn.ReLU(inplace=True), Fp32Linear(cfg.branch_hidden, N_WAYPOINTS * 2))
             for _ in COMMANDS
         )
 

@@ -36,6 +36,9 @@ class Recipe:
     epochs: int = 20
     patience: int = 3
     """stop after this many epochs without a 1 % better validation ADE (0: never)"""
+    flat: float = 0.005
+    """stop once validation ADE moved less than this fraction over the last three epochs (0: never):
+    with ``patience``, the issue's definition of a converged run (``engine.stop_reason``)"""
     region_dropout: float = 0.4
     """fraction of training frames on their city-level id (the planner ignores the region: 0)"""
     embedding_lr_scale: float = 1.0
@@ -49,7 +52,13 @@ class Recipe:
     clip: float = 10.0
     """gradient-norm clip, per parameter group"""
     seeds: tuple[int, ...] = (0, 1, 2)
-    """the SSL loop's CL seeds (its teacher ensemble; run_all.sh's queues name AnyD's three by hand)"""
+    """every Table 2 model's seeds (``anyd_train.table2``) and the SSL loop's CL seeds (its teacher ensemble)"""
+
+    # how fast, not what (engine.Speed; A/B-measured by anyd_train.speed_ab, see its table)
+    bf16: bool = False
+    channels_last: bool = False
+    compile: bool = False
+    eval_batch: int = 64
 
     # the semi-supervised loop (anyd_train.ssl, anyd_train.finetune)
     pool_factor: float = 3.0

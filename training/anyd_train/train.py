@@ -6,7 +6,10 @@
 Writes ``<out>/model.pt`` (checkpoint: config, weights, region vocabulary and map hash, seed,
 training-data hash, validation metrics), ``<out>/metrics.json`` and ``<out>/log.jsonl``.
 SGD with Nesterov momentum, linear warm-up then cosine decay; the epoch with the best balanced
-validation ADE is kept, and ``--patience`` stops a run whose validation ADE has plateaued.
+validation ADE is kept; ``--patience`` stops a run whose validation ADE has not improved by 1 % for
+that many epochs, ``--flat`` one whose curve moved less than that fraction over the last three
+(``engine.stop_reason``), and ``metrics.json`` records which (``stopped_by``: ``patience``,
+``flat`` or ``epoch_cap``).
 Everything random derives from ``--seed``, so a rerun reproduces the run. The defaults are the
 recipe (``anyd_train.recipe``: Table 2's, ``run_all.sh``'s and the SSL loop's CL runs); the epoch
 loop is ``anyd_train.engine``'s, which ``finetune`` shares.
@@ -33,7 +36,8 @@ import numpy as np
 import torch
 
 from .data import DataError, load_split
-from .engine import Engine, Part, Profile, Schedule, atomic_save, batch_tensors, drop_regions, phase, seed_everything, warmup_steps
+from .engine import (Engine, Part, Profile, Schedule, add_speed_args, atomic_save, batch_tensors, drop_regions, phase,
+                     seed_everything, speed_of, warmup_steps)
 from .losses import LossConfig
 from .mobilenet import MobileNetWeightsError, imagenet_weights_path
 from .model import BACKBONES, CITY_TIES, GEO_RESIDUALS, KINDS, ModelConfig, build_model, city_mix_matrix, count_parameters
@@ -98,6 +102,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "needs a map with city-level ids")
     p.add_argument("--patience", type=int, default=RECIPE.patience,
                    help="stop after this many epochs without a 1%% better validation ADE (0: run every epoch)")
+    p.add_argument("--flat", type=float, default=RECIPE.flat,
+                   help="stop once validation ADE moved less than this fraction over the last three epochs (0: never)")
+    add_speed_args(p, RECIPE)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--cache", default=".anyd/cache", help="where decoded images are cached ('' for none)")
     return p.parse_args(argv)
@@ -144,7 +151,7 @@ def train(args: argparse.Namespace, profile: Profile | None = None) -> dict:
     engine = Engine(model, lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay,
                     geo_lr_scale=args.geo_lr_scale, embedding_lr_scale=args.embedding_lr_scale, clip=args.clip,
                     schedule=Schedule(args.lr, total, warmup_steps(steps_per_epoch, total)), loss_cfg=loss_cfg,
-                    val_split=val_split, profile=profile)
+                    val_split=val_split, profile=profile, speed=speed_of(args))
 
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
@@ -160,7 +167,7 @@ def train(args: argparse.Namespace, profile: Profile | None = None) -> dict:
 
     run_args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in ("threads",)}
     print(f"{cfg.architecture}: {count_parameters(model)} parameters, {steps_per_epoch} steps/epoch × {args.epochs}", file=sys.stderr)
-    best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, out=out,
+    best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, flat=args.flat, out=out,
                                identity={"args": run_args, "train_data_sha256": train_split.sha256},
                                rngs={"rng": rng, "drop_rng": drop_rng})
 
@@ -175,6 +182,8 @@ def train(args: argparse.Namespace, profile: Profile | None = None) -> dict:
         "train_frames": int(len(train_idx)),
         "epoch": best_epoch,
         "epochs_run": len(records),
+        "stopped_by": engine.stopped_by,
+        "steps": steps_per_epoch * len(records),
         "val": val,
         "loss": asdict(loss_cfg),
         "args": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
@@ -182,7 +191,8 @@ def train(args: argparse.Namespace, profile: Profile | None = None) -> dict:
         "train_seconds": round(sum(r["seconds"] for r in records), 1),
     }
     atomic_save(ckpt, out / "model.pt")
-    (out / "metrics.json").write_text(json.dumps({k: ckpt[k] for k in ("seed", "epoch", "epochs_run", "val", "train_frames",
+    (out / "metrics.json").write_text(json.dumps({k: ckpt[k] for k in ("seed", "epoch", "epochs_run", "stopped_by", "steps",
+                                                                        "val", "train_frames",
                                                                         "seconds", "train_seconds", "train_data_sha256")}, indent=2))
     (out / "resume.pt").unlink(missing_ok=True)
     print(f"saved {out / 'model.pt'} (best epoch {best_epoch}: val ADE {val['ade']:.3f} FDE {val['fde']:.3f}, {ckpt['seconds']}s)", file=sys.stderr)

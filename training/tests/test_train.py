@@ -12,12 +12,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from anyd_train import synthetic  # noqa: E402
 from anyd_train.data import DataError, load_split  # noqa: E402
 from anyd_train.regions import RegionMap  # noqa: E402
-from anyd_train.engine import load_checkpoint, predict  # noqa: E402
+from anyd_train.engine import Engine, load_checkpoint, predict  # noqa: E402
 from anyd_train.recipe import DEFAULT as RECIPE  # noqa: E402
 from anyd_train.train import main, parse_args, train  # noqa: E402
 
 SIZE = ["32", "56"]
-BEFORE_THE_RECIPE = ["--patience", "0", "--region-dropout", "0", "--embedding-lr-scale", "module"]
+BEFORE_THE_RECIPE = ["--patience", "0", "--flat", "0", "--region-dropout", "0", "--embedding-lr-scale", "module"]
 """train.py's defaults before they were the recipe's, which these tests were written against (a
 test's own flags come after them, and the last wins)."""
 
@@ -222,14 +222,56 @@ def test_patience_stops_a_plateaued_run(bench, tmp_path):
     # lr 0 never improves by 1% after epoch 1 (batch-norm statistics still move a little): epochs 2 and 3
     # are the patience, then it stops
     assert ckpt["epochs_run"] == 3 and ckpt["epoch"] <= 3
+    assert ckpt["stopped_by"] == "patience"
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["stopped_by"] == "patience"
+
+
+_VALIDATE = Engine.validate
+"""The engine's own validation, which ``_scripted`` wraps (a test may script twice)."""
+
+
+def _scripted(monkeypatch, curve):
+    """Make every epoch's validation ADE the next of ``curve`` (the training steps still run)."""
+    from anyd_train import engine
+
+    values = iter(curve)
+
+    def validate(self):
+        v = _VALIDATE(self)
+        return {**v, "ade": next(values)}
+
+    monkeypatch.setattr(engine.Engine, "validate", validate)
+
+
+def test_patience_counts_from_the_last_1pct_improvement(bench, tmp_path, monkeypatch):
+    """A curve falling 0.8 % an epoch never beats the epoch before by 1 %, but beats the last 1 %
+    improvement every second epoch: still learning, so patience does not stop it (it did when the
+    1 % was measured against the running best); it stops once three epochs add up to under 1 %."""
+    curve = [1.0 * 0.992 ** k for k in range(8)] + [0.9445, 0.9440, 0.9436, 0.9432]
+    _scripted(monkeypatch, curve)
+    ckpt = train(run_args(bench, tmp_path / "run", "--model", "planner", "--epochs", "30", "--patience", "3"))
+    # 1 % improvements at epochs 1, 3, 5, 7 (each on the one before); epochs 8–10 add up to under 1 %
+    assert ckpt["epochs_run"] == 10 and ckpt["stopped_by"] == "patience"
+
+
+def test_a_flat_curve_stops_the_run_and_the_cap_is_recorded(bench, tmp_path, monkeypatch):
+    _scripted(monkeypatch, [1.0, 0.8, 0.7, 0.69, 0.688, 0.687, 0.6869, 0.9])
+    ckpt = train(run_args(bench, tmp_path / "flat", "--model", "planner", "--epochs", "8", "--flat", "0.005"))
+    # |0.6869 / 0.69 - 1| = 0.45 % over the last three epochs, at the best: flat after epoch 7
+    assert ckpt["epochs_run"] == 7 and ckpt["stopped_by"] == "flat" and ckpt["epoch"] == 7
+    log = [json.loads(line) for line in (tmp_path / "flat" / "log.jsonl").read_text().splitlines()]
+    assert [r["val_ade"] for r in log][-1] == 0.6869
+    _scripted(monkeypatch, [1.0, 0.9])
+    capped = train(run_args(bench, tmp_path / "cap", "--model", "planner", "--epochs", "2"))
+    assert capped["stopped_by"] == "epoch_cap" and capped["steps"] == 2 * (96 // 16)
 
 
 def test_the_defaults_are_the_recipe():
     """A plain ``python -m anyd_train.train`` trains the recipe's run (Table 2's, run_all.sh's, the SSL
     loop's CL): its defaults are read from ``anyd_train.recipe``, not written again."""
     a = parse_args(["--data", "d", "--regions", "r", "--out", "o"])
-    for k in ("epochs", "patience", "region_dropout", "embedding_lr_scale", "lr", "batch", "momentum", "weight_decay",
-              "geo_lr_scale", "clip"):
+    for k in ("epochs", "patience", "flat", "region_dropout", "embedding_lr_scale", "lr", "batch", "momentum", "weight_decay",
+              "geo_lr_scale", "clip", "bf16", "channels_last", "compile", "eval_batch"):
         assert getattr(a, k) == getattr(RECIPE, k), k
     # the embedding at its module's rate, the default before the recipe, is still reachable
     assert parse_args(["--data", "d", "--regions", "r", "--out", "o", "--embedding-lr-scale", "module"]).embedding_lr_scale is None
