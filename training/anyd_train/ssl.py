@@ -15,7 +15,8 @@ benchmark and the pool).
 
 Steps (each writes files the next one reads; ``<out>/steps/<step>.json`` records a hash of its
 inputs, its outputs' hash and its wall time, and a step whose inputs are unchanged is skipped, so
-a run killed at any point and started again resumes):
+a run killed at any point and started again resumes; the machinery is ``anyd_train.steps``, which
+runs Table 2 too, ``anyd_train.table2``):
 
 1. ``bench``: the labelled benchmark (``anyd_bench.generate``; the same call as ``run_all.sh``);
    ``pool``: city-tagged clips without GPS (``anyd_bench.pool``), ``--pool-factor`` × the train split,
@@ -50,7 +51,14 @@ a run killed at any point and started again resumes):
    ``calibrate`` and ``pseudolabel`` do with CL's, and each CL seed is retrained on its labels
    (``round2-ssl-filtered`` the kept ones, ``round2-ssl-unfiltered`` all); the control is again
    ``full-cl-continued``;
-6. ``evaluate``: the test split (with GPS and with the city only); with ``fleet-web``, ``slices``:
+   and ``ft-<student>-cl-matched-s<S>`` for every student but ``paper``: the compute-matched control
+   (``ssl_names.MATCHED``), CL continued on labelled frames only with the full student's recipe for
+   as many epochs as the teacher's retraining and the student's SSL-filtered model ran together (so
+   CL's steps plus its own are the steps of the SSL-filtered model and its teacher); ``paper``'s is
+   its own control, ``cl-continued``;
+6. ``evaluate-teachers``: each teacher's ensemble (CL's seeds, and ``full-cl-continued``'s for
+   ``round2``) on the test split, with GPS and with the city only;
+   ``evaluate``: the test split (with GPS and with the city only); with ``fleet-web``, ``slices``:
    the test split by condition (``anyd_train.condition_slices``); ``report``: ``<results>/ssl.json``,
    ``ssl.md`` and PNG plots. The report's main table is the best student's (lower mean validation
    ADE of its ``ssl-filtered`` on the city-tagged pool: a rule on labelled data, fixed before any
@@ -60,25 +68,23 @@ a run killed at any point and started again resumes):
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import shutil
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from anyd_train import ssl_report
-from anyd_train.preload import run_module
 from anyd_train.recipe import DEFAULT as RECIPE
 from anyd_train.recipe import SIZES, Recipe
+from anyd_train.steps import (ROOT, Steps, StepError, generator_version, same_benchmark, sha256_file, sha256_tree,
+                              shown, supervised_flags, weights_sha)
 from anyd_train.ssl_names import (  # noqa: F401 - the loop's names, also read as ssl.<NAME> (the README)
-    DEFAULT_STUDENTS, FULL_GPS_VARIANTS, POOLS, PSEUDO_DIRS, STUDENTS, TEACHER, TEACHER_SUFFIX, VARIANTS, model_name, plan,
-    run_names)
+    DEFAULT_STUDENTS, FULL_GPS_VARIANTS, MATCHED, POOLS, PSEUDO_DIRS, STUDENTS, TEACHER, TEACHER_SUFFIX, VARIANTS,
+    model_name, plan, run_names, teachers)
 
-ROOT = Path(__file__).resolve().parents[2]
 ADDED_BATCH = RECIPE.batch
 """``full-added``'s labelled frames per batch, passed as ``--batch`` (the control's: finetune's default)."""
 
@@ -97,110 +103,26 @@ def natural_added(batch: int, kept_frames: int, labelled_frames: int) -> int:
     return min(batch, max(1, round(batch * kept_frames / labelled_frames)))
 
 
-class SslError(RuntimeError):
-    """A step failed; the message names the step and its command."""
+SslError = StepError
+"""A step failed; the message names the step and its command."""
 
 
-def sha256_file(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+class Loop(Steps):
+    """The run: its settings, its directory and the record of finished steps (``anyd_train.steps``)."""
 
-
-def sha256_tree(paths) -> str:
-    d = hashlib.sha256()
-    for p in paths:
-        p = Path(p)
-        d.update(str(p.name).encode() + b"\0")
-        d.update(p.read_bytes() if p.is_file() else b"<missing>")
-    return d.hexdigest()
-
-
-class Loop:
-    """The run: its settings, its directory and the record of finished steps."""
+    prefix = "ssl"
 
     def __init__(self, args: argparse.Namespace):
+        super().__init__(args.out, jobs=args.jobs)
         self.a = args
-        self.out = Path(args.out).resolve()
-        self.py = sys.executable
         self.anyd = Path(args.anyd).resolve() if args.anyd else None
-        self.steps_dir = self.out / "steps"
-        self.steps_dir.mkdir(parents=True, exist_ok=True)
-        self.env = dict(os.environ, PYTHONPATH=str(ROOT / "training") + os.pathsep + os.environ.get("PYTHONPATH", ""))
         tmp = self.out / "settings.json.tmp"  # how this run was asked for (ssl_report reads it)
         tmp.write_text(json.dumps(vars(args), indent=2, sort_keys=True) + "\n")
         tmp.replace(self.out / "settings.json")
 
-    # -- bookkeeping -------------------------------------------------------------------------
-    def log(self, msg: str) -> None:
-        print(f"ssl: {msg}", file=sys.stderr, flush=True)
-
-    def stamp_path(self, name: str) -> Path:
-        return self.steps_dir / f"{name}.json"
-
-    def done(self, name: str, inputs: str) -> dict | None:
-        p = self.stamp_path(name)
-        if p.is_file():
-            rec = json.loads(p.read_text())
-            if rec.get("inputs") == inputs:
-                return rec
-        return None
-
-    def step(self, name: str, inputs: dict, body, outputs) -> dict:
-        """Run ``body()`` unless a stamp with the same inputs exists; ``outputs()`` hashes the result."""
-        key = hashlib.sha256(json.dumps({"step": name, **inputs}, sort_keys=True).encode()).hexdigest()
-        rec = self.done(name, key)
-        if rec is not None:
-            self.log(f"{name}: inputs unchanged, skipped")
-            return rec
-        self.log(f"{name}: running")
-        t0 = time.time()
-        adopted = body()
-        t1 = time.time()
-        rec = {"step": name, "inputs": key, "outputs": outputs(), "seconds": round(t1 - t0, 1),
-               "started": round(t0, 1), "finished": round(t1, 1)}
-        if adopted:  # outputs made earlier by the same command: their own time, when known
-            rec["adopted"] = adopted
-            rec["seconds"] = adopted.get("seconds")
-        tmp = self.stamp_path(name).with_suffix(".tmp")
-        tmp.write_text(json.dumps(rec, indent=2) + "\n")
-        tmp.replace(self.stamp_path(name))
-        self.log(f"{name}: done in {rec['seconds']} s")
-        return rec
-
-    def run(self, name: str, cmd: list, cwd: Path | None = None, log_file: Path | None = None) -> None:
-        """Run ``cmd``, its output streamed to ``log_file`` (progress of long steps shows there)."""
-        cmd = [str(c) for c in cmd]
-        log_file = log_file or (self.out / "logs" / f"{name}.log")
-        log_file.parent.mkdir(parents=True, exist_ok=True)
-        with log_file.open("a") as lf:
-            lf.write(f"$ {' '.join(cmd)}\n")
-            lf.flush()
-            if cmd[:2] == [self.py, "-m"]:  # a Python step: forked with torch already imported (preload.py)
-                returncode = run_module(cmd[2], cmd[3:], cwd=cwd or ROOT, env=self.env, log_file=log_file)
-            else:
-                returncode = subprocess.run(cmd, cwd=cwd or ROOT, env=self.env, stdout=lf,
-                                            stderr=subprocess.STDOUT).returncode
-        if returncode != 0:
-            tail = "\n".join(log_file.read_text(errors="replace").strip().splitlines()[-15:])
-            raise SslError(f"step {name}: `{' '.join(cmd)}` exited with {returncode} (log: {log_file}):\n{tail}")
-
     # -- the steps ---------------------------------------------------------------------------
     def bench(self) -> dict:
-        size = SIZES[self.a.size]
-        bench = self.out / "bench"
-        cmd = [self.py, "-m", "anyd_bench.generate", "--out", bench, "--frames", size.frames, "--seed", self.a.seed,
-               "--videos-per-city", 0, "--variant", self.a.variant, "--overwrite"]
-        if size.cities:
-            cmd += ["--cities", size.cities]
-        if self.a.conditions != "same":  # absent for ``same``: the same-distribution run's stamps stay valid
-            cmd += ["--conditions", self.a.conditions]
-        def body():
-            if _same_benchmark(bench / "dataset.json", size, self.a):  # e.g. run_all.sh's, already there
-                self.log(f"bench: {bench} already holds this benchmark, reused")
-                return {"from": _shown(bench), "seconds": None}
-            self.run("bench", cmd, cwd=ROOT / "training", log_file=self.out / "bench.log")
-
-        return self.step("bench", {"cmd": [str(c) for c in cmd[1:]], "generator": _generator_version()}, body,
-                         lambda: {"dataset.json": sha256_file(bench / "dataset.json")})
+        return super().bench(self.out / "bench", SIZES[self.a.size], self.a.seed, self.a.variant, self.a.conditions)
 
     def pool(self, bench_rec: dict) -> dict:
         size = SIZES[self.a.size]
@@ -229,40 +151,15 @@ class Loop:
                          lambda: {"regions.json": sha256_file(out)})
 
     def cl(self, seed: int, bench_rec: dict, regions_rec: dict) -> dict:
-        size = SIZES[self.a.size]
+        """CL seed ``seed``: the recipe's supervised AnyD run, the command of Table 2's ``anyd-s<seed>``
+        (``--reuse-runs`` adopts those when trained on the same data)."""
         run = self.out / "runs" / f"cl-s{seed}"
-        # the loop's size and region dropout; the rest of the recipe is anyd_train.train's defaults
-        flags = ["--model", "anyd", "--seed", seed, "--epochs", size.epochs, "--patience", size.patience,
-                 "--region-dropout", self.a.region_dropout, "--threads", 1]
+        flags = supervised_flags(SIZES[self.a.size], "anyd", seed, self.a.region_dropout)
         cmd = [self.py, "-m", "anyd_train.train", "--data", self.out / "bench", "--regions", self.out / "regions.json",
                "--out", run, "--cache", self.out / "cache", *flags]
-
-        def body():
-            # stamped on other inputs (or by a loop whose stamps held its flags, not the resolved
-            # arguments): start over, unless the run there is this very command on this data
-            if (self.stamp_path(f"cl-s{seed}").is_file()
-                    and _same_run(run / "model.pt", cmd[3:], self.out / "bench", self.out / "regions.json") is not None):
-                shutil.rmtree(run, ignore_errors=True)
-            # a finished run of the same command on the same data (e.g. run_all.sh's) is reused
-            for cand in [run] + ([Path(self.a.reuse_runs) / f"anyd-s{seed}"] if self.a.reuse_runs else []):
-                why = _same_run(cand / "model.pt", cmd[3:], self.out / "bench", self.out / "regions.json")
-                if why is None:
-                    if cand != run:
-                        shutil.rmtree(run, ignore_errors=True)
-                        shutil.copytree(cand, run)
-                    self.log(f"cl-s{seed}: {cand} was trained by the same command on the same data, reused")
-                    return {"from": _shown(cand), "seconds": _ckpt_seconds(run / "model.pt"),
-                            "finished": round((cand / "model.pt").stat().st_mtime, 1)}
-                if (cand / "model.pt").is_file():
-                    self.log(f"cl-s{seed}: {cand} not reused: {why}")
-            (run / "model.pt").unlink(missing_ok=True)  # resume.pt resumes a killed run
-            run.mkdir(parents=True, exist_ok=True)
-            self.run(f"cl-s{seed}", cmd, log_file=run.with_suffix(".log"))
-
-        # the arguments as anyd_train.train resolves them: a changed recipe (its defaults) re-runs CL, and
-        # so everything trained on top of it (a retraining's own implicit default, --batch, is the recipe's too)
-        inputs = {"bench": bench_rec["outputs"], "regions": regions_rec["outputs"], "args": _train_args(cmd[3:])}
-        return self.step(f"cl-s{seed}", inputs, body, lambda: {"weights": _weights_sha(run / "model.pt")})
+        reuse = [Path(self.a.reuse_runs) / f"anyd-s{seed}"] if self.a.reuse_runs else []
+        return self.supervised(f"cl-s{seed}", run, cmd, self.out / "bench", self.out / "regions.json", bench_rec,
+                               regions_rec, reuse)
 
     def export(self, cl_recs: list[dict], regions_rec: dict, teacher: str = "cl") -> dict:
         """The teacher's seeds as an ONNX ensemble: ``models/`` (CL, step ``export``) or
@@ -394,8 +291,8 @@ class Loop:
         if student == "paper":  # the loop's first recipe: these flags (and so the stamps) as they were
             flags = ["--steps", self.a.steps, "--lr", self.a.lr, "--seed", seed, "--threads", 1]
         else:
-            flags = ["--epochs", self.a.full_epochs, "--patience", self.a.full_patience, "--lr", self.a.full_lr,
-                     "--augment", "--seed", seed, "--threads", 1]
+            flags = ["--epochs", self.a.full_epochs, "--patience", self.a.full_patience, "--flat", self.a.full_flat,
+                     "--lr", self.a.full_lr, "--augment", "--seed", seed, "--threads", 1]
         labels = "round2" if student == "round2" else pool  # the key of pl_recs and PSEUDO_DIRS
         if variant != "cl-continued":
             share = (["--batch", ADDED_BATCH, "--pseudo-added", self.added_per_batch(PSEUDO_DIRS[labels])]
@@ -408,9 +305,13 @@ class Loop:
             cmd += ["--pseudo", self.out / PSEUDO_DIRS[labels], "--pool", self.out / "pool"]
         inputs = {"cl": cl_rec["outputs"], "pseudo": pl_recs[labels]["outputs"] if variant != "cl-continued" else None,
                   "flags": [str(f) for f in flags]}
+        return self._retrain(name, seed, run, cmd, inputs, resumable=student != "paper")
 
+    def _retrain(self, name: str, seed: int, run: Path, cmd: list, inputs: dict, resumable: bool) -> dict:
+        """Step ``ft-<name>-s<seed>``: a finetune command; a full-budget run killed mid-way resumes from
+        its resume.pt, on the same inputs only."""
         def body():
-            if student != "paper":  # a full run killed mid-way resumes from its resume.pt, on the same inputs only
+            if resumable:
                 marker = run / "loop-inputs.json"
                 key = json.dumps(inputs, sort_keys=True)
                 if not marker.is_file() or marker.read_text() != key:
@@ -419,7 +320,53 @@ class Loop:
                 marker.write_text(key)
             self.run(name, cmd, log_file=run.with_suffix(".log"))
 
-        return self.step(f"ft-{name}-s{seed}", inputs, body, lambda: {"weights": _weights_sha(run / "model.pt")})
+        return self.step(f"ft-{name}-s{seed}", inputs, body, lambda: {"weights": weights_sha(run / "model.pt")})
+
+    def matched_epochs(self, student: str, seed: int) -> dict[str, int]:
+        """The epochs (of the CL run's length, one optimiser step each batch) that went into
+        ``student``'s SSL-filtered seed ``seed`` beyond CL, each run once: the teacher's retraining
+        (none when CL taught it) and the student's own (``ssl_names.MATCHED``)."""
+        parts = {}
+        teacher = TEACHER.get(student, "cl")
+        for name in ([teacher] if teacher != "cl" else []) + [model_name(student, "city", "ssl-filtered")]:
+            ft = json.loads((self.out / "runs" / f"{name}-s{seed}" / "metrics.json").read_text())
+            parts[name] = int(ft["epochs_run"])
+        return parts
+
+    def matched(self, student: str, seed: int, cl_rec: dict, by_run: dict[str, dict]) -> dict:
+        """``student``'s compute-matched control for seed ``seed``: CL seed ``seed`` continued on the
+        labelled frames alone, with the full student's recipe (augmented, warm-up, cosine, the best
+        validation epoch kept), for as many epochs as ``matched_epochs`` adds up, run to the end (no
+        patience, no flat stop): CL's steps plus these are the steps of the SSL-filtered model and its
+        teacher together. (A step is one batch; the students' batches also hold pseudo-labelled frames.)"""
+        name = model_name(student, None, MATCHED)
+        run = self.out / "runs" / f"{name}-s{seed}"
+        parts = self.matched_epochs(student, seed)
+        flags = ["--epochs", sum(parts.values()), "--patience", 0, "--flat", 0, "--lr", self.a.full_lr, "--augment",
+                 "--seed", seed, "--threads", 1]
+        cmd = [self.py, "-m", "anyd_train.finetune", "--init", self.out / "runs" / f"cl-s{seed}", "--data",
+               self.out / "bench", "--regions", self.out / "regions.json", "--out", run, "--cache", self.out / "cache",
+               *flags]
+        inputs = {"cl": cl_rec["outputs"], "matched_to": {n: by_run[f"{n}-s{seed}"]["outputs"] for n in parts},
+                  "flags": [str(f) for f in flags]}
+        return self._retrain(name, seed, run, cmd, inputs, resumable=True)
+
+    def evaluate_teachers(self, by_run: dict[str, dict]) -> dict:
+        """Each teacher's ensemble (its seeds' mean prediction) on the test split, with GPS and with
+        the city only: ``eval-teacher-<teacher>-{gps,city}.json``, what a student has to beat."""
+        names = teachers(self.a.students)
+        outs = {(t, src): self.out / f"eval-teacher-{t}-{src}.json" for t in names for src in ("gps", "city")}
+
+        def body():
+            for (t, src), out in outs.items():
+                members = ",".join(str(self.out / "runs" / f"{t}-s{s}") for s in self.a.seeds)
+                self.run("evaluate-teachers", [self.py, "-m", "anyd_train.evaluate", "--data", self.out / "bench",
+                                               "--split", "test", "--cache", self.out / "cache", "--region-source", src,
+                                               "--ensemble", members, "--json", out],
+                         log_file=self.out / "evaluate-teachers.log")
+
+        inputs = {t: [by_run[f"{t}-s{s}"]["outputs"] for s in self.a.seeds] for t in names}
+        return self.step("evaluate-teachers", inputs, body, lambda: {p.name: sha256_file(p) for p in outs.values()})
 
     def added_per_batch(self, pseudo: str = "pseudo") -> int:
         """``natural_added`` for this run: the frames with a kept label (``<pseudo>/labels.jsonl``)
@@ -459,12 +406,6 @@ class Loop:
         return run_names(self.a)
 
     # -- the whole loop ----------------------------------------------------------------------
-    def parallel(self, *calls):
-        """Run zero-argument callables side by side (two CPUs: two queues), in order within each."""
-        with ThreadPoolExecutor(max_workers=self.a.jobs) as ex:
-            futures = [ex.submit(c) for c in calls]
-            return [f.result() for f in futures]
-
     def all(self) -> dict:
         t0 = time.time()
         if self.anyd is None or not self.anyd.is_file():
@@ -491,14 +432,22 @@ class Loop:
                        key=lambda m: not (taught and model_name(*m) == TEACHER["round2"]))
         first = [(m, s, c) for m in first for s, c in zip(seeds, cl_recs)]
         ft_recs = self.parallel(*[lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs) for m, s, c in first])
+        by_run = {f"cl-s{s}": rec for s, rec in zip(seeds, cl_recs)}
+        by_run.update({f"{model_name(*m)}-s{s}": rec for (m, s, _), rec in zip(first, ft_recs)})
         if taught:
-            by_run = {(model_name(*m), s): rec for (m, s, _), rec in zip(first, ft_recs)}
-            teacher_recs = [by_run[(TEACHER["round2"], s)] for s in seeds]
+            teacher_recs = [by_run[f"{TEACHER['round2']}-s{s}"] for s in seeds]
             export2 = self.export(teacher_recs, regions_rec, teacher="round2")
             pl_recs["round2"] = self.pseudolabel(self.calibrate(export2, bench_rec, teacher="round2"), pool_rec,
                                                  teacher="round2")
-            ft_recs += self.parallel(*[lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs)
-                                       for m in taught for s, c in zip(seeds, cl_recs)])
+            jobs = [(m, s, c) for m in taught for s, c in zip(seeds, cl_recs)]
+            recs = self.parallel(*[lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs) for m, s, c in jobs])
+            ft_recs += recs
+            by_run.update({f"{model_name(*m)}-s{s}": rec for (m, s, _), rec in zip(jobs, recs)})
+        # the compute-matched controls: their length is the teacher's and the student's epochs as run
+        matched = [st for st in self.a.students if st != "paper"]
+        ft_recs += self.parallel(*[lambda st=st, s=s, c=c: self.matched(st, s, c, by_run)
+                                   for st in matched for s, c in zip(seeds, cl_recs)])
+        self.evaluate_teachers(by_run)
         eval_rec = self.evaluate(cl_recs + ft_recs)
         if self.a.conditions != "same":
             self.slices(eval_rec)
@@ -509,85 +458,13 @@ class Loop:
         return report
 
 
-def _weights_sha(path: Path) -> str:
-    """sha256 of a checkpoint's weights (the file also holds timings, which differ run to run)."""
-    import torch
-
-    state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
-    d = hashlib.sha256()
-    for k in sorted(state):
-        d.update(k.encode() + b"\0" + state[k].detach().contiguous().numpy().tobytes())
-    return d.hexdigest()
-
-
-def _ckpt_seconds(path: Path) -> float:
-    import torch
-
-    return float(torch.load(path, map_location="cpu", weights_only=False)["seconds"])
-
-
-_WHERE = ("data", "regions", "out", "cache", "threads")
-"""``anyd_train.train``'s arguments that say where a run reads and writes (and how fast), not what it trains."""
-
-
-def _train_args(train_argv: list) -> dict:
-    """The arguments ``anyd_train.train`` resolves ``train_argv`` to (its defaults are the recipe's),
-    ``_WHERE`` aside: what a checkpoint records of the command that trained it."""
-    from .train import parse_args
-
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(parse_args([str(a) for a in train_argv])).items()
-            if k not in _WHERE}
-
-
-def _same_run(ckpt_path: Path, train_argv: list, bench: Path, regions: Path) -> str | None:
-    """None when ``ckpt_path`` is a finished ``anyd_train.train`` run of ``train_argv`` (paths
-    aside) on this benchmark's train split and this region map; else why not."""
-    if not ckpt_path.is_file():
-        return "no model.pt"
-    import torch
-
-    from .regions import RegionMap
-
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    want = _train_args(train_argv)
-    have = {k: v for k, v in ckpt.get("args", {}).items() if k not in _WHERE}
-    if want != have:
-        diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
-        return f"other training arguments ({', '.join(diff)})"
-    split = Path(bench) / "train"
-    digest = hashlib.sha256((split / "manifest.jsonl").read_bytes() + (split / "labels.jsonl").read_bytes()).hexdigest()
-    if ckpt.get("train_data_sha256") != digest:
-        return "other training data"
-    if ckpt.get("region_map_hash") != RegionMap.load(regions).content_hash:
-        return "another region map"
-    return None
-
-
 def _same_benchmark(path: Path, size: Recipe, a) -> bool:
-    """Whether ``dataset.json`` describes the benchmark this run asks for (a pure function of these)."""
-    if not path.is_file():
-        return False
-    ds = json.loads(path.read_text())
-    cities = size.cities.split(",") if size.cities else None
-    conditions = (ds.get("conditions") or {}).get("name", "same")  # absent: same (generator 2.0's dataset.json)
-    return (ds.get("generator") == _generator_version() and ds.get("seed") == a.seed and ds.get("frames") == size.frames
-            and ds.get("variant") == a.variant and conditions == a.conditions and ds.get("videos", {}).get("per_city") == 0
-            and (cities is None or ds.get("cities") == cities) and ds.get("layout") == "splits")
+    """Whether ``dataset.json`` describes the benchmark this run asks for (``steps.same_benchmark``)."""
+    return same_benchmark(path, size, a.seed, a.variant, a.conditions)
 
 
-def _generator_version() -> str:
-    sys.path.insert(0, str(ROOT / "training"))
-    from anyd_bench import GENERATOR_VERSION
-
-    return GENERATOR_VERSION
-
-
-def _shown(path: Path) -> str:
-    """A path as a reader of the checkout would write it (relative to it when inside)."""
-    try:
-        return str(Path(path).resolve().relative_to(ROOT))
-    except ValueError:
-        return str(path)
+_generator_version = generator_version
+_shown = shown
 
 
 def default_anyd() -> str | None:
@@ -629,6 +506,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--full-patience", type=int,
                    help=f"the full student's patience [default: CL's, {d.patience}; {sm.patience} with --small]")
     p.add_argument("--full-lr", type=float, help=f"the full student's peak learning rate [default: CL's, {d.lr}]")
+    p.add_argument("--full-flat", type=float,
+                   help=f"the full student's flat stop (engine.stop_reason) [default: CL's, {d.flat}]")
     p.add_argument("--region-dropout", type=float, help=f"CL's region dropout [default: {d.region_dropout}]")
     p.add_argument("--target-ratio", type=float,
                    help=f"calibration target: this × the ADE of all validation labels [default: {d.target_ratio}]")
@@ -644,6 +523,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     a.size = "small" if a.small else "default"
     size = SIZES[a.size]
     for arg, field in (("steps", "steps"), ("full_epochs", "epochs"), ("full_patience", "patience"), ("full_lr", "lr"),
+                       ("full_flat", "flat"),
                        ("region_dropout", "region_dropout"), ("target_ratio", "target_ratio"), ("lr", "ft_lr"),
                        ("pseudo_share", "pseudo_share")):
         if getattr(a, arg) is None:

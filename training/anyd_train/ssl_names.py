@@ -32,6 +32,12 @@ STUDENTS_BEFORE_THE_FLAG = ("paper",)
 paper's alone. Not a default: ``ssl_report`` reads it only for such a run."""
 FULL_GPS_VARIANTS = ("ssl-filtered",)
 """The full student on the GPS pool: filtered only (each full run costs a CL run)."""
+MATCHED = "cl-matched"
+"""The compute-matched control: labelled frames only, as many optimiser steps as went into the
+student's SSL-filtered model and its labels, each counted once (CL's, the teacher's beyond CL, the
+student's own), so that a gain is not the pseudo-labels' when it is more steps'. For ``paper``
+(taught by CL, retrained on top of it) that is its own control, ``cl-continued``: CL plus the same
+steps; for the others a run of its own (``<student>-cl-matched``, ``anyd_train.ssl``)."""
 
 
 def model_name(student: str, pool: str | None, variant: str) -> str:
@@ -44,13 +50,18 @@ def model_name(student: str, pool: str | None, variant: str) -> str:
     >>> model_name("full", None, "cl-continued"), model_name("full-added", "city", "ssl-filtered")
     ('full-cl-continued', 'full-added-ssl-filtered')
 
-    ``full-added``'s control is ``full``'s: the same command, trained once; so is ``round2``'s.
+    ``full-added``'s control is ``full``'s: the same command, trained once; so is ``round2``'s. The
+    compute-matched control (``MATCHED``) is the paper student's own control, else its own run.
 
     >>> model_name("full-added", None, "cl-continued"), model_name("round2", None, "cl-continued")
     ('full-cl-continued', 'full-cl-continued')
+    >>> model_name("paper", None, "cl-matched"), model_name("round2", None, "cl-matched")
+    ('cl-continued', 'round2-cl-matched')
     """
     if variant == "cl-continued":
         return variant if student == "paper" else "full-cl-continued"
+    if variant == MATCHED:
+        return "cl-continued" if student == "paper" else f"{student}-{MATCHED}"
     base = variant if pool == "city" else f"{variant}-{pool}"
     return base if student == "paper" else f"{student}-{base}"
 
@@ -83,6 +94,30 @@ def plan(students, pools) -> list[tuple[str, str | None, str]]:
     return out
 
 
+def matched_runs(students) -> list[str]:
+    """The compute-matched controls the loop trains (``MATCHED``), in ``STUDENTS`` order.
+
+    >>> matched_runs(["paper", "round2"])
+    ['round2-cl-matched']
+    """
+    return [model_name(st, None, MATCHED) for st in STUDENTS if st in students and st != "paper"]
+
+
+def teachers(students) -> list[str]:
+    """The runs whose seeds taught the students (their ensembles' test ADE is reported).
+
+    >>> teachers(["paper", "round2"]), teachers(["full"])
+    (['cl', 'full-cl-continued'], ['cl'])
+    """
+    out = []
+    for st in STUDENTS:
+        t = TEACHER.get(st, "cl")
+        if st in students and t not in out:
+            out.append(t)
+    return out
+
+
 def run_names(a) -> list[str]:
-    """Every run the loop trains, CL first, in the order of ``plan``."""
-    return [f"{n}-s{s}" for n in ("cl", *(model_name(*m) for m in plan(a.students, a.pools))) for s in a.seeds]
+    """Every run the loop trains, CL first, in the order of ``plan``, the compute-matched controls last."""
+    names = ("cl", *(model_name(*m) for m in plan(a.students, a.pools)), *matched_runs(a.students))
+    return [f"{n}-s{s}" for n in names for s in a.seeds]

@@ -6,6 +6,14 @@ plots, from the files the loop's steps wrote (it runs nothing itself).
 
 ``--merge`` puts the reports of several runs of one setting (different students, the same CL)
 into one, checking that the models they share are the same.
+
+Beside CL and the control trained like the student without pseudo-labels (``cl-continued``), two
+honest baselines for SSL-filtered, when the loop made them: the compute-matched control
+(``test.<source>.models["cl-matched"]``: labelled frames only, as many optimiser steps as the
+teacher and the student together, ``ssl_names.MATCHED``) and the teacher ensemble itself
+(``teacher.test_ade``: its seeds' averaged prediction on the test split, with GPS, per city), which
+a student that merely distils it would not beat. ``controls`` compares SSL-filtered with both,
+balanced and per city, and the targets check them.
 """
 
 from __future__ import annotations
@@ -18,11 +26,15 @@ from pathlib import Path
 import numpy as np
 
 from . import COMMANDS
-from .ssl_names import DEFAULT_STUDENTS, STUDENTS_BEFORE_THE_FLAG, TEACHER, model_name, run_names
+from .ssl_names import DEFAULT_STUDENTS, MATCHED, STUDENTS_BEFORE_THE_FLAG, TEACHER, model_name, run_names
+from .steps import wall_time
 
-MODELS = ("cl", "cl-continued", "ssl-unfiltered", "ssl-filtered")
+MODELS = ("cl", "cl-continued", MATCHED, "ssl-unfiltered", "ssl-filtered")
 LABELS = {"cl": "CL (supervised)", "cl-continued": "CL + same steps, labelled only",
+          MATCHED: "CL + the teacher's and the student's steps, labelled only (compute-matched)",
           "ssl-unfiltered": "SSL-unfiltered (all pseudo-labels)", "ssl-filtered": "SSL-filtered (kept pseudo-labels)"}
+CITY_TABLE = ("cl", "cl-continued", "ssl-unfiltered", "ssl-filtered")
+"""The per-city table's columns (the compute-matched control and the teacher have their own table)."""
 
 
 def _jsonl(path: Path) -> list[dict]:
@@ -117,11 +129,53 @@ def _retraining(out: Path, names: dict, seed) -> dict:
             mt = json.loads(p.read_text())
             ft[m] = {k: mt.get(k) for k in ("steps", "batch", "lr", "pseudo_share", "pseudo_frames", "pseudo_labels",
                                             "pseudo_added", "labelled_per_step", "epochs", "epochs_run", "best_epoch", "last_epoch_change", "augment")}
+            if mt.get("stopped_by"):  # recorded since the engine's stopping rule (absent in older runs)
+                ft[m]["stopped_by"] = mt["stopped_by"]
     return ft
+
+
+def _steps_of(out: Path, run: str) -> int | None:
+    """A run's optimiser steps from its metrics.json (``steps``: a retraining's, or a CL run's since
+    the engine records them; None for an older CL run)."""
+    p = out / "runs" / run / "metrics.json"
+    return json.loads(p.read_text()).get("steps") if p.is_file() else None
+
+
+def _matched_steps(out: Path, names: dict, teacher: str, seeds) -> dict | None:
+    """Per seed, the optimiser steps the compute-matched control ran (CL's plus its own) against those
+    of the SSL-filtered model's lineage, each run once: CL's, the teacher's beyond CL, the student's."""
+    if MATCHED not in names:
+        return None
+    rows = {}
+    for s in seeds:
+        cl = _steps_of(out, f"cl-s{s}")
+        lineage = {"cl": cl, "student": _steps_of(out, f"{names['ssl-filtered']}-s{s}")}
+        if teacher != "cl":
+            lineage["teacher"] = _steps_of(out, f"{teacher}-s{s}")
+        control = _steps_of(out, f"{names[MATCHED]}-s{s}")
+        if None in lineage.values() or control is None:
+            return None
+        rows[str(s)] = {"lineage": lineage, "lineage_total": sum(lineage.values()), "control_total": cl + control}
+    return rows
+
+
+def _teacher_test(out: Path, teacher: str, seeds) -> dict | None:
+    """The teacher ensemble's test numbers (``eval-teacher-<teacher>-{gps,city}.json``), when the loop made them."""
+    block = {"run": teacher, "seeds": list(seeds)}
+    for src in ("gps", "city"):
+        p = out / f"eval-teacher-{teacher}-{src}.json"
+        if not p.is_file():
+            return None
+        e = json.loads(p.read_text())["confidence"]["ensemble"]
+        block[src] = {"ade": e["ade"], "fde": e["fde"],
+                      "cities": {c: {"ade": v["ade"], "fde": v["fde"], "frames": v["frames"]} for c, v in sorted(e["cities"].items())}}
+    return block
 
 
 def _student_pool(evals, out: Path, seeds, student: str, pool: str, available: set[str]) -> dict | None:
     names = {"cl": "cl", "cl-continued": model_name(student, None, "cl-continued")}
+    if pool == "city":  # the compute-matched control is the city-tagged pool's (the main table's)
+        names[MATCHED] = model_name(student, None, MATCHED)
     for v in ("ssl-filtered", "ssl-unfiltered"):
         names[v] = model_name(student, pool, v)
     names = {m: n for m, n in names.items() if n in available}
@@ -131,11 +185,19 @@ def _student_pool(evals, out: Path, seeds, student: str, pool: str, available: s
     gains = {src: {m: 1.0 - t[m]["ade"] / t["cl"]["ade"] for m in t if m != "cl"} for src, t in tables.items()}
     per_city = {c: 1.0 - tables["gps"]["ssl-filtered"]["cities"][c]["ade"] / v["ade"]
                 for c, v in tables["gps"]["cl"]["cities"].items()}
-    return {"runs": names, "teacher": TEACHER.get(student, "cl"),
-            "test": {src: {"models": t, "gain_over_cl": gains[src]} for src, t in tables.items()},
-            "per_city_gain_ssl_filtered": per_city,
-            "val_ade": {m: _val_ade(out, n, seeds) for m, n in names.items()},
-            "retraining": _retraining(out, names, seeds[0])}
+    teacher = TEACHER.get(student, "cl")
+    block = {"runs": names, "teacher": teacher,
+             "test": {src: {"models": t, "gain_over_cl": gains[src]} for src, t in tables.items()},
+             "per_city_gain_ssl_filtered": per_city,
+             "val_ade": {m: _val_ade(out, n, seeds) for m, n in names.items()},
+             "retraining": _retraining(out, names, seeds[0])}
+    teacher_test = _teacher_test(out, teacher, seeds) if pool == "city" else None
+    if teacher_test is not None:
+        block["teacher_test"] = teacher_test
+    matched = _matched_steps(out, names, teacher, seeds) if MATCHED in tables["gps"] else None
+    if matched is not None:
+        block["matched_steps"] = matched
+    return block
 
 
 def _best_student(per_student: dict, order: list[str]) -> tuple[str, dict]:
@@ -155,7 +217,7 @@ def _main_table(per_student: dict, order: list[str], pseudo: dict, pseudo_round2
     best, val_of = _best_student(per_student, order)
     main_block = per_student[best]["pools"]["city"]
     main_pseudo = _labels_of(best, pseudo, pseudo_round2)
-    return {
+    out = {
         "best_student": {"name": best, "pool": "city",
                          "rule": "the lower mean validation ADE (over the seeds) of the student's ssl-filtered "
                                  "model on the city-tagged pool",
@@ -166,6 +228,53 @@ def _main_table(per_student: dict, order: list[str], pseudo: dict, pseudo_round2
         "targets": _targets(main_block, main_pseudo),
         "cl_ade": main_block["test"]["gps"]["models"]["cl"]["ade"],
     }
+    tt = main_block.get("teacher_test")
+    if tt is not None:
+        out["teacher"] = {"name": tt["run"], "runs": [f"{tt['run']}-s{s}" for s in tt["seeds"]],
+                          "what": "the teacher ensemble: its seeds' averaged prediction, test split",
+                          "test_ade": tt["gps"]["ade"], "test_fde": tt["gps"]["fde"], "cities": tt["gps"]["cities"],
+                          "city_only": {"test_ade": tt["city"]["ade"], "test_fde": tt["city"]["fde"],
+                                        "cities": tt["city"]["cities"]}}
+    controls = _controls(main_block)
+    if controls:
+        out["controls"] = controls
+    if main_block.get("matched_steps"):
+        out["matched_steps"] = main_block["matched_steps"]
+    return out
+
+
+def gain(ssl: float, control: float) -> float:
+    """SSL-filtered's gain on a control: 1 − its ADE / the control's (positive: SSL-filtered is better).
+
+    >>> round(gain(1.068, 1.195), 4)
+    0.1063
+    """
+    return 1.0 - ssl / control
+
+
+def _controls(block: dict) -> dict:
+    """SSL-filtered against the compute-matched control and the teacher ensemble, with GPS, balanced
+    and per city (and with the city only, balanced), for whichever of the two the block holds."""
+    t, tc = block["test"]["gps"]["models"], block["test"]["city"]["models"]
+    ssl = t["ssl-filtered"]
+    against = {}
+    if MATCHED in t:
+        against[MATCHED] = {"run": t[MATCHED]["run"], "ade": t[MATCHED]["ade"], "cities": t[MATCHED]["cities"],
+                            "city_only_ade": tc[MATCHED]["ade"], "city_only_ssl_filtered_ade": tc["ssl-filtered"]["ade"],
+                            "per_seed_gain": [gain(a, b) for a, b in zip(ssl["ade_per_seed"], t[MATCHED]["ade_per_seed"])]}
+    tt = block.get("teacher_test")
+    if tt is not None:
+        against["teacher"] = {"run": tt["run"], "ade": tt["gps"]["ade"], "cities": tt["gps"]["cities"],
+                              "city_only_ade": tt["city"]["ade"], "city_only_ssl_filtered_ade": tc["ssl-filtered"]["ade"]}
+    out = {}
+    for k, v in against.items():
+        out[k] = {"run": v["run"], "ssl_filtered_ade": ssl["ade"], "control_ade": v["ade"], "gain": gain(ssl["ade"], v["ade"]),
+                  "per_city_gain": {c: gain(ssl["cities"][c]["ade"], v["cities"][c]["ade"]) for c in ssl["cities"]
+                                    if c in v["cities"]},
+                  "city_only_gain": gain(v["city_only_ssl_filtered_ade"], v["city_only_ade"])}
+        if "per_seed_gain" in v:
+            out[k]["per_seed_gain"] = v["per_seed_gain"]
+    return out
 
 
 def _targets(main_block: dict, main_pseudo: dict) -> dict:
@@ -177,7 +286,21 @@ def _targets(main_block: dict, main_pseudo: dict) -> dict:
         "ssl_filtered_beats_unfiltered": "ssl-unfiltered" in t and t["ssl-filtered"]["ade"] < t["ssl-unfiltered"]["ade"],
         "kept_ade_le_0_6_all": main_pseudo["kept_ade"] <= 0.6 * main_pseudo["all_ade"],
         "ssl_filtered_beats_cl_continued": "cl-continued" in t and t["ssl-filtered"]["ade"] < t["cl-continued"]["ade"],
+        **_control_targets(main_block),
     }
+
+
+def _control_targets(block: dict) -> dict:
+    """The honest controls' targets, for a report that has them: SSL-filtered ≥ 10 % better than the
+    compute-matched control (15 %: the next mark) and better than the teacher ensemble."""
+    c = _controls(block)
+    out = {}
+    if MATCHED in c:
+        out["ssl_filtered_ge_10pct_vs_cl_matched"] = c[MATCHED]["gain"] >= 0.10
+        out["ssl_filtered_ge_15pct_vs_cl_matched"] = c[MATCHED]["gain"] >= 0.15
+    if "teacher" in c:
+        out["ssl_filtered_beats_teacher"] = c["teacher"]["gain"] > 0
+    return out
 
 
 def build(out: Path, args, run_names: list[str]) -> dict:
@@ -206,17 +329,7 @@ def build(out: Path, args, run_names: list[str]) -> dict:
     pseudo_round2 = (_pseudo_block(out, "pseudo-round2", "pseudo-round2-eval.json", pool)
                      if "round2" in per_student and (out / "pseudo-round2" / "summary.json").is_file() else None)
 
-    wall = {k: v["seconds"] for k, v in steps.items()}
-    # steps ran side by side: the run's time is the union of their intervals, plus the recorded
-    # time of outputs adopted from an earlier run of the same command
-    adopted = {k: v["adopted"] for k, v in steps.items() if v.get("adopted")}
-    spans = [(v["started"], v["finished"]) for v in steps.values() if "started" in v and not v.get("adopted")]
-    spans += [(a["finished"] - a["seconds"], a["finished"]) for a in adopted.values()
-              if a.get("seconds") is not None and a.get("finished") is not None]
-    total, end = 0.0, float("-inf")
-    for a, b in sorted(spans):
-        total += max(0.0, b - max(a, end))
-        end = max(end, b)
+    wall = wall_time(steps)  # steps ran side by side: the union of their intervals (anyd_train.steps)
     conditions = (ds.get("conditions") or {}).get("name", "same")
     slices_path = out / "slices-test.json"
     report = {
@@ -233,7 +346,7 @@ def build(out: Path, args, run_names: list[str]) -> dict:
                      "target_ratio": args.target_ratio, "steps": args.steps, "lr": args.lr,
                      "pseudo_share": args.pseudo_share, "students": students, "pools": pools,
                      "full_epochs": getattr(args, "full_epochs", None), "full_patience": getattr(args, "full_patience", None),
-                     "full_lr": getattr(args, "full_lr", None)},
+                     "full_lr": getattr(args, "full_lr", None), "full_flat": getattr(args, "full_flat", None)},
         "benchmark": {"generator": ds["generator"], "conditions": conditions, "labels_sha256": ds["labels_sha256"],
                       "train": train_counts, "train_frames": sum(train_counts.values()),
                       "test_frames": sum(ds["counts"]["test"].values())},
@@ -245,8 +358,7 @@ def build(out: Path, args, run_names: list[str]) -> dict:
         "pseudo_labels": pseudo,
         "students": per_student,
         **_main_table(per_student, students, pseudo, pseudo_round2),
-        "wall_time": {"steps_s": wall, "total_s": round(total, 1), "adopted": adopted,
-                      "unknown": sorted(k for k, v in adopted.items() if v.get("seconds") is None)},
+        "wall_time": wall,
         "runs": run_names,
     }
     if pseudo_gps is not None:
@@ -264,7 +376,7 @@ def build(out: Path, args, run_names: list[str]) -> dict:
 # CL seeds (and any run two reports both hold) are the same models.
 _SHARED = ("setting", "benchmark", "pool", "calibration")
 _SHARED_SETTINGS = ("size", "seed", "seeds", "variant", "conditions", "region_dropout", "target_ratio",
-                    "steps", "lr", "pseudo_share", "full_epochs", "full_patience", "full_lr")
+                    "steps", "lr", "pseudo_share", "full_epochs", "full_patience", "full_lr", "full_flat")
 
 
 def _without_paths(pl: dict) -> dict:
@@ -361,6 +473,47 @@ def _change(ft: dict) -> str:
     return "n/a" if c is None else f"{c * 100:+.1f} % val ADE"
 
 
+def _controls_md(r: dict) -> list[str]:
+    """``ssl.md``'s section on the honest controls (nothing for a report without them)."""
+    c = r.get("controls")
+    if not c:
+        return []
+    t = r["test"]["gps"]["models"]
+    names = {MATCHED: "the compute-matched control", "teacher": "the teacher ensemble"}
+    lines = ["", "## SSL-filtered against the compute-matched control and the teacher", ""]
+    if MATCHED in c:
+        m = c[MATCHED]
+        steps = r.get("matched_steps") or {}
+        row = next(iter(steps.values()), None)
+        how = (f" (seed {next(iter(steps))}: {row['control_total']} steps against "
+               + " + ".join(f"{v} {k}" for k, v in row["lineage"].items()) + f" = {row['lineage_total']})"
+               if row else "")
+        lines.append(f"- The compute-matched control (`{m['run']}`): labelled frames only, as many optimiser steps as "
+                     f"CL, the teacher and the student together{how}: {m['control_ade']:.3f} m; SSL-filtered "
+                     f"{m['ssl_filtered_ade']:.3f} m, **{_fmt_gain(m['gain'])}** "
+                     f"(per seed {', '.join(_fmt_gain(g) for g in m.get('per_seed_gain', []))}; city only "
+                     f"{_fmt_gain(m['city_only_gain'])}).")
+    if "teacher" in c:
+        te = c["teacher"]
+        lines.append(f"- The teacher ensemble (`{te['run']}`, its seeds' averaged prediction, one model): "
+                     f"{te['control_ade']:.3f} m; SSL-filtered {te['ssl_filtered_ade']:.3f} m, "
+                     f"**{_fmt_gain(te['gain'])}** (city only {_fmt_gain(te['city_only_gain'])})"
+                     + ("; the student beats its teacher." if te["gain"] > 0 else
+                        "; the student does not beat its teacher: it may be distilling the ensemble."))
+    cols = [k for k in (MATCHED, "teacher") if k in c]
+    lines += ["", "Per city (ADE, GPS; gain = 1 − SSL-filtered / control):", "",
+              "| city | " + " | ".join(names[k] for k in cols) + " | SSL-filtered | "
+              + " | ".join(f"gain vs {names[k].split()[-1]}" for k in cols) + " |",
+              "|---|" + "---|" * (2 * len(cols) + 1)]
+    train = r["benchmark"]["train"]
+    for city in sorted(t["ssl-filtered"]["cities"], key=lambda x: train.get(x, 0)):
+        ctrl = [r["teacher"]["cities"][city]["ade"] if k == "teacher" else t[MATCHED]["cities"][city]["ade"] for k in cols]
+        lines.append(f"| {city} | " + " | ".join(f"{v:.3f}" for v in ctrl)
+                     + f" | {t['ssl-filtered']['cities'][city]['ade']:.3f} | "
+                     + " | ".join(_fmt_gain(c[k]["per_city_gain"][city]) for k in cols) + " |")
+    return lines
+
+
 def _kept_vs_all(p: dict, frames: bool = False) -> str:
     """One pool's kept labels against all of them, for ``ssl.md``; the caller closes the bracket."""
     share = f"{p['kept'] / max(1, p['labels']):.1%}" + (f", {p['kept_frames']} frames" if frames else "")
@@ -401,6 +554,12 @@ def markdown(r: dict) -> str:
         lines.append(f"| {LABELS[m]} | {t[m]['ade']:.3f} / {t[m]['fde']:.3f} | "
                      f"{'' if m == 'cl' else _fmt_gain(g[m])} | {' / '.join(f'{v:.3f}' for v in t[m]['ade_per_seed'])} | "
                      f"{tc[m]['ade']:.3f} | {'' if m == 'cl' else _fmt_gain(gc[m])} |")
+    te = r.get("teacher")
+    if te:
+        lines.append(f"| Teacher ensemble (`{te['name']}`: its {len(te['runs'])} seeds' averaged prediction) | "
+                     f"{te['test_ade']:.3f} / {te['test_fde']:.3f} | {_fmt_gain(1 - te['test_ade'] / t['cl']['ade'])} | "
+                     f"(one model) | {te['city_only']['test_ade']:.3f} | "
+                     f"{_fmt_gain(1 - te['city_only']['test_ade'] / tc['cl']['ade'])} |")
     if r.get("students"):
         lines += ["", "## Students and pools", "",
                   "| student | pool | model | run | val ADE | test ADE (GPS) | gain vs CL | city only | gain |",
@@ -423,10 +582,11 @@ def markdown(r: dict) -> str:
     train = r["benchmark"]["train"]
     main_pl = _labels_of(best["name"], pl, r.get("pseudo_labels_round2"))
     for c in sorted(t["cl"]["cities"], key=lambda c: train.get(c, 0)):
-        row = [t[m]["cities"][c]["ade"] if m in t else float("nan") for m in MODELS]
+        row = [t[m]["cities"][c]["ade"] if m in t else float("nan") for m in CITY_TABLE]
         bc = main_pl["by_city"].get(c, {"kept_fraction": 0.0})
         lines.append(f"| {c} | {train.get(c, 0)} | {pool['per_city'].get(c, 0)} | {bc['kept_fraction']:.0%} | "
                      + " | ".join(f"{v:.3f}" for v in row) + f" | {_fmt_gain(r['per_city_gain_ssl_filtered'][c])} |")
+    lines += _controls_md(r)
     lines += [
         "",
         "## The pseudo-labels",
@@ -531,9 +691,11 @@ def plots(r: dict, results: Path) -> None:
     train = r["benchmark"]["train"]
     cities = sorted(t["cl"]["cities"], key=lambda c: train.get(c, 0))
     fig, ax = plt.subplots(figsize=(10, 4.2), dpi=110)
-    w = 0.8 / len(MODELS)
-    for i, m in enumerate(m for m in MODELS if m in t):
-        ax.bar(np.arange(len(cities)) + (i - 1.5) * w, [t[m]["cities"][c]["ade"] for c in cities], w, label=LABELS[m])
+    shown = [m for m in MODELS if m in t]
+    w = 0.8 / len(shown)
+    for i, m in enumerate(shown):
+        ax.bar(np.arange(len(cities)) + (i - (len(shown) - 1) / 2) * w, [t[m]["cities"][c]["ade"] for c in cities], w,
+               label=LABELS[m])
     ax.set_xticks(np.arange(len(cities)), [f"{c}\n{train.get(c, 0)}" for c in cities])
     ax.set_xlabel("city (labelled training frames), fewest first")
     ax.set_ylabel("test ADE (m), mean of seeds")

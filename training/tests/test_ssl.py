@@ -26,12 +26,12 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "training"))
 
 from anyd_train.recipe import SIZES  # noqa: E402
-from anyd_train.ssl_names import model_name, plan  # noqa: E402
+from anyd_train.ssl_names import matched_runs, model_name, plan  # noqa: E402
 
 STUDENTS = "paper,full"
 """The fixture's students (the default, paper,round2, is asserted by name below; round2 is added to a
 finished loop in its own test)."""
-MODELS = [model_name(*m) for m in plan(STUDENTS.split(","), ["city", "gps"])]
+MODELS = [model_name(*m) for m in plan(STUDENTS.split(","), ["city", "gps"])] + matched_runs(STUDENTS.split(","))
 
 
 def _ssl(out: Path, *extra) -> subprocess.CompletedProcess:
@@ -58,7 +58,8 @@ def test_every_step_writes_its_files_and_the_report_is_complete(loop):
     out, proc = loop
     steps = sorted(p.stem for p in (out / "steps").glob("*.json"))
     expected = {"bench", "pool", "regions", "export", "calibrate", "pseudolabel", "calibrate-gps", "pseudolabel-gps",
-                "evaluate", *(f"cl-s{s}" for s in range(3)), *(f"ft-{m}-s{s}" for m in MODELS for s in range(3))}
+                "evaluate", "evaluate-teachers", *(f"cl-s{s}" for s in range(3)),
+                *(f"ft-{m}-s{s}" for m in MODELS for s in range(3))}
     assert set(steps) == expected
     assert {"ssl-filtered", "ssl-unfiltered", "cl-continued", "ssl-filtered-gps", "full-ssl-filtered",
             "full-cl-continued", "full-ssl-filtered-gps"} <= set(MODELS)
@@ -89,6 +90,41 @@ def test_every_step_writes_its_files_and_the_report_is_complete(loop):
             assert t["ssl-filtered"]["run"] == model_name(st, pool, "ssl-filtered")
     assert r["students"]["full"]["pools"]["city"]["test"]["gps"]["models"]["cl-continued"]["run"] == "full-cl-continued"
     assert r["pseudo_labels_gps"]["labels"] == 3 * r["pseudo_labels_gps"]["frames"]
+
+
+def test_the_report_compares_ssl_filtered_with_the_compute_matched_control_and_the_teacher(loop):
+    """``test.gps.models["cl-matched"]`` per city, ``teacher.test_ade`` (the teacher's seeds' averaged
+    prediction on the test split, with GPS, per city), and SSL-filtered against both."""
+    out, _ = loop
+    r = json.loads((out / "results" / "ssl.json").read_text())
+    best = r["best_student"]["name"]
+    matched = r["test"]["gps"]["models"]["cl-matched"]
+    assert matched["run"] == model_name(best, None, "cl-matched")  # paper: its own control, cl-continued
+    assert set(matched["cities"]) == {"PIT", "SGP", "MTV"} and len(matched["ade_per_seed"]) == 3
+    teacher = r["teacher"]
+    assert teacher["name"] == "cl" and teacher["runs"] == ["cl-s0", "cl-s1", "cl-s2"]
+    ens = json.loads((out / "eval-teacher-cl-gps.json").read_text())["confidence"]["ensemble"]
+    assert teacher["test_ade"] == ens["ade"] and set(teacher["cities"]) == {"PIT", "SGP", "MTV"}
+    assert teacher["cities"]["SGP"]["ade"] == ens["cities"]["SGP"]["ade"] and teacher["city_only"]["test_ade"] > 0
+    ssl = r["test"]["gps"]["models"]["ssl-filtered"]
+    for k, control in (("cl-matched", matched["ade"]), ("teacher", teacher["test_ade"])):
+        c = r["controls"][k]
+        assert c["gain"] == pytest.approx(1 - ssl["ade"] / control)
+        assert c["per_city_gain"]["MTV"] == pytest.approx(
+            1 - ssl["cities"]["MTV"]["ade"] / (teacher["cities"] if k == "teacher" else matched["cities"])["MTV"]["ade"])
+    assert r["targets"]["ssl_filtered_beats_teacher"] == (r["controls"]["teacher"]["gain"] > 0)
+    assert r["targets"]["ssl_filtered_ge_10pct_vs_cl_matched"] == (r["controls"]["cl-matched"]["gain"] >= 0.10)
+    md = (out / "results" / "ssl.md").read_text()
+    assert "compute-matched" in md and "Teacher ensemble" in md
+    # the full student's matched control: CL + as many steps as the student's own run (CL taught it)
+    full = r["students"]["full"]["pools"]["city"]
+    assert full["runs"]["cl-matched"] == "full-cl-matched"
+    for s, row in full["matched_steps"].items():
+        assert row["control_total"] == row["lineage_total"] and set(row["lineage"]) == {"cl", "student"}, s
+    student = json.loads((out / "runs" / "full-ssl-filtered-s0" / "metrics.json").read_text())
+    control = json.loads((out / "runs" / "full-cl-matched-s0" / "metrics.json").read_text())
+    assert control["epochs_run"] == control["epochs"] == student["epochs_run"] and control["pseudo_labels"] == 0
+    assert control["augment"] and control["patience"] == 0 and control["flat"] == 0
 
 
 def test_no_pool_frame_is_lost_or_labelled_twice(loop):
@@ -314,6 +350,18 @@ def test_the_second_round_is_taught_by_the_full_control(loop):
     assert block["city"]["runs"]["cl-continued"] == "full-cl-continued"
     assert r["pseudo_labels_round2"]["kept_frames"] == len(kept)
     assert "The second teacher" in (out / "results" / "ssl.md").read_text()
+    # round2's compute-matched control: CL + the teacher's retraining + the student's, each counted once
+    assert block["city"]["runs"]["cl-matched"] == "round2-cl-matched"
+    for s in range(3):
+        teacher = json.loads((out / "runs" / f"full-cl-continued-s{s}" / "metrics.json").read_text())
+        student = json.loads((out / "runs" / f"round2-ssl-filtered-s{s}" / "metrics.json").read_text())
+        control = json.loads((out / "runs" / f"round2-cl-matched-s{s}" / "metrics.json").read_text())
+        assert control["epochs_run"] == teacher["epochs_run"] + student["epochs_run"]
+        assert control["steps"] == teacher["steps"] + student["steps"]
+        row = block["city"]["matched_steps"][str(s)]
+        assert set(row["lineage"]) == {"cl", "teacher", "student"} and row["control_total"] == row["lineage_total"]
+    assert block["city"]["teacher_test"]["run"] == "full-cl-continued"
+    assert (out / "eval-teacher-full-cl-continued-gps.json").is_file()
 
 
 def test_the_loop_reads_the_recipe_and_a_changed_recipe_re_runs_cl(tmp_path, monkeypatch):
