@@ -2,11 +2,11 @@
 the semi-supervised loop's pool and retraining.
 
 Read by ``anyd_train.train`` (its defaults), ``anyd_train.finetune`` (its defaults: the paper's
-retraining), ``training/run_all.sh`` (through ``python -m anyd_train.recipe --shell``) and the SSL
-loop (``anyd_train.ssl``: ``SIZES``, its CL runs' flags and its own defaults). No other file holds
-these numbers, so the Table 2 runs, the loop's CL and a plain ``python -m anyd_train.train`` cannot
-drift apart. A changed value re-runs what it affects: ``run_all.sh`` and the loop pass these values
-on their command lines, and the loop's stamps hash the CL runs' resolved arguments.
+retraining), the Table 2 pipeline (``anyd_train.table2``, which ``training/run_all.sh`` runs) and the
+SSL loop (``anyd_train.ssl``: ``SIZES``, its CL runs' flags and its own defaults). No other file
+holds these numbers, so the Table 2 runs, the loop's CL and a plain ``python -m anyd_train.train``
+cannot drift apart. A changed value re-runs what it affects: both pipelines' training steps are
+stamped with the arguments ``anyd_train.train`` resolves their commands to (``anyd_train.steps``).
 
     python -m anyd_train.recipe            # the recipe as JSON (both sizes)
     python -m anyd_train.recipe --shell    # RECIPE_<FIELD>=<value> lines of the default size, for bash
@@ -33,9 +33,18 @@ class Recipe:
     """comma-separated city codes; None: every city of the generator"""
 
     # supervised training: Table 2's models and the SSL loop's CL (anyd_train.train)
-    epochs: int = 20
+    epochs: int = 45
+    """the cap; the cosine schedule spans it. Chosen so that the runs stop by ``patience`` or ``flat``
+    before it, estimated from the committed 20-epoch runs (``results/table2.json``,
+    ``summary.convergence``: every run at the cap, validation ADE −1.35 to −3.26 % over its last three
+    epochs, −2.33 % on average; the 16-epoch round of 2026-12-17: −1.6 to −3.3 % over its last two).
+    Under a cosine to 0 the tail's fall tracks the learning rate left at its start, ∝ (3/E)²; the
+    16→20-epoch rounds fell off a little slower, ∝ E^-1.8. At 45 epochs that puts the worst run's
+    last three epochs at −0.65 to −0.76 %, under patience's 1 % (at 40: −0.83 to −0.94 %, too close),
+    and the average one at −0.47 to −0.54 %, the flat mark; the worst would be flat (< 0.5 %) by itself
+    only at 50–55 epochs. 2.25× the epochs of 20: see the README's Commands for the time."""
     patience: int = 3
-    """stop after this many epochs without a 1 % better validation ADE (0: never)"""
+    """stop after this many epochs without a 1 % improvement on the last epoch that made one (0: never)"""
     flat: float = 0.005
     """stop once validation ADE moved less than this fraction over the last three epochs (0: never):
     with ``patience``, the issue's definition of a converged run (``engine.stop_reason``)"""
@@ -54,11 +63,22 @@ class Recipe:
     seeds: tuple[int, ...] = (0, 1, 2)
     """every Table 2 model's seeds (``anyd_train.table2``) and the SSL loop's CL seeds (its teacher ensemble)"""
 
-    # how fast, not what (engine.Speed; A/B-measured by anyd_train.speed_ab, see its table)
-    bf16: bool = False
+    # how fast (engine.Speed), each A/B-measured by anyd_train.speed_ab on the loaded 2-core machine
+    # (medians of interleaved rounds, 20 training steps each, one thread, a 3000-frame benchmark)
+    bf16: bool = True
+    """BF16 autocast of the training forward pass: 0.53× the step time of FP32 for AnyD, 0.60× for the
+    planner, 0.51× for concat. Validation ADE, FP32 against BF16, same seeds (``--small``, 3 epochs:
+    AnyD 4.857 / 4.871 / 4.850 against 4.857 / 4.871 / 4.850; a 3000-frame benchmark, 12 epochs: AnyD
+    1.072 / 0.901 / 0.920 against 1.022 / 0.920 / 0.864, concat 1.024 / 0.985 against 1.044 / 0.944,
+    the planner 1.074 / 1.018 against 1.079 / 1.024): within the seeds' spread, no sign either way"""
     channels_last: bool = False
+    """0.94× alone, 0.57× with BF16 against BF16's 0.53×: within the rounds' noise, not adopted"""
     compile: bool = False
+    """0.81–0.85× alone, but with BF16 0.47–0.56× against BF16's 0.51–0.53× (two rounds of rounds:
+    nothing beyond the noise), after 23–88 s of compiling in every run's process (a warm or a cold
+    inductor cache); works offline (inductor's C++ backend, g++). Not adopted"""
     eval_batch: int = 64
+    """``engine.EVAL_BATCH`` (0.52× the validation time of batch 256, the same numbers)"""
 
     # the semi-supervised loop (anyd_train.ssl, anyd_train.finetune)
     pool_factor: float = 3.0
