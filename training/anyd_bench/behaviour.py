@@ -47,15 +47,18 @@ ARC_STEP_M = 0.2
 """Sampling of turn arcs in path polylines."""
 
 
-VARIANTS = ("hidden", "painted")
+VARIANTS = ("hidden", "painted", "patchwork")
 """Benchmark variants. ``hidden`` (the default since generator 2.0): every city and neighbourhood
 looks the same (one palette, one street layout), and the rules that differ by place are strong
 neighbourhood rules the image does not show. ``painted`` (generator 1.x): per-city palettes and
-per-neighbourhood street layouts, so the image itself tells the place apart."""
+per-neighbourhood street layouts, so the image itself tells the place apart. ``patchwork``
+(``anyd_bench/PATCHWORK.md``): the hidden variant's rules and look, but each city one street grid
+cut into 6-12 touching patches of the three neighbourhood types, crossed by the drives."""
 DEFAULT_VARIANT = "hidden"
 LOOKS = ("uniform", "per-city")
 """How frames look: ``uniform`` (one palette) or ``per-city`` palettes. Each variant has its own
-(hidden: uniform, painted: per-city); overriding it changes the pixels and never the truth."""
+(``VARIANT_LOOK``); overriding it changes the pixels and never the truth."""
+VARIANT_LOOK = {"hidden": "uniform", "painted": "per-city", "patchwork": "uniform"}
 
 
 @dataclass(frozen=True)
@@ -225,7 +228,7 @@ def city_rules(code: str, driving_side: str, variant: str = DEFAULT_VARIANT, loo
     if look is not None and look not in LOOKS:
         raise ValueError(f"unknown look {look!r}: expected one of {', '.join(LOOKS)}")
     rules = _city_rules(code, driving_side, variant)
-    if look is None or look == ("uniform" if variant == "hidden" else "per-city"):
+    if look is None or look == VARIANT_LOOK[variant]:
         return rules
     if look == "uniform":
         return dataclasses.replace(rules, palette=_HIDDEN_PALETTE)
@@ -235,7 +238,7 @@ def city_rules(code: str, driving_side: str, variant: str = DEFAULT_VARIANT, loo
 
 def _city_rules(code: str, driving_side: str, variant: str) -> CityRules:
     side = 1 if driving_side == "right" else -1
-    if variant == "hidden":
+    if variant in ("hidden", "patchwork"):  # the patchwork's types are the hidden variant's neighbourhoods
         tor, rn, rf, acc, norms, size, yellow_go, stop_turns, lat_acc, aws = _HIDDEN_TABLE.get(
             code, (side > 0, 5.5, 9.0, 2.0, (8.5, 12.0, 16.5), 2.0, False, False, 2.5, False))
         return CityRules(code, side, tor, rn, rf, acc, lat_acc, size, _hidden_areas(*norms, tor, aws), _HIDDEN_PALETTE,
@@ -278,12 +281,15 @@ class Manoeuvres:
     far_radius: float
     stop_offset: float = field(init=False)
     kinds: dict = field(init=False)
+    min_stop_offset: float = 0.0
+    """The stop line at least this far before the crossing's centre: the patchwork variant puts every
+    stop line of its one street grid at the same distance, whatever the patch's turn radii."""
 
     def __post_init__(self):
         hl = self.lane_w / 2
         y_near = -hl - self.near_radius  # arc start of the near-side turn
         y_far = hl - self.far_radius
-        self.stop_offset = max(self.lane_w + 1.0, -y_near + 0.5, -y_far + 0.5)
+        self.stop_offset = max(self.lane_w + 1.0, -y_near + 0.5, -y_far + 0.5, self.min_stop_offset)
         s0 = np.array([[hl, -self.stop_offset]])
         straight = np.vstack([s0, [[hl, self.lane_w]]])
         self.kinds = {
@@ -304,7 +310,7 @@ class Manoeuvres:
 
 
 def speed_profile(s: float, v: float, n_steps: int, dt: float, v_norm: float, accel: float,
-                  turns=(), slow_points=(), stop_at: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  turns=(), slow_points=(), stop_at: float | None = None, zones=()) -> tuple[np.ndarray, np.ndarray]:
     """Arclengths and speeds after each of ``n_steps`` steps of the ego's speed law.
 
     The law: accelerate at ``accel`` toward the neighbourhood norm, capped by comfortable braking
@@ -312,13 +318,27 @@ def speed_profile(s: float, v: float, n_steps: int, dt: float, v_norm: float, ac
     limits on arcs, ``slow_points`` = ``(s, v_max)``, ``stop_at`` = a stop line to halt at. Braking
     never exceeds ``B_MAX``. All positions are arclengths along the path, in metres.
 
+    ``zones`` (the patchwork variant's patch borders ahead, ``(s_start, v_norm, accel)`` in
+    arclength order): from ``s_start`` on, the norm and the acceleration are the zone's, so the law
+    follows the patch the car is in at each step; a zone's norm is also a limit from its start on,
+    braked for comfortably before it, as a driver slows for a speed-limit sign.
+
     >>> S, V = speed_profile(0.0, 10.0, 25, 0.1, 10.0, 2.0, stop_at=30.0)
     >>> bool(S[-1] <= 30.0 and V[-1] < 10.0 and (S[1:] >= S[:-1]).all())
+    True
+    >>> S, V = speed_profile(0.0, 10.0, 60, 0.1, 10.0, 2.0, zones=((20.0, 5.0, 1.0),))
+    >>> bool(abs(V[S < 20.0][-1] - 5.0) < 0.6 and abs(V[-1] - 5.0) < 1e-9)
     True
     """
     S = np.empty(n_steps)
     V = np.empty(n_steps)
+    base_norm, base_accel = v_norm, accel
     for k in range(n_steps):
+        if zones:
+            v_norm, accel = base_norm, base_accel
+            for zs, zv, za in zones:
+                if s >= zs:
+                    v_norm, accel = zv, za
         cap = v_norm
         for s0, s1, vt in turns:
             if s <= s1:
@@ -328,6 +348,9 @@ def speed_profile(s: float, v: float, n_steps: int, dt: float, v_norm: float, ac
                 cap = min(cap, math.sqrt(vp * vp + 2 * B_COMFORT * (sp - s)))
         if stop_at is not None:
             cap = min(cap, math.sqrt(2 * B_COMFORT * max(0.0, stop_at - s)))
+        for zs, zv, _ in zones:
+            if s < zs:
+                cap = min(cap, math.sqrt(zv * zv + 2 * B_COMFORT * (zs - s)))
         v_new = max(0.0, v - B_MAX * dt, min(v + accel * dt, cap))
         s_new = s + 0.5 * (v + v_new) * dt
         if stop_at is not None and s_new >= stop_at:

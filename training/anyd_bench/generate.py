@@ -40,12 +40,13 @@ import numpy as np
 from PIL import Image
 
 from . import COMMANDS, GENERATOR_VERSION, N_WAYPOINTS, WAYPOINT_STEP_S
-from .behaviour import DEFAULT_VARIANT, LOOKS, VARIANTS
+from .behaviour import DEFAULT_VARIANT, LOOKS, VARIANT_LOOK, VARIANTS
 from .cities import PAPER_CITIES, CityTableError, default_cities_path, load_cities, select
 from .conditions import CONDITIONS, DEFAULT_CONDITIONS, describe, drive_rng
 from .conditions import draw as draw_conditions
 from .render import Camera, Renderer
-from .scene import DT, CityWorld, Drive, Frame
+from .scene import DT, CityWorld, Drive, Frame, make_world
+from .patchwork import TRACE_DRIVES
 from .traces import write_gpx
 
 SPLITS = ("train", "val", "test", "pool")
@@ -77,7 +78,7 @@ class Config:
     video_seconds: float = 10.0
     cities_file: str | None = None
     jpeg_quality: int = 90
-    trace_drives: int = 0  # extra unrendered drives per (largest) city, only for the traces
+    trace_drives: int = 0  # extra unrendered drives per (largest; patchwork: every) city, only for the traces
     sample: bool = False  # one flat frame set (data/frames layout) instead of splits
     min_frames_per_city: int = 1
     variant: str = DEFAULT_VARIANT  # see behaviour.VARIANTS
@@ -214,7 +215,7 @@ def _prepare(cfg: Config):
             if fractions.get(name, 0.0) <= 0.0:
                 raise GenerateError(f"split {name!r} would be empty: its fraction is {fractions.get(name, 0.0)}")
     try:
-        worlds = [CityWorld(c, table, variant=cfg.variant, look=cfg.look) for c in cities]
+        worlds = [make_world(c, table, variant=cfg.variant, look=cfg.look) for c in cities]
     except ValueError as err:  # a city too small for its neighbourhoods
         raise GenerateError(str(err)) from None
     budgets = _largest_remainder([w.rules.size for w in worlds], cfg.frames, cfg.min_frames_per_city)
@@ -287,6 +288,82 @@ def simulate_labels(cfg: Config) -> dict:
     return out
 
 
+def trace_drive_count(cfg: Config, w: CityWorld, max_size: float) -> int:
+    """Trace-only drives of a city: ``trace_drives`` scaled by the city's size (at least 12), or in
+    the patchwork variant ``trace_drives`` in every city (``PATCHWORK.md``, Traces)."""
+    if not cfg.trace_drives:
+        return 0
+    if w.variant == "patchwork":
+        return cfg.trace_drives
+    return max(round(cfg.trace_drives * w.rules.size / max_size), 12)
+
+
+def trace_only_drive(w: CityWorld, seed: int, i: int) -> list:
+    """The ``(t, x, y)`` trackpoints of trace-only drive ``i``: 60 s, unrendered."""
+    drive = Drive(w, seed, TRACE_DRIVE_BASE + i)
+    pts = []
+    for _ in drive.run(1, 60 * FPS, TRACE_EVERY, pts):
+        pass
+    return pts
+
+
+def write_traces(out: Path, w: CityWorld, tracks) -> int:
+    """``traces/<CITY>/sim-drives.gpx`` of ``tracks`` = ``[(name, [(t, x, y), ...]), ...]`` (written
+    aside and renamed); returns the trackpoints written."""
+    city = w.city
+    trace_path = out / "traces" / city.code / "sim-drives.gpx"
+    trace_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = trace_path.with_name(trace_path.name + ".partial")
+    with tmp.open("w") as f:
+        latlon_tracks = [(name, [(t, *map(float, city.to_latlon(x, y))) for t, x, y in pts]) for name, pts in tracks]
+        n = write_gpx(f, city.code, latlon_tracks)
+    tmp.replace(trace_path)
+    return n
+
+
+def place_record(split: str, fid: str, w: CityWorld, fr: Frame) -> dict:
+    """A frame's place in the patchwork variant's truth (``place_truth.jsonl``): its patch and type."""
+    patch, kind = w.place_of(fr.xy)
+    return {"id": fid, "city": w.city.code, "split": split, "patch": patch, "type": kind}
+
+
+def simulate_places(cfg: Config, traces_out: str | Path | None = None) -> list[dict]:
+    """Every split frame's place, without rendering: ``place_record``'s fields plus ``lat``/``lon``
+    (the manifest's), the ``patch`` being the drive's area in the hidden and painted variants. With
+    ``traces_out``, also writes ``traces/<CITY>/sim-drives.gpx`` there, the bytes ``generate``
+    writes: how ``anyd_train.maps`` builds and scores maps at full size in a minute.
+
+    >>> recs = simulate_places(Config(out="", frames=200, seed=0, cities=["MIA"]))
+    >>> sorted({r["type"] for r in recs})
+    ['downtown', 'highway', 'residential']
+    """
+    _, worlds, plans, _ = _prepare(cfg)
+    max_size = max(w.rules.size for w in worlds)
+    out = []
+    for w in worlds:
+        tracks = []
+        for split, fid, drive, fr in _city_frames(w, plans[w.city.code], cfg.seed, tracks):
+            if w.variant == "patchwork":
+                rec = place_record(split, fid, w, fr)
+            else:
+                rec = {"id": fid, "city": w.city.code, "split": split, "patch": drive.area.index,
+                       "type": drive.area.rules.name}
+            man = manifest_record(fid, w, fr)
+            out.append({**rec, "lat": man["lat"], "lon": man["lon"]})
+        if traces_out is None:
+            continue
+        for v in range(cfg.videos_per_city):
+            drive = Drive(w, cfg.seed, VIDEO_DRIVE_BASE + v)
+            pts = []
+            for _ in drive.run(round(cfg.video_seconds * FPS), 1, TRACE_EVERY, pts):
+                pass
+            tracks.append((f"{w.city.code}-video-{v}", pts))
+        for i in range(trace_drive_count(cfg, w, max_size)):
+            tracks.append((f"{w.city.code}-trace-{i:05d}", trace_only_drive(w, cfg.seed, i)))
+        write_traces(Path(traces_out), w, tracks)
+    return out
+
+
 def generate(cfg: Config, log=print) -> dict:
     """Write the benchmark described by ``cfg``; returns the ``dataset.json`` object."""
     cities, worlds, plans, fractions = _prepare(cfg)
@@ -306,6 +383,7 @@ def generate(cfg: Config, log=print) -> dict:
         vman, vtruth = _Jsonl(vid_dir / "manifest.jsonl"), _Jsonl(vid_dir / "truth.jsonl")
     counts = {s: {} for s in fractions}
     commands = {s: {c: 0 for c in COMMANDS} for s in fractions}
+    places = _Jsonl(out / "place_truth.jsonl") if cfg.variant == "patchwork" else None
     trace_counts = {}
     n_video_frames = 0
     max_size = max(w.rules.size for w in worlds)
@@ -328,6 +406,8 @@ def generate(cfg: Config, log=print) -> dict:
             Image.fromarray(img).save(folder / f"{fid}.jpg", quality=cfg.jpeg_quality)
             man.write(manifest_record(fid, w, fr, cond))
             tru.write(_truth(fid, code, fr))
+            if places is not None:
+                places.write(place_record(split, fid, w, fr))
             counts[split][code] = counts[split].get(code, 0) + 1
             commands[split][fr.command] += 1
         for v in range(cfg.videos_per_city):
@@ -354,22 +434,9 @@ def generate(cfg: Config, log=print) -> dict:
                 vrec["conditions"] = cond.as_dict()
             vman.write(vrec)
             tracks.append((f"{code}-video-{v}", pts))
-        n_trace = round(cfg.trace_drives * w.rules.size / max_size) if cfg.trace_drives else 0
-        if cfg.trace_drives:
-            n_trace = max(n_trace, 12)
-        for i in range(n_trace):
-            drive = Drive(w, cfg.seed, TRACE_DRIVE_BASE + i)
-            pts = []
-            for _ in drive.run(1, 60 * FPS, TRACE_EVERY, pts):
-                pass
-            tracks.append((f"{code}-trace-{i:05d}", pts))
-        trace_path = out / "traces" / code / "sim-drives.gpx"
-        trace_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = trace_path.with_name(trace_path.name + ".partial")
-        with tmp.open("w") as f:
-            latlon_tracks = [(name, [(t, *map(float, city.to_latlon(x, y))) for t, x, y in pts]) for name, pts in tracks]
-            trace_counts[code] = write_gpx(f, code, latlon_tracks)
-        tmp.replace(trace_path)
+        for i in range(trace_drive_count(cfg, w, max_size)):
+            tracks.append((f"{code}-trace-{i:05d}", trace_only_drive(w, cfg.seed, i)))
+        trace_counts[code] = write_traces(out, w, tracks)
         if log:
             log(f"{code}: " + ", ".join(f"{s} {counts[s].get(code, 0)}" for s in fractions)
                 + f", videos {cfg.videos_per_city}, trace points {trace_counts[code]}")
@@ -385,6 +452,9 @@ def generate(cfg: Config, log=print) -> dict:
         vtruth.close()
         files["videos/manifest.jsonl"] = _sha256(vman.path)
         files["videos/truth.jsonl"] = _sha256(vtruth.path)
+    if places is not None:
+        places.close()
+        files["place_truth.jsonl"] = _sha256(places.path)
     label_files = [str(w[1].path.relative_to(out)) for w in writers.values()]
     if vtruth is not None:
         label_files.append("videos/truth.jsonl")
@@ -395,7 +465,7 @@ def generate(cfg: Config, log=print) -> dict:
         "schema": "anyd.bench/1",
         "generator": GENERATOR_VERSION,
         "variant": cfg.variant,
-        "look": cfg.look or ("uniform" if cfg.variant == "hidden" else "per-city"),
+        "look": cfg.look or VARIANT_LOOK[cfg.variant],
         "seed": cfg.seed,
         "frames": cfg.frames,
         "cities": [c.code for c in cities],
@@ -412,8 +482,13 @@ def generate(cfg: Config, log=print) -> dict:
         "labels_sha256": "sha256:" + digest.hexdigest(),
         "label_files": label_files,
         "sha256": files,
-        "rules": {w.city.code: _rules_summary(w) for w in worlds},
+        "rules": {w.city.code: w.rules_summary() if w.variant == "patchwork" else _rules_summary(w) for w in worlds},
     }
+    if cfg.variant == "patchwork":  # absent in the other variants: their dataset.json keeps its bytes
+        from .patchwork import PATCHWORK_VERSION
+
+        ds["patchwork"] = {"version": PATCHWORK_VERSION, "rules": "anyd_bench/PATCHWORK.md",
+                           "trace_drives_per_city": cfg.trace_drives, "place_truth": "place_truth.jsonl"}
     if describe(cfg.conditions) is not None:  # absent: ``same`` (generator 2.0's bytes)
         ds["conditions"] = describe(cfg.conditions)
     ds_path = (frames_dir if cfg.sample else out) / "dataset.json"
@@ -470,7 +545,7 @@ def _clean(out: Path, sample: bool):
     for name in (*SPLITS, "videos", "traces"):
         if (out / name).exists():
             shutil.rmtree(out / name)
-    for name in ("pool_truth.jsonl", "dataset.json"):
+    for name in ("pool_truth.jsonl", "place_truth.jsonl", "dataset.json"):
         if (out / name).exists():
             (out / name).unlink()
 
@@ -490,7 +565,14 @@ def main(argv=None) -> int:
     p.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier run in --out")
     p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
                    help="hidden (default): one look for every place, the place's rules unseen in the image; "
-                        "painted: generator 1.x, per-city palettes and per-neighbourhood street layouts")
+                        "painted: generator 1.x, per-city palettes and per-neighbourhood street layouts; "
+                        "patchwork: the hidden variant's rules and look, each city one street grid cut into 6-12 "
+                        "touching patches of the three neighbourhood types, drives crossing their borders, traffic "
+                        "hot spots that ignore the types; writes place_truth.jsonl (each frame's patch and type) "
+                        "(training/anyd_bench/PATCHWORK.md)")
+    p.add_argument("--trace-drives", type=int,
+                   help="extra 60 s unrendered drives for the GPS traces only: per largest city, scaled by size "
+                        "(default 48 with --sample, else 0); with --variant patchwork, in every city (default 150)")
     p.add_argument("--look", choices=LOOKS, help="override the variant's palette (pixels only, never the truth)")
     p.add_argument("--conditions", choices=CONDITIONS, default=DEFAULT_CONDITIONS,
                    help="same (default): one camera, daylight, clear air everywhere; fleet-web: the labelled "
@@ -513,9 +595,13 @@ def main(argv=None) -> int:
             videos_per_city=a.videos_per_city if a.videos_per_city is not None else (1 if a.sample else 2),
             video_seconds=a.video_seconds if a.video_seconds is not None else (5.0 if a.sample else 10.0),
             cities_file=a.cities_file, sample=a.sample,
-            trace_drives=48 if a.sample else 0, min_frames_per_city=10 if a.sample else 1,
+            trace_drives=a.trace_drives if a.trace_drives is not None else (
+                48 if a.sample else (TRACE_DRIVES if a.variant == "patchwork" else 0)),
+            min_frames_per_city=10 if a.sample else 1,
             variant=a.variant, look=a.look, conditions=a.conditions,
         )
+        if cfg.trace_drives < 0:
+            raise GenerateError("--trace-drives must be >= 0")
         if cfg.videos_per_city < 0 or cfg.video_seconds <= 0:
             raise GenerateError("--videos-per-city must be >= 0 and --video-seconds > 0")
         if not a.sample and out.exists() and any(out.iterdir()):

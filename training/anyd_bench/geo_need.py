@@ -73,7 +73,8 @@ def main(argv=None) -> int:
     p.add_argument("--drives", type=int, default=25, help="drives per city")
     p.add_argument("--frames", type=int, default=30, help="frames per drive (1 s apart)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT, help="benchmark variant (default %(default)s)")
+    # the drive's area is its region here: the patchwork variant's grid is one area of many patches
+    p.add_argument("--variant", choices=[v for v in VARIANTS if v != "patchwork"], default=DEFAULT_VARIANT, help="benchmark variant (default %(default)s)")
     a = p.parse_args(argv)
     ade = measure(a.drives, a.frames, seed=a.seed, variant=a.variant)
     print(f"variant {a.variant}, {a.drives} drives per city, {a.frames} frames each, seed {a.seed}")

@@ -48,7 +48,7 @@ from .cities import PAPER_CITIES, CityTableError, load_cities, select
 from .conditions import CONDITIONS, DEFAULT_CONDITIONS, describe
 from .generate import FPS, GenerateError, _Jsonl, _sha256, _truth, _Video, drive_conditions
 from .render import Camera, Renderer
-from .scene import CityWorld, Drive
+from .scene import Drive, make_world
 
 POOL_DRIVE_BASE = 30_000
 """First drive index of pool clips (``generate`` uses 0…, 10_000… for videos, 20_000… for traces)."""
@@ -100,7 +100,7 @@ def generate_pool(cfg: PoolConfig, log=print) -> dict:
     gps_man = _Jsonl(out / "manifest-gps.jsonl")  # the same clips with their GPS: the second pool
     counts, clips = {}, {}
     for city, n_city in zip(cities, per_city):
-        w = CityWorld(city, table, variant=cfg.variant)
+        w = make_world(city, table, variant=cfg.variant)
         renderer = Renderer(w, cam)
         code, done, v = city.code, 0, 0
         while done < n_city:

@@ -100,7 +100,8 @@ def measure(variant: str = DEFAULT_VARIANT, drives: int = 30, frames_per_drive: 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m anyd_bench.probe", description=__doc__.split("\n\n")[0])
-    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT)
+    # the drive's area is its region here: the patchwork variant's grid is one area of many patches
+    p.add_argument("--variant", choices=[v for v in VARIANTS if v != "patchwork"], default=DEFAULT_VARIANT)
     p.add_argument("--drives", type=int, default=30, help="drives per city")
     p.add_argument("--frames", type=int, default=4, help="frames per drive (1 s apart)")
     p.add_argument("--seed", type=int, default=0)

@@ -77,6 +77,23 @@ class Area:
         green = cycle / 2 - YELLOW_S
         return "green" if phase < green else ("yellow" if phase < cycle / 2 else "red")
 
+    # Where the rules of the road can change along a drive. A plain area is one neighbourhood, the
+    # same everywhere; the patchwork variant's street grid (``patchwork.PatchGrid``) answers per
+    # intersection and per stretch of road.
+    def at_node(self, node) -> Area:
+        """The area whose rules hold at intersection ``node`` (turn radii, stops, lights' rules)."""
+        return self
+
+    def start_node(self, rng: np.random.Generator) -> tuple:
+        """A drive's first intersection: uniform over the inner nodes of the area."""
+        n = self.half_nodes
+        return (int(rng.integers(-n + 1, n)), int(rng.integers(-n + 1, n)))
+
+    def speed_law(self, route: Route, k: int, kind: str, s: float) -> tuple:
+        """``(v_norm, accel_factor, zones)`` of the speed law at arclength ``s`` on the path that
+        takes manoeuvre ``kind`` at crossing ``k``: here the area's norm, everywhere (no zones)."""
+        return self.rules.speed_norm, self.rules.accel_factor, ()
+
 
 def _node_hash(key: int, i: int, j: int) -> int:
     return zlib.crc32(f"{key}:{i}:{j}".encode())
@@ -84,6 +101,8 @@ def _node_hash(key: int, i: int, j: int) -> int:
 
 class CityWorld:
     """The areas of a city, placed inside its extent where the region lookup would find this city."""
+
+    variant = None  # the patchwork variant's world is ``patchwork.PatchworkWorld``
 
     _BEARINGS = [(-1, 1), (1, -1), (1, 1), (-1, -1), (0, 1), (0, -1), (1, 0), (-1, 0)]
 
@@ -135,6 +154,24 @@ class CityWorld:
                     raise ValueError(f"city {self.city.code}: no room inside its extent for a {ar.name} area")
             out.append(Area(idx, ar, centre, geo, r.side, key))
         return tuple(out)
+
+    def drive_area(self, seed: int, index: int) -> Area:
+        """The area of drive ``index``: by a golden-ratio sequence over the drive index, so any run
+        of consecutive drives visits every area in proportion to its share, and even a small city's
+        traces cover all."""
+        shares = np.cumsum([a.rules.drive_share for a in self.areas])
+        u = ((index + 0.5) * 0.6180339887498949 + (seed % 1000) * 0.1) % 1.0
+        return self.areas[min(int(np.searchsorted(shares / shares[-1], u, side="right")), len(shares) - 1)]
+
+
+def make_world(city: City, table: dict[str, City], variant: str = DEFAULT_VARIANT, look: str | None = None):
+    """The world of ``city`` in a benchmark ``variant``: a ``CityWorld`` of separate neighbourhoods,
+    or for ``patchwork`` one street grid of patches (``patchwork.PatchworkWorld``)."""
+    if variant == "patchwork":
+        from .patchwork import PatchworkWorld
+
+        return PatchworkWorld(city, table, look=look)
+    return CityWorld(city, table, variant=variant, look=look)
 
 
 @dataclass(frozen=True)
@@ -207,7 +244,7 @@ class Route:
     def _add_crossing(self, node, direction):
         cmd = self._choose(node, direction)
         kind = self.rules.kind_of(cmd)
-        m = self.area.geo.kinds[kind]
+        m = self.area.at_node(node).geo.kinds[kind]
         pts = self._to_world(node, direction, m.points)
         self._append(pts[:1])
         s_stop = float(self.cum[-1])
@@ -260,20 +297,16 @@ class Drive:
         self.world, self.index = world, index
         self.rules = world.rules
         rng = np.random.default_rng([seed, world.key, index])
-        # Areas by a golden-ratio sequence over the drive index: any run of consecutive drives
-        # visits every area in proportion to its share, so even a small city's traces cover all.
-        shares = np.cumsum([a.rules.drive_share for a in world.areas])
-        u = ((index + 0.5) * 0.6180339887498949 + (seed % 1000) * 0.1) % 1.0
-        self.area = world.areas[min(int(np.searchsorted(shares / shares[-1], u, side="right")), len(shares) - 1)]
-        n = self.area.half_nodes
-        node = (int(rng.integers(-n + 1, n)), int(rng.integers(-n + 1, n)))
+        self.area = world.drive_area(seed, index)
+        node = self.area.start_node(rng)
         direction = int(rng.integers(4))
         ar = self.area.rules
         so = self.area.geo.stop_offset
         back = float(rng.uniform(so + 5.0, ar.block_m - so))
         self.route = Route(self.area, self.rules, rng, node, direction, back)
         self.s = 0.0
-        self.v = 0.0 if rng.random() < 0.15 else float(rng.uniform(0.2, 1.1) * ar.speed_norm)
+        norm = self.area.speed_law(self.route, 0, self.route.crossings[0].kind, 0.0)[0]
+        self.v = 0.0 if rng.random() < 0.15 else float(rng.uniform(0.2, 1.1) * norm)
         first = self.route.crossings[0]
         if first.kind != "straight":  # the driver knew its turn: it is not going too fast to make it
             self.v = min(self.v, math.sqrt(first.v_turn ** 2 + 2 * B_COMFORT * first.s_arc0))
@@ -285,6 +318,12 @@ class Drive:
     def accel(self) -> float:
         return self.rules.accel * self.area.rules.accel_factor
 
+    def _law(self, k: int, kind: str) -> tuple:
+        """Norm, acceleration and zones ahead of the speed law from here, on the path of ``kind`` at
+        crossing ``k``: the patch's where the car is, and the patches' ahead (patchwork only)."""
+        norm, factor, zones = self.area.speed_law(self.route, k, kind, self.s)
+        return norm, self.rules.accel * factor, tuple((zs, zv, self.rules.accel * zf) for zs, zv, zf in zones)
+
     def _constraints(self, k: int, kind: str, s: float, v: float, t: float):
         route, area = self.route, self.area
         turns, slow, stop = [], [], None
@@ -293,15 +332,16 @@ class Drive:
             if prev.kind != "straight" and s < prev.s_arc1:
                 turns.append((prev.s_arc0, prev.s_arc1, prev.v_turn))
         c = route.crossings[k]
-        m = area.geo.kinds[kind]
+        here = area.at_node(c.node)  # the crossing's rules: those of the patch it is in
+        m = here.geo.kinds[kind]
         if kind != "straight":
             turns.append((c.s_stop + m.arc_start, c.s_stop + m.arc_end, m.v_turn(self.rules.lat_accel)))
         state = area.light(c.node[0], c.node[1], c.in_dir, t)
-        turn_on_red = self.rules.turn_on_red if area.rules.turn_on_red is None else area.rules.turn_on_red
-        stop_turns = area.rules.stop_before_turn or self.rules.stop_before_turn
-        if state == "yellow" and (self.rules.yellow_go or area.rules.yellow_go):
+        turn_on_red = self.rules.turn_on_red if here.rules.turn_on_red is None else here.rules.turn_on_red
+        stop_turns = here.rules.stop_before_turn or self.rules.stop_before_turn
+        if state == "yellow" and (self.rules.yellow_go or here.rules.yellow_go):
             state = "green"
-        if (area.rules.all_way_stop or (kind != "straight" and stop_turns)) and k != self.stopped_at:
+        if (here.rules.all_way_stop or (kind != "straight" and stop_turns)) and k != self.stopped_at:
             # a full stop at the line before the turn (pedestrian streets); then the light decides
             if v * v / (2 * B_MAX) <= c.s_stop - s + 0.5:
                 stop = c.s_stop - STOP_GAP_M if s < c.s_stop - STOP_GAP_M else c.s_stop - 1e-3
@@ -323,7 +363,7 @@ class Drive:
             return route.pts, route.cum
         i_stop = int(np.searchsorted(route.cum, c.s_stop - 1e-6))
         i0 = max(0, i_stop - 400)
-        m = self.area.geo.kinds[kind]
+        m = self.area.at_node(c.node).geo.kinds[kind]
         man = route._to_world(c.node, c.in_dir, m.points)
         out = DIRS[route.out_dir(c.in_dir, kind)]
         pts = np.vstack([route.pts[i0:i_stop + 1], man[1:], man[-1:] + 150.0 * out])
@@ -337,7 +377,7 @@ class Drive:
         c = self.route.crossings[k]
         if kind == "straight" or kind == c.kind:  # the driver's own command: planned since far away
             return True
-        m = self.area.geo.kinds[kind]
+        m = self.area.at_node(c.node).geo.kinds[kind]
         vt = m.v_turn(self.rules.lat_accel) + 0.3
         return self.v ** 2 <= vt ** 2 + 2 * B_MAX * max(0.0, c.s_stop + m.arc_start - self.s)
 
@@ -350,8 +390,8 @@ class Drive:
             kind = "straight"
         turns, slow, stop, _ = self._constraints(k, kind, self.s, self.v, self.t)
         every = round(WAYPOINT_STEP_S / DT)
-        S, _ = speed_profile(self.s, self.v, every * N_WAYPOINTS, DT, self.area.rules.speed_norm,
-                             self.accel, turns, slow, stop)
+        norm, accel, zones = self._law(k, kind)
+        S, _ = speed_profile(self.s, self.v, every * N_WAYPOINTS, DT, norm, accel, turns, slow, stop, zones)
         S = S[every - 1::every]
         pts, cum = self._path(k, kind)
         px = np.interp(S, cum, pts[:, 0])
@@ -367,7 +407,8 @@ class Drive:
         k = route.next_crossing(self.s)
         c = route.crossings[k]
         turns, slow, stop, _ = self._constraints(k, c.kind, self.s, self.v, self.t)
-        S, V = speed_profile(self.s, self.v, 1, DT, self.area.rules.speed_norm, self.accel, turns, slow, stop)
+        norm, accel, zones = self._law(k, c.kind)
+        S, V = speed_profile(self.s, self.v, 1, DT, norm, accel, turns, slow, stop, zones)
         self.s, self.v, self.t = float(S[0]), float(V[0]), self.t + DT
         if stop is not None and self.v == 0.0:
             self.stopped_at = k

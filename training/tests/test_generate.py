@@ -31,7 +31,7 @@ def test_doc_examples():
     import importlib
 
     for name in ("cities", "behaviour", "scene", "render", "traces", "generate", "geo_need", "probe", "conditions",
-                 "pool"):
+                 "pool", "patchwork"):
         mod = importlib.import_module(f"anyd_bench.{name}")
         result = doctest.testmod(mod)
         assert result.attempted > 0 and result.failed == 0, name
