@@ -25,10 +25,11 @@ use std::path::Path;
 
 use rayon::prelude::*;
 
+use crate::builder::{choose_k, speed_cell_regions, Builder, ChosenK, KScores};
 use crate::city::{CityError, CityTable};
 use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
 use crate::columns::ColumnMap;
-use crate::features::{feature_points, projected_positions};
+use crate::features::{feature_points, projected_positions, speeds_and_headings};
 use crate::hungarian::min_cost_assignment;
 use crate::ingest::{city_dirs, read_city_with, IngestError};
 use crate::map::{BuildConfig, City, Features, LatLon, Region, RegionMap, MAP_SCHEMA};
@@ -53,6 +54,9 @@ pub struct BuildOptions {
     /// Build from a city whose `fetch.json` says the fetch is unfinished (with a warning) instead
     /// of refusing it ([`check_fetch_complete`]).
     pub allow_incomplete: bool,
+    /// How the top-level regions are made ([`Builder`]; `k` is the K of [`Builder::KMeans`]).
+    /// Refinements are K-means on the features whatever the builder.
+    pub builder: Builder,
 }
 
 impl Default for BuildOptions {
@@ -66,6 +70,7 @@ impl Default for BuildOptions {
             refine: Vec::new(),
             columns: ColumnMap::default(),
             allow_incomplete: false,
+            builder: Builder::KMeans,
         }
     }
 }
@@ -97,6 +102,8 @@ pub struct BuildOutput {
     pub changes: Vec<IdChange>,
     /// Codes of the cities clustered by this build (others were carried over).
     pub built: Vec<String>,
+    /// `--builder kmeans-sweep`: per city built, the K chosen and every candidate K's silhouette.
+    pub chosen_k: Vec<ChosenK>,
 }
 
 /// Why a build failed.
@@ -180,6 +187,8 @@ struct CityClusters {
     inputs: Vec<crate::map::InputFile>,
     /// Members of each refined region, by id.
     refined: Vec<(String, Vec<u32>)>,
+    /// `kmeans-sweep`: the K chosen and every candidate's silhouette.
+    sweep: Option<(usize, KScores)>,
 }
 
 /// Members per cluster, centroids, position inertia (m²).
@@ -244,7 +253,7 @@ fn cluster_subset(
         groups[label as usize].push(index);
     }
     // Centroids as mean positions (also for traffic features, whose centroids are not places).
-    let mut out: Vec<(Vec<u32>, (f64, f64))> = groups
+    let out: Vec<(Vec<u32>, (f64, f64))> = groups
         .into_iter()
         .map(|g| {
             let (mut sx, mut sy) = (0.0, 0.0);
@@ -257,6 +266,16 @@ fn cluster_subset(
             (g, (sx / n, sy / n))
         })
         .collect();
+    Ok(canonical(out, positions, projection))
+}
+
+/// Clusters (members, centroid x/y in metres) in canonical order, with lat/lon centroids and the
+/// position inertia about them.
+fn canonical(
+    mut out: Vec<(Vec<u32>, (f64, f64))>,
+    positions: &WeightedPoints,
+    projection: &LocalProjection,
+) -> Subclusters {
     // Canonical order: north to south, then west to east (then size, for exact ties).
     out.sort_by(|a, b| {
         b.1 .1
@@ -275,11 +294,11 @@ fn cluster_subset(
         .iter()
         .map(|(_, (x, y))| projection.to_latlon(*x, *y))
         .collect();
-    Ok((
+    (
         out.into_iter().map(|(g, _)| g).collect(),
         centroids,
         inertia,
-    ))
+    )
 }
 
 /// The number of distinct points (by their exact coordinates), counted up to `at_most`: enough to
@@ -306,11 +325,17 @@ fn build_city(
     check_fetch_complete(traces_dir, code, opts.allow_incomplete)?;
     let traces = read_city_with(traces_dir, entry, &opts.columns)?;
     let c = traces.counts;
-    if traces.len() < opts.k {
+    // The fewest points the builder can make regions from.
+    let need = match &opts.builder {
+        Builder::KMeans => opts.k,
+        Builder::KMeansSweep { ks, .. } => ks.iter().copied().min().unwrap_or(1),
+        Builder::SpeedCells(_) => 1,
+    };
+    if traces.len() < need {
         return Err(BuildError::TooFewPoints {
             city: code.to_string(),
             points: traces.len(),
-            k: opts.k,
+            k: need,
             read: c.read,
             outside: c.outside,
             invalid: c.invalid,
@@ -323,16 +348,38 @@ fn build_city(
     };
     let xy = projected_positions(&traces, &projection).map_err(cluster_err)?;
     let features = feature_points(&traces, &xy, opts.features).map_err(cluster_err)?;
-    let (members, centroids, inertia) = cluster_subset(
-        code,
-        &xy,
-        &features,
-        None,
-        opts.k,
-        opts,
-        &projection,
-        opts.seed,
-    )?;
+    let clusterer = GridKMeans {
+        n_runs: opts.n_runs,
+        ..GridKMeans::default()
+    };
+    let mut sweep = None;
+    let (members, centroids, inertia) = match &opts.builder {
+        Builder::KMeans => cluster_subset(
+            code,
+            &xy,
+            &features,
+            None,
+            opts.k,
+            opts,
+            &projection,
+            opts.seed,
+        )?,
+        Builder::KMeansSweep {
+            ks,
+            silhouette_sample,
+        } => {
+            let (k, scores) = choose_k(&features, ks, &clusterer, opts.seed, *silhouette_sample)
+                .map_err(cluster_err)?;
+            sweep = Some((k, scores));
+            cluster_subset(code, &xy, &features, None, k, opts, &projection, opts.seed)?
+        }
+        Builder::SpeedCells(sc) => {
+            let (speeds, _) = speeds_and_headings(&traces, &xy);
+            let regions =
+                speed_cell_regions(&xy, &speeds, sc, &clusterer, opts.seed).map_err(cluster_err)?;
+            canonical(regions, &xy, &projection)
+        }
+    };
     let city = City {
         code: code.to_string(),
         name: entry.name.clone(),
@@ -340,7 +387,11 @@ fn build_city(
         origin: entry.center,
         // Fewer than asked when the traces hold fewer distinct locations (`cluster_subset`).
         k: members.len(),
-        features: opts.features,
+        // speed-cells regions come from the tracks' speeds: the map says traffic patterns.
+        features: match opts.builder {
+            Builder::SpeedCells(_) => Features::Traffic,
+            _ => opts.features,
+        },
         points: c,
         inertia,
         regions: Vec::new(),
@@ -354,6 +405,7 @@ fn build_city(
         features,
         inputs: traces.inputs,
         refined: Vec::new(),
+        sweep,
     })
 }
 
@@ -454,6 +506,16 @@ pub fn build(
         .map(|code| build_city(table, traces_dir, code, opts))
         .collect::<Result<_, _>>()?;
 
+    let chosen_k = built
+        .iter_mut()
+        .filter_map(|cc| {
+            cc.sweep.take().map(|(k, scores)| ChosenK {
+                city: cc.city.code.clone(),
+                k,
+                scores,
+            })
+        })
+        .collect();
     let mut changes = Vec::new();
     let mut new_ids: Vec<String> = Vec::new();
     let mut refined_ids: Vec<String> = Vec::new();
@@ -651,6 +713,7 @@ pub fn build(
         map,
         changes,
         built: built_codes,
+        chosen_k,
     })
 }
 

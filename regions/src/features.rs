@@ -55,12 +55,13 @@ pub fn feature_points(
     }
 }
 
-fn traffic(
+/// Speed (m/s, NaN = unknown) and heading (rad, clockwise from north) of each point, from the
+/// previous (or, for a segment's first point, the next) point with a time (see the module docs).
+pub(crate) fn speeds_and_headings(
     traces: &CityTraces,
     positions: &WeightedPoints,
-) -> Result<WeightedPoints, ClusterError> {
+) -> (Vec<f64>, Vec<f64>) {
     let n = positions.len();
-    // Speed (m/s) and heading (rad, clockwise from north) per point; NaN speed = unknown.
     let mut speed = vec![f64::NAN; n];
     let mut heading = vec![0.0; n];
     let mut base = 0;
@@ -84,6 +85,15 @@ fn traffic(
         }
         base += segment.len();
     }
+    (speed, heading)
+}
+
+fn traffic(
+    traces: &CityTraces,
+    positions: &WeightedPoints,
+) -> Result<WeightedPoints, ClusterError> {
+    let n = positions.len();
+    let (speed, heading) = speeds_and_headings(traces, positions);
     let known: Vec<f64> = speed.iter().copied().filter(|v| v.is_finite()).collect();
     let (v_mean, v_std) = mean_std(&known);
     let (mut mx, mut my) = (0.0, 0.0);

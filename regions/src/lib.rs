@@ -28,6 +28,8 @@ mod atomic;
 #[cfg(feature = "pipeline")]
 mod build;
 #[cfg(feature = "pipeline")]
+mod builder;
+#[cfg(feature = "pipeline")]
 mod city;
 #[cfg(feature = "pipeline")]
 mod cluster;
@@ -57,6 +59,8 @@ pub use atomic::{is_atomic_temp, write_atomic, AtomicFile};
 pub use build::{
     build, check_fetch_complete, BuildError, BuildOptions, BuildOutput, IdChange, Refine,
 };
+#[cfg(feature = "pipeline")]
+pub use builder::{best_k, Builder, ChosenK, KScores, SpeedCells};
 #[cfg(feature = "pipeline")]
 pub use city::{CityEntry, CityError, CityTable, DrivingSide, UnknownCity};
 #[cfg(feature = "pipeline")]

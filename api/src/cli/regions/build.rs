@@ -3,12 +3,25 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyd::flags::integer;
+use anyd::flags::{integer, number};
 use anyd_regions::{
-    build, BuildOptions, CityTable, ColumnMap, Features, IdChange, Refine, RegionMap, TRACE_COLUMNS,
+    build, BuildOptions, Builder, CityTable, ColumnMap, Features, IdChange, Refine, RegionMap,
+    SpeedCells, TRACE_COLUMNS,
 };
 use anyhow::Context;
 use clap::{Args, ValueEnum};
+
+/// Points sampled for kmeans-sweep's silhouette: `anyd regions sweep`'s default sample.
+pub const SWEEP_SILHOUETTE_SAMPLE: usize = 2000;
+
+/// The `--builder` name, as the build prints it.
+fn opts_builder_name(b: BuilderArg) -> &'static str {
+    match b {
+        BuilderArg::Kmeans => "kmeans",
+        BuilderArg::KmeansSweep => "kmeans-sweep",
+        BuilderArg::SpeedCells => "speed-cells",
+    }
+}
 
 /// Most regions per city, and most K-means runs, a flag of `build` or `sweep` takes.
 pub const MAX_K: u64 = 1000;
@@ -31,6 +44,19 @@ impl From<FeaturesArg> for Features {
             FeaturesArg::Traffic => Features::Traffic,
         }
     }
+}
+
+/// How the regions of each city are made (README, "Choosing a region map").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BuilderArg {
+    /// K-means on --features with --k regions in every city: the paper's map with K = 3.
+    Kmeans,
+    /// K-means on --features with K per city chosen from --sweep-k by the highest silhouette
+    /// (the criterion `anyd regions sweep` prints).
+    KmeansSweep,
+    /// Cells classed by the speeds driven through them (90th percentile), smoothed, joined into
+    /// connected areas, each drawn with as many centroids as its shape needs; needs timed tracks.
+    SpeedCells,
 }
 
 /// Where a build or sweep reads its cities and traces (shared by both commands).
@@ -96,9 +122,21 @@ pub struct BuildArgs {
     /// K-means runs from different seeds; the lowest inertia wins [range: 1 to 1000].
     #[arg(long, default_value_t = 4, value_parser = integer::<usize>(1, MAX_RUNS))]
     pub runs: usize,
-    /// Per-point features to cluster.
+    /// Per-point features to cluster (kmeans, kmeans-sweep).
     #[arg(long, value_enum, default_value_t = FeaturesArg::Position)]
     pub features: FeaturesArg,
+    /// How each city's regions are made.
+    #[arg(long, value_enum, default_value_t = BuilderArg::Kmeans)]
+    pub builder: BuilderArg,
+    /// kmeans-sweep: the K values to choose from (comma-separated) [range: 1 to 1000 each].
+    #[arg(long, value_delimiter = ',', default_value = "2,3,4,5,6,8,10,12", value_parser = integer::<usize>(1, MAX_K))]
+    pub sweep_k: Vec<usize>,
+    /// speed-cells: side of a cell in metres [range: 10 to 10000].
+    #[arg(long, default_value_t = 150.0, value_parser = number::<f64>(10.0, 10_000.0))]
+    pub cell_m: f64,
+    /// speed-cells: speed classes [range: 1 to 20].
+    #[arg(long, default_value_t = 3, value_parser = integer::<usize>(1, 20))]
+    pub classes: usize,
     /// Previous map: keep its ids (matched by centroid distance) and vocabulary order, so
     /// models trained on it stay valid.
     #[arg(long, value_name = "FILE")]
@@ -140,7 +178,20 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
             }),
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let builder = match args.builder {
+        BuilderArg::Kmeans => Builder::KMeans,
+        BuilderArg::KmeansSweep => Builder::KMeansSweep {
+            ks: args.sweep_k.clone(),
+            silhouette_sample: SWEEP_SILHOUETTE_SAMPLE,
+        },
+        BuilderArg::SpeedCells => Builder::SpeedCells(SpeedCells {
+            cell_m: args.cell_m,
+            classes: args.classes,
+            ..SpeedCells::default()
+        }),
+    };
     let opts = BuildOptions {
+        builder,
         k: args.k,
         seed: args.seed,
         n_runs: args.runs,
@@ -165,6 +216,18 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
             city.code, p.used, p.outside, p.invalid, city.k, city.inertia
         );
     }
+    for chosen in &out.chosen_k {
+        let (code, k) = (&chosen.city, chosen.k);
+        let scores: Vec<String> = chosen
+            .scores
+            .iter()
+            .map(|(k, s)| s.map_or_else(|| format!("{k}:-"), |s| format!("{k}:{s:.3}")))
+            .collect();
+        println!(
+            "{code:<5} kmeans-sweep chose k {k} (silhouette by k: {})",
+            scores.join(" ")
+        );
+    }
     if previous.is_some() {
         for change in &out.changes {
             match change {
@@ -177,9 +240,10 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         }
     }
     println!(
-        "wrote {} ({} regions in the vocabulary, {hash})",
+        "wrote {} ({} regions in the vocabulary, builder {}, {hash})",
         args.out.display(),
-        out.map.vocabulary.len()
+        out.map.vocabulary.len(),
+        opts_builder_name(args.builder)
     );
     Ok(ExitCode::SUCCESS)
 }

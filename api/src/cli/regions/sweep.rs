@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 
 use anyd::flags::integer;
-use anyd_regions::{format_sweep_table, sweep, SweepOptions};
+use anyd_regions::{best_k, format_sweep_table, sweep, SweepOptions, SweepRow};
 use clap::Args;
 
 use super::build::{FeaturesArg, TraceInputArgs, MAX_K, MAX_RUNS};
@@ -50,6 +50,64 @@ pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
         print!("{}", format_sweep_table(&rows));
+        println!("{}", chosen_line(&rows));
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The K `anyd regions build --builder kmeans-sweep --sweep-k …` (with these K) builds per city:
+/// the highest silhouette, ties to the smaller K (`anyd_regions::best_k`).
+fn chosen_line(rows: &[SweepRow]) -> String {
+    let mut cities: Vec<&str> = Vec::new();
+    for r in rows {
+        if !cities.contains(&r.city.as_str()) {
+            cities.push(&r.city);
+        }
+    }
+    let chosen: Vec<String> = cities
+        .iter()
+        .map(|city| {
+            let scores: Vec<_> = rows
+                .iter()
+                .filter(|r| r.city == *city)
+                .map(|r| (r.k, r.silhouette))
+                .collect();
+            best_k(&scores).map_or_else(|| format!("{city} -"), |k| format!("{city} {k}"))
+        })
+        .collect();
+    format!(
+        "highest silhouette (--builder kmeans-sweep --sweep-k with these K): {}",
+        chosen.join(", ")
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(city: &str, k: usize, silhouette: Option<f64>) -> SweepRow {
+        SweepRow {
+            city: city.into(),
+            k,
+            points: 10,
+            inertia: 1.0,
+            silhouette,
+            sizes: vec![],
+        }
+    }
+
+    #[test]
+    fn the_chosen_line_names_each_citys_highest_silhouette() {
+        let rows = [
+            row("MIA", 1, None),
+            row("MIA", 3, Some(0.4)),
+            row("MIA", 5, Some(0.6)),
+            row("PIT", 1, None),
+        ];
+        assert!(
+            chosen_line(&rows).ends_with(": MIA 5, PIT -"),
+            "{}",
+            chosen_line(&rows)
+        );
+    }
 }

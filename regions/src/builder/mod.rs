@@ -1,0 +1,54 @@
+//! Map builders: how a city's trace points become its regions (`anyd regions build --builder`).
+//!
+//! Every builder ends in the same map: regions are Voronoi cells of their centroids in the city's
+//! projection (the lookup's nearest centroid), so builders differ only in where they put the
+//! centroids and how many there are.
+//!
+//! - [`Builder::KMeans`]: K-means on the points' features (`--features`, position by default)
+//!   with one K for every city: the paper's map with K = 3.
+//! - [`Builder::KMeansSweep`]: the same K-means with K per city chosen by `anyd regions sweep`'s
+//!   criterion, the highest sampled silhouette among the candidate Ks ([`best_k`]).
+//! - [`Builder::SpeedCells`]: regions that follow how people drive there: cells of the city
+//!   classed by the speeds driven through them, smoothed, joined into connected areas, each area
+//!   drawn with as many centroids as its shape needs ([`SpeedCells`], `speed_cells.rs`).
+
+mod speed_cells;
+mod sweep_k;
+
+pub(crate) use speed_cells::speed_cell_regions;
+pub use speed_cells::SpeedCells;
+pub(crate) use sweep_k::choose_k;
+pub use sweep_k::{best_k, ChosenK, KScores};
+
+/// How `anyd regions build` makes a city's regions (see the module docs).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum Builder {
+    /// K-means on the features with K = `BuildOptions::k` in every city.
+    #[default]
+    KMeans,
+    /// K-means on the features with K per city chosen from `ks` by the highest silhouette on a
+    /// fixed-seed sample of `silhouette_sample` points (`anyd regions sweep`'s criterion).
+    KMeansSweep {
+        ks: Vec<usize>,
+        silhouette_sample: usize,
+    },
+    /// Speed-profile cells, smoothed and joined into areas (see [`SpeedCells`]).
+    SpeedCells(SpeedCells),
+}
+
+impl Builder {
+    /// The name `--builder` takes.
+    ///
+    /// ```
+    /// use anyd_regions::{Builder, SpeedCells};
+    /// assert_eq!(Builder::default().name(), "kmeans");
+    /// assert_eq!(Builder::SpeedCells(SpeedCells::default()).name(), "speed-cells");
+    /// ```
+    pub fn name(&self) -> &'static str {
+        match self {
+            Builder::KMeans => "kmeans",
+            Builder::KMeansSweep { .. } => "kmeans-sweep",
+            Builder::SpeedCells(_) => "speed-cells",
+        }
+    }
+}

@@ -1,0 +1,524 @@
+//! `--builder speed-cells`: regions drawn where the driving changes, not where the traces are.
+//!
+//! K-means on positions cuts a city where its traces are dense; the paper's neighbourhoods came
+//! from traffic patterns. This builder looks at how fast people drive in each place:
+//!
+//! 1. **Cells.** A square grid of `cell_m` over the city's points. Each point's speed is the
+//!    track's speed there (`features`: from the previous or next timed point, ≤ 60 s apart).
+//! 2. **Profiles.** A cell's profile is the 90th percentile of the speeds in the window of cells
+//!    around it (`window` cells each side; 0 by default: the cell alone, as a wider window blurred
+//!    the borders of small neighbourhoods on the development cities), when the window has at least
+//!    `min_speeds` of them. The high quantile is the speed people reach there between lights and
+//!    turns — the place's norm — where the mean is mostly how often they stop.
+//! 3. **Classes.** 1-D K-means of the profiles into `classes` speed classes (each cell weighted by
+//!    its points), numbered slow to fast. Cells without a profile take the class of the nearest
+//!    cell with one.
+//! 4. **Smoothing.** A majority filter over each cell and its 8 neighbours, votes weighted by
+//!    their points (plus 0.1, so empty cells follow their neighbours), until nothing changes (at
+//!    most 5 passes): a class must hold a neighbourhood, not a cell.
+//! 5. **Areas.** Cells of one class joined by their sides; an area with fewer than `min_share` of
+//!    the city's points joins the neighbouring area it shares the most cell sides with.
+//! 6. **Centroids.** A map region is the Voronoi cell of one centroid, so an area that is not
+//!    convex, or a small area beside a large one, needs several: each area starts with one at the
+//!    mean of its points; then, while more than `tolerance` of the points would be looked up into
+//!    another area's region (and the city has fewer than `max_regions`), the area with the most
+//!    such points gets another centroid at their mean, and each area's centroids are re-fitted to
+//!    its own points (Lloyd, 10 passes). Each centroid is one region.
+//!
+//! Everything is sequential and ordered, so the same points give the same regions.
+//!
+//! The defaults were chosen on the patchwork benchmark's development cities (NRU, DEN, SIT: not
+//! among the 11 cities the results report), two seeds each: window 0 against 1, tolerance 0.03,
+//! 0.05 and 0.08, cells of 100, 150 and 200 m.
+
+use std::collections::VecDeque;
+
+use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
+
+/// Settings of the speed-cells builder (see the module docs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpeedCells {
+    /// Side of a cell (m).
+    pub cell_m: f64,
+    /// Speed classes.
+    pub classes: usize,
+    /// Cells on each side of a cell whose speeds make its profile.
+    pub window: usize,
+    /// Fewest timed points in a window for the cell to have a profile.
+    pub min_speeds: usize,
+    /// Areas with fewer than this share of the city's points join a neighbour.
+    pub min_share: f64,
+    /// Centroids are added until at most this share of the points would be looked up into another
+    /// area's region.
+    pub tolerance: f64,
+    /// Most regions (centroids) per city.
+    pub max_regions: usize,
+}
+
+impl Default for SpeedCells {
+    fn default() -> Self {
+        Self {
+            cell_m: 150.0,
+            classes: 3,
+            window: 0,
+            min_speeds: 5,
+            min_share: 0.01,
+            tolerance: 0.05,
+            max_regions: 48,
+        }
+    }
+}
+
+/// The profile's quantile of the window's speeds.
+const QUANTILE: f64 = 0.9;
+/// Most cells of a city's grid; a larger city gets coarser cells.
+const MAX_CELLS: usize = 4_000_000;
+/// Majority-filter passes at most.
+const SMOOTH_PASSES: usize = 5;
+/// Lloyd passes per centroid added.
+const LLOYD_PASSES: usize = 10;
+
+/// Regions of a city: per region, its points (indices) and its centroid (x, y metres).
+pub(crate) type Regions = Vec<(Vec<u32>, (f64, f64))>;
+
+/// The regions of one city. `speeds[i]` is point i's speed (NaN: unknown).
+pub(crate) fn speed_cell_regions(
+    positions: &WeightedPoints,
+    speeds: &[f64],
+    opts: &SpeedCells,
+    clusterer: &GridKMeans,
+    seed: u64,
+) -> Result<Regions, ClusterError> {
+    let n = positions.len();
+    if n == 0 {
+        return Err(ClusterError::TooFewPoints { points: 0, k: 1 });
+    }
+    let grid = Grid::new(positions, opts.cell_m);
+    let cell_of: Vec<usize> = (0..n).map(|i| grid.cell(positions.point(i))).collect();
+    let mut counts = vec![0u32; grid.len()];
+    let mut cell_speeds: Vec<Vec<f64>> = vec![Vec::new(); grid.len()];
+    for (i, &c) in cell_of.iter().enumerate() {
+        counts[c] += 1;
+        if speeds[i].is_finite() {
+            cell_speeds[c].push(speeds[i]);
+        }
+    }
+    let class = classify(&grid, &counts, &cell_speeds, opts, clusterer, seed)?;
+    let class = smooth(&grid, &counts, class);
+    let mut area = areas(&grid, &class);
+    let min_points = (opts.min_share * n as f64).ceil() as usize;
+    merge_small(&grid, &cell_of, &mut area, min_points);
+    let point_area: Vec<usize> = cell_of.iter().map(|&c| area[c]).collect();
+    let regions = centroids(positions, &point_area, opts, min_points);
+    tracing::debug!(
+        "speed-cells: {} cells of {:.0} m, {} areas with points, {} regions",
+        grid.len(),
+        grid.size,
+        {
+            let mut used = point_area.clone();
+            used.sort_unstable();
+            used.dedup();
+            used.len()
+        },
+        regions.len()
+    );
+    Ok(regions)
+}
+
+/// The city's cells: `nx × ny` squares of `size` metres from the points' south-west corner.
+struct Grid {
+    x0: f64,
+    y0: f64,
+    size: f64,
+    nx: usize,
+    ny: usize,
+}
+
+impl Grid {
+    fn new(points: &WeightedPoints, cell_m: f64) -> Self {
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for i in 0..points.len() {
+            let p = points.point(i);
+            (x0, y0, x1, y1) = (x0.min(p[0]), y0.min(p[1]), x1.max(p[0]), y1.max(p[1]));
+        }
+        let mut size = cell_m;
+        loop {
+            let nx = ((x1 - x0) / size).floor() as usize + 1;
+            let ny = ((y1 - y0) / size).floor() as usize + 1;
+            if nx.saturating_mul(ny) <= MAX_CELLS {
+                return Self {
+                    x0,
+                    y0,
+                    size,
+                    nx,
+                    ny,
+                };
+            }
+            size *= 2.0;
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.nx * self.ny
+    }
+
+    fn cell(&self, p: &[f64]) -> usize {
+        let ix = (((p[0] - self.x0) / self.size).floor() as usize).min(self.nx - 1);
+        let iy = (((p[1] - self.y0) / self.size).floor() as usize).min(self.ny - 1);
+        iy * self.nx + ix
+    }
+
+    /// The cells sharing a side with `c`.
+    fn sides(&self, c: usize) -> impl Iterator<Item = usize> + '_ {
+        let (x, y) = (c % self.nx, c / self.nx);
+        [
+            (x > 0).then(|| c - 1),
+            (x + 1 < self.nx).then(|| c + 1),
+            (y > 0).then(|| c - self.nx),
+            (y + 1 < self.ny).then(|| c + self.nx),
+        ]
+        .into_iter()
+        .flatten()
+    }
+
+    /// The cells within `w` cells of `c` each way (c included), row by row.
+    fn window(&self, c: usize, w: usize) -> impl Iterator<Item = usize> + '_ {
+        let (x, y) = (c % self.nx, c / self.nx);
+        let (xa, xb) = (x.saturating_sub(w), (x + w).min(self.nx - 1));
+        let (ya, yb) = (y.saturating_sub(w), (y + w).min(self.ny - 1));
+        (ya..=yb).flat_map(move |yy| (xa..=xb).map(move |xx| yy * self.nx + xx))
+    }
+}
+
+/// Steps 2-3: each cell's speed class, slow to fast.
+fn classify(
+    grid: &Grid,
+    counts: &[u32],
+    cell_speeds: &[Vec<f64>],
+    opts: &SpeedCells,
+    clusterer: &GridKMeans,
+    seed: u64,
+) -> Result<Vec<usize>, ClusterError> {
+    let mut profiled = Vec::new();
+    let mut profile = Vec::new();
+    let mut weight = Vec::new();
+    let mut window = Vec::new();
+    for (c, &count) in counts.iter().enumerate() {
+        if count == 0 {
+            continue;
+        }
+        window.clear();
+        for w in grid.window(c, opts.window) {
+            window.extend_from_slice(&cell_speeds[w]);
+        }
+        if window.len() < opts.min_speeds.max(1) {
+            continue;
+        }
+        profiled.push(c);
+        profile.push(quantile(&mut window, QUANTILE));
+        weight.push(count as f64);
+    }
+    let mut class = vec![usize::MAX; grid.len()];
+    if profiled.is_empty() {
+        tracing::warn!(
+            "speed-cells: no place has {} timed points in its window: one speed class (the \
+             builder needs timestamped tracks)",
+            opts.min_speeds
+        );
+        return Ok(vec![0; grid.len()]);
+    }
+    let mut distinct = profile.clone();
+    distinct.sort_by(f64::total_cmp);
+    distinct.dedup();
+    let k = opts.classes.max(1).min(distinct.len());
+    let points = WeightedPoints::new(1, profile)?.with_weights(weight)?;
+    let fit = clusterer.fit(&points, k, seed)?;
+    // Classes numbered by their centroid speed, slow to fast.
+    let mut order: Vec<usize> = (0..k).collect();
+    order.sort_by(|&a, &b| fit.centroid(a)[0].total_cmp(&fit.centroid(b)[0]));
+    let mut rank = vec![0; k];
+    for (r, &c) in order.iter().enumerate() {
+        rank[c] = r;
+    }
+    let mut queue = VecDeque::new();
+    for (&c, &label) in profiled.iter().zip(&fit.labels) {
+        class[c] = rank[label as usize];
+        queue.push_back(c);
+    }
+    // Cells without a profile: the class of the nearest cell with one (breadth first).
+    while let Some(c) = queue.pop_front() {
+        for s in grid.sides(c) {
+            if class[s] == usize::MAX {
+                class[s] = class[c];
+                queue.push_back(s);
+            }
+        }
+    }
+    Ok(class)
+}
+
+/// The `q` quantile with linear interpolation between order statistics (numpy's default).
+fn quantile(values: &mut [f64], q: f64) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let pos = q * (values.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    values[lo] + (values[hi] - values[lo]) * (pos - lo as f64)
+}
+
+/// Step 4: the majority filter.
+fn smooth(grid: &Grid, counts: &[u32], mut class: Vec<usize>) -> Vec<usize> {
+    let classes = class.iter().max().map_or(1, |m| m + 1);
+    let mut votes = vec![0.0; classes];
+    for _ in 0..SMOOTH_PASSES {
+        let mut next = class.clone();
+        for (c, slot) in next.iter_mut().enumerate() {
+            votes.iter_mut().for_each(|v| *v = 0.0);
+            for w in grid.window(c, 1) {
+                votes[class[w]] += counts[w] as f64 + 0.1;
+            }
+            let top = votes.iter().copied().fold(f64::MIN, f64::max);
+            if votes[class[c]] < top {
+                *slot = votes.iter().position(|&v| v == top).unwrap_or(class[c]);
+            }
+        }
+        if next == class {
+            break;
+        }
+        class = next;
+    }
+    class
+}
+
+/// Step 5: connected areas of one class (by cell sides), numbered in cell order.
+fn areas(grid: &Grid, class: &[usize]) -> Vec<usize> {
+    let mut area = vec![usize::MAX; grid.len()];
+    let mut next = 0;
+    let mut stack = Vec::new();
+    for start in 0..grid.len() {
+        if area[start] != usize::MAX {
+            continue;
+        }
+        area[start] = next;
+        stack.push(start);
+        while let Some(c) = stack.pop() {
+            for s in grid.sides(c) {
+                if area[s] == usize::MAX && class[s] == class[start] {
+                    area[s] = next;
+                    stack.push(s);
+                }
+            }
+        }
+        next += 1;
+    }
+    area
+}
+
+/// Step 5's merge: the smallest area under `min_points` (with points) joins the neighbour it
+/// shares the most cell sides with, until none is left.
+fn merge_small(grid: &Grid, cell_of: &[usize], area: &mut [usize], min_points: usize) {
+    let n_areas = area.iter().max().map_or(0, |m| m + 1);
+    loop {
+        let mut points = vec![0usize; n_areas];
+        for &c in cell_of {
+            points[area[c]] += 1;
+        }
+        let Some(small) = (0..n_areas)
+            .filter(|&a| points[a] > 0 && points[a] < min_points)
+            .min_by_key(|&a| (points[a], a))
+        else {
+            return;
+        };
+        let mut border = vec![0usize; n_areas];
+        for c in (0..grid.len()).filter(|&c| area[c] == small) {
+            for s in grid.sides(c) {
+                if area[s] != small {
+                    border[area[s]] += 1;
+                }
+            }
+        }
+        let Some(target) = (0..n_areas)
+            .filter(|&a| border[a] > 0)
+            .max_by_key(|&a| (border[a], std::cmp::Reverse(a)))
+        else {
+            return; // the only area: nothing to join
+        };
+        area.iter_mut()
+            .filter(|a| **a == small)
+            .for_each(|a| *a = target);
+    }
+}
+
+/// Step 6: centroids per area until the Voronoi cells of all of them hold each area's points
+/// (within `tolerance`), or a new centroid would hold fewer than `min_points` of its area's points
+/// (then it is dropped and the fitting stops); returns each centroid's points under the lookup
+/// (nearest centroid).
+fn centroids(
+    positions: &WeightedPoints,
+    point_area: &[usize],
+    opts: &SpeedCells,
+    min_points: usize,
+) -> Regions {
+    let n = positions.len();
+    let mut used: Vec<usize> = point_area.to_vec();
+    used.sort_unstable();
+    used.dedup();
+    // (x, y, area) per centroid; each area starts at the mean of its points.
+    let mut sites: Vec<(f64, f64, usize)> = used
+        .iter()
+        .map(|&a| {
+            let (x, y) = mean(positions, (0..n).filter(|&i| point_area[i] == a));
+            (x, y, a)
+        })
+        .collect();
+    let nearest = |sites: &[(f64, f64, usize)], p: &[f64], area: Option<usize>| -> usize {
+        let mut best = (f64::INFINITY, usize::MAX);
+        for (s, &(x, y, a)) in sites.iter().enumerate() {
+            if area.is_some_and(|want| want != a) {
+                continue;
+            }
+            let d = (p[0] - x).powi(2) + (p[1] - y).powi(2);
+            if d < best.0 {
+                best = (d, s);
+            }
+        }
+        best.1
+    };
+    let max_sites = opts.max_regions.max(used.len());
+    loop {
+        if sites.len() > used.len() {
+            // Lloyd within each area: its points to its nearest own centroid, centroids to means.
+            let before = sites.clone();
+            let mut held = Vec::new();
+            for _ in 0..LLOYD_PASSES {
+                let mut sums = vec![(0.0, 0.0, 0usize); sites.len()];
+                for (i, &own) in point_area.iter().enumerate() {
+                    let p = positions.point(i);
+                    let s = nearest(&sites, p, Some(own));
+                    sums[s] = (sums[s].0 + p[0], sums[s].1 + p[1], sums[s].2 + 1);
+                }
+                for (site, &(sx, sy, m)) in sites.iter_mut().zip(&sums) {
+                    if m > 0 {
+                        (site.0, site.1) = (sx / m as f64, sy / m as f64);
+                    }
+                }
+                held = sums.iter().map(|s| s.2).collect();
+            }
+            if held.last().is_some_and(|&m| m < min_points) {
+                // Drawn as well as centroids holding a real share of the points can draw it.
+                sites = before;
+                sites.pop();
+                break;
+            }
+        }
+        if sites.len() >= max_sites {
+            break;
+        }
+        let mut wrong = vec![Vec::new(); used.iter().max().map_or(0, |m| m + 1)];
+        let mut n_wrong = 0;
+        for i in 0..n {
+            let s = nearest(&sites, positions.point(i), None);
+            if sites[s].2 != point_area[i] {
+                wrong[point_area[i]].push(i);
+                n_wrong += 1;
+            }
+        }
+        if n_wrong as f64 <= opts.tolerance * n as f64 {
+            break;
+        }
+        let worst = (0..wrong.len())
+            .max_by_key(|&a| (wrong[a].len(), std::cmp::Reverse(a)))
+            .expect("an area");
+        let (x, y) = mean(positions, wrong[worst].iter().copied());
+        sites.push((x, y, worst));
+    }
+    let mut members = vec![Vec::new(); sites.len()];
+    for i in 0..n {
+        members[nearest(&sites, positions.point(i), None)].push(i as u32);
+    }
+    sites
+        .into_iter()
+        .zip(members)
+        .filter(|(_, m)| !m.is_empty())
+        .map(|((x, y, _), m)| (m, (x, y)))
+        .collect()
+}
+
+fn mean(positions: &WeightedPoints, rows: impl Iterator<Item = usize>) -> (f64, f64) {
+    let (mut sx, mut sy, mut m) = (0.0, 0.0, 0usize);
+    for i in rows {
+        let p = positions.point(i);
+        (sx, sy, m) = (sx + p[0], sy + p[1], m + 1);
+    }
+    (sx / m.max(1) as f64, sy / m.max(1) as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Tracks on two touching halves of a 3 × 1.5 km street grid: slow (6 m/s) west of x = 0 and
+    /// fast (18 m/s) east of it, one point every 2 s along east-west streets 150 m apart.
+    fn two_halves() -> (WeightedPoints, Vec<f64>, Vec<bool>) {
+        let (mut xy, mut speed, mut fast) = (Vec::new(), Vec::new(), Vec::new());
+        for street in 0..10 {
+            let y = street as f64 * 150.0;
+            for (x0, v) in [(-1500.0, 6.0), (0.0, 18.0)] {
+                let mut x = x0 + 5.0;
+                while x < x0 + 1500.0 {
+                    xy.extend([x, y]);
+                    speed.push(v);
+                    fast.push(v > 10.0);
+                    x += 2.0 * v;
+                }
+            }
+        }
+        (WeightedPoints::new(2, xy).unwrap(), speed, fast)
+    }
+
+    #[test]
+    fn regions_follow_the_speeds_not_the_points() {
+        let (xy, speed, fast) = two_halves();
+        let opts = SpeedCells {
+            classes: 2,
+            ..SpeedCells::default()
+        };
+        let regions = speed_cell_regions(&xy, &speed, &opts, &GridKMeans::default(), 0).unwrap();
+        // Every region is (almost) all slow or all fast: the border at x = 0 is found.
+        let mut mixed = 0;
+        for (members, _) in &regions {
+            let f = members.iter().filter(|&&i| fast[i as usize]).count();
+            mixed += f.min(members.len() - f);
+        }
+        assert!(
+            mixed as f64 <= 0.03 * xy.len() as f64,
+            "{mixed} of {}",
+            xy.len()
+        );
+        // The slow half holds 3x the points of the fast half, yet gets no more regions: two areas,
+        // each a convex rectangle, one centroid each.
+        assert_eq!(regions.len(), 2, "{regions:?}");
+        let total: usize = regions.iter().map(|(m, _)| m.len()).sum();
+        assert_eq!(total, xy.len());
+    }
+
+    #[test]
+    fn without_speeds_a_city_is_one_region() {
+        let (xy, speed, _) = two_halves();
+        let none = vec![f64::NAN; speed.len()];
+        let regions = speed_cell_regions(
+            &xy,
+            &none,
+            &SpeedCells::default(),
+            &GridKMeans::default(),
+            0,
+        )
+        .unwrap();
+        assert_eq!(regions.len(), 1);
+    }
+
+    #[test]
+    fn quantile_interpolates_like_numpy() {
+        let mut v = vec![4.0, 1.0, 3.0, 2.0];
+        assert!((quantile(&mut v, 0.9) - 3.7).abs() < 1e-12);
+    }
+}
