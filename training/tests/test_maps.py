@@ -1,0 +1,143 @@
+"""Tests of ``anyd_train.maps`` (issue 36): the scores, every map builder of ``anyd regions build``
+at ``--small`` size on the patchwork and hidden variants, the report, the figure, and the hook
+that trains AnyD on each map (one seed, one epoch).
+
+Needs the ``anyd`` binary: $ANYD_BIN, else the newer of target/debug/anyd and target/release/anyd."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from conftest import REPO, anyd_binary  # noqa: E402
+
+from anyd_train import maps  # noqa: E402
+from anyd_train.regions import RegionMap  # noqa: E402
+
+
+def test_adjusted_rand_is_scikit_learns_and_purity_counts_majorities():
+    from sklearn.metrics import adjusted_rand_score
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = rng.integers(0, 4, 200), rng.integers(0, 6, 200)
+        b[:120] = a[:120]  # partly agreeing
+        assert maps.adjusted_rand(a, b) == pytest.approx(adjusted_rand_score(a, b), abs=1e-12)
+    assert maps.adjusted_rand([1, 1, 2], [1, 1, 2]) == 1.0
+    # a region holding 3 frames of one type and 1 of another: 3 of 4 are in their region's type
+    assert maps.purity(["r", "r", "r", "r", "s"], ["a", "a", "a", "b", "b"]) == 0.8
+
+
+def _maps(out: Path, *args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "anyd_train.maps", "--small", "--anyd", str(anyd_binary()),
+                           "--out", str(out), "--results", str(out / "results"), *args],
+                          cwd=REPO, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(REPO / "training")})
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """Both variants at --small size into one results directory (the second merges into the first)."""
+    out = tmp_path_factory.mktemp("maps")
+    pw = _maps(out / "patchwork", "--variant", "patchwork", "--figure", str(out / "fig.png"))
+    assert pw.returncode == 0, pw.stderr
+    hd = _maps(out / "hidden", "--variant", "hidden", "--results", str(out / "patchwork" / "results"))
+    assert hd.returncode == 0, hd.stderr
+    report = json.loads((out / "patchwork" / "results" / "maps.json").read_text())
+    return out, report
+
+
+def test_every_builder_builds_and_is_scored_on_both_variants(small):
+    out, report = small
+    assert report["schema"] == "anyd.maps/1" and list(report["variants"]) == ["patchwork", "hidden"]
+    for variant, block in report["variants"].items():
+        assert list(block["builders"]) == list(maps.BUILDERS), variant
+        assert block["benchmark"]["cities"] == ["PIT", "SGP", "MTV"] and block["frames_scored"] > 300
+        for name, b in block["builders"].items():
+            assert b["command"].startswith("anyd regions build ") and b["wall_s"] > 0, (variant, name)
+            assert 0.0 <= b["purity"] <= 1.0 and -1.0 <= b["ari_mean"] <= 1.0 and b["regions"] >= 3
+            assert set(b["cities"]) == {"PIT", "SGP", "MTV"}
+            assert b["ade"]["status"] == "not yet run" and b["ade"]["gps"] is None
+        assert block["summary"]["paper_ade"] is None and block["summary"]["by_purity"]["builder"] in maps.BUILDERS
+    # the paper's map has 3 regions a city; the control has as many as speed-cells (rounded mean)
+    pw = report["variants"]["patchwork"]["builders"]
+    assert all(c["regions"] <= 3 for c in pw["paper"]["cities"].values())
+    assert "--k" in pw["kmeans-matched"]["command"]
+    md = (out / "patchwork" / "results" / "maps.md").read_text()
+    assert "## patchwork" in md and "## hidden" in md and "not yet run" in md
+
+
+def test_hidden_variant_paper_map_is_todays_map_and_exact(small):
+    out, report = small
+    paper = report["variants"]["hidden"]["builders"]["paper"]
+    # K-means with K = 3 finds the hidden variant's three areas exactly
+    assert paper["purity"] == 1.0 and paper["ari_mean"] == 1.0
+    built = RegionMap.load(out / "hidden" / "maps" / "paper.json")
+    today = json.loads((REPO / "data" / "regions.json").read_text())
+    for code in ("PIT", "SGP", "MTV"):
+        want = next(c for c in today["cities"] if c["code"] == code)["regions"]
+        got = [(r.id, r.points) for r in built.city(code).regions]
+        assert got == [(r["id"], r["points"]) for r in want], code
+
+
+def test_the_patchwork_is_harder_for_the_papers_map_than_the_hidden_variant(small):
+    _, report = small
+    pw, hd = report["variants"]["patchwork"], report["variants"]["hidden"]
+    assert pw["builders"]["paper"]["ari_mean"] < hd["builders"]["paper"]["ari_mean"]
+    # the oracle (one centroid per true patch) scores its own patches well
+    assert pw["oracle"]["purity"] >= 0.9 and pw["oracle"]["ari_mean"] > pw["builders"]["paper"]["ari_mean"]
+
+
+def test_figure_has_a_panel_per_builder(small):
+    out, _ = small
+    from PIL import Image
+
+    img = Image.open(out / "fig.png")
+    # one panel for the truth and one per builder, about 3.2 inches each at 110 dpi
+    assert img.size[0] >= (1 + len(maps.BUILDERS)) * 300 and img.size[1] > 300
+
+
+def test_unknown_builder_and_train_without_bench_are_refused(tmp_path):
+    bad = _maps(tmp_path, "--builders", "paper,nope")
+    assert bad.returncode == 2 and "unknown builder(s) nope" in bad.stderr
+    nobench = _maps(tmp_path, "--builders", "paper", "--train")
+    assert nobench.returncode == 2 and "--train needs --bench" in nobench.stderr
+
+
+def test_the_training_hook_trains_anyd_on_each_map(tmp_path):
+    from anyd_bench.generate import Config, generate
+
+    bench = tmp_path / "bench"
+    generate(Config(out=str(bench), frames=600, seed=0, cities=["PIT", "SGP", "MTV"], videos_per_city=0,
+                    variant="patchwork", trace_drives=20), log=None)
+    run = _maps(tmp_path / "w", "--builders", "speed-cells", "--train", "--bench", str(bench), "--seeds", "0",
+                "--epochs", "1", "--cache", "", "--train-extra", "--input-size 32 56")
+    assert run.returncode == 0, run.stderr
+    assert "maps: training planner" in run.stdout and "maps: training speed-cells-s0" in run.stdout
+    block = json.loads((tmp_path / "w" / "results" / "maps.json").read_text())["variants"]["patchwork"]
+    ade = block["builders"]["speed-cells"]["ade"]
+    assert ade["status"] == "trained" and set(ade["seeds"]) == {"0"}
+    assert 0 < ade["gps"] < 50 and 0 < ade["city"] < 50 and ade["gps"] == ade["seeds"]["0"]["gps"]
+    ckpt = torch_checkpoint(tmp_path / "w" / "runs" / "speed-cells-s0" / "model.pt")
+    # the run was conditioned on the speed-cells map: its vocabulary is that map's
+    assert ckpt["vocabulary"] == RegionMap.load(tmp_path / "w" / "maps" / "speed-cells.json").vocabulary
+    assert 0 < block["planner"]["gps"] < 50
+    s = block["summary"]
+    assert (s["best_builder"], s["best_ade"], s["paper_ade"]) == ("speed-cells", ade["gps"], None)
+    # a benchmark of other arguments is refused before anything trains
+    other = _maps(tmp_path / "x", "--builders", "speed-cells", "--train", "--bench", str(bench), "--seed", "1")
+    assert other.returncode == 2 and "its seed is 0" in other.stderr
+
+
+def torch_checkpoint(path: Path) -> dict:
+    import torch
+
+    return torch.load(path, map_location="cpu", weights_only=False)
