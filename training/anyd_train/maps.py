@@ -24,7 +24,10 @@ can do (a region is the Voronoi cell of its centroid).
 **Downstream** (``--train``, on a rendered benchmark ``--bench`` generated with the same
 arguments): per map, AnyD with the recipe of ``anyd_train/recipe.py`` (``run_all.sh``'s flags) for
 each seed of ``--seeds``, and the no-geo planner once; test ADE with GPS and with the city only
-(``anyd_train.evaluate``). Runs resume (the trainer's ``resume.pt``; a finished run is skipped).
+(``anyd_train.evaluate``), all in this process (PyTorch imported once), one run after another.
+Runs resume (the trainer's ``resume.pt``; a finished run is skipped), so runs can also be spread
+over processes: one invocation per seed (``--seeds 0``, ``--seeds 1``, … with the same ``--out``),
+then one with every seed, which finds the runs done, evaluates them all and writes the report.
 
 Writes ``<results>/maps.json`` (one block per variant, merged with the blocks already there) and
 ``maps.md``, and with ``--figure`` a PNG of one city: its true patches beside each builder's regions.
@@ -230,20 +233,25 @@ def train_flags(recipe) -> list[str]:
             str(recipe.region_dropout), "--embedding-lr-scale", str(recipe.embedding_lr_scale), "--threads", "1"]
 
 
-def _run(cmd: list[str], log: Path) -> None:
-    with log.open("a") as f:
-        f.write("$ " + shlex.join(cmd) + "\n")
-        f.flush()
-        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONPATH": str(ROOT / "training")})
-    if proc.returncode != 0:
-        raise MapsError(f"`{shlex.join(cmd)}` exited {proc.returncode}; its log: {log}")
+def _run(module: str, argv: list[str], log: Path) -> None:
+    """``python -m anyd_train.<module> ARGV`` in this process (PyTorch imported once for every run
+    of the loop), its output appended to ``log``."""
+    import contextlib
+    import importlib
+
+    main = importlib.import_module(f"anyd_train.{module}").main
+    with log.open("a") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+        print("$ python -m anyd_train." + module + " " + shlex.join(argv), flush=True)
+        code = main(argv)
+    if code:
+        raise MapsError(f"`python -m anyd_train.{module} {shlex.join(argv)}` exited {code}; its log: {log}")
 
 
 def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, seeds, extra: list[str],
                        cache: str, log=print) -> dict:
     """AnyD per map and seed, and the planner once; test ADE with GPS and with the city only.
     Returns ``{map: {"seeds": {seed: {"gps", "city"}}, "gps", "city"}, "planner": {...}}``."""
-    py, runs = sys.executable, work / "runs"
+    runs = work / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     # the planner ignores the region: any map gives the same run (the paper's, when built)
     jobs = [("planner", "planner", 0, maps.get("paper", next(iter(maps.values()))), ["--region-dropout", "0"])]
@@ -251,17 +259,16 @@ def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, s
     for run, model, seed, regions, more in jobs:
         if (runs / run / "model.pt").exists():
             continue
-        log(f"maps: training {run}")
-        _run([py, "-m", "anyd_train.train", "--data", str(bench), "--regions", str(regions), "--model", model,
-              "--seed", str(seed), "--out", str(runs / run), "--cache", cache, *train_flags(recipe), *more, *extra],
+        log(f"maps: training {run}", flush=True)
+        _run("train", ["--data", str(bench), "--regions", str(regions), "--model", model, "--seed", str(seed),
+                       "--out", str(runs / run), "--cache", cache, *train_flags(recipe), *more, *extra],
              work / f"{run}.log")
     out = {}
     for source in ("gps", "city"):
         report = work / f"eval-{source}.json"
         specs = [f"{run}={runs / run}" for run, *_ in jobs]
-        _run([py, "-m", "anyd_train.evaluate", "--data", str(bench), "--split", "test", "--cache", cache,
-              "--region-source", source, *sum((["--run", s] for s in specs), []), "--json", str(report)],
-             work / "evaluate.log")
+        _run("evaluate", ["--data", str(bench), "--split", "test", "--cache", cache, "--region-source", source,
+                          *sum((["--run", s] for s in specs), []), "--json", str(report)], work / "evaluate.log")
         models = json.loads(report.read_text())["models"]
         for run, *_ in jobs:
             name, _, seed = run.rpartition("-s") if run != "planner" else ("planner", "", "0")
@@ -329,8 +336,8 @@ def markdown(report: dict) -> str:
             lines.append(f"| {code} | " + " | ".join(
                 f"{r['cities'][code]['purity']:.2f} / {r['cities'][code]['ari']:.2f} / {r['cities'][code]['regions']}"
                 for _, r in rows) + " |")
-        lines += ["", "Commands:", ""] + [f"- `{n}`: `{r['command']}` ({r['what']})"
-                                          for n, r in block["builders"].items()]
+        lines += ["", f"Commands (WORK: `{block.get('work', '--out')}`, the `--out` directory):", ""] + [
+            f"- `{n}`: `{r['command']}` ({r['what']})" for n, r in block["builders"].items()]
         s = block["summary"]
         lines += ["", f"Summary: `{json.dumps(s)}`", ""]
     return "\n".join(lines).rstrip() + "\n"
@@ -351,11 +358,14 @@ def write_report(results: Path, variant: str, block: dict) -> dict:
 # -- the figure ------------------------------------------------------------------------------------
 
 def figure(path: Path, code: str, cfg, maps: dict[str, Path], places: list[dict]) -> None:
-    """One city: its true patches (coloured by type) beside each map's regions (Voronoi cells by
-    the map's own lookup, each region its own colour), the scored frames as dots."""
+    """One city: its true patches (coloured by type) beside each map's regions (the map's own
+    lookup over a grid), each region coloured by the most common type of its frames (grey: none)
+    and outlined, so that where a colour crosses a true border a region mixes types; the scored
+    frames as dots."""
     import matplotlib
 
     matplotlib.use("Agg")
+    import matplotlib.patches
     import matplotlib.pyplot as plt
 
     from anyd_bench.cities import load_cities
@@ -374,19 +384,26 @@ def figure(path: Path, code: str, cfg, maps: dict[str, Path], places: list[dict]
     gx, gy = np.meshgrid(np.linspace(x0, x1, 240), np.linspace(y0, y1, 240))
     lat, lon = city.to_latlon(gx, gy)
     type_colour = {"downtown": (0.85, 0.3, 0.25), "residential": (0.95, 0.75, 0.3), "highway": (0.3, 0.5, 0.8)}
-    panels = [("true patches (colour: type)", None)] + [(f"{n}: {len(set(map_regions(p, places)[code]))} regions",
-                                                         p) for n, p in maps.items()]
+    city_places = [p for p in places if p["city"] == code]
+    panels = [("true patches (colour: type)", None)]
+    majority = {}
+    for n, mp in maps.items():
+        regions = map_regions(mp, city_places)[code]
+        by_region = defaultdict(Counter)
+        for g, p in zip(regions, city_places):
+            by_region[g][p["type"]] += 1
+        majority[mp] = {g: c.most_common(1)[0][0] for g, c in by_region.items()}
+        panels.append((f"{n}: {len(by_region)} regions, purity {purity(regions, [p['type'] for p in city_places]):.2f}",
+                       mp))
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.6))
     for ax, (title, mp) in zip(axes, panels):
         if mp is None:
             img = np.ones(gx.shape + (3,))
             if cfg.variant == "patchwork":
-                b = w.grid.rules.block_m
                 pid = np.vectorize(lambda x, y: w.place_of((x, y))[0])(gx, gy)
                 for p in w.patch_info:
                     img[pid == p.index] = type_colour[p.type]
                 edges = (np.diff(pid, axis=0, prepend=pid[:1]) != 0) | (np.diff(pid, axis=1, prepend=pid[:, :1]) != 0)
-                del b
             else:
                 edges = np.zeros(gx.shape, bool)
                 for a in w.areas:
@@ -397,12 +414,11 @@ def figure(path: Path, code: str, cfg, maps: dict[str, Path], places: list[dict]
         else:
             rm = RegionMap.load(mp)
             idx = rm.native.lookup_many(lat.ravel(), lon.ravel(), code).index.reshape(gx.shape)
-            _, lab = np.unique(idx, return_inverse=True)
-            lab = lab.reshape(gx.shape)
-            cmap = plt.get_cmap("tab20")
-            img = np.array([cmap(i % 20)[:3] for i in range(lab.max() + 1)])[lab]
-            img = 0.35 + 0.65 * img
-            edges = (np.diff(lab, axis=0, prepend=lab[:1]) != 0) | (np.diff(lab, axis=1, prepend=lab[:, :1]) != 0)
+            img = np.full(gx.shape + (3,), 0.8)
+            for g, kind in majority[mp].items():
+                img[idx == g] = type_colour[kind]
+            img = 0.25 + 0.75 * img
+            edges = (np.diff(idx, axis=0, prepend=idx[:1]) != 0) | (np.diff(idx, axis=1, prepend=idx[:, :1]) != 0)
             img[edges] = 0.1
         ax.imshow(img, origin="lower", extent=(x0 / 1000, x1 / 1000, y0 / 1000, y1 / 1000), interpolation="nearest")
         ax.scatter(xy[:, 0] / 1000, xy[:, 1] / 1000, s=0.3, c="k", alpha=0.35, linewidths=0)
@@ -410,9 +426,11 @@ def figure(path: Path, code: str, cfg, maps: dict[str, Path], places: list[dict]
         ax.set_xlabel("km east", fontsize=7)
         ax.tick_params(labelsize=6)
     axes[0].set_ylabel("km north", fontsize=7)
-    fig.suptitle(f"{city.name} ({code}), {cfg.variant} variant: true patches and each builder's regions "
-                 f"(dots: the scored frames)", fontsize=9)
-    fig.tight_layout()
+    handles = [matplotlib.patches.Patch(color=c, label=k) for k, c in type_colour.items()]
+    fig.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 0.0), ncol=3, fontsize=7, frameon=False)
+    fig.suptitle(f"{city.name} ({code}), {cfg.variant} variant: the true patches, and each builder's regions "
+                 f"coloured by their frames' most common type (dots: the scored frames)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.09, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -443,7 +461,7 @@ def run(args) -> dict:
              "benchmark": {"generator": GENERATOR_VERSION, "variant": cfg.variant, "frames": cfg.frames,
                            "seed": cfg.seed, "cities": cfg.cities, "trace_drives": cfg.trace_drives},
              "traces": os.path.relpath(traces, ROOT) if traces.is_relative_to(ROOT) else str(traces),
-             "frames_scored": len(places), "splits": list(SPLITS), "builders": {}}
+             "frames_scored": len(places), "splits": list(SPLITS), "work": args.out, "builders": {}}
     if "kmeans-matched" in builders and "speed-cells" not in builders:
         raise MapsError("kmeans-matched takes its K from the speed-cells map: add speed-cells to --builders")
     builders.sort(key=lambda b: b == "kmeans-matched")  # after speed-cells
