@@ -141,3 +141,12 @@ def torch_checkpoint(path: Path) -> dict:
     import torch
 
     return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def test_the_committed_report_is_its_json_rendered():
+    results = REPO / "training" / "results"
+    report = json.loads((results / "maps.json").read_text())
+    assert (results / "maps.md").read_text() == maps.markdown(report)
+    pw = report["variants"]["patchwork"]
+    assert pw["benchmark"]["frames"] == 30000 and len(pw["benchmark"]["cities"]) == 11
+    assert all(b["ade"]["status"] == "not yet run" for b in pw["builders"].values())  # until --train runs
