@@ -14,8 +14,8 @@
 # loop's (anyd_train.steps). A killed run started again skips every finished step and each
 # unfinished run continues from its last epoch; a changed recipe (anyd_train/recipe.py, the one
 # home of every number of the recipe) re-runs the runs it changes and what depends on them.
-# Two runs train side by side with one thread each: measured faster than one 2-thread process
-# (anyd_train.speed_ab --what layout).
+# Two runs train side by side with one thread each: one 2-thread process doing both runs' steps
+# took 2.7-3.5x as long on the loaded machine (anyd_train.speed_ab --what layout).
 #
 # The knobs below override the recipe (FRAMES, EPOCHS, PATIENCE, DROPOUT) or say where things go.
 set -euo pipefail
