@@ -88,7 +88,7 @@ fn kind(arg: &clap::Arg) -> Option<Kind> {
         TypeId::of::<bool>(),
         TypeId::of::<SocketAddr>(),
         TypeId::of::<IpAddr>(),
-        TypeId::of::<anyd_regions::ColumnMap>(),
+        TypeId::of::<anyd_io::ColumnMap>(),
         TypeId::of::<anyd_pseudolabel::Shard>(),
         TypeId::of::<anyd_pseudolabel::JpegDecoding>(),
         TypeId::of::<anyd_pseudolabel::GraphOptimization>(),

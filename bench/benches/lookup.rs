@@ -21,7 +21,7 @@ const K: usize = 10;
 const N_POINTS: usize = 1_000_000;
 
 fn paper_map(rng: &mut Xoshiro256PlusPlus) -> RegionMap {
-    let table = CityTable::load(&anyd_regions::default_data_dir().join("cities.toml"))
+    let table = CityTable::load(&anyd_io::default_data_dir().join("cities.toml"))
         .expect("data/cities.toml");
     let template = RegionMap::example().cities.remove(0);
     let mut map = RegionMap::example();

@@ -51,7 +51,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     if models.is_empty() {
-        models.push(anyd_regions::default_data_dir().join("models"));
+        models.push(anyd_io::default_data_dir().join("models"));
     }
     // As `anyd pseudolabel run` maps its flags.
     let options = EnsembleOptions {

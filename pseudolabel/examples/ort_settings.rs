@@ -36,7 +36,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     if models.is_empty() {
-        models.push(anyd_regions::default_data_dir().join("models"));
+        models.push(anyd_io::default_data_dir().join("models"));
     }
     let cpus = std::thread::available_parallelism().map_or(2, |n| n.get());
     let ort = EnsembleOptions::ort_defaults();

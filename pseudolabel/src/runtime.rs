@@ -58,7 +58,7 @@ fn candidates() -> Vec<PathBuf> {
         // An explicit path is the user's choice: don't silently fall back to another library.
         return out;
     }
-    let repo = anyd_regions::default_data_dir().join("..");
+    let repo = anyd_io::default_data_dir().join("..");
     let lib = repo.join(".venv").join("lib");
     if let Ok(entries) = std::fs::read_dir(&lib) {
         let mut pythons: Vec<PathBuf> = entries

@@ -299,8 +299,8 @@ fn peak_rss_mib() -> Option<f64> {
 #[test]
 #[ignore = "writes ≈ 0.5 GB of temporary files; run explicitly"]
 fn a_million_labels_stream_through_row_groups_in_bounded_memory() {
+    use anyd_io::AtomicFile;
     use anyd_pseudolabel::{jsonl_to_parquet, LabelRecord, COMMANDS, PARQUET_ROW_GROUP_ROWS};
-    use anyd_regions::AtomicFile;
     use std::io::Write;
     const ROWS: usize = 1_000_000;
     let dir = tempfile::tempdir().unwrap();

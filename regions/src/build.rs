@@ -27,12 +27,12 @@ use rayon::prelude::*;
 
 use crate::city::{CityError, CityTable};
 use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
-use crate::columns::ColumnMap;
 use crate::features::{feature_points, projected_positions};
 use crate::hungarian::min_cost_assignment;
 use crate::ingest::{city_dirs, read_city_with, IngestError};
 use crate::map::{BuildConfig, City, Features, LatLon, Region, RegionMap, MAP_SCHEMA};
 use crate::project::{haversine_m, LocalProjection};
+use anyd_io::ColumnMap;
 
 /// Build settings: the `anyd regions build` flags, minus file paths.
 #[derive(Debug, Clone, PartialEq)]
@@ -380,7 +380,8 @@ fn assign_ids(
 /// Builds the region map.
 ///
 /// ```
-/// use anyd_regions::{build, default_data_dir, BuildOptions, CityTable};
+/// use anyd_io::default_data_dir;
+/// use anyd_regions::{build, BuildOptions, CityTable};
 /// let data = default_data_dir();
 /// let table = CityTable::load(&data.join("cities.toml")).unwrap();
 /// let opts = BuildOptions { cities: Some(vec!["DEN".into()]), ..Default::default() };

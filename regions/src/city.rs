@@ -129,7 +129,7 @@ impl CityTable {
     ///
     /// ```
     /// let table = anyd_regions::CityTable::load(
-    ///     &anyd_regions::default_data_dir().join("cities.toml")).unwrap();
+    ///     &anyd_io::default_data_dir().join("cities.toml")).unwrap();
     /// assert!(table.get("MIA").is_some());
     /// ```
     pub fn load(path: &Path) -> Result<CityTable, CityError> {

@@ -6,7 +6,7 @@
 //! here, so each item has one path, `anyd_regions::Item`):
 //!
 //! `fetch` (OSM API trackpoints → `OUT/<CITY>/*.gpx`, [`fetch()`]) → `ingest` (GPX/CSV →
-//! validated points, [`read_city`]; CSV column names via `columns`, [`resolve_columns`]) →
+//! validated points, [`read_city`]; CSV column names via [`anyd_io::resolve_columns`]) →
 //! `project` (lat/lon → local metres, [`LocalProjection`]) → `features` (position, traffic
 //! patterns) → `cluster` (per-city K-means, [`GridKMeans`]) → `map` (the `anyd.regions/1` file,
 //! [`RegionMap`]), with `build` running the whole path per city of the `city` table
@@ -15,24 +15,21 @@
 //!
 //! **Cargo features.** `pipeline` (on by default) is everything but the map and its lookup: fetch,
 //! ingest, cluster, build, sweep, export, http and their dependencies (tokio, reqwest, linfa,
-//! plotters, …). Without it the crate is `map`, `lookup`, `project`, `coord` and `atomic` on
-//! serde/sha2: what the Python package `anyd` (python/) is built from, so its maturin build
-//! compiles a few crates rather than a second copy of the whole pipeline.
+//! plotters, …). Without it the crate is `map`, `lookup`, `project` and `coord` on serde/sha2:
+//! what the Python package `anyd` (python/) is built from, so its maturin build compiles a few
+//! crates rather than a second copy of the whole pipeline.
 //!
 //! Shared by all stages (and by the other crates): `coord` ([`valid_lat_lon`], the ±90/±180
-//! limits, [`CoordinateError`]: the message a refused coordinate gets) and `atomic`
-//! ([`write_atomic`], [`AtomicFile`]: the workspace's one atomic write), and [`http_client`]
-//! (the one way to build an HTTP client: rustls with the ring provider).
+//! limits, [`CoordinateError`]: the message a refused coordinate gets) and [`http_client`] (the
+//! one way to build an HTTP client: rustls with the ring provider). The tools that are not about
+//! maps (the atomic write, CSV column aliases, times, the data directory) are `anyd-io`'s.
 
-mod atomic;
 #[cfg(feature = "pipeline")]
 mod build;
 #[cfg(feature = "pipeline")]
 mod city;
 #[cfg(feature = "pipeline")]
 mod cluster;
-#[cfg(feature = "pipeline")]
-mod columns;
 mod coord;
 #[cfg(feature = "pipeline")]
 mod export;
@@ -52,7 +49,6 @@ mod project;
 #[cfg(feature = "pipeline")]
 mod sweep;
 
-pub use atomic::{is_atomic_temp, write_atomic, AtomicFile};
 #[cfg(feature = "pipeline")]
 pub use build::{
     build, check_fetch_complete, BuildError, BuildOptions, BuildOutput, IdChange, Refine,
@@ -63,11 +59,6 @@ pub use city::{CityEntry, CityError, CityTable, DrivingSide, UnknownCity};
 pub use cluster::{
     silhouette_sampled, ClusterError, Clusterer, Clustering, GridKMeans, LinfaKMeans, Seeding,
     WeightedPoints,
-};
-#[cfg(feature = "pipeline")]
-pub use columns::{
-    normalise_column, resolve_columns, ColumnError, ColumnField, ColumnMap, ColumnSchema,
-    FoundColumn, ResolvedColumns, MANIFEST_COLUMNS, TRACE_COLUMNS,
 };
 pub use coord::{
     check_lat_lon, coordinate_text, parse_coordinate, valid_lat_lon, CoordinateAxis,
@@ -93,9 +84,9 @@ pub use http::http_client;
 pub use hungarian::min_cost_assignment;
 #[cfg(feature = "pipeline")]
 pub use ingest::{
-    city_dirs, city_trace_points, parse_time, read_city, read_city_with, read_csv, read_csv_with,
-    read_gpx, read_trace_file, read_trace_file_with, trace_files, CityTraces, IngestError,
-    TraceFile, TracePoint,
+    city_dirs, city_trace_points, read_city, read_city_with, read_csv, read_csv_with, read_gpx,
+    read_trace_file, read_trace_file_with, trace_files, CityTraces, IngestError, TraceFile,
+    TracePoint,
 };
 pub use lookup::{RegionHit, RegionIndex, GRID_MARGIN_M2};
 pub use map::{
@@ -105,24 +96,3 @@ pub use map::{
 pub use project::{haversine_m, LocalProjection, EARTH_RADIUS_M};
 #[cfg(feature = "pipeline")]
 pub use sweep::{format_sweep_table, sweep, SweepOptions, SweepRow};
-
-use std::path::PathBuf;
-
-/// The embedded default data directory (`data/` of the anyd checkout), or `$ANYD_DATA` when set.
-///
-/// ```
-/// let dir = anyd_regions::default_data_dir();
-/// assert!(dir.ends_with("data") || std::env::var_os("ANYD_DATA").is_some());
-/// ```
-pub fn default_data_dir() -> PathBuf {
-    match std::env::var_os("ANYD_DATA") {
-        Some(dir) => PathBuf::from(dir),
-        None => {
-            let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-                .join("..")
-                .join("data");
-            // Canonical when it exists, so messages show `/repo/data/...`, not `/repo/regions/../data`.
-            dir.canonicalize().unwrap_or(dir)
-        }
-    }
-}

@@ -436,7 +436,7 @@ impl RegionMap {
         text
     }
 
-    /// Writes the sealed map atomically ([`write_atomic`](crate::write_atomic)), so a reader never
+    /// Writes the sealed map atomically ([`anyd_io::write_atomic`]), so a reader never
     /// sees half a map. Returns the content hash written.
     ///
     /// ```
@@ -449,7 +449,7 @@ impl RegionMap {
     /// ```
     pub fn save(&self, path: &Path) -> Result<String, MapError> {
         let text = self.to_json();
-        crate::atomic::write_atomic(path, text.as_bytes()).map_err(|source| MapError::Write {
+        anyd_io::write_atomic(path, text.as_bytes()).map_err(|source| MapError::Write {
             path: path.to_path_buf(),
             source,
         })?;

@@ -9,11 +9,11 @@ use serde::Serialize;
 use crate::build::{check_fetch_complete, select_cities, BuildError};
 use crate::city::CityTable;
 use crate::cluster::{silhouette_sampled, Clusterer, GridKMeans};
-use crate::columns::ColumnMap;
 use crate::features::{feature_points, projected_positions};
 use crate::ingest::read_city_with;
 use crate::map::Features;
 use crate::project::LocalProjection;
+use anyd_io::ColumnMap;
 
 /// Sweep settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -67,7 +67,8 @@ pub struct SweepRow {
 /// Runs the sweep: one row per city (table order) and K (given order).
 ///
 /// ```
-/// use anyd_regions::{default_data_dir, sweep, CityTable, SweepOptions};
+/// use anyd_io::default_data_dir;
+/// use anyd_regions::{sweep, CityTable, SweepOptions};
 /// let data = default_data_dir();
 /// let table = CityTable::load(&data.join("cities.toml")).unwrap();
 /// let opts = SweepOptions { ks: vec![1, 3], cities: Some(vec!["DEN".into()]), ..Default::default() };

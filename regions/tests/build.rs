@@ -388,7 +388,7 @@ fn refine_splits_a_region_with_parent_prefix() {
 
 #[test]
 fn traffic_features_build_from_timed_tracks() {
-    let data = anyd_regions::default_data_dir();
+    let data = anyd_io::default_data_dir();
     let table = CityTable::load(&data.join("cities.toml")).unwrap();
     let opts = BuildOptions {
         features: anyd_regions::Features::Traffic,
@@ -407,13 +407,13 @@ fn traffic_features_build_from_timed_tracks() {
 }
 
 fn default_map_path() -> PathBuf {
-    anyd_regions::default_data_dir().join("regions.json")
+    anyd_io::default_data_dir().join("regions.json")
 }
 
 /// `data/regions.json` is what `anyd regions build --out data/regions.json` writes from `data/`.
 #[test]
 fn embedded_default_map_is_reproducible() {
-    let data = anyd_regions::default_data_dir();
+    let data = anyd_io::default_data_dir();
     let path = default_map_path();
     let committed = std::fs::read_to_string(&path).unwrap_or_else(|e| {
         panic!(

@@ -14,7 +14,7 @@ use serde_json::Value;
 /// All cities of the city table with `k` regions each at random positions inside the extent;
 /// `refine` also splits the first region of each city into 3 children, one of them into 2.
 fn table_map(k: usize, refine: bool, seed: u64) -> RegionMap {
-    let table = CityTable::load(&anyd_regions::default_data_dir().join("cities.toml")).unwrap();
+    let table = CityTable::load(&anyd_io::default_data_dir().join("cities.toml")).unwrap();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
     let mut map = RegionMap::example();
     map.cities.clear();

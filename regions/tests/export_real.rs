@@ -10,7 +10,7 @@ use anyd_regions::{
 
 /// A one-city map clustered from the city's embedded traces, and those trace points.
 fn clustered(code: &str, k: usize) -> (RegionMap, Vec<LatLon>) {
-    let data = anyd_regions::default_data_dir();
+    let data = anyd_io::default_data_dir();
     let table = CityTable::load(&data.join("cities.toml")).unwrap();
     let entry = table.get(code).unwrap();
     let traces = read_city(&data.join("traces"), entry).unwrap();

@@ -541,8 +541,7 @@ async fn an_unfinished_fetch_is_refused_by_build_unless_allowed() {
     let out = tempfile::tempdir().unwrap();
     run(&config, &rec, out.path()).await.0.unwrap_err();
     let table =
-        anyd_regions::CityTable::load(&anyd_regions::default_data_dir().join("cities.toml"))
-            .unwrap();
+        anyd_regions::CityTable::load(&anyd_io::default_data_dir().join("cities.toml")).unwrap();
     let opts = anyd_regions::BuildOptions {
         cities: Some(vec!["NRU".into()]),
         k: 2,

@@ -1,6 +1,7 @@
 //! Ingest on the real sample traces of `data/traces` (counts documented in data/README.md).
 
-use anyd_regions::{default_data_dir, read_city, trace_files, CityTable};
+use anyd_io::default_data_dir;
+use anyd_regions::{read_city, trace_files, CityTable};
 
 fn table() -> CityTable {
     CityTable::load(&default_data_dir().join("cities.toml")).unwrap()

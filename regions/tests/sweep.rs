@@ -1,8 +1,7 @@
 //! `sweep` on the embedded data: one row per city and K, consistent sizes, falling inertia.
 
-use anyd_regions::{
-    default_data_dir, format_sweep_table, sweep, BuildError, CityTable, SweepOptions,
-};
+use anyd_io::default_data_dir;
+use anyd_regions::{format_sweep_table, sweep, BuildError, CityTable, SweepOptions};
 
 fn table() -> CityTable {
     CityTable::load(&default_data_dir().join("cities.toml")).unwrap()

@@ -66,7 +66,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         .with_context(|| format!("creating the demo directory {}", args.out.display()))?;
     let map = args.out.join("regions.json");
     let labels = args.out.join("pseudolabels");
-    let data = anyd_regions::default_data_dir();
+    let data = anyd_io::default_data_dir();
 
     step("1/3", "region map from the embedded GPS traces");
     let map_arg = map.display().to_string();

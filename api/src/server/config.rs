@@ -8,7 +8,7 @@ use anyd_pseudolabel::{EnsembleOptions, GraphOptimization, JpegDecoding};
 use clap::{Args, ValueEnum};
 use serde::{Deserialize, Serialize};
 
-use crate::flags::{integer, number, MAX_VARIANCE_M2, MIN_SECONDS};
+use anyd_io::flags::{integer, number, MAX_VARIANCE_M2, MIN_SECONDS};
 
 /// Log line format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ValueEnum)]
@@ -131,7 +131,7 @@ const MAX_HEADER_READ_TIMEOUT_S: f64 = 3_600.0;
 
 impl Default for ServeConfig {
     fn default() -> Self {
-        let data = anyd_regions::default_data_dir();
+        let data = anyd_io::default_data_dir();
         // The pseudo-labeller's measured defaults (one thread per member, members side by side,
         // no spinning) suit a server on a small machine too: decoding needs the other cores.
         let ort = EnsembleOptions::default();

@@ -449,7 +449,7 @@ mod tests {
         let region = route_of("/v1/region", false).unwrap();
         assert!(ROUTES[region].answer_now(&Method::GET).is_some());
         assert!(ROUTES[region].answer_now(&Method::HEAD).is_none());
-        let map = anyd_regions::default_data_dir().join("regions.json");
+        let map = anyd_io::default_data_dir().join("regions.json");
         let mut statuses = std::collections::BTreeSet::new();
         for map in [map, "/nonexistent.json".into()] {
             let config = ServeConfig {

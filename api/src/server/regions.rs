@@ -339,7 +339,7 @@ mod tests {
     /// map, with and without fallback, for awkward numbers.
     #[test]
     fn prepared_point_answers_match_serde() {
-        let dir = anyd_regions::default_data_dir();
+        let dir = anyd_io::default_data_dir();
         let map = anyd_regions::RegionMap::load(&dir.join("regions.json")).unwrap();
         let state = MapState::new(anyd_regions::RegionIndex::new(&map));
         let mut checked = 0;

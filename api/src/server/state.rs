@@ -41,7 +41,7 @@ impl MapState {
     /// Indexes `map` and writes the fixed JSON parts of its point answers.
     ///
     /// ```
-    /// let dir = anyd_regions::default_data_dir();
+    /// let dir = anyd_io::default_data_dir();
     /// let map = anyd_regions::RegionMap::load(&dir.join("regions.json")).unwrap();
     /// let state = anyd::MapState::new(anyd_regions::RegionIndex::new(&map));
     /// let hit = state.index.lookup(25.7617, -80.1918).unwrap();

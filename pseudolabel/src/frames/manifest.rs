@@ -4,7 +4,7 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::sync::Arc;
 
-use anyd_regions::{resolve_columns, ColumnMap, MANIFEST_COLUMNS};
+use anyd_io::{resolve_columns, ColumnMap, MANIFEST_COLUMNS};
 
 use super::order::{ext_of, Entry, Found, OrderBuilder, Series};
 use super::FramesError;

@@ -18,7 +18,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyd_regions::ColumnMap;
+use anyd_io::ColumnMap;
 
 use order::OrderBuilder;
 
@@ -53,7 +53,7 @@ pub enum FramesError {
 pub enum Source {
     /// A JSONL or CSV manifest (by extension); paths relative to the manifest's directory. JSONL
     /// keys are exactly `path`, `city`, `lat`, …; CSV headers may also use the aliases of
-    /// [`MANIFEST_COLUMNS`](anyd_regions::MANIFEST_COLUMNS) (`latitude`, `lng`,
+    /// [`MANIFEST_COLUMNS`](anyd_io::MANIFEST_COLUMNS) (`latitude`, `lng`,
     /// `speed_kmh`, …) or `--columns` names.
     Manifest(PathBuf),
     /// A directory tree of images/videos; the city is the path component at `city_component`

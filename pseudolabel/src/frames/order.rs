@@ -72,7 +72,7 @@ impl Found {
     }
 }
 
-/// A timestamp: unix seconds, or (as text) any time [`anyd_regions::parse_time`] reads.
+/// A timestamp: unix seconds, or (as text) any time [`anyd_io::parse_time`] reads.
 fn seconds_or_time<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
     #[derive(Deserialize)]
     #[serde(untagged)]
@@ -84,7 +84,7 @@ fn seconds_or_time<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>
         None => Ok(None),
         Some(Raw::Seconds(t)) => Ok(Some(t)),
         Some(Raw::Text(s)) if s.trim().is_empty() => Ok(None),
-        Some(Raw::Text(s)) => anyd_regions::parse_time(&s).map(Some).ok_or_else(|| {
+        Some(Raw::Text(s)) => anyd_io::parse_time(&s).map(Some).ok_or_else(|| {
             serde::de::Error::custom(format!(
                 "timestamp {s:?} is neither unix seconds nor an ISO 8601 time with an offset"
             ))

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyd_regions::ColumnMap;
+use anyd_io::ColumnMap;
 
 use super::PipelineError;
 use crate::ensemble::EnsembleOptions;
@@ -60,7 +60,7 @@ impl RunConfig {
     /// assert_eq!(c.batch_size, 32);
     /// ```
     pub fn with_defaults(out: PathBuf) -> RunConfig {
-        let data = anyd_regions::default_data_dir();
+        let data = anyd_io::default_data_dir();
         RunConfig {
             models: vec![data.join("models")],
             sources: vec![

@@ -10,7 +10,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use anyd_regions::AtomicFile;
+use anyd_io::AtomicFile;
 
 use super::chunks::{for_each_line, parse_line};
 use super::{run_dir, PipelineError};

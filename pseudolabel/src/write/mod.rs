@@ -2,7 +2,7 @@
 //! figures (`figures`: histogram, kept per city, risk–coverage) and the Parquet copies of the label files (`parquet`). The records
 //! themselves are in [`crate::schema`].
 //!
-//! Every file is written through [`anyd_regions::write_atomic`] / [`anyd_regions::AtomicFile`]
+//! Every file is written through [`anyd_io::write_atomic`] / [`anyd_io::AtomicFile`]
 //! (a temporary name in the same directory, fsynced and renamed), so a reader (or a resumed run)
 //! sees either the whole file or none of it.
 
@@ -58,9 +58,9 @@ pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> WriteError + '_ 
     }
 }
 
-/// [`anyd_regions::write_atomic`], its error naming the file.
+/// [`anyd_io::write_atomic`], its error naming the file.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
-    anyd_regions::write_atomic(path, bytes).map_err(io(path))
+    anyd_io::write_atomic(path, bytes).map_err(io(path))
 }
 
 /// Serialises records as JSON lines.

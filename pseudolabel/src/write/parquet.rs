@@ -24,7 +24,7 @@ use parquet::file::properties::WriterProperties;
 use parquet::file::writer::{SerializedFileWriter, SerializedRowGroupWriter};
 use parquet::schema::parser::parse_message_type;
 
-use anyd_regions::AtomicFile;
+use anyd_io::AtomicFile;
 
 use super::{read_jsonl, WriteError};
 use crate::model::WAYPOINTS;

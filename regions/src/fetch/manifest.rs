@@ -13,8 +13,8 @@ use serde::{Deserialize, Serialize};
 use super::page::{page_points, parse_page};
 use super::tiles::format_extent;
 use super::{FetchConfig, FetchError, FetchEvent, Tile};
-use crate::atomic::{is_atomic_temp, write_atomic};
 use crate::map::Extent;
+use anyd_io::{is_atomic_temp, write_atomic};
 
 /// Name of the manifest in each city's output directory.
 pub const FETCH_MANIFEST_FILE: &str = "fetch.json";

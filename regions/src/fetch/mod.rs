@@ -20,7 +20,7 @@
 //! OUT/<CITY>/fetch.json              FetchManifest: bbox, tiles, pages, points, complete flags
 //! ```
 //!
-//! Every file is written atomically ([`write_atomic`](crate::write_atomic)), so a killed fetch
+//! Every file is written atomically ([`anyd_io::write_atomic`]), so a killed fetch
 //! leaves only whole pages behind and the next run requests just the pages that are missing.
 //!
 //! The API returns two kinds of points, and pages keep both: identifiable and trackable traces

@@ -3,13 +3,14 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use super::{parse_time, IngestError, TraceFile, TracePoint};
-use crate::columns::{self, ColumnMap, TRACE_COLUMNS};
+use anyd_io::{parse_time, ColumnMap, TRACE_COLUMNS};
+
+use super::{IngestError, TraceFile, TracePoint};
 use crate::coord::valid_lat_lon;
 
 /// Reads one CSV file's bytes: a header naming lat and lon columns, optionally time and track
 /// (any column order, extra columns ignored; the names `lat,lon,time,track` or their aliases, see
-/// [`resolve_columns`](crate::resolve_columns)); times unix seconds or ISO 8601 with an offset ([`parse_time`]),
+/// [`anyd_io::resolve_columns`]); times unix seconds or ISO 8601 with an offset ([`parse_time`]),
 /// may be empty; rows with the same track form one segment (in row order), tracks in order of
 /// first appearance.
 ///
@@ -29,7 +30,8 @@ pub fn read_csv(bytes: &[u8], path: &Path) -> Result<TraceFile, IngestError> {
 /// [`read_csv`] with explicit column names (`--columns`) for some fields; the others by alias.
 ///
 /// ```
-/// use anyd_regions::{read_csv_with, ColumnMap, TRACE_COLUMNS};
+/// use anyd_io::{ColumnMap, TRACE_COLUMNS};
+/// use anyd_regions::read_csv_with;
 /// let csv = b"Breite,Laenge,Zeit\n52.5,13.4,2020-01-01T01:00:00+01:00\n";
 /// let map = ColumnMap::parse("lat=Breite,lon=Laenge,time=Zeit", &TRACE_COLUMNS).unwrap();
 /// let file = read_csv_with(csv, "b.csv".as_ref(), &map).unwrap();
@@ -57,7 +59,7 @@ pub fn read_csv_with(
         path: path.to_path_buf(),
         source,
     };
-    let found = columns::resolve_columns(&TRACE_COLUMNS, &header, columns).map_err(columns_err)?;
+    let found = anyd_io::resolve_columns(&TRACE_COLUMNS, &header, columns).map_err(columns_err)?;
     found.require(&["lat", "lon"]).map_err(columns_err)?;
     let (Some(lat_col), Some(lon_col)) = (found.index("lat"), found.index("lon")) else {
         unreachable!("required above");

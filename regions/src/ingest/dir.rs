@@ -7,16 +7,16 @@ use sha2::{Digest, Sha256};
 
 use super::{read_csv_with, read_gpx, CityTraces, IngestError, TraceFile, TracePoint};
 use crate::city::{CityEntry, UnknownCity};
-use crate::columns::ColumnMap;
 use crate::fetch::FETCH_MANIFEST_FILE;
 use crate::map::InputFile;
+use anyd_io::ColumnMap;
 
 /// Every valid point of city `code`'s trace files under `root`: those of `root/<CODE>/`, or when
 /// there is no such directory, of `root` itself; none when `root` is no directory. For drawing
 /// (`regions map`, the map page), where file boundaries and times do not matter.
 ///
 /// ```
-/// let root = anyd_regions::default_data_dir().join("traces");
+/// let root = anyd_io::default_data_dir().join("traces");
 /// let points = anyd_regions::city_trace_points(&root, "MIA").unwrap();
 /// assert!(points.len() > 100);
 /// assert!(anyd_regions::city_trace_points(&root.join("none"), "MIA").unwrap().is_empty());
@@ -140,7 +140,8 @@ pub fn read_trace_file_with(
 /// an error).
 ///
 /// ```
-/// use anyd_regions::{default_data_dir, read_city, CityTable};
+/// use anyd_io::default_data_dir;
+/// use anyd_regions::{read_city, CityTable};
 /// let data = default_data_dir();
 /// let table = CityTable::load(&data.join("cities.toml")).unwrap();
 /// let den = read_city(&data.join("traces"), table.get("DEN").unwrap()).unwrap();

@@ -5,7 +5,9 @@ use std::path::Path;
 use xml::common::Position;
 use xml::reader::{ParserConfig, XmlEvent};
 
-use super::{parse_time, IngestError, TraceFile, TracePoint};
+use anyd_io::parse_time;
+
+use super::{IngestError, TraceFile, TracePoint};
 use crate::coord::valid_lat_lon;
 
 /// Reads one GPX (1.0 or 1.1) file's bytes. `path` is only used in errors.

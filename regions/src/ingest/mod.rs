@@ -11,7 +11,7 @@
 //! error naming the file and line, never silently dropped.
 //!
 //! CSV headers may spell their columns as real exports do (`Latitude`, `lng`, `capture_time`,
-//! `trip_id`, …): see [`resolve_columns`](crate::resolve_columns) for the aliases and `--columns` mappings.
+//! `trip_id`, …): see [`anyd_io::resolve_columns`] for the aliases and `--columns` mappings.
 //!
 //! GPX is read with a streaming pass of `xml-rs` (the XML parser under the `gpx` crate) rather
 //! than `gpx::read`, because `gpx::read` rejects a whole file for one out-of-range coordinate
@@ -21,17 +21,17 @@
 //!
 //! Files follow the data: `dir` (a traces directory → its cities and trace files → one city's
 //! kept points) reads each file with `gpx_reader` or `csv_reader`, which take times apart with
-//! `timestamps`.
+//! [`anyd_io::parse_time`].
 
 mod csv_reader;
 mod dir;
 mod gpx_reader;
-mod timestamps;
 
 use std::path::PathBuf;
 
+use anyd_io::ColumnError;
+
 use crate::city::UnknownCity;
-use crate::columns::ColumnError;
 use crate::map::{InputFile, PointCounts};
 
 pub use csv_reader::{read_csv, read_csv_with};
@@ -40,7 +40,6 @@ pub use dir::{
     trace_files,
 };
 pub use gpx_reader::read_gpx;
-pub use timestamps::parse_time;
 
 /// One valid trace point; `time` is unix seconds, NaN when the point has none.
 #[derive(Debug, Clone, Copy, PartialEq)]

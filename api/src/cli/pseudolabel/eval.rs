@@ -42,7 +42,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
         .and_then(|b| serde_json::from_slice::<anyd_pseudolabel::Summary>(&b).ok())
         .and_then(|s| s.threshold);
     let png = report.risk_coverage_png(threshold)?;
-    anyd_regions::write_atomic(&plot, &png)
+    anyd_io::write_atomic(&plot, &png)
         .with_context(|| format!("writing the risk–coverage figure {}", plot.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

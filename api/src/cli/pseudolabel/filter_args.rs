@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyd::flags::{number, MAX_VARIANCE_M2};
+use anyd_io::flags::{number, MAX_VARIANCE_M2};
 use anyd_pseudolabel::{format_risk_coverage, Filter, Summary};
 use clap::{Args, ValueEnum};
 

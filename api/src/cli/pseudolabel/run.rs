@@ -3,11 +3,11 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyd::flags::{integer, number};
+use anyd_io::flags::{integer, number};
+use anyd_io::{ColumnMap, MANIFEST_COLUMNS};
 use anyd_pseudolabel::{
     EnsembleOptions, GraphOptimization, JpegDecoding, Progress, RunConfig, Shard, Source,
 };
-use anyd_regions::{ColumnMap, MANIFEST_COLUMNS};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 

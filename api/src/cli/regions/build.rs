@@ -3,10 +3,9 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyd::flags::integer;
-use anyd_regions::{
-    build, BuildOptions, CityTable, ColumnMap, Features, IdChange, Refine, RegionMap, TRACE_COLUMNS,
-};
+use anyd_io::flags::integer;
+use anyd_io::{ColumnMap, TRACE_COLUMNS};
+use anyd_regions::{build, BuildOptions, CityTable, Features, IdChange, Refine, RegionMap};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
@@ -69,7 +68,7 @@ fn parse_trace_columns(spec: &str) -> Result<ColumnMap, String> {
 impl TraceInputArgs {
     /// The city table and traces directory, defaulting to the embedded data.
     pub fn load(&self) -> anyhow::Result<(CityTable, PathBuf)> {
-        let data = anyd_regions::default_data_dir();
+        let data = anyd_io::default_data_dir();
         let cities = self
             .cities
             .clone()

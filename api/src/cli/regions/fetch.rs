@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use anyd::flags::{integer, number, MIN_SECONDS};
+use anyd_io::flags::{integer, number, MIN_SECONDS};
 use anyd_regions::{
     fetch, parse_bbox, CityTable, Extent, FetchConfig, FetchEvent, FetchProgress, MAX_PAGE_POINTS,
     OSM_API,
@@ -162,7 +162,7 @@ fn city_extent(args: &FetchArgs) -> anyhow::Result<(String, Extent)> {
     let path = args
         .cities
         .clone()
-        .unwrap_or_else(|| anyd_regions::default_data_dir().join("cities.toml"));
+        .unwrap_or_else(|| anyd_io::default_data_dir().join("cities.toml"));
     let table = CityTable::load(&path).context("no --bbox given, so the city table is needed")?;
     let city = table
         .require(&args.city.to_ascii_uppercase(), &path.display().to_string())

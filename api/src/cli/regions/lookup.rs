@@ -7,8 +7,8 @@ use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyd::flags::number;
 use anyd::MAX_WITHIN_M;
+use anyd_io::flags::number;
 use anyd_regions::{parse_coordinate, CoordinateAxis, RegionHit, RegionIndex, RegionMap};
 use anyhow::{bail, Context};
 use clap::Args;
@@ -39,7 +39,7 @@ pub fn run(args: LookupArgs) -> anyhow::Result<ExitCode> {
     let map_path = args
         .map
         .clone()
-        .unwrap_or_else(|| anyd_regions::default_data_dir().join("regions.json"));
+        .unwrap_or_else(|| anyd_io::default_data_dir().join("regions.json"));
     let map = RegionMap::load(&map_path).context("loading the region map")?;
     let index = RegionIndex::new(&map);
 

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyd::flags::integer;
+use anyd_io::flags::integer;
 use anyd_regions::{
     cells_of, city_position, geojson_of, png_of, GeoJsonOptions, PngOptions, RegionIndex, RegionMap,
 };
@@ -49,7 +49,7 @@ pub fn run(args: MapArgs) -> anyhow::Result<ExitCode> {
     let map_path = args
         .map
         .clone()
-        .unwrap_or_else(|| anyd_regions::default_data_dir().join("regions.json"));
+        .unwrap_or_else(|| anyd_io::default_data_dir().join("regions.json"));
     let map = RegionMap::load(&map_path).context("loading the region map")?;
     let city = city_position(&map, &args.city)
         .with_context(|| format!("region map {}", map_path.display()))?;
@@ -61,7 +61,7 @@ pub fn run(args: MapArgs) -> anyhow::Result<ExitCode> {
         let root = args
             .traces
             .clone()
-            .unwrap_or_else(|| anyd_regions::default_data_dir().join("traces"));
+            .unwrap_or_else(|| anyd_io::default_data_dir().join("traces"));
         let points = anyd_regions::city_trace_points(&root, &args.city)?;
         if points.is_empty() && explicit {
             bail!(

@@ -2,7 +2,7 @@
 
 use std::process::ExitCode;
 
-use anyd::flags::integer;
+use anyd_io::flags::integer;
 use anyd_regions::{format_sweep_table, sweep, SweepOptions};
 use clap::Args;
 

@@ -186,7 +186,7 @@ impl ColumnSchema {
 /// whitespace, ASCII lowercase, spaces and hyphens as `_`.
 ///
 /// ```
-/// assert_eq!(anyd_regions::normalise_column("\u{feff} Trip-ID "), "trip_id");
+/// assert_eq!(anyd_io::normalise_column("\u{feff} Trip-ID "), "trip_id");
 /// ```
 pub fn normalise_column(name: &str) -> String {
     name.trim_start_matches('\u{feff}')

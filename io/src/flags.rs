@@ -10,9 +10,9 @@
 //! use clap::Parser;
 //! #[derive(Debug, Parser)]
 //! struct Cli {
-//!     #[arg(long, value_name = "N", value_parser = anyd::flags::integer::<usize>(1, 64))]
+//!     #[arg(long, value_name = "N", value_parser = anyd_io::flags::integer::<usize>(1, 64))]
 //!     n: usize,
-//!     #[arg(long, value_name = "SECS", value_parser = anyd::flags::number::<f64>(0.001, 60.0))]
+//!     #[arg(long, value_name = "SECS", value_parser = anyd_io::flags::number::<f64>(0.001, 60.0))]
 //!     secs: f64,
 //! }
 //! let cli = Cli::try_parse_from(["x", "--n", "8", "--secs", "0.5"]).unwrap();

@@ -9,7 +9,7 @@ use super::{ColumnError, ColumnSchema};
 /// [`ColumnSchema`]'s fields. Empty (the default) means aliases only.
 ///
 /// ```
-/// use anyd_regions::{ColumnMap, MANIFEST_COLUMNS, TRACE_COLUMNS};
+/// use anyd_io::{ColumnMap, MANIFEST_COLUMNS, TRACE_COLUMNS};
 /// let map = ColumnMap::parse(" lon = Lng , lat=Lat_x", &TRACE_COLUMNS).unwrap();
 /// assert_eq!(map.to_string(), "lat=Lat_x,lon=Lng");
 /// assert!(ColumnMap::parse("height=h", &TRACE_COLUMNS).is_err());

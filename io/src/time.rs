@@ -1,4 +1,4 @@
-//! Trace point times → unix seconds.
+//! Times in inputs (trace points, manifest rows) → unix seconds.
 
 use time::format_description::well_known::{Iso8601, Rfc3339};
 
@@ -8,7 +8,7 @@ use time::format_description::well_known::{Iso8601, Rfc3339};
 /// unknown).
 ///
 /// ```
-/// use anyd_regions::parse_time;
+/// use anyd_io::parse_time;
 /// assert_eq!(parse_time("1970-01-01T00:01:00Z"), Some(60.0));
 /// assert_eq!(parse_time("1970-01-01T02:01:00+02:00"), Some(60.0));
 /// assert_eq!(parse_time("1970-01-01 02:01:00+0200"), Some(60.0));

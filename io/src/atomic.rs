@@ -20,7 +20,7 @@ const BUFFER_BYTES: usize = 1 << 16;
 /// was never renamed, so it never became part of any output and can be removed.
 ///
 /// ```
-/// use anyd_regions::is_atomic_temp;
+/// use anyd_io::is_atomic_temp;
 /// assert!(is_atomic_temp(".regions.json.x1Yz9a.part"));
 /// assert!(!is_atomic_temp("regions.json"));
 /// ```
@@ -34,7 +34,7 @@ pub fn is_atomic_temp(name: &str) -> bool {
 /// ```
 /// let dir = tempfile::tempdir().unwrap();
 /// let path = dir.path().join("fetch.json");
-/// anyd_regions::write_atomic(&path, b"{}\n").unwrap();
+/// anyd_io::write_atomic(&path, b"{}\n").unwrap();
 /// assert_eq!(std::fs::read(&path).unwrap(), b"{}\n");
 /// ```
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
@@ -51,7 +51,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
 /// use std::io::Write;
 /// let dir = tempfile::tempdir().unwrap();
 /// let path = dir.path().join("labels.jsonl");
-/// let mut out = anyd_regions::AtomicFile::create(&path).unwrap();
+/// let mut out = anyd_io::AtomicFile::create(&path).unwrap();
 /// writeln!(out, "{{\"seq\":0}}").unwrap();
 /// assert!(!path.exists(), "nothing is visible before the commit");
 /// out.commit().unwrap();

@@ -18,7 +18,7 @@
 //! | `path`, `city`, `command`, `id`, `video`, `fps` (manifests) | `file`, `file_path`, `filename`, `file_name`, `image`, `image_path`, `frame_path`; `city_code`; `cmd`; `frame_id`, `image_id`; `video_id`; `frame_rate`, `framerate` |
 //!
 //! ```
-//! use anyd_regions::{resolve_columns, ColumnMap, TRACE_COLUMNS};
+//! use anyd_io::{resolve_columns, ColumnMap, TRACE_COLUMNS};
 //! let header = ["\u{feff}Latitude", "Lng", "capture_time", "trip_id"];
 //! let found = resolve_columns(&TRACE_COLUMNS, &header, &ColumnMap::default()).unwrap();
 //! assert_eq!((found.index("lat"), found.index("lon")), (Some(0), Some(1)));
