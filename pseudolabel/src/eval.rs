@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::convention::{COMMANDS, WAYPOINTS};
 use crate::metrics::{ade_fde, risk_coverage, ErrorMetrics, Path5, RiskRow, Scored};
-use crate::model::{COMMANDS, WAYPOINTS};
 use crate::schema::LabelRecord;
 use crate::write::{read_jsonl, WriteError};
 

@@ -37,7 +37,7 @@ use std::collections::BTreeMap;
 use anyd_regions::RegionMap;
 use serde::{Deserialize, Serialize};
 
-use crate::model::COMMANDS;
+use crate::convention::COMMANDS;
 
 /// Channel order of the image input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -7,8 +7,9 @@
 //! The modules follow the data's path. They are private: what they export is re-exported here,
 //! so every item has the one path `anyd_pseudolabel::Item`.
 //!
-//! 1. **Models**: `runtime` finds and loads ONNX Runtime ([`init_runtime`]); `model` reads and
-//!    checks one model's metadata and signature ([`ModelSpec`], [`COMMANDS`]); `interface` maps
+//! 1. **Models**: `runtime` finds and loads ONNX Runtime ([`init_runtime`]); `convention` is the
+//!    command branches and waypoints of anyd's models ([`COMMANDS`], [`WAYPOINTS`]); `model` reads
+//!    and checks one model's metadata and signature ([`ModelSpec`]); `interface` maps
 //!    models of another convention onto anyd's ([`Interface`]); `ensemble` loads the members,
 //!    checks them against each other, runs them and computes the statistics ([`Ensemble`],
 //!    [`EnsembleOptions`], [`member_statistics`]).
@@ -25,6 +26,7 @@
 //! 5. **Evaluation**: `eval` scores a run against held-back truth ([`evaluate`]) with the error
 //!    metrics of `metrics` ([`ade_fde`], [`risk_coverage`]).
 
+mod convention;
 mod ensemble;
 mod eval;
 mod filter;
@@ -40,6 +42,7 @@ mod shard;
 mod video;
 mod write;
 
+pub use convention::{COMMANDS, WAYPOINTS};
 pub use ensemble::{
     calibration_of, member_statistics, BranchStats, Ensemble, EnsembleOptions, FrameInput,
     FrameStats, GraphOptimization,
@@ -55,9 +58,7 @@ pub use job::{merge, recorded_shard, run, PipelineError, Progress, RunConfig, Ru
 pub use metrics::{
     ade_fde, format_risk_coverage, risk_coverage, ErrorMetrics, Path5, RiskRow, Scored,
 };
-pub use model::{
-    MemberInfo, ModelError, ModelSpec, Normalization, COMMANDS, MODEL_SCHEMA, WAYPOINTS,
-};
+pub use model::{MemberInfo, ModelError, ModelSpec, Normalization, MODEL_SCHEMA};
 pub use pixels::{
     decode, decode_draft, decode_within, draft_scale, load_image, model_input, resize_bilinear,
     JpegDecoding, PixelError, MAX_IMAGE_SIDE, PREPROCESSING_VERSION,

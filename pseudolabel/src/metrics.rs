@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::WAYPOINTS;
+use crate::convention::WAYPOINTS;
 
 /// Waypoints of one path: `[x, y]` metres at 0.5, 1.0, …, 2.5 s.
 pub type Path5 = [[f32; 2]; WAYPOINTS];

@@ -10,17 +10,12 @@ use ort::session::Session;
 use ort::value::TensorElementType;
 use serde::{Deserialize, Serialize};
 
+use crate::convention::{COMMANDS, WAYPOINTS};
 use crate::interface::{Interface, OutputLayout};
 use crate::runtime::RuntimeError;
 
 /// The metadata schema tag every model must carry in `anyd.schema`.
 pub const MODEL_SCHEMA: &str = "anyd.model/1";
-
-/// The command order of the convention: one-hot index and branch index.
-pub const COMMANDS: [&str; 3] = ["left", "forward", "right"];
-
-/// Number of waypoints per branch in the convention (every 0.5 s, 2.5 s ahead).
-pub const WAYPOINTS: usize = 5;
 
 /// Errors loading, checking or running models.
 #[derive(Debug, thiserror::Error)]

@@ -13,10 +13,10 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::convention::WAYPOINTS;
 use crate::filter::{Calibration, Filter};
 use crate::interface::Interface;
 use crate::metrics::RiskRow;
-use crate::model::WAYPOINTS;
 use crate::pixels::JpegDecoding;
 
 /// `schema` of `run.json`.

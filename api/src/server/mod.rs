@@ -3,7 +3,8 @@
 //! The modules follow a request's path: `config` → [`service`] (`middleware`: request id,
 //! timeout, metrics, logs, `problem` documents for every error) around the router of the route
 //! table (`routes`: every route once, with its handler and its `openapi` operation) → handlers
-//! (`regions`, `waypoints` → `batcher` → `models`, `ops`, `page`) over the swappable `state`.
+//! (`regions`, `waypoints` → `batcher` → `models`, `ops`, `page`) over the swappable `state`,
+//! which holds the process's limits (`admission`, `pixel_budget`).
 //!
 //! ```no_run
 //! # async fn run() -> Result<(), anyd::ServeError> {
@@ -26,6 +27,7 @@ mod models;
 mod openapi;
 mod ops;
 mod page;
+mod pixel_budget;
 mod points;
 mod problem;
 mod regions;
@@ -45,12 +47,12 @@ pub use json_body::JsonBody;
 pub use metrics::{Histogram, Metrics};
 pub use middleware::{service, Observe, ObserveFuture, REQUEST_ID_HEADER};
 pub use models::Models;
+pub use pixel_budget::PixelBudget;
 pub use points::{parse_points, MAX_POINT_JSON_BYTES};
 pub use problem::ApiError;
 pub use regions::MAX_WITHIN_M;
 pub use routes::{openapi_document, router, Route, ROUTES};
 pub use state::{AppState, Loaded, MapState, ReloadReport};
-pub use waypoints::PixelBudget;
 
 /// Why the server could not start or stopped with an error.
 #[derive(Debug, thiserror::Error)]

@@ -13,7 +13,7 @@ use super::admission::Admission;
 use super::config::{ServeConfig, MAX_PAGE_TRACE_POINTS};
 use super::metrics::Metrics;
 use super::models::Models;
-use super::waypoints::PixelBudget;
+use super::pixel_budget::PixelBudget;
 
 /// A region map with its lookup index.
 #[derive(Debug)]

@@ -7,8 +7,9 @@ use ort::session::Session;
 use ort::value::TensorRef;
 
 use super::{member_statistics, Ensemble, FrameStats, Member};
+use crate::convention::WAYPOINTS;
 use crate::interface::Interface;
-use crate::model::{ModelError, WAYPOINTS};
+use crate::model::ModelError;
 
 /// One frame, preprocessed, as fed to the ensemble.
 #[derive(Debug, Clone, PartialEq)]

@@ -9,8 +9,9 @@ use sha2::{Digest, Sha256};
 
 use super::members::{ensemble_file_of, member_files, EnsembleFile};
 use super::{Ensemble, EnsembleOptions, Member};
+use crate::convention::WAYPOINTS;
 use crate::interface::Interface;
-use crate::model::{self, MemberSpec, ModelError, ModelSpec, WAYPOINTS};
+use crate::model::{self, MemberSpec, ModelError, ModelSpec};
 use crate::runtime;
 
 impl Ensemble {

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::WAYPOINTS;
+use crate::convention::WAYPOINTS;
 
 /// Ensemble statistics of one command branch.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

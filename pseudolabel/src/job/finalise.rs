@@ -14,10 +14,10 @@ use anyd_io::AtomicFile;
 
 use super::chunks::{for_each_line, parse_line};
 use super::{run_dir, PipelineError};
+use crate::convention::COMMANDS;
 use crate::eval;
 use crate::filter::{self, Calibration, Decision, Filter};
 use crate::metrics::{self, Scored};
-use crate::model::COMMANDS;
 use crate::schema::{
     CalibrationReport, CityCounts, FailedRecord, LabelRecord, RunManifest, Summary, Throughput,
     SUMMARY_SCHEMA,

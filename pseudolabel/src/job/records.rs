@@ -7,8 +7,8 @@ use anyd_regions::RegionIndex;
 
 use super::infer::LabelledBatch;
 use super::{run_dir, PipelineError, RunConfig};
+use crate::convention::COMMANDS;
 use crate::frames::WorkItem;
-use crate::model::COMMANDS;
 use crate::schema::{FailedRecord, JournalEntry, LabelRecord};
 use crate::write::{self, Journal};
 

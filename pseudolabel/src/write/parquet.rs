@@ -27,7 +27,7 @@ use parquet::schema::parser::parse_message_type;
 use anyd_io::AtomicFile;
 
 use super::{read_jsonl, WriteError};
-use crate::model::WAYPOINTS;
+use crate::convention::WAYPOINTS;
 use crate::schema::LabelRecord;
 
 /// The Parquet schema of `labels.parquet` and `rejected.parquet`, in the JSONL's field order.
@@ -446,7 +446,7 @@ mod tests {
             region: format!("R{}", seq % 7),
             region_index: seq % 7,
             region_source: "gps".into(),
-            command: crate::model::COMMANDS[seq % 3].into(),
+            command: crate::convention::COMMANDS[seq % 3].into(),
             recorded_command: seq.is_multiple_of(2).then(|| "forward".to_string()),
             speed: f * 0.25,
             speed_imputed: seq.is_multiple_of(5),

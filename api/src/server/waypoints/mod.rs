@@ -29,7 +29,6 @@ use super::models::FrameInput;
 use super::problem::ApiError;
 use super::state::AppState;
 
-pub use decode::PixelBudget;
 pub(super) use frame::MAX_SPEED;
 
 use answer::answer_json;
