@@ -3,7 +3,7 @@
 //! The library half of the `anyd` package: the axum service behind `anyd serve` (and what
 //! `anyd demo` starts in-process), exported at the crate root: [`ServeConfig`] → [`spawn`] or
 //! [`serve`]. The command line lives in the binary; the value parsers of its numeric flags are
-//! [`anyd_io::flags`] (shared with [`ConfigArgs`], the flags of `anyd serve`).
+//! [`anyd_io::flags`] (shared with [`ServeFlags`], the flags of `anyd serve`, and its TOML file).
 
 mod server;
 

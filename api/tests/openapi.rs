@@ -108,10 +108,12 @@ async fn every_documented_operation_answers_as_documented() {
     cfg.max_frames_per_request = 4;
     // Not the default ONNX Runtime settings: the waypoint answers below show the ensemble
     // loads and runs with them.
-    cfg.ort_threads = 2;
-    cfg.sequential_members = true;
-    cfg.ort_spinning = true;
-    cfg.graph_optimization = anyd_pseudolabel::GraphOptimization::Basic;
+    cfg.ensemble = anyd_pseudolabel::EnsembleOptions {
+        ort_threads: Some(2),
+        sequential_members: true,
+        ort_spinning: true,
+        graph_optimization: anyd_pseudolabel::GraphOptimization::Basic,
+    };
     let server = start(cfg).await;
     let base = format!("http://{}", server.addr);
     let doc = get(&format!("{base}/openapi.json")).await;

@@ -38,6 +38,60 @@ fn help_documents_every_config_field() {
     assert!(help.contains("--config"));
 }
 
+/// A config file the server cannot use stops it before it starts, with a message that names the
+/// file, the line and the setting, and says why, in the words the flag's own check uses.
+#[test]
+fn a_bad_config_file_is_refused_naming_the_file_the_line_and_the_setting() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("serve.toml");
+    for (toml, flags, message) in [
+        (
+            "listen = \"127.0.0.1:0\"\nmax_batch = 0\n",
+            &[][..],
+            "line 2: `max_batch = 0`: must be a whole number from 1 to 4096",
+        ),
+        (
+            "listen = \"127.0.0.1:0\"\nmax_bacth = 3\n",
+            &[],
+            "line 2: unknown field `max_bacth`, expected one of `listen`, `map`,",
+        ),
+        (
+            "ort_threads = \"two\"\n",
+            &[],
+            "line 1: `ort_threads = \"two\"`: must be a number, not a string",
+        ),
+        (
+            "request_timeout_s = 1e300\n",
+            &[],
+            "line 1: `request_timeout_s = 1e300`: must be a finite number from 0.001 to 86400",
+        ),
+        // A flag over a bad value does not make the file right.
+        (
+            "jpeg_decoding = \"fast\"\n",
+            &["--jpeg-decoding", "exact"],
+            "line 1: `jpeg_decoding = \"fast\"`: JPEG decoding \"fast\": expected \"exact\" or \"draft\"",
+        ),
+    ] {
+        std::fs::write(&file, toml).unwrap();
+        let out = Command::new(BIN)
+            .args(["serve", "--listen", "127.0.0.1:0"])
+            .args(flags)
+            .arg("--config")
+            .arg(&file)
+            .env_remove("ANYD_CONFIG")
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{toml}: {stderr}");
+        let want = format!(
+            "anyd: error: anyd serve: config file {}: {message}",
+            file.display()
+        );
+        assert!(stderr.starts_with(&want), "{toml}:\n{stderr}\nwanted: {want}");
+    }
+}
+
 fn signal(pid: u32, sig: &str) {
     let ok = Command::new("kill")
         .args([sig, &pid.to_string()])

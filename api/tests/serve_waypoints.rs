@@ -172,7 +172,7 @@ async fn one_frame_as_json_or_multipart_gets_the_ensemble_statistics() {
 async fn draft_decoding_serves_the_draft_pixels() {
     let dir = tempfile::tempdir().unwrap();
     let mut config = fixture_config(dir.path());
-    config.jpeg_decoding = anyd_pseudolabel::JpegDecoding::Draft;
+    config.decode.jpeg_decoding = anyd_pseudolabel::JpegDecoding::Draft;
     let server = start(config).await;
     let url = format!("http://{}/v1/waypoints", server.addr);
     let jpeg = picture(96, 64, 23, image::ImageFormat::Jpeg);

@@ -1,6 +1,7 @@
-//! Value parsers of the numeric flags of every `anyd` command (and of the `ANYD_*` variables that
-//! `anyd serve` also reads them from): a value out of range is a usage error that names the flag,
-//! exit code 2, before the command starts, never a panic later on.
+//! Value parsers of the numeric flags of every `anyd` command (and of the `ANYD_*` variables and
+//! the TOML file that `anyd serve` also reads them from, through these same parsers): a value out
+//! of range is a usage error that names the flag, exit code 2, before the command starts, never a
+//! panic later on.
 //!
 //! Every numeric flag takes one of these two, with its range: [`integer`] (a whole number, as the
 //! flag's unsigned type) and [`number`] (a finite `f32`/`f64`, so no NaN or infinity). The

@@ -53,16 +53,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if models.is_empty() {
         models.push(anyd_io::default_data_dir().join("models"));
     }
-    // As `anyd pseudolabel run` maps its flags.
+    // As `anyd pseudolabel run` takes its flags (no --ort-threads: `intra_op_threads`' default).
     let options = EnsembleOptions {
         sequential_members: sequential,
         ort_spinning: spinning,
         graph_optimization: optimization,
-        ort_threads: match (threads, sequential) {
-            (Some(n), _) => Some(n),
-            (None, false) => Some(1),
-            (None, true) => None,
-        },
+        ort_threads: threads,
     };
     // Loading (the runtime and the sessions) and the first batch are timed apart from the rest:
     // `seconds` is the steady state (after a warm-up batch), `seconds_from_start` what a job that

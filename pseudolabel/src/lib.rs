@@ -54,14 +54,16 @@ pub use frames::{
     MAX_FRAMES_PER_VIDEO,
 };
 pub use interface::{Axis, ChannelOrder, Interface, OutputLayout};
-pub use job::{merge, recorded_shard, run, PipelineError, Progress, RunConfig, RunReport};
+pub use job::{
+    merge, recorded_shard, run, PipelineError, Progress, RunConfig, RunOptions, RunReport,
+};
 pub use metrics::{
     ade_fde, format_risk_coverage, risk_coverage, ErrorMetrics, Path5, RiskRow, Scored,
 };
 pub use model::{MemberInfo, ModelError, ModelSpec, Normalization, MODEL_SCHEMA};
 pub use pixels::{
     decode, decode_draft, decode_within, draft_scale, load_image, model_input, resize_bilinear,
-    JpegDecoding, PixelError, MAX_IMAGE_SIDE, PREPROCESSING_VERSION,
+    DecodeOptions, JpegDecoding, PixelError, MAX_IMAGE_SIDE, PREPROCESSING_VERSION,
 };
 pub use runtime::{init_runtime, RuntimeError};
 pub use schema::{

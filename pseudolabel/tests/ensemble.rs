@@ -489,7 +489,7 @@ fn a_foreign_interface_is_mapped_onto_anyds() {
         fraction: 1.0,
         per_city: false,
     };
-    config.batch_size = 4;
+    config.options.batch_size = 4;
     config.progress = anyd_pseudolabel::Progress::Quiet;
     let report = anyd_pseudolabel::run(&config).unwrap();
     assert_eq!(

@@ -15,7 +15,7 @@ fn eval_matches_numpy_on_the_commanded_branch() {
     c.sources = vec![Source::Manifest(manifest)];
     c.region_map = dir.path().join("regions.json");
     c.progress = Progress::Quiet;
-    c.chunk_size = 7;
+    c.options.chunk_size = 7;
     anyd_pseudolabel::run(&c).unwrap();
 
     // Truth: each frame's label perturbed by a deterministic, frame-dependent offset.

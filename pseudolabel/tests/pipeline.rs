@@ -579,7 +579,7 @@ fn changed_arguments_are_refused_on_resume() {
     let c = small_run(dir.path(), &manifest, "out");
     anyd_pseudolabel::run(&c).unwrap();
     let mut c2 = c.clone();
-    c2.chunk_size = 5;
+    c2.options.chunk_size = 5;
     let err = anyd_pseudolabel::run(&c2).unwrap_err().to_string();
     assert!(err.contains("chunk_size"), "{err}");
 
@@ -608,7 +608,7 @@ fn draft_decoding_changes_only_the_jpegs_it_shrinks_and_is_part_of_the_job() {
     let exact = small_run(dir.path(), &manifest, "exact");
     anyd_pseudolabel::run(&exact).unwrap();
     let mut draft = small_run(dir.path(), &manifest, "draft");
-    draft.jpeg_decoding = JpegDecoding::Draft;
+    draft.options.decode.jpeg_decoding = JpegDecoding::Draft;
     anyd_pseudolabel::run(&draft).unwrap();
 
     let (a, b) = (all_labels(&exact.out), all_labels(&draft.out));
@@ -633,7 +633,7 @@ fn draft_decoding_changes_only_the_jpegs_it_shrinks_and_is_part_of_the_job() {
     assert!(shrunk > 0 && same > 0, "shrunk {shrunk}, same {same}");
 
     let mut resumed = exact.clone();
-    resumed.jpeg_decoding = JpegDecoding::Draft;
+    resumed.options.decode.jpeg_decoding = JpegDecoding::Draft;
     let err = anyd_pseudolabel::run(&resumed).unwrap_err().to_string();
     assert!(err.contains("jpeg_decoding"), "{err}");
 }

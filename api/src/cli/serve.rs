@@ -1,12 +1,12 @@
 //! `anyd serve`: the command line of [`anyd`]; every flag is a field of
-//! [`anyd::ServeConfig`] (see `anyd serve --help`).
+//! [`anyd::ServeConfig`] (see `anyd serve --help`), read by [`anyd::ServeFlags`].
 
 use std::process::ExitCode;
 
 use anyhow::Context as _;
 use clap::Args;
 
-use anyd::{ConfigArgs, LogFormat};
+use anyd::{LogFormat, ServeFlags};
 
 /// Serve region lookups, waypoint predictions and region maps over HTTP.
 ///
@@ -17,7 +17,7 @@ use anyd::{ConfigArgs, LogFormat};
 #[derive(Debug, Args)]
 pub struct ServeArgs {
     #[command(flatten)]
-    pub config: ConfigArgs,
+    pub config: ServeFlags,
 }
 
 pub fn run(args: ServeArgs, verbose: u8) -> anyhow::Result<ExitCode> {

@@ -41,7 +41,7 @@ use std::sync::Arc;
 
 pub use admission::{overloaded, Admission, BodyCharge};
 pub use batcher::{BatchError, Batcher};
-pub use config::{ConfigArgs, ConfigError, LogFormat, ServeConfig};
+pub use config::{ConfigError, LogFormat, ServeConfig, ServeFlags};
 pub use extract::{check_lat_lon, truncate, PointQuery};
 pub use json_body::JsonBody;
 pub use metrics::{Histogram, Metrics};

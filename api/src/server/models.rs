@@ -82,7 +82,7 @@ impl Models {
             }
         }
         anyd_pseudolabel::init_runtime().map_err(|e| e.to_string())?;
-        let options = config.ensemble_options();
+        let options = config.ensemble;
         let ensemble = Ensemble::open(&config.models, &options).map_err(|e| e.to_string())?;
         tracing::info!(ort = %options.describe(), "ensemble loaded");
         let calibration =
@@ -151,7 +151,7 @@ impl Models {
         .map_err(|e| format!("starting the inference thread: {e}"))?;
         Ok(Self {
             info,
-            jpeg_decoding: config.jpeg_decoding,
+            jpeg_decoding: config.decode.jpeg_decoding,
             filter_max_variance: config
                 .filter_max_variance
                 .unwrap_or(UNCALIBRATED_FILTER_MAX_VARIANCE),

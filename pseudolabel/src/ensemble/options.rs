@@ -1,51 +1,91 @@
 //! How ONNX Runtime runs the members: [`EnsembleOptions`], and the session builder they give.
 //!
-//! Each setting has one name, the same in `anyd pseudolabel run`'s flags (`--ort-threads`,
-//! `--ort-spinning`, `--sequential-members`, `--graph-optimization`), `anyd serve`'s config and
-//! this struct.
+//! Each setting is declared once, here: its name, its help, its range and its default are the
+//! same in `anyd pseudolabel run`'s flags (`--ort-threads`, `--ort-spinning`,
+//! `--sequential-members`, `--graph-optimization`), in `anyd serve`'s flags, `ANYD_*` variables
+//! and TOML file (both flatten this struct, with the `clap` feature), and in this struct.
 
 use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use ort::session::Session;
 use serde::{Deserialize, Serialize};
+
+/// The most intra-op threads per member a flag takes.
+#[cfg(feature = "clap")]
+const MAX_ORT_THREADS: u64 = 1024;
 
 /// How ONNX Runtime runs the members: threads, spinning, member concurrency, graph optimisation.
 ///
 /// The defaults are the fastest measured settings for the pseudo-labelling job on a small CPU
 /// machine (see `pseudolabel/README.md`, "Performance"): the members run side by side, each on one
 /// intra-op thread, and ONNX Runtime's worker threads block instead of spinning, so they leave the
-/// cores to the decode threads. `anyd pseudolabel run` and `anyd serve` build their ensembles from
-/// this struct.
+/// cores to the decode threads (or, in `anyd serve`, to the request and decoding threads).
+/// `anyd pseudolabel run` and `anyd serve` build their ensembles from this struct.
 ///
 /// ```
 /// use anyd_pseudolabel::{EnsembleOptions, GraphOptimization};
 /// let defaults = EnsembleOptions::default();
 /// assert!(!defaults.sequential_members && !defaults.ort_spinning);
-/// assert_eq!(defaults.ort_threads, Some(1));
+/// assert_eq!(defaults.intra_op_threads(), Some(1));
+/// // Members in turn, without a thread count: ONNX Runtime's choice (one per core).
+/// let in_turn = EnsembleOptions { sequential_members: true, ..defaults };
+/// assert_eq!(in_turn.intra_op_threads(), None);
 /// // The settings ONNX Runtime itself would pick (one member at a time on every core, spinning):
 /// let ort = EnsembleOptions::ort_defaults();
-/// assert_eq!((ort.ort_threads, ort.sequential_members), (None, true));
+/// assert_eq!((ort.intra_op_threads(), ort.sequential_members), (None, true));
 /// assert_eq!(ort.graph_optimization, GraphOptimization::All);
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
 #[serde(from = "OptionsFields")]
 pub struct EnsembleOptions {
-    /// ONNX Runtime intra-op threads per member; `None` leaves ONNX Runtime's default (one per core).
+    /// ONNX Runtime intra-op threads per ensemble member; 0: ONNX Runtime's choice, one per core
+    /// [range: 0 to 1024] [default: 1 with the members side by side, ONNX Runtime's choice with
+    /// --sequential-members].
+    #[cfg_attr(
+        feature = "clap",
+        arg(long, value_name = "N", value_parser = anyd_io::flags::integer::<usize>(0, MAX_ORT_THREADS))
+    )]
     pub ort_threads: Option<usize>,
-    /// Whether idle intra-op workers spin (busy-wait) before sleeping. Spinning shaves wake-up
-    /// latency when ONNX Runtime has the cores to itself; next to decode threads it burns their CPU.
+    /// Let idle ONNX Runtime intra-op workers spin (busy-wait) before sleeping: faster wake-up
+    /// when ONNX Runtime has the cores to itself, CPU taken from the decoding (or request) threads
+    /// when it has not; only matters with more than one intra-op thread (--ort-spinning, or
+    /// =true/=false).
+    #[cfg_attr(
+        feature = "clap",
+        arg(
+            long, value_name = "BOOL", action = clap::ArgAction::Set, num_args = 0..=1,
+            require_equals = true, default_missing_value = "true",
+            default_value_t = EnsembleOptions::default().ort_spinning
+        )
+    )]
     pub ort_spinning: bool,
-    /// Run the members one after another instead of at the same time, one thread each. Small
-    /// convolutions scale badly across intra-op threads; separate members scale well, so the
-    /// default is side by side.
+    /// Run the ensemble members one after another instead of side by side (--sequential-members,
+    /// or =true/=false).
+    ///
+    /// Small convolutions scale badly across intra-op threads and separate members scale well, so
+    /// side by side is the default.
+    #[cfg_attr(
+        feature = "clap",
+        arg(
+            long, value_name = "BOOL", action = clap::ArgAction::Set, num_args = 0..=1,
+            require_equals = true, default_missing_value = "true",
+            default_value_t = EnsembleOptions::default().sequential_members
+        )
+    )]
     pub sequential_members: bool,
-    /// Graph optimisation level of each session.
+    /// ONNX Runtime graph optimisation level of each member's session: disable, basic, extended,
+    /// layout or all.
+    #[cfg_attr(
+        feature = "clap",
+        arg(long, value_name = "LEVEL", default_value_t = EnsembleOptions::default().graph_optimization)
+    )]
     pub graph_optimization: GraphOptimization,
 }
 
 impl Default for EnsembleOptions {
     fn default() -> Self {
         EnsembleOptions {
-            ort_threads: Some(1),
+            ort_threads: None,
             ort_spinning: false,
             sequential_members: false,
             graph_optimization: GraphOptimization::All,
@@ -58,10 +98,23 @@ impl EnsembleOptions {
     /// straightforward onnxruntime user gets).
     pub fn ort_defaults() -> Self {
         EnsembleOptions {
-            ort_threads: None,
+            ort_threads: Some(0),
             ort_spinning: true,
             sequential_members: true,
             graph_optimization: GraphOptimization::All,
+        }
+    }
+
+    /// The intra-op threads each member's session gets; `None` leaves ONNX Runtime's choice (one
+    /// per core). `ort_threads` when given (`Some(0)`: ONNX Runtime's choice), else one with the members
+    /// side by side (so that they do not compete for the cores) and ONNX Runtime's choice in turn
+    /// (so that the one member running has them all).
+    pub fn intra_op_threads(&self) -> Option<usize> {
+        match self.ort_threads {
+            Some(0) => None,
+            Some(n) => Some(n),
+            None if self.sequential_members => None,
+            None => Some(1),
         }
     }
 
@@ -94,7 +147,7 @@ impl EnsembleOptions {
             } else {
                 "in parallel"
             },
-            self.ort_threads
+            self.intra_op_threads()
                 .map_or("default (one per core)".to_string(), |n| n.to_string()),
             if self.ort_spinning { "on" } else { "off" },
             self.graph_optimization.name()
@@ -109,7 +162,7 @@ impl EnsembleOptions {
         let mut builder = Session::builder(env)?
             .with_optimization_level(self.graph_optimization.ort())?
             .with_intra_op_spinning(self.ort_spinning)?;
-        if let Some(n) = self.ort_threads {
+        if let Some(n) = self.intra_op_threads() {
             builder = builder.with_intra_threads(n)?;
         }
         Ok(builder)
@@ -196,6 +249,12 @@ impl GraphOptimization {
             GraphOptimization::Layout => GraphOptimizationLevel::Level3,
             GraphOptimization::All => GraphOptimizationLevel::All,
         }
+    }
+}
+
+impl std::fmt::Display for GraphOptimization {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 

@@ -64,12 +64,29 @@ pub enum Source {
     },
 }
 
-/// How videos are sampled and decoded.
-#[derive(Debug, Clone, PartialEq)]
+/// The ffmpeg program when neither `--ffmpeg` nor `ANYD_FFMPEG` names one: the one on `PATH`.
+const DEFAULT_FFMPEG: &str = "ffmpeg";
+
+/// How videos are sampled and decoded (flags of `anyd pseudolabel run`, with the `clap`
+/// feature).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
+#[serde(default, deny_unknown_fields)]
 pub struct VideoOptions {
-    /// Frames per second to sample (2 = the 0.5 s waypoint step).
+    /// Video frames sampled per second (2 = the 0.5 s waypoint step) [range: 0.001 to 1000].
+    #[cfg_attr(
+        feature = "clap",
+        arg(
+            long, value_name = "FPS", value_parser = anyd_io::flags::number::<f64>(0.001, 1000.0),
+            default_value_t = VideoOptions::default().sample_rate
+        )
+    )]
     pub sample_rate: f64,
-    /// The ffmpeg program (ffprobe is looked up next to it).
+    /// The ffmpeg program used for videos (ffprobe is found next to it).
+    #[cfg_attr(
+        feature = "clap",
+        arg(long, value_name = "PATH", env = "ANYD_FFMPEG", default_value = DEFAULT_FFMPEG)
+    )]
     pub ffmpeg: PathBuf,
 }
 
@@ -77,7 +94,7 @@ impl Default for VideoOptions {
     fn default() -> Self {
         let ffmpeg = std::env::var_os("ANYD_FFMPEG")
             .map(PathBuf::from)
-            .unwrap_or_else(|| PathBuf::from("ffmpeg"));
+            .unwrap_or_else(|| PathBuf::from(DEFAULT_FFMPEG));
         VideoOptions {
             sample_rate: 2.0,
             ffmpeg,

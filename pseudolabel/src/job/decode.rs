@@ -92,7 +92,7 @@ pub(super) fn decode_chunks(
         let items = order.chunk(chunk);
         let mut b = items.start;
         while b < items.end {
-            let e = (b + config.batch_size).min(items.end);
+            let e = (b + config.options.batch_size).min(items.end);
             let (ready, pixels, failed) =
                 pool.install(|| decode_batch(&order.items, b..e, size, config, index, streams));
             let batch = DecodedBatch {
@@ -145,7 +145,10 @@ fn decode_batch(
         .map(|unit| match &items[unit[0]].kind {
             FrameKind::Image { dir } => {
                 let path = dir.join(&items[unit[0]].source);
-                vec![(unit[0], load_image(&path, size, config.jpeg_decoding))]
+                vec![(
+                    unit[0],
+                    load_image(&path, size, config.options.decode.jpeg_decoding),
+                )]
             }
             FrameKind::Broken { reason } => vec![(unit[0], Err(reason.clone()))],
             FrameKind::VideoFrame { video, .. } => {
@@ -174,7 +177,7 @@ fn decode_batch(
                 // The models take f32: 1e39 is a finite f64 but an infinite f32.
                 Some(s) if (s as f32).is_finite() => (s as f32, false),
                 Some(s) => return Err(format!("speed {s} is not a finite 32-bit number")),
-                None => (config.default_speed, true),
+                None => (config.options.default_speed, true),
             };
             Ok((
                 Prepared {

@@ -24,7 +24,7 @@ mod records;
 mod resume;
 mod run_dir;
 
-pub use config::{Progress, RunConfig};
+pub use config::{Progress, RunConfig, RunOptions};
 pub use merge::merge;
 pub use resume::recorded_shard;
 
@@ -91,10 +91,10 @@ pub fn run(config: &RunConfig) -> Result<RunReport, PipelineError> {
     tracing::info!(
         "ONNX Runtime: {}; batch size {}, batches in flight {}, decode threads {}, JPEG decoding {}",
         ensemble.options().describe(),
-        config.batch_size,
+        config.options.batch_size,
         ensemble.options().batches_in_flight(),
-        config.decode_threads,
-        config.jpeg_decoding
+        config.options.decode_threads,
+        config.options.decode.jpeg_decoding
     );
     let order = WorkOrder::read(config)?;
     let manifest = resume::identity(config, &order, &ensemble, &map);
@@ -153,7 +153,7 @@ fn load_models(config: &RunConfig) -> Result<(RegionMap, Ensemble, Vec<i64>), Pi
         path: config.region_map.clone(),
         problem: e.to_string(),
     })?;
-    let ensemble = Ensemble::open(&config.models, &config.ensemble)?;
+    let ensemble = Ensemble::open(&config.models, &config.options.ensemble)?;
     let region_inputs = ensemble.region_inputs(&map)?;
     Ok((map, ensemble, region_inputs))
 }
@@ -203,7 +203,7 @@ fn label(
     journal: &mut Journal,
 ) -> Result<usize, PipelineError> {
     let size = ensemble.spec().input_size;
-    let pool = decode::decode_pool(config.decode_threads)?;
+    let pool = decode::decode_pool(config.options.decode_threads)?;
     let already: usize = (0..order.chunks())
         .filter(|c| !pending.contains(c))
         .map(|c| order.chunk(c).len())
@@ -216,13 +216,16 @@ fn label(
         &order.items,
         journal,
     );
-    let streams = VideoStreams::new(&config.video);
+    let streams = VideoStreams::new(&config.options.video);
     // Bounded queues, so memory does not grow with the manifest: at most `DECODED_AHEAD` decoded
     // batches wait for the models, and at most a chunk's worth of labelled batches for the writer,
     // so a chunk's fsyncs never hold up inference.
     let (decoded_tx, decoded_rx) = sync_channel(DECODED_AHEAD);
     let (labelled_tx, labelled_rx) = sync_channel::<(usize, infer::LabelledBatch)>(
-        config.chunk_size.div_ceil(config.batch_size),
+        config
+            .options
+            .chunk_size
+            .div_ceil(config.options.batch_size),
     );
     let lanes = ensemble.options().batches_in_flight();
     // The lanes share the decoded queue, each batch numbered as it is taken (so the writer can put

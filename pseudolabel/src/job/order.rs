@@ -23,7 +23,7 @@ pub(super) struct WorkOrder {
 impl WorkOrder {
     /// Reads the sources (videos probed) and keeps this shard's items.
     pub(super) fn read(config: &RunConfig) -> Result<WorkOrder, PipelineError> {
-        let all = frames::work_order(&config.sources, &config.video, &config.columns)?;
+        let all = frames::work_order(&config.sources, &config.options.video, &config.columns)?;
         let total_items = all.len();
         let mut ids = Sha256::new();
         for item in &all {
@@ -39,7 +39,7 @@ impl WorkOrder {
             items,
             total_items,
             sha256,
-            chunk_size: config.chunk_size,
+            chunk_size: config.options.chunk_size,
         })
     }
 

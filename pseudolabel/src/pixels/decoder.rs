@@ -141,6 +141,32 @@ impl std::str::FromStr for JpegDecoding {
     }
 }
 
+/// How frames' pictures are decoded, the setting `anyd pseudolabel run` and `anyd serve` share
+/// (both flatten this struct, with the `clap` feature: `--jpeg-decoding`, and `jpeg_decoding` in
+/// the server's TOML file).
+///
+/// ```
+/// let d = anyd_pseudolabel::DecodeOptions::default();
+/// assert_eq!(d.jpeg_decoding, anyd_pseudolabel::JpegDecoding::Exact);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
+#[serde(default, deny_unknown_fields)]
+pub struct DecodeOptions {
+    /// How JPEG frames are decoded: exact gives the training code's pixels (PIL's full decode,
+    /// then its bilinear resize); draft lets libjpeg shrink the picture by 1/2, 1/4 or 1/8 while
+    /// decoding (PIL's Image.draft), several times faster on frames much larger than the model
+    /// input, at the cost of pixels the models were not trained on.
+    #[cfg_attr(
+        feature = "clap",
+        arg(
+            long, value_name = "MODE", value_parser = str::parse::<JpegDecoding>,
+            default_value_t = DecodeOptions::default().jpeg_decoding
+        )
+    )]
+    pub jpeg_decoding: JpegDecoding,
+}
+
 /// The DCT scale denominator PIL's `draft` picks for a `width`×`height` JPEG and a `target`
 /// (width, height): the largest of 8, 4, 2 that divides neither side below the target, else 1.
 ///

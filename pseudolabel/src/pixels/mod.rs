@@ -32,7 +32,9 @@ mod decoder;
 mod resize;
 mod tensor;
 
-pub use decoder::{decode, decode_draft, decode_within, draft_scale, JpegDecoding, PixelError};
+pub use decoder::{
+    decode, decode_draft, decode_within, draft_scale, DecodeOptions, JpegDecoding, PixelError,
+};
 pub use resize::resize_bilinear;
 pub use tensor::{load_image, model_input};
 

@@ -202,10 +202,10 @@ pub fn small_run(
     c.models = vec![models().join("ensemble.toml")];
     c.sources = vec![anyd_pseudolabel::Source::Manifest(manifest.to_path_buf())];
     c.region_map = dir.join("regions.json");
-    c.batch_size = 4;
-    c.chunk_size = 8;
-    c.decode_threads = 2;
-    c.ensemble.ort_threads = Some(1);
+    c.options.batch_size = 4;
+    c.options.chunk_size = 8;
+    c.options.decode_threads = 2;
+    c.options.ensemble.ort_threads = Some(1);
     c.progress = anyd_pseudolabel::Progress::Quiet;
     c
 }

@@ -1,30 +1,16 @@
-//! `anyd pseudolabel run`: every flag is a field of [`anyd_pseudolabel::RunConfig`].
+//! `anyd pseudolabel run`: every flag is a field of [`anyd_pseudolabel::RunConfig`], its settings
+//! those of [`anyd_pseudolabel::RunOptions`] (declared there, with their defaults).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyd_io::flags::{integer, number};
+use anyd_io::flags::integer;
 use anyd_io::{ColumnMap, MANIFEST_COLUMNS};
-use anyd_pseudolabel::{
-    EnsembleOptions, GraphOptimization, JpegDecoding, Progress, RunConfig, Shard, Source,
-};
+use anyd_pseudolabel::{Progress, RunConfig, RunOptions, Shard, Source};
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::Args;
 
 use super::filter_args::{self, FilterArgs};
-
-/// Most decode or ONNX Runtime threads a flag takes.
-const MAX_THREADS: u64 = 1024;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ProgressArg {
-    /// A progress bar on a terminal, periodic log lines otherwise.
-    Auto,
-    /// Periodic log lines.
-    Log,
-    /// Nothing.
-    Quiet,
-}
 
 /// Label frames and videos with a three-seed ONNX ensemble and keep the confident labels.
 ///
@@ -68,57 +54,16 @@ pub struct RunArgs {
     pub regions: Option<PathBuf>,
     #[command(flatten)]
     pub filter: FilterArgs,
-    /// Frames per inference batch [range: 1 to 4096].
-    #[arg(long, value_name = "N", default_value_t = 32, value_parser = integer::<usize>(1, 4096))]
-    pub batch_size: usize,
-    /// Frames per chunk, the unit of resumption (changing it starts a new run) [range: 1 to 1048576].
-    #[arg(long, value_name = "N", default_value_t = 256, value_parser = integer::<usize>(1, 1 << 20))]
-    pub chunk_size: usize,
-    /// Decode/resize threads [range: 1 to 1024] [default: number of CPUs].
-    #[arg(long, value_name = "N", value_parser = integer::<usize>(1, MAX_THREADS))]
-    pub threads: Option<usize>,
-    /// ONNX Runtime intra-op threads per model [default: 1 when the members run side by side, else
-    /// ONNX Runtime's choice (one per CPU)] [range: 1 to 1024].
-    #[arg(long, value_name = "N", value_parser = integer::<usize>(1, MAX_THREADS))]
-    pub ort_threads: Option<usize>,
-    /// Run the ensemble members one after another instead of side by side (one thread each).
-    #[arg(long)]
-    pub sequential_members: bool,
-    /// Let idle ONNX Runtime intra-op threads spin before sleeping (faster wake-up, but the spinning
-    /// takes CPU from the decode threads; only matters with --ort-threads > 1).
-    #[arg(long)]
-    pub ort_spinning: bool,
-    /// ONNX Runtime graph optimisation: disable, basic, extended, layout or all.
-    #[arg(long, value_name = "LEVEL", default_value = "all")]
-    pub graph_optimization: GraphOptimization,
-    /// Speed (m/s) for frames without one; their labels say speed_imputed [range: 0 to 100].
-    #[arg(long, value_name = "M/S", default_value_t = 8.0, value_parser = number::<f32>(0.0, 100.0))]
-    pub default_speed: f32,
-    /// How JPEG frames are decoded: "exact" gives the training code's pixels (PIL's full decode,
-    /// then its bilinear resize); "draft" lets libjpeg shrink the picture by 1/2, 1/4 or 1/8 while
-    /// decoding (PIL's Image.draft), several times faster on frames much larger than the model
-    /// input, at the cost of pixels the models were not trained on.
-    #[arg(long, value_name = "MODE", default_value = "exact", value_parser = str::parse::<JpegDecoding>)]
-    pub jpeg_decoding: JpegDecoding,
-    /// Video frames sampled per second (2 = the 0.5 s waypoint step) [range: 0.001 to 1000].
-    #[arg(long, value_name = "FPS", default_value_t = 2.0, value_parser = number::<f64>(0.001, 1000.0))]
-    pub sample_rate: f64,
-    /// The ffmpeg program used for videos (ffprobe is found next to it).
-    #[arg(
-        long,
-        value_name = "PATH",
-        env = "ANYD_FFMPEG",
-        default_value = "ffmpeg"
-    )]
-    pub ffmpeg: PathBuf,
+    #[command(flatten)]
+    pub options: RunOptions,
     /// This job's shard I/N (frames by a stable hash of their id) [default: from
     /// JOB_COMPLETION_INDEX/JOB_COMPLETIONS (Kubernetes Indexed Job) or
     /// SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT, else 0/1].
     #[arg(long, value_name = "I/N")]
     pub shard: Option<Shard>,
     /// Progress display.
-    #[arg(long, value_enum, default_value = "auto")]
-    pub progress: ProgressArg,
+    #[arg(long, value_enum, default_value_t = Progress::default())]
+    pub progress: Progress,
     /// Exit 0 rather than 3 when some frames failed (each is listed, with why, in failed.jsonl):
     /// for schedulers that would retry a non-zero exit (a Kubernetes Job, `sbatch --requeue`),
     /// where a finished shard with failed frames is a finished shard.
@@ -158,25 +103,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         config.region_map = r.clone();
     }
     config.filter = args.filter.filter()?;
-    config.batch_size = args.batch_size;
-    config.chunk_size = args.chunk_size;
-    if let Some(t) = args.threads {
-        config.decode_threads = t;
-    }
-    config.ensemble = EnsembleOptions {
-        sequential_members: args.sequential_members,
-        ort_spinning: args.ort_spinning,
-        graph_optimization: args.graph_optimization,
-        ort_threads: match (args.ort_threads, args.sequential_members) {
-            (Some(n), _) => Some(n),
-            (None, false) => Some(1),
-            (None, true) => None,
-        },
-    };
-    config.default_speed = args.default_speed;
-    config.jpeg_decoding = args.jpeg_decoding;
-    config.video.sample_rate = args.sample_rate;
-    config.video.ffmpeg = args.ffmpeg.clone();
+    config.options = args.options.clone();
     config.shard = match args.shard {
         Some(s) => s,
         None => Shard::from_env(anyd_pseudolabel::recorded_shard(&config.out))
@@ -184,11 +111,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             .context("shard from the environment")?
             .unwrap_or_default(),
     };
-    config.progress = match args.progress {
-        ProgressArg::Auto => Progress::Auto,
-        ProgressArg::Log => Progress::Log,
-        ProgressArg::Quiet => Progress::Quiet,
-    };
+    config.progress = args.progress;
     let report = anyd_pseudolabel::run(&config)
         .with_context(|| format!("pseudolabel run into {}", config.out.display()))?;
     filter_args::report(&report.summary);
