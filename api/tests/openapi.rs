@@ -75,6 +75,27 @@ fn samples(
             add(path, (Some("image/png"), vec![1, 2, 3]));
             add(path, (Some("application/json"), b"{".to_vec()));
         }
+        ("/v1/waypoints/upload", "post") => {
+            let png = base64::engine::general_purpose::STANDARD
+                .decode(frame["image"].as_str().unwrap())
+                .unwrap();
+            add(
+                path,
+                form(&png, &[("speed", "3"), ("lat", "25.76"), ("lon", "-80.19")]),
+            );
+            add(path, form(&png, &[("speed", "3"), ("region", "MIA-1")]));
+            add(
+                path,
+                form(&png, &[("speed", "3"), ("lat", "95"), ("lon", "0")]),
+            );
+            add(path, form(&png, &[("speed", "3")]));
+            add(
+                path,
+                form(b"not an image", &[("speed", "3"), ("city", "MIA")]),
+            );
+            add(path, (Some(FORM), b"--nope".to_vec()));
+            add(path, (Some("text/plain"), b"x".to_vec()));
+        }
         ("/v1/waypoints/batch", "post") => {
             add(path, j(json!({"frames": [frame, frame]})));
             add(path, j(json!({"frames": vec![frame.clone(); 5]})));
@@ -92,6 +113,24 @@ fn samples(
         (p, _) => add(p, (None, vec![])),
     }
     out
+}
+
+/// The content type of [`form`]'s bodies.
+const FORM: &str = "multipart/form-data; boundary=anyd-test-boundary";
+
+/// A multipart form of an `image` file part and text parts.
+fn form(image: &[u8], fields: &[(&str, &str)]) -> (Option<&'static str>, Vec<u8>) {
+    let mut body = Vec::new();
+    for (name, value) in fields {
+        body.extend_from_slice(
+            format!("--anyd-test-boundary\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n{value}\r\n")
+                .as_bytes(),
+        );
+    }
+    body.extend_from_slice(b"--anyd-test-boundary\r\nContent-Disposition: form-data; name=\"image\"; filename=\"f.png\"\r\nContent-Type: image/png\r\n\r\n");
+    body.extend_from_slice(image);
+    body.extend_from_slice(b"\r\n--anyd-test-boundary--\r\n");
+    (Some(FORM), body)
 }
 
 fn media_matches(documented: &str, got: &str) -> bool {
@@ -305,4 +344,42 @@ async fn the_served_document_is_byte_identical_to_its_snapshot() {
             around(&committed),
         );
     }
+}
+
+/// The document names the places of the map being served: none without a map, the map's cities
+/// and region ids once a reload has loaded one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_document_follows_the_loaded_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = dir.path().join("regions.json");
+    let mut cfg = config(map.clone(), dir.path().join("no-models"));
+    cfg.admin_token = Some("doc-token".into());
+    let server = start(cfg).await;
+    let base = format!("http://{}", server.addr);
+    let schemas = |doc: &Value| doc["components"]["schemas"].clone();
+    let before = schemas(&get(&format!("{base}/openapi.json")).await.json);
+    assert_eq!(before["City"]["type"], "string");
+    assert!(before["City"].get("enum").is_none(), "{}", before["City"]);
+    assert!(before["RegionId"].get("enum").is_none());
+
+    example_map(dir.path());
+    let reloaded = read(
+        client()
+            .post(format!("{base}/v1/admin/reload"))
+            .bearer_auth("doc-token")
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(reloaded.status, 200, "{}", reloaded.text);
+    let after = get(&format!("{base}/openapi.json")).await.json;
+    let map = anyd_regions::RegionMap::load(&map).unwrap();
+    assert_eq!(schemas(&after)["City"]["enum"], json!(["MIA"]));
+    assert_eq!(schemas(&after)["RegionId"]["enum"], json!(map.vocabulary));
+    assert_eq!(
+        after["paths"]["/v1/regions/{city}.geojson"]["get"]["parameters"][0]["schema"]["enum"],
+        json!(["MIA"])
+    );
+    server.shutdown().await.unwrap();
 }

@@ -1,5 +1,6 @@
 //! Schemathesis (PyPI, pinned in `training/requirements-runtime.txt`, installed by
-//! `scripts/setup.sh`) against the real server's `/openapi.json`: it generates valid and invalid
+//! `scripts/setup.sh`) against the real server's `/openapi.json` (with one spelling changed for
+//! it: [`as_schemathesis_reads_it`]): it generates valid and invalid
 //! requests for every documented operation from the document alone, and checks that no answer
 //! is a 5xx and that every answer's status code, content type and body conform to the document.
 //! Since every error status is documented as `application/problem+json` with the `Problem`
@@ -42,10 +43,12 @@ const CHECKS: &str = "all";
 /// A batch over its documented `maxItems` is refused with 413 (Content Too Large), which is the
 /// right answer, so it counts as a rejection.
 ///
-/// A schema cannot say "a decodable JPEG", "a city or region id of the loaded map" or "a point
-/// inside a city", so a schema-valid frame may rightly get 422 for those: the waypoint routes
-/// also accept 422 for valid data, and [`HOOKS`] holds each such 422 to exactly those reasons.
-/// Any other 422 of a schema-valid frame (a field check the document does not express) fails.
+/// The served document lists the loaded map's cities and region ids (the enums `City` and
+/// `RegionId`), so a schema-valid frame names only places the map has. What no schema can say is
+/// "a decodable JPEG" or "a point inside a city", so a schema-valid frame may rightly get 422 for
+/// those: the waypoint routes also accept 422 for valid data, and [`HOOKS`] holds each such 422 to
+/// exactly those two reasons. Any other 422 of a schema-valid frame (an unknown city or region, a
+/// field check the document does not express) fails.
 const CONFIG: &str = r#"[checks.negative_data_rejection]
 expected-statuses = [400, 401, 403, 404, 405, 406, 409, 413, 415, 422, 428, 429]
 
@@ -55,12 +58,12 @@ checks.positive_data_acceptance.expected-statuses = ["2xx", "3xx", "401", "403",
 "#;
 
 /// A schemathesis check (`SCHEMATHESIS_HOOKS`): a schema-valid request answered 422 was refused
-/// for what no schema can say (the problem types of the image's content and of the map's ids and
-/// cities), not for a rule the document leaves out.
+/// for what no schema can say (the problem types of the image's content and of a point outside
+/// every city), not for a rule the document leaves out.
 const HOOKS: &str = r#"
 import schemathesis
 
-CONTENT = {"invalid-image", "unknown-city", "unknown-region", "outside-cities"}
+CONTENT = {"invalid-image", "outside-cities"}
 
 
 @schemathesis.check
@@ -125,6 +128,13 @@ async fn schemathesis_finds_no_server_error_and_no_answer_off_the_schema() {
     let base = format!("http://{}", server.addr);
 
     let started = Instant::now();
+    let spec = dir.path().join("openapi.json");
+    let served = get(&format!("{base}/openapi.json")).await.json;
+    std::fs::write(
+        &spec,
+        serde_json::to_vec(&as_schemathesis_reads_it(served)).unwrap(),
+    )
+    .unwrap();
     let report = dir.path().join("report");
     let st_config = dir.path().join("schemathesis.toml");
     std::fs::write(&st_config, CONFIG).unwrap();
@@ -135,7 +145,8 @@ async fn schemathesis_finds_no_server_error_and_no_answer_off_the_schema() {
         .arg("--config-file")
         .arg(&st_config)
         .arg("run")
-        .arg(format!("{base}/openapi.json"))
+        .arg(&spec)
+        .args(["--url", &base])
         .args(["--checks", CHECKS])
         .args(["--max-examples", "60"])
         .args(["--seed", "20231105"])
@@ -172,8 +183,8 @@ async fn schemathesis_finds_no_server_error_and_no_answer_off_the_schema() {
         .lines()
         .find(|l| l.trim_start().starts_with("Operations:"))
         .unwrap_or("");
-    // Schemathesis leaves out the operation that serves the document it was given.
-    let operations = doc_operations(&base).await - 1;
+    // Given the document as a file, schemathesis tests every operation, `/openapi.json` too.
+    let operations = doc_operations(&base).await;
     assert!(
         summary.contains(&format!("{operations} selected / {operations} total")),
         "schemathesis did not select all {operations} documented operations: {summary:?}\n{stdout}"
@@ -190,6 +201,9 @@ async fn schemathesis_finds_no_server_error_and_no_answer_off_the_schema() {
     assert!(total >= 500, "only {total} requests reached the server");
     let server_errors: Vec<_> = counts.iter().filter(|c| c.1 >= 500 && c.2 > 0).collect();
     assert!(server_errors.is_empty(), "5xx answers: {server_errors:?}");
+    // (Not `/v1/waypoints/upload`: a form's file has no example a document can hold, and a
+    // generated file is no picture. Its 200 answers are `/v1/waypoints`' own, by the same handler
+    // and schema; `openapi.rs` and `generated_client.rs` upload real pictures.)
     for route in [
         "/v1/region",
         "/v1/regions/lookup",
@@ -208,6 +222,31 @@ async fn schemathesis_finds_no_server_error_and_no_answer_off_the_schema() {
     assert_eq!(get(&format!("{base}/healthz")).await.status, 200);
     assert_eq!(get(&format!("{base}/readyz")).await.status, 200);
     server.shutdown().await.unwrap();
+}
+
+/// The served document, for schemathesis: the same but for the upload's file part, which is a
+/// `contentMediaType` string without `"format": "binary"`. That format is what a generated client
+/// needs to send a file (`api/tests/generated_client.rs`), but schemathesis 4.32 cannot validate a
+/// form holding the binary value it generates for it: its validator errors, the error counts as
+/// valid, and its coverage phase then sends forms the place rule (`dependentSchemas`) forbids as
+/// valid ones. As a string the file means the same to every validator.
+fn as_schemathesis_reads_it(mut document: serde_json::Value) -> serde_json::Value {
+    fn strip(value: &mut serde_json::Value) {
+        match value {
+            serde_json::Value::Object(map) => {
+                if map.contains_key("contentMediaType")
+                    && map.get("format").is_some_and(|f| f == "binary")
+                {
+                    map.remove("format");
+                }
+                map.values_mut().for_each(strip);
+            }
+            serde_json::Value::Array(items) => items.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    strip(&mut document);
+    document
 }
 
 /// How many operations (path + method) the served document lists.

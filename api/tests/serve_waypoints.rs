@@ -509,6 +509,20 @@ async fn city_only_frames_use_the_city_level_id() {
     )
     .await;
     assert!(assert_problem(&a, 422).contains("not both"));
+    // What /openapi.json says of every frame holds whatever the place: a city of the map (also
+    // beside a point that needs no fallback), and within_m >= 0.
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&jpeg), "speed": 4.0, "lat": 25.8, "lon": -80.19, "city": "NYC"}),
+    )
+    .await;
+    assert!(assert_problem(&a, 422).contains("city is not a city of the region map"));
+    let a = post_json(
+        &url,
+        &json!({"image": b64(&jpeg), "speed": 4.0, "region": "MIA-0", "within_m": -1}),
+    )
+    .await;
+    assert!(assert_problem(&a, 422).contains("within_m must be a distance"));
     server.shutdown().await.unwrap();
 }
 

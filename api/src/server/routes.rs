@@ -3,15 +3,19 @@
 //! ([`route_of`]) and the paths of `/openapi.json` ([`openapi_document`]) are all read off
 //! [`ROUTES`], so adding a route is adding one entry.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
-use axum::extract::Request;
-use axum::response::Response;
+use anyd_regions::RegionIndex;
+use axum::body::Bytes;
+use axum::extract::{Request, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
 use axum::routing::{on, MethodFilter, MethodRouter};
-use axum::{Json, Router};
+use axum::Router;
 use serde_json::Value;
 
 use super::config::ServeConfig;
+use super::openapi::Served;
 use super::problem::ApiError;
 use super::state::AppState;
 use super::{openapi, ops, page, regions, waypoints};
@@ -34,6 +38,9 @@ pub const ROUTES: &[Route] = &[
     Route::get("/v1/regions/{file}", |m| on(m, regions::city_geojson), openapi::city_geojson)
         .documented_as("/v1/regions/{city}.geojson"),
     Route::post("/v1/waypoints", |m| on(m, waypoints::waypoints), openapi::waypoints),
+    // The same handler (it takes either body): documented apart, so that each operation has one
+    // media type, as generated clients need.
+    Route::post("/v1/waypoints/upload", |m| on(m, waypoints::waypoints), openapi::waypoints_upload),
     Route::post("/v1/waypoints/batch", |m| on(m, waypoints::waypoints_batch), openapi::waypoints_batch),
     Route::post("/v1/admin/reload", |m| on(m, ops::reload), openapi::reload).admin_only(),
 ];
@@ -41,8 +48,8 @@ pub const ROUTES: &[Route] = &[
 /// A route's handler, mounted for the route's method: `|m| on(m, handler)`.
 type Mount = fn(MethodFilter) -> MethodRouter<Arc<AppState>>;
 
-/// A route's OpenAPI operation object, for a configuration (some limits are configured).
-type Operation = fn(&ServeConfig) -> Value;
+/// A route's OpenAPI operation object, for a configuration (some limits are configured) and a map.
+type Operation = fn(&Served) -> Value;
 
 /// A route's answer computed at once, without awaiting: see [`Route::answered_at_once`].
 pub type AnswerNow = fn(&AppState, &Request) -> Response;
@@ -70,8 +77,9 @@ pub struct Route {
 #[derive(Debug, Clone, Copy)]
 enum Answer {
     Handler(Mount),
-    /// The document [`openapi_document`] reads off this table: made once per router, so it
-    /// cannot be a handler of the table itself.
+    /// The document [`openapi_document`] reads off this table: made once per generation of the
+    /// map (it lists the map's cities and region ids), so it cannot be a handler of the table
+    /// itself.
     OpenApiDocument,
 }
 
@@ -254,17 +262,16 @@ pub(super) fn route_of(path: &str, admin: bool) -> Option<usize> {
 /// The service's routes over its state, without the request middleware: [`super::service`] wraps
 /// this router in it, once, from outside.
 pub fn router(state: Arc<AppState>) -> Router {
-    let document = Arc::new(openapi_document(&state.config));
     let mut api = Router::new();
     for route in mounted_under(&state.config) {
         let method = route.method.filter();
         let answer = match route.answer {
             Answer::Handler(mount) => mount(method),
             Answer::OpenApiDocument => {
-                let document = document.clone();
-                on(method, move || {
-                    let doc = document.clone();
-                    async move { Json((*doc).clone()) }
+                let written = Arc::new(Mutex::new(None));
+                on(method, move |State(state): State<Arc<AppState>>| {
+                    let written = written.clone();
+                    async move { served_document(&state, &written) }
                 })
             }
         };
@@ -280,25 +287,52 @@ pub fn router(state: Arc<AppState>) -> Router {
     .with_state(state)
 }
 
-/// The OpenAPI document for a configuration: the operations of the mounted routes (limits and
-/// the admin route depend on it) under their documented paths.
+/// The document of the current generation (its map's cities and region ids), written once per
+/// generation: `written` keeps the last one.
+fn served_document(state: &AppState, written: &Mutex<Option<(u64, Bytes)>>) -> Response {
+    let loaded = state.current();
+    let mut written = written
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    let bytes = match &*written {
+        Some((generation, bytes)) if *generation == loaded.generation => bytes.clone(),
+        _ => {
+            let map = loaded.map.as_ref().ok().map(|m| &m.index);
+            let document = openapi_document(&state.config, map);
+            let bytes = Bytes::from(serde_json::to_vec(&document).unwrap_or_default());
+            *written = Some((loaded.generation, bytes.clone()));
+            bytes
+        }
+    };
+    ([(header::CONTENT_TYPE, "application/json")], bytes).into_response()
+}
+
+/// The OpenAPI document for a configuration and the map it serves: the operations of the mounted
+/// routes (limits and the admin route depend on the configuration) under their documented paths,
+/// and the map's city codes and region ids as the enums of the places a request may name (`None`:
+/// no map, any string).
 ///
 /// ```
-/// let doc = anyd::openapi_document(&anyd::ServeConfig::default());
+/// let doc = anyd::openapi_document(&anyd::ServeConfig::default(), None);
 /// assert_eq!(doc["openapi"], "3.1.0");
 /// assert!(doc["paths"]["/v1/region"]["get"].is_object());
 /// // Without an admin token the admin routes are off, and not documented.
 /// assert!(doc["paths"].get("/v1/admin/reload").is_none());
+/// // With a map, the places a frame may name are the map's.
+/// let map = anyd_regions::RegionMap::example();
+/// let doc = anyd::openapi_document(&anyd::ServeConfig::default(), Some(&anyd_regions::RegionIndex::new(&map)));
+/// assert_eq!(doc["components"]["schemas"]["City"]["enum"], serde_json::json!(["MIA"]));
 /// ```
-pub fn openapi_document(config: &ServeConfig) -> Value {
+pub fn openapi_document(config: &ServeConfig, map: Option<&RegionIndex>) -> Value {
+    let served = Served::new(config, map);
     let mut paths = serde_json::Map::new();
     for route in mounted_under(config) {
         let item = paths
             .entry(route.documented_path)
             .or_insert_with(|| Value::Object(serde_json::Map::new()));
-        item[route.method.openapi_key()] = (route.operation)(config);
+        item[route.method.openapi_key()] = (route.operation)(&served);
     }
-    openapi::document(Value::Object(paths))
+    openapi::document(&served, Value::Object(paths))
 }
 
 #[cfg(test)]
@@ -336,6 +370,7 @@ mod tests {
             "/v1/region/",
             "/v1/waypoints",
             "/v1/waypoints/batch",
+            "/v1/waypoints/upload",
             "/v1/waypoints/batch/",
             "/v1/admin/reload",
             "/assets/app.js",

@@ -246,6 +246,17 @@ impl Frame {
                 )
             })?),
         };
+        // Checked whatever the place (the document's frames all say within_m >= 0), though only a
+        // point uses it.
+        if let Some(w) = within_m {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(field_error(
+                    prefix,
+                    "within_m must be a distance in metres >= 0".into(),
+                    format!("within_m = {w}"),
+                ));
+            }
+        }
         let both = || {
             field_error(
                 prefix,
@@ -268,15 +279,6 @@ impl Frame {
             },
             (Some(lat), Some(lon), None) => {
                 check_lat_lon(lat, lon, prefix)?;
-                if let Some(w) = within_m {
-                    if !(w.is_finite() && w >= 0.0) {
-                        return Err(field_error(
-                            prefix,
-                            "within_m must be a distance in metres >= 0".into(),
-                            format!("within_m = {w}"),
-                        ));
-                    }
-                }
                 Place::Point {
                     lat,
                     lon,

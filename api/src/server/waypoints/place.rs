@@ -28,6 +28,13 @@ pub(super) fn resolve_region(
             within_m,
             city,
         } => {
+            // A city the map does not have is refused even when the point needs no fallback: the
+            // document's frames name only the map's cities.
+            if let Some(code) = city {
+                if map.index.city_region(code).is_none() {
+                    return Err(unknown_city(map, code, prefix));
+                }
+            }
             let hit = match within_m {
                 Some(w) => map.index.lookup_within(*lat, *lon, *w),
                 None => map.index.lookup(*lat, *lon),
@@ -101,19 +108,10 @@ fn city_region(
     gps_outside: bool,
     prefix: &str,
 ) -> Result<UsedRegion, ApiError> {
-    let hit = map.index.city_region(code).ok_or_else(|| {
-        let m = map.map();
-        ApiError::unprocessable(
-            "unknown-city",
-            format!("{prefix}city is not a city of the region map"),
-            format!(
-                "{:?} is not a city of map {} (cities: {})",
-                truncate(code),
-                m.content_hash,
-                UnknownCity::of_map(m, code).known
-            ),
-        )
-    })?;
+    let hit = map
+        .index
+        .city_region(code)
+        .ok_or_else(|| unknown_city(map, code, prefix))?;
     let source = map.index.city_source(&hit, gps_outside);
     Ok(UsedRegion {
         id: map.index.region_id(&hit).to_string(),
@@ -122,4 +120,19 @@ fn city_region(
         source,
         distance_m: None,
     })
+}
+
+/// The problem of a frame whose `city` the map does not have.
+fn unknown_city(map: &MapState, code: &str, prefix: &str) -> ApiError {
+    let m = map.map();
+    ApiError::unprocessable(
+        "unknown-city",
+        format!("{prefix}city is not a city of the region map"),
+        format!(
+            "{:?} is not a city of map {} (cities: {})",
+            truncate(code),
+            m.content_hash,
+            UnknownCity::of_map(m, code).known
+        ),
+    )
 }
