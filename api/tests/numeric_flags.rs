@@ -61,23 +61,8 @@ enum Kind {
 /// What a flag's value is, from the type its value parser produces; `None`: unknown.
 fn kind(arg: &clap::Arg) -> Option<Kind> {
     let id = arg.get_value_parser().type_id();
-    let numeric = [
-        TypeId::of::<u8>(),
-        TypeId::of::<u16>(),
-        TypeId::of::<u32>(),
-        TypeId::of::<u64>(),
-        TypeId::of::<u128>(),
-        TypeId::of::<usize>(),
-        TypeId::of::<i8>(),
-        TypeId::of::<i16>(),
-        TypeId::of::<i32>(),
-        TypeId::of::<i64>(),
-        TypeId::of::<i128>(),
-        TypeId::of::<isize>(),
-        TypeId::of::<f32>(),
-        TypeId::of::<f64>(),
-        TypeId::of::<Duration>(),
-    ];
+    // Rust's integers and floats, and durations.
+    let numeric = anyd_io::flags::takes_number(arg) || id == TypeId::of::<Duration>();
     // Not numbers: text, paths, addresses, booleans, and the structured values parsed (and
     // checked) by their own `FromStr`: CSV column maps, `I/N` shards, decoder and ONNX Runtime
     // settings.
@@ -93,7 +78,7 @@ fn kind(arg: &clap::Arg) -> Option<Kind> {
         TypeId::of::<anyd_pseudolabel::JpegDecoding>(),
         TypeId::of::<anyd_pseudolabel::GraphOptimization>(),
     ];
-    if numeric.iter().any(|t| id == *t) {
+    if numeric {
         Some(Kind::Numeric)
     } else if other.iter().any(|t| id == *t) || !arg.get_possible_values().is_empty() {
         // A non-empty list of possible values: a `ValueEnum`.

@@ -27,6 +27,7 @@
 //! assert!(e.contains("'--secs <SECS>': must be a finite number from 0.001 to 60"), "{e}");
 //! ```
 
+use std::any::TypeId;
 use std::ffi::OsStr;
 use std::fmt;
 use std::marker::PhantomData;
@@ -40,6 +41,37 @@ pub const MIN_SECONDS: f64 = 0.001;
 /// Largest pseudo-label variance threshold a flag takes, m²: far above any ensemble's scores
 /// (waypoints within tens of metres), so it still keeps everything.
 pub const MAX_VARIANCE_M2: f64 = 1e6;
+
+/// Whether `arg` takes a number: the type its value parser makes is one of Rust's integer or
+/// floating-point types (those [`integer`] and [`number`] make among them). What `anyd serve`
+/// reads a TOML value as, and what `api/tests/numeric_flags.rs` gives odd numbers to.
+///
+/// ```
+/// let arg = clap::Arg::new("n").value_parser(anyd_io::flags::integer::<usize>(1, 64));
+/// assert!(anyd_io::flags::takes_number(&arg));
+/// assert!(!anyd_io::flags::takes_number(&clap::Arg::new("path")));
+/// ```
+pub fn takes_number(arg: &clap::Arg) -> bool {
+    let made = arg.get_value_parser().type_id();
+    [
+        TypeId::of::<u8>(),
+        TypeId::of::<u16>(),
+        TypeId::of::<u32>(),
+        TypeId::of::<u64>(),
+        TypeId::of::<u128>(),
+        TypeId::of::<usize>(),
+        TypeId::of::<i8>(),
+        TypeId::of::<i16>(),
+        TypeId::of::<i32>(),
+        TypeId::of::<i64>(),
+        TypeId::of::<i128>(),
+        TypeId::of::<isize>(),
+        TypeId::of::<f32>(),
+        TypeId::of::<f64>(),
+    ]
+    .iter()
+    .any(|t| made == *t)
+}
 
 /// A whole number from `min` to `max` (both included), held as `T`.
 pub fn integer<T>(min: u64, max: u64) -> Integer<T> {

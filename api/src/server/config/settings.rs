@@ -65,20 +65,9 @@ enum Kind {
 
 impl Kind {
     fn of(arg: &Arg) -> Kind {
-        let made = arg.get_value_parser().type_id();
-        let numbers = [
-            TypeId::of::<u8>(),
-            TypeId::of::<u16>(),
-            TypeId::of::<u32>(),
-            TypeId::of::<u64>(),
-            TypeId::of::<usize>(),
-            TypeId::of::<i64>(),
-            TypeId::of::<f32>(),
-            TypeId::of::<f64>(),
-        ];
-        if made == TypeId::of::<bool>() {
+        if arg.get_value_parser().type_id() == TypeId::of::<bool>() {
             Kind::Boolean
-        } else if numbers.iter().any(|t| made == *t) {
+        } else if anyd_io::flags::takes_number(arg) {
             Kind::Number
         } else {
             Kind::Text
