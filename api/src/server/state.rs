@@ -13,7 +13,7 @@ use super::admission::Admission;
 use super::config::{ServeConfig, MAX_PAGE_TRACE_POINTS};
 use super::metrics::Metrics;
 use super::models::Models;
-use super::waypoints::PixelBudget;
+use super::pixel_budget::PixelBudget;
 
 /// A region map with its lookup index.
 #[derive(Debug)]
@@ -41,7 +41,7 @@ impl MapState {
     /// Indexes `map` and writes the fixed JSON parts of its point answers.
     ///
     /// ```
-    /// let dir = anyd_regions::default_data_dir();
+    /// let dir = anyd_io::default_data_dir();
     /// let map = anyd_regions::RegionMap::load(&dir.join("regions.json")).unwrap();
     /// let state = anyd::MapState::new(anyd_regions::RegionIndex::new(&map));
     /// let hit = state.index.lookup(25.7617, -80.1918).unwrap();

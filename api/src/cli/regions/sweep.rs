@@ -2,7 +2,7 @@
 
 use std::process::ExitCode;
 
-use anyd::flags::integer;
+use anyd_io::flags::integer;
 use anyd_regions::{best_k, format_sweep_table, sweep, SweepOptions, SweepRow};
 use clap::Args;
 

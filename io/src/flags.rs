@@ -1,6 +1,7 @@
-//! Value parsers of the numeric flags of every `anyd` command (and of the `ANYD_*` variables that
-//! `anyd serve` also reads them from): a value out of range is a usage error that names the flag,
-//! exit code 2, before the command starts, never a panic later on.
+//! Value parsers of the numeric flags of every `anyd` command (and of the `ANYD_*` variables and
+//! the TOML file that `anyd serve` also reads them from, through these same parsers): a value out
+//! of range is a usage error that names the flag, exit code 2, before the command starts, never a
+//! panic later on.
 //!
 //! Every numeric flag takes one of these two, with its range: [`integer`] (a whole number, as the
 //! flag's unsigned type) and [`number`] (a finite `f32`/`f64`, so no NaN or infinity). The
@@ -10,9 +11,9 @@
 //! use clap::Parser;
 //! #[derive(Debug, Parser)]
 //! struct Cli {
-//!     #[arg(long, value_name = "N", value_parser = anyd::flags::integer::<usize>(1, 64))]
+//!     #[arg(long, value_name = "N", value_parser = anyd_io::flags::integer::<usize>(1, 64))]
 //!     n: usize,
-//!     #[arg(long, value_name = "SECS", value_parser = anyd::flags::number::<f64>(0.001, 60.0))]
+//!     #[arg(long, value_name = "SECS", value_parser = anyd_io::flags::number::<f64>(0.001, 60.0))]
 //!     secs: f64,
 //! }
 //! let cli = Cli::try_parse_from(["x", "--n", "8", "--secs", "0.5"]).unwrap();
@@ -26,6 +27,7 @@
 //! assert!(e.contains("'--secs <SECS>': must be a finite number from 0.001 to 60"), "{e}");
 //! ```
 
+use std::any::TypeId;
 use std::ffi::OsStr;
 use std::fmt;
 use std::marker::PhantomData;
@@ -39,6 +41,37 @@ pub const MIN_SECONDS: f64 = 0.001;
 /// Largest pseudo-label variance threshold a flag takes, m²: far above any ensemble's scores
 /// (waypoints within tens of metres), so it still keeps everything.
 pub const MAX_VARIANCE_M2: f64 = 1e6;
+
+/// Whether `arg` takes a number: the type its value parser makes is one of Rust's integer or
+/// floating-point types (those [`integer`] and [`number`] make among them). What `anyd serve`
+/// reads a TOML value as, and what `api/tests/numeric_flags.rs` gives odd numbers to.
+///
+/// ```
+/// let arg = clap::Arg::new("n").value_parser(anyd_io::flags::integer::<usize>(1, 64));
+/// assert!(anyd_io::flags::takes_number(&arg));
+/// assert!(!anyd_io::flags::takes_number(&clap::Arg::new("path")));
+/// ```
+pub fn takes_number(arg: &clap::Arg) -> bool {
+    let made = arg.get_value_parser().type_id();
+    [
+        TypeId::of::<u8>(),
+        TypeId::of::<u16>(),
+        TypeId::of::<u32>(),
+        TypeId::of::<u64>(),
+        TypeId::of::<u128>(),
+        TypeId::of::<usize>(),
+        TypeId::of::<i8>(),
+        TypeId::of::<i16>(),
+        TypeId::of::<i32>(),
+        TypeId::of::<i64>(),
+        TypeId::of::<i128>(),
+        TypeId::of::<isize>(),
+        TypeId::of::<f32>(),
+        TypeId::of::<f64>(),
+    ]
+    .iter()
+    .any(|t| made == *t)
+}
 
 /// A whole number from `min` to `max` (both included), held as `T`.
 pub fn integer<T>(min: u64, max: u64) -> Integer<T> {
