@@ -14,8 +14,8 @@
 //!    [`EnsembleOptions`], [`member_statistics`]).
 //! 2. **Frames**: `frames` turns manifests and directory trees into the work order ([`Source`],
 //!    [`work_order`]); `pixels` decodes and resizes pictures exactly as the training code's PIL
-//!    and makes the model input ([`decode`], [`resize_bilinear`], [`model_input`]); `video`
-//!    streams the sampled frames of videos ([`VideoStreams`]).
+//!    and makes the model input ([`decode`], [`resize_bilinear`], [`model_input`]; a video frame's
+//!    YUV planes: [`Yuv420`]); `video` streams the sampled frames of videos ([`VideoStreams`]).
 //! 3. **The job**: `job` is the chunked, resumable, sharded batch job ([`run`], [`RunConfig`]);
 //!    `shard` splits a job ([`Shard`]) and [`merge`] joins its shards.
 //! 4. **Outputs**: `filter` decides which labels are kept ([`Filter`], [`Calibration`]); `schema`
@@ -47,8 +47,8 @@ pub use ensemble::{
 pub use eval::{evaluate, load_truth, Commanded, CoverageRow, EvalReport, TruthEntry, COVERAGES};
 pub use filter::{decide, Calibration, Decision, Filter, FilterError, OUT_OF_DISTRIBUTION_FACTOR};
 pub use frames::{
-    sample_indices, work_order, FrameKind, FramesError, Source, Video, VideoOptions, WorkItem,
-    MAX_FRAMES_PER_VIDEO,
+    sample_indices, work_order, FrameKind, FramesError, Source, Video, VideoColour, VideoOptions,
+    WorkItem, MAX_FRAMES_PER_VIDEO,
 };
 pub use interface::{Axis, ChannelOrder, Interface, OutputLayout};
 pub use job::{merge, recorded_shard, run, PipelineError, Progress, RunConfig, RunReport};
@@ -60,7 +60,8 @@ pub use model::{
 };
 pub use pixels::{
     decode, decode_draft, decode_within, draft_scale, load_image, model_input, resize_bilinear,
-    JpegDecoding, PixelError, MAX_IMAGE_SIDE, PREPROCESSING_VERSION,
+    resize_plane, JpegDecoding, PixelError, Yuv420, YuvMatrix, CHROMA_ENLARGED_BELOW,
+    MAX_IMAGE_SIDE, PREPROCESSING_VERSION,
 };
 pub use runtime::{init_runtime, RuntimeError};
 pub use schema::{

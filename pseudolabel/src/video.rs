@@ -1,15 +1,20 @@
-//! Video decoding: one ffmpeg process per video streams its sampled frames, at full size, as RGB.
+//! Video decoding: one ffmpeg process per video streams its sampled frames as planar YUV 4:2:0
+//! (Y4M), and its reader thread turns each into the model input as it arrives.
 //!
 //! Why one process per video and not one per batch: ffmpeg's `select` filter counts frames from
 //! the start of the stream, so a process started for each batch decoded the clip from its first
 //! frame again every time (0.44× ffmpeg's own speed on 720p dash-cam clips). [`VideoStreams`]
 //! keeps each video's process open across batches and chunks, and its reader thread keeps ffmpeg
-//! decoding while earlier frames are resized and run through the ensemble.
+//! decoding while earlier frames are run through the ensemble.
 //!
-//! ffmpeg decodes each frame at its own size to RGB (swscale's `bitexact` colour conversion, so
-//! every CPU gets the same bytes, with full chroma interpolation); the resize to the model input is
-//! then [`crate::pixels::model_input`], Pillow's, as for image files. Frames come as PPM, whose
-//! header gives each frame's size (after ffmpeg's rotation of rotated phone videos).
+//! Why YUV and not RGB: ffmpeg's decoder makes YUV planes; converting each full-size frame to RGB
+//! (bit-exact swscale, as anyd did before) cost ffmpeg about 15 % more time than decoding, and
+//! the RGB was then shrunk to a few thousand pixels. Now ffmpeg converts nothing (`-pix_fmt
+//! yuv420p`, or `yuvj420p` for a full-range video, is what H.264 and HEVC decoders make): the
+//! reader resizes the three planes to the model input with Pillow's bilinear and converts only
+//! those pixels ([`crate::pixels::Yuv420`]), as the training code's video reader does. Y4M's
+//! stream header gives the frames' size (after ffmpeg's rotation of rotated phone videos) and
+//! range.
 
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Read};
@@ -18,12 +23,11 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::{sync_channel, Receiver, RecvError};
 use std::sync::{Arc, Mutex};
 
-use image::RgbImage;
+use crate::frames::{sample_indices, video_arg, Video, VideoColour, VideoOptions};
+use crate::pixels::Yuv420;
 
-use crate::frames::{sample_indices, Video, VideoOptions};
-
-/// Decoded frames a stream's reader holds ahead of the batch that asks for them, so ffmpeg keeps
-/// decoding while the frames before are resized (four 1080p frames: 25 MB).
+/// Frames a stream's reader holds ahead of the batch that asks for them (as model input: 46 KB
+/// each at 80×48), so ffmpeg keeps decoding while the frames before are run through the ensemble.
 const READ_AHEAD: usize = 4;
 /// Streams kept open at once. The work order keeps a video's frames together, so at most one per
 /// video being decoded is needed; more happen only around a resumed run's gaps.
@@ -40,7 +44,7 @@ const MAX_LISTED: usize = 256;
 /// let streams = VideoStreams::new(&VideoOptions::default());
 /// let video = Arc::new(Video {
 ///     id: "drive".into(), path: "drive.mp4".into(), source: "drive.mp4".into(),
-///     fps: 25.0, frames: 250, lat: None, lon: None, speed: None,
+///     fps: 25.0, frames: 250, colour: Default::default(), lat: None, lon: None, speed: None,
 /// });
 /// // 2 frames/s from a 25 fps clip: source frames 0, 12, 25, 37, …; the second call goes on
 /// // reading the same ffmpeg process.
@@ -53,15 +57,18 @@ pub struct VideoStreams {
     sample_rate: f64,
     /// Least recently used first.
     open: Mutex<Vec<Stream>>,
+    launcher: Launcher,
 }
 
 impl VideoStreams {
-    /// Decoders that sample videos as `options` says.
+    /// Decoders that sample videos as `options` says. Their ffmpeg processes and reader threads
+    /// run at the priority of the thread that calls this (see [`Launcher`]).
     pub fn new(options: &VideoOptions) -> Self {
         VideoStreams {
             ffmpeg: options.ffmpeg.clone(),
             sample_rate: options.sample_rate,
             open: Mutex::new(Vec::new()),
+            launcher: Launcher::new(),
         }
     }
 
@@ -78,19 +85,16 @@ impl VideoStreams {
         let mut stream = {
             let mut open = self.open.lock().unwrap_or_else(|p| p.into_inner());
             open.iter()
-                .position(|s| s.key == key)
+                .position(|s| s.key == key && s.size == size)
                 .map(|i| open.remove(i))
         };
         let mut out = Vec::with_capacity(indices.len());
         for &index in indices {
             if !stream.as_mut().is_some_and(|s| s.skip_to(index)) {
-                stream = Some(self.open_at(key, video, index));
+                stream = Some(self.open_at(key, video, index, size));
             }
             let s = stream.as_mut().expect("opened");
-            out.push(
-                s.next(index, video)
-                    .map(|rgb| crate::pixels::model_input(&rgb, size)),
-            );
+            out.push(s.next(index, video));
         }
         if let Some(s) = stream.filter(|s| !s.plan.is_empty()) {
             let mut open = self.open.lock().unwrap_or_else(|p| p.into_inner());
@@ -104,7 +108,7 @@ impl VideoStreams {
 
     /// A process for the video's sampled frames from `index` on (or `index` alone when the work
     /// order was made with other sampling settings).
-    fn open_at(&self, key: usize, video: &Video, index: usize) -> Stream {
+    fn open_at(&self, key: usize, video: &Video, index: usize, size: (usize, usize)) -> Stream {
         let sampled = sample_indices(video.frames, video.fps, self.sample_rate);
         let from = sampled.partition_point(|&i| i < index);
         let plan = if sampled.get(from) == Some(&index) {
@@ -118,7 +122,55 @@ impl VideoStreams {
             plan,
             Some(video.fps / self.sample_rate),
             &self.ffmpeg,
+            size,
+            Some(&self.launcher),
         )
+    }
+}
+
+/// Starts the ffmpeg processes and their reader threads from one thread made with the
+/// [`VideoStreams`], so they run at the job's priority, not at the decode threads' lower one
+/// (`job::decode::DECODE_NICENESS`; Linux's nice value is per thread, and a process or thread
+/// inherits its creator's). Video is decoded at the speed of ffmpeg, and an ffmpeg 10 nice steps
+/// down got about half the CPU it needs whenever other programs were busy (a full-size decode
+/// of two real clips under another job's load: 27.6 s at +10, 15.7 s at 0).
+struct Launcher {
+    /// Tasks for the launcher's thread, which ends when this is dropped; `None` when that thread
+    /// could not be started, and then tasks run on the caller's thread.
+    tasks: Option<std::sync::mpsc::Sender<Task>>,
+}
+
+type Task = Box<dyn FnOnce() + Send>;
+
+impl Launcher {
+    fn new() -> Launcher {
+        let (tx, rx) = std::sync::mpsc::channel::<Task>();
+        let started = std::thread::Builder::new()
+            .name("anyd-video-launch".into())
+            .spawn(move || {
+                for task in rx {
+                    task();
+                }
+            });
+        Launcher {
+            tasks: started.ok().map(|_| tx),
+        }
+    }
+
+    /// Runs `task` on the launcher's thread and returns what it returns.
+    fn run<T: Send + 'static>(&self, task: impl FnOnce() -> T + Send + 'static) -> T {
+        let (done_tx, done_rx) = sync_channel(1);
+        let task: Task = Box::new(move || {
+            let _ = done_tx.send(task());
+        });
+        let unsent = match &self.tasks {
+            Some(tasks) => tasks.send(task).err().map(|e| e.0),
+            None => Some(task),
+        };
+        if let Some(task) = unsent {
+            task(); // no launcher thread: here, at this thread's priority
+        }
+        done_rx.recv().expect("a task sends its result")
     }
 }
 
@@ -133,23 +185,17 @@ pub fn decode_video(
     if indices.is_empty() {
         return Vec::new();
     }
-    let mut stream = Stream::open(0, video, indices.to_vec(), None, ffmpeg);
-    indices
-        .iter()
-        .map(|&i| {
-            stream
-                .next(i, video)
-                .map(|rgb| crate::pixels::model_input(&rgb, size))
-        })
-        .collect()
+    let mut stream = Stream::open(0, video, indices.to_vec(), None, ffmpeg, size, None);
+    indices.iter().map(|&i| stream.next(i, video)).collect()
 }
 
-/// One ffmpeg process and the frames it has still to deliver.
+/// One ffmpeg process and the frames it has still to deliver, as model input of `size`.
 struct Stream {
     key: usize,
+    size: (usize, usize),
     /// Source frame indices still to come, in order.
     plan: VecDeque<usize>,
-    frames: Option<Receiver<Result<RgbImage, String>>>,
+    frames: Option<Receiver<Result<Vec<f32>, String>>>,
     child: Option<Child>,
     /// Why the stream stopped: (the frame that failed, the message), or why it never started.
     failed: Option<(Option<usize>, String)>,
@@ -167,29 +213,51 @@ impl Drop for Stream {
 }
 
 impl Stream {
-    fn open(key: usize, video: &Video, plan: Vec<usize>, step: Option<f64>, ffmpeg: &Path) -> Self {
+    /// Starts ffmpeg for the frames of `plan` that one selection covers, and its reader thread,
+    /// through `launcher` when there is one (else on this thread).
+    fn open(
+        key: usize,
+        video: &Video,
+        plan: Vec<usize>,
+        step: Option<f64>,
+        ffmpeg: &Path,
+        size: (usize, usize),
+        launcher: Option<&Launcher>,
+    ) -> Self {
         let (select, covered) = selection(&plan, step);
         let plan: VecDeque<usize> = plan.into_iter().take(covered).collect();
-        let mut stream = Stream {
-            key,
-            plan,
-            frames: None,
-            child: None,
-            failed: None,
-        };
-        let child = Command::new(ffmpeg)
+        let mut command = Command::new(ffmpeg);
+        command
             .args(["-v", "error", "-nostdin", "-i"])
             .arg(video_arg(&video.path))
             .args(["-vf", &format!("select='{select}'")])
             .args(["-fps_mode", "passthrough"])
             .args(["-frames:v", &covered.to_string()])
-            .args(["-sws_flags", "bitexact+accurate_rnd+full_chroma_int"])
-            .args(["-pix_fmt", "rgb24", "-c:v", "ppm", "-f", "image2pipe", "-"])
+            .args(ffmpeg_output_args(video.colour))
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn();
-        let mut child = match child {
-            Ok(c) => c,
+            .stderr(Stdio::piped());
+        let colour = video.colour;
+        let launch = move || launch(command, covered, colour, size);
+        let started = match launcher {
+            Some(l) => l.run(launch),
+            None => launch(),
+        };
+        let mut stream = Stream {
+            key,
+            size,
+            plan,
+            frames: None,
+            child: None,
+            failed: None,
+        };
+        match started {
+            Ok((child, frames)) => {
+                stream.child = Some(child);
+                match frames {
+                    Ok(rx) => stream.frames = Some(rx),
+                    Err(e) => stream.failed = Some((None, e)),
+                }
+            }
             Err(e) => {
                 let why = format!(
                     "running {} on {}: {e}",
@@ -197,51 +265,7 @@ impl Stream {
                     video.path.display()
                 );
                 stream.failed = Some((None, why));
-                return stream;
             }
-        };
-        // stderr is drained on its own thread: a video that makes ffmpeg write more errors than
-        // the pipe holds would otherwise block ffmpeg while the reader waits on stdout.
-        let stderr = child.stderr.take().map(|mut e| {
-            std::thread::spawn(move || {
-                let mut text = String::new();
-                let _ = e.read_to_string(&mut text);
-                text
-            })
-        });
-        let stdout = child.stdout.take().expect("piped");
-        let (tx, rx) = sync_channel(READ_AHEAD);
-        let count = covered;
-        let reader = std::thread::Builder::new()
-            .name("anyd-video-read".into())
-            .spawn(move || {
-                let mut r = BufReader::with_capacity(1 << 20, stdout);
-                for _ in 0..count {
-                    match read_ppm(&mut r) {
-                        Ok(rgb) => {
-                            if tx.send(Ok(rgb)).is_err() {
-                                return; // the stream was dropped
-                            }
-                        }
-                        Err(e) => {
-                            // Closing the pipe first ends an ffmpeg still writing, so its stderr
-                            // closes and the join returns.
-                            drop(r);
-                            let text = stderr.and_then(|t| t.join().ok()).unwrap_or_default();
-                            let msg = match text.lines().last() {
-                                Some(last) => format!("{e} (ffmpeg: {})", last.trim()),
-                                None => e,
-                            };
-                            let _ = tx.send(Err(msg));
-                            return;
-                        }
-                    }
-                }
-            });
-        stream.child = Some(child);
-        match reader {
-            Ok(_) => stream.frames = Some(rx),
-            Err(e) => stream.failed = Some((None, format!("starting a video reader thread: {e}"))),
         }
         stream
     }
@@ -260,7 +284,7 @@ impl Stream {
     }
 
     /// The next frame, which must be `index` (see [`Stream::skip_to`]).
-    fn next(&mut self, index: usize, video: &Video) -> Result<RgbImage, String> {
+    fn next(&mut self, index: usize, video: &Video) -> Result<Vec<f32>, String> {
         debug_assert_eq!(self.plan.front(), Some(&index));
         self.plan.pop_front();
         let path = video.path.display();
@@ -278,7 +302,7 @@ impl Stream {
         })
     }
 
-    fn receive(&mut self) -> Result<RgbImage, String> {
+    fn receive(&mut self) -> Result<Vec<f32>, String> {
         match self.frames.as_ref().map(|rx| rx.recv()) {
             Some(Ok(frame)) => frame,
             Some(Err(RecvError)) | None => Err("the stream ended before this frame".into()),
@@ -286,13 +310,85 @@ impl Stream {
     }
 }
 
-/// A path ffmpeg reads as a file, never as an option or a protocol (`-x.mp4`, `http:…`).
-pub(crate) fn video_arg(path: &Path) -> PathBuf {
-    if path.is_absolute() {
-        path.to_path_buf()
+/// The frames a reader thread delivers: each one's model input, or why the stream stopped.
+type Frames = Receiver<Result<Vec<f32>, String>>;
+
+/// Starts `command` (ffmpeg writing `count` frames as Y4M) and the thread that reads them, turning
+/// each into the model input of `size` as it arrives. Returns the process and the frames' channel
+/// (or why the reader did not start); an error when ffmpeg did not start.
+fn launch(
+    mut command: Command,
+    count: usize,
+    colour: VideoColour,
+    size: (usize, usize),
+) -> std::io::Result<(Child, Result<Frames, String>)> {
+    let mut child = command.spawn()?;
+    // stderr is drained on its own thread: a video that makes ffmpeg write more errors than the
+    // pipe holds would otherwise block ffmpeg while the reader waits on stdout.
+    let stderr = child.stderr.take().map(|mut e| {
+        std::thread::spawn(move || {
+            let mut text = String::new();
+            let _ = e.read_to_string(&mut text);
+            text
+        })
+    });
+    let stdout = child.stdout.take().expect("piped");
+    let (tx, rx) = sync_channel(READ_AHEAD);
+    let reader = std::thread::Builder::new()
+        .name("anyd-video-read".into())
+        .spawn(move || {
+            let mut r = BufReader::with_capacity(1 << 16, stdout);
+            let mut y4m = Y4mReader::default();
+            for _ in 0..count {
+                match y4m
+                    .next(&mut r, colour)
+                    .map(|frame| frame.model_input(size))
+                {
+                    Ok(pixels) => {
+                        if tx.send(Ok(pixels)).is_err() {
+                            return; // the stream was dropped
+                        }
+                    }
+                    Err(e) => {
+                        // Closing the pipe first ends an ffmpeg still writing, so its stderr
+                        // closes and the join returns.
+                        drop(r);
+                        let text = stderr.and_then(|t| t.join().ok()).unwrap_or_default();
+                        let msg = match text.lines().last() {
+                            Some(last) => format!("{e} (ffmpeg: {})", last.trim()),
+                            None => e,
+                        };
+                        let _ = tx.send(Err(msg));
+                        return;
+                    }
+                }
+            }
+        });
+    let frames = reader
+        .map(|_| rx)
+        .map_err(|e| format!("starting a video reader thread: {e}"));
+    Ok((child, frames))
+}
+
+/// ffmpeg's output options: the frames as Y4M, in the decoder's own 4:2:0 YUV (`yuvj420p` for a
+/// full-range video, so its range is not converted). Only other formats (4:2:2, 4:4:4, 10-bit)
+/// are converted, with swscale's `bitexact` flags, so every CPU gets the same bytes. The training
+/// code's video reader (`anyd_train.video_frames`) asks for the same.
+fn ffmpeg_output_args(colour: VideoColour) -> [&'static str; 7] {
+    let format = if colour.full_range_format {
+        "yuvj420p"
     } else {
-        Path::new(".").join(path)
-    }
+        "yuv420p"
+    };
+    [
+        "-sws_flags",
+        "bitexact+accurate_rnd+full_chroma_int",
+        "-pix_fmt",
+        format,
+        "-f",
+        "yuv4mpegpipe",
+        "-",
+    ]
 }
 
 /// The `select` expression for the first frames of `plan` and how many it covers.
@@ -364,43 +460,99 @@ fn fraction(x: f64) -> Option<(u64, u64)> {
     None
 }
 
-/// One binary PPM (`P6`, maxval 255) from ffmpeg's image2pipe: the header's size, then the bytes.
-fn read_ppm(r: &mut impl BufRead) -> Result<RgbImage, String> {
-    // Header: "P6", then width, height, maxval as decimal tokens, each after whitespace; one
-    // whitespace byte ends it. ffmpeg writes no comments.
-    let mut tokens = Vec::with_capacity(4);
-    let mut token = Vec::new();
-    let mut byte = [0u8; 1];
-    while tokens.len() < 4 {
-        match r.read(&mut byte) {
-            Ok(0) if tokens.is_empty() && token.is_empty() => {
-                return Err("the stream ended before this frame".into())
-            }
-            Ok(0) => return Err("the stream ended inside a frame header".into()),
-            Ok(_) if byte[0].is_ascii_whitespace() => {
-                if !token.is_empty() {
-                    tokens.push(String::from_utf8_lossy(&token).into_owned());
-                    token.clear();
+/// Reads ffmpeg's `yuv4mpegpipe` output: the stream header once (`YUV4MPEG2 W… H… C420… …`),
+/// then each frame (`FRAME`, a line, then its Y, U and V planes) into one reused buffer.
+#[derive(Default)]
+struct Y4mReader {
+    /// The frames' size and range, once the header is read.
+    format: Option<((usize, usize), bool)>,
+    frame: Vec<u8>,
+    line: Vec<u8>,
+}
+
+/// Longest header line read (ffmpeg's are under 100 bytes).
+const MAX_Y4M_LINE: u64 = 1024;
+
+impl Y4mReader {
+    fn next<'a>(
+        &'a mut self,
+        r: &mut impl BufRead,
+        colour: VideoColour,
+    ) -> Result<Yuv420<'a>, String> {
+        let ((width, height), full_range) = match self.format {
+            Some(f) => f,
+            None => {
+                if !self.read_line(r)? {
+                    return Err("the stream ended before this frame".into());
                 }
+                let f = parse_y4m_header(&self.line)?;
+                let (cw, ch) = Yuv420::chroma_size(f.0 .0, f.0 .1);
+                self.frame = vec![0; f.0 .0 * f.0 .1 + 2 * cw * ch];
+                self.format = Some(f);
+                f
             }
-            Ok(_) if token.len() < 16 => token.push(byte[0]),
-            Ok(_) => return Err("ffmpeg wrote a malformed frame header".into()),
-            Err(e) => return Err(format!("reading ffmpeg's output: {e}")),
+        };
+        if !self.read_line(r)? {
+            return Err("the stream ended before this frame".into());
+        }
+        if !self.line.starts_with(b"FRAME") {
+            return Err("ffmpeg wrote a malformed frame header".into());
+        }
+        r.read_exact(&mut self.frame)
+            .map_err(|_| "the stream ended inside a frame".to_string())?;
+        Ok(
+            Yuv420::from_planes(&self.frame, (width, height), full_range, colour.matrix)
+                .expect("the buffer holds the three planes"),
+        )
+    }
+
+    /// One line (without its newline) into `self.line`: false at the end of the stream.
+    fn read_line(&mut self, r: &mut impl BufRead) -> Result<bool, String> {
+        self.line.clear();
+        let n = r
+            .take(MAX_Y4M_LINE)
+            .read_until(b'\n', &mut self.line)
+            .map_err(|e| format!("reading ffmpeg's output: {e}"))?;
+        if n == 0 {
+            return Ok(false);
+        }
+        if self.line.pop() != Some(b'\n') {
+            return Err(if (n as u64) < MAX_Y4M_LINE {
+                "the stream ended inside a frame header".into()
+            } else {
+                "ffmpeg wrote a malformed frame header".into()
+            });
+        }
+        Ok(true)
+    }
+}
+
+/// The frame size and range (true: full) of a Y4M stream header, which must be 8-bit 4:2:0.
+fn parse_y4m_header(line: &[u8]) -> Result<((usize, usize), bool), String> {
+    let text = String::from_utf8_lossy(line);
+    let mut tokens = text.split(' ');
+    if tokens.next() != Some("YUV4MPEG2") {
+        return Err(format!("ffmpeg wrote an unexpected stream header {text:?}"));
+    }
+    let (mut width, mut height, mut full_range) = (None, None, false);
+    let side = |v: &str| v.parse::<usize>().ok().filter(|&v| v > 0 && v <= 1 << 15);
+    for t in tokens {
+        match t.split_at(t.len().min(1)) {
+            ("W", v) => width = side(v),
+            ("H", v) => height = side(v),
+            ("C", v) if !matches!(v, "420" | "420jpeg" | "420mpeg2" | "420paldv") => {
+                return Err(format!(
+                    "ffmpeg wrote {v} frames, not 8-bit 4:2:0 ({text:?})"
+                ))
+            }
+            ("X", "COLORRANGE=FULL") => full_range = true,
+            _ => {}
         }
     }
-    let number = |t: &str| t.parse::<u32>().ok().filter(|&v| v > 0);
-    let (width, height) = match (tokens[0].as_str(), number(&tokens[1]), number(&tokens[2])) {
-        ("P6", Some(w), Some(h)) if tokens[3] == "255" && w <= 1 << 15 && h <= 1 << 15 => (w, h),
-        _ => {
-            return Err(format!(
-                "ffmpeg wrote an unexpected frame header {tokens:?}"
-            ))
-        }
-    };
-    let mut pixels = vec![0u8; 3 * width as usize * height as usize];
-    r.read_exact(&mut pixels)
-        .map_err(|_| "the stream ended inside a frame".to_string())?;
-    Ok(RgbImage::from_raw(width, height, pixels).expect("3·w·h bytes"))
+    match (width, height) {
+        (Some(w), Some(h)) => Ok(((w, h), full_range)),
+        _ => Err(format!("ffmpeg wrote an unexpected stream header {text:?}")),
+    }
 }
 
 #[cfg(test)]
@@ -450,8 +602,92 @@ mod tests {
     }
 
     #[test]
-    fn video_paths_never_read_as_options() {
-        assert_eq!(video_arg(Path::new("-y.mp4")), Path::new("./-y.mp4"));
-        assert_eq!(video_arg(Path::new("/v/-y.mp4")), Path::new("/v/-y.mp4"));
+    fn y4m_headers() {
+        let h = |s: &str| parse_y4m_header(s.as_bytes());
+        assert_eq!(
+            h("YUV4MPEG2 W1280 H720 F25:1 Ip A1:1 C420mpeg2 XYSCSS=420MPEG2"),
+            Ok(((1280, 720), false))
+        );
+        assert_eq!(
+            h("YUV4MPEG2 W63 H47 F10:1 Ip A1:1 C420jpeg XYSCSS=420JPEG XCOLORRANGE=FULL"),
+            Ok(((63, 47), true))
+        );
+        // No C: 4:2:0 (the format's default).
+        assert_eq!(h("YUV4MPEG2 W8 H6 F25:1"), Ok(((8, 6), false)));
+        assert!(h("YUV4MPEG2 W8 H6 C444").unwrap_err().contains("444"));
+        assert!(h("YUV4MPEG2 W8 H6 C420p10").unwrap_err().contains("420p10"));
+        assert!(h("YUV4MPEG2 W0 H6").is_err());
+        assert!(h("P6 8 6 255").is_err());
+    }
+
+    #[test]
+    fn y4m_frames_and_their_ends() {
+        let colour = VideoColour::default();
+        let mut stream =
+            b"YUV4MPEG2 W2 H2 F25:1 C420jpeg\nFRAME\n\x10\x10\x10\x10\x80\x80FRAME\n\xeb".to_vec();
+        let mut r = std::io::Cursor::new(std::mem::take(&mut stream));
+        let mut y4m = Y4mReader::default();
+        let first = y4m.next(&mut r, colour).unwrap();
+        assert_eq!(first.to_rgb((1, 1)), [0, 0, 0]);
+        assert_eq!(
+            y4m.next(&mut r, colour).unwrap_err(),
+            "the stream ended inside a frame"
+        );
+        let mut empty = std::io::Cursor::new(Vec::new());
+        assert_eq!(
+            Y4mReader::default().next(&mut empty, colour).unwrap_err(),
+            "the stream ended before this frame"
+        );
+    }
+
+    /// The nice value of process or thread `id` (Linux's `/proc/ID/stat`, field 19).
+    #[cfg(target_os = "linux")]
+    fn nice_of(id: u32) -> i32 {
+        let stat = std::fs::read_to_string(format!("/proc/{id}/stat")).unwrap();
+        let after_name = &stat[stat.rfind(')').unwrap() + 2..];
+        after_name.split(' ').nth(16).unwrap().parse().unwrap()
+    }
+
+    /// ffmpeg and the reader run at the priority of whoever made the streams, even when a
+    /// decode thread (10 nice steps down) opens them.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn ffmpeg_runs_at_the_priority_of_the_streams_owner() {
+        let this_thread = || {
+            // SAFETY: gettid takes no arguments and returns this thread's id.
+            (unsafe { libc::syscall(libc::SYS_gettid) }) as u32
+        };
+        let owner = nice_of(this_thread());
+        let video = Arc::new(Video {
+            id: "PIT-0".into(),
+            path: Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/videos/PIT-0.mp4"),
+            source: "PIT-0.mp4".into(),
+            fps: 10.0,
+            frames: 50,
+            colour: VideoColour::default(),
+            lat: None,
+            lon: None,
+            speed: None,
+        });
+        let streams = VideoStreams::new(&VideoOptions::default());
+        std::thread::scope(|scope| {
+            scope
+                .spawn(|| {
+                    let tid = this_thread();
+                    // SAFETY: setpriority takes plain integers and acts on this thread only.
+                    unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, (owner + 10).min(19)) };
+                    assert_eq!(nice_of(tid), (owner + 10).min(19));
+                    let got = streams.read(&video, &[0], (48, 80));
+                    assert!(got[0].is_ok(), "{:?}", got[0]);
+                })
+                .join()
+                .unwrap()
+        });
+        let open = streams.open.lock().unwrap();
+        let ffmpeg = open[0]
+            .child
+            .as_ref()
+            .expect("still open for frames 5, 10, …");
+        assert_eq!(nice_of(ffmpeg.id()), owner, "ffmpeg's nice value");
     }
 }

@@ -595,7 +595,11 @@ fn changed_arguments_are_refused_on_resume() {
     old.as_object_mut().unwrap().remove("preprocessing");
     std::fs::write(&run_json, old.to_string()).unwrap();
     let err = anyd_pseudolabel::run(&c).unwrap_err().to_string();
-    assert!(err.contains("preprocessing: 0 before, 2 now"), "{err}");
+    let want = format!(
+        "preprocessing: 0 before, {} now",
+        anyd_pseudolabel::PREPROCESSING_VERSION
+    );
+    assert!(err.contains(&want), "{err}");
 }
 
 /// `--jpeg-decoding draft`: JPEGs at least twice the model input (24×16 here) get other pixels,

@@ -3,6 +3,8 @@
 //! PNGs of odd sizes, on JPEGs PIL encodes with every chroma subsampling, progressive, grayscale
 //! and CMYK, and on YCCK JPEGs TurboJPEG encodes; and the DCT-scaled `draft` decode against PIL's
 //! `Image.draft`. PIL's results come back as PNGs (lossless) from tests/fixtures/pil_pixels.py.
+//! Video frames against the training code's video reader (`anyd_train.video_frames`, through
+//! tests/fixtures/video_pixels.py), byte for byte.
 
 mod common;
 
@@ -330,108 +332,249 @@ fn the_benchmark_pool_equals_pil() {
     check(&cases);
 }
 
-/// Video frames: ffmpeg decodes at full size to RGB (bit-exact colour conversion), then the resize
-/// is Pillow's, as for image files. Checked against PIL resizing the same full-size frame, which
-/// ffmpeg writes to a PNG with the same conversion.
-#[test]
-fn video_frames_are_resized_like_pil() {
-    use anyd_pseudolabel::{decode_video, Video};
-    let work = tempfile::tempdir().unwrap();
-    let video = work.path().join("drive.mp4");
-    let ffmpeg = |args: &[&str]| {
-        let status = std::process::Command::new("ffmpeg")
-            .args(["-v", "error", "-y"])
-            .args(args)
-            .status()
-            .expect("ffmpeg (scripts/setup.sh installs it)");
-        assert!(status.success(), "ffmpeg {args:?}");
-    };
-    let path = video.to_str().unwrap();
-    ffmpeg(&[
-        "-f",
-        "lavfi",
-        "-i",
-        "testsrc2=size=98x62:rate=10",
-        "-frames:v",
-        "12",
-        "-c:v",
-        "libx264",
-        "-pix_fmt",
-        "yuv420p",
-        path,
-    ]);
-    let png = work.path().join("frame5.png");
-    ffmpeg(&[
-        "-i",
-        path,
-        "-vf",
-        r"select=eq(n\,5)",
-        "-sws_flags",
-        "bitexact+accurate_rnd+full_chroma_int",
-        "-pix_fmt",
-        "rgb24",
-        "-frames:v",
-        "1",
-        png.to_str().unwrap(),
-    ]);
-    let case = pil(work.path(), &[(png, vec![(24, 16)])]).remove(0);
-    let want = &case.resized.iter().find(|(s, _)| *s == (24, 16)).unwrap().1;
+/// Runs ffmpeg with `args` (after `-v error -y`), which must succeed.
+fn ffmpeg(args: &[&str]) {
+    let status = std::process::Command::new("ffmpeg")
+        .args(["-v", "error", "-y", "-nostdin"])
+        .args(args)
+        .status()
+        .expect("ffmpeg (scripts/setup.sh installs it)");
+    assert!(status.success(), "ffmpeg {args:?}");
+}
 
-    let v = Video {
-        id: "drive".into(),
-        path: video.clone(),
-        source: "drive.mp4".into(),
-        fps: 10.0,
-        frames: 12,
-        lat: None,
-        lon: None,
-        speed: None,
+/// Clips that take every path of the video pixels: odd sizes (chroma planes rounded up), a
+/// full-range `yuvj420p` clip, a BT.709-tagged 720p one (many taps: the AVX2 kernels' groups),
+/// a 4:2:2 one (ffmpeg converts it to 4:2:0), a rotated phone clip (ffmpeg turns it upright), and
+/// a tiny one the model input enlarges. Returns (file name, frames, matrix, full-range format).
+fn video_clips(dir: &Path) -> Vec<(&'static str, usize, &'static str, bool)> {
+    let noisy = |size: &str| format!("testsrc2=size={size}:rate=10,noise=alls=30:allf=t+u");
+    // (file, lavfi source, encoder options, frames, matrix, full-range format)
+    type Clip<'a> = (&'a str, String, &'a [&'a str], usize, &'a str, bool);
+    let clips: [Clip; 6] = [
+        (
+            "odd.mp4",
+            noisy("161x97"),
+            &["-pix_fmt", "yuv420p"],
+            7,
+            "bt601",
+            false,
+        ),
+        (
+            "full.mp4",
+            noisy("98x62"),
+            &["-pix_fmt", "yuvj420p", "-color_range", "pc"],
+            5,
+            "bt601",
+            true,
+        ),
+        (
+            "hd.mp4",
+            noisy("1280x720"),
+            &[
+                "-pix_fmt",
+                "yuv420p",
+                "-colorspace",
+                "bt709",
+                "-color_primaries",
+                "bt709",
+                "-color_trc",
+                "bt709",
+            ],
+            4,
+            "bt709",
+            false,
+        ),
+        (
+            "c422.mkv",
+            noisy("90x50"),
+            &["-pix_fmt", "yuv422p", "-profile:v", "high422"],
+            4,
+            "bt601",
+            false,
+        ),
+        (
+            "rotated.mp4",
+            noisy("96x64"),
+            &["-pix_fmt", "yuv420p", "-metadata:s:v:0", "rotate=90"],
+            3,
+            "bt601",
+            false,
+        ),
+        (
+            "tiny.mp4",
+            noisy("40x24"),
+            &["-pix_fmt", "yuv420p", "-colorspace", "bt2020nc"],
+            3,
+            "bt2020nc",
+            false,
+        ),
+    ];
+    clips
+        .into_iter()
+        .map(|(name, source, args, frames, matrix, full)| {
+            let path = dir.join(name);
+            let frames_arg = frames.to_string();
+            let mut all = vec![
+                "-f",
+                "lavfi",
+                "-i",
+                &source,
+                "-frames:v",
+                &frames_arg,
+                "-c:v",
+                "libx264",
+            ];
+            all.extend_from_slice(args);
+            all.push(path.to_str().unwrap());
+            ffmpeg(&all);
+            (name, frames, matrix, full)
+        })
+        .collect()
+}
+
+/// Video frames: the pixels `anyd pseudolabel` feeds its models equal the training code's video
+/// reader's (`anyd_train.video_frames.decode_clip`: the same ffmpeg YUV, each plane resized with
+/// PIL's bilinear, the documented integer conversion) byte for byte, frame for frame, on every
+/// clip of [`video_clips`], at the models' size and at a size that enlarges; the probe finds each
+/// clip's matrix and range.
+#[test]
+fn video_frames_equal_the_python_reference() {
+    use anyd_pseudolabel::{decode_video, work_order, FrameKind, Source, VideoOptions};
+    let work = tempfile::tempdir().unwrap();
+    let clips = video_clips(work.path());
+    let manifest = work.path().join("clips.jsonl");
+    let lines: Vec<String> = clips
+        .iter()
+        .map(|(name, ..)| format!(r#"{{"path": "{name}", "city": "PIT", "fps": 10}}"#))
+        .collect();
+    std::fs::write(&manifest, lines.join("\n")).unwrap();
+    // Every frame: sampled at the clips' own rate.
+    let options = VideoOptions {
+        sample_rate: 10.0,
+        ..VideoOptions::default()
     };
-    let got = decode_video(&v, &[0, 5, 10], (16, 24), std::path::Path::new("ffmpeg"));
-    assert_eq!(got.len(), 3);
-    let frame5 = got[1].as_ref().unwrap();
-    let plane = 16 * 24;
-    for (i, px) in want.pixels().enumerate() {
-        for c in 0..3 {
-            assert_eq!(
-                frame5[c * plane + i],
-                px.0[c] as f32 / 255.0,
-                "pixel {i} channel {c}"
+    let order = work_order(&[Source::Manifest(manifest)], &options, &Default::default()).unwrap();
+    for (h, w) in [(48usize, 80usize), (37, 120)] {
+        let mut args = vec![h.to_string(), w.to_string()];
+        for (name, ..) in &clips {
+            args.push(work.path().join(name).display().to_string());
+            args.push(
+                work.path()
+                    .join(format!("{name}.{h}x{w}.u8"))
+                    .display()
+                    .to_string(),
             );
         }
+        let listing = python_json("video_pixels.py", &args);
+        for (i, (name, frames, matrix, full)) in clips.iter().enumerate() {
+            let info = &listing[i];
+            assert_eq!(info["frames"], *frames, "{name}: {info}");
+            assert_eq!(info["matrix"], *matrix, "{name}: {info}");
+            assert_eq!(info["full_range_format"], *full, "{name}: {info}");
+            let want = std::fs::read(work.path().join(format!("{name}.{h}x{w}.u8"))).unwrap();
+            let items: Vec<_> = order
+                .iter()
+                .filter_map(|item| match &item.kind {
+                    FrameKind::VideoFrame { video, index } if video.source == *name => {
+                        Some((video.clone(), *index))
+                    }
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(items.len(), *frames, "{name}: the work order's frames");
+            let video = &items[0].0;
+            assert_eq!(video.colour.matrix.name(), *matrix, "{name}: the probe");
+            assert_eq!(video.colour.full_range_format, *full, "{name}: the probe");
+            let indices: Vec<usize> = items.iter().map(|(_, i)| *i).collect();
+            let got = decode_video(video, &indices, (h, w), Path::new("ffmpeg"));
+            let plane = 3 * h * w;
+            for (&index, frame) in indices.iter().zip(&got) {
+                let frame = frame
+                    .as_ref()
+                    .unwrap_or_else(|e| panic!("{name}#{index}: {e}"));
+                let bytes: Vec<u8> = frame.iter().map(|v| (v * 255.0).round() as u8).collect();
+                // The floats are the bytes over 255, exactly as for image files.
+                assert!(frame
+                    .iter()
+                    .zip(&bytes)
+                    .all(|(&v, &b)| v == b as f32 / 255.0));
+                let reference = &want[index * plane..(index + 1) * plane];
+                let differ = bytes.iter().zip(reference).filter(|(a, b)| a != b).count();
+                assert_eq!(
+                    differ, 0,
+                    "{name}#{index} at {h}×{w}: {differ} of {plane} values differ"
+                );
+            }
+        }
     }
-    // The other frames are other pictures (the selection picked the frames asked for).
-    assert_ne!(got[0].as_ref().unwrap(), frame5);
     // A frame past the end is an error naming the frame, not a shorter result.
-    let past = decode_video(&v, &[5, 40], (16, 24), std::path::Path::new("ffmpeg"));
+    let (video, _) = match &order[0].kind {
+        FrameKind::VideoFrame { video, index } => (video.clone(), *index),
+        other => panic!("{other:?}"),
+    };
+    let past = decode_video(&video, &[5, 40], (16, 24), Path::new("ffmpeg"));
     assert!(past[0].is_ok());
     let err = past[1].as_ref().unwrap_err();
     assert!(err.contains("source frame 40"), "{err}");
 }
 
+/// One plane's resize is Pillow's mode `L`: the same bytes as each channel of the RGB resize
+/// (which the tests above check against PIL), on random sizes and pictures.
+#[test]
+fn plane_resize_is_each_channel_of_the_rgb_resize() {
+    use anyd_pseudolabel::resize_plane;
+    let mut random = xorshift(0x51_7cc1_b727_220a);
+    let mut next = move |n: u32| (random() % n as u64) as u32;
+    for case in 0..60 {
+        let (w, h) = if case % 5 == 0 {
+            (1000 + next(1000), 500 + next(600))
+        } else {
+            (1 + next(300), 1 + next(300))
+        };
+        let (dw, dh) = (1 + next(200), 1 + next(200));
+        let img = RgbImage::from_fn(w, h, |_, _| {
+            image::Rgb([next(256) as u8, next(256) as u8, next(256) as u8])
+        });
+        let rgb = resize_bilinear(&img, dw, dh);
+        for c in 0..3 {
+            let plane: Vec<u8> = img.pixels().map(|p| p.0[c]).collect();
+            let got = resize_plane(&plane, (w as usize, h as usize), (dw as usize, dh as usize));
+            let want: Vec<u8> = rgb.pixels().map(|p| p.0[c]).collect();
+            assert!(got == want, "{w}×{h} → {dw}×{dh}, channel {c}");
+        }
+    }
+}
+
 /// One ffmpeg process per video serves every batch: the frames each call gets are the sampled
 /// source frames asked for, across calls, after a skip, and from a fresh start mid-video (a resumed
-/// run). Frame `n` of the lossless clip is flat grey `7·n mod 256`, so each frame names itself.
+/// run). Frame `n` of the lossless full-range clip is flat grey `Y = 7·n mod 256` (U = V = 128,
+/// which convert to R = G = B = Y exactly), so each frame names itself.
 #[test]
 fn video_streams_deliver_the_sampled_frames_across_batches() {
     use anyd_pseudolabel::{sample_indices, Video, VideoOptions, VideoStreams};
     use std::sync::Arc;
     let work = tempfile::tempdir().unwrap();
     let path = work.path().join("grey.mkv");
-    let status = std::process::Command::new("ffmpeg")
-        .args(["-v", "error", "-y", "-f", "lavfi", "-i"])
-        .arg("color=c=black:size=32x16:rate=25,format=gbrp,geq=r='mod(N*7,256)':g='mod(N*7,256)':b='mod(N*7,256)'")
-        .args(["-frames:v", "110", "-c:v", "ffv1"])
-        .arg(&path)
-        .status()
-        .expect("ffmpeg (scripts/setup.sh installs it)");
-    assert!(status.success());
+    ffmpeg(&[
+        "-f",
+        "lavfi",
+        "-i",
+        "color=c=black:size=32x16:rate=25,format=yuv420p,geq=lum='mod(N*7,256)':cb=128:cr=128",
+        "-frames:v",
+        "110",
+        "-c:v",
+        "ffv1",
+        "-color_range",
+        "pc",
+        path.to_str().unwrap(),
+    ]);
     let video = Arc::new(Video {
         id: "grey".into(),
         path,
         source: "grey.mkv".into(),
         fps: 25.0,
         frames: 110,
+        colour: Default::default(),
         lat: None,
         lon: None,
         speed: None,

@@ -37,8 +37,6 @@ import argparse
 import hashlib
 import json
 import os
-import shutil
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -46,7 +44,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image
 
 from . import COMMANDS, N_WAYPOINTS, metrics  # noqa: F401 - metrics: tests patch finetune.metrics.summary
 from .data import DataError, load_split
@@ -54,6 +51,7 @@ from .engine import Engine, Part, Schedule, atomic_save, batch_tensors, drop_reg
 from .losses import LossConfig
 from .recipe import DEFAULT as RECIPE
 from .regions import RegionMap, RegionMapError
+from .video_frames import decode_clip  # the pseudo-labelled frames' pixels, as anyd made them
 
 
 @dataclass
@@ -92,33 +90,6 @@ def read_labels(pseudo_dir: str | Path, which: str) -> list[dict]:
                         out.append(json.loads(line))
                     except json.JSONDecodeError as err:
                         raise DataError(f"{f}:{n}: not valid JSON: {err}") from None
-    return out
-
-
-def decode_clip(path: Path, size: tuple[int, int]) -> np.ndarray:
-    """Every frame of a clip as uint8 [F,3,H,W] at the model's input size (ffmpeg's exact RGB, as
-    ``anyd pseudolabel`` decodes it, then PIL's bilinear resize, as the training frames)."""
-    ffmpeg = shutil.which("ffmpeg")
-    if ffmpeg is None:
-        raise DataError("ffmpeg not found on PATH: install it (scripts/setup.sh)")
-    probe = subprocess.run([ffmpeg.replace("ffmpeg", "ffprobe"), "-v", "error", "-select_streams", "v:0",
-                            "-show_entries", "stream=width,height", "-of", "csv=p=0", str(path)],
-                           capture_output=True, text=True)
-    if probe.returncode != 0:
-        raise DataError(f"clip {path} cannot be read: {probe.stderr.strip()}")
-    w, h = (int(v) for v in probe.stdout.strip().split(",")[:2])
-    raw = subprocess.run([ffmpeg, "-v", "error", "-nostdin", "-i", str(path), "-sws_flags",
-                          "bitexact+accurate_rnd+full_chroma_int", "-pix_fmt", "rgb24", "-f", "rawvideo", "-"],
-                         capture_output=True)
-    if raw.returncode != 0:
-        raise DataError(f"clip {path} cannot be decoded: {raw.stderr.decode(errors='replace').strip()}")
-    frames = np.frombuffer(raw.stdout, np.uint8).reshape(-1, h, w, 3)
-    out = np.empty((len(frames), 3, *size), np.uint8)
-    for i, fr in enumerate(frames):
-        im = Image.fromarray(fr)
-        if im.size != (size[1], size[0]):
-            im = im.resize((size[1], size[0]), Image.BILINEAR)
-        out[i] = np.asarray(im).transpose(2, 0, 1)
     return out
 
 

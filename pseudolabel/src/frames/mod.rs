@@ -13,12 +13,15 @@ mod probe;
 mod tree;
 
 pub use order::{sample_indices, MAX_FRAMES_PER_VIDEO};
+pub(crate) use probe::video_arg;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyd_regions::ColumnMap;
+
+use crate::pixels::YuvMatrix;
 
 use order::OrderBuilder;
 
@@ -95,9 +98,23 @@ pub struct Video {
     pub fps: f64,
     /// Frames in the video's first video stream (ffprobe's packet count).
     pub frames: usize,
+    /// How its pictures turn into RGB (ffprobe's pixel format and colour space).
+    pub colour: VideoColour,
     pub lat: Option<Vec<Option<f64>>>,
     pub lon: Option<Vec<Option<f64>>>,
     pub speed: Option<Vec<Option<f64>>>,
+}
+
+/// What a video's first stream says about its colour, as far as the model input needs
+/// ([`crate::pixels::Yuv420`]). The default is what a video that says nothing gets: BT.601,
+/// limited range.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct VideoColour {
+    /// The YUV → RGB matrix (ffprobe's `color_space`, [`YuvMatrix::from_ffprobe`]).
+    pub matrix: YuvMatrix,
+    /// A full-range pixel format (`yuvj420p`, `yuvj422p`, …): ffmpeg is asked for `yuvj420p`
+    /// rather than `yuv420p`, so it passes the samples on without converting their range.
+    pub full_range_format: bool,
 }
 
 /// What to decode for one work item.

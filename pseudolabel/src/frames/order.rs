@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use serde::Deserialize;
 
-use super::probe::{check_ffmpeg, probe};
+use super::probe::{check_ffmpeg, probe, Probe};
 use super::{FrameKind, FramesError, Video, VideoOptions, WorkItem};
 
 /// One manifest line (JSONL object or CSV row).
@@ -144,8 +144,9 @@ pub(super) struct OrderBuilder<'a> {
     strings: std::collections::HashSet<Arc<str>>,
 }
 
-/// What probing a video gives: its frame count and fps, or why it cannot be used.
-type Probed = Result<(usize, f64), String>;
+/// What probing a video gives: its frame count, fps (the manifest's, when it has one) and colour,
+/// or why it cannot be used.
+type Probed = Result<Probe, String>;
 
 /// A video entry whose frames are known once ffprobe has counted them.
 struct PendingVideo {
@@ -197,10 +198,10 @@ impl<'a> OrderBuilder<'a> {
                         loop {
                             let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             let Some(v) = videos.get(i) else { break done };
-                            let result = probe(&v.full, options).and_then(|(count, fps)| {
-                                let fps = v.entry.fps.unwrap_or(fps);
-                                check_sampling(count, fps, options.sample_rate)
-                                    .map(|()| (count, fps))
+                            let result = probe(&v.full, options).and_then(|p| {
+                                let fps = v.entry.fps.unwrap_or(p.fps);
+                                check_sampling(p.frames, fps, options.sample_rate)
+                                    .map(|()| Probe { fps, ..p })
                             });
                             done.push((i, result));
                         }
@@ -240,7 +241,11 @@ fn push_video(out: &mut Vec<WorkItem>, v: PendingVideo, probed: Probed, options:
         entry: e,
         ..
     } = v;
-    let (count, fps) = match probed {
+    let Probe {
+        frames: count,
+        fps,
+        colour,
+    } = match probed {
         Ok(p) => p,
         Err(reason) => {
             out.push(broken_item(id, path, city, reason));
@@ -257,6 +262,7 @@ fn push_video(out: &mut Vec<WorkItem>, v: PendingVideo, probed: Probed, options:
         source: path.clone(),
         fps,
         frames: count,
+        colour,
         lat: series(e.lat),
         lon: series(e.lon),
         speed: series(e.speed),
@@ -532,8 +538,8 @@ mod tests {
             let want = match name.strip_suffix(".mp4") {
                 Some("missing") => 1,
                 Some(_) => {
-                    let (count, fps) = probe(&data.join(name), &video).unwrap();
-                    sample_indices(count, fps, video.sample_rate).len()
+                    let p = probe(&data.join(name), &video).unwrap();
+                    sample_indices(p.frames, p.fps, video.sample_rate).len()
                 }
                 None => 1,
             };

@@ -4,7 +4,26 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-use super::{FramesError, VideoOptions};
+use super::{FramesError, VideoColour, VideoOptions};
+use crate::pixels::YuvMatrix;
+
+/// A path ffmpeg and ffprobe read as a file, never as an option or a protocol (`-x.mp4`, `http:…`).
+pub(crate) fn video_arg(path: &Path) -> PathBuf {
+    if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        Path::new(".").join(path)
+    }
+}
+
+/// What the work order needs to know of a video: its first video stream's frame count (packets),
+/// frame rate and colour.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Probe {
+    pub frames: usize,
+    pub fps: f64,
+    pub colour: VideoColour,
+}
 
 fn ffprobe_of(ffmpeg: &Path) -> PathBuf {
     match ffmpeg.file_name().and_then(|n| n.to_str()) {
@@ -43,8 +62,8 @@ pub(super) fn check_ffmpeg(video: &VideoOptions, origin: &Path) -> Result<(), Fr
     Ok(())
 }
 
-/// `(frame count, fps)` of a video's first video stream.
-pub(super) fn probe(path: &Path, video: &VideoOptions) -> Result<(usize, f64), String> {
+/// The frame count, rate and colour of a video's first video stream.
+pub(super) fn probe(path: &Path, video: &VideoOptions) -> Result<Probe, String> {
     if !path.is_file() {
         return Err(format!("video {} does not exist", path.display()));
     }
@@ -52,18 +71,23 @@ pub(super) fn probe(path: &Path, video: &VideoOptions) -> Result<(usize, f64), S
         .args(["-v", "error", "-select_streams", "v:0", "-count_packets"])
         .args([
             "-show_entries",
-            "stream=nb_read_packets,r_frame_rate",
+            "stream=nb_read_packets,r_frame_rate,pix_fmt,color_space",
             "-of",
             "default=noprint_wrappers=1",
         ])
-        .arg(crate::video::video_arg(path))
+        .arg(video_arg(path))
         .output()
         .map_err(|e| format!("running ffprobe on {}: {e}", path.display()))?;
     let text = String::from_utf8_lossy(&out.stdout);
     let mut count = None;
     let mut fps = None;
+    let mut colour = VideoColour::default();
     for line in text.lines() {
-        if let Some(v) = line.strip_prefix("nb_read_packets=") {
+        if let Some(v) = line.strip_prefix("pix_fmt=") {
+            colour.full_range_format = v.trim().starts_with("yuvj");
+        } else if let Some(v) = line.strip_prefix("color_space=") {
+            colour.matrix = YuvMatrix::from_ffprobe(v);
+        } else if let Some(v) = line.strip_prefix("nb_read_packets=") {
             count = v.trim().parse::<usize>().ok();
         } else if let Some(v) = line.strip_prefix("r_frame_rate=") {
             fps = match v.trim().split_once('/') {
@@ -77,7 +101,13 @@ pub(super) fn probe(path: &Path, video: &VideoOptions) -> Result<(usize, f64), S
         }
     }
     match (out.status.success(), count, fps) {
-        (true, Some(c), Some(f)) if c > 0 && f.is_finite() && f > 0.0 => Ok((c, f)),
+        (true, Some(frames), Some(fps)) if frames > 0 && fps.is_finite() && fps > 0.0 => {
+            Ok(Probe {
+                frames,
+                fps,
+                colour,
+            })
+        }
         _ => {
             let err = String::from_utf8_lossy(&out.stderr);
             let err = err
@@ -88,5 +118,16 @@ pub(super) fn probe(path: &Path, video: &VideoOptions) -> Result<(usize, f64), S
                 .to_string();
             Err(format!("unreadable video {}: {err}", path.display()))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn video_paths_never_read_as_options() {
+        assert_eq!(video_arg(Path::new("-y.mp4")), Path::new("./-y.mp4"));
+        assert_eq!(video_arg(Path::new("/v/-y.mp4")), Path::new("/v/-y.mp4"));
     }
 }

@@ -42,9 +42,9 @@ pub(super) struct DecodedBatch {
 /// should take the CPU the members leave idle (while the last member of a batch finishes), not
 /// the CPU they need: at +10, a decode thread gets about a tenth of a core it shares with a member.
 /// When the queue runs dry the members wait and decoding gets the cores. Measured in
-/// `pseudolabel/README.md` ("Performance"). The ffmpeg processes that decode videos are started
-/// from these threads and inherit their priority: on video, decoding is the bottleneck and the
-/// members mostly wait, so ffmpeg still has the cores unless other programs want them.
+/// `pseudolabel/README.md` ("Performance"). The ffmpeg processes that decode videos are not
+/// niced: on video, decoding is the bottleneck, so they and their reader threads are started
+/// at the job's priority (`video::Launcher`), not from these threads.
 const DECODE_NICENESS: i32 = 10;
 
 /// Lowers the calling thread's scheduling priority by `steps` nice steps (Linux: nice is a

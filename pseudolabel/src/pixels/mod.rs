@@ -24,17 +24,25 @@
 //!   the training code's pixels, so it trades some label accuracy for much less decoding work on
 //!   large frames.
 //!
+//! - **Video frames** are not RGB: the decoder's YUV 4:2:0 planes are each resized to the model
+//!   input with the same Pillow bilinear ([`resize_plane`], mode `L`), then converted to RGB at
+//!   that size with a documented integer formula ([`Yuv420`]), which the training code's video
+//!   reader (`anyd_train.video_frames`) follows byte for byte.
+//!
 //! The files follow the pixels' path: `decoder` (bytes → RGB8, [`decode`]), `resize`
-//! ([`resize_bilinear`]) and `tensor` ([`model_input`]: RGB8 → the CHW floats the models are fed,
-//! the one home of that step; [`load_image`] does all three for an image file).
+//! ([`resize_bilinear`], [`resize_plane`]), `tensor` ([`model_input`]: RGB8 → the CHW floats the
+//! models are fed; [`load_image`] does all three for an image file) and `yuv` (a video frame's
+//! planes → the same floats, [`Yuv420::model_input`]).
 
 mod decoder;
 mod resize;
 mod tensor;
+mod yuv;
 
 pub use decoder::{decode, decode_draft, decode_within, draft_scale, JpegDecoding, PixelError};
-pub use resize::resize_bilinear;
+pub use resize::{resize_bilinear, resize_plane};
 pub use tensor::{load_image, model_input};
+pub use yuv::{Yuv420, YuvMatrix, CHROMA_ENLARGED_BELOW};
 
 /// Largest image side, pixels, that `anyd pseudolabel run` and `anyd serve` decode: a header
 /// claiming more is refused before anything is allocated (a 6 KB file can claim 60,000² pixels).
@@ -44,5 +52,6 @@ pub const MAX_IMAGE_SIDE: usize = 8192;
 /// Version of the frames → pixels path (decoding, resizing, video conversion): bumped whenever a
 /// change gives any frame other model inputs. 0: not recorded (older binaries: PIL-exact RGB and
 /// grayscale JPEGs and PNGs, ffmpeg-scaled video frames, CMYK JPEGs through the image crate);
-/// 2: video frames decoded at full size and resized like images, PIL-exact CMYK JPEGs.
-pub const PREPROCESSING_VERSION: u32 = 2;
+/// 2: video frames decoded at full size and resized like images, PIL-exact CMYK JPEGs; 3: video
+/// frames' YUV planes resized to the model input, then converted to RGB ([`Yuv420`]).
+pub const PREPROCESSING_VERSION: u32 = 3;

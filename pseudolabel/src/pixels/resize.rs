@@ -15,7 +15,38 @@ fn triangle(x: f64) -> f64 {
         0.0
     }
 }
-const TRIANGLE_SUPPORT: f64 = 1.0;
+
+/// The bicubic filter, Pillow's `BICUBIC` (a = −0.5): support 2 source pixels at scale 1.
+fn bicubic(x: f64) -> f64 {
+    const A: f64 = -0.5;
+    let x = x.abs();
+    if x < 1.0 {
+        ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+    } else if x < 2.0 {
+        (((x - 5.0) * x + 8.0) * x - 4.0) * A
+    } else {
+        0.0
+    }
+}
+
+/// A resampling filter of Pillow's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Filter {
+    /// `Image.BILINEAR`: what every frame is resized to the model input with.
+    Bilinear,
+    /// `Image.BICUBIC`: a small video's chroma planes are enlarged with it
+    /// ([`crate::pixels::Yuv420`]).
+    Bicubic,
+}
+
+impl Filter {
+    fn kernel(self) -> (fn(f64) -> f64, f64) {
+        match self {
+            Filter::Bilinear => (triangle, 1.0),
+            Filter::Bicubic => (bicubic, 2.0),
+        }
+    }
+}
 
 /// For one axis, the first source index, the tap count and the fixed-point weights of each
 /// output index; taps are `ksize` apart in `weights`.
@@ -27,13 +58,21 @@ struct Taps {
 }
 
 impl Taps {
-    /// Pillow's coefficients for resampling `in_size` samples to `out_size` (whole-image box).
+    /// Pillow's bilinear coefficients for resampling `in_size` samples to `out_size`.
+    #[cfg(test)]
     fn bilinear(in_size: usize, out_size: usize) -> Taps {
+        Taps::new(in_size, out_size, Filter::Bilinear)
+    }
+
+    /// Pillow's coefficients for resampling `in_size` samples to `out_size` with `filter`
+    /// (whole-image box).
+    fn new(in_size: usize, out_size: usize, filter: Filter) -> Taps {
+        let (kernel, kernel_support) = filter.kernel();
         let scale = in_size as f64 / out_size as f64;
         // Shrinking widens the filter to cover every source pixel (antialiasing); enlarging keeps
-        // it at one source pixel.
+        // it at its own support.
         let filter_scale = scale.max(1.0);
-        let support = TRIANGLE_SUPPORT * filter_scale;
+        let support = kernel_support * filter_scale;
         let ksize = support.ceil() as usize * 2 + 1;
         let mut first = Vec::with_capacity(out_size);
         let mut count = Vec::with_capacity(out_size);
@@ -47,7 +86,8 @@ impl Taps {
             let n = hi.saturating_sub(lo);
             let mut total = 0.0;
             for (x, w) in k.iter_mut().take(n).enumerate() {
-                *w = triangle(((x + lo) as f64 - center + 0.5) / filter_scale);
+                // Pillow multiplies by the reciprocal (`ss`); dividing can differ in the last bit.
+                *w = kernel(((x + lo) as f64 - center + 0.5) * (1.0 / filter_scale));
                 total += *w;
             }
             for (x, w) in k.iter().take(n).enumerate() {
@@ -120,62 +160,132 @@ pub fn resize_bilinear(src: &RgbImage, width: u32, height: u32) -> RgbImage {
     if sw * sh == 0 || dw * dh == 0 {
         return RgbImage::new(width, height);
     }
-    let plan = Plan::cached((sw, sh), (dw, dh));
-    let src = src.as_raw();
-    let out = match (&plan.horizontal, &plan.vertical) {
-        (None, None) => src.clone(),
-        (Some(h), None) => filter_rows(src, sw, 0..sh, h),
-        (None, Some(v)) => filter_columns(src, sw, 0, v),
+    let out = resample::<3>(src.as_raw(), (sw, sh), (dw, dh), Filter::Bilinear);
+    RgbImage::from_raw(width, height, out).expect("3·w·h bytes")
+}
+
+/// Resizes one 8-bit plane (`width`×`height` bytes, rows packed) to `out_width`×`out_height`
+/// exactly as Pillow's `Image.fromarray(plane, "L").resize((w, h), Image.BILINEAR)` does: the
+/// same filter, weights, rounding and pass order as [`resize_bilinear`], on one channel. Video
+/// frames' Y, U and V planes are resized with it ([`crate::pixels::Yuv420`]).
+///
+/// ```
+/// use anyd_pseudolabel::resize_plane;
+/// // The ramp of `resize_bilinear`'s example, one channel.
+/// assert_eq!(resize_plane(&[0, 10, 20, 30], (4, 1), (2, 1)), [7, 23]);
+/// ```
+///
+/// # Panics
+/// If `plane` is not `width·height` bytes, or the target is empty while the source is not.
+pub fn resize_plane(plane: &[u8], size: (usize, usize), target: (usize, usize)) -> Vec<u8> {
+    resize_plane_with(plane, size, target, Filter::Bilinear)
+}
+
+/// [`resize_plane`] with another of Pillow's filters (`Image.resize((w, h), filter)`).
+pub(crate) fn resize_plane_with(
+    plane: &[u8],
+    (width, height): (usize, usize),
+    (out_width, out_height): (usize, usize),
+    filter: Filter,
+) -> Vec<u8> {
+    assert_eq!(
+        plane.len(),
+        width * height,
+        "resize_plane: a {width}×{height} plane"
+    );
+    assert!(
+        (out_width > 0 && out_height > 0) || width * height == 0,
+        "resize_plane: target {out_width}×{out_height} is empty"
+    );
+    if width * height == 0 || out_width * out_height == 0 {
+        return vec![0; out_width * out_height];
+    }
+    resample::<1>(plane, (width, height), (out_width, out_height), filter)
+}
+
+/// Pillow's two passes over `C`-channel pixels (rows packed), in Pillow's order.
+fn resample<const C: usize>(
+    src: &[u8],
+    (sw, sh): (usize, usize),
+    (dw, dh): (usize, usize),
+    filter: Filter,
+) -> Vec<u8> {
+    let plan = Plan::cached((sw, sh), (dw, dh), C, filter);
+    match (&plan.horizontal, &plan.vertical) {
+        (None, None) => src.to_vec(),
+        (Some(h), None) => filter_rows::<C>(src, sw, 0..sh, h),
+        (None, Some(v)) => filter_columns(src, sw * C, 0, v),
         (Some(h), Some(v)) if dh < sh && (sh - dh) as i64 > 2 * (sw as i64 - dw as i64) => {
-            filter_rows(&filter_columns(src, sw, 0, v), sw, 0..dh, h)
+            filter_rows::<C>(&filter_columns(src, sw * C, 0, v), sw, 0..dh, h)
         }
         (Some(h), Some(v)) => {
             // Only the source rows the vertical pass reads are filtered horizontally.
             let (first, last) = (v.first[0], v.first[dh - 1] + v.count[dh - 1]);
-            filter_columns(&filter_rows(src, sw, first..last, h), dw, first, v)
+            filter_columns(&filter_rows::<C>(src, sw, first..last, h), dw * C, first, v)
         }
-    };
-    RgbImage::from_raw(width, height, out).expect("3·w·h bytes")
+    }
 }
 
-/// Both passes' weights for one source size and one target size. A run resizes thousands of
-/// frames of a few sizes, and the weights cost about as much as a pass (`Taps::bilinear`'s
-/// floating point), so each thread keeps the last plan it made.
+/// Both passes' weights for one source size, one target size, a channel count and a filter. A run resizes
+/// thousands of frames of a few sizes, and the weights cost about as much as a pass
+/// (`Taps::bilinear`'s floating point), so each thread keeps the last few plans it made (a video
+/// frame's Y plane and its two chroma planes need two).
 struct Plan {
     source: (usize, usize),
     target: (usize, usize),
+    channels: usize,
+    filter: Filter,
     horizontal: Option<RowWindows>,
     vertical: Option<Taps>,
 }
 
+/// Plans kept per thread, most recently used last.
+const PLANS_KEPT: usize = 4;
+
 thread_local! {
-    static LAST_PLAN: std::cell::RefCell<Option<std::rc::Rc<Plan>>> =
-        const { std::cell::RefCell::new(None) };
+    static PLANS: std::cell::RefCell<Vec<std::rc::Rc<Plan>>> =
+        const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl Plan {
-    fn new((sw, sh): (usize, usize), (dw, dh): (usize, usize)) -> Plan {
+    fn new(
+        (sw, sh): (usize, usize),
+        (dw, dh): (usize, usize),
+        channels: usize,
+        filter: Filter,
+    ) -> Plan {
         Plan {
             source: (sw, sh),
             target: (dw, dh),
+            channels,
+            filter,
             horizontal: (sw != dw)
-                .then(|| RowWindows::new(&Taps::bilinear(sw, dw), sw, has_avx2())),
-            vertical: (sh != dh).then(|| Taps::bilinear(sh, dh)),
+                .then(|| RowWindows::new(&Taps::new(sw, dw, filter), sw, channels, has_avx2())),
+            vertical: (sh != dh).then(|| Taps::new(sh, dh, filter)),
         }
     }
 
-    /// This thread's plan for the sizes, made when they differ from the last call's.
-    fn cached(source: (usize, usize), target: (usize, usize)) -> std::rc::Rc<Plan> {
-        LAST_PLAN.with(|last| {
-            let mut last = last.borrow_mut();
-            match &*last {
-                Some(plan) if plan.source == source && plan.target == target => plan.clone(),
-                _ => {
-                    let plan = std::rc::Rc::new(Plan::new(source, target));
-                    *last = Some(plan.clone());
-                    plan
-                }
+    /// This thread's plan for the sizes, made when none of its last few is for them.
+    fn cached(
+        source: (usize, usize),
+        target: (usize, usize),
+        channels: usize,
+        filter: Filter,
+    ) -> std::rc::Rc<Plan> {
+        PLANS.with(|plans| {
+            let mut plans = plans.borrow_mut();
+            let found = plans.iter().position(|p| {
+                (p.source, p.target, p.channels, p.filter) == (source, target, channels, filter)
+            });
+            let plan = match found {
+                Some(i) => plans.remove(i),
+                None => std::rc::Rc::new(Plan::new(source, target, channels, filter)),
+            };
+            if plans.len() >= PLANS_KEPT {
+                plans.remove(0);
             }
+            plans.push(plan.clone());
+            plan
         })
     }
 }
@@ -217,26 +327,41 @@ macro_rules! with_avx2 {
 ///
 /// Windows near the right edge are moved left and padded with zero weights: integer sums do not
 /// depend on the order or on added zeros, so the result is Pillow's, and the inner loop has a
-/// fixed length. For the AVX2 kernel ([`rows_avx2`]) the length is rounded up to a multiple of 4
-/// (when the source is that wide), and each group of 4 weights is also kept spread out as that
-/// kernel multiplies them (`lanes`).
+/// fixed length. For the AVX2 kernels the length is rounded up (when the source is that wide):
+/// for RGB ([`rows_avx2`]) to a multiple of 4, each group of 4 weights also kept spread out as
+/// that kernel multiplies them (`lanes`); for one channel ([`plane_rows_avx2`]) to a multiple of
+/// 16, each weight also kept split in two 16-bit halves (`halves`).
 struct RowWindows {
     taps: usize,
     start: Vec<usize>,
     weights: Vec<i32>,
     /// Per output pixel and group of 4 taps: `[w0 w0 w0 0 w1 w1 w1 0 w2 w2 w2 0 w3 w3 w3 0]`,
-    /// one weight per byte of the 4 pixels' R, G, B (empty unless `taps` is a multiple of 4
-    /// and the kernel can run).
+    /// one weight per byte of the 4 pixels' R, G, B (empty unless 3 channels, `taps` is a
+    /// multiple of 4 and the kernel can run).
     lanes: Vec<i32>,
+    /// Per output pixel and group of 16 taps: the 16 weights' high parts `w >> 11`, then their
+    /// low parts `w & 0x7ff` (`w = high·2^11 + low`, each a 16-bit integer; empty unless one
+    /// channel, `taps` is a multiple of 16 and the kernel can run).
+    halves: Vec<i16>,
 }
 
+/// Where [`RowWindows::halves`] splits a weight: the high part of a weight (bilinear and bicubic
+/// ones are at most 2^22 in magnitude) is at most 2^11, so a byte times either part, and the sum of two such products, fit the
+/// 16-bit multiply-add (`_mm256_madd_epi16`) with room.
+const HALF_BITS: u32 = 11;
+
 impl RowWindows {
-    fn new(h: &Taps, width: usize, simd: bool) -> RowWindows {
+    fn new(h: &Taps, width: usize, channels: usize, simd: bool) -> RowWindows {
         let out_width = h.first.len();
         let widest = h.count.iter().copied().max().unwrap_or(0).min(width);
-        let simd = simd && widest.next_multiple_of(4) <= width;
+        let group = match channels {
+            3 => 4,
+            1 => 16,
+            _ => 0,
+        };
+        let simd = simd && group > 0 && widest.next_multiple_of(group) <= width;
         let taps = if simd {
-            widest.next_multiple_of(4)
+            widest.next_multiple_of(group)
         } else {
             widest
         };
@@ -246,13 +371,33 @@ impl RowWindows {
             let s = h.first[x].min(width - taps);
             let shift = h.first[x] - s;
             padded[shift..shift + h.count[x]].copy_from_slice(h.weights(x));
-            start.push(s * 3);
+            start.push(s * channels);
         }
-        let lanes = if simd {
+        let lanes = if simd && channels == 3 {
             weights
                 .iter()
                 .flat_map(|&w| [w, w, w, 0])
                 .collect::<Vec<i32>>()
+        } else {
+            Vec::new()
+        };
+        let halves = if simd && channels == 1 {
+            let part = |w: i32, high: bool| {
+                let p = if high {
+                    w >> HALF_BITS
+                } else {
+                    w & ((1 << HALF_BITS) - 1)
+                };
+                i16::try_from(p).expect("a weight is at most 2^22 in magnitude")
+            };
+            weights
+                .chunks_exact(16)
+                .flat_map(|g| {
+                    let high = g.iter().map(move |&w| part(w, true));
+                    let low = g.iter().map(move |&w| part(w, false));
+                    high.chain(low).collect::<Vec<i16>>()
+                })
+                .collect()
         } else {
             Vec::new()
         };
@@ -261,22 +406,98 @@ impl RowWindows {
             start,
             weights,
             lanes,
+            halves,
         }
     }
 }
 
-/// The horizontal pass over `rows` of an RGB8 image `width` pixels wide: the explicit AVX2 kernel
-/// when the windows were made for it, else plain integer code the compiler schedules itself
-/// (compiled for AVX2 too where the CPU has it, [`with_avx2`]).
-fn filter_rows(src: &[u8], width: usize, rows: std::ops::Range<usize>, h: &RowWindows) -> Vec<u8> {
+/// The horizontal pass over `rows` of a `C`-channel image `width` pixels wide: an explicit AVX2
+/// kernel when the windows were made for it, else plain integer code the compiler schedules
+/// itself (compiled for AVX2 too where the CPU has it, [`with_avx2`]).
+fn filter_rows<const C: usize>(
+    src: &[u8],
+    width: usize,
+    rows: std::ops::Range<usize>,
+    h: &RowWindows,
+) -> Vec<u8> {
     #[cfg(target_arch = "x86_64")]
-    if !h.lanes.is_empty() && has_avx2() {
-        let mut out = vec![0u8; rows.len() * h.start.len() * 3];
-        // SAFETY: the CPU has AVX2 (checked on the line above).
-        unsafe { rows_avx2(src, width, rows, h, &mut out) };
-        return out;
+    if has_avx2() && (!h.lanes.is_empty() || !h.halves.is_empty()) {
+        let mut out = vec![0u8; rows.len() * h.start.len() * C];
+        if C == 3 && !h.lanes.is_empty() {
+            // SAFETY: the CPU has AVX2 (checked above).
+            unsafe { rows_avx2(src, width, rows, h, &mut out) };
+            return out;
+        }
+        if C == 1 && !h.halves.is_empty() {
+            // SAFETY: the CPU has AVX2 (checked above).
+            unsafe { plane_rows_avx2(src, width, rows, h, &mut out) };
+            return out;
+        }
     }
-    with_avx2!(filter_rows_portable(src, width, rows, h))
+    with_avx2!(filter_rows_portable::<C>(src, width, rows, h))
+}
+
+/// [`filter_rows`] of one channel with AVX2 instructions, 16 taps at a time: 16 source bytes are
+/// widened to 16-bit lanes and multiplied by the high and the low parts of their weights
+/// (`RowWindows::halves`) with `_mm256_madd_epi16`, which also adds neighbouring products into
+/// 32-bit lanes; the output's sum is `high·2^11 + low` over the lanes. That is Pillow's integer
+/// sum exactly (integer addition in any order, no overflow: each product is below 2^19), so the
+/// same bytes as the portable pass (`pixels::resize::tests::avx2_and_portable_passes_agree`),
+/// with a quarter of the instructions of 32-bit multiplies.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn plane_rows_avx2(
+    src: &[u8],
+    width: usize,
+    rows: std::ops::Range<usize>,
+    h: &RowWindows,
+    out: &mut [u8],
+) {
+    use std::arch::x86_64::*;
+    let groups = h.taps / 16;
+    let out_width = h.start.len();
+    assert_eq!(
+        h.halves.len(),
+        out_width * groups * 32,
+        "weights of every window"
+    );
+    assert!(
+        h.start.iter().all(|&s| s + 16 * groups <= width),
+        "windows inside the row"
+    );
+    assert!(rows.end * width <= src.len(), "rows inside the image");
+    let half = 1i32 << (PRECISION_BITS - 1);
+    for (y, out_row) in rows.zip(out.chunks_exact_mut(out_width)) {
+        let row = &src[y * width..(y + 1) * width];
+        for (x, px) in out_row.iter_mut().enumerate() {
+            let mut high = _mm256_setzero_si256();
+            let mut low = _mm256_setzero_si256();
+            for g in 0..groups {
+                let at = h.start[x] + 16 * g;
+                let w = (x * groups + g) * 32;
+                // SAFETY: `at + 16 <= row.len()` and `w + 32 <= halves.len()` (asserted above).
+                let (bytes, wh, wl) = unsafe {
+                    let p = h.halves.as_ptr().add(w);
+                    (
+                        _mm_loadu_si128(row.as_ptr().add(at).cast()),
+                        _mm256_loadu_si256(p.cast()),
+                        _mm256_loadu_si256(p.add(16).cast()),
+                    )
+                };
+                let wide = _mm256_cvtepu8_epi16(bytes);
+                high = _mm256_add_epi32(high, _mm256_madd_epi16(wide, wh));
+                low = _mm256_add_epi32(low, _mm256_madd_epi16(wide, wl));
+            }
+            let sum = _mm256_add_epi32(_mm256_slli_epi32::<{ HALF_BITS as i32 }>(high), low);
+            let sum = _mm_add_epi32(
+                _mm256_castsi256_si128(sum),
+                _mm256_extracti128_si256::<1>(sum),
+            );
+            let sum = _mm_add_epi32(sum, _mm_shuffle_epi32::<0b01_00_11_10>(sum));
+            let sum = _mm_add_epi32(sum, _mm_shuffle_epi32::<0b10_11_00_01>(sum));
+            *px = to_u8(_mm_cvtsi128_si32(sum).wrapping_add(half));
+        }
+    }
 }
 
 /// [`filter_rows`] with AVX2 instructions, 4 taps at a time: the 12 bytes of 4 source pixels are
@@ -380,7 +601,7 @@ fn rows_kernel<const G: usize>(
 }
 
 #[inline(always)]
-fn filter_rows_portable(
+fn filter_rows_portable<const C: usize>(
     src: &[u8],
     width: usize,
     rows: std::ops::Range<usize>,
@@ -388,7 +609,7 @@ fn filter_rows_portable(
 ) -> Vec<u8> {
     let out_width = h.start.len();
     let taps = h.taps;
-    let mut out = vec![0u8; rows.len() * out_width * 3];
+    let mut out = vec![0u8; rows.len() * out_width * C];
     let pass = RowPass {
         src,
         width,
@@ -402,8 +623,8 @@ fn filter_rows_portable(
     macro_rules! fixed {
         ($($n:literal)*) => {
             match taps {
-                $($n => pass.run($n, rows, &mut out),)*
-                _ => pass.run(taps, rows, &mut out),
+                $($n => pass.run::<C>($n, rows, &mut out),)*
+                _ => pass.run::<C>(taps, rows, &mut out),
             }
         };
     }
@@ -421,41 +642,41 @@ struct RowPass<'a> {
 }
 
 impl RowPass<'_> {
-    /// Filters `rows` into `out`, `taps` weights per output pixel.
+    /// Filters `rows` of `C`-channel pixels into `out`, `taps` weights per output pixel.
     #[inline(always)]
-    fn run(&self, taps: usize, rows: std::ops::Range<usize>, out: &mut [u8]) {
+    fn run<const C: usize>(&self, taps: usize, rows: std::ops::Range<usize>, out: &mut [u8]) {
         let half = 1i32 << (PRECISION_BITS - 1);
-        for (y, out_row) in rows.zip(out.chunks_exact_mut(self.out_width * 3)) {
-            let in_row = &self.src[y * self.width * 3..(y + 1) * self.width * 3];
+        let stride = self.width * C;
+        for (y, out_row) in rows.zip(out.chunks_exact_mut(self.out_width * C)) {
+            let in_row = &self.src[y * stride..(y + 1) * stride];
             for ((px, &s), w) in out_row
-                .chunks_exact_mut(3)
+                .chunks_exact_mut(C)
                 .zip(self.start)
                 .zip(self.weights.chunks_exact(taps.max(1)))
             {
-                let window = &in_row[s..s + 3 * taps];
-                let (mut r, mut g, mut b) = (half, half, half);
+                let window = &in_row[s..s + C * taps];
+                let mut sums = [half; C];
                 for k in 0..taps {
-                    r += window[3 * k] as i32 * w[k];
-                    g += window[3 * k + 1] as i32 * w[k];
-                    b += window[3 * k + 2] as i32 * w[k];
+                    for (c, sum) in sums.iter_mut().enumerate() {
+                        *sum += window[C * k + c] as i32 * w[k];
+                    }
                 }
-                px[0] = to_u8(r);
-                px[1] = to_u8(g);
-                px[2] = to_u8(b);
+                for (p, &sum) in px.iter_mut().zip(&sums) {
+                    *p = to_u8(sum);
+                }
             }
         }
     }
 }
 
-/// The vertical pass over an RGB8 image `width` pixels wide whose first row is source row
-/// `first_row` (the horizontal pass may have kept only the rows this pass reads).
-fn filter_columns(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
-    with_avx2!(filter_columns_portable(src, width, first_row, v))
+/// The vertical pass over an image whose rows are `stride` bytes and whose first row is source
+/// row `first_row` (the horizontal pass may have kept only the rows this pass reads).
+fn filter_columns(src: &[u8], stride: usize, first_row: usize, v: &Taps) -> Vec<u8> {
+    with_avx2!(filter_columns_portable(src, stride, first_row, v))
 }
 
 #[inline(always)]
-fn filter_columns_portable(src: &[u8], width: usize, first_row: usize, v: &Taps) -> Vec<u8> {
-    let stride = width * 3;
+fn filter_columns_portable(src: &[u8], stride: usize, first_row: usize, v: &Taps) -> Vec<u8> {
     let mut out = vec![0u8; v.first.len() * stride];
     // Whole rows at a time (weight × source row added into a row of sums): the compiler
     // vectorises these loops, where a per-byte walk down a column does not.
@@ -517,36 +738,54 @@ mod tests {
             state ^= state << 17;
             (state % n as u64) as usize
         };
-        for _ in 0..40 {
+        for case in 0..80 {
             let (w, h) = (1 + next(400), 1 + next(300));
-            let src: Vec<u8> = (0..w * h * 3).map(|_| next(256) as u8).collect();
             let (dw, dh) = (1 + next(200), 1 + next(200));
+            // RGB and one channel (a video plane); some planes shrink a lot, as a 1080p frame's
+            // luma to the model's 80 columns does (many taps).
+            let (w, dw) = if case % 4 == 3 {
+                (1000 + next(1000), 1 + next(100))
+            } else {
+                (w, dw)
+            };
+            let channels = if case % 2 == 0 { 3 } else { 1 };
+            let src: Vec<u8> = (0..w * h * channels).map(|_| next(256) as u8).collect();
             let taps = Taps::bilinear(w, dw);
             let (plain, simd) = (
-                RowWindows::new(&taps, w, false),
-                RowWindows::new(&taps, w, true),
+                RowWindows::new(&taps, w, channels, false),
+                RowWindows::new(&taps, w, channels, true),
             );
             // Some passes over a band of rows, as when only the rows a vertical pass reads are
-            // filtered (the kernel reads 4 bytes past a window: here into the next row, or
+            // filtered (the RGB kernel reads 4 bytes past a window: here into the next row, or
             // at the image's end, not).
             let rows = if next(2) == 0 { 0..h } else { next(h)..h };
-            let want = filter_rows_portable(&src, w, rows.clone(), &plain);
+            let (want, compiled, kernel) = if channels == 3 {
+                (
+                    filter_rows_portable::<3>(&src, w, rows.clone(), &plain),
+                    filter_rows::<3>(&src, w, rows.clone(), &plain),
+                    filter_rows::<3>(&src, w, rows, &simd),
+                )
+            } else {
+                (
+                    filter_rows_portable::<1>(&src, w, rows.clone(), &plain),
+                    filter_rows::<1>(&src, w, rows.clone(), &plain),
+                    filter_rows::<1>(&src, w, rows, &simd),
+                )
+            };
             assert_eq!(
-                filter_rows(&src, w, rows.clone(), &plain),
-                want,
-                "rows {w}×{h} → {dw}, compiled for AVX2"
+                compiled, want,
+                "rows {w}×{h}×{channels} → {dw}, compiled for AVX2"
             );
             assert_eq!(
-                filter_rows(&src, w, rows, &simd),
-                want,
-                "rows {w}×{h} → {dw}, the AVX2 kernel ({} taps)",
+                kernel, want,
+                "rows {w}×{h}×{channels} → {dw}, the AVX2 kernel ({} taps)",
                 simd.taps
             );
             let taps = Taps::bilinear(h, dh);
             assert_eq!(
-                filter_columns(&src, w, 0, &taps),
-                filter_columns_portable(&src, w, 0, &taps),
-                "columns {w}×{h} → {dh}"
+                filter_columns(&src, w * channels, 0, &taps),
+                filter_columns_portable(&src, w * channels, 0, &taps),
+                "columns {w}×{h}×{channels} → {dh}"
             );
         }
         #[cfg(target_arch = "x86_64")]
