@@ -194,21 +194,22 @@ run_scaled() {
   done
 }
 seconds() { local t0 t1; t0=$(date +%s.%N); "$@"; t1=$(date +%s.%N); echo "$t1 - $t0" | bc; }
-# CPU seconds (user + system) of everything this shell has waited for, from bash's `times` (run
-# here, not in a subshell, whose counters start at zero): a contender's CPU is the difference
-# around it. CPU time moves less with other programs' load than wall time does.
-children_cpu() {
-  times > "$work/times"
+# CPU seconds (user + system) of everything this shell has waited for, from bash's `times`, which
+# must run in this shell (a subshell's counters start at zero): `cpu_mark` here, then `cpu_read`;
+# a contender's CPU is the difference around it. CPU time moves less with other programs' load
+# than wall time does.
+cpu_mark() { times > "$work/times"; }
+cpu_read() {
   awk 'NR == 2 {for (i = 1; i <= 2; i++) {split($i, t, /[ms]/); c += 60 * t[1] + t[2]}; printf "%.2f", c}' "$work/times"
 }
 
 declare -a T_ANYD T_PEER T_SCALED C_ANYD C_PEER
 for i in $(seq "$REPEAT"); do
-  c0=$(children_cpu)
+  cpu_mark; c0=$(cpu_read)
   T_PEER+=("$(seconds run_peer)")
-  c1=$(children_cpu)
+  cpu_mark; c1=$(cpu_read)
   T_ANYD+=("$(seconds run_anyd)")
-  c2=$(children_cpu)
+  cpu_mark; c2=$(cpu_read)
   T_SCALED+=("$(seconds run_scaled)")
   C_PEER+=("$(echo "$c1 - $c0" | bc)"); C_ANYD+=("$(echo "$c2 - $c1" | bc)")
   echo "bench: round $i: ffmpeg ${T_PEER[-1]} s (CPU ${C_PEER[-1]} s), anyd ${T_ANYD[-1]} s" \
