@@ -7,7 +7,7 @@ frame comes with the exact future ego path under each of the three navigation co
 
 Modules follow the data's path: ``cities`` (the city table, local projection) → ``behaviour``
 (per-city driving rules, path geometry, speed law) → ``scene`` (street grid, lights, drives) →
-``render`` (frames) → ``generate`` (splits, pool, videos, traces; the CLI).
+``render`` (frames, through ``camera`` under ``conditions``) → ``generate`` (splits, pool, videos, traces; the CLI).
 """
 
 GENERATOR_VERSION = "anyd_bench 2.0.0"

@@ -32,13 +32,16 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .render import HAZE_M, Camera
+from .camera import Camera
 
 CONDITIONS = ("same", "fleet-web")
 """``same``: every split from one distribution (one camera, daylight, clear air): the benchmark of
 generator 2.0. ``fleet-web``: narrow fleet slices for the labelled splits, the wide world for the
 rest."""
 DEFAULT_CONDITIONS = "same"
+HAZE_M = 160.0
+"""Distance (m) at which the haze covers 1 − 1/e of a surface's colour: the hidden variant's clear
+air (the renderer's default conditions and the fleets' draw)."""
 CONDITIONS_VERSION = 1
 """Recorded in ``dataset.json`` and ``pool.json`` with the distributions below; bump it whenever a
 range or a rendering effect of ``fleet-web`` changes."""

@@ -41,10 +41,11 @@ from PIL import Image
 
 from . import COMMANDS, GENERATOR_VERSION, N_WAYPOINTS, WAYPOINT_STEP_S
 from .behaviour import DEFAULT_VARIANT, LOOKS, VARIANT_LOOK, VARIANTS
+from .camera import Camera
 from .cities import PAPER_CITIES, CityTableError, default_cities_path, load_cities, select
 from .conditions import CONDITIONS, DEFAULT_CONDITIONS, describe, drive_rng
 from .conditions import draw as draw_conditions
-from .render import Camera, Renderer
+from .render import Renderer
 from .scene import DT, CityWorld, Drive, Frame, make_world
 from .patchwork import TRACE_DRIVES
 from .traces import write_gpx

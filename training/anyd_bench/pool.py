@@ -44,10 +44,11 @@ import numpy as np
 
 from . import GENERATOR_VERSION
 from .behaviour import DEFAULT_VARIANT, VARIANTS
+from .camera import Camera
 from .cities import PAPER_CITIES, CityTableError, load_cities, select
 from .conditions import CONDITIONS, DEFAULT_CONDITIONS, describe
 from .generate import FPS, GenerateError, _Jsonl, _sha256, _truth, _Video, drive_conditions
-from .render import Camera, Renderer
+from .render import Renderer
 from .scene import Drive, make_world
 
 POOL_DRIVE_BASE = 30_000

@@ -1,6 +1,6 @@
 """A vectorised numpy rasteriser: the front camera's view of a city area's street grid.
 
-A pinhole camera (``Camera``) looks along the ego heading, a little down. Every pixel below the
+A pinhole camera (``anyd_bench.camera.Camera``) looks along the ego heading, a little down. Every pixel below the
 horizon is intersected with the ground plane once (the rays are fixed in the ego frame), so a
 frame costs one rigid transform of those ground points into the world and a few comparisons to
 classify them: road, lane edge, centre line, stop lines, kerb, sidewalk, verge. Vehicles and
@@ -27,15 +27,14 @@ from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
+from .camera import Camera
+from .conditions import CAMERA_GAIN, HAZE_M, HEADLIGHTS, NOISE_SCALE, RAIN_NOISE, DriveConditions, kelvin_rgb
 from .scene import DIRS, Area, CityWorld, Frame
 
-HAZE_M = 160.0
-"""Distance (m) at which the haze covers 1 − 1/e of a surface's colour."""
 MAX_GROUND_M = 300.0
 HEADLIGHT_M = 25.0
 """Distance (m) over which the headlights' light falls to 1/e (``conditions`` only)."""
@@ -44,25 +43,6 @@ NIGHT_SKY = ((5, 7, 18), (30, 28, 40))
 OVERCAST = (172, 175, 180)
 RAIN_STREAKS = 70
 """Streaks per frame at rain density 1."""
-
-
-@dataclass(frozen=True)
-class Camera:
-    """Pinhole front camera: ``height`` m above the ground, ``pitch`` degrees down, ``hfov`` degrees."""
-
-    h: int = 96
-    w: int = 160
-    hfov: float = 90.0
-    pitch: float = 4.0
-    height: float = 1.4
-
-    @property
-    def f(self) -> float:
-        return (self.w / 2) / math.tan(math.radians(self.hfov / 2))
-
-    def as_dict(self) -> dict:
-        return {"height_px": self.h, "width_px": self.w, "hfov_deg": self.hfov, "pitch_down_deg": self.pitch,
-                "mount_height_m": self.height, "focal_px": self.f}
 
 
 class Renderer:
@@ -96,16 +76,12 @@ class Renderer:
             # The hidden variant's own: daylight 1.0 at 6500 K, clear 160 m air, the usual traffic,
             # this camera. With them every effect below is × 1 or + 0, so the frame is bit for bit
             # what a renderer without conditions drew (test_identity_conditions_…).
-            from .conditions import DriveConditions
-
             conditions = DriveConditions("default", "day", 1.0, 6500.0, "clear", HAZE_M, 0.0, 1.0,
                                          camera.height, camera.pitch, camera.hfov)
         self._setup_conditions(conditions, effects_rng, dx, dy, dz)
 
     def _setup_conditions(self, cond, effects_rng, dx, dy, dz):
         """Light, air and traffic of a drive: precomputed per-pixel illumination, sky and airlight."""
-        from .conditions import CAMERA_GAIN, HEADLIGHTS, NOISE_SCALE, RAIN_NOISE, kelvin_rgb
-
         if cond.cam_hfov_deg != self.cam.hfov or cond.cam_pitch_deg != self.cam.pitch \
                 or cond.cam_height_m != self.cam.height:
             raise ValueError("Renderer: the camera must be the conditions' own (conditions.camera())")

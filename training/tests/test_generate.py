@@ -422,8 +422,9 @@ def test_fleet_web_labelled_splits_are_narrow_fleets_and_the_rest_the_wide_world
 def test_identity_conditions_render_the_default_frame_bit_for_bit():
     """The conditions path only adds effects: at the default camera, daylight 1.0 at 6500 K, clear
     160 m air and the usual traffic it is the default renderer, bit for bit."""
-    from anyd_bench.conditions import DriveConditions
-    from anyd_bench.render import HAZE_M, Camera, Renderer
+    from anyd_bench.camera import Camera
+    from anyd_bench.conditions import HAZE_M, DriveConditions
+    from anyd_bench.render import Renderer
 
     table = load_cities()
     cam = Camera()
@@ -442,8 +443,9 @@ def test_conditions_show_in_the_pixels():
     """Night is dark, haze lowers the contrast, a wide lens sees more of the road."""
     from dataclasses import replace as dc_replace
 
-    from anyd_bench.conditions import DriveConditions
-    from anyd_bench.render import HAZE_M, Camera, Renderer
+    from anyd_bench.camera import Camera
+    from anyd_bench.conditions import HAZE_M, DriveConditions
+    from anyd_bench.render import Renderer
 
     table = load_cities()
     w = CityWorld(table["PIT"], table)
