@@ -46,9 +46,10 @@ from .cities import PAPER_CITIES, CityTableError, default_cities_path, load_citi
 from .conditions import CONDITIONS, DEFAULT_CONDITIONS, describe, drive_rng
 from .conditions import draw as draw_conditions
 from .render import Renderer
-from .scene import DT, CityWorld, Drive, Frame, make_world
+from .scene import DT, CityWorld, Drive, Frame
 from .patchwork import TRACE_DRIVES
 from .traces import write_gpx
+from .worlds import make_world
 
 SPLITS = ("train", "val", "test", "pool")
 DEFAULT_FRACTIONS = {"train": 0.6, "val": 0.1, "test": 0.1, "pool": 0.2}

@@ -49,7 +49,8 @@ from .cities import PAPER_CITIES, CityTableError, load_cities, select
 from .conditions import CONDITIONS, DEFAULT_CONDITIONS, describe
 from .generate import FPS, GenerateError, _Jsonl, _sha256, _truth, _Video, drive_conditions
 from .render import Renderer
-from .scene import Drive, make_world
+from .scene import Drive
+from .worlds import make_world
 
 POOL_DRIVE_BASE = 30_000
 """First drive index of pool clips (``generate`` uses 0…, 10_000… for videos, 20_000… for traces)."""

@@ -164,16 +164,6 @@ class CityWorld:
         return self.areas[min(int(np.searchsorted(shares / shares[-1], u, side="right")), len(shares) - 1)]
 
 
-def make_world(city: City, table: dict[str, City], variant: str = DEFAULT_VARIANT, look: str | None = None):
-    """The world of ``city`` in a benchmark ``variant``: a ``CityWorld`` of separate neighbourhoods,
-    or for ``patchwork`` one street grid of patches (``patchwork.PatchworkWorld``)."""
-    if variant == "patchwork":
-        from .patchwork import PatchworkWorld
-
-        return PatchworkWorld(city, table, look=look)
-    return CityWorld(city, table, variant=variant, look=look)
-
-
 @dataclass(frozen=True)
 class Crossing:
     """An intersection on a route and what the ego does there."""

@@ -199,7 +199,7 @@ def patch_centres(cfg) -> dict[str, list]:
     """The centre (city metres) of each true patch, by index: the patchwork's rectangles, the
     hidden variant's area squares."""
     from anyd_bench.cities import load_cities
-    from anyd_bench.scene import make_world
+    from anyd_bench.worlds import make_world
 
     table = load_cities()
     out = {}
@@ -369,7 +369,7 @@ def figure(path: Path, code: str, cfg, maps: dict[str, Path], places: list[dict]
     import matplotlib.pyplot as plt
 
     from anyd_bench.cities import load_cities
-    from anyd_bench.scene import make_world
+    from anyd_bench.worlds import make_world
 
     table = load_cities()
     city = table[code]
