@@ -79,8 +79,8 @@ from pathlib import Path
 from anyd_train import ssl_report
 from anyd_train.recipe import DEFAULT as RECIPE
 from anyd_train.recipe import SIZES, Recipe
-from anyd_train.steps import (ROOT, Steps, StepError, generator_version, same_benchmark, sha256_file, sha256_tree,
-                              shown, supervised_flags, weights_sha)
+from anyd_train.steps import (ROOT, Steps, StepError, generator_version, run_pipeline, same_benchmark, sha256_file,
+                              sha256_tree, shown, supervised_flags, weights_sha)
 from anyd_train.ssl_names import (  # noqa: F401 - the loop's names, also read as ssl.<NAME> (the README)
     DEFAULT_STUDENTS, FULL_GPS_VARIANTS, MATCHED, POOLS, PSEUDO_DIRS, STUDENTS, TEACHER, TEACHER_SUFFIX, VARIANTS,
     model_name, plan, run_names, teachers)
@@ -550,13 +550,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
-    try:
-        Loop(args).all()
-    except SslError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    return 0
+    return run_pipeline(Loop, parse_args(argv))
 
 
 if __name__ == "__main__":

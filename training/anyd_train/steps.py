@@ -298,6 +298,18 @@ class Steps:
         return self.step(name, inputs, body, lambda: {"weights": weights_sha(run / "model.pt")})
 
 
+def run_pipeline(pipeline, args) -> int:
+    """A pipeline's ``main``: build it from its parsed ``args`` and run every step (``.all()``); a
+    failed step is one ``error:`` line on stderr and exit status 1 (``anyd_train.table2``,
+    ``anyd_train.ssl``)."""
+    try:
+        pipeline(args).all()
+    except StepError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _resumable(resume: Path, train_argv: list) -> bool:
     """Whether ``resume.pt`` is a killed run of ``train_argv`` (its arguments, ``threads`` aside)."""
     import torch

@@ -40,7 +40,7 @@ from pathlib import Path
 
 from . import report
 from .recipe import SIZES
-from .steps import ROOT, Steps, StepError, sha256_file, sha256_tree, supervised_flags
+from .steps import ROOT, Steps, StepError, run_pipeline, sha256_file, sha256_tree, supervised_flags
 
 COST = {"anyd": 3.0, "planner": 1.6, "concat": 1.0}
 """Relative cost of an epoch (the committed runs' seconds per epoch: 34–46, 25, 15): the queue order,
@@ -191,13 +191,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
-    a = parse_args(argv)
-    try:
-        Table2(a).all()
-    except StepError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    return 0
+    return run_pipeline(Table2, parse_args(argv))
 
 
 if __name__ == "__main__":
