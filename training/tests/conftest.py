@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -19,3 +20,17 @@ def anyd_binary() -> Path:
     if not built:
         pytest.fail("no anyd binary: run `cargo build -p anyd` (or set ANYD_BIN)")
     return max(built, key=lambda p: p.stat().st_mtime)
+
+
+def pipeline_run(tmp_path_factory, name: str, run) -> tuple[Path, subprocess.CompletedProcess]:
+    """A pipeline's run that a module's tests share: ``run(out)`` into a fresh directory, which must
+    succeed (else the tail of its stderr); returns the directory and the finished process."""
+    out = tmp_path_factory.mktemp(name)
+    proc = run(out)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return out, proc
+
+
+def stamped_steps(out: Path) -> set[str]:
+    """The steps that a pipeline (``anyd_train.steps.Steps``) run into ``out`` has stamped as done."""
+    return {p.stem for p in (out / "steps").glob("*.json")}

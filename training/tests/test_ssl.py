@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 from conftest import anyd_binary as _anyd
+from conftest import pipeline_run, stamped_steps
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "training"))
@@ -48,19 +49,15 @@ def _jsonl(p: Path) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def loop(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ssl")
-    proc = _ssl(out)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return out, proc
+    return pipeline_run(tmp_path_factory, "ssl", _ssl)
 
 
 def test_every_step_writes_its_files_and_the_report_is_complete(loop):
     out, proc = loop
-    steps = sorted(p.stem for p in (out / "steps").glob("*.json"))
     expected = {"bench", "pool", "regions", "export", "calibrate", "pseudolabel", "calibrate-gps", "pseudolabel-gps",
                 "evaluate", "evaluate-teachers", *(f"cl-s{s}" for s in range(3)),
                 *(f"ft-{m}-s{s}" for m in MODELS for s in range(3))}
-    assert set(steps) == expected
+    assert stamped_steps(out) == expected
     assert {"ssl-filtered", "ssl-unfiltered", "cl-continued", "ssl-filtered-gps", "full-ssl-filtered",
             "full-cl-continued", "full-ssl-filtered-gps"} <= set(MODELS)
     res = out / "results"

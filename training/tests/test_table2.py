@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import pipeline_run, stamped_steps
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "training"))
@@ -34,16 +35,13 @@ def _run_all(out: Path, *extra, env=None) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def t2(tmp_path_factory):
-    out = tmp_path_factory.mktemp("table2")
-    proc = _run_all(out)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return out, proc
+    return pipeline_run(tmp_path_factory, "table2", _run_all)
 
 
 def test_every_model_is_trained_over_the_seeds_and_reported(t2):
     out, _ = t2
     names = [f"{m}-s{s}" for m in ("planner", "concat", "anyd") for s in (0, 1)]
-    assert {p.stem for p in (out / "steps").glob("*.json")} == {
+    assert stamped_steps(out) == {
         "bench", "regions", "evaluate", "export", "evaluate-onnx", *(f"train-{n}" for n in names)}
     t = json.loads((out / "results" / "table2.json").read_text())
     assert list(t["models"]) == names
