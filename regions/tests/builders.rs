@@ -4,30 +4,24 @@
 
 use std::fmt::Write as _;
 use std::path::Path;
+use std::sync::LazyLock;
 
 use anyd_regions::{
-    best_k, build, sweep, BuildOptions, Builder, CityTable, Features, RegionIndex, SpeedCells,
-    SweepOptions,
+    best_k, build, sweep, BuildOptions, Builder, CityTable, Features, LocalProjection, RegionIndex,
+    SpeedCells, SweepOptions,
 };
 
-const CITIES: &str = r#"
-[[city]]
-code = "MIA"
-name = "Miami"
-country = "US"
-driving_side = "right"
-center = { lat = 25.77427, lon = -80.19366 }
-extent = { west = -80.32, south = 25.65, east = -80.05, north = 25.86 }
-"#;
+/// The library's own city table (`data/cities.toml`); every trace here is Miami's.
+fn cities() -> CityTable {
+    CityTable::load(&anyd_io::default_data_dir().join("cities.toml")).unwrap()
+}
 
-/// Metres → degrees about Miami's centre (the map's projection, to the metre).
+/// Metres → degrees about Miami's centre, by the map's own projection.
 fn latlon(x: f64, y: f64) -> (f64, f64) {
-    let r = 6_371_008.8_f64;
-    let lat0 = 25.77427_f64;
-    (
-        lat0 + (y / r).to_degrees(),
-        -80.19366 + (x / (r * lat0.to_radians().cos())).to_degrees(),
-    )
+    static MIAMI: LazyLock<LocalProjection> =
+        LazyLock::new(|| LocalProjection::new(cities().get("MIA").unwrap().center));
+    let p = MIAMI.to_latlon(x, y);
+    (p.lat, p.lon)
 }
 
 /// Four blobs of 150 untimed points, 3 km apart (a deterministic spiral of up to 300 m).
@@ -76,7 +70,7 @@ fn setup(csv: &str) -> (tempfile::TempDir, CityTable) {
     let dir = tempfile::tempdir().unwrap();
     std::fs::create_dir_all(dir.path().join("MIA")).unwrap();
     std::fs::write(dir.path().join("MIA/t.csv"), csv).unwrap();
-    (dir, CityTable::from_toml(CITIES, "cities.toml").unwrap())
+    (dir, cities())
 }
 
 #[test]
