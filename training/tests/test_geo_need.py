@@ -71,5 +71,6 @@ def test_hidden_places_are_invisible_to_a_linear_probe_of_the_pixels():
 
 def test_place_matters_in_the_hidden_variant():
     ade = geo_need.measure(drives=5, frames=20, trees=40, variant="hidden")
-    # small sample: the full-size ratios (README) are 0.71 and 0.80
+    # small sample: the measured ratios (training/results/history.md, "The benchmark generator, measured")
+    # are 0.71 and 0.80 at --drives 10, 0.67 and 0.74 at the default 25
     assert ade["city"] < 0.85 * ade["none"] and ade["region"] < 0.95 * ade["city"], ade

@@ -90,7 +90,8 @@ pub enum JpegDecoding {
     /// picture at least the model input, then the same resize: PIL with `im.draft("RGB", size)`
     /// before `convert`, byte for byte (see [`decode_draft`]). Much less decoding work on frames
     /// two or more times the model input, but the pixels are not the ones the models were
-    /// trained on, so labels move a little (the README gives the measured difference).
+    /// trained on, so labels move a little (`pseudolabel/README.md`, "Performance", gives the
+    /// measured difference under "What draft decoding costs in accuracy").
     Draft,
 }
 
