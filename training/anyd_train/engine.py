@@ -138,7 +138,8 @@ def improved(ade: float, reference: float | None) -> bool:
     return reference is None or ade < 0.99 * reference
 
 
-def stop_reason(curve: list[float], last_improved: int, *, patience: int, flat: float, epochs: int) -> str | None:
+def stop_reason(curve: list[float], last_improved: int, *, patience: int, flat: float, epochs: int,
+                min_epochs: int = 0) -> str | None:
     """Why a run whose validation ADE after each epoch so far is ``curve`` stops now, or None.
 
     ``patience``: ``patience`` epochs have passed since ``last_improved``, the last epoch that was a
@@ -146,7 +147,9 @@ def stop_reason(curve: list[float], last_improved: int, *, patience: int, flat: 
     this fraction over the last three epochs (``|v[-1] / v[-4] - 1|``, the report's
     ``last_3_epochs_change``), and its last value is within that fraction of the best, so that an
     epoch back at the level of a spike three epochs before is not taken for a plateau (0: never).
-    ``epoch_cap``: ``epochs`` have run.
+    ``epoch_cap``: ``epochs`` have run. Neither ``patience`` nor ``flat`` stops a run before
+    ``min_epochs`` epochs (the recipe's: the cosine's first half, where the rate is high and the curve
+    moves by optimiser noise, not by convergence).
 
     >>> stop_reason([1.0, 0.9, 0.8], 3, patience=3, flat=0.005, epochs=20) is None
     True
@@ -158,7 +161,11 @@ def stop_reason(curve: list[float], last_improved: int, *, patience: int, flat: 
     True
     >>> stop_reason([1.0, 0.9, 0.8], 3, patience=3, flat=0.005, epochs=3)
     'epoch_cap'
+    >>> stop_reason([1.0, 0.8, 0.799, 0.798, 0.797], 2, patience=3, flat=0.005, epochs=20, min_epochs=6) is None
+    True
     """
+    if len(curve) < min_epochs:
+        return "epoch_cap" if len(curve) >= epochs else None
     if patience and len(curve) - last_improved >= patience:
         return "patience"
     if flat and len(curve) >= 4 and abs(curve[-1] / curve[-4] - 1) < flat and curve[-1] <= (1 + flat) * min(curve):
@@ -368,10 +375,10 @@ class Engine:
             return metrics.summary(pred, v.waypoints, v.command, v.cities)
 
     def fit(self, epochs: int, steps_per_epoch: int, batches: Batches, *, patience: int, out: Path, identity: dict,
-            rngs: dict[str, np.random.Generator], flat: float = 0.0) -> tuple[tuple, list[dict]]:
+            rngs: dict[str, np.random.Generator], flat: float = 0.0, min_epochs: int = 0) -> tuple[tuple, list[dict]]:
         """Epochs of ``steps_per_epoch`` steps from ``batches``, resumable in ``out``, until
-        ``stop_reason`` says stop (``patience``, ``flat``, or ``epochs``, the cap); why is left in
-        ``self.stopped_by``.
+        ``stop_reason`` says stop (``patience``, ``flat``, or ``epochs``, the cap; neither of the first
+        two before ``min_epochs``); why is left in ``self.stopped_by``.
 
         ``identity``: what makes a resume file this run's (its arguments, its data's hashes), stored
         in it and compared on resumption; ``rngs``: the run's random streams by name, restored with it.
@@ -394,7 +401,7 @@ class Engine:
             print(f"resuming {out} after epoch {start}", file=sys.stderr)
         self.step_count = start * steps_per_epoch
         self.stopped_by = None
-        rule = dict(patience=patience, flat=flat, epochs=epochs)
+        rule = dict(patience=patience, flat=flat, epochs=epochs, min_epochs=min_epochs)
         with (out / "log.jsonl").open("w") as log:
             for rec in records:
                 log.write(json.dumps(rec) + "\n")

@@ -231,6 +231,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--flat", type=float, default=0.0,
                    help="with --epochs: stop once validation ADE moved less than this fraction over the last three "
                         "epochs (0: never; the SSL loop passes the recipe's)")
+    p.add_argument("--min-epochs", type=int, default=0,
+                   help="with --epochs: no stop by --patience or --flat before this many epochs (the SSL loop passes "
+                        "the recipe's)")
     add_speed_args(p, RECIPE)
     p.add_argument("--augment", action="store_true",
                    help="perturb every input (colour, noise, small shifts and zooms: AUGMENT), the noisy student")
@@ -335,7 +338,8 @@ def finetune(args: argparse.Namespace) -> dict:
         rngs = {"rng": rng, "aug_rng": aug_rng}
         if added:  # their streams are their own: a resumed run restores them too
             rngs.update(pseudo_rng=pseudo_rng, pseudo_aug_rng=pseudo_aug_rng)
-        best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, flat=args.flat, out=out,
+        best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, flat=args.flat,
+                                   min_epochs=args.min_epochs, out=out,
                                    identity={"args": run_args,
                                              "data": [train_split.sha256, pseudo.sha256 if pseudo else None]},
                                    rngs=rngs)

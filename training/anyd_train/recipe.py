@@ -45,6 +45,12 @@ class Recipe:
     only at 50–55 epochs. 2.25× the epochs of 20: see the README's Commands for the time."""
     patience: int = 3
     """stop after this many epochs without a 1 % improvement on the last epoch that made one (0: never)"""
+    min_epochs: int = 23
+    """no stop by ``patience`` or ``flat`` before this many epochs: the cosine's first half (its rate
+    above half the peak), where validation ADE moves 5–15 % from one epoch to the next by the
+    optimiser's noise. Without it (the run_all.sh run of 2026-12-24, ``results/history.md``) AnyD
+    seeds 0 and 2 stopped by patience at epochs 20 and 18 at validation ADE 0.506 and 0.508, while
+    seed 1, whose curve had no three-epoch lull, ran to epoch 41 and reached 0.334"""
     flat: float = 0.005
     """stop once validation ADE moved less than this fraction over the last three epochs (0: never):
     with ``patience``, the issue's definition of a converged run (``engine.stop_reason``)"""
@@ -94,8 +100,8 @@ class Recipe:
 
 
 DEFAULT = Recipe()
-SMALL = replace(DEFAULT, frames=600, cities="PIT,SGP,MTV", epochs=3, patience=0, pool_factor=1.5, clip_seconds=10.0,
-                steps=10)
+SMALL = replace(DEFAULT, frames=600, cities="PIT,SGP,MTV", epochs=3, patience=0, min_epochs=0, pool_factor=1.5,
+                clip_seconds=10.0, steps=10)
 """The test suite's size (``python -m anyd_train.ssl --small``): 3 cities, minutes."""
 SIZES = {"default": DEFAULT, "small": SMALL}
 

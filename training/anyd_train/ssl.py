@@ -292,6 +292,7 @@ class Loop(Steps):
             flags = ["--steps", self.a.steps, "--lr", self.a.lr, "--seed", seed, "--threads", 1]
         else:
             flags = ["--epochs", self.a.full_epochs, "--patience", self.a.full_patience, "--flat", self.a.full_flat,
+                     "--min-epochs", SIZES[self.a.size].min_epochs,
                      "--lr", self.a.full_lr, "--augment", "--seed", seed, "--threads", 1]
         labels = "round2" if student == "round2" else pool  # the key of pl_recs and PSEUDO_DIRS
         if variant != "cl-continued":

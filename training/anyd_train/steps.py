@@ -135,7 +135,8 @@ def supervised_flags(size: Recipe, model: str, seed: int, region_dropout: float,
     SSL loop's CL are the same command (so either pipeline adopts the other's runs); the rest of the
     recipe is the command's defaults, which its resolved arguments (the stamps) hold."""
     return ["--model", model, "--seed", seed, "--epochs", size.epochs if epochs is None else epochs,
-            "--patience", size.patience if patience is None else patience, "--region-dropout", region_dropout,
+            "--patience", size.patience if patience is None else patience, "--min-epochs", size.min_epochs,
+            "--region-dropout", region_dropout,
             "--threads", 1]
 
 

@@ -104,6 +104,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="stop after this many epochs without a 1%% better validation ADE (0: run every epoch)")
     p.add_argument("--flat", type=float, default=RECIPE.flat,
                    help="stop once validation ADE moved less than this fraction over the last three epochs (0: never)")
+    p.add_argument("--min-epochs", type=int, default=RECIPE.min_epochs,
+                   help="no stop by --patience or --flat before this many epochs (the cosine's first half)")
     add_speed_args(p, RECIPE)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--cache", default=".anyd/cache", help="where decoded images are cached ('' for none)")
@@ -167,7 +169,8 @@ def train(args: argparse.Namespace, profile: Profile | None = None) -> dict:
 
     run_args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in ("threads",)}
     print(f"{cfg.architecture}: {count_parameters(model)} parameters, {steps_per_epoch} steps/epoch × {args.epochs}", file=sys.stderr)
-    best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, flat=args.flat, out=out,
+    best, records = engine.fit(args.epochs, steps_per_epoch, batches, patience=args.patience, flat=args.flat,
+                               min_epochs=args.min_epochs, out=out,
                                identity={"args": run_args, "train_data_sha256": train_split.sha256},
                                rngs={"rng": rng, "drop_rng": drop_rng})
 

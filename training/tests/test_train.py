@@ -17,7 +17,8 @@ from anyd_train.recipe import DEFAULT as RECIPE  # noqa: E402
 from anyd_train.train import main, parse_args, train  # noqa: E402
 
 SIZE = ["32", "56"]
-BEFORE_THE_RECIPE = ["--patience", "0", "--flat", "0", "--region-dropout", "0", "--embedding-lr-scale", "module"]
+BEFORE_THE_RECIPE = ["--patience", "0", "--flat", "0", "--min-epochs", "0", "--region-dropout", "0",
+                     "--embedding-lr-scale", "module"]
 """train.py's defaults before they were the recipe's, which these tests were written against (a
 test's own flags come after them, and the last wins)."""
 
@@ -226,6 +227,23 @@ def test_patience_stops_a_plateaued_run(bench, tmp_path):
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["stopped_by"] == "patience"
 
 
+def test_neither_patience_nor_flat_stops_a_run_before_min_epochs(bench, tmp_path):
+    """The recipe's ``min_epochs``: the plateau of the test above, which patience 2 stops after
+    epoch 3, runs on to the floor and stops there."""
+    ckpt = train(run_args(bench, tmp_path / "run", "--model", "planner", "--epochs", "30", "--lr", "0.0",
+                          "--patience", "2", "--flat", "0.005", "--min-epochs", "6"))
+    assert ckpt["epochs_run"] == 6 and ckpt["stopped_by"] == "patience"
+
+
+def test_engine_doc_examples():
+    import doctest
+
+    from anyd_train import engine
+
+    result = doctest.testmod(engine)
+    assert result.attempted > 0 and result.failed == 0
+
+
 _VALIDATE = Engine.validate
 """The engine's own validation, which ``_scripted`` wraps (a test may script twice)."""
 
@@ -270,7 +288,7 @@ def test_the_defaults_are_the_recipe():
     """A plain ``python -m anyd_train.train`` trains the recipe's run (Table 2's, run_all.sh's, the SSL
     loop's CL): its defaults are read from ``anyd_train.recipe``, not written again."""
     a = parse_args(["--data", "d", "--regions", "r", "--out", "o"])
-    for k in ("epochs", "patience", "flat", "region_dropout", "embedding_lr_scale", "lr", "batch", "momentum", "weight_decay",
+    for k in ("epochs", "patience", "flat", "min_epochs", "region_dropout", "embedding_lr_scale", "lr", "batch", "momentum", "weight_decay",
               "geo_lr_scale", "clip", "bf16", "channels_last", "compile", "eval_batch"):
         assert getattr(a, k) == getattr(RECIPE, k), k
     # the embedding at its module's rate, the default before the recipe, is still reachable
