@@ -5,8 +5,10 @@
 #     tj3 API it binds); with --test also chromium (the map page's browser test) and slurm-wlm +
 #     munge (the Slurm array test)
 #   - PyPI, into ./.venv: onnxruntime (its wheel ships libonnxruntime.so, which ort loads at run time),
-#     numpy/Pillow/scikit-learn/scipy/h3 (benchmark peers, test oracles), pytest, maturin; torch+onnx
-#     with --training.
+#     numpy/Pillow/scikit-learn/scipy/h3 (benchmark peers, test oracles), pytest(-xdist), maturin,
+#     pyarrow (the Parquet readers' test), schemathesis and openapi-python-client (the served
+#     contract's tests), kubernetes-validate (the manifests' test), mypy (the stub's stubtest): all
+#     pinned in training/requirements-runtime.txt; torch+onnx with --training.
 #   - with --training or --test, the Python package `anyd` (python/, the Rust region map and lookup
 #     that the trainer uses), built by maturin in the dev profile into the workspace's target/debug
 #     (anyd-regions without its `pipeline` feature: ~50 small crates (PyO3, rust-numpy, serde),
