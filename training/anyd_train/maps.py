@@ -24,10 +24,10 @@ can do (a region is the Voronoi cell of its centroid).
 **Downstream** (``--train``, on a rendered benchmark ``--bench`` generated with the same
 arguments): per map, AnyD with the recipe of ``anyd_train/recipe.py`` (``run_all.sh``'s flags) for
 each seed of ``--seeds``, and the no-geo planner once; test ADE with GPS and with the city only
-(``anyd_train.evaluate``), all in this process (PyTorch imported once), one run after another.
-Runs resume (the trainer's ``resume.pt``; a finished run is skipped), so runs can also be spread
-over processes: one invocation per seed (``--seeds 0``, ``--seeds 1``, … with the same ``--out``),
-then one with every seed, which finds the runs done, evaluates them all and writes the report.
+(``anyd_train.evaluate``). The training runs go two side by side (``--jobs``), one thread and one
+process each, as ``anyd_train.table2``'s do (one run after another left a core of the two idle);
+the evaluations run in this process. Runs resume (the trainer's ``resume.pt``; a finished run is
+skipped), so a killed invocation started again continues where it stopped.
 
 Writes ``<results>/maps.json`` (one block per variant, merged with the blocks already there) and
 ``maps.md``, and with ``--figure`` a PNG of one city: its true patches beside each builder's regions.
@@ -44,6 +44,7 @@ import subprocess
 import sys
 import time
 from collections import Counter, defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -229,13 +230,26 @@ def build_map(anyd: str, name: str, traces: Path, cities: list[str], out: Path, 
 
 def train_flags(recipe) -> list[str]:
     """``run_all.sh``'s flags of an AnyD run (the recipe's numbers)."""
-    return ["--epochs", str(recipe.epochs), "--patience", str(recipe.patience), "--region-dropout",
-            str(recipe.region_dropout), "--embedding-lr-scale", str(recipe.embedding_lr_scale), "--threads", "1"]
+    return ["--epochs", str(recipe.epochs), "--patience", str(recipe.patience), "--min-epochs", str(recipe.min_epochs),
+            "--flat", str(recipe.flat), "--region-dropout", str(recipe.region_dropout), "--embedding-lr-scale",
+            str(recipe.embedding_lr_scale), "--threads", "1"]
+
+
+def _train(argv: list[str], log: Path) -> None:
+    """``python -m anyd_train.train ARGV`` in its own process (two run side by side), its output
+    appended to ``log``."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "training") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    with log.open("a") as f:
+        print("$ python -m anyd_train.train " + shlex.join(argv), file=f, flush=True)
+        code = subprocess.run([sys.executable, "-m", "anyd_train.train", *argv], stdout=f, stderr=subprocess.STDOUT,
+                              env=env).returncode
+    if code:
+        raise MapsError(f"`python -m anyd_train.train {shlex.join(argv)}` exited {code}; its log: {log}")
 
 
 def _run(module: str, argv: list[str], log: Path) -> None:
-    """``python -m anyd_train.<module> ARGV`` in this process (PyTorch imported once for every run
-    of the loop), its output appended to ``log``."""
+    """``python -m anyd_train.<module> ARGV`` in this process (the evaluations: PyTorch imported
+    once), its output appended to ``log``."""
     import contextlib
     import importlib
 
@@ -248,7 +262,7 @@ def _run(module: str, argv: list[str], log: Path) -> None:
 
 
 def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, seeds, extra: list[str],
-                       cache: str, log=print) -> dict:
+                       cache: str, log=print, jobs_side_by_side: int = 2) -> dict:
     """AnyD per map and seed, and the planner once; test ADE with GPS and with the city only.
     Returns ``{map: {"seeds": {seed: {"gps", "city"}}, "gps", "city"}, "planner": {...}}``."""
     runs = work / "runs"
@@ -256,13 +270,16 @@ def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, s
     # the planner ignores the region: any map gives the same run (the paper's, when built)
     jobs = [("planner", "planner", 0, maps.get("paper", next(iter(maps.values()))), ["--region-dropout", "0"])]
     jobs += [(f"{name}-s{s}", "anyd", s, path, []) for name, path in maps.items() for s in seeds]
-    for run, model, seed, regions, more in jobs:
-        if (runs / run / "model.pt").exists():
-            continue
+
+    def train(run, model, seed, regions, more):
         log(f"maps: training {run}", flush=True)
-        _run("train", ["--data", str(bench), "--regions", str(regions), "--model", model, "--seed", str(seed),
-                       "--out", str(runs / run), "--cache", cache, *train_flags(recipe), *more, *extra],
-             work / f"{run}.log")
+        _train(["--data", str(bench), "--regions", str(regions), "--model", model, "--seed", str(seed),
+                "--out", str(runs / run), "--cache", cache, *train_flags(recipe), *more, *extra], work / f"{run}.log")
+
+    todo = [j for j in jobs if not (runs / j[0] / "model.pt").exists()]
+    with ThreadPoolExecutor(max_workers=max(1, jobs_side_by_side)) as ex:  # AnyD (the longest) before the planner
+        for f in [ex.submit(train, *j) for j in sorted(todo, key=lambda j: j[1] != "anyd")]:
+            f.result()
     out = {}
     for source in ("gps", "city"):
         report = work / f"eval-{source}.json"
@@ -494,7 +511,7 @@ def run(args) -> dict:
         if args.epochs:
             recipe = replace(recipe, epochs=args.epochs)
         ade = train_and_evaluate(Path(args.bench), maps, work, recipe, [int(s) for s in args.seeds.split(",")],
-                                 shlex.split(args.train_extra), args.cache)
+                                 shlex.split(args.train_extra), args.cache, jobs_side_by_side=args.jobs)
         block["planner"] = ade.pop("planner")
         for name, entry in ade.items():
             block["builders"][name]["ade"] = {**entry, "status": "trained", "recipe": train_flags(recipe)}
@@ -546,7 +563,10 @@ def main(argv=None) -> int:
     p.add_argument("--epochs", type=int, help="override the recipe's epochs (a smoke run)")
     p.add_argument("--train-extra", default="", help="extra anyd_train.train flags, e.g. '--max-train 64'")
     p.add_argument("--cache", default=".anyd/cache", help="the trainer's image cache ('' for none)")
+    p.add_argument("--jobs", type=int, default=2, help="training runs side by side, one thread each (default 2)")
     args = p.parse_args(argv)
+    if args.jobs < 1:
+        p.error(f"--jobs must be >= 1, got {args.jobs}")
     args.argv = argv
     try:
         run(args)
