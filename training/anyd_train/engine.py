@@ -164,12 +164,11 @@ def stop_reason(curve: list[float], last_improved: int, *, patience: int, flat: 
     >>> stop_reason([1.0, 0.8, 0.799, 0.798, 0.797], 2, patience=3, flat=0.005, epochs=20, min_epochs=6) is None
     True
     """
-    if len(curve) < min_epochs:
-        return "epoch_cap" if len(curve) >= epochs else None
-    if patience and len(curve) - last_improved >= patience:
-        return "patience"
-    if flat and len(curve) >= 4 and abs(curve[-1] / curve[-4] - 1) < flat and curve[-1] <= (1 + flat) * min(curve):
-        return "flat"
+    if len(curve) >= min_epochs:
+        if patience and len(curve) - last_improved >= patience:
+            return "patience"
+        if flat and len(curve) >= 4 and abs(curve[-1] / curve[-4] - 1) < flat and curve[-1] <= (1 + flat) * min(curve):
+            return "flat"
     if len(curve) >= epochs:
         return "epoch_cap"
     return None

@@ -23,7 +23,7 @@ can do (a region is the Voronoi cell of its centroid).
 
 **Downstream** (``--train``, on a rendered benchmark ``--bench`` generated with the same
 arguments): per map, AnyD with the recipe of ``anyd_train/recipe.py`` (``run_all.sh``'s flags) for
-each seed of ``--seeds``, and the no-geo planner once; test ADE with GPS and with the city only
+each seed of ``--seeds`` (``steps.supervised_flags``: Table 2's command), and the no-geo planner once; test ADE with GPS and with the city only
 (``anyd_train.evaluate``). The training runs go two side by side (``--jobs``), one thread and one
 process each, as ``anyd_train.table2``'s do (one run after another left a core of the two idle);
 the evaluations run in this process. Runs resume (the trainer's ``resume.pt``; a finished run is
@@ -52,6 +52,7 @@ import numpy as np
 
 from .recipe import DEFAULT as RECIPE, SMALL
 from .regions import RegionMap
+from .steps import supervised_flags
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = "anyd.maps/1"
@@ -228,13 +229,6 @@ def build_map(anyd: str, name: str, traces: Path, cities: list[str], out: Path, 
 
 # -- training on each map (--train) ----------------------------------------------------------------
 
-def train_flags(recipe) -> list[str]:
-    """``run_all.sh``'s flags of an AnyD run (the recipe's numbers)."""
-    return ["--epochs", str(recipe.epochs), "--patience", str(recipe.patience), "--min-epochs", str(recipe.min_epochs),
-            "--flat", str(recipe.flat), "--region-dropout", str(recipe.region_dropout), "--embedding-lr-scale",
-            str(recipe.embedding_lr_scale), "--threads", "1"]
-
-
 def _train(argv: list[str], log: Path) -> None:
     """``python -m anyd_train.train ARGV`` in its own process (two run side by side), its output
     appended to ``log``."""
@@ -268,13 +262,14 @@ def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, s
     runs = work / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     # the planner ignores the region: any map gives the same run (the paper's, when built)
-    jobs = [("planner", "planner", 0, maps.get("paper", next(iter(maps.values()))), ["--region-dropout", "0"])]
-    jobs += [(f"{name}-s{s}", "anyd", s, path, []) for name, path in maps.items() for s in seeds]
+    jobs = [("planner", "planner", 0, maps.get("paper", next(iter(maps.values()))), 0.0)]
+    jobs += [(f"{name}-s{s}", "anyd", s, path, recipe.region_dropout) for name, path in maps.items() for s in seeds]
 
-    def train(run, model, seed, regions, more):
+    def train(run, model, seed, regions, region_dropout):
         log(f"maps: training {run}", flush=True)
-        _train(["--data", str(bench), "--regions", str(regions), "--model", model, "--seed", str(seed),
-                "--out", str(runs / run), "--cache", cache, *train_flags(recipe), *more, *extra], work / f"{run}.log")
+        flags = [str(a) for a in supervised_flags(recipe, model, seed, region_dropout)]  # Table 2's command
+        _train(["--data", str(bench), "--regions", str(regions), "--out", str(runs / run), "--cache", cache, *flags,
+                *extra], work / f"{run}.log")
 
     todo = [j for j in jobs if not (runs / j[0] / "model.pt").exists()]
     with ThreadPoolExecutor(max_workers=max(1, jobs_side_by_side)) as ex:  # AnyD (the longest) before the planner
@@ -514,7 +509,9 @@ def run(args) -> dict:
                                  shlex.split(args.train_extra), args.cache, jobs_side_by_side=args.jobs)
         block["planner"] = ade.pop("planner")
         for name, entry in ade.items():
-            block["builders"][name]["ade"] = {**entry, "status": "trained", "recipe": train_flags(recipe)}
+            block["builders"][name]["ade"] = {**entry, "status": "trained",
+                                              "recipe": [str(a) for a in supervised_flags(recipe, "anyd", "SEED",
+                                                                                          recipe.region_dropout)]}
     block["summary"] = summary(block)
     if args.figure:
         figure(Path(args.figure), args.figure_city or cfg.cities[0], cfg, maps, places)
