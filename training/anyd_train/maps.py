@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import shlex
 import subprocess
@@ -272,10 +271,12 @@ def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, s
                 *extra], work / f"{run}.log")
 
     todo = [j for j in jobs if not (runs / j[0] / "model.pt").exists()]
+    t = time.perf_counter()
     with ThreadPoolExecutor(max_workers=max(1, jobs_side_by_side)) as ex:  # AnyD (the longest) before the planner
         for f in [ex.submit(train, *j) for j in sorted(todo, key=lambda j: j[1] != "anyd")]:
             f.result()
-    out = {}
+    out = {"training": {"runs": len(jobs), "trained_now": len(todo), "jobs": jobs_side_by_side,
+                        "wall_s": round(time.perf_counter() - t, 1)}}
     for source in ("gps", "city"):
         report = work / f"eval-{source}.json"
         specs = [f"{run}={runs / run}" for run, *_ in jobs]
@@ -286,9 +287,18 @@ def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, s
             name, _, seed = run.rpartition("-s") if run != "planner" else ("planner", "", "0")
             entry = out.setdefault(name, {"seeds": {}})
             entry["seeds"].setdefault(seed, {})[source] = round(models[run]["ade"], 4)
-    for entry in out.values():
+    for run, *_ in jobs:  # what each run cost, and why it stopped (the trainer's metrics.json)
+        name, _, seed = run.rpartition("-s") if run != "planner" else ("planner", "", "0")
+        m = json.loads((runs / run / "metrics.json").read_text())
+        out[name]["seeds"][seed].update(epochs=m["epochs_run"], stopped_by=m["stopped_by"], train_s=m["seconds"])
+    out["training"]["run_s"] = round(sum(s["train_s"] for k, e in out.items() if k != "training"
+                                         for s in e["seeds"].values()), 1)
+    for name, entry in out.items():
+        if name == "training":
+            continue
         for source in ("gps", "city"):
             entry[source] = round(float(np.mean([s[source] for s in entry["seeds"].values()])), 4)
+        entry["train_s"] = round(sum(s["train_s"] for s in entry["seeds"].values()), 1)
     return out
 
 
@@ -305,6 +315,11 @@ def summary(block: dict) -> dict:
     if trained:
         best = min(trained, key=lambda k: trained[k]["ade"]["gps"])
         out.update(best_builder=best, best_ade=trained[best]["ade"]["gps"], best_purity=b[best]["purity"])
+        if out["paper_ade"]:
+            # the issue's targets: the best builder's AnyD ≤ 0.9× the paper map's, with purity ≥ 0.9
+            out["best_vs_paper"] = round(out["best_ade"] / out["paper_ade"], 3)
+            out["targets"] = {"best_le_0_9_paper": out["best_vs_paper"] <= 0.9,
+                              "best_purity_ge_0_9": out["best_purity"] >= 0.9}
     else:
         top = max(b, key=lambda k: (b[k]["purity"], -b[k]["regions"]))
         out["by_purity"] = {"builder": top, "purity": b[top]["purity"], "regions": b[top]["regions"],
@@ -341,6 +356,21 @@ def markdown(report: dict) -> str:
                          f"{r['ari_mean']:.3f} | {wall} | {ades} |")
         if block.get("planner"):
             lines += ["", f"No-geo planner: {block['planner']['gps']:.3f} m."]
+        trained = {n: r["ade"] for n, r in block["builders"].items() if r["ade"].get("gps") is not None}
+        if trained:
+            tr = block["training"]
+            lines += ["", (f"AnyD per seed, test ADE with GPS / city only (m), epochs and why the run stopped; "
+                           f"train min: the builder's runs together. {tr['runs']} runs, {tr['jobs']} side by side: "
+                           f"{tr['run_s'] / 60:.1f} min of runs, {tr['wall_s'] / 60:.1f} min of wall time in the "
+                           f"last invocation ({tr['trained_now']} trained there)."), "",
+                      "| builder | " + " | ".join(f"seed {s}" for s in next(iter(trained.values()))["seeds"])
+                      + " | train min |", "|---|" + "---|" * (len(next(iter(trained.values()))["seeds"]) + 1)]
+            width = len(next(iter(trained.values()))["seeds"])
+            for n, a in [*trained.items(), ("planner", block["planner"])]:
+                cells = [f"{s['gps']:.3f} / {s['city']:.3f} ({s['epochs']}, {s['stopped_by']})"
+                         for s in a["seeds"].values()]
+                lines.append(f"| `{n}` | " + " | ".join(cells + ["—"] * (width - len(cells)))
+                             + f" | {a['train_s'] / 60:.1f} |")
         lines += ["", "Per city: purity / ARI / regions", "",
                   "| city | " + " | ".join(f"`{n}`" for n, _ in rows) + " |",
                   "|---|" + "---|" * len(rows)]
@@ -505,8 +535,14 @@ def run(args) -> dict:
         recipe = SMALL if args.small else RECIPE
         if args.epochs:
             recipe = replace(recipe, epochs=args.epochs)
-        ade = train_and_evaluate(Path(args.bench), maps, work, recipe, [int(s) for s in args.seeds.split(",")],
+        to_train = args.train_builders.split(",") if args.train_builders else list(maps)
+        unbuilt = [b for b in to_train if b not in maps]
+        if unbuilt:
+            raise MapsError(f"--train-builders names {', '.join(unbuilt)}, not among the maps built: {', '.join(maps)}")
+        ade = train_and_evaluate(Path(args.bench), {b: maps[b] for b in to_train}, work, recipe,
+                                 [int(s) for s in args.seeds.split(",")],
                                  shlex.split(args.train_extra), args.cache, jobs_side_by_side=args.jobs)
+        block["training"] = ade.pop("training")
         block["planner"] = ade.pop("planner")
         for name, entry in ade.items():
             block["builders"][name]["ade"] = {**entry, "status": "trained",
@@ -556,6 +592,9 @@ def main(argv=None) -> int:
     p.add_argument("--train", action="store_true", help="also train AnyD per map and seed and the planner, and "
                                                         "evaluate them (hours at full size)")
     p.add_argument("--bench", help="with --train: the rendered benchmark of the same arguments")
+    p.add_argument("--train-builders", help="with --train: train on these builders' maps only (comma-separated; "
+                                            "default: every built one); the others are scored and left untrained. "
+                                            "Runs trained before are reused (a run with its model.pt is not retrained)")
     p.add_argument("--seeds", default=",".join(map(str, RECIPE.seeds)), help="AnyD seeds per map (default 0,1,2)")
     p.add_argument("--epochs", type=int, help="override the recipe's epochs (a smoke run)")
     p.add_argument("--train-extra", default="", help="extra anyd_train.train flags, e.g. '--max-train 64'")

@@ -2,7 +2,7 @@
 plots, from the files the loop's steps wrote (it runs nothing itself).
 
     python -m anyd_train.ssl_report --out .anyd/ssl --results training/results
-    python -m anyd_train.ssl_report --merge A/ssl.json B/ssl.json --results training/results
+    python -m anyd_train.ssl_report --merge A/ssl.json B/ssl.json --results training/results/ssl-merged
 
 ``--merge`` puts the reports of several runs of one setting (different students, the same CL)
 into one, checking that the models they share are the same.

@@ -118,23 +118,39 @@ def test_the_training_hook_trains_anyd_on_each_map(tmp_path):
     bench = tmp_path / "bench"
     generate(Config(out=str(bench), frames=600, seed=0, cities=["PIT", "SGP", "MTV"], videos_per_city=0,
                     variant="patchwork", trace_drives=20), log=None)
-    run = _maps(tmp_path / "w", "--builders", "speed-cells", "--train", "--bench", str(bench), "--seeds", "0",
-                "--epochs", "1", "--cache", "", "--train-extra", "--input-size 32 56")
+    run = _maps(tmp_path / "w", "--builders", "speed-cells,kmeans-matched", "--train", "--bench", str(bench),
+                "--train-builders", "speed-cells", "--seeds", "0", "--epochs", "1", "--cache", "",
+                "--train-extra", "--input-size 32 56")
     assert run.returncode == 0, run.stderr
     assert "maps: training planner" in run.stdout and "maps: training speed-cells-s0" in run.stdout
     block = json.loads((tmp_path / "w" / "results" / "maps.json").read_text())["variants"]["patchwork"]
     ade = block["builders"]["speed-cells"]["ade"]
     assert ade["status"] == "trained" and set(ade["seeds"]) == {"0"}
+    # built and scored, not trained: --train-builders left it out
+    assert block["builders"]["kmeans-matched"]["ade"]["status"] == "not yet run"
+    assert not (tmp_path / "w" / "runs" / "kmeans-matched-s0").exists()
     assert 0 < ade["gps"] < 50 and 0 < ade["city"] < 50 and ade["gps"] == ade["seeds"]["0"]["gps"]
     ckpt = torch_checkpoint(tmp_path / "w" / "runs" / "speed-cells-s0" / "model.pt")
     # the run was conditioned on the speed-cells map: its vocabulary is that map's
     assert ckpt["vocabulary"] == RegionMap.load(tmp_path / "w" / "maps" / "speed-cells.json").vocabulary
     assert 0 < block["planner"]["gps"] < 50
+    # what each run cost and why it stopped, from the trainer's metrics.json; two runs, both trained now
+    seed0 = ade["seeds"]["0"]
+    assert seed0["epochs"] == 1 and seed0["stopped_by"] == "epoch_cap" and seed0["train_s"] > 0
+    assert ade["train_s"] == seed0["train_s"]
+    tr = block["training"]
+    assert (tr["runs"], tr["trained_now"]) == (2, 2) and tr["run_s"] == round(seed0["train_s"]
+                                                                               + block["planner"]["train_s"], 1)
+    assert "(1, epoch_cap)" in (tmp_path / "w" / "results" / "maps.md").read_text()
     s = block["summary"]
     assert (s["best_builder"], s["best_ade"], s["paper_ade"]) == ("speed-cells", ade["gps"], None)
     # a benchmark of other arguments is refused before anything trains
     other = _maps(tmp_path / "x", "--builders", "speed-cells", "--train", "--bench", str(bench), "--seed", "1")
     assert other.returncode == 2 and "its seed is 0" in other.stderr
+    unbuilt = _maps(tmp_path / "x", "--builders", "speed-cells", "--train", "--bench", str(bench),
+                    "--train-builders", "speed-cells,paper")
+    assert unbuilt.returncode == 2 and "--train-builders names paper, not among the maps built: speed-cells" \
+        in unbuilt.stderr
 
 
 def torch_checkpoint(path: Path) -> dict:

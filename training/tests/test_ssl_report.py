@@ -1,7 +1,8 @@
 """`python -m anyd_train.ssl_report --merge`: one report from the committed reports of several runs
 of the fleet-web loop, on the real files in training/results (no training here).
 
-What must hold: the committed main report (training/results/ssl.{json,md}) is what the merge of
+What must hold: the committed merged report (training/results/ssl-merged/ssl.{json,md}, the record
+of the students compared; the main report is one run of the default loop) is what the merge of
 the committed runs writes, the rule picks the student it names, every student's every pool is
 kept, and reports whose shared models differ, or that are not of one setting, are refused with an
 error that names the report and the field.
@@ -23,22 +24,23 @@ from anyd_train import ssl_report  # noqa: E402
 
 RUNS = ["training/results/ssl-paper-full/ssl.json", "training/results/ssl-added/ssl.json",
         "training/results/ssl-round2/ssl.json"]
-"""The runs the committed main report was merged from, in its order (its `merged_from`)."""
+"""The runs the committed merged report was merged from, in its order (its `merged_from`)."""
+MERGED = "training/results/ssl-merged"
 
 
 def _load(rel: str) -> dict:
     return json.loads((REPO / rel).read_text())
 
 
-def test_the_committed_main_report_is_the_merge_of_the_committed_runs(tmp_path, monkeypatch):
+def test_the_committed_merged_report_is_the_merge_of_the_committed_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(REPO)
     assert ssl_report.main(["--merge", *RUNS, "--results", str(tmp_path)]) == 0
     made = json.loads((tmp_path / "ssl.json").read_text())
-    committed = _load("training/results/ssl.json")
-    assert made["command"] == committed["command"].replace("--results training/results", f"--results {tmp_path}")
+    committed = _load(f"{MERGED}/ssl.json")
+    assert made["command"] == committed["command"].replace(f"--results {MERGED}", f"--results {tmp_path}")
     assert {k: v for k, v in made.items() if k != "command"} == {k: v for k, v in committed.items() if k != "command"}
-    md = (tmp_path / "ssl.md").read_text().replace(f"--results {tmp_path}", "--results training/results")
-    assert md == (REPO / "training/results/ssl.md").read_text()
+    md = (tmp_path / "ssl.md").read_text().replace(f"--results {tmp_path}", f"--results {MERGED}")
+    assert md == (REPO / MERGED / "ssl.md").read_text()
     assert {p.name for p in tmp_path.iterdir()} >= {"ssl_cities.png", "ssl_risk_coverage.png", "ssl_kept.png"}
 
 
@@ -84,9 +86,8 @@ def test_runs_whose_shared_models_differ_are_refused():
 
 
 def test_a_merged_report_is_not_merged_again():
-    with pytest.raises(ValueError, match="training/results/ssl.json is itself a merge: name the reports"):
-        ssl_report.merge([(RUNS[2], _load(RUNS[2])), ("training/results/ssl.json", _load("training/results/ssl.json"))],
-                         "merge")
+    with pytest.raises(ValueError, match=f"{MERGED}/ssl.json is itself a merge: name the reports"):
+        ssl_report.merge([(RUNS[2], _load(RUNS[2])), (f"{MERGED}/ssl.json", _load(f"{MERGED}/ssl.json"))], "merge")
 
 
 def test_reports_of_another_setting_are_refused():
