@@ -165,4 +165,13 @@ def test_the_committed_report_is_its_json_rendered():
     assert (results / "maps.md").read_text() == maps.markdown(report)
     pw = report["variants"]["patchwork"]
     assert pw["benchmark"]["frames"] == 30000 and len(pw["benchmark"]["cities"]) == 11
-    assert all(b["ade"]["status"] == "not yet run" for b in pw["builders"].values())  # until --train runs
+    # trained builders: 3 seeds each, the mean is the seeds' mean, and the summary names the lowest
+    trained = {n: b["ade"] for n, b in pw["builders"].items() if b["ade"]["status"] == "trained"}
+    assert set(trained) >= {"paper", "speed-cells"}
+    for ade in trained.values():
+        assert set(ade["seeds"]) == {"0", "1", "2"}
+        assert abs(ade["gps"] - sum(s["gps"] for s in ade["seeds"].values()) / 3) < 1e-4
+    best = min(trained, key=lambda n: trained[n]["gps"])
+    assert (pw["summary"]["best_builder"], pw["summary"]["best_ade"]) == (best, trained[best]["gps"])
+    assert pw["summary"]["paper_ade"] == trained["paper"]["gps"]
+    assert pw["training"]["runs"] == 3 * len(trained) + 1  # and the planner
