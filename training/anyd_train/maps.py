@@ -260,9 +260,11 @@ def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, s
     Returns ``{map: {"seeds": {seed: {"gps", "city"}}, "gps", "city"}, "planner": {...}}``."""
     runs = work / "runs"
     runs.mkdir(parents=True, exist_ok=True)
-    # the planner ignores the region: any map gives the same run (the paper's, when built)
-    jobs = [("planner", "planner", 0, maps.get("paper", next(iter(maps.values()))), 0.0)]
-    jobs += [(f"{name}-s{s}", "anyd", s, path, recipe.region_dropout) for name, path in maps.items() for s in seeds]
+    # the planner ignores the region: any map gives the same run (the paper's, when built);
+    # each job: (run directory, report name, seed key, model, seed, map, region dropout)
+    jobs = [("planner", "planner", "0", "planner", 0, maps.get("paper", next(iter(maps.values()))), 0.0)]
+    jobs += [(f"{name}-s{s}", name, str(s), "anyd", s, path, recipe.region_dropout)
+             for name, path in maps.items() for s in seeds]
 
     def train(run, model, seed, regions, region_dropout):
         log(f"maps: training {run}", flush=True)
@@ -273,32 +275,29 @@ def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, s
     todo = [j for j in jobs if not (runs / j[0] / "model.pt").exists()]
     t = time.perf_counter()
     with ThreadPoolExecutor(max_workers=max(1, jobs_side_by_side)) as ex:  # AnyD (the longest) before the planner
-        for f in [ex.submit(train, *j) for j in sorted(todo, key=lambda j: j[1] != "anyd")]:
+        for f in [ex.submit(train, run, *rest) for run, _, _, *rest in sorted(todo, key=lambda j: j[3] != "anyd")]:
             f.result()
-    out = {"training": {"runs": len(jobs), "trained_now": len(todo), "jobs": jobs_side_by_side,
-                        "wall_s": round(time.perf_counter() - t, 1)}}
+    training = {"runs": len(jobs), "trained_now": len(todo), "jobs": jobs_side_by_side,
+                "wall_s": round(time.perf_counter() - t, 1)}
+    out: dict = {}
+    for run, name, seed, *_ in jobs:  # what each run cost, and why it stopped (the trainer's metrics.json)
+        m = json.loads((runs / run / "metrics.json").read_text())
+        out.setdefault(name, {"seeds": {}})["seeds"][seed] = {"epochs": m["epochs_run"], "stopped_by": m["stopped_by"],
+                                                              "train_s": m["seconds"]}
     for source in ("gps", "city"):
         report = work / f"eval-{source}.json"
         specs = [f"{run}={runs / run}" for run, *_ in jobs]
         _run("evaluate", ["--data", str(bench), "--split", "test", "--cache", cache, "--region-source", source,
                           *sum((["--run", s] for s in specs), []), "--json", str(report)], work / "evaluate.log")
         models = json.loads(report.read_text())["models"]
-        for run, *_ in jobs:
-            name, _, seed = run.rpartition("-s") if run != "planner" else ("planner", "", "0")
-            entry = out.setdefault(name, {"seeds": {}})
-            entry["seeds"].setdefault(seed, {})[source] = round(models[run]["ade"], 4)
-    for run, *_ in jobs:  # what each run cost, and why it stopped (the trainer's metrics.json)
-        name, _, seed = run.rpartition("-s") if run != "planner" else ("planner", "", "0")
-        m = json.loads((runs / run / "metrics.json").read_text())
-        out[name]["seeds"][seed].update(epochs=m["epochs_run"], stopped_by=m["stopped_by"], train_s=m["seconds"])
-    out["training"]["run_s"] = round(sum(s["train_s"] for k, e in out.items() if k != "training"
-                                         for s in e["seeds"].values()), 1)
-    for name, entry in out.items():
-        if name == "training":
-            continue
+        for run, name, seed, *_ in jobs:
+            out[name]["seeds"][seed][source] = round(models[run]["ade"], 4)
+    for entry in out.values():
         for source in ("gps", "city"):
             entry[source] = round(float(np.mean([s[source] for s in entry["seeds"].values()])), 4)
         entry["train_s"] = round(sum(s["train_s"] for s in entry["seeds"].values()), 1)
+    training["run_s"] = round(sum(e["train_s"] for e in out.values()), 1)
+    out["training"] = training
     return out
 
 
@@ -364,8 +363,9 @@ def markdown(report: dict) -> str:
                            f"{tr['run_s'] / 60:.1f} min of runs, {tr['wall_s'] / 60:.1f} min of wall time in the "
                            f"last invocation ({tr['trained_now']} trained there)."), "",
                       "| builder | " + " | ".join(f"seed {s}" for s in next(iter(trained.values()))["seeds"])
-                      + " | train min |", "|---|" + "---|" * (len(next(iter(trained.values()))["seeds"]) + 1)]
+                      + " | train min |"]
             width = len(next(iter(trained.values()))["seeds"])
+            lines.append("|---|" + "---|" * (width + 1))
             for n, a in [*trained.items(), ("planner", block["planner"])]:
                 cells = [f"{s['gps']:.3f} / {s['city']:.3f} ({s['epochs']}, {s['stopped_by']})"
                          for s in a["seeds"].values()]
