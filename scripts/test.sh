@@ -74,12 +74,30 @@ if ! wait "$package"; then
   exit 1
 fi
 trap - EXIT
-phase "pytest (training/, two workers)"
+# python/'s and deploy/'s tests spend most of their time waiting (on a Slurm array's daemons, on
+# servers), so they run beside the training tests, one after the other in a queue of their own,
+# rather than after them (93 s after them in a fresh clone of ff2ea2f); their output follows the training tests.
+side_log=.anyd/pytest-side.log
+(
+  echo "== pytest (python/: the anyd package)"
+  "$ANYD_PYTHON" -m pytest -q python/tests
+  echo "== pytest (deploy/: a real Slurm array, the Kubernetes manifests; the image's tests run with --image)"
+  ANYD_BIN=target/debug/anyd "$ANYD_PYTHON" -m pytest -q deploy/tests
+) >"$side_log" 2>&1 &
+side=$!
+trap 'kill "$side" 2>/dev/null || true' EXIT
+phase "pytest (training/, two workers; python/ and deploy/ beside them, their output in $side_log)"
 # Two workers, each taking whole files (a file's module fixtures, e.g. test_ssl's loop, run once):
 # the SSL loop's two training queues leave gaps that the other files fill (220 s -> about 175 s).
-(cd training && "$ANYD_PYTHON" -m pytest -q -n 2 --dist loadfile tests)
-phase "pytest (python/: the anyd package)"
-"$ANYD_PYTHON" -m pytest -q python/tests
-phase "pytest (deploy/: a real Slurm array, the Kubernetes manifests; the image's tests run with --image)"
-ANYD_BIN=target/debug/anyd "$ANYD_PYTHON" -m pytest -q deploy/tests
+training_rc=0
+(cd training && "$ANYD_PYTHON" -m pytest -q -n 2 --dist loadfile tests) || training_rc=$?
+phase "pytest (python/ and deploy/, run beside the training tests)"
+side_rc=0
+wait "$side" || side_rc=$?
+trap - EXIT
+cat "$side_log"
+if [ "$training_rc" -ne 0 ] || [ "$side_rc" -ne 0 ]; then
+  echo "test.sh: tests failed (training/ pytest exit $training_rc; python/ and deploy/ exit $side_rc)" >&2
+  exit 1
+fi
 phase "done"

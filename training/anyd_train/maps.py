@@ -39,6 +39,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -228,6 +229,66 @@ def build_map(anyd: str, name: str, traces: Path, cities: list[str], out: Path, 
 
 # -- training on each map (--train) ----------------------------------------------------------------
 
+TYPE_STAND_IN_M = 1500.0
+"""How far from its city's origin each type's stand-in position is (``oracle_types_bench``): three
+points 120° apart, far enough that the three K-means centroids on them are the points themselves."""
+
+
+def oracle_types_bench(anyd: str, bench: Path, places: list[dict], out: Path) -> tuple[Path, Path]:
+    """The ceiling of any map on this variant, for training: a copy of ``bench`` (its images linked,
+    not copied) in which each frame's GPS position is replaced by a stand-in position of its true
+    type, and the map whose regions are those positions (``anyd regions build``, K-means with K = 3
+    on traces holding only the three points). AnyD trained and tested on it knows each frame's type
+    exactly (purity 1.0, three regions per city), which no map of real positions can tell it better.
+    Returns the copy and the map."""
+    from anyd_bench.cities import load_cities
+
+    table = load_cities()
+    types = {p["id"]: (p["city"], p["type"]) for p in places}
+    names = sorted({t for _, t in types.values()})
+    stand_in = {}
+    for code in sorted({c for c, _ in types.values()}):
+        for i, t in enumerate(names):
+            a = 2 * np.pi * i / len(names)
+            stand_in[code, t] = table[code].to_latlon(TYPE_STAND_IN_M * np.cos(a), TYPE_STAND_IN_M * np.sin(a))
+    # the traces: each stand-in position a few times, one file per city
+    traces = out / "traces"
+    for code in {c for c, _ in stand_in}:
+        (traces / code).mkdir(parents=True, exist_ok=True)
+        rows = [f"{stand_in[code, t][0]:.7f},{stand_in[code, t][1]:.7f}" for t in names for _ in range(10)]
+        (traces / code / "types.csv").write_text("lat,lon\n" + "\n".join(rows) + "\n")
+    regions = out / "oracle-types.json"
+    build_map(anyd, "oracle-types", traces, sorted({c for c, _ in stand_in}), regions,
+              ["--builder", "kmeans", "--k", str(len(names))])
+    copy = out / "bench"
+    for split in SPLITS:
+        src, dst = bench / split, copy / split
+        dst.mkdir(parents=True, exist_ok=True)
+        for d in src.iterdir():
+            if d.is_dir() and not (dst / d.name).exists():
+                (dst / d.name).symlink_to(d.resolve(), target_is_directory=True)
+        shutil.copyfile(src / "labels.jsonl", dst / "labels.jsonl")
+        lines = []
+        for line in (src / "manifest.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            if rec["id"] not in types:
+                raise MapsError(f"{src / 'manifest.jsonl'}: frame {rec['id']!r} has no place in the simulation")
+            rec["lat"], rec["lon"] = (round(float(v), 7) for v in stand_in[types[rec["id"]]])
+            lines.append(json.dumps(rec))
+        (dst / "manifest.jsonl").write_text("\n".join(lines) + "\n")
+    shutil.copyfile(bench / "dataset.json", copy / "dataset.json")
+    # the map must give each frame its type: checked here, not assumed
+    rm = RegionMap.load(regions)
+    region_of_type = {}
+    for p in places:
+        lat, lon = stand_in[p["city"], p["type"]]
+        g = rm.region_of(p["city"], lat, lon)
+        if region_of_type.setdefault((p["city"], p["type"]), g) != g or \
+                list(region_of_type.values()).count(g) != 1:
+            raise MapsError(f"oracle-types: the map does not give {p['city']}'s type {p['type']} a region of its own")
+    return copy, regions
+
+
 def _train(argv: list[str], log: Path) -> None:
     """``python -m anyd_train.train ARGV`` in its own process (two run side by side), its output
     appended to ``log``."""
@@ -255,14 +316,14 @@ def _run(module: str, argv: list[str], log: Path) -> None:
 
 
 def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, seeds, extra: list[str],
-                       cache: str, log=print, jobs_side_by_side: int = 2) -> dict:
-    """AnyD per map and seed, and the planner once; test ADE with GPS and with the city only.
-    Returns ``{map: {"seeds": {seed: {"gps", "city"}}, "gps", "city"}, "planner": {...}}``."""
+                       cache: str, log=print, jobs_side_by_side: int = 2, planner: bool = True) -> dict:
+    """AnyD per map and seed, and (``planner``) the planner once; test ADE with GPS and with the city
+    only. Returns ``{map: {"seeds": {seed: {"gps", "city"}}, "gps", "city"}, "planner": {...}}``."""
     runs = work / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     # the planner ignores the region: any map gives the same run (the paper's, when built);
     # each job: (run directory, report name, seed key, model, seed, map, region dropout)
-    jobs = [("planner", "planner", "0", "planner", 0, maps.get("paper", next(iter(maps.values()))), 0.0)]
+    jobs = [("planner", "planner", "0", "planner", 0, maps.get("paper", next(iter(maps.values()))), 0.0)] if planner else []
     jobs += [(f"{name}-s{s}", name, str(s), "anyd", s, path, recipe.region_dropout)
              for name, path in maps.items() for s in seeds]
 
@@ -355,6 +416,11 @@ def markdown(report: dict) -> str:
                          f"{r['ari_mean']:.3f} | {wall} | {ades} |")
         if block.get("planner"):
             lines += ["", f"No-geo planner: {block['planner']['gps']:.3f} m."]
+        if block.get("oracle_types"):
+            o = block["oracle_types"]
+            seeds = " / ".join(f"{v['gps']:.3f} ({v['epochs']}, {v['stopped_by']})" for v in o["ade"]["seeds"].values())
+            lines += ["", f"`oracle-types`, no builder: {o['what']}; {o['regions']} regions. AnyD {o['ade']['gps']:.3f} m "
+                          f"with the type, {o['ade']['city']:.3f} m city only; per seed, with the type: {seeds}."]
         trained = {n: r["ade"] for n, r in block["builders"].items() if r["ade"].get("gps") is not None}
         if trained:
             tr = block["training"]
@@ -525,6 +591,8 @@ def run(args) -> dict:
               f"ARI {scores['ari_mean']:.3f}  build {built['wall_s']:.2f} s", flush=True)
     block["oracle"] = {"what": "one centroid at the centre of each true patch (no builder)",
                        **score(oracle_regions(places, patch_centres(cfg)), places)}
+    if args.train_oracle and not args.train:
+        raise MapsError("--train-oracle trains: it needs --train (and --bench)")
     if args.train:
         if not args.bench:
             raise MapsError("--train needs --bench: the rendered benchmark of the same arguments "
@@ -548,6 +616,17 @@ def run(args) -> dict:
             block["builders"][name]["ade"] = {**entry, "status": "trained",
                                               "recipe": [str(a) for a in supervised_flags(recipe, "anyd", "SEED",
                                                                                           recipe.region_dropout)]}
+        if args.train_oracle:
+            copy, regions = oracle_types_bench(anyd, Path(args.bench), places, work / "oracle-types")
+            ade = train_and_evaluate(copy, {"oracle-types": regions}, work, recipe, [int(s) for s in args.seeds.split(",")],
+                                     shlex.split(args.train_extra), args.cache, jobs_side_by_side=args.jobs,
+                                     planner=False)
+            training = ade.pop("training")
+            block["oracle_types"] = {
+                "what": "each frame's true type as its region, 3 per city (in a copy of the benchmark whose GPS "
+                        "positions are the types' stand-in points): the ceiling of any map here",
+                "regions": sum(len(c.regions) for c in RegionMap.load(regions).cities.values()), "purity": 1.0,
+                "ade": {**ade["oracle-types"], "status": "trained", "training": training}}
     block["summary"] = summary(block)
     if args.figure:
         figure(Path(args.figure), args.figure_city or cfg.cities[0], cfg, maps, places)
@@ -595,6 +674,9 @@ def main(argv=None) -> int:
     p.add_argument("--train-builders", help="with --train: train on these builders' maps only (comma-separated; "
                                             "default: every built one); the others are scored and left untrained. "
                                             "Runs trained before are reused (a run with its model.pt is not retrained)")
+    p.add_argument("--train-oracle", action="store_true",
+                   help="with --train, patchwork: also train AnyD on each frame's true type as its region (the "
+                        "ceiling of any map: does knowing the type exactly pay at all?)")
     p.add_argument("--seeds", default=",".join(map(str, RECIPE.seeds)), help="AnyD seeds per map (default 0,1,2)")
     p.add_argument("--epochs", type=int, help="override the recipe's epochs (a smoke run)")
     p.add_argument("--train-extra", default="", help="extra anyd_train.train flags, e.g. '--max-train 64'")

@@ -441,13 +441,28 @@ class Loop(Steps):
             pl_recs["round2"] = self.pseudolabel(self.calibrate(export2, bench_rec, teacher="round2"), pool_rec,
                                                  teacher="round2")
             jobs = [(m, s, c) for m in taught for s, c in zip(seeds, cl_recs)]
-            recs = self.parallel(*[lambda m=m, s=s, c=c: self.finetune(*m, s, c, pl_recs) for m, s, c in jobs])
-            ft_recs += recs
-            by_run.update({f"{model_name(*m)}-s{s}": rec for (m, s, _), rec in zip(jobs, recs)})
-        # the compute-matched controls: their length is the teacher's and the student's epochs as run
-        matched = [st for st in self.a.students if st != "paper"]
-        ft_recs += self.parallel(*[lambda st=st, s=s, c=c: self.matched(st, s, c, by_run)
-                                   for st in matched for s, c in zip(seeds, cl_recs)])
+            filtered = ("round2", "city", "ssl-filtered")
+
+            def then_matched(m, s, c):
+                # a seed's compute-matched control needs only that seed's student (its length), so it
+                # starts as soon as the student is done, not after every student (one queue stays busy)
+                rec = self.finetune(*m, s, c, pl_recs)
+                by_run[f"{model_name(*m)}-s{s}"] = rec
+                return rec, (self.matched("round2", s, c, by_run) if m == filtered else None)
+
+            # the filtered seeds (each with its control after it) first: the longest chains
+            order = sorted(range(len(jobs)), key=lambda i: jobs[i][0] != filtered)
+            done = dict(zip(order, self.parallel(*[lambda i=i: then_matched(*jobs[i]) for i in order])))
+            ft_recs += [done[i][0] for i in range(len(jobs))]
+            matched_recs = [done[i][1] for i in range(len(jobs)) if jobs[i][0] == filtered]
+        else:
+            matched_recs = []
+        # the other students' compute-matched controls: their length is the teacher's and the student's
+        # epochs as run
+        matched = [st for st in self.a.students if st not in ("paper", "round2")]
+        matched_recs = self.parallel(*[lambda st=st, s=s, c=c: self.matched(st, s, c, by_run)
+                                       for st in matched for s, c in zip(seeds, cl_recs)]) + matched_recs
+        ft_recs += matched_recs
         self.evaluate_teachers(by_run)
         eval_rec = self.evaluate(cl_recs + ft_recs)
         if self.a.conditions != "same":

@@ -182,7 +182,9 @@ class Steps:
 
     # -- bookkeeping -------------------------------------------------------------------------
     def log(self, msg: str) -> None:
-        print(f"{self.prefix}: {msg}", file=sys.stderr, flush=True)
+        # one write per line: print's separate write of the newline let two queues' lines run together
+        sys.stderr.write(f"{self.prefix}: {msg}\n")
+        sys.stderr.flush()
 
     def stamp_path(self, name: str) -> Path:
         return self.steps_dir / f"{name}.json"

@@ -120,7 +120,7 @@ def test_the_training_hook_trains_anyd_on_each_map(tmp_path):
                     variant="patchwork", trace_drives=20), log=None)
     run = _maps(tmp_path / "w", "--builders", "speed-cells,kmeans-matched", "--train", "--bench", str(bench),
                 "--train-builders", "speed-cells", "--seeds", "0", "--epochs", "1", "--cache", "",
-                "--train-extra", "--input-size 32 56")
+                "--train-extra", "--input-size 32 56", "--train-oracle")
     assert run.returncode == 0, run.stderr
     assert "maps: training planner" in run.stdout and "maps: training speed-cells-s0" in run.stdout
     block = json.loads((tmp_path / "w" / "results" / "maps.json").read_text())["variants"]["patchwork"]
@@ -144,6 +144,25 @@ def test_the_training_hook_trains_anyd_on_each_map(tmp_path):
     assert "(1, epoch_cap)" in (tmp_path / "w" / "results" / "maps.md").read_text()
     s = block["summary"]
     assert (s["best_builder"], s["best_ade"], s["paper_ade"]) == ("speed-cells", ade["gps"], None)
+    # --train-oracle: AnyD on a copy of the benchmark whose positions stand for the frames' true types
+    oracle = block["oracle_types"]
+    assert oracle["ade"]["status"] == "trained" and set(oracle["ade"]["seeds"]) == {"0"} and oracle["regions"] == 9
+    assert 0 < oracle["ade"]["gps"] < 50 and "`oracle-types`" in (tmp_path / "w" / "results" / "maps.md").read_text()
+    copy = tmp_path / "w" / "oracle-types" / "bench"
+    omap = RegionMap.load(tmp_path / "w" / "oracle-types" / "oracle-types.json")
+    assert torch_checkpoint(tmp_path / "w" / "runs" / "oracle-types-s0" / "model.pt")["vocabulary"] == omap.vocabulary
+    truth = {r["id"]: r["type"] for r in map(json.loads, (bench / "place_truth.jsonl").read_text().splitlines())}
+    pairs = set()
+    for split in ("train", "val", "test"):
+        frames = [json.loads(x) for x in (copy / split / "manifest.jsonl").read_text().splitlines()]
+        originals = [json.loads(x) for x in (bench / split / "manifest.jsonl").read_text().splitlines()]
+        assert [f["id"] for f in frames] == [f["id"] for f in originals]  # every frame, in order
+        assert all({**f, "lat": 0, "lon": 0} == {**o, "lat": 0, "lon": 0} for f, o in zip(frames, originals))
+        pairs |= {(f["city"], truth[f["id"]], omap.region_of(f["city"], f["lat"], f["lon"])) for f in frames}
+        assert (copy / split / "labels.jsonl").read_bytes() == (bench / split / "labels.jsonl").read_bytes()
+    # one region per (city, type) and one (city, type) per region: the map tells each frame its type
+    assert len(pairs) == len({p[:2] for p in pairs}) == len({p[2] for p in pairs})
+    assert tr["runs"] == 2  # the builders' training record; the oracle's is its own
     # a benchmark of other arguments is refused before anything trains
     other = _maps(tmp_path / "x", "--builders", "speed-cells", "--train", "--bench", str(bench), "--seed", "1")
     assert other.returncode == 2 and "its seed is 0" in other.stderr
