@@ -69,6 +69,10 @@ class Region:
     @property
     def points(self) -> int:
         """Trace points the build assigned to this region."""
+    @property
+    def sites(self) -> list[tuple[float, float]]:
+        """(lat, lon) of the region's further centroids, degrees: empty but for a region drawn with
+        several (``anyd regions build --builder speed-classes``), which is the union of their cells."""
 
 @final
 class City:

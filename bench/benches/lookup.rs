@@ -47,6 +47,7 @@ fn paper_map(rng: &mut Xoshiro256PlusPlus) -> RegionMap {
                     lon: rng.gen_range(e.west..e.east),
                 },
                 points: 1,
+                sites: Vec::new(),
             })
             .collect();
         map.vocabulary

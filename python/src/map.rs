@@ -38,13 +38,22 @@ pub(crate) struct PyRegion {
     /// Trace points the build assigned to this region.
     #[pyo3(get)]
     points: u64,
+    /// (lat, lon) of the region's further centroids, degrees: empty but for a region drawn with
+    /// several (`anyd regions build --builder speed-classes`), which is the union of their cells.
+    #[pyo3(get)]
+    sites: Vec<(f64, f64)>,
 }
 
 #[pymethods]
 impl PyRegion {
     fn __repr__(&self) -> String {
+        let sites = if self.sites.is_empty() {
+            String::new()
+        } else {
+            format!(", sites={}", self.sites.len())
+        };
         format!(
-            "Region(id={}, index={}, parent={}, lat={:?}, lon={:?}, points={})",
+            "Region(id={}, index={}, parent={}, lat={:?}, lon={:?}, points={}{sites})",
             py_repr(&self.id),
             self.index,
             self.parent.as_deref().map_or("None".to_string(), py_repr),
@@ -176,6 +185,7 @@ impl PyRegionMap {
                         lat: r.centroid.lat,
                         lon: r.centroid.lon,
                         points: r.points,
+                        sites: r.sites.iter().map(|s| (s.lat, s.lon)).collect(),
                     })
                     .collect(),
             })

@@ -333,3 +333,32 @@ def test_repr_of_the_answers(region_map):
     assert repr(region_map.city("MIA")) == "City(code='MIA', name='Miami', k=3, regions=3)"
     assert repr(region_map.lookup_many(np.zeros(3), np.zeros(3))) == "Lookups(shape=(3,))"
     assert str(REPO) in str(MAP)
+
+
+def test_a_region_of_several_centroids_answers_at_each_and_the_cli_agrees(region_map, tmp_path):
+    """A region with `sites` (what `--builder speed-classes` writes) is the union of its centroids'
+    cells: points at its far site get it, vectorised and scalar, as `anyd regions lookup` says."""
+    raw = json.loads(MAP.read_text())
+    pit = next(c for c in raw["cities"] if c["code"] == "PIT")
+    west, south, east, north = (pit["extent"][k] for k in ("west", "south", "east", "north"))
+    first = pit["regions"][0]["id"]
+    # a corner of the extent (2 % inside) in another region's cell today
+    corners = [{"lat": a + (b - a) * 0.02, "lon": c + (d - c) * 0.02}
+               for a, b in ((south, north), (north, south)) for c, d in ((west, east), (east, west))]
+    corner = next(p for p in corners if region_map.lookup(p["lat"], p["lon"]).id != first)
+    pit["regions"][0]["sites"] = [corner]
+    path = tmp_path / "sites.json"
+    path.write_text(anyd.seal(json.dumps(raw)))
+    m = anyd.RegionMap.open(path)
+    region = m.city("PIT").regions[0]
+    assert region.sites == [(corner["lat"], corner["lon"])] and repr(region).endswith(", sites=1)")
+    assert m.lookup(corner["lat"], corner["lon"]).id == first
+    many = m.lookup_many(np.array([corner["lat"]]), np.array([corner["lon"]]))
+    assert m.vocabulary[int(many.index[0])] == first
+    # elsewhere the map answers as before: the site only takes its own cell
+    lat, lon, _ = random_points(region_map, 500)
+    before, after = region_map.lookup_many(lat, lon).index, m.lookup_many(lat, lon).index
+    changed = np.flatnonzero(before != after)
+    assert all(m.vocabulary[int(after[i])] == first for i in changed)
+    proc = cli("regions", "lookup", "--map", str(path), "--json", "-", stdin=f"{corner['lat']!r},{corner['lon']!r}\n")
+    assert json.loads(proc.stdout.splitlines()[0])["region"] == first, proc.stderr

@@ -25,7 +25,9 @@ use std::path::Path;
 
 use rayon::prelude::*;
 
-use crate::builder::{choose_k, speed_cell_regions, Builder, ChosenK, KScores};
+use crate::builder::{
+    choose_k, speed_cell_regions, speed_class_regions, Builder, ChosenK, KScores,
+};
 use crate::city::{CityError, CityTable};
 use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
 use crate::features::{feature_points, projected_positions, speeds_and_headings};
@@ -182,6 +184,8 @@ struct CityClusters {
     /// Point indices of each cluster.
     members: Vec<Vec<u32>>,
     centroids: Vec<LatLon>,
+    /// Each cluster's further centroids (`Region::sites`; empty but for `speed-classes`).
+    sites: Vec<Vec<LatLon>>,
     positions: WeightedPoints,
     features: WeightedPoints,
     inputs: Vec<crate::map::InputFile>,
@@ -301,6 +305,40 @@ fn canonical(
     )
 }
 
+/// Regions of several centroids (the first holding the most points) in canonical order, by
+/// their first centroid; returns them as [`canonical`] does, with each region's further centroids.
+/// The inertia is to each point's nearest centroid of its region.
+fn canonical_with_sites(
+    mut out: crate::builder::ClassRegions,
+    positions: &WeightedPoints,
+    projection: &LocalProjection,
+) -> (Subclusters, Vec<Vec<LatLon>>) {
+    out.sort_by(|a, b| {
+        let (pa, pb) = (a.1[0], b.1[0]);
+        pb.1.total_cmp(&pa.1)
+            .then(pa.0.total_cmp(&pb.0))
+            .then(b.0.len().cmp(&a.0.len()))
+    });
+    let mut inertia = 0.0;
+    for (g, sites) in &out {
+        for &i in g {
+            let p = positions.point(i as usize);
+            inertia += sites
+                .iter()
+                .map(|(cx, cy)| (p[0] - cx).powi(2) + (p[1] - cy).powi(2))
+                .fold(f64::INFINITY, f64::min);
+        }
+    }
+    let to_latlon = |&(x, y): &(f64, f64)| projection.to_latlon(x, y);
+    let centroids = out.iter().map(|(_, s)| to_latlon(&s[0])).collect();
+    let sites = out
+        .iter()
+        .map(|(_, s)| s[1..].iter().map(to_latlon).collect())
+        .collect();
+    let members = out.into_iter().map(|(g, _)| g).collect();
+    ((members, centroids, inertia), sites)
+}
+
 /// The number of distinct points (by their exact coordinates), counted up to `at_most`: enough to
 /// tell whether K clusters can be told apart, without hashing every point of a large city.
 fn distinct_points(points: &WeightedPoints, at_most: usize) -> usize {
@@ -329,7 +367,7 @@ fn build_city(
     let need = match &opts.builder {
         Builder::KMeans => opts.k,
         Builder::KMeansSweep { ks, .. } => ks.iter().copied().min().unwrap_or(1),
-        Builder::SpeedCells(_) => 1,
+        Builder::SpeedCells(_) | Builder::SpeedClasses(_) => 1,
     };
     if traces.len() < need {
         return Err(BuildError::TooFewPoints {
@@ -353,6 +391,7 @@ fn build_city(
         ..GridKMeans::default()
     };
     let mut sweep = None;
+    let mut sites = Vec::new();
     let (members, centroids, inertia) = match &opts.builder {
         Builder::KMeans => cluster_subset(
             code,
@@ -379,7 +418,18 @@ fn build_city(
                 speed_cell_regions(&xy, &speeds, sc, &clusterer, opts.seed).map_err(cluster_err)?;
             canonical(regions, &xy, &projection)
         }
+        Builder::SpeedClasses(sc) => {
+            let (speeds, _) = speeds_and_headings(&traces, &xy);
+            let regions = speed_class_regions(&xy, &speeds, sc, &clusterer, opts.seed)
+                .map_err(cluster_err)?;
+            let (clusters, further) = canonical_with_sites(regions, &xy, &projection);
+            sites = further;
+            clusters
+        }
     };
+    if sites.is_empty() {
+        sites = vec![Vec::new(); centroids.len()];
+    }
     let city = City {
         code: code.to_string(),
         name: entry.name.clone(),
@@ -389,7 +439,7 @@ fn build_city(
         k: members.len(),
         // speed-cells regions come from the tracks' speeds: the map says traffic patterns.
         features: match opts.builder {
-            Builder::SpeedCells(_) => Features::Traffic,
+            Builder::SpeedCells(_) | Builder::SpeedClasses(_) => Features::Traffic,
             _ => opts.features,
         },
         points: c,
@@ -401,6 +451,7 @@ fn build_city(
         city,
         members,
         centroids,
+        sites,
         positions: xy,
         features,
         inputs: traces.inputs,
@@ -551,6 +602,7 @@ pub fn build(
                 parent: None,
                 centroid: cc.centroids[i],
                 points: cc.members[i].len() as u64,
+                sites: cc.sites[i].clone(),
             });
         }
         record_changes(&city_changes, &mut cc.city.retired, &mut new_ids);
@@ -594,6 +646,19 @@ pub fn build(
                     problem: format!("no such region in city {code}"),
                 });
             };
+            if cc
+                .city
+                .regions
+                .iter()
+                .any(|r| r.id == parent && !r.sites.is_empty())
+            {
+                return Err(BuildError::Refine {
+                    id: parent,
+                    problem: "it is drawn with several centroids (a speed-classes region), and \
+                              only a region of one centroid can be refined"
+                        .to_string(),
+                });
+            }
             let seed = opts.seed ^ id_seed(&parent);
             let (groups, centroids, _) = cluster_subset(
                 &code,
@@ -625,6 +690,7 @@ pub fn build(
                     parent: Some(parent.clone()),
                     centroid: centroids[i],
                     points: groups[i].len() as u64,
+                    sites: Vec::new(),
                 });
                 cc.refined.push((child_ids[i].clone(), groups[i].clone()));
             }

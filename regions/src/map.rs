@@ -51,6 +51,13 @@ pub struct Region {
     pub centroid: LatLon,
     /// Number of trace points assigned to this region by the build.
     pub points: u64,
+    /// Further centroids of a region that is not one convex cell (the `speed-classes` builder's
+    /// regions: every area of a city where people drive alike). The region is the union of the
+    /// Voronoi cells of `centroid` and of each site among the city's top-level centroids and
+    /// sites. Only a top-level region without refinements has them; maps of one centroid per
+    /// region leave the field out, so their files and content hashes are those of earlier versions.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sites: Vec<LatLon>,
 }
 
 /// Point counts of a city's build.
@@ -341,6 +348,26 @@ impl RegionMap {
                 }
             }
             for region in &city.regions {
+                if !region.sites.is_empty() {
+                    if region.parent.is_some() {
+                        return Err(format!(
+                            "region {:?} refines {:?} and has sites: only top-level regions have them",
+                            region.id,
+                            region.parent.as_deref().unwrap_or_default()
+                        ));
+                    }
+                    if let Some(child) = city
+                        .regions
+                        .iter()
+                        .find(|r| r.parent.as_ref() == Some(&region.id))
+                    {
+                        return Err(format!(
+                            "region {:?} has sites and a refinement {:?}: a region of several \
+                             centroids cannot be refined",
+                            region.id, child.id
+                        ));
+                    }
+                }
                 if let Some(parent) = &region.parent {
                     if !city.regions.iter().any(|r| &r.id == parent) {
                         return Err(format!(
@@ -422,6 +449,9 @@ impl RegionMap {
             city.inertia = round_to(city.inertia, INERTIA_DECIMALS);
             for region in &mut city.regions {
                 region.centroid = region.centroid.rounded();
+                for site in &mut region.sites {
+                    *site = site.rounded();
+                }
             }
         }
         self.content_hash = self.compute_content_hash();
@@ -464,6 +494,7 @@ impl RegionMap {
             parent: None,
             centroid: LatLon { lat, lon },
             points,
+            sites: Vec::new(),
         };
         let mut map = RegionMap {
             schema: MAP_SCHEMA.to_string(),

@@ -170,3 +170,209 @@ fn speed_cells_needs_a_point_and_builds_from_one() {
     let out = build(&table, Path::new(dir.path()), &opts, None).unwrap();
     assert_eq!(out.map.cities[0].k, 1);
 }
+
+/// Timed tracks along east-west streets over x in [-2250, 2250] m in three bands of 1.5 km:
+/// slow (6 m/s) in the west and the east band, fast (18 m/s) in the middle one.
+fn slow_fast_slow() -> String {
+    let mut text = String::from("time,lat,lon,track\n");
+    let mut track = 0;
+    for street in 0..12 {
+        let y = -825.0 + street as f64 * 150.0;
+        for (x0, v) in [(-2250.0, 6.0), (-750.0, 18.0), (750.0, 6.0)] {
+            let (mut x, mut t) = (x0 + 5.0, 0.0);
+            while x < x0 + 1500.0 {
+                let (lat, lon) = latlon(x, y);
+                writeln!(text, "{t},{lat},{lon},{track}").unwrap();
+                x += 2.0 * v;
+                t += 2.0;
+            }
+            track += 1;
+        }
+    }
+    text
+}
+
+#[test]
+fn speed_classes_join_the_areas_that_drive_alike() {
+    let (dir, table) = setup(&slow_fast_slow());
+    let classes = BuildOptions {
+        builder: Builder::SpeedClasses(SpeedCells {
+            classes: 2,
+            ..SpeedCells::default()
+        }),
+        ..BuildOptions::default()
+    };
+    let out = build(&table, dir.path(), &classes, None).unwrap();
+    let mia = &out.map.cities[0];
+    assert_eq!(mia.k, 2, "one region per speed class: {:?}", mia.regions);
+    let index = RegionIndex::new(&out.map);
+    let probes = |x0: f64| -> Vec<usize> {
+        (0..10)
+            .map(|i| region_at(&index, x0 + 100.0 + 130.0 * i as f64, 75.0))
+            .collect()
+    };
+    let (west, middle, east) = (probes(-2250.0), probes(-750.0), probes(750.0));
+    // Both slow bands are one region, 1.5 km apart; the fast band between them is the other.
+    let slow = west[0];
+    assert!(
+        west.iter().chain(&east).all(|&r| r == slow),
+        "{west:?} {east:?}"
+    );
+    assert!(middle.iter().all(|&r| r != slow), "{middle:?}");
+    let slow_region = mia
+        .regions
+        .iter()
+        .find(|r| out.map.region_index(&r.id) == Some(slow))
+        .unwrap();
+    assert!(
+        !slow_region.sites.is_empty(),
+        "two bands apart need two centroids at least"
+    );
+    // The file keeps the sites: written, read back and checked, it looks up the same.
+    let text = out.map.to_json();
+    assert!(text.contains("\"sites\""));
+    let loaded = anyd_regions::RegionMap::from_json(&text).unwrap();
+    let again = RegionIndex::new(&loaded);
+    assert_eq!(region_at(&again, 1500.0, 75.0), slow);
+    assert_eq!(
+        build(&table, dir.path(), &classes, None)
+            .unwrap()
+            .map
+            .to_json(),
+        text
+    );
+    // The lookup is the nearest of all centroids and sites (the grid included): a dense scan.
+    let proj = LocalProjection::new(mia.origin);
+    let all: Vec<(usize, (f64, f64))> = mia
+        .regions
+        .iter()
+        .flat_map(|r| {
+            let g = out.map.region_index(&r.id).unwrap();
+            std::iter::once(r.centroid)
+                .chain(r.sites.iter().copied())
+                .map(move |c| (g, proj.to_xy(c.lat, c.lon)))
+        })
+        .collect();
+    for i in 0..60 {
+        for j in 0..20 {
+            let (x, y) = (-2400.0 + 80.0 * i as f64, -950.0 + 100.0 * j as f64);
+            let d2 = |c: (f64, f64)| (c.0 - x).powi(2) + (c.1 - y).powi(2);
+            let (best, second) = all.iter().fold((f64::MAX, f64::MAX), |(b, s), &(_, c)| {
+                let d = d2(c);
+                if d < b {
+                    (d, b)
+                } else {
+                    (b, s.min(d))
+                }
+            });
+            if second - best < 1.0 {
+                continue; // on a border: either answer is the lookup's tie-break
+            }
+            let want = all.iter().find(|&&(_, c)| d2(c) == best).unwrap().0;
+            assert_eq!(region_at(&index, x, y), want, "at ({x}, {y})");
+        }
+    }
+    // Drawn: one cell per centroid, a region's cells in its one colour, tiling the extent.
+    let cells = anyd_regions::city_cells(&out.map, "MIA").unwrap();
+    assert_eq!(cells.len(), all.len());
+    let slow_cells: Vec<_> = cells.iter().filter(|c| c.region == slow).collect();
+    assert!(slow_cells.len() >= 2);
+    assert!(slow_cells.iter().all(|c| c.colour == slow_cells[0].colour));
+    assert!(cells
+        .iter()
+        .filter(|c| c.region != slow)
+        .all(|c| c.colour != slow_cells[0].colour));
+    // A region of several centroids cannot be refined: the build says which and why.
+    let refine = BuildOptions {
+        refine: vec![anyd_regions::Refine {
+            id: slow_region.id.clone(),
+            k: 2,
+        }],
+        ..classes.clone()
+    };
+    let err = build(&table, dir.path(), &refine, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(&slow_region.id) && err.contains("several centroids"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_map_refuses_sites_on_a_refined_region() {
+    let mut map = anyd_regions::RegionMap::example();
+    let mut child = map.cities[0].regions[0].clone();
+    child.id = "MIA-0.0".into();
+    child.parent = Some("MIA-0".into());
+    map.cities[0].regions.push(child);
+    map.vocabulary.push("MIA-0.0".into());
+    map.cities[0].regions[0].sites = vec![map.cities[0].regions[1].centroid];
+    let err = anyd_regions::RegionMap::from_json(&map.to_json())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("\"MIA-0\" has sites and a refinement \"MIA-0.0\""),
+        "{err}"
+    );
+    map.cities[0].regions[0].sites.clear();
+    map.cities[0].regions[2].sites = vec![map.cities[0].regions[1].centroid];
+    let err = anyd_regions::RegionMap::from_json(&map.to_json())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("\"MIA-0.0\" refines \"MIA-0\" and has sites"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_region_of_several_centroids_is_drawn_and_exported_as_one() {
+    let (dir, table) = setup(&slow_fast_slow());
+    let classes = BuildOptions {
+        builder: Builder::SpeedClasses(SpeedCells {
+            classes: 2,
+            ..SpeedCells::default()
+        }),
+        ..BuildOptions::default()
+    };
+    let map = build(&table, dir.path(), &classes, None).unwrap().map;
+    let traces: Vec<anyd_regions::LatLon> = slow_fast_slow()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            anyd_regions::LatLon {
+                lat: f[1],
+                lon: f[2],
+            }
+        })
+        .collect();
+    let fc = anyd_regions::city_geojson(
+        &map,
+        "MIA",
+        Some(&traces),
+        anyd_regions::GeoJsonOptions::default(),
+    )
+    .unwrap();
+    let kinds = |kind: &str| -> Vec<serde_json::Value> {
+        fc["features"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|f| f["properties"]["kind"] == kind)
+            .cloned()
+            .collect()
+    };
+    let (cells, traces_features) = (kinds("cell"), kinds("traces"));
+    assert!(cells.len() > 2, "a cell per centroid");
+    // One traces feature per region, holding every point inside the extent.
+    assert_eq!(traces_features.len(), 2);
+    let held: u64 = traces_features
+        .iter()
+        .map(|f| f["properties"]["trace_points"].as_u64().unwrap())
+        .sum();
+    assert_eq!(held as usize, traces.len());
+    let png = anyd_regions::render_png(&map, "MIA", Some(&traces), Default::default()).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 1000);
+}

@@ -32,6 +32,7 @@ fn table_map(k: usize, refine: bool, seed: u64) -> RegionMap {
                 parent: None,
                 centroid: point(&mut rng),
                 points: 100 + i as u64,
+                sites: Vec::new(),
             })
             .collect();
         if refine {
@@ -42,6 +43,7 @@ fn table_map(k: usize, refine: bool, seed: u64) -> RegionMap {
                     parent: Some(parent.clone()),
                     centroid: point(&mut rng),
                     points: 10,
+                    sites: Vec::new(),
                 });
             }
             for j in 0..2 {
@@ -50,6 +52,7 @@ fn table_map(k: usize, refine: bool, seed: u64) -> RegionMap {
                     parent: Some(format!("{parent}.1")),
                     centroid: point(&mut rng),
                     points: 5,
+                    sites: Vec::new(),
                 });
             }
         }

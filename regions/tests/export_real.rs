@@ -41,6 +41,7 @@ fn clustered(code: &str, k: usize) -> (RegionMap, Vec<LatLon>) {
                 parent: None,
                 centroid: proj.to_latlon(c[0], c[1]),
                 points: fit.sizes[j] as u64,
+                sites: Vec::new(),
             }
         })
         .collect();

@@ -12,6 +12,7 @@ fn region(id: &str, parent: Option<&str>, lat: f64, lon: f64) -> Region {
         parent: parent.map(str::to_string),
         centroid: LatLon { lat, lon },
         points: 10,
+        sites: Vec::new(),
     }
 }
 

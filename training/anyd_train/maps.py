@@ -68,6 +68,9 @@ BUILDERS = {
     "speed-cells": (["--builder", "speed-cells"],
                     "150 m cells classed by the 90th-percentile speed driven through them (3 classes), smoothed, "
                     "joined into areas, each drawn with as many centroids as its shape needs"),
+    "speed-classes": (["--builder", "speed-classes"],
+                      "speed-cells' areas joined by speed class: one region per class (3) and city, the union of "
+                      "every area where people drive alike, drawn with all of their centroids"),
     "kmeans-matched": (None,
                        "control: K-means on positions with as many regions as speed-cells (its mean K per city, "
                        "rounded), in every city: how much of speed-cells' purity more regions alone give"),
@@ -416,6 +419,13 @@ def markdown(report: dict) -> str:
                          f"{r['ari_mean']:.3f} | {wall} | {ades} |")
         if block.get("planner"):
             lines += ["", f"No-geo planner: {block['planner']['gps']:.3f} m."]
+        made_by = defaultdict(list)
+        for n, r in block["builders"].items():
+            if r["ade"].get("status") == "kept":
+                made_by[(r["ade"]["made_by"]["command"], r["ade"]["made_by"]["date"])].append(f"`{n}`")
+        for (command, date), names in made_by.items():
+            lines += ["", f"AnyD results of {', '.join(names)} (and the planner's) kept from `{command}` ({date}): "
+                          "their maps score the same on every frame (`--keep-trained`)."]
         if block.get("oracle_types"):
             o = block["oracle_types"]
             seeds = " / ".join(f"{v['gps']:.3f} ({v['epochs']}, {v['stopped_by']})" for v in o["ade"]["seeds"].values())
@@ -585,7 +595,8 @@ def run(args) -> dict:
         maps[name] = out
         scores = score(map_regions(out, places), places)
         block["builders"][name] = {"what": BUILDERS[name][1], "command": built["command"].replace(str(work), "WORK")
-                                   .replace(str(ROOT) + "/", ""), "wall_s": built["wall_s"], **scores,
+                                   .replace(str(ROOT) + "/", ""), "wall_s": built["wall_s"],
+                                   "map_version": RegionMap.load(out).content_hash, **scores,
                                    "ade": {"gps": None, "city": None, "seeds": {}, "status": "not yet run"}}
         print(f"maps: {name:<13} regions {scores['regions']:>4}  purity {scores['purity']:.3f}  "
               f"ARI {scores['ari_mean']:.3f}  build {built['wall_s']:.2f} s", flush=True)
@@ -593,6 +604,7 @@ def run(args) -> dict:
                        **score(oracle_regions(places, patch_centres(cfg)), places)}
     if args.train_oracle and not args.train:
         raise MapsError("--train-oracle trains: it needs --train (and --bench)")
+    kept = kept_training(Path(args.results), block) if args.keep_trained else {}
     if args.train:
         if not args.bench:
             raise MapsError("--train needs --bench: the rendered benchmark of the same arguments "
@@ -609,9 +621,10 @@ def run(args) -> dict:
             raise MapsError(f"--train-builders names {', '.join(unbuilt)}, not among the maps built: {', '.join(maps)}")
         ade = train_and_evaluate(Path(args.bench), {b: maps[b] for b in to_train}, work, recipe,
                                  [int(s) for s in args.seeds.split(",")],
-                                 shlex.split(args.train_extra), args.cache, jobs_side_by_side=args.jobs)
+                                 shlex.split(args.train_extra), args.cache, jobs_side_by_side=args.jobs,
+                                 planner="planner" not in kept)
         block["training"] = ade.pop("training")
-        block["planner"] = ade.pop("planner")
+        block["planner"] = ade.pop("planner", None) or {**kept["planner"], "status": "kept"}
         for name, entry in ade.items():
             block["builders"][name]["ade"] = {**entry, "status": "trained",
                                               "recipe": [str(a) for a in supervised_flags(recipe, "anyd", "SEED",
@@ -627,12 +640,51 @@ def run(args) -> dict:
                         "positions are the types' stand-in points): the ceiling of any map here",
                 "regions": sum(len(c.regions) for c in RegionMap.load(regions).cities.values()), "purity": 1.0,
                 "ade": {**ade["oracle-types"], "status": "trained", "training": training}}
+    for name, entry in kept.get("builders", {}).items():
+        if block["builders"][name]["ade"].get("status") != "trained":
+            block["builders"][name]["ade"] = entry
+    if kept.get("oracle_types") and "oracle_types" not in block:
+        block["oracle_types"] = kept["oracle_types"]
     block["summary"] = summary(block)
     if args.figure:
         figure(Path(args.figure), args.figure_city or cfg.cities[0], cfg, maps, places)
     if args.results:
         write_report(Path(args.results), cfg.variant, block)
     return block
+
+
+def kept_training(results: Path, block: dict) -> dict:
+    """``--keep-trained``: the AnyD results of ``results/maps.json``'s block of the same variant
+    that this invocation can keep: the block's benchmark must be this one, and a builder's results
+    are kept where its map scores exactly as the map built now (the same regions for every frame:
+    the same map), and the map's version matches where both record one. Returns ``{"builders":
+    {name: ade}, "planner", "oracle_types", "from": {"command", "date"}}`` (only what is there)."""
+    path = results / "maps.json"
+    if not str(results) or not path.is_file():
+        raise MapsError(f"--keep-trained: {path} does not exist (nothing to keep)")
+    old = json.loads(path.read_text())["variants"].get(block["benchmark"]["variant"])
+    if old is None or old["benchmark"] != block["benchmark"] or old["frames_scored"] != block["frames_scored"]:
+        raise MapsError(f"--keep-trained: {path} holds no block of this benchmark "
+                        f"({json.dumps(block['benchmark'])}): nothing can be kept")
+    same = ("regions", "purity", "purity_city_mean", "ari_mean", "cities")
+    source = {"command": old["command"], "date": old["date"]}
+    out: dict = {"builders": {}}
+    for name, entry in old["builders"].items():
+        new = block["builders"].get(name)
+        if new is None or entry.get("ade", {}).get("status") not in ("trained", "kept"):
+            continue
+        if any(new[k] != entry[k] for k in same) or entry.get("map_version", new["map_version"]) != new["map_version"]:
+            print(f"maps: --keep-trained: {name}'s map is not the one its results were trained on: not kept", flush=True)
+            continue
+        ade = {**entry["ade"], "status": "kept"}
+        ade.setdefault("made_by", source)
+        out["builders"][name] = ade
+    for key in ("planner", "oracle_types"):
+        if old.get(key):
+            out[key] = old[key]
+    print(f"maps: --keep-trained: keeping {', '.join(out['builders']) or 'no builder'}'s results"
+          + (", the planner's" if "planner" in out else "") + f" from {path}", flush=True)
+    return out
 
 
 def check_bench(bench: Path, cfg, places: list[dict]) -> None:
@@ -677,6 +729,10 @@ def main(argv=None) -> int:
     p.add_argument("--train-oracle", action="store_true",
                    help="with --train, patchwork: also train AnyD on each frame's true type as its region (the "
                         "ceiling of any map: does knowing the type exactly pay at all?)")
+    p.add_argument("--keep-trained", action="store_true",
+                   help="with --train: keep the AnyD results (and the planner's) already in --results' maps.json for "
+                        "the builders not trained now, where their map is the one built now (it scores the same on "
+                        "every frame); without it, builders not trained now report 'not yet run'")
     p.add_argument("--seeds", default=",".join(map(str, RECIPE.seeds)), help="AnyD seeds per map (default 0,1,2)")
     p.add_argument("--epochs", type=int, help="override the recipe's epochs (a smoke run)")
     p.add_argument("--train-extra", default="", help="extra anyd_train.train flags, e.g. '--max-train 64'")

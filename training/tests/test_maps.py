@@ -166,6 +166,24 @@ def test_the_training_hook_trains_anyd_on_each_map(tmp_path):
     # a benchmark of other arguments is refused before anything trains
     other = _maps(tmp_path / "x", "--builders", "speed-cells", "--train", "--bench", str(bench), "--seed", "1")
     assert other.returncode == 2 and "its seed is 0" in other.stderr
+    # --keep-trained: a later invocation trains speed-classes only and keeps speed-cells' results and
+    # the planner's, whose maps are the same
+    later = _maps(tmp_path / "w", "--builders", "speed-cells,speed-classes", "--train", "--bench", str(bench),
+                  "--train-builders", "speed-classes", "--seeds", "0", "--epochs", "1", "--cache", "",
+                  "--train-extra", "--input-size 32 56", "--keep-trained")
+    assert later.returncode == 0, later.stderr
+    assert "maps: training planner" not in later.stdout and "maps: training speed-classes-s0" in later.stdout
+    again = json.loads((tmp_path / "w" / "results" / "maps.json").read_text())["variants"]["patchwork"]
+    kept = again["builders"]["speed-cells"]["ade"]
+    assert kept["status"] == "kept" and kept["seeds"] == ade["seeds"] and kept["made_by"]["command"] == block["command"]
+    assert again["builders"]["speed-classes"]["ade"]["status"] == "trained"
+    assert again["planner"]["gps"] == block["planner"]["gps"] and again["planner"]["status"] == "kept"
+    assert again["oracle_types"] == block["oracle_types"] and again["training"]["runs"] == 1
+    assert "kept from `python -m anyd_train.maps" in (tmp_path / "w" / "results" / "maps.md").read_text()
+    # speed-classes: one region per speed class, so at most 3 a city, each drawn with its areas' centroids
+    classes = RegionMap.load(tmp_path / "w" / "maps" / "speed-classes.json")
+    assert all(len(c.regions) <= 3 for c in classes.cities.values())
+    assert any(r.sites for c in classes.cities.values() for r in c.regions)
     unbuilt = _maps(tmp_path / "x", "--builders", "speed-cells", "--train", "--bench", str(bench),
                     "--train-builders", "speed-cells,paper")
     assert unbuilt.returncode == 2 and "--train-builders names paper, not among the maps built: speed-cells" \
@@ -185,7 +203,7 @@ def test_the_committed_report_is_its_json_rendered():
     pw = report["variants"]["patchwork"]
     assert pw["benchmark"]["frames"] == 30000 and len(pw["benchmark"]["cities"]) == 11
     # trained builders: 3 seeds each, the mean is the seeds' mean, and the summary names the lowest
-    trained = {n: b["ade"] for n, b in pw["builders"].items() if b["ade"]["status"] == "trained"}
+    trained = {n: b["ade"] for n, b in pw["builders"].items() if b["ade"]["status"] in ("trained", "kept")}
     assert set(trained) >= {"paper", "speed-cells"}
     for ade in trained.values():
         assert set(ade["seeds"]) == {"0", "1", "2"}
@@ -193,4 +211,6 @@ def test_the_committed_report_is_its_json_rendered():
     best = min(trained, key=lambda n: trained[n]["gps"])
     assert (pw["summary"]["best_builder"], pw["summary"]["best_ade"]) == (best, trained[best]["gps"])
     assert pw["summary"]["paper_ade"] == trained["paper"]["gps"]
-    assert pw["training"]["runs"] == 3 * len(trained) + 1  # and the planner
+    # the last invocation's runs: the builders trained there, and the planner unless it was kept
+    now = [n for n, b in pw["builders"].items() if b["ade"]["status"] == "trained"]
+    assert pw["training"]["runs"] == 3 * len(now) + (pw["planner"].get("status") != "kept")

@@ -263,13 +263,19 @@ pub async fn regions(State(state): State<Arc<AppState>>) -> Result<Json<Value>, 
                 "extent": c.extent,
                 "origin": c.origin,
                 "geojson": format!("/v1/regions/{}.geojson", c.code),
-                "regions": c.regions.iter().map(|r| json!({
-                    "id": r.id,
-                    "index": m.region_index(&r.id),
-                    "parent": r.parent,
-                    "centroid": r.centroid,
-                    "points": r.points,
-                })).collect::<Vec<_>>(),
+                "regions": c.regions.iter().map(|r| {
+                    let mut region = json!({
+                        "id": r.id,
+                        "index": m.region_index(&r.id),
+                        "parent": r.parent,
+                        "centroid": r.centroid,
+                        "points": r.points,
+                    });
+                    if !r.sites.is_empty() {
+                        region["sites"] = json!(r.sites);
+                    }
+                    region
+                }).collect::<Vec<_>>(),
             })
         })
         .collect();

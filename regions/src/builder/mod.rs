@@ -2,7 +2,7 @@
 //!
 //! Every builder ends in the same map: regions are Voronoi cells of their centroids in the city's
 //! projection (the lookup's nearest centroid), so builders differ only in where they put the
-//! centroids and how many there are.
+//! centroids, how many there are and (`speed-classes`) which of them make one region.
 //!
 //! - [`Builder::KMeans`]: K-means on the points' features (`--features`, position by default)
 //!   with one K for every city: the paper's map with K = 3.
@@ -11,12 +11,14 @@
 //! - [`Builder::SpeedCells`]: regions that follow how people drive there: cells of the city
 //!   classed by the speeds driven through them, smoothed, joined into connected areas, each area
 //!   drawn with as many centroids as its shape needs ([`SpeedCells`], `speed_cells.rs`).
+//! - [`Builder::SpeedClasses`]: the same areas joined by speed class, one region per class: a
+//!   region of several centroids (`Region::sites`), the union of their Voronoi cells.
 
 mod speed_cells;
 mod sweep_k;
 
-pub(crate) use speed_cells::speed_cell_regions;
 pub use speed_cells::SpeedCells;
+pub(crate) use speed_cells::{speed_cell_regions, speed_class_regions, ClassRegions};
 pub(crate) use sweep_k::choose_k;
 pub use sweep_k::{best_k, ChosenK, KScores};
 
@@ -34,6 +36,9 @@ pub enum Builder {
     },
     /// Speed-profile cells, smoothed and joined into areas (see [`SpeedCells`]).
     SpeedCells(SpeedCells),
+    /// The speed-cells areas joined by speed class: one region per class and city, drawn with
+    /// every centroid of its areas.
+    SpeedClasses(SpeedCells),
 }
 
 impl Builder {
@@ -43,12 +48,14 @@ impl Builder {
     /// use anyd_regions::{Builder, SpeedCells};
     /// assert_eq!(Builder::default().name(), "kmeans");
     /// assert_eq!(Builder::SpeedCells(SpeedCells::default()).name(), "speed-cells");
+    /// assert_eq!(Builder::SpeedClasses(SpeedCells::default()).name(), "speed-classes");
     /// ```
     pub fn name(&self) -> &'static str {
         match self {
             Builder::KMeans => "kmeans",
             Builder::KMeansSweep { .. } => "kmeans-sweep",
             Builder::SpeedCells(_) => "speed-cells",
+            Builder::SpeedClasses(_) => "speed-classes",
         }
     }
 }

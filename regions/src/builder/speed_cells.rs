@@ -81,6 +81,14 @@ const LLOYD_PASSES: usize = 10;
 /// Regions of a city: per region, its points (indices) and its centroid (x, y metres).
 pub(crate) type Regions = Vec<(Vec<u32>, (f64, f64))>;
 
+/// Regions of several centroids: per region, its points and its centroids (x, y metres), the
+/// one holding the most points first.
+pub(crate) type ClassRegions = Vec<(Vec<u32>, Vec<(f64, f64)>)>;
+
+/// One centroid of an area: its points under the lookup, its position (x, y metres) and its
+/// area's speed class (or, inside [`centroids`], its area).
+type Site = (Vec<u32>, (f64, f64), usize);
+
 /// The regions of one city. `speeds[i]` is point i's speed (NaN: unknown).
 pub(crate) fn speed_cell_regions(
     positions: &WeightedPoints,
@@ -89,6 +97,55 @@ pub(crate) fn speed_cell_regions(
     clusterer: &GridKMeans,
     seed: u64,
 ) -> Result<Regions, ClusterError> {
+    let sites = speed_cell_sites(positions, speeds, opts, clusterer, seed)?;
+    Ok(sites.into_iter().map(|(m, at, _)| (m, at)).collect())
+}
+
+/// `--builder speed-classes`: one region per speed class of the city, the union of every area of
+/// that class, drawn with the centroids `speed-cells` draws those areas with. Where neighbourhoods
+/// that drive alike lie apart (a patchwork of types), a region then holds all of them, and a model
+/// conditioned on it learns the class from all of its frames rather than from each patch's few.
+pub(crate) fn speed_class_regions(
+    positions: &WeightedPoints,
+    speeds: &[f64],
+    opts: &SpeedCells,
+    clusterer: &GridKMeans,
+    seed: u64,
+) -> Result<ClassRegions, ClusterError> {
+    let sites = speed_cell_sites(positions, speeds, opts, clusterer, seed)?;
+    let classes = sites.iter().map(|s| s.2 + 1).max().unwrap_or(0);
+    let mut by_class: Vec<Regions> = vec![Vec::new(); classes];
+    for (members, at, class) in sites {
+        by_class[class].push((members, at));
+    }
+    Ok(by_class
+        .into_iter()
+        .filter(|c| !c.is_empty())
+        .map(|mut c| {
+            // The centroid holding the most points first; ties by position, for a stable file.
+            c.sort_by(|a, b| {
+                b.0.len()
+                    .cmp(&a.0.len())
+                    .then(b.1 .1.total_cmp(&a.1 .1))
+                    .then(a.1 .0.total_cmp(&b.1 .0))
+            });
+            let at = c.iter().map(|s| s.1).collect();
+            let mut members: Vec<u32> = c.into_iter().flat_map(|s| s.0).collect();
+            members.sort_unstable();
+            (members, at)
+        })
+        .collect())
+}
+
+/// Every centroid of the city's areas: its points under the lookup, its position and its
+/// area's speed class.
+fn speed_cell_sites(
+    positions: &WeightedPoints,
+    speeds: &[f64],
+    opts: &SpeedCells,
+    clusterer: &GridKMeans,
+    seed: u64,
+) -> Result<Vec<Site>, ClusterError> {
     let n = positions.len();
     if n == 0 {
         return Err(ClusterError::TooFewPoints { points: 0, k: 1 });
@@ -109,7 +166,26 @@ pub(crate) fn speed_cell_regions(
     let min_points = (opts.min_share * n as f64).ceil() as usize;
     merge_small(&grid, &cell_of, &mut area, min_points);
     let point_area: Vec<usize> = cell_of.iter().map(|&c| area[c]).collect();
-    let regions = centroids(positions, &point_area, opts, min_points);
+    // An area's class: its points' most common one (a small area that joined a neighbour
+    // brought its own class along).
+    let n_areas = area.iter().max().map_or(0, |m| m + 1);
+    let classes = class.iter().max().map_or(0, |m| m + 1);
+    let mut votes = vec![0usize; n_areas * classes];
+    for &c in &cell_of {
+        votes[area[c] * classes + class[c]] += 1;
+    }
+    let area_class: Vec<usize> = (0..n_areas)
+        .map(|a| {
+            let v = &votes[a * classes..(a + 1) * classes];
+            (0..classes)
+                .max_by_key(|&k| (v[k], std::cmp::Reverse(k)))
+                .unwrap_or(0)
+        })
+        .collect();
+    let regions: Vec<Site> = centroids(positions, &point_area, opts, min_points)
+        .into_iter()
+        .map(|(m, at, a)| (m, at, area_class[a]))
+        .collect();
     tracing::debug!(
         "speed-cells: {} cells of {:.0} m, {} areas with points, {} regions",
         grid.len(),
@@ -351,13 +427,13 @@ fn merge_small(grid: &Grid, cell_of: &[usize], area: &mut [usize], min_points: u
 /// Step 6: centroids per area until the Voronoi cells of all of them hold each area's points
 /// (within `tolerance`), or a new centroid would hold fewer than `min_points` of its area's points
 /// (then it is dropped and the fitting stops); returns each centroid's points under the lookup
-/// (nearest centroid).
+/// (nearest centroid), its position and its area.
 fn centroids(
     positions: &WeightedPoints,
     point_area: &[usize],
     opts: &SpeedCells,
     min_points: usize,
-) -> Regions {
+) -> Vec<Site> {
     let n = positions.len();
     let mut used: Vec<usize> = point_area.to_vec();
     used.sort_unstable();
@@ -439,7 +515,7 @@ fn centroids(
         .into_iter()
         .zip(members)
         .filter(|(_, m)| !m.is_empty())
-        .map(|((x, y, _), m)| (m, (x, y)))
+        .map(|((x, y, a), m)| (m, (x, y), a))
         .collect()
 }
 

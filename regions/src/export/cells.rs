@@ -19,10 +19,12 @@ pub struct RegionCell {
     pub parent: Option<String>,
     /// 0 for a top-level region, 1 for a refinement of one, …
     pub depth: usize,
+    /// The centroid whose Voronoi cell this is: the region's own, or one of its `sites` (a
+    /// region of several centroids has one cell per centroid, all with the region's colour).
     pub centroid: LatLon,
     /// Trace points the build assigned to the region.
     pub points: u64,
-    /// Fill colour: the palette colour of the cell's position in the city's list.
+    /// Fill colour: the palette colour of the region's position in the city's list.
     pub colour: Rgb,
     /// The cell in lon/lat (x = lon, y = lat): convex, exterior ring closed and counter-clockwise
     /// (the RFC 7946 right-hand rule), no holes.
@@ -83,9 +85,22 @@ pub fn cells_of(index: &RegionIndex, city: usize) -> Result<Vec<RegionCell>, Exp
     let (xw, ys) = proj.to_xy(e.south, e.west);
     let (xe, yn) = proj.to_xy(e.north, e.east);
     let rect = vec![(xw, ys), (xe, ys), (xe, yn), (xw, yn)];
+    // One entry per centroid: the regions' own, then the top-level regions' further sites, in
+    // the lookup's order (its ties go to the earlier entry).
+    let mut regions: Vec<(usize, &Region, LatLon)> = regions
+        .into_iter()
+        .map(|(g, r)| (g, r, r.centroid))
+        .collect();
+    let extra: Vec<(usize, &Region, LatLon)> = regions
+        .iter()
+        .filter(|(_, r, _)| r.parent.is_none())
+        .flat_map(|&(g, r, _)| r.sites.iter().map(move |&s| (g, r, s)))
+        .filter(|(_, _, s)| s.lat.is_finite() && s.lon.is_finite())
+        .collect();
+    regions.extend(extra);
     let sites: Vec<(f64, f64)> = regions
         .iter()
-        .map(|(_, r)| proj.to_xy(r.centroid.lat, r.centroid.lon))
+        .map(|(_, _, at)| proj.to_xy(at.lat, at.lon))
         .collect();
     let top: Vec<usize> = (0..regions.len())
         .filter(|&i| regions[i].1.parent.is_none())
@@ -119,11 +134,15 @@ pub fn cells_of(index: &RegionIndex, city: usize) -> Result<Vec<RegionCell>, Exp
         };
         Coord { x: lon, y: lat }
     };
+    let mut colour_of: Vec<usize> = Vec::new();
     Ok(out
         .into_iter()
-        .enumerate()
-        .map(|(n, (i, depth, ring_xy))| {
-            let (g, r) = regions[i];
+        .map(|(i, depth, ring_xy)| {
+            let (g, r, at) = regions[i];
+            let n = colour_of.iter().position(|&c| c == g).unwrap_or_else(|| {
+                colour_of.push(g);
+                colour_of.len() - 1
+            });
             let mut coords: Vec<Coord<f64>> = ring_xy.iter().copied().map(to_lonlat).collect();
             coords.push(coords[0]);
             RegionCell {
@@ -132,7 +151,7 @@ pub fn cells_of(index: &RegionIndex, city: usize) -> Result<Vec<RegionCell>, Exp
                 id: r.id.clone(),
                 parent: r.parent.clone(),
                 depth,
-                centroid: r.centroid,
+                centroid: at,
                 points: r.points,
                 colour: palette_colour(n),
                 polygon: Polygon::new(LineString::new(coords), vec![]),
@@ -147,7 +166,7 @@ type LeafRing = (usize, usize, Vec<(f64, f64)>);
 
 /// Recursive Voronoi split: cells of `siblings` within `parent`, then their children within them.
 struct Split<'a, 'r> {
-    regions: &'a [(usize, &'r Region)],
+    regions: &'a [(usize, &'r Region, LatLon)],
     sites: &'a [(f64, f64)],
     out: &'a mut Vec<LeafRing>,
 }

@@ -24,7 +24,8 @@ impl Default for GeoJsonOptions {
 }
 
 /// The regions of city `code` as a FeatureCollection, positions `[lon, lat]` (RFC 7946):
-/// - per region a lookup can return, a `Polygon` feature of its cell (`kind: "cell"`; properties
+/// - per region a lookup can return, a `Polygon` feature of its cell (one per centroid for a
+///   region drawn with several, `Region::sites`; `kind: "cell"`; properties
 ///   `city`, `region`, `index`, `parent`, `depth`, `points`, `colour`, plus simplestyle `fill`,
 ///   `fill-opacity`, `stroke` so geojson.io and GitHub draw it in colour);
 /// - per region (refined parents included), a `Point` feature at its centroid (`kind: "centroid"`);
@@ -91,9 +92,11 @@ pub fn geojson_of(
     }
     if let Some(points) = traces {
         let groups = group_points(index, city, &cells, points);
-        for (cell, group) in cells.iter().zip(&groups) {
+        for (k, (cell, group)) in cells.iter().zip(&groups).enumerate() {
             let shown = sample(group, options.max_points_per_region);
-            if options.max_points_per_region == 0 {
+            // One feature per region: a region of several cells has its points in its first.
+            let later_cell = cells[..k].iter().any(|d| d.region == cell.region);
+            if options.max_points_per_region == 0 || later_cell {
                 continue;
             }
             features.push(json!({

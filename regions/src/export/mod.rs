@@ -126,11 +126,11 @@ pub(crate) fn group_points(
     points: &[LatLon],
 ) -> Vec<Vec<LatLon>> {
     let extent = index.map().cities[city].extent;
-    let by_region: std::collections::HashMap<usize, usize> = cells
-        .iter()
-        .enumerate()
-        .map(|(i, c)| (c.region, i))
-        .collect();
+    // A region of several cells (`Region::sites`) keeps its points in its first cell's group.
+    let mut by_region = std::collections::HashMap::new();
+    for (i, c) in cells.iter().enumerate() {
+        by_region.entry(c.region).or_insert(i);
+    }
     let mut groups = vec![Vec::new(); cells.len()];
     for p in points {
         if !extent.contains(p.lat, p.lon) {

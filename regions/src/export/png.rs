@@ -123,7 +123,14 @@ pub fn png_of(
     let near = groups
         .as_ref()
         .map(|g| near_data(g, &proj, (xw, ys), (w_m, h_m)));
-    let regions = cells.len();
+    // One legend row per region: a region of several centroids has several cells.
+    let legend: Vec<&RegionCell> = cells
+        .iter()
+        .enumerate()
+        .filter(|&(i, c)| cells[..i].iter().all(|d| d.region != c.region))
+        .map(|(_, c)| c)
+        .collect();
+    let regions = legend.len();
     let hash = map
         .content_hash
         .strip_prefix("sha256:")
@@ -232,12 +239,12 @@ pub fn png_of(
             (12, TITLE as i32),
             font(13.0),
         ))?;
-        for (i, cell) in cells.iter().take(rows.max(1)).enumerate() {
+        for (i, cell) in legend.iter().take(rows.max(1)).enumerate() {
             let y = (TITLE + 22 + i as u32 * LEGEND_ROW) as i32;
-            let more = i + 1 == rows && cells.len() > rows;
+            let more = i + 1 == rows && legend.len() > rows;
             if more {
                 legend_area.draw(&Text::new(
-                    format!("… {} more regions", cells.len() - i),
+                    format!("… {} more regions", legend.len() - i),
                     (12, y),
                     font(12.0),
                 ))?;

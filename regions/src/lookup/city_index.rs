@@ -3,6 +3,7 @@
 
 use std::collections::HashMap;
 
+use crate::map::LatLon;
 use crate::project::{LocalProjection, M_PER_DEG_LAT};
 
 /// One region in a city's tree, laid out so that siblings are contiguous.
@@ -359,22 +360,35 @@ pub(super) fn build_city(
         return index;
     }
     // Breadth-first: a level's siblings are pushed together, then their children get ranges later.
-    // `visited` guards against parent cycles in a malformed map.
+    // `visited` guards against parent cycles in a malformed map. A node is (region, position):
+    // its centroid, or one of its sites. Sites are top-level nodes after every centroid, in map
+    // order, so a region of several centroids answers wherever one of them is nearest (the map
+    // allows sites only on top-level regions without refinements: they are leaves).
     let mut visited = vec![false; city.regions.len()];
-    let mut layout: Vec<usize> = Vec::new();
+    let mut layout: Vec<(usize, LatLon)> = Vec::new();
     for &i in &top {
         visited[i] = true;
-        layout.push(i);
+        layout.push((i, city.regions[i].centroid));
     }
+    for &i in &top {
+        let finite = city.regions[i]
+            .sites
+            .iter()
+            .filter(|s| s.lat.is_finite() && s.lon.is_finite());
+        layout.extend(finite.map(|&s| (i, s)));
+    }
+    let n_top = layout.len();
     let mut head = 0;
     let mut nodes: Vec<Node> = Vec::new();
     while head < layout.len() {
-        let i = layout[head];
+        let (i, _) = layout[head];
         let first = layout.len();
-        for &c in &children[i] {
-            if !visited[c] {
-                visited[c] = true;
-                layout.push(c);
+        if head < top.len() || head >= n_top {
+            for &c in &children[i] {
+                if !visited[c] {
+                    visited[c] = true;
+                    layout.push((c, city.regions[c].centroid));
+                }
             }
         }
         nodes.push(Node {
@@ -384,15 +398,16 @@ pub(super) fn build_city(
         });
         head += 1;
     }
-    for &i in &layout {
-        let (x, y) = index.project(city.regions[i].centroid.lat, city.regions[i].centroid.lon);
+    for &(_, at) in &layout {
+        let (x, y) = index.project(at.lat, at.lon);
         index.xs.push(x);
         index.ys.push(y);
     }
     index.nodes = nodes;
-    index.n_top = top.len() as u32;
-    let mut in_tree: Vec<usize> = layout.clone();
+    index.n_top = n_top as u32;
+    let mut in_tree: Vec<usize> = layout.iter().map(|&(i, _)| i).collect();
     in_tree.sort_unstable();
+    in_tree.dedup();
     index.regions = in_tree
         .into_iter()
         .map(|i| vocab_index[&city.regions[i].id])
@@ -423,6 +438,7 @@ mod tests {
                 parent: None,
                 centroid: point(&mut rng),
                 points: 1,
+                sites: Vec::new(),
             })
             .collect();
         for j in 0..3 {
@@ -431,6 +447,7 @@ mod tests {
                 parent: Some("MIA-4".into()),
                 centroid: point(&mut rng),
                 points: 1,
+                sites: Vec::new(),
             });
         }
         map.vocabulary = regions.iter().map(|r| r.id.clone()).collect();

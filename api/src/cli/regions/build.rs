@@ -20,6 +20,7 @@ fn opts_builder_name(b: BuilderArg) -> &'static str {
         BuilderArg::Kmeans => "kmeans",
         BuilderArg::KmeansSweep => "kmeans-sweep",
         BuilderArg::SpeedCells => "speed-cells",
+        BuilderArg::SpeedClasses => "speed-classes",
     }
 }
 
@@ -57,6 +58,9 @@ pub enum BuilderArg {
     /// Cells classed by the speeds driven through them (90th percentile), smoothed, joined into
     /// connected areas, each drawn with as many centroids as its shape needs; needs timed tracks.
     SpeedCells,
+    /// speed-cells' areas joined by speed class: one region per class (--classes) and city, the
+    /// union of every area where people drive alike, drawn with all of their centroids.
+    SpeedClasses,
 }
 
 /// Where a build or sweep reads its cities and traces (shared by both commands).
@@ -131,10 +135,10 @@ pub struct BuildArgs {
     /// kmeans-sweep: the K values to choose from (comma-separated) [range: 1 to 1000 each].
     #[arg(long, value_delimiter = ',', default_value = "2,3,4,5,6,8,10,12", value_parser = integer::<usize>(1, MAX_K))]
     pub sweep_k: Vec<usize>,
-    /// speed-cells: side of a cell in metres [range: 10 to 10000].
+    /// speed-cells, speed-classes: side of a cell in metres [range: 10 to 10000].
     #[arg(long, default_value_t = 150.0, value_parser = number::<f64>(10.0, 10_000.0))]
     pub cell_m: f64,
-    /// speed-cells: speed classes [range: 1 to 20].
+    /// speed-cells, speed-classes: speed classes [range: 1 to 20].
     #[arg(long, default_value_t = 3, value_parser = integer::<usize>(1, 20))]
     pub classes: usize,
     /// Previous map: keep its ids (matched by centroid distance) and vocabulary order, so
@@ -184,11 +188,18 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
             ks: args.sweep_k.clone(),
             silhouette_sample: SWEEP_SILHOUETTE_SAMPLE,
         },
-        BuilderArg::SpeedCells => Builder::SpeedCells(SpeedCells {
-            cell_m: args.cell_m,
-            classes: args.classes,
-            ..SpeedCells::default()
-        }),
+        BuilderArg::SpeedCells | BuilderArg::SpeedClasses => {
+            let cells = SpeedCells {
+                cell_m: args.cell_m,
+                classes: args.classes,
+                ..SpeedCells::default()
+            };
+            if args.builder == BuilderArg::SpeedCells {
+                Builder::SpeedCells(cells)
+            } else {
+                Builder::SpeedClasses(cells)
+            }
+        }
     };
     let opts = BuildOptions {
         builder,
