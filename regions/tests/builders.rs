@@ -42,15 +42,14 @@ fn blobs() -> String {
     text
 }
 
-/// Timed tracks along east-west streets 150 m apart over x in [-1500, 1500] m: slow (6 m/s) west
-/// of x = 0 and fast (18 m/s) east of it, a point every 2 s, and three times as many tracks in
-/// the west: where the traces are dense says nothing of where the driving changes.
-fn two_speeds() -> String {
+/// Timed tracks along 12 east-west streets 150 m apart, one point every 2 s, in bands 1.5 km
+/// wide: per band its west edge (m), speed (m/s) and how many tracks drive each street.
+fn banded_tracks(bands: &[(f64, f64, usize)]) -> String {
     let mut text = String::from("time,lat,lon,track\n");
     let mut track = 0;
     for street in 0..12 {
         let y = -825.0 + street as f64 * 150.0;
-        for (x0, v, copies) in [(-1500.0, 6.0, 3), (0.0, 18.0, 1)] {
+        for &(x0, v, copies) in bands {
             for copy in 0..copies {
                 let (mut x, mut t) = (x0 + 5.0 + copy as f64 * 3.0, 0.0);
                 while x < x0 + 1500.0 {
@@ -64,6 +63,29 @@ fn two_speeds() -> String {
         }
     }
     text
+}
+
+/// Slow (6 m/s) west of x = 0 and fast (18 m/s) east of it over x in [-1500, 1500] m, three times
+/// as many tracks in the west: where the traces are dense says nothing of where the driving changes.
+fn two_speeds() -> String {
+    banded_tracks(&[(-1500.0, 6.0, 3), (0.0, 18.0, 1)])
+}
+
+/// Three bands over x in [-2250, 2250] m: slow (6 m/s) in the west and the east, fast (18 m/s) in
+/// the middle.
+fn slow_fast_slow() -> String {
+    banded_tracks(&[(-2250.0, 6.0, 1), (-750.0, 18.0, 1), (750.0, 6.0, 1)])
+}
+
+/// `make` (speed-cells or speed-classes) with two speed classes.
+fn two_classes(make: fn(SpeedCells) -> Builder) -> BuildOptions {
+    BuildOptions {
+        builder: make(SpeedCells {
+            classes: 2,
+            ..SpeedCells::default()
+        }),
+        ..BuildOptions::default()
+    }
 }
 
 fn setup(csv: &str) -> (tempfile::TempDir, CityTable) {
@@ -116,13 +138,7 @@ fn region_at(index: &RegionIndex, x: f64, y: f64) -> usize {
 #[test]
 fn speed_cells_follow_the_driving_where_kmeans_follows_the_traces() {
     let (dir, table) = setup(&two_speeds());
-    let speed = BuildOptions {
-        builder: Builder::SpeedCells(SpeedCells {
-            classes: 2,
-            ..SpeedCells::default()
-        }),
-        ..BuildOptions::default()
-    };
+    let speed = two_classes(Builder::SpeedCells);
     let out = build(&table, dir.path(), &speed, None).unwrap();
     let mia = &out.map.cities[0];
     assert_eq!(
@@ -171,37 +187,10 @@ fn speed_cells_needs_a_point_and_builds_from_one() {
     assert_eq!(out.map.cities[0].k, 1);
 }
 
-/// Timed tracks along east-west streets over x in [-2250, 2250] m in three bands of 1.5 km:
-/// slow (6 m/s) in the west and the east band, fast (18 m/s) in the middle one.
-fn slow_fast_slow() -> String {
-    let mut text = String::from("time,lat,lon,track\n");
-    let mut track = 0;
-    for street in 0..12 {
-        let y = -825.0 + street as f64 * 150.0;
-        for (x0, v) in [(-2250.0, 6.0), (-750.0, 18.0), (750.0, 6.0)] {
-            let (mut x, mut t) = (x0 + 5.0, 0.0);
-            while x < x0 + 1500.0 {
-                let (lat, lon) = latlon(x, y);
-                writeln!(text, "{t},{lat},{lon},{track}").unwrap();
-                x += 2.0 * v;
-                t += 2.0;
-            }
-            track += 1;
-        }
-    }
-    text
-}
-
 #[test]
 fn speed_classes_join_the_areas_that_drive_alike() {
     let (dir, table) = setup(&slow_fast_slow());
-    let classes = BuildOptions {
-        builder: Builder::SpeedClasses(SpeedCells {
-            classes: 2,
-            ..SpeedCells::default()
-        }),
-        ..BuildOptions::default()
-    };
+    let classes = two_classes(Builder::SpeedClasses);
     let out = build(&table, dir.path(), &classes, None).unwrap();
     let mia = &out.map.cities[0];
     assert_eq!(mia.k, 2, "one region per speed class: {:?}", mia.regions);
@@ -329,13 +318,7 @@ fn a_map_refuses_sites_on_a_refined_region() {
 #[test]
 fn a_region_of_several_centroids_is_drawn_and_exported_as_one() {
     let (dir, table) = setup(&slow_fast_slow());
-    let classes = BuildOptions {
-        builder: Builder::SpeedClasses(SpeedCells {
-            classes: 2,
-            ..SpeedCells::default()
-        }),
-        ..BuildOptions::default()
-    };
+    let classes = two_classes(Builder::SpeedClasses);
     let map = build(&table, dir.path(), &classes, None).unwrap().map;
     let traces: Vec<anyd_regions::LatLon> = slow_fast_slow()
         .lines()
