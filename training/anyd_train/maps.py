@@ -379,10 +379,16 @@ def summary(block: dict) -> dict:
         best = min(trained, key=lambda k: trained[k]["ade"]["gps"])
         out.update(best_builder=best, best_ade=trained[best]["ade"]["gps"], best_purity=b[best]["purity"])
         if out["paper_ade"]:
-            # the issue's targets: the best builder's AnyD ≤ 0.9× the paper map's, with purity ≥ 0.9
             out["best_vs_paper"] = round(out["best_ade"] / out["paper_ade"], 3)
-            out["targets"] = {"best_le_0_9_paper": out["best_vs_paper"] <= 0.9,
-                              "best_purity_ge_0_9": out["best_purity"] >= 0.9}
+            if block["benchmark"]["variant"] == "patchwork":
+                # the issue's targets there: the best builder's AnyD ≤ 0.9× the paper map's, purity ≥ 0.9
+                out["targets"] = {"best_le_0_9_paper": out["best_vs_paper"] <= 0.9,
+                                  "best_purity_ge_0_9": out["best_purity"] >= 0.9}
+            else:
+                # where the paper's map is right: each trained builder against it, and the paper's seeds' spread
+                seeds = [s["gps"] for s in b["paper"]["ade"]["seeds"].values()] if "paper" in trained else []
+                out["paper_seed_range"] = [min(seeds), max(seeds)] if seeds else None
+                out["vs_paper"] = {k: round(v["ade"]["gps"] / out["paper_ade"], 3) for k, v in trained.items()}
     else:
         top = max(b, key=lambda k: (b[k]["purity"], -b[k]["regions"]))
         out["by_purity"] = {"builder": top, "purity": b[top]["purity"], "regions": b[top]["regions"],

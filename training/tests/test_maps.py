@@ -211,6 +211,13 @@ def test_the_committed_report_is_its_json_rendered():
     best = min(trained, key=lambda n: trained[n]["gps"])
     assert (pw["summary"]["best_builder"], pw["summary"]["best_ade"]) == (best, trained[best]["gps"])
     assert pw["summary"]["paper_ade"] == trained["paper"]["gps"]
+    # the hidden variant, where the paper's map is right: each trained builder against it
+    hd = report["variants"]["hidden"]
+    hd_trained = {n: b["ade"] for n, b in hd["builders"].items() if b["ade"]["status"] == "trained"}
+    if hd_trained:
+        assert "targets" not in hd["summary"] and hd["summary"]["paper_ade"] == hd_trained["paper"]["gps"]
+        assert hd["summary"]["vs_paper"] == {n: round(a["gps"] / hd_trained["paper"]["gps"], 3)
+                                             for n, a in hd_trained.items()}
     # the last invocation's runs: the builders trained there, and the planner unless it was kept
     now = [n for n, b in pw["builders"].items() if b["ade"]["status"] == "trained"]
     assert pw["training"]["runs"] == 3 * len(now) + (pw["planner"].get("status") != "kept")
