@@ -391,7 +391,7 @@ fn build_city(
         ..GridKMeans::default()
     };
     let mut sweep = None;
-    let mut sites = Vec::new();
+    let mut sites = None;
     let (members, centroids, inertia) = match &opts.builder {
         Builder::KMeans => cluster_subset(
             code,
@@ -423,13 +423,11 @@ fn build_city(
             let regions = speed_class_regions(&xy, &speeds, sc, &clusterer, opts.seed)
                 .map_err(cluster_err)?;
             let (clusters, further) = canonical_with_sites(regions, &xy, &projection);
-            sites = further;
+            sites = Some(further);
             clusters
         }
     };
-    if sites.is_empty() {
-        sites = vec![Vec::new(); centroids.len()];
-    }
+    let sites = sites.unwrap_or_else(|| vec![Vec::new(); centroids.len()]);
     let city = City {
         code: code.to_string(),
         name: entry.name.clone(),

@@ -194,6 +194,17 @@ fn round_to(value: f64, decimals: i32) -> f64 {
 }
 
 impl LatLon {
+    /// Both coordinates are finite numbers (a map file may hold others; lookups skip them).
+    ///
+    /// ```
+    /// use anyd_regions::LatLon;
+    /// assert!(LatLon { lat: 25.8, lon: -80.2 }.is_finite());
+    /// assert!(!LatLon { lat: f64::NAN, lon: -80.2 }.is_finite());
+    /// ```
+    pub fn is_finite(self) -> bool {
+        self.lat.is_finite() && self.lon.is_finite()
+    }
+
     fn rounded(self) -> Self {
         Self {
             lat: round_to(self.lat, DEGREE_DECIMALS),

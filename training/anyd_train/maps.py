@@ -429,8 +429,9 @@ def markdown(report: dict) -> str:
         for n, r in block["builders"].items():
             if r["ade"].get("status") == "kept":
                 made_by[(r["ade"]["made_by"]["command"], r["ade"]["made_by"]["date"])].append(f"`{n}`")
+        planner_kept = " (and the planner's)" if block.get("planner", {}).get("status") == "kept" else ""
         for (command, date), names in made_by.items():
-            lines += ["", f"AnyD results of {', '.join(names)} (and the planner's) kept from `{command}` ({date}): "
+            lines += ["", f"AnyD results of {', '.join(names)}{planner_kept} kept from `{command}` ({date}): "
                           "their maps score the same on every frame (`--keep-trained`)."]
         if block.get("oracle_types"):
             o = block["oracle_types"]
@@ -610,6 +611,8 @@ def run(args) -> dict:
                        **score(oracle_regions(places, patch_centres(cfg)), places)}
     if args.train_oracle and not args.train:
         raise MapsError("--train-oracle trains: it needs --train (and --bench)")
+    if args.keep_trained and not args.train:
+        raise MapsError("--keep-trained keeps results beside the ones trained now: it needs --train (and --bench)")
     kept = kept_training(Path(args.results), block) if args.keep_trained else {}
     if args.train:
         if not args.bench:
@@ -664,7 +667,8 @@ def kept_training(results: Path, block: dict) -> dict:
     that this invocation can keep: the block's benchmark must be this one, and a builder's results
     are kept where its map scores exactly as the map built now (the same regions for every frame:
     the same map), and the map's version matches where both record one. Returns ``{"builders":
-    {name: ade}, "planner", "oracle_types", "from": {"command", "date"}}`` (only what is there)."""
+    {name: ade}, "planner", "oracle_types"}`` (only what is there); each kept ``ade`` names the
+    command that trained it (``made_by``)."""
     path = results / "maps.json"
     if not str(results) or not path.is_file():
         raise MapsError(f"--keep-trained: {path} does not exist (nothing to keep)")

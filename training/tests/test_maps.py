@@ -110,6 +110,8 @@ def test_unknown_builder_and_train_without_bench_are_refused(tmp_path):
     assert bad.returncode == 2 and "unknown builder(s) nope" in bad.stderr
     nobench = _maps(tmp_path, "--builders", "paper", "--train")
     assert nobench.returncode == 2 and "--train needs --bench" in nobench.stderr
+    keep = _maps(tmp_path, "--builders", "paper", "--keep-trained")
+    assert keep.returncode == 2 and "--keep-trained keeps results beside the ones trained now" in keep.stderr
 
 
 def test_the_training_hook_trains_anyd_on_each_map(tmp_path):

@@ -4,7 +4,7 @@ use geo::{Coord, LineString, Polygon};
 
 use super::{city_position, palette_colour, ExportError, Rgb};
 use crate::city::UnknownCity;
-use crate::lookup::RegionIndex;
+use crate::lookup::{lookup_positions, RegionIndex};
 use crate::map::{LatLon, Region, RegionMap};
 use crate::project::LocalProjection;
 
@@ -85,19 +85,12 @@ pub fn cells_of(index: &RegionIndex, city: usize) -> Result<Vec<RegionCell>, Exp
     let (xw, ys) = proj.to_xy(e.south, e.west);
     let (xe, yn) = proj.to_xy(e.north, e.east);
     let rect = vec![(xw, ys), (xe, ys), (xe, yn), (xw, yn)];
-    // One entry per centroid: the regions' own, then the top-level regions' further sites, in
-    // the lookup's order (its ties go to the earlier entry).
-    let mut regions: Vec<(usize, &Region, LatLon)> = regions
+    // One entry per centroid and site, in the lookup's order (its ties go to the earlier entry).
+    let listed: Vec<&Region> = regions.iter().map(|&(_, r)| r).collect();
+    let regions: Vec<(usize, &Region, LatLon)> = lookup_positions(&listed)
         .into_iter()
-        .map(|(g, r)| (g, r, r.centroid))
+        .map(|(k, at)| (regions[k].0, regions[k].1, at))
         .collect();
-    let extra: Vec<(usize, &Region, LatLon)> = regions
-        .iter()
-        .filter(|(_, r, _)| r.parent.is_none())
-        .flat_map(|&(g, r, _)| r.sites.iter().map(move |&s| (g, r, s)))
-        .filter(|(_, _, s)| s.lat.is_finite() && s.lon.is_finite())
-        .collect();
-    regions.extend(extra);
     let sites: Vec<(f64, f64)> = regions
         .iter()
         .map(|(_, _, at)| proj.to_xy(at.lat, at.lon))

@@ -3,7 +3,7 @@
 use serde_json::{json, Value};
 
 use super::cells::{cells_of, RegionCell};
-use super::{city_position, group_points, ExportError};
+use super::{city_position, first_of_region, group_points, ExportError};
 use crate::lookup::RegionIndex;
 use crate::map::{LatLon, RegionMap};
 
@@ -92,11 +92,10 @@ pub fn geojson_of(
     }
     if let Some(points) = traces {
         let groups = group_points(index, city, &cells, points);
-        for (k, (cell, group)) in cells.iter().zip(&groups).enumerate() {
+        for ((cell, group), first) in cells.iter().zip(&groups).zip(first_of_region(&cells)) {
             let shown = sample(group, options.max_points_per_region);
             // One feature per region: a region of several cells has its points in its first.
-            let later_cell = cells[..k].iter().any(|d| d.region == cell.region);
-            if options.max_points_per_region == 0 || later_cell {
+            if options.max_points_per_region == 0 || !first {
                 continue;
             }
             features.push(json!({

@@ -119,6 +119,14 @@ fn hsv_to_rgb(h: f64, s: f64, v: f64) -> Rgb {
 
 /// Trace points of one city grouped by the cell they fall in: `groups[i]` holds the points of
 /// `cells[i]`. Points outside the city extent or with invalid coordinates are dropped.
+/// Per cell, whether it is its region's first: a region drawn with several centroids
+/// (`Region::sites`) has a cell per centroid, and its trace points, GeoJSON traces feature and
+/// legend row go with the first.
+pub(crate) fn first_of_region(cells: &[RegionCell]) -> Vec<bool> {
+    let mut seen = std::collections::HashSet::new();
+    cells.iter().map(|c| seen.insert(c.region)).collect()
+}
+
 pub(crate) fn group_points(
     index: &crate::lookup::RegionIndex,
     city: usize,
@@ -126,11 +134,13 @@ pub(crate) fn group_points(
     points: &[LatLon],
 ) -> Vec<Vec<LatLon>> {
     let extent = index.map().cities[city].extent;
-    // A region of several cells (`Region::sites`) keeps its points in its first cell's group.
-    let mut by_region = std::collections::HashMap::new();
-    for (i, c) in cells.iter().enumerate() {
-        by_region.entry(c.region).or_insert(i);
-    }
+    let by_region: std::collections::HashMap<usize, usize> = cells
+        .iter()
+        .enumerate()
+        .zip(first_of_region(cells))
+        .filter(|&(_, first)| first)
+        .map(|((i, c), _)| (c.region, i))
+        .collect();
     let mut groups = vec![Vec::new(); cells.len()];
     for p in points {
         if !extent.contains(p.lat, p.lon) {

@@ -13,7 +13,7 @@ use anyd_plot::plotters::prelude::*;
 use anyd_plot::{font, short_number};
 
 use super::cells::{cells_of, RegionCell};
-use super::{city_position, group_points, ExportError, Rgb};
+use super::{city_position, first_of_region, group_points, ExportError, Rgb};
 use crate::lookup::RegionIndex;
 use crate::map::{LatLon, RegionMap};
 use crate::project::LocalProjection;
@@ -126,9 +126,8 @@ pub fn png_of(
     // One legend row per region: a region of several centroids has several cells.
     let legend: Vec<&RegionCell> = cells
         .iter()
-        .enumerate()
-        .filter(|&(i, c)| cells[..i].iter().all(|d| d.region != c.region))
-        .map(|(_, c)| c)
+        .zip(first_of_region(&cells))
+        .filter_map(|(c, first)| first.then_some(c))
         .collect();
     let regions = legend.len();
     let hash = map

@@ -318,11 +318,7 @@ pub(super) fn build_city(
         .regions
         .iter()
         .enumerate()
-        .filter(|(_, r)| {
-            vocab_index.contains_key(&r.id)
-                && r.centroid.lat.is_finite()
-                && r.centroid.lon.is_finite()
-        })
+        .filter(|(_, r)| vocab_index.contains_key(&r.id) && r.centroid.is_finite())
         .map(|(i, _)| i)
         .collect();
     let id_to_pos: HashMap<&str, usize> = usable
@@ -361,22 +357,18 @@ pub(super) fn build_city(
     }
     // Breadth-first: a level's siblings are pushed together, then their children get ranges later.
     // `visited` guards against parent cycles in a malformed map. A node is (region, position):
-    // its centroid, or one of its sites. Sites are top-level nodes after every centroid, in map
-    // order, so a region of several centroids answers wherever one of them is nearest (the map
-    // allows sites only on top-level regions without refinements: they are leaves).
+    // its centroid, or one of its sites. The top level holds every top-level region's centroid,
+    // then their sites (`lookup_positions`), so a region of several centroids answers wherever
+    // one of them is nearest (the map allows sites only on regions without refinements: leaves).
     let mut visited = vec![false; city.regions.len()];
-    let mut layout: Vec<(usize, LatLon)> = Vec::new();
     for &i in &top {
         visited[i] = true;
-        layout.push((i, city.regions[i].centroid));
     }
-    for &i in &top {
-        let finite = city.regions[i]
-            .sites
-            .iter()
-            .filter(|s| s.lat.is_finite() && s.lon.is_finite());
-        layout.extend(finite.map(|&s| (i, s)));
-    }
+    let top_regions: Vec<&crate::map::Region> = top.iter().map(|&i| &city.regions[i]).collect();
+    let mut layout: Vec<(usize, LatLon)> = super::lookup_positions(&top_regions)
+        .into_iter()
+        .map(|(k, at)| (top[k], at))
+        .collect();
     let n_top = layout.len();
     let mut head = 0;
     let mut nodes: Vec<Node> = Vec::new();

@@ -56,6 +56,21 @@ use world_grid::{Cities, WorldGrid};
 
 pub use city_index::GRID_MARGIN_M2;
 
+/// The positions the lookup compares among sibling `regions` (in the lookup's order), as
+/// (index into `regions`, position): every region's centroid, then the finite `sites` of the
+/// top-level ones, in the same order. The nearest position wins and ties go to the earlier one, so
+/// the lookup and the drawn cells (`export`) agree by both taking this order.
+pub(crate) fn lookup_positions(regions: &[&crate::map::Region]) -> Vec<(usize, LatLon)> {
+    let centroids = regions.iter().enumerate().map(|(k, r)| (k, r.centroid));
+    let sites = regions
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.parent.is_none())
+        .flat_map(|(k, r)| r.sites.iter().map(move |&s| (k, s)))
+        .filter(|(_, s)| s.is_finite());
+    centroids.chain(sites).collect()
+}
+
 /// Result of a lookup.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct RegionHit {

@@ -14,16 +14,6 @@ use clap::{Args, ValueEnum};
 /// Points sampled for kmeans-sweep's silhouette: `anyd regions sweep`'s default sample.
 pub const SWEEP_SILHOUETTE_SAMPLE: usize = 2000;
 
-/// The `--builder` name, as the build prints it.
-fn opts_builder_name(b: BuilderArg) -> &'static str {
-    match b {
-        BuilderArg::Kmeans => "kmeans",
-        BuilderArg::KmeansSweep => "kmeans-sweep",
-        BuilderArg::SpeedCells => "speed-cells",
-        BuilderArg::SpeedClasses => "speed-classes",
-    }
-}
-
 /// Most regions per city, and most K-means runs, a flag of `build` or `sweep` takes.
 pub const MAX_K: u64 = 1000;
 pub const MAX_RUNS: u64 = 1000;
@@ -182,24 +172,19 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
             }),
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let speed_cells = SpeedCells {
+        cell_m: args.cell_m,
+        classes: args.classes,
+        ..SpeedCells::default()
+    };
     let builder = match args.builder {
         BuilderArg::Kmeans => Builder::KMeans,
         BuilderArg::KmeansSweep => Builder::KMeansSweep {
             ks: args.sweep_k.clone(),
             silhouette_sample: SWEEP_SILHOUETTE_SAMPLE,
         },
-        BuilderArg::SpeedCells | BuilderArg::SpeedClasses => {
-            let cells = SpeedCells {
-                cell_m: args.cell_m,
-                classes: args.classes,
-                ..SpeedCells::default()
-            };
-            if args.builder == BuilderArg::SpeedCells {
-                Builder::SpeedCells(cells)
-            } else {
-                Builder::SpeedClasses(cells)
-            }
-        }
+        BuilderArg::SpeedCells => Builder::SpeedCells(speed_cells),
+        BuilderArg::SpeedClasses => Builder::SpeedClasses(speed_cells),
     };
     let opts = BuildOptions {
         builder,
@@ -254,7 +239,7 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         "wrote {} ({} regions in the vocabulary, builder {}, {hash})",
         args.out.display(),
         out.map.vocabulary.len(),
-        opts_builder_name(args.builder)
+        opts.builder.name()
     );
     Ok(ExitCode::SUCCESS)
 }
