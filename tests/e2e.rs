@@ -246,3 +246,75 @@ fn regions_build_reads_exported_csv_column_names() {
         );
     }
 }
+
+#[test]
+fn regions_sweep_maps_picks_the_map_whose_regions_drive_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let build = |name: &str, flags: &[&str]| {
+        let out = dir.path().join(name);
+        let run = anyd()
+            .args(["regions", "build", "--city", "MIA", "--out"])
+            .arg(&out)
+            .args(flags)
+            .output()
+            .expect("run anyd regions build");
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        out
+    };
+    let one = build("one.json", &["--k", "1"]);
+    let likely = build("likely.json", &["--builder", "speed-likelihood"]);
+    let maps = format!("{},{}", one.display(), likely.display());
+    let run = anyd()
+        .args(["regions", "sweep", "--city", "MIA", "--maps", &maps])
+        .output()
+        .expect("run anyd regions sweep --maps");
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    // One region tells nothing about the speeds; the speed classes do.
+    let row = |map: &std::path::Path| -> Vec<String> {
+        let name = map.display().to_string();
+        stdout
+            .lines()
+            .find(|l| l.split_whitespace().nth(1) == Some(name.as_str()))
+            .unwrap_or_else(|| panic!("no row of {name}: {stdout}"))
+            .split_whitespace()
+            .map(str::to_string)
+            .collect()
+    };
+    assert_eq!(row(&one)[4], "0.0000", "{stdout}");
+    assert!(row(&likely)[4].parse::<f64>().unwrap() > 0.05, "{stdout}");
+    assert!(
+        stdout.contains(&format!(
+            "most speed information: {} over all cities",
+            likely.display()
+        )),
+        "{stdout}"
+    );
+    // --maps does not take the K sweep's options, and a missing map is named.
+    let both = anyd()
+        .args(["regions", "sweep", "--maps", &maps, "--k", "3"])
+        .output()
+        .unwrap();
+    assert_eq!(both.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&both.stderr).contains("cannot be used with"));
+    let missing = dir.path().join("missing.json");
+    let run = anyd()
+        .args(["regions", "sweep", "--city", "MIA", "--maps"])
+        .arg(&missing)
+        .output()
+        .unwrap();
+    assert!(!run.status.success());
+    assert!(
+        String::from_utf8_lossy(&run.stderr).contains(&missing.display().to_string()),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+}

@@ -184,7 +184,7 @@ struct CityClusters {
     /// Point indices of each cluster.
     members: Vec<Vec<u32>>,
     centroids: Vec<LatLon>,
-    /// Each cluster's further centroids (`Region::sites`; empty but for `speed-classes`).
+    /// Each cluster's further centroids (`Region::sites`; empty but for `speed-classes` and `area-classes`).
     sites: Vec<Vec<LatLon>>,
     positions: WeightedPoints,
     features: WeightedPoints,
@@ -367,7 +367,10 @@ fn build_city(
     let need = match &opts.builder {
         Builder::KMeans => opts.k,
         Builder::KMeansSweep { ks, .. } => ks.iter().copied().min().unwrap_or(1),
-        Builder::SpeedCells(_) | Builder::SpeedClasses(_) => 1,
+        Builder::SpeedCells(_)
+        | Builder::SpeedClasses(_)
+        | Builder::AreaClasses(_)
+        | Builder::SpeedLikelihood(_) => 1,
     };
     if traces.len() < need {
         return Err(BuildError::TooFewPoints {
@@ -418,9 +421,10 @@ fn build_city(
                 speed_cell_regions(&xy, &speeds, sc, &clusterer, opts.seed).map_err(cluster_err)?;
             canonical(regions, &xy, &projection)
         }
-        Builder::SpeedClasses(sc) => {
+        Builder::SpeedClasses(sc) | Builder::AreaClasses(sc) | Builder::SpeedLikelihood(sc) => {
             let (speeds, _) = speeds_and_headings(&traces, &xy);
-            let regions = speed_class_regions(&xy, &speeds, sc, &clusterer, opts.seed)
+            let by = opts.builder.class_by().unwrap_or_default();
+            let regions = speed_class_regions(&xy, &speeds, sc, &clusterer, opts.seed, by)
                 .map_err(cluster_err)?;
             let (clusters, further) = canonical_with_sites(regions, &xy, &projection);
             sites = Some(further);
@@ -437,7 +441,10 @@ fn build_city(
         k: members.len(),
         // speed-cells regions come from the tracks' speeds: the map says traffic patterns.
         features: match opts.builder {
-            Builder::SpeedCells(_) | Builder::SpeedClasses(_) => Features::Traffic,
+            Builder::SpeedCells(_)
+            | Builder::SpeedClasses(_)
+            | Builder::AreaClasses(_)
+            | Builder::SpeedLikelihood(_) => Features::Traffic,
             _ => opts.features,
         },
         points: c,
@@ -652,7 +659,7 @@ pub fn build(
             {
                 return Err(BuildError::Refine {
                     id: parent,
-                    problem: "it is drawn with several centroids (a speed-classes region), and \
+                    problem: "it is drawn with several centroids (a speed-classes or area-classes region), and \
                               only a region of one centroid can be refined"
                         .to_string(),
                 });

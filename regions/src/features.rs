@@ -20,6 +20,18 @@ const MAX_STEP_S: f64 = 60.0;
 /// Speed cap (m/s).
 const MAX_SPEED: f64 = 70.0;
 
+/// Speed distributions (`speed-likelihood`'s classes, `sweep --maps`' regions) are histograms of
+/// this many bins of [`SPEED_BIN`] m/s, the last holding every faster speed, each bin starting
+/// from [`BIN_PRIOR`] so that a speed a region has not shown yet is unlikely, not impossible.
+pub(crate) const SPEED_BINS: usize = 41;
+pub(crate) const SPEED_BIN: f64 = 1.0;
+pub(crate) const BIN_PRIOR: f64 = 0.5;
+
+/// The histogram bin of a speed (m/s).
+pub(crate) fn speed_bin(v: f64) -> usize {
+    ((v.max(0.0) / SPEED_BIN) as usize).min(SPEED_BINS - 1)
+}
+
 /// Projected positions (x east, y north, metres) of the kept points, in [`CityTraces::points`]
 /// order.
 ///

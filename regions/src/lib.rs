@@ -32,6 +32,8 @@ mod builder;
 mod city;
 #[cfg(feature = "pipeline")]
 mod cluster;
+#[cfg(feature = "pipeline")]
+mod compare;
 mod coord;
 #[cfg(feature = "pipeline")]
 mod export;
@@ -56,7 +58,7 @@ pub use build::{
     build, check_fetch_complete, BuildError, BuildOptions, BuildOutput, IdChange, Refine,
 };
 #[cfg(feature = "pipeline")]
-pub use builder::{best_k, Builder, ChosenK, KScores, SpeedCells};
+pub use builder::{best_k, Builder, ChosenK, ClassBy, KScores, SpeedCells};
 #[cfg(feature = "pipeline")]
 pub use city::{CityEntry, CityError, CityTable, DrivingSide, UnknownCity};
 #[cfg(feature = "pipeline")]
@@ -64,6 +66,8 @@ pub use cluster::{
     silhouette_sampled, ClusterError, Clusterer, Clustering, GridKMeans, LinfaKMeans, Seeding,
     WeightedPoints,
 };
+#[cfg(feature = "pipeline")]
+pub use compare::{best_map, compare_maps, format_compare_table, CompareOptions, MapScore};
 pub use coord::{
     check_lat_lon, coordinate_text, parse_coordinate, valid_lat_lon, CoordinateAxis,
     CoordinateError, LAT_LIMIT, LON_LIMIT,

@@ -77,7 +77,7 @@ fn slow_fast_slow() -> String {
     banded_tracks(&[(-2250.0, 6.0, 1), (-750.0, 18.0, 1), (750.0, 6.0, 1)])
 }
 
-/// `make` (speed-cells or speed-classes) with two speed classes.
+/// `make` (speed-cells or a builder on its cells) with two speed classes.
 fn two_classes(make: fn(SpeedCells) -> Builder) -> BuildOptions {
     BuildOptions {
         builder: make(SpeedCells {
@@ -189,8 +189,23 @@ fn speed_cells_needs_a_point_and_builds_from_one() {
 
 #[test]
 fn speed_classes_join_the_areas_that_drive_alike() {
+    classes_join_the_areas_that_drive_alike(Builder::SpeedClasses);
+}
+
+#[test]
+fn area_classes_join_the_areas_that_drive_alike() {
+    classes_join_the_areas_that_drive_alike(Builder::AreaClasses);
+}
+
+#[test]
+fn speed_likelihood_joins_the_areas_that_drive_alike() {
+    classes_join_the_areas_that_drive_alike(Builder::SpeedLikelihood);
+}
+
+/// `make` (a builder joining speed-cells areas by class) on two slow bands 1.5 km apart with a fast one between.
+fn classes_join_the_areas_that_drive_alike(make: fn(SpeedCells) -> Builder) {
     let (dir, table) = setup(&slow_fast_slow());
-    let classes = two_classes(Builder::SpeedClasses);
+    let classes = two_classes(make);
     let out = build(&table, dir.path(), &classes, None).unwrap();
     let mia = &out.map.cities[0];
     assert_eq!(mia.k, 2, "one region per speed class: {:?}", mia.regions);

@@ -71,6 +71,12 @@ BUILDERS = {
     "speed-classes": (["--builder", "speed-classes"],
                       "speed-cells' areas joined by speed class: one region per class (3) and city, the union of "
                       "every area where people drive alike, drawn with all of their centroids"),
+    "area-classes": (["--builder", "area-classes"],
+                     "speed-cells' areas classed by each whole area's 90th-percentile speed (3 classes) rather than "
+                     "by their cells', then joined by class as speed-classes does"),
+    "speed-likelihood": (["--builder", "speed-likelihood"],
+                         "speed-classes with each cell classed again by the likelihood of its speeds under each "
+                         "class's speed distribution plus its 8 neighbours' votes, then joined into areas and by class"),
     "kmeans-matched": (None,
                        "control: K-means on positions with as many regions as speed-cells (its mean K per city, "
                        "rounded), in every city: how much of speed-cells' purity more regions alone give"),
@@ -230,6 +236,30 @@ def build_map(anyd: str, name: str, traces: Path, cities: list[str], out: Path, 
     return {"command": shlex.join(["anyd", *cmd[1:]]), "wall_s": round(wall, 3), "stdout": proc.stdout}
 
 
+def speed_information(anyd: str, maps: dict[str, Path], traces: Path, cities: list[str]) -> dict:
+    """``anyd regions sweep --maps``: each map's held-out speed information (bits per timed trace
+    point that knowing a point's region saves in coding its speed), averaged over the cities by
+    their points; ``{"bits": {name: bits}, "command", "pick"}`` (pick: the map of the most, the
+    label-free criterion a user has without a benchmark)."""
+    names = list(maps)
+    cmd = [anyd, "regions", "sweep", "--traces", str(traces), "--city", ",".join(cities), "--json",
+           "--maps", ",".join(str(maps[n]) for n in names)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise MapsError(f"`{shlex.join(cmd)}` exited {proc.returncode}: {proc.stderr.strip()}")
+    by_path = {str(maps[n]): n for n in names}
+    sums = {n: [0.0, 0] for n in names}
+    for row in json.loads(proc.stdout):
+        if row["bits"] is not None:
+            s = sums[by_path[row["map"]]]
+            s[0] += row["bits"] * row["points"]
+            s[1] += row["points"]
+    bits = {n: round(b / p, 4) if p else None for n, (b, p) in sums.items()}
+    known = {n: b for n, b in bits.items() if b is not None}
+    return {"bits": bits, "pick": max(known, key=known.get) if known else None,
+            "command": shlex.join(["anyd", *cmd[1:-1], "WORK/maps/{" + ",".join(names) + "}.json"])}
+
+
 # -- training on each map (--train) ----------------------------------------------------------------
 
 TYPE_STAND_IN_M = 1500.0
@@ -374,7 +404,7 @@ def summary(block: dict) -> dict:
     b = block["builders"]
     trained = {k: v for k, v in b.items() if v.get("ade", {}).get("gps") is not None}
     out = {"paper_ade": b.get("paper", {}).get("ade", {}).get("gps"), "best_builder": None, "best_ade": None,
-           "best_purity": None}
+           "best_purity": None, "by_speed_information": block.get("speed_information", {}).get("pick")}
     if trained:
         best = min(trained, key=lambda k: trained[k]["ade"]["gps"])
         out.update(best_builder=best, best_ade=trained[best]["ade"]["gps"], best_purity=b[best]["purity"])
@@ -383,7 +413,10 @@ def summary(block: dict) -> dict:
             if block["benchmark"]["variant"] == "patchwork":
                 # the issue's targets there: the best builder's AnyD ≤ 0.9× the paper map's, purity ≥ 0.9
                 out["targets"] = {"best_le_0_9_paper": out["best_vs_paper"] <= 0.9,
-                                  "best_purity_ge_0_9": out["best_purity"] >= 0.9}
+                                  "best_purity_ge_0_9": out["best_purity"] >= 0.9,
+                                  # the builders, best or not, that meet both (the best one's lead may be the seeds')
+                                  "meeting_both": [k for k, v in trained.items()
+                                                   if v["ade"]["gps"] <= 0.9 * out["paper_ade"] and v["purity"] >= 0.9]}
             else:
                 # where the paper's map is right: each trained builder against it, and the paper's seeds' spread
                 seeds = [s["gps"] for s in b["paper"]["ade"]["seeds"].values()] if "paper" in trained else []
@@ -411,8 +444,8 @@ def markdown(report: dict) -> str:
                   f"{block['frames_scored']} scored; traces `{block['traces']}`"
                   + (f", {bench['trace_drives']} trace-only drives per city" if bench.get("trace_drives") else "")
                   + f"; {bench['generator']}; {block['date']}.", "",
-                  "| builder | regions | type purity | purity (city mean) | ARI (city mean) | build s | AnyD ADE, GPS | AnyD ADE, city only |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| builder | regions | type purity | purity (city mean) | ARI (city mean) | speed bits/pt | build s | AnyD ADE, GPS | AnyD ADE, city only |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         rows = list(block["builders"].items()) + [("oracle", block["oracle"])]
         def ade_text(v):
             return "not yet run" if v is None else f"{v:.3f} m"
@@ -421,8 +454,14 @@ def markdown(report: dict) -> str:
             wall = f"{r['wall_s']:.2f}" if "wall_s" in r else "—"
             ade = r.get("ade")
             ades = f"{ade_text(ade.get('gps'))} | {ade_text(ade.get('city'))}" if ade is not None else "— | —"
+            bits = f"{r['speed_bits']:.3f}" if r.get("speed_bits") is not None else "—"
             lines.append(f"| `{name}` | {r['regions']} | {r['purity']:.3f} | {r['purity_city_mean']:.3f} | "
-                         f"{r['ari_mean']:.3f} | {wall} | {ades} |")
+                         f"{r['ari_mean']:.3f} | {bits} | {wall} | {ades} |")
+        if block.get("speed_information"):
+            si = block["speed_information"]
+            lines += ["", f"Speed bits/pt: held-out bits per timed trace point that knowing a point's region saves in "
+                          f"coding its speed, mean over the cities (`{si['command']}`): no label, no model. Most: "
+                          f"`{si['pick']}`."]
         if block.get("planner"):
             lines += ["", f"No-geo planner: {block['planner']['gps']:.3f} m."]
         made_by = defaultdict(list)
@@ -605,8 +644,13 @@ def run(args) -> dict:
                                    .replace(str(ROOT) + "/", ""), "wall_s": built["wall_s"],
                                    "map_version": RegionMap.load(out).content_hash, **scores,
                                    "ade": {"gps": None, "city": None, "seeds": {}, "status": "not yet run"}}
-        print(f"maps: {name:<13} regions {scores['regions']:>4}  purity {scores['purity']:.3f}  "
+        print(f"maps: {name:<16} regions {scores['regions']:>4}  purity {scores['purity']:.3f}  "
               f"ARI {scores['ari_mean']:.3f}  build {built['wall_s']:.2f} s", flush=True)
+    info = speed_information(anyd, maps, traces, cfg.cities)
+    for name, bits in info["bits"].items():
+        block["builders"][name]["speed_bits"] = bits
+    block["speed_information"] = {"command": info["command"].replace(str(ROOT) + "/", ""), "pick": info["pick"]}
+    print(f"maps: most speed information (anyd regions sweep --maps): {info['pick']}", flush=True)
     block["oracle"] = {"what": "one centroid at the centre of each true patch (no builder)",
                        **score(oracle_regions(places, patch_centres(cfg)), places)}
     if args.train_oracle and not args.train:

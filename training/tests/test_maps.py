@@ -66,6 +66,12 @@ def test_every_builder_builds_and_is_scored_on_both_variants(small):
             assert 0.0 <= b["purity"] <= 1.0 and -1.0 <= b["ari_mean"] <= 1.0 and b["regions"] >= 3
             assert set(b["cities"]) == {"PIT", "SGP", "MTV"}
             assert b["ade"]["status"] == "not yet run" and b["ade"]["gps"] is None
+        # anyd regions sweep --maps: every map's speed information, and the pick is the map of the most
+        bits = {n: b["speed_bits"] for n, b in block["builders"].items()}
+        assert all(isinstance(v, float) for v in bits.values()), bits
+        pick = block["speed_information"]["pick"]
+        assert pick == max(bits, key=bits.get) and block["summary"]["by_speed_information"] == pick
+        assert "anyd regions sweep" in block["speed_information"]["command"]
         assert block["summary"]["paper_ade"] is None and block["summary"]["by_purity"]["builder"] in maps.BUILDERS
     # the paper's map has 3 regions a city; the control has as many as speed-cells (rounded mean)
     pw = report["variants"]["patchwork"]["builders"]
@@ -213,9 +219,17 @@ def test_the_committed_report_is_its_json_rendered():
     best = min(trained, key=lambda n: trained[n]["gps"])
     assert (pw["summary"]["best_builder"], pw["summary"]["best_ade"]) == (best, trained[best]["gps"])
     assert pw["summary"]["paper_ade"] == trained["paper"]["gps"]
+    # the targets: the best builder's, and every builder that meets both (ADE ≤ 0.9× the paper's, purity ≥ 0.9)
+    targets = pw["summary"]["targets"]
+    assert targets["best_le_0_9_paper"] == (trained[best]["gps"] <= 0.9 * trained["paper"]["gps"])
+    assert targets["meeting_both"] == [n for n, a in trained.items()
+                                       if a["gps"] <= 0.9 * trained["paper"]["gps"] and pw["builders"][n]["purity"] >= 0.9]
+    # anyd regions sweep --maps' pick is the builder of the most speed information
+    bits = {n: b["speed_bits"] for n, b in pw["builders"].items()}
+    assert pw["summary"]["by_speed_information"] == max(bits, key=bits.get)
     # the hidden variant, where the paper's map is right: each trained builder against it
     hd = report["variants"]["hidden"]
-    hd_trained = {n: b["ade"] for n, b in hd["builders"].items() if b["ade"]["status"] == "trained"}
+    hd_trained = {n: b["ade"] for n, b in hd["builders"].items() if b["ade"]["status"] in ("trained", "kept")}
     if hd_trained:
         assert "targets" not in hd["summary"] and hd["summary"]["paper_ade"] == hd_trained["paper"]["gps"]
         assert hd["summary"]["vs_paper"] == {n: round(a["gps"] / hd_trained["paper"]["gps"], 3)

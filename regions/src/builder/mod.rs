@@ -13,12 +13,17 @@
 //!   drawn with as many centroids as its shape needs ([`SpeedCells`], `speed_cells.rs`).
 //! - [`Builder::SpeedClasses`]: the same areas joined by speed class, one region per class: a
 //!   region of several centroids (`Region::sites`), the union of their Voronoi cells.
+//! - [`Builder::AreaClasses`]: the same areas, classed by each whole area's speeds rather than
+//!   by its cells' ([`ClassBy::Areas`]), then joined by class as `speed-classes` does.
+//! - [`Builder::SpeedLikelihood`]: the cells classed again by how likely their speeds are under
+//!   each class's speed distribution, with their neighbours' votes ([`ClassBy::Likelihood`]),
+//!   then joined into areas and by class as `speed-classes` does.
 
 mod speed_cells;
 mod sweep_k;
 
-pub use speed_cells::SpeedCells;
 pub(crate) use speed_cells::{speed_cell_regions, speed_class_regions, ClassRegions};
+pub use speed_cells::{ClassBy, SpeedCells};
 pub(crate) use sweep_k::choose_k;
 pub use sweep_k::{best_k, ChosenK, KScores};
 
@@ -39,6 +44,13 @@ pub enum Builder {
     /// The speed-cells areas joined by speed class: one region per class and city, drawn with
     /// every centroid of its areas.
     SpeedClasses(SpeedCells),
+    /// The speed-cells areas classed by their own profiles ([`ClassBy::Areas`]) and joined by
+    /// class: one region per class and city.
+    AreaClasses(SpeedCells),
+    /// The speed-cells cells classed again by the likelihood of their speeds under each class's
+    /// distribution ([`ClassBy::Likelihood`]), joined into areas and by class: one region per
+    /// class and city.
+    SpeedLikelihood(SpeedCells),
 }
 
 impl Builder {
@@ -49,6 +61,8 @@ impl Builder {
     /// assert_eq!(Builder::default().name(), "kmeans");
     /// assert_eq!(Builder::SpeedCells(SpeedCells::default()).name(), "speed-cells");
     /// assert_eq!(Builder::SpeedClasses(SpeedCells::default()).name(), "speed-classes");
+    /// assert_eq!(Builder::AreaClasses(SpeedCells::default()).name(), "area-classes");
+    /// assert_eq!(Builder::SpeedLikelihood(SpeedCells::default()).name(), "speed-likelihood");
     /// ```
     pub fn name(&self) -> &'static str {
         match self {
@@ -56,6 +70,24 @@ impl Builder {
             Builder::KMeansSweep { .. } => "kmeans-sweep",
             Builder::SpeedCells(_) => "speed-cells",
             Builder::SpeedClasses(_) => "speed-classes",
+            Builder::AreaClasses(_) => "area-classes",
+            Builder::SpeedLikelihood(_) => "speed-likelihood",
+        }
+    }
+
+    /// How a builder that joins speed-cells areas by class classes them; `None` for the others.
+    ///
+    /// ```
+    /// use anyd_regions::{Builder, ClassBy, SpeedCells};
+    /// assert_eq!(Builder::AreaClasses(SpeedCells::default()).class_by(), Some(ClassBy::Areas));
+    /// assert_eq!(Builder::SpeedCells(SpeedCells::default()).class_by(), None);
+    /// ```
+    pub fn class_by(&self) -> Option<ClassBy> {
+        match self {
+            Builder::SpeedClasses(_) => Some(ClassBy::Cells),
+            Builder::AreaClasses(_) => Some(ClassBy::Areas),
+            Builder::SpeedLikelihood(_) => Some(ClassBy::Likelihood),
+            _ => None,
         }
     }
 }

@@ -16,6 +16,8 @@
 //! 4. **Smoothing.** A majority filter over each cell and its 8 neighbours, votes weighted by
 //!    their points (plus 0.1, so empty cells follow their neighbours), until nothing changes (at
 //!    most 5 passes): a class must hold a neighbourhood, not a cell.
+//!    `speed-likelihood` then classes every cell again by how likely its speeds are under each
+//!    class's speed histogram, plus its neighbours' votes ([`ClassBy::Likelihood`]).
 //! 5. **Areas.** Cells of one class joined by their sides; an area with fewer than `min_share` of
 //!    the city's points joins the neighbouring area it shares the most cell sides with.
 //! 6. **Centroids.** A map region is the Voronoi cell of one centroid, so an area that is not
@@ -24,6 +26,10 @@
 //!    another area's region (and the city has fewer than `max_regions`), the area with the most
 //!    such points gets another centroid at their mean, and each area's centroids are re-fitted to
 //!    its own points (Lloyd, 10 passes). Each centroid is one region.
+//!
+//! `speed-classes`, `area-classes` and `speed-likelihood` then join the areas of one class into one
+//! region ([`speed_class_regions`]; `area-classes` classes each area by its own speeds first,
+//! [`ClassBy::Areas`]).
 //!
 //! Everything is sequential and ordered, so the same points give the same regions.
 //!
@@ -34,6 +40,7 @@
 use std::collections::VecDeque;
 
 use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
+use crate::features::{speed_bin, BIN_PRIOR, SPEED_BINS};
 
 /// Settings of the speed-cells builder (see the module docs).
 #[derive(Debug, Clone, PartialEq)]
@@ -53,6 +60,9 @@ pub struct SpeedCells {
     pub tolerance: f64,
     /// Most regions (centroids) per city.
     pub max_regions: usize,
+    /// [`ClassBy::Likelihood`]: what each of a cell's 8 neighbours in a class adds to the cell's
+    /// log-likelihood of that class.
+    pub neighbour_weight: f64,
 }
 
 impl Default for SpeedCells {
@@ -65,6 +75,7 @@ impl Default for SpeedCells {
             min_share: 0.01,
             tolerance: 0.05,
             max_regions: 48,
+            neighbour_weight: 2.0,
         }
     }
 }
@@ -75,6 +86,8 @@ const QUANTILE: f64 = 0.9;
 const MAX_CELLS: usize = 4_000_000;
 /// Majority-filter passes at most.
 const SMOOTH_PASSES: usize = 5;
+/// [`refine_by_likelihood`]'s passes at most.
+const LIKELIHOOD_PASSES: usize = 10;
 /// Lloyd passes per centroid added.
 const LLOYD_PASSES: usize = 10;
 
@@ -86,7 +99,7 @@ pub(crate) type Regions = Vec<(Vec<u32>, (f64, f64))>;
 pub(crate) type ClassRegions = Vec<(Vec<u32>, Vec<(f64, f64)>)>;
 
 /// One centroid of an area: its points under the lookup, its position (x, y metres) and its
-/// area's speed class (or, inside [`centroids`], its area).
+/// area (in [`speed_cell_sites`]' answer: its area's speed class).
 type Site = (Vec<u32>, (f64, f64), usize);
 
 /// The regions of one city. `speeds[i]` is point i's speed (NaN: unknown).
@@ -101,22 +114,46 @@ pub(crate) fn speed_cell_regions(
     Ok(sites.into_iter().map(|(m, at, _)| (m, at)).collect())
 }
 
-/// `--builder speed-classes`: one region per speed class of the city, the union of every area of
-/// that class, drawn with the centroids `speed-cells` draws those areas with. Where neighbourhoods
-/// that drive alike lie apart (a patchwork of types), a region then holds all of them, and a model
-/// conditioned on it learns the class from all of its frames rather than from each patch's few.
+/// How `speed-classes` puts the speed-cells areas into classes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ClassBy {
+    /// An area's class is its cells' (step 3: the classes of single cells' profiles).
+    #[default]
+    Cells,
+    /// The areas themselves are classed: 1-D K-means of each area's profile (the 90th
+    /// percentile of every speed driven in it), weighted by its points. A cell's profile comes
+    /// from a few dozen speeds and is pulled down near every crossing; an area's from thousands.
+    Areas,
+    /// The cells are classed again after step 4 by how likely their speeds are under each class's
+    /// speed distribution, with their neighbours' votes (`refine_by_likelihood`); an area's class
+    /// is then its cells'. A cell's 90th percentile calls a fast street's cells slow wherever the
+    /// cars brake for its crossings; the whole distribution does not: a speed above a class's norm
+    /// rules the class out, and a cell of slow speeds only goes where its neighbours are.
+    Likelihood,
+}
+
+/// `--builder speed-classes` (and `area-classes`, `by` = [`ClassBy::Areas`]): one region per speed
+/// class of the city, the union of every area of that class, drawn with the centroids
+/// `speed-cells` draws those areas with. Where neighbourhoods that drive alike lie apart (a
+/// patchwork of types), a region then holds all of them, and a model conditioned on it learns the
+/// class from all of its frames rather than from each patch's few.
 pub(crate) fn speed_class_regions(
     positions: &WeightedPoints,
     speeds: &[f64],
     opts: &SpeedCells,
     clusterer: &GridKMeans,
     seed: u64,
+    by: ClassBy,
 ) -> Result<ClassRegions, ClusterError> {
-    let sites = speed_cell_sites(positions, speeds, opts, clusterer, seed)?;
-    let classes = sites.iter().map(|s| s.2 + 1).max().unwrap_or(0);
+    let areas = speed_cell_areas(positions, speeds, opts, clusterer, seed, by)?;
+    let area_class = match by {
+        ClassBy::Cells | ClassBy::Likelihood => areas.cell_class.clone(),
+        ClassBy::Areas => classify_areas(positions, speeds, &areas, opts, clusterer, seed)?,
+    };
+    let classes = area_class.iter().map(|c| c + 1).max().unwrap_or(0);
     let mut by_class: Vec<Regions> = vec![Vec::new(); classes];
-    for (members, at, class) in sites {
-        by_class[class].push((members, at));
+    for (members, at, area) in areas.sites {
+        by_class[area_class[area]].push((members, at));
     }
     Ok(by_class
         .into_iter()
@@ -137,8 +174,15 @@ pub(crate) fn speed_class_regions(
         .collect())
 }
 
-/// Every centroid of the city's areas: its points under the lookup, its position and its
-/// area's speed class.
+/// The city's areas (steps 1-6): every centroid (`Site`, its third field the area), each point's
+/// area, and each area's class from its cells.
+struct Areas {
+    sites: Vec<Site>,
+    point_area: Vec<usize>,
+    cell_class: Vec<usize>,
+}
+
+/// Every centroid of the city's areas with its area's speed class from its cells.
 fn speed_cell_sites(
     positions: &WeightedPoints,
     speeds: &[f64],
@@ -146,6 +190,98 @@ fn speed_cell_sites(
     clusterer: &GridKMeans,
     seed: u64,
 ) -> Result<Vec<Site>, ClusterError> {
+    let areas = speed_cell_areas(positions, speeds, opts, clusterer, seed, ClassBy::Cells)?;
+    Ok(areas
+        .sites
+        .into_iter()
+        .map(|(m, at, a)| (m, at, areas.cell_class[a]))
+        .collect())
+}
+
+/// [`ClassBy::Areas`]: each area's class from its own profile, slow to fast. An area with fewer
+/// than `min_speeds` timed points takes the class of the profiled area whose points' mean is
+/// nearest its own.
+fn classify_areas(
+    positions: &WeightedPoints,
+    speeds: &[f64],
+    areas: &Areas,
+    opts: &SpeedCells,
+    clusterer: &GridKMeans,
+    seed: u64,
+) -> Result<Vec<usize>, ClusterError> {
+    let n_areas = areas.cell_class.len();
+    let mut area_speeds: Vec<Vec<f64>> = vec![Vec::new(); n_areas];
+    // Per area: its points and the sum of their positions.
+    let mut sums = vec![(0usize, 0.0, 0.0); n_areas];
+    for (i, &a) in areas.point_area.iter().enumerate() {
+        let p = positions.point(i);
+        sums[a] = (sums[a].0 + 1, sums[a].1 + p[0], sums[a].2 + p[1]);
+        if speeds[i].is_finite() {
+            area_speeds[a].push(speeds[i]);
+        }
+    }
+    let profiled: Vec<usize> = (0..n_areas)
+        .filter(|&a| sums[a].0 > 0 && area_speeds[a].len() >= opts.min_speeds.max(1))
+        .collect();
+    if profiled.is_empty() {
+        return Ok(areas.cell_class.clone());
+    }
+    let profile: Vec<f64> = profiled
+        .iter()
+        .map(|&a| quantile(&mut area_speeds[a], QUANTILE))
+        .collect();
+    let weight: Vec<f64> = profiled.iter().map(|&a| sums[a].0 as f64).collect();
+    let mut distinct = profile.clone();
+    distinct.sort_by(f64::total_cmp);
+    distinct.dedup();
+    let k = opts.classes.max(1).min(distinct.len());
+    let fit = clusterer.fit(
+        &WeightedPoints::new(1, profile)?.with_weights(weight)?,
+        k,
+        seed,
+    )?;
+    let rank = rank_by_centroid(&(0..k).map(|c| fit.centroid(c)[0]).collect::<Vec<_>>());
+    let mut class = vec![0; n_areas];
+    for (&a, &label) in profiled.iter().zip(&fit.labels) {
+        class[a] = rank[label as usize];
+    }
+    let centre = |a: usize| {
+        let (m, x, y) = sums[a];
+        (x / m as f64, y / m as f64)
+    };
+    for a in (0..n_areas).filter(|&a| sums[a].0 > 0 && !profiled.contains(&a)) {
+        let (x, y) = centre(a);
+        let d = |b: usize| (centre(b).0 - x).powi(2) + (centre(b).1 - y).powi(2);
+        let near = profiled
+            .iter()
+            .copied()
+            .min_by(|&p, &q| d(p).total_cmp(&d(q)).then(p.cmp(&q)))
+            .expect("a profiled area");
+        class[a] = class[near];
+    }
+    Ok(class)
+}
+
+/// Each class's rank when the classes are numbered by their centroid speed, slow to fast.
+fn rank_by_centroid(centroids: &[f64]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..centroids.len()).collect();
+    order.sort_by(|&a, &b| centroids[a].total_cmp(&centroids[b]));
+    let mut rank = vec![0; centroids.len()];
+    for (r, &c) in order.iter().enumerate() {
+        rank[c] = r;
+    }
+    rank
+}
+
+/// Steps 1-6.
+fn speed_cell_areas(
+    positions: &WeightedPoints,
+    speeds: &[f64],
+    opts: &SpeedCells,
+    clusterer: &GridKMeans,
+    seed: u64,
+    by: ClassBy,
+) -> Result<Areas, ClusterError> {
     let n = positions.len();
     if n == 0 {
         return Err(ClusterError::TooFewPoints { points: 0, k: 1 });
@@ -161,7 +297,10 @@ fn speed_cell_sites(
         }
     }
     let class = classify(&grid, &counts, &cell_speeds, opts, clusterer, seed)?;
-    let class = smooth(&grid, &counts, class);
+    let mut class = smooth(&grid, &counts, class);
+    if by == ClassBy::Likelihood {
+        refine_by_likelihood(&grid, &cell_speeds, &mut class, opts.neighbour_weight);
+    }
     let mut area = areas(&grid, &class);
     let min_points = (opts.min_share * n as f64).ceil() as usize;
     merge_small(&grid, &cell_of, &mut area, min_points);
@@ -182,10 +321,7 @@ fn speed_cell_sites(
                 .unwrap_or(0)
         })
         .collect();
-    let regions: Vec<Site> = centroids(positions, &point_area, opts, min_points)
-        .into_iter()
-        .map(|(m, at, a)| (m, at, area_class[a]))
-        .collect();
+    let sites = centroids(positions, &point_area, opts, min_points);
     tracing::debug!(
         "speed-cells: {} cells of {:.0} m, {} areas with points, {} regions",
         grid.len(),
@@ -196,9 +332,13 @@ fn speed_cell_sites(
             used.dedup();
             used.len()
         },
-        regions.len()
+        sites.len()
     );
-    Ok(regions)
+    Ok(Areas {
+        sites,
+        point_area,
+        cell_class: area_class,
+    })
 }
 
 /// The city's cells: `nx × ny` squares of `size` metres from the points' south-west corner.
@@ -310,12 +450,7 @@ fn classify(
     let points = WeightedPoints::new(1, profile)?.with_weights(weight)?;
     let fit = clusterer.fit(&points, k, seed)?;
     // Classes numbered by their centroid speed, slow to fast.
-    let mut order: Vec<usize> = (0..k).collect();
-    order.sort_by(|&a, &b| fit.centroid(a)[0].total_cmp(&fit.centroid(b)[0]));
-    let mut rank = vec![0; k];
-    for (r, &c) in order.iter().enumerate() {
-        rank[c] = r;
-    }
+    let rank = rank_by_centroid(&(0..k).map(|c| fit.centroid(c)[0]).collect::<Vec<_>>());
     let mut queue = VecDeque::new();
     for (&c, &label) in profiled.iter().zip(&fit.labels) {
         class[c] = rank[label as usize];
@@ -331,6 +466,75 @@ fn classify(
         }
     }
     Ok(class)
+}
+
+/// [`ClassBy::Likelihood`]: each class's speed distribution is the histogram of the speeds in its
+/// cells (`features::speed_bin`); then every cell,
+/// in order, takes the class that maximises the log-likelihood of its speeds plus
+/// `neighbour_weight` for each of its 8 neighbours in that class (a cell without speeds: its
+/// neighbours' majority). A pass re-counts the distributions first; passes repeat until no cell
+/// changes (at most [`LIKELIHOOD_PASSES`]). Each change raises that score, so it settles.
+fn refine_by_likelihood(
+    grid: &Grid,
+    cell_speeds: &[Vec<f64>],
+    class: &mut [usize],
+    neighbour_weight: f64,
+) {
+    let classes = class.iter().max().map_or(0, |m| m + 1);
+    if classes < 2 {
+        return;
+    }
+    // Per cell: (bin, speeds in it), sparse.
+    let binned: Vec<Vec<(usize, f64)>> = cell_speeds
+        .iter()
+        .map(|speeds| {
+            let mut counts = vec![0usize; SPEED_BINS];
+            speeds.iter().for_each(|&v| counts[speed_bin(v)] += 1);
+            (0..SPEED_BINS)
+                .filter(|&b| counts[b] > 0)
+                .map(|b| (b, counts[b] as f64))
+                .collect()
+        })
+        .collect();
+    let mut log_p = vec![0.0; classes * SPEED_BINS];
+    let mut score = vec![0.0; classes];
+    for _ in 0..LIKELIHOOD_PASSES {
+        let mut hist = vec![BIN_PRIOR; classes * SPEED_BINS];
+        for (c, cell) in binned.iter().enumerate() {
+            for &(b, n) in cell {
+                hist[class[c] * SPEED_BINS + b] += n;
+            }
+        }
+        for k in 0..classes {
+            let row = &hist[k * SPEED_BINS..(k + 1) * SPEED_BINS];
+            let total: f64 = row.iter().sum();
+            for b in 0..SPEED_BINS {
+                log_p[k * SPEED_BINS + b] = (row[b] / total).ln();
+            }
+        }
+        let mut changed = false;
+        for c in 0..grid.len() {
+            for (k, s) in score.iter_mut().enumerate() {
+                *s = binned[c]
+                    .iter()
+                    .map(|&(b, n)| n * log_p[k * SPEED_BINS + b])
+                    .sum();
+            }
+            for w in grid.window(c, 1).filter(|&w| w != c) {
+                score[class[w]] += neighbour_weight;
+            }
+            let best = (0..classes)
+                .max_by(|&a, &b| score[a].total_cmp(&score[b]).then(b.cmp(&a)))
+                .unwrap_or(class[c]);
+            if score[best] > score[class[c]] {
+                class[c] = best;
+                changed = true;
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
 }
 
 /// The `q` quantile with linear interpolation between order statistics (numpy's default).
@@ -590,6 +794,77 @@ mod tests {
         )
         .unwrap();
         assert_eq!(regions.len(), 1);
+    }
+
+    #[test]
+    fn areas_are_classed_by_their_own_speeds() {
+        // Four areas along a street: slow, fast, slow that its cells called fast, and one without
+        // timed points beside the fast one.
+        let (mut xy, mut speed, mut point_area) = (Vec::new(), Vec::new(), Vec::new());
+        for (area, x0, v, n) in [
+            (0, 0.0, 6.0, 50),
+            (1, 1000.0, 18.0, 50),
+            (2, 2000.0, 6.5, 50),
+            (3, 1400.0, f64::NAN, 10),
+        ] {
+            for i in 0..n {
+                xy.extend([x0 + i as f64 * 5.0, 0.0]);
+                speed.push(v);
+                point_area.push(area);
+            }
+        }
+        let areas = Areas {
+            sites: Vec::new(),
+            point_area,
+            cell_class: vec![0, 1, 1, 0],
+        };
+        let opts = SpeedCells {
+            classes: 2,
+            ..SpeedCells::default()
+        };
+        let xy = WeightedPoints::new(2, xy).unwrap();
+        let class = classify_areas(&xy, &speed, &areas, &opts, &GridKMeans::default(), 0).unwrap();
+        // Numbered slow to fast; the untimed area takes its nearest timed neighbour's class.
+        assert_eq!(class, vec![0, 1, 0, 1]);
+        // Without a timed point anywhere, the cells' classes stand.
+        let none = vec![f64::NAN; speed.len()];
+        let class = classify_areas(&xy, &none, &areas, &opts, &GridKMeans::default(), 0).unwrap();
+        assert_eq!(class, areas.cell_class);
+    }
+
+    #[test]
+    fn cells_are_classed_again_by_their_speeds_and_neighbours() {
+        // One row of ten cells: slow in the west, fast in the east. Cell 6's 90th percentile
+        // called it slow (cars braked there), and cell 8 has no speeds but was filled as slow.
+        let grid = Grid {
+            x0: 0.0,
+            y0: 0.0,
+            size: 150.0,
+            nx: 10,
+            ny: 1,
+        };
+        let slow = vec![5.2, 5.5, 6.1, 5.8, 6.3];
+        let fast = vec![18.2, 20.5, 21.1, 19.4, 22.0];
+        let mut speeds = vec![slow; 5];
+        speeds.extend([
+            fast.clone(),
+            vec![4.5, 5.5, 21.5],
+            fast.clone(),
+            Vec::new(),
+            fast,
+        ]);
+        let mut class = vec![0, 0, 0, 0, 0, 1, 0, 1, 0, 1];
+        refine_by_likelihood(&grid, &speeds, &mut class, 2.0);
+        assert_eq!(class, vec![0, 0, 0, 0, 0, 1, 1, 1, 1, 1]);
+        // Without neighbours' votes a cell goes by its speeds alone: two of cell 6's three are
+        // slow, and cell 8 has none to go by.
+        let mut class = vec![0, 0, 0, 0, 0, 1, 0, 1, 0, 1];
+        refine_by_likelihood(&grid, &speeds, &mut class, 0.0);
+        assert_eq!(class, vec![0, 0, 0, 0, 0, 1, 0, 1, 0, 1]);
+        // One class: nothing to choose.
+        let mut one = vec![0; 10];
+        refine_by_likelihood(&grid, &speeds, &mut one, 2.0);
+        assert_eq!(one, vec![0; 10]);
     }
 
     #[test]

@@ -37,7 +37,7 @@ impl From<FeaturesArg> for Features {
     }
 }
 
-/// How the regions of each city are made (README, "Choosing a region map").
+/// How the regions of each city are made (README, "Which region map").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum BuilderArg {
     /// K-means on --features with --k regions in every city: the paper's map with K = 3.
@@ -51,6 +51,13 @@ pub enum BuilderArg {
     /// speed-cells' areas joined by speed class: one region per class (--classes) and city, the
     /// union of every area where people drive alike, drawn with all of their centroids.
     SpeedClasses,
+    /// speed-cells' areas classed by each whole area's speeds (90th percentile of all of them)
+    /// rather than by their cells', then joined by class like speed-classes.
+    AreaClasses,
+    /// speed-classes with the cells classed again by how likely their speeds are under each
+    /// class's speed distribution, with their 8 neighbours' votes: a fast street's cells where
+    /// cars brake for the crossings stay fast.
+    SpeedLikelihood,
 }
 
 /// Where a build or sweep reads its cities and traces (shared by both commands).
@@ -125,10 +132,10 @@ pub struct BuildArgs {
     /// kmeans-sweep: the K values to choose from (comma-separated) [range: 1 to 1000 each].
     #[arg(long, value_delimiter = ',', default_value = "2,3,4,5,6,8,10,12", value_parser = integer::<usize>(1, MAX_K))]
     pub sweep_k: Vec<usize>,
-    /// speed-cells, speed-classes: side of a cell in metres [range: 10 to 10000].
+    /// speed-cells and the builders on its cells: side of a cell in metres [range: 10 to 10000].
     #[arg(long, default_value_t = 150.0, value_parser = number::<f64>(10.0, 10_000.0))]
     pub cell_m: f64,
-    /// speed-cells, speed-classes: speed classes [range: 1 to 20].
+    /// speed-cells and the builders on its cells: speed classes [range: 1 to 20].
     #[arg(long, default_value_t = 3, value_parser = integer::<usize>(1, 20))]
     pub classes: usize,
     /// Previous map: keep its ids (matched by centroid distance) and vocabulary order, so
@@ -185,6 +192,8 @@ pub fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         },
         BuilderArg::SpeedCells => Builder::SpeedCells(speed_cells),
         BuilderArg::SpeedClasses => Builder::SpeedClasses(speed_cells),
+        BuilderArg::AreaClasses => Builder::AreaClasses(speed_cells),
+        BuilderArg::SpeedLikelihood => Builder::SpeedLikelihood(speed_cells),
     };
     let opts = BuildOptions {
         builder,

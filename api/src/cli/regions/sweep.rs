@@ -1,15 +1,23 @@
-//! `anyd regions sweep`: compare K values per city.
+//! `anyd regions sweep`: compare K values per city, or (`--maps`) region maps by the speed
+//! information of their regions.
 
 use std::process::ExitCode;
 
 use anyd_io::flags::integer;
-use anyd_regions::{best_k, format_sweep_table, sweep, SweepOptions, SweepRow};
+use std::path::PathBuf;
+
+use anyd_regions::{
+    best_k, best_map, compare_maps, format_compare_table, format_sweep_table, sweep,
+    CompareOptions, MapScore, RegionMap, SweepOptions, SweepRow,
+};
 use clap::Args;
 
 use super::build::{FeaturesArg, TraceInputArgs, MAX_K, MAX_RUNS};
 
 /// Cluster each city for several K and print inertia, silhouette (on a fixed-seed sample) and
-/// cluster sizes, to choose K (the paper compared K = 1, 3, 10).
+/// cluster sizes, to choose K (the paper compared K = 1, 3, 10); or, with --maps, score region
+/// maps already built (by any builder) by how much their regions tell about the speeds driven
+/// in the traces, to choose a map (README, "Which region map").
 #[derive(Debug, Args)]
 pub struct SweepArgs {
     #[command(flatten)]
@@ -28,6 +36,12 @@ pub struct SweepArgs {
     /// [range: 0 to 100000].
     #[arg(long, default_value_t = 2000, value_parser = integer::<usize>(0, 100_000))]
     pub silhouette_sample: usize,
+    /// Compare these region maps instead of K values (comma-separated files): per city, the
+    /// held-out bits per timed trace point that knowing a point's region saves in coding its
+    /// speed; the map of the most is the one whose regions drive most differently. Needs timed
+    /// traces; the K-means options do not apply.
+    #[arg(long, value_name = "FILES", value_delimiter = ',', conflicts_with_all = ["k", "runs", "features", "silhouette_sample"])]
+    pub maps: Option<Vec<PathBuf>>,
     /// Print JSON (an array of rows) instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -35,6 +49,25 @@ pub struct SweepArgs {
 
 pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
     let (table, traces) = args.input.load()?;
+    if let Some(files) = &args.maps {
+        let maps = files
+            .iter()
+            .map(|f| Ok((f.display().to_string(), RegionMap::load(f)?)))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let opts = CompareOptions {
+            cities: args.input.city,
+            columns: args.input.columns.unwrap_or_default(),
+            allow_incomplete: args.input.allow_incomplete,
+        };
+        let rows = compare_maps(&table, &traces, &maps, &opts)?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&rows)?);
+        } else {
+            print!("{}", format_compare_table(&rows));
+            println!("{}", most_information_line(&rows));
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     let opts = SweepOptions {
         ks: args.k,
         seed: args.seed,
@@ -81,6 +114,19 @@ fn chosen_line(rows: &[SweepRow]) -> String {
     )
 }
 
+/// The map of the most speed information per city and over all cities.
+fn most_information_line(rows: &[MapScore]) -> String {
+    let (cities, overall) = best_map(rows);
+    let overall = overall.as_deref().unwrap_or("-");
+    let per_city = if cities.iter().all(|(_, m)| m == overall) {
+        "the same in every city".to_string()
+    } else {
+        let cities: Vec<String> = cities.iter().map(|(c, m)| format!("{c} {m}")).collect();
+        format!("per city: {}", cities.join(", "))
+    };
+    format!("most speed information: {overall} over all cities; {per_city}")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -93,6 +139,33 @@ mod tests {
             inertia: 1.0,
             silhouette,
             sizes: vec![],
+        }
+    }
+
+    #[test]
+    fn the_information_line_names_the_best_map_overall_and_where_cities_differ() {
+        let row = |map: &str, city: &str, bits| MapScore {
+            map: map.into(),
+            city: city.into(),
+            regions: 3,
+            points: 100,
+            bits: Some(bits),
+        };
+        // b leads in MIA; in PIT a trails (one pick everywhere) or leads by enough to lead overall.
+        for (pit_a, want) in [
+            (0.0, "b over all cities; the same in every city"),
+            (0.9, "a over all cities; per city: MIA b, PIT a"),
+        ] {
+            let rows = [
+                row("a", "MIA", 0.1),
+                row("b", "MIA", 0.3),
+                row("a", "PIT", pit_a),
+                row("b", "PIT", 0.2),
+            ];
+            assert_eq!(
+                most_information_line(&rows),
+                format!("most speed information: {want}")
+            );
         }
     }
 

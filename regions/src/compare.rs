@@ -1,0 +1,285 @@
+//! `anyd regions sweep --maps`: which of several region maps tells the most about how people
+//! drive, from the traces alone.
+//!
+//! A region map is worth conditioning a driving model on where the driving differs between its
+//! regions. The *speed information* of a map in a city is how many bits per timed trace point
+//! knowing the point's region saves in coding its speed (1 m/s bins), against the city's own
+//! speed distribution: H(speed) − H(speed | region). It is estimated held out: the
+//! distributions are fitted on every other track segment and scored on the others, both ways,
+//! so a map of many small regions pays for their noisy distributions, and more regions win only
+//! where they hold driving of their own. No model is trained and no label is read; the score
+//! ranks maps of the same traces (maps built from other traces score on these just the same).
+
+use std::path::Path;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::build::{check_fetch_complete, select_cities, BuildError};
+use crate::city::CityTable;
+use crate::features::{projected_positions, speed_bin, speeds_and_headings, BIN_PRIOR, SPEED_BINS};
+use crate::ingest::read_city_with;
+use crate::lookup::RegionIndex;
+use crate::map::RegionMap;
+use crate::project::LocalProjection;
+use anyd_io::ColumnMap;
+
+/// What `sweep --maps` reads besides the maps.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CompareOptions {
+    /// Cities (codes); `None` = every city with a trace directory.
+    pub cities: Option<Vec<String>>,
+    /// CSV columns named explicitly (`--columns`); other fields by alias.
+    pub columns: ColumnMap,
+    /// As [`BuildOptions::allow_incomplete`](crate::BuildOptions::allow_incomplete).
+    pub allow_incomplete: bool,
+}
+
+/// One map in one city.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MapScore {
+    /// The map's name as given (its file name on the command line).
+    pub map: String,
+    pub city: String,
+    /// The map's regions in the city that hold a timed point.
+    pub regions: usize,
+    /// Timed points scored (a point needs a speed, and a region of the map's city).
+    pub points: usize,
+    /// Held-out speed information, bits per timed point (see the module docs); `None` where the
+    /// map has no region in the city.
+    pub bits: Option<f64>,
+}
+
+/// Scores each of `maps` (name, map) in each city: one row per city (table order) and map
+/// (given order).
+///
+/// ```
+/// use anyd_io::default_data_dir;
+/// use anyd_regions::{build, compare_maps, BuildOptions, CityTable, CompareOptions};
+/// let data = default_data_dir();
+/// let table = CityTable::load(&data.join("cities.toml")).unwrap();
+/// let only = |k| BuildOptions { k, cities: Some(vec!["DEN".into()]), ..Default::default() };
+/// let one = build(&table, &data.join("traces"), &only(1), None).unwrap().map;
+/// let three = build(&table, &data.join("traces"), &only(3), None).unwrap().map;
+/// let opts = CompareOptions { cities: Some(vec!["DEN".into()]), ..Default::default() };
+/// let rows = compare_maps(&table, &data.join("traces"), &[("k1".into(), one), ("k3".into(), three)], &opts).unwrap();
+/// assert_eq!(rows.len(), 2);
+/// assert_eq!(rows[0].bits, Some(0.0)); // one region: the city's own distribution
+/// ```
+pub fn compare_maps(
+    table: &CityTable,
+    traces_dir: &Path,
+    maps: &[(String, RegionMap)],
+    opts: &CompareOptions,
+) -> Result<Vec<MapScore>, BuildError> {
+    let codes = select_cities(table, traces_dir, opts.cities.as_deref())?;
+    let indexes: Vec<RegionIndex> = maps.iter().map(|(_, m)| RegionIndex::new(m)).collect();
+    let per_city: Vec<Vec<MapScore>> = codes
+        .par_iter()
+        .map(|code| -> Result<Vec<MapScore>, BuildError> {
+            let entry = table.require(code, "given")?;
+            check_fetch_complete(traces_dir, code, opts.allow_incomplete)?;
+            let traces = read_city_with(traces_dir, entry, &opts.columns)?;
+            let xy = projected_positions(&traces, &LocalProjection::new(entry.center)).map_err(
+                |source| BuildError::Cluster {
+                    city: code.clone(),
+                    source,
+                },
+            )?;
+            let (speeds, _) = speeds_and_headings(&traces, &xy);
+            // Per timed point: its speed bin, its fold (segment parity) and where it is.
+            let mut timed = Vec::new();
+            let mut i = 0;
+            for (s, segment) in traces.segments.iter().enumerate() {
+                for p in segment {
+                    if speeds[i].is_finite() {
+                        timed.push((speed_bin(speeds[i]), s % 2, p.lat, p.lon));
+                    }
+                    i += 1;
+                }
+            }
+            Ok(maps
+                .iter()
+                .zip(&indexes)
+                .map(|((name, _), index)| {
+                    let Some(city) = index.city_index(code) else {
+                        return MapScore {
+                            map: name.clone(),
+                            city: code.clone(),
+                            regions: 0,
+                            points: 0,
+                            bits: None,
+                        };
+                    };
+                    let points: Vec<(usize, usize, usize)> = timed
+                        .iter()
+                        .filter_map(|&(bin, fold, lat, lon)| {
+                            let hit = index.lookup_in_city(city, lat, lon)?;
+                            Some((bin, fold, hit.region))
+                        })
+                        .collect();
+                    let (regions, bits) = speed_information(&points);
+                    MapScore {
+                        map: name.clone(),
+                        city: code.clone(),
+                        regions,
+                        points: points.len(),
+                        bits: Some(bits),
+                    }
+                })
+                .collect())
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(per_city.into_iter().flatten().collect())
+}
+
+/// The regions among `points` (speed bin, fold 0 or 1, region) and their held-out speed
+/// information in bits per point (0 for no point).
+fn speed_information(points: &[(usize, usize, usize)]) -> (usize, f64) {
+    let mut regions: Vec<usize> = points.iter().map(|p| p.2).collect();
+    regions.sort_unstable();
+    regions.dedup();
+    let slot = |r: usize| regions.binary_search(&r).expect("a region of the points");
+    // Counts per fold: the city's (row 0) and each region's (row 1 + slot).
+    let rows = 1 + regions.len();
+    let mut counts = [vec![0.0; rows * SPEED_BINS], vec![0.0; rows * SPEED_BINS]];
+    for &(bin, fold, r) in points {
+        counts[fold][bin] += 1.0;
+        counts[fold][(1 + slot(r)) * SPEED_BINS + bin] += 1.0;
+    }
+    let log_p = |fitted: &[f64], row: usize, bin: usize| -> f64 {
+        let h = &fitted[row * SPEED_BINS..(row + 1) * SPEED_BINS];
+        let total: f64 = h.iter().sum::<f64>() + BIN_PRIOR * SPEED_BINS as f64;
+        ((h[bin] + BIN_PRIOR) / total).log2()
+    };
+    let saved: f64 = points
+        .iter()
+        .map(|&(bin, fold, r)| {
+            let fitted = &counts[1 - fold];
+            log_p(fitted, 1 + slot(r), bin) - log_p(fitted, 0, bin)
+        })
+        .sum();
+    (regions.len(), saved / points.len().max(1) as f64)
+}
+
+/// Per city, the map of the most speed information, and over all cities the map of the most
+/// on average (points-weighted) among the cities every map has: `(per city, overall)`.
+///
+/// ```
+/// use anyd_regions::{best_map, MapScore};
+/// let row = |map: &str, city: &str, bits| MapScore { map: map.into(), city: city.into(),
+///     regions: 3, points: 100, bits: Some(bits) };
+/// let rows = [row("a", "MIA", 0.2), row("b", "MIA", 0.3), row("a", "PIT", 0.5), row("b", "PIT", 0.1)];
+/// let (cities, overall) = best_map(&rows);
+/// assert_eq!(cities, vec![("MIA".to_string(), "b".to_string()), ("PIT".to_string(), "a".to_string())]);
+/// assert_eq!(overall.as_deref(), Some("a"));
+/// ```
+pub fn best_map(rows: &[MapScore]) -> (Vec<(String, String)>, Option<String>) {
+    let mut cities: Vec<&str> = Vec::new();
+    let mut maps: Vec<&str> = Vec::new();
+    for r in rows {
+        if !cities.contains(&r.city.as_str()) {
+            cities.push(&r.city);
+        }
+        if !maps.contains(&r.map.as_str()) {
+            maps.push(&r.map);
+        }
+    }
+    let best = |scores: Vec<(&str, f64)>| {
+        scores
+            .into_iter()
+            .reduce(|a, b| if b.1 > a.1 { b } else { a })
+            .map(|(m, _)| m.to_string())
+    };
+    let per_city = cities
+        .iter()
+        .filter_map(|&city| {
+            let scores = rows
+                .iter()
+                .filter(|r| r.city == city)
+                .filter_map(|r| Some((r.map.as_str(), r.bits?)))
+                .collect();
+            best(scores).map(|m| (city.to_string(), m))
+        })
+        .collect();
+    let shared: Vec<&str> = cities
+        .iter()
+        .copied()
+        .filter(|&c| {
+            rows.iter()
+                .filter(|r| r.city == c)
+                .all(|r| r.bits.is_some())
+        })
+        .collect();
+    let overall = best(
+        maps.iter()
+            .map(|&m| {
+                let (mut bits, mut points) = (0.0, 0usize);
+                for r in rows
+                    .iter()
+                    .filter(|r| r.map == m && shared.contains(&r.city.as_str()))
+                {
+                    bits += r.bits.unwrap_or(0.0) * r.points as f64;
+                    points += r.points;
+                }
+                (m, bits / points.max(1) as f64)
+            })
+            .collect(),
+    );
+    (per_city, overall.filter(|_| !shared.is_empty()))
+}
+
+/// The rows as an aligned text table.
+///
+/// ```
+/// use anyd_regions::{format_compare_table, MapScore};
+/// let row = MapScore { map: "paper.json".into(), city: "MIA".into(), regions: 3, points: 900,
+///     bits: Some(0.1234) };
+/// assert!(format_compare_table(&[row]).contains("paper.json"));
+/// ```
+pub fn format_compare_table(rows: &[MapScore]) -> String {
+    let width = rows.iter().map(|r| r.map.len()).max().unwrap_or(3).max(3);
+    let mut out = format!(
+        "{:<6} {:<width$} {:>7} {:>9} {:>9}\n",
+        "city", "map", "regions", "points", "bits/pt"
+    );
+    for r in rows {
+        let bits = r
+            .bits
+            .map_or_else(|| "-".to_string(), |b| format!("{b:.4}"));
+        out.push_str(&format!(
+            "{:<6} {:<width$} {:>7} {:>9} {:>9}\n",
+            r.city, r.map, r.regions, r.points, bits
+        ));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_region_that_drives_apart_saves_bits_and_one_that_does_not_saves_none() {
+        // Two regions, slow (bin 5) and fast (bin 20), in both folds.
+        let mut points = Vec::new();
+        for i in 0..400 {
+            points.push((if i % 2 == 0 { 5 } else { 20 }, (i / 2) % 2, i % 2));
+        }
+        let (regions, bits) = speed_information(&points);
+        assert_eq!(regions, 2);
+        // Nearly one bit (which of two speeds), less what the bins' prior takes.
+        assert!(bits > 0.8 && bits < 1.0, "{bits}");
+        // The same speeds in regions drawn across them: nothing saved, and a little lost (the
+        // prior weighs more on a region's fewer points): many regions pay for themselves only
+        // where they drive apart.
+        let across: Vec<_> = points
+            .iter()
+            .enumerate()
+            .map(|(i, &(b, f, _))| (b, f, (i / 4) % 2))
+            .collect();
+        let (_, bits) = speed_information(&across);
+        assert!(bits < 0.0 && bits > -0.2, "{bits}");
+        assert_eq!(speed_information(&[]), (0, 0.0));
+    }
+}
