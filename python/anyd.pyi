@@ -72,7 +72,8 @@ class Region:
     @property
     def sites(self) -> list[tuple[float, float]]:
         """(lat, lon) of the region's further centroids, degrees: empty but for a region drawn with
-        several (``anyd regions build --builder speed-classes`` or ``area-classes``), the union of their cells."""
+        several (``anyd regions build --builder speed-classes``, ``area-classes`` or
+        ``speed-likelihood``), the union of their cells."""
 
 @final
 class City:

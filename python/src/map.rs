@@ -39,7 +39,8 @@ pub(crate) struct PyRegion {
     #[pyo3(get)]
     points: u64,
     /// (lat, lon) of the region's further centroids, degrees: empty but for a region drawn with
-    /// several (`anyd regions build --builder speed-classes` or `area-classes`), the union of their cells.
+    /// several (`anyd regions build --builder speed-classes`, `area-classes` or
+    /// `speed-likelihood`), the union of their cells.
     #[pyo3(get)]
     sites: Vec<(f64, f64)>,
 }

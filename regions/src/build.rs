@@ -184,7 +184,7 @@ struct CityClusters {
     /// Point indices of each cluster.
     members: Vec<Vec<u32>>,
     centroids: Vec<LatLon>,
-    /// Each cluster's further centroids (`Region::sites`; empty but for `speed-classes` and `area-classes`).
+    /// Each cluster's further centroids (`Region::sites`; empty but for the builders that join areas by class).
     sites: Vec<Vec<LatLon>>,
     positions: WeightedPoints,
     features: WeightedPoints,
@@ -659,7 +659,7 @@ pub fn build(
             {
                 return Err(BuildError::Refine {
                     id: parent,
-                    problem: "it is drawn with several centroids (a speed-classes or area-classes region), and \
+                    problem: "it is drawn with several centroids (a region of speed-classes, area-classes or speed-likelihood), and \
                               only a region of one centroid can be refined"
                         .to_string(),
                 });

@@ -5,9 +5,10 @@
 //! regions. The *speed information* of a map in a city is how many bits per timed trace point
 //! knowing the point's region saves in coding its speed (1 m/s bins), against the city's own
 //! speed distribution: H(speed) − H(speed | region). It is estimated held out: the
-//! distributions are fitted on every other track segment and scored on the others, both ways,
-//! so a map of many small regions pays for their noisy distributions, and more regions win only
-//! where they hold driving of their own. No model is trained and no label is read; the score
+//! distributions are fitted on every other track segment (a track split by a gap over 60 s is
+//! two segments, which may fall on both sides) and scored on the others, both ways, so a map of
+//! many small regions pays for their noisy distributions, and more regions win only where they
+//! hold driving of their own. No model is trained and no label is read; the score
 //! ranks maps of the same traces (maps built from other traces score on these just the same).
 
 use std::path::Path;
@@ -17,7 +18,9 @@ use serde::Serialize;
 
 use crate::build::{check_fetch_complete, select_cities, BuildError};
 use crate::city::CityTable;
-use crate::features::{projected_positions, speed_bin, speeds_and_headings, BIN_PRIOR, SPEED_BINS};
+use crate::features::{
+    projected_positions, speed_bin, speed_log_p, speeds_and_headings, SPEED_BINS,
+};
 use crate::ingest::read_city_with;
 use crate::lookup::RegionIndex;
 use crate::map::RegionMap;
@@ -46,7 +49,8 @@ pub struct MapScore {
     /// Timed points scored (a point needs a speed, and a region of the map's city).
     pub points: usize,
     /// Held-out speed information, bits per timed point (see the module docs); `None` where the
-    /// map has no region in the city.
+    /// map lacks the city, or where the city's timed points are not on two segments at least
+    /// (nothing to hold out).
     pub bits: Option<f64>,
 }
 
@@ -58,13 +62,14 @@ pub struct MapScore {
 /// use anyd_regions::{build, compare_maps, BuildOptions, CityTable, CompareOptions};
 /// let data = default_data_dir();
 /// let table = CityTable::load(&data.join("cities.toml")).unwrap();
-/// let only = |k| BuildOptions { k, cities: Some(vec!["DEN".into()]), ..Default::default() };
+/// let only = |k| BuildOptions { k, cities: Some(vec!["MIA".into()]), ..Default::default() };
 /// let one = build(&table, &data.join("traces"), &only(1), None).unwrap().map;
 /// let three = build(&table, &data.join("traces"), &only(3), None).unwrap().map;
-/// let opts = CompareOptions { cities: Some(vec!["DEN".into()]), ..Default::default() };
+/// let opts = CompareOptions { cities: Some(vec!["MIA".into()]), ..Default::default() };
 /// let rows = compare_maps(&table, &data.join("traces"), &[("k1".into(), one), ("k3".into(), three)], &opts).unwrap();
 /// assert_eq!(rows.len(), 2);
 /// assert_eq!(rows[0].bits, Some(0.0)); // one region: the city's own distribution
+/// assert!(rows[1].bits.unwrap() > 0.0); // the three areas drive apart
 /// ```
 pub fn compare_maps(
     table: &CityTable,
@@ -124,7 +129,7 @@ pub fn compare_maps(
                         city: code.clone(),
                         regions,
                         points: points.len(),
-                        bits: Some(bits),
+                        bits,
                     }
                 })
                 .collect())
@@ -134,8 +139,8 @@ pub fn compare_maps(
 }
 
 /// The regions among `points` (speed bin, fold 0 or 1, region) and their held-out speed
-/// information in bits per point (0 for no point).
-fn speed_information(points: &[(usize, usize, usize)]) -> (usize, f64) {
+/// information in bits per point (`None` unless both folds hold points).
+fn speed_information(points: &[(usize, usize, usize)]) -> (usize, Option<f64>) {
     let mut regions: Vec<usize> = points.iter().map(|p| p.2).collect();
     regions.sort_unstable();
     regions.dedup();
@@ -148,9 +153,7 @@ fn speed_information(points: &[(usize, usize, usize)]) -> (usize, f64) {
         counts[fold][(1 + slot(r)) * SPEED_BINS + bin] += 1.0;
     }
     let log_p = |fitted: &[f64], row: usize, bin: usize| -> f64 {
-        let h = &fitted[row * SPEED_BINS..(row + 1) * SPEED_BINS];
-        let total: f64 = h.iter().sum::<f64>() + BIN_PRIOR * SPEED_BINS as f64;
-        ((h[bin] + BIN_PRIOR) / total).log2()
+        speed_log_p(&fitted[row * SPEED_BINS..(row + 1) * SPEED_BINS], bin) / std::f64::consts::LN_2
     };
     let saved: f64 = points
         .iter()
@@ -159,11 +162,16 @@ fn speed_information(points: &[(usize, usize, usize)]) -> (usize, f64) {
             log_p(fitted, 1 + slot(r), bin) - log_p(fitted, 0, bin)
         })
         .sum();
-    (regions.len(), saved / points.len().max(1) as f64)
+    let both_folds = (0..2).all(|f| points.iter().any(|p| p.1 == f));
+    (
+        regions.len(),
+        both_folds.then(|| saved / points.len() as f64),
+    )
 }
 
 /// Per city, the map of the most speed information, and over all cities the map of the most
-/// on average (points-weighted) among the cities every map has: `(per city, overall)`.
+/// on average (points-weighted) among the cities every map has a score in: `(per city,
+/// overall)`. A tie goes to the map given first (maps of the same regions score the same).
 ///
 /// ```
 /// use anyd_regions::{best_map, MapScore};
@@ -267,6 +275,7 @@ mod tests {
             points.push((if i % 2 == 0 { 5 } else { 20 }, (i / 2) % 2, i % 2));
         }
         let (regions, bits) = speed_information(&points);
+        let bits = bits.unwrap();
         assert_eq!(regions, 2);
         // Nearly one bit (which of two speeds), less what the bins' prior takes.
         assert!(bits > 0.8 && bits < 1.0, "{bits}");
@@ -278,8 +287,11 @@ mod tests {
             .enumerate()
             .map(|(i, &(b, f, _))| (b, f, (i / 4) % 2))
             .collect();
-        let (_, bits) = speed_information(&across);
+        let bits = speed_information(&across).1.unwrap();
         assert!(bits < 0.0 && bits > -0.2, "{bits}");
-        assert_eq!(speed_information(&[]), (0, 0.0));
+        // Nothing to hold out: no score.
+        assert_eq!(speed_information(&[]), (0, None));
+        let one_fold: Vec<_> = points.iter().filter(|p| p.1 == 0).copied().collect();
+        assert_eq!(speed_information(&one_fold), (2, None));
     }
 }

@@ -32,6 +32,13 @@ pub(crate) fn speed_bin(v: f64) -> usize {
     ((v.max(0.0) / SPEED_BIN) as usize).min(SPEED_BINS - 1)
 }
 
+/// ln P(`bin`) under the speed histogram `counts` ([`SPEED_BINS`] counts), each bin plus
+/// [`BIN_PRIOR`].
+pub(crate) fn speed_log_p(counts: &[f64], bin: usize) -> f64 {
+    let total: f64 = counts.iter().sum::<f64>() + BIN_PRIOR * SPEED_BINS as f64;
+    ((counts[bin] + BIN_PRIOR) / total).ln()
+}
+
 /// Projected positions (x east, y north, metres) of the kept points, in [`CityTraces::points`]
 /// order.
 ///

@@ -51,12 +51,12 @@ pub struct Region {
     pub centroid: LatLon,
     /// Number of trace points assigned to this region by the build.
     pub points: u64,
-    /// Further centroids of a region that is not one convex cell (the `speed-classes` and
-    /// `area-classes` builders' regions: every area of a city where people drive alike). The
-    /// region is the union of the Voronoi cells of `centroid` and of each site among the city's
-    /// top-level centroids and sites. Only a top-level region without refinements has them; maps
-    /// of one centroid per region leave the field out, so their files and content hashes are those
-    /// of earlier versions.
+    /// Further centroids of a region that is not one convex cell (the `speed-classes`,
+    /// `area-classes` and `speed-likelihood` builders' regions: every area of a city where people
+    /// drive alike). The region is the union of the Voronoi cells of `centroid` and of each site
+    /// among the city's top-level centroids and sites. Only a top-level region without
+    /// refinements has them; maps of one centroid per region leave the field out, so their files
+    /// and content hashes are those of earlier versions.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub sites: Vec<LatLon>,
 }

@@ -239,8 +239,8 @@ def build_map(anyd: str, name: str, traces: Path, cities: list[str], out: Path, 
 def speed_information(anyd: str, maps: dict[str, Path], traces: Path, cities: list[str]) -> dict:
     """``anyd regions sweep --maps``: each map's held-out speed information (bits per timed trace
     point that knowing a point's region saves in coding its speed), averaged over the cities by
-    their points; ``{"bits": {name: bits}, "command", "pick"}`` (pick: the map of the most, the
-    label-free criterion a user has without a benchmark)."""
+    their points; ``{"bits": {name: bits}, "command", "pick"}`` (pick: the CLI's own choice of the
+    map of the most, the label-free criterion a user has without a benchmark)."""
     names = list(maps)
     cmd = [anyd, "regions", "sweep", "--traces", str(traces), "--city", ",".join(cities), "--json",
            "--maps", ",".join(str(maps[n]) for n in names)]
@@ -249,15 +249,15 @@ def speed_information(anyd: str, maps: dict[str, Path], traces: Path, cities: li
         raise MapsError(f"`{shlex.join(cmd)}` exited {proc.returncode}: {proc.stderr.strip()}")
     by_path = {str(maps[n]): n for n in names}
     sums = {n: [0.0, 0] for n in names}
-    for row in json.loads(proc.stdout):
+    out = json.loads(proc.stdout)
+    for row in out["rows"]:
         if row["bits"] is not None:
             s = sums[by_path[row["map"]]]
             s[0] += row["bits"] * row["points"]
             s[1] += row["points"]
     bits = {n: round(b / p, 4) if p else None for n, (b, p) in sums.items()}
-    known = {n: b for n, b in bits.items() if b is not None}
-    return {"bits": bits, "pick": max(known, key=known.get) if known else None,
-            "command": shlex.join(["anyd", *cmd[1:-1], "WORK/maps/{" + ",".join(names) + "}.json"])}
+    return {"bits": bits, "pick": by_path.get(out["most"]),
+            "command": shlex.join(["anyd", *cmd[1:-1], ",".join(f"WORK/maps/{n}.json" for n in names)])}
 
 
 # -- training on each map (--train) ----------------------------------------------------------------
@@ -649,7 +649,8 @@ def run(args) -> dict:
     info = speed_information(anyd, maps, traces, cfg.cities)
     for name, bits in info["bits"].items():
         block["builders"][name]["speed_bits"] = bits
-    block["speed_information"] = {"command": info["command"].replace(str(ROOT) + "/", ""), "pick": info["pick"]}
+    block["speed_information"] = {"command": info["command"].replace(str(work), "WORK").replace(str(ROOT) + "/", ""),
+                                  "pick": info["pick"]}
     print(f"maps: most speed information (anyd regions sweep --maps): {info['pick']}", flush=True)
     block["oracle"] = {"what": "one centroid at the centre of each true patch (no builder)",
                        **score(oracle_regions(places, patch_centres(cfg)), places)}

@@ -40,7 +40,7 @@
 use std::collections::VecDeque;
 
 use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
-use crate::features::{speed_bin, BIN_PRIOR, SPEED_BINS};
+use crate::features::{speed_bin, speed_log_p, SPEED_BINS};
 
 /// Settings of the speed-cells builder (see the module docs).
 #[derive(Debug, Clone, PartialEq)]
@@ -128,11 +128,12 @@ pub enum ClassBy {
     /// speed distribution, with their neighbours' votes (`refine_by_likelihood`); an area's class
     /// is then its cells'. A cell's 90th percentile calls a fast street's cells slow wherever the
     /// cars brake for its crossings; the whole distribution does not: a speed above a class's norm
-    /// rules the class out, and a cell of slow speeds only goes where its neighbours are.
+    /// makes the class unlikely, and a cell of slow speeds goes where its neighbours are.
     Likelihood,
 }
 
-/// `--builder speed-classes` (and `area-classes`, `by` = [`ClassBy::Areas`]): one region per speed
+/// `--builder speed-classes` (`area-classes`: `by` = [`ClassBy::Areas`]; `speed-likelihood`:
+/// [`ClassBy::Likelihood`]): one region per speed
 /// class of the city, the union of every area of that class, drawn with the centroids
 /// `speed-cells` draws those areas with. Where neighbourhoods that drive alike lie apart (a
 /// patchwork of types), a region then holds all of them, and a model conditioned on it learns the
@@ -231,19 +232,15 @@ fn classify_areas(
         .map(|&a| quantile(&mut area_speeds[a], QUANTILE))
         .collect();
     let weight: Vec<f64> = profiled.iter().map(|&a| sums[a].0 as f64).collect();
-    let mut distinct = profile.clone();
-    distinct.sort_by(f64::total_cmp);
-    distinct.dedup();
-    let k = opts.classes.max(1).min(distinct.len());
-    let fit = clusterer.fit(
-        &WeightedPoints::new(1, profile)?.with_weights(weight)?,
-        k,
-        seed,
-    )?;
-    let rank = rank_by_centroid(&(0..k).map(|c| fit.centroid(c)[0]).collect::<Vec<_>>());
     let mut class = vec![0; n_areas];
-    for (&a, &label) in profiled.iter().zip(&fit.labels) {
-        class[a] = rank[label as usize];
+    for (&a, c) in profiled.iter().zip(speed_classes(
+        profile,
+        weight,
+        opts.classes,
+        clusterer,
+        seed,
+    )?) {
+        class[a] = c;
     }
     let centre = |a: usize| {
         let (m, x, y) = sums[a];
@@ -262,15 +259,32 @@ fn classify_areas(
     Ok(class)
 }
 
-/// Each class's rank when the classes are numbered by their centroid speed, slow to fast.
-fn rank_by_centroid(centroids: &[f64]) -> Vec<usize> {
-    let mut order: Vec<usize> = (0..centroids.len()).collect();
-    order.sort_by(|&a, &b| centroids[a].total_cmp(&centroids[b]));
-    let mut rank = vec![0; centroids.len()];
+/// Weighted 1-D K-means of speed profiles into `classes` classes (fewer where the profiles hold
+/// fewer distinct values): each profile's class, numbered by the classes' centroid speed, slow
+/// to fast.
+fn speed_classes(
+    profile: Vec<f64>,
+    weight: Vec<f64>,
+    classes: usize,
+    clusterer: &GridKMeans,
+    seed: u64,
+) -> Result<Vec<usize>, ClusterError> {
+    let mut distinct = profile.clone();
+    distinct.sort_by(f64::total_cmp);
+    distinct.dedup();
+    let k = classes.max(1).min(distinct.len());
+    let fit = clusterer.fit(
+        &WeightedPoints::new(1, profile)?.with_weights(weight)?,
+        k,
+        seed,
+    )?;
+    let mut order: Vec<usize> = (0..k).collect();
+    order.sort_by(|&a, &b| fit.centroid(a)[0].total_cmp(&fit.centroid(b)[0]));
+    let mut rank = vec![0; k];
     for (r, &c) in order.iter().enumerate() {
         rank[c] = r;
     }
-    rank
+    Ok(fit.labels.iter().map(|&l| rank[l as usize]).collect())
 }
 
 /// Steps 1-6.
@@ -443,17 +457,15 @@ fn classify(
         );
         return Ok(vec![0; grid.len()]);
     }
-    let mut distinct = profile.clone();
-    distinct.sort_by(f64::total_cmp);
-    distinct.dedup();
-    let k = opts.classes.max(1).min(distinct.len());
-    let points = WeightedPoints::new(1, profile)?.with_weights(weight)?;
-    let fit = clusterer.fit(&points, k, seed)?;
-    // Classes numbered by their centroid speed, slow to fast.
-    let rank = rank_by_centroid(&(0..k).map(|c| fit.centroid(c)[0]).collect::<Vec<_>>());
     let mut queue = VecDeque::new();
-    for (&c, &label) in profiled.iter().zip(&fit.labels) {
-        class[c] = rank[label as usize];
+    for (&c, k) in profiled.iter().zip(speed_classes(
+        profile,
+        weight,
+        opts.classes,
+        clusterer,
+        seed,
+    )?) {
+        class[c] = k;
         queue.push_back(c);
     }
     // Cells without a profile: the class of the nearest cell with one (breadth first).
@@ -473,7 +485,8 @@ fn classify(
 /// in order, takes the class that maximises the log-likelihood of its speeds plus
 /// `neighbour_weight` for each of its 8 neighbours in that class (a cell without speeds: its
 /// neighbours' majority). A pass re-counts the distributions first; passes repeat until no cell
-/// changes (at most [`LIKELIHOOD_PASSES`]). Each change raises that score, so it settles.
+/// changes, at most [`LIKELIHOOD_PASSES`] (the distributions move within a pass, so a pass may
+/// undo an earlier one's change; on the benchmark's cities 2 to 9 passes settle it).
 fn refine_by_likelihood(
     grid: &Grid,
     cell_speeds: &[Vec<f64>],
@@ -499,7 +512,7 @@ fn refine_by_likelihood(
     let mut log_p = vec![0.0; classes * SPEED_BINS];
     let mut score = vec![0.0; classes];
     for _ in 0..LIKELIHOOD_PASSES {
-        let mut hist = vec![BIN_PRIOR; classes * SPEED_BINS];
+        let mut hist = vec![0.0; classes * SPEED_BINS];
         for (c, cell) in binned.iter().enumerate() {
             for &(b, n) in cell {
                 hist[class[c] * SPEED_BINS + b] += n;
@@ -507,9 +520,8 @@ fn refine_by_likelihood(
         }
         for k in 0..classes {
             let row = &hist[k * SPEED_BINS..(k + 1) * SPEED_BINS];
-            let total: f64 = row.iter().sum();
             for b in 0..SPEED_BINS {
-                log_p[k * SPEED_BINS + b] = (row[b] / total).ln();
+                log_p[k * SPEED_BINS + b] = speed_log_p(row, b);
             }
         }
         let mut changed = false;
@@ -532,9 +544,10 @@ fn refine_by_likelihood(
             }
         }
         if !changed {
-            break;
+            return;
         }
     }
+    tracing::debug!("speed-likelihood: cells still changing after {LIKELIHOOD_PASSES} passes");
 }
 
 /// The `q` quantile with linear interpolation between order statistics (numpy's default).

@@ -39,8 +39,9 @@ pub struct SweepArgs {
     /// Compare these region maps instead of K values (comma-separated files): per city, the
     /// held-out bits per timed trace point that knowing a point's region saves in coding its
     /// speed; the map of the most is the one whose regions drive most differently. Needs timed
-    /// traces; the K-means options do not apply.
-    #[arg(long, value_name = "FILES", value_delimiter = ',', conflicts_with_all = ["k", "runs", "features", "silhouette_sample"])]
+    /// traces; the K-means options do not apply. With --json: {"rows": [...], "most": map,
+    /// "most_per_city": {city: map}}; a tie goes to the map given first.
+    #[arg(long, value_name = "FILES", value_delimiter = ',', conflicts_with_all = ["k", "seed", "runs", "features", "silhouette_sample"])]
     pub maps: Option<Vec<PathBuf>>,
     /// Print JSON (an array of rows) instead of a table.
     #[arg(long)]
@@ -61,7 +62,13 @@ pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
         };
         let rows = compare_maps(&table, &traces, &maps, &opts)?;
         if args.json {
-            println!("{}", serde_json::to_string_pretty(&rows)?);
+            let (per_city, overall) = best_map(&rows);
+            let per_city: serde_json::Map<String, serde_json::Value> = per_city
+                .into_iter()
+                .map(|(city, map)| (city, map.into()))
+                .collect();
+            let out = serde_json::json!({"rows": rows, "most": overall, "most_per_city": per_city});
+            println!("{}", serde_json::to_string_pretty(&out)?);
         } else {
             print!("{}", format_compare_table(&rows));
             println!("{}", most_information_line(&rows));
