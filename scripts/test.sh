@@ -59,43 +59,62 @@ if ! wait "$build"; then
   exit 1
 fi
 trap - EXIT
-# Only pytest needs the Python package: its build (about 50 s on 2 cores) runs beside `cargo test`,
-# whose test binaries leave a core idle much of the time (cargo holds target/'s lock only while
-# it builds).
+# The pytest suites need the Python package; `cargo test` does not. So once the test build is done,
+# `cargo test` runs in the foreground while, beside it, the package builds (about 50 s on 2 cores) and
+# then the pytest suites start: the test binaries and the training tests' two workers each leave a core
+# idle much of the time (cargo holds target/'s lock only while it builds), and one after the other they
+# took 190 + 335 s of a fresh clone's 969 s (13dc36d). Their output follows cargo test's.
 package_log=.anyd/package-build.log
-bash scripts/setup.sh --training --test >/dev/null 2>"$package_log" &
-package=$!
-trap 'kill "$package" 2>/dev/null || true' EXIT
-phase "cargo test (workspace; the Python package builds beside it, its output in $package_log)"
+training_log=.anyd/pytest-training.log
+side_log=.anyd/pytest-side.log
+rc_file=.anyd/pytest-rc
+rm -f "$rc_file"
+(
+  if ! bash scripts/setup.sh --training --test >/dev/null 2>"$package_log"; then
+    echo "package" >"$rc_file"
+    exit 1
+  fi
+  # python/'s and deploy/'s tests spend most of their time waiting (on a Slurm array's daemons, on
+  # servers): they run beside the training tests, one after the other in a queue of their own.
+  (
+    echo "== pytest (python/: the anyd package; started at ${SECONDS}s)"
+    "$ANYD_PYTHON" -m pytest -q python/tests
+    echo "== pytest (deploy/: a real Slurm array, the Kubernetes manifests; the image's tests run with --image)"
+    ANYD_BIN=target/debug/anyd "$ANYD_PYTHON" -m pytest -q deploy/tests
+  ) >"$side_log" 2>&1 &
+  side=$!
+  # Two workers, each taking whole files (a file's module fixtures, e.g. test_ssl's loop, run once), in
+  # the order training/tests/conftest.py gives them (the longest first), not by test count.
+  training_rc=0
+  {
+    echo "== pytest (training/, two workers; started at ${SECONDS}s)"
+    (cd training && "$ANYD_PYTHON" -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder tests)
+  } >"$training_log" 2>&1 || training_rc=$?
+  echo "== pytest (training/) finished at ${SECONDS}s" >>"$training_log"
+  side_rc=0
+  wait "$side" || side_rc=$?
+  echo "$training_rc $side_rc" >"$rc_file"
+) &
+pytests=$!
+# A failure or Ctrl-C here stops the pytest queue and everything it started.
+stop_tree() {
+  local child
+  for child in $(pgrep -P "$1" 2>/dev/null); do stop_tree "$child"; done
+  kill "$1" 2>/dev/null || true
+}
+trap 'stop_tree "$pytests"' EXIT
+phase "cargo test (workspace; beside it the Python package's build ($package_log), then pytest)"
 "${cargo_test[@]}"
-if ! wait "$package"; then
+phase "cargo test done; waiting for pytest (training/: $training_log; python/ and deploy/: $side_log)"
+wait "$pytests" || true
+trap - EXIT
+if [ "$(cat "$rc_file" 2>/dev/null)" = package ]; then
   cat "$package_log" >&2
   echo "test.sh: building the Python package failed (scripts/setup.sh --training --test)" >&2
   exit 1
 fi
-trap - EXIT
-# python/'s and deploy/'s tests spend most of their time waiting (on a Slurm array's daemons, on
-# servers), so they run beside the training tests, one after the other in a queue of their own,
-# rather than after them (93 s after them in a fresh clone of ff2ea2f); their output follows the training tests.
-side_log=.anyd/pytest-side.log
-(
-  echo "== pytest (python/: the anyd package)"
-  "$ANYD_PYTHON" -m pytest -q python/tests
-  echo "== pytest (deploy/: a real Slurm array, the Kubernetes manifests; the image's tests run with --image)"
-  ANYD_BIN=target/debug/anyd "$ANYD_PYTHON" -m pytest -q deploy/tests
-) >"$side_log" 2>&1 &
-side=$!
-trap 'kill "$side" 2>/dev/null || true' EXIT
-phase "pytest (training/, two workers; python/ and deploy/ beside them, their output in $side_log)"
-# Two workers, each taking whole files (a file's module fixtures, e.g. test_ssl's loop, run once):
-# the SSL loop's two training queues leave gaps that the other files fill (220 s -> about 175 s).
-training_rc=0
-(cd training && "$ANYD_PYTHON" -m pytest -q -n 2 --dist loadfile tests) || training_rc=$?
-phase "pytest (python/ and deploy/, run beside the training tests)"
-side_rc=0
-wait "$side" || side_rc=$?
-trap - EXIT
-cat "$side_log"
+cat "$training_log" "$side_log"
+read -r training_rc side_rc <"$rc_file" || { echo "test.sh: the pytest queue ended without a status" >&2; exit 1; }
 if [ "$training_rc" -ne 0 ] || [ "$side_rc" -ne 0 ]; then
   echo "test.sh: tests failed (training/ pytest exit $training_rc; python/ and deploy/ exit $side_rc)" >&2
   exit 1

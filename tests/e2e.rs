@@ -298,6 +298,23 @@ fn regions_sweep_maps_picks_the_map_whose_regions_drive_apart() {
         )),
         "{stdout}"
     );
+    // --json: the rows, each map's mean (the table's one city here) and the pick made from those means
+    let json = anyd()
+        .args([
+            "regions", "sweep", "--city", "MIA", "--json", "--maps", &maps,
+        ])
+        .output()
+        .unwrap();
+    assert!(json.status.success());
+    let json: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
+    let mean = |map: &std::path::Path| json["mean_bits"][map.display().to_string()].as_f64();
+    assert_eq!(mean(&one), Some(0.0), "{json}");
+    assert_eq!(
+        mean(&likely).map(|b| format!("{b:.4}")),
+        Some(row(&likely)[4].clone())
+    );
+    assert_eq!(json["most"], likely.display().to_string());
+    assert_eq!(json["rows"].as_array().map(Vec::len), Some(2));
     // --maps does not take the K sweep's options, and a missing map is named.
     let both = anyd()
         .args(["regions", "sweep", "--maps", &maps, "--k", "3"])

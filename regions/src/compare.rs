@@ -170,8 +170,8 @@ fn speed_information(points: &[(usize, usize, usize)]) -> (usize, Option<f64>) {
 }
 
 /// Per city, the map of the most speed information, and over all cities the map of the most
-/// on average (points-weighted) among the cities every map has a score in: `(per city,
-/// overall)`. A tie goes to the map given first (maps of the same regions score the same).
+/// on average ([`mean_bits`]: points-weighted, among the cities every map has a score in):
+/// `(per city, overall)`. A tie goes to the map given first (maps of the same regions score the same).
 ///
 /// ```
 /// use anyd_regions::{best_map, MapScore};
@@ -184,13 +184,9 @@ fn speed_information(points: &[(usize, usize, usize)]) -> (usize, Option<f64>) {
 /// ```
 pub fn best_map(rows: &[MapScore]) -> (Vec<(String, String)>, Option<String>) {
     let mut cities: Vec<&str> = Vec::new();
-    let mut maps: Vec<&str> = Vec::new();
     for r in rows {
         if !cities.contains(&r.city.as_str()) {
             cities.push(&r.city);
-        }
-        if !maps.contains(&r.map.as_str()) {
-            maps.push(&r.map);
         }
     }
     let best = |scores: Vec<(&str, f64)>| {
@@ -210,31 +206,51 @@ pub fn best_map(rows: &[MapScore]) -> (Vec<(String, String)>, Option<String>) {
             best(scores).map(|m| (city.to_string(), m))
         })
         .collect();
-    let shared: Vec<&str> = cities
-        .iter()
-        .copied()
-        .filter(|&c| {
-            rows.iter()
-                .filter(|r| r.city == c)
-                .all(|r| r.bits.is_some())
-        })
-        .collect();
+    let means = mean_bits(rows);
     let overall = best(
-        maps.iter()
-            .map(|&m| {
-                let (mut bits, mut points) = (0.0, 0usize);
-                for r in rows
-                    .iter()
-                    .filter(|r| r.map == m && shared.contains(&r.city.as_str()))
-                {
-                    bits += r.bits.unwrap_or(0.0) * r.points as f64;
-                    points += r.points;
-                }
-                (m, bits / points.max(1) as f64)
-            })
+        means
+            .iter()
+            .filter_map(|(m, bits)| Some((m.as_str(), (*bits)?)))
             .collect(),
     );
-    (per_city, overall.filter(|_| !shared.is_empty()))
+    (per_city, overall)
+}
+
+/// Each map's speed information over all cities, in the order the maps were given: the
+/// points-weighted mean of its bits among the cities where every map has a score (so that every
+/// map is averaged over the same points), or `None` where there is no such city. [`best_map`]
+/// picks the highest of these.
+///
+/// ```
+/// use anyd_regions::{mean_bits, MapScore};
+/// let row = |map: &str, city: &str, points, bits| MapScore { map: map.into(), city: city.into(),
+///     regions: 3, points, bits };
+/// // DEN has no score for b, so both maps are averaged over MIA and PIT alone
+/// let rows = [row("a", "MIA", 100, Some(0.2)), row("b", "MIA", 100, Some(0.3)),
+///     row("a", "PIT", 300, Some(0.6)), row("b", "PIT", 300, Some(0.1)),
+///     row("a", "DEN", 50, Some(0.9)), row("b", "DEN", 50, None)];
+/// let means = mean_bits(&rows);
+/// assert_eq!(means[0].0, "a");
+/// assert!((means[0].1.unwrap() - 0.5).abs() < 1e-12 && (means[1].1.unwrap() - 0.15).abs() < 1e-12);
+/// ```
+pub fn mean_bits(rows: &[MapScore]) -> Vec<(String, Option<f64>)> {
+    let mut maps: Vec<&str> = Vec::new();
+    for r in rows {
+        if !maps.contains(&r.map.as_str()) {
+            maps.push(&r.map);
+        }
+    }
+    let unscored = |city: &str| rows.iter().any(|r| r.city == city && r.bits.is_none());
+    maps.iter()
+        .map(|&m| {
+            let (mut bits, mut points) = (0.0, 0usize);
+            for r in rows.iter().filter(|r| r.map == m && !unscored(&r.city)) {
+                bits += r.bits.unwrap_or(0.0) * r.points as f64;
+                points += r.points;
+            }
+            (m.to_string(), (points > 0).then(|| bits / points as f64))
+        })
+        .collect()
 }
 
 /// The rows as an aligned text table.

@@ -67,7 +67,9 @@ pub use cluster::{
     WeightedPoints,
 };
 #[cfg(feature = "pipeline")]
-pub use compare::{best_map, compare_maps, format_compare_table, CompareOptions, MapScore};
+pub use compare::{
+    best_map, compare_maps, format_compare_table, mean_bits, CompareOptions, MapScore,
+};
 pub use coord::{
     check_lat_lon, coordinate_text, parse_coordinate, valid_lat_lon, CoordinateAxis,
     CoordinateError, LAT_LIMIT, LON_LIMIT,

@@ -27,7 +27,10 @@ each seed of ``--seeds`` (``steps.supervised_flags``: Table 2's command), and th
 (``anyd_train.evaluate``). The training runs go two side by side (``--jobs``), one thread and one
 process each, as ``anyd_train.table2``'s do (one run after another left a core of the two idle);
 the evaluations run in this process. Runs resume (the trainer's ``resume.pt``; a finished run is
-skipped), so a killed invocation started again continues where it stopped.
+skipped), so a killed invocation started again continues where it stopped. A builder whose map is
+byte for byte an earlier builder's (the same ``map_version``; on the hidden variant ``kmeans-sweep``
+picks the paper's K = 3) is not trained again: its results are that builder's runs (``"status":
+"same map"``, ``same_map_as``).
 
 Writes ``<results>/maps.json`` (one block per variant, merged with the blocks already there) and
 ``maps.md``, and with ``--figure`` a PNG of one city: its true patches beside each builder's regions.
@@ -238,8 +241,8 @@ def build_map(anyd: str, name: str, traces: Path, cities: list[str], out: Path, 
 
 def speed_information(anyd: str, maps: dict[str, Path], traces: Path, cities: list[str]) -> dict:
     """``anyd regions sweep --maps``: each map's held-out speed information (bits per timed trace
-    point that knowing a point's region saves in coding its speed), averaged over the cities by
-    their points; ``{"bits": {name: bits}, "command", "pick"}`` (pick: the CLI's own choice of the
+    point that knowing a point's region saves in coding its speed), the CLI's points-weighted mean
+    over the cities where every map has a score; ``{"bits": {name: bits}, "command", "pick"}`` (pick: the CLI's own choice of the
     map of the most, the label-free criterion a user has without a benchmark)."""
     names = list(maps)
     cmd = [anyd, "regions", "sweep", "--traces", str(traces), "--city", ",".join(cities), "--json",
@@ -248,14 +251,9 @@ def speed_information(anyd: str, maps: dict[str, Path], traces: Path, cities: li
     if proc.returncode != 0:
         raise MapsError(f"`{shlex.join(cmd)}` exited {proc.returncode}: {proc.stderr.strip()}")
     by_path = {str(maps[n]): n for n in names}
-    sums = {n: [0.0, 0] for n in names}
     out = json.loads(proc.stdout)
-    for row in out["rows"]:
-        if row["bits"] is not None:
-            s = sums[by_path[row["map"]]]
-            s[0] += row["bits"] * row["points"]
-            s[1] += row["points"]
-    bits = {n: round(b / p, 4) if p else None for n, (b, p) in sums.items()}
+    # the CLI's own means (over the cities every map has a score in), the ones its pick is made from
+    bits = {by_path[m]: None if b is None else round(b, 4) for m, b in out["mean_bits"].items()}
     return {"bits": bits, "pick": by_path.get(out["most"]),
             "command": shlex.join(["anyd", *cmd[1:-1], ",".join(f"WORK/maps/{n}.json" for n in names)])}
 
@@ -366,6 +364,8 @@ def train_and_evaluate(bench: Path, maps: dict[str, Path], work: Path, recipe, s
         _train(["--data", str(bench), "--regions", str(regions), "--out", str(runs / run), "--cache", cache, *flags,
                 *extra], work / f"{run}.log")
 
+    if not jobs:
+        return {"training": {"runs": 0, "trained_now": 0, "jobs": jobs_side_by_side, "wall_s": 0.0, "run_s": 0.0}}
     todo = [j for j in jobs if not (runs / j[0] / "model.pt").exists()]
     t = time.perf_counter()
     with ThreadPoolExecutor(max_workers=max(1, jobs_side_by_side)) as ex:  # AnyD (the longest) before the planner
@@ -472,6 +472,10 @@ def markdown(report: dict) -> str:
         for (command, date), names in made_by.items():
             lines += ["", f"AnyD results of {', '.join(names)}{planner_kept} kept from `{command}` ({date}): "
                           "their maps score the same on every frame (`--keep-trained`)."]
+        for n, r in block["builders"].items():
+            if r["ade"].get("status") == "same map":
+                lines += ["", f"`{n}` built the same map as `{r['ade']['same_map_as']}` (map version "
+                              f"`{r['map_version']}`): its AnyD results are `{r['ade']['same_map_as']}`'s runs."]
         if block.get("oracle_types"):
             o = block["oracle_types"]
             seeds = " / ".join(f"{v['gps']:.3f} ({v['epochs']}, {v['stopped_by']})" for v in o["ade"]["seeds"].values())
@@ -654,6 +658,11 @@ def run(args) -> dict:
     print(f"maps: most speed information (anyd regions sweep --maps): {info['pick']}", flush=True)
     block["oracle"] = {"what": "one centroid at the centre of each true patch (no builder)",
                        **score(oracle_regions(places, patch_centres(cfg)), places)}
+    twins = same_maps(block["builders"])
+    for name, twin in twins.items():
+        if twin is not None:
+            print(f"maps: {name}'s map is {twin}'s ({block['builders'][name]['map_version']}): its AnyD results are "
+                  f"{twin}'s", flush=True)
     if args.train_oracle and not args.train:
         raise MapsError("--train-oracle trains: it needs --train (and --bench)")
     if args.keep_trained and not args.train:
@@ -673,6 +682,9 @@ def run(args) -> dict:
         unbuilt = [b for b in to_train if b not in maps]
         if unbuilt:
             raise MapsError(f"--train-builders names {', '.join(unbuilt)}, not among the maps built: {', '.join(maps)}")
+        # a map identical to one trained (or kept) here conditions AnyD identically: its twin's runs are its own
+        to_train = [b for b in to_train if twins.get(b) is None
+                    or (twins[b] not in to_train and twins[b] not in kept.get("builders", {}))]
         ade = train_and_evaluate(Path(args.bench), {b: maps[b] for b in to_train}, work, recipe,
                                  [int(s) for s in args.seeds.split(",")],
                                  shlex.split(args.train_extra), args.cache, jobs_side_by_side=args.jobs,
@@ -697,6 +709,10 @@ def run(args) -> dict:
     for name, entry in kept.get("builders", {}).items():
         if block["builders"][name]["ade"].get("status") != "trained":
             block["builders"][name]["ade"] = entry
+    for name, twin in twins.items():
+        if twin is not None and block["builders"][name]["ade"].get("gps") is None \
+                and block["builders"][twin]["ade"].get("gps") is not None:
+            block["builders"][name]["ade"] = {**block["builders"][twin]["ade"], "status": "same map", "same_map_as": twin}
     if kept.get("oracle_types") and "oracle_types" not in block:
         block["oracle_types"] = kept["oracle_types"]
     block["summary"] = summary(block)
@@ -705,6 +721,17 @@ def run(args) -> dict:
     if args.results:
         write_report(Path(args.results), cfg.variant, block)
     return block
+
+
+def same_maps(builders: dict) -> dict:
+    """Each builder's twin: the first builder before it whose map has the same version (the same
+    content, so AnyD trained on it is the same run), or ``None``."""
+    first: dict = {}
+    out = {}
+    for name, entry in builders.items():
+        out[name] = first.get(entry["map_version"])
+        first.setdefault(entry["map_version"], name)
+    return out
 
 
 def kept_training(results: Path, block: dict) -> dict:

@@ -11,6 +11,18 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
+# The files that take longest, longest first (`pytest --durations`, 2026-12-25: test_ssl's loop and its
+# added students are about 60 % of the training tests' time). scripts/test.sh runs two workers that each
+# take whole files in collection order (`-n 2 --dist loadfile --no-loadscope-reorder`): test_ssl then starts
+# at once instead of after the files with more tests, and the short files fill the other worker around it.
+LONGEST_FIRST = ("test_ssl.py", "test_table2.py", "test_train.py", "test_mobilenet.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
+
+
 def anyd_binary() -> Path:
     """The `anyd` binary: $ANYD_BIN, else the newer of target/debug/anyd and target/release/anyd
     (scripts/test.sh runs `cargo test` first, which builds target/debug/anyd)."""

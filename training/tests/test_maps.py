@@ -36,6 +36,14 @@ def test_adjusted_rand_is_scikit_learns_and_purity_counts_majorities():
     assert maps.purity(["r", "r", "r", "r", "s"], ["a", "a", "a", "b", "b"]) == 0.8
 
 
+def test_a_map_identical_to_an_earlier_builders_is_its_twin():
+    builders = {"paper": {"map_version": "sha256:a"}, "kmeans-sweep": {"map_version": "sha256:a"},
+                "traffic": {"map_version": "sha256:b"}, "speed-cells": {"map_version": "sha256:a"}}
+    # the first builder of each map is the one trained; the later ones share its runs
+    assert maps.same_maps(builders) == {"paper": None, "kmeans-sweep": "paper", "traffic": None, "speed-cells": "paper"}
+    assert maps.same_maps({}) == {}
+
+
 def _maps(out: Path, *args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "anyd_train.maps", "--small", "--anyd", str(anyd_binary()),
                            "--out", str(out), "--results", str(out / "results"), *args],
@@ -211,7 +219,7 @@ def test_the_committed_report_is_its_json_rendered():
     pw = report["variants"]["patchwork"]
     assert pw["benchmark"]["frames"] == 30000 and len(pw["benchmark"]["cities"]) == 11
     # trained builders: 3 seeds each, the mean is the seeds' mean, and the summary names the lowest
-    trained = {n: b["ade"] for n, b in pw["builders"].items() if b["ade"]["status"] in ("trained", "kept")}
+    trained = {n: b["ade"] for n, b in pw["builders"].items() if b["ade"]["status"] in ("trained", "kept", "same map")}
     assert set(trained) >= {"paper", "speed-cells"}
     for ade in trained.values():
         assert set(ade["seeds"]) == {"0", "1", "2"}
@@ -229,7 +237,14 @@ def test_the_committed_report_is_its_json_rendered():
     assert pw["summary"]["by_speed_information"] == max(bits, key=bits.get)
     # the hidden variant, where the paper's map is right: each trained builder against it
     hd = report["variants"]["hidden"]
-    hd_trained = {n: b["ade"] for n, b in hd["builders"].items() if b["ade"]["status"] in ("trained", "kept")}
+    hd_trained = {n: b["ade"] for n, b in hd["builders"].items()
+                  if b["ade"]["status"] in ("trained", "kept", "same map")}
+    # a builder scored by its twin's runs built the very same map
+    for variant in report["variants"].values():
+        for b in variant["builders"].values():
+            if b["ade"]["status"] == "same map":
+                twin = variant["builders"][b["ade"]["same_map_as"]]
+                assert twin["map_version"] == b["map_version"] and twin["ade"]["seeds"] == b["ade"]["seeds"]
     if hd_trained:
         assert "targets" not in hd["summary"] and hd["summary"]["paper_ade"] == hd_trained["paper"]["gps"]
         assert hd["summary"]["vs_paper"] == {n: round(a["gps"] / hd_trained["paper"]["gps"], 3)

@@ -7,7 +7,7 @@ use anyd_io::flags::integer;
 use std::path::PathBuf;
 
 use anyd_regions::{
-    best_k, best_map, compare_maps, format_compare_table, format_sweep_table, sweep,
+    best_k, best_map, compare_maps, format_compare_table, format_sweep_table, mean_bits, sweep,
     CompareOptions, MapScore, RegionMap, SweepOptions, SweepRow,
 };
 use clap::Args;
@@ -39,8 +39,8 @@ pub struct SweepArgs {
     /// Compare these region maps instead of K values (comma-separated files): per city, the
     /// held-out bits per timed trace point that knowing a point's region saves in coding its
     /// speed; the map of the most is the one whose regions drive most differently. Needs timed
-    /// traces; the K-means options do not apply. With --json: {"rows": [...], "most": map,
-    /// "most_per_city": {city: map}}; a tie goes to the map given first.
+    /// traces; the K-means options do not apply. With --json: {"rows": [...], "mean_bits": {map:
+    /// bits}, "most": map, "most_per_city": {city: map}}; a tie goes to the map given first.
     #[arg(long, value_name = "FILES", value_delimiter = ',', conflicts_with_all = ["k", "seed", "runs", "features", "silhouette_sample"])]
     pub maps: Option<Vec<PathBuf>>,
     /// Print JSON (an array of rows) instead of a table.
@@ -67,7 +67,12 @@ pub fn run(args: SweepArgs) -> anyhow::Result<ExitCode> {
                 .into_iter()
                 .map(|(city, map)| (city, map.into()))
                 .collect();
-            let out = serde_json::json!({"rows": rows, "most": overall, "most_per_city": per_city});
+            let mean: serde_json::Map<String, serde_json::Value> = mean_bits(&rows)
+                .into_iter()
+                .map(|(map, bits)| (map, bits.into()))
+                .collect();
+            let out = serde_json::json!({"rows": rows, "mean_bits": mean, "most": overall,
+                "most_per_city": per_city});
             println!("{}", serde_json::to_string_pretty(&out)?);
         } else {
             print!("{}", format_compare_table(&rows));
