@@ -104,9 +104,7 @@ stop_tree() {
 }
 trap 'stop_tree "$pytests"' EXIT
 phase "cargo test (workspace; beside it the Python package's build ($package_log), then pytest)"
-# At a lower priority: the package's build and the training tests after it are the longer path (in a
-# fresh clone of 50c9d74 cargo test took 258 s beside them, the training tests 396 s after the build).
-nice -n 5 "${cargo_test[@]}"
+"${cargo_test[@]}"
 phase "cargo test done; waiting for pytest (training/: $training_log; python/ and deploy/: $side_log)"
 wait "$pytests" || true
 trap - EXIT
