@@ -28,11 +28,11 @@ use rayon::prelude::*;
 use crate::builder::{
     choose_k, speed_cell_regions, speed_class_regions, Builder, ChosenK, KScores,
 };
-use crate::city::{CityError, CityTable};
+use crate::city::{CityEntry, CityError, CityTable};
 use crate::cluster::{ClusterError, Clusterer, GridKMeans, WeightedPoints};
 use crate::features::{feature_points, projected_positions, speeds_and_headings};
 use crate::hungarian::min_cost_assignment;
-use crate::ingest::{city_dirs, read_city_with, IngestError};
+use crate::ingest::{city_dirs, read_city_with, CityTraces, IngestError};
 use crate::map::{BuildConfig, City, Features, LatLon, Region, RegionMap, MAP_SCHEMA};
 use crate::project::{haversine_m, LocalProjection};
 use anyd_io::ColumnMap;
@@ -353,16 +353,49 @@ fn distinct_points(points: &WeightedPoints, at_most: usize) -> usize {
     seen.len()
 }
 
+/// A city's table entry and traces, as `build`, `sweep` and `compare_maps` read them: the city
+/// must be in the table, its fetch complete ([`check_fetch_complete`]) and its traces readable.
+pub(crate) fn read_city_traces<'t>(
+    table: &'t CityTable,
+    traces_dir: &Path,
+    code: &str,
+    columns: &ColumnMap,
+    allow_incomplete: bool,
+) -> Result<(&'t CityEntry, CityTraces), BuildError> {
+    let entry = table.require(code, "given")?;
+    check_fetch_complete(traces_dir, code, allow_incomplete)?;
+    Ok((entry, read_city_with(traces_dir, entry, columns)?))
+}
+
+/// Refuses a city with fewer trace points than `k`, saying what reading it kept and dropped.
+pub(crate) fn require_points(code: &str, traces: &CityTraces, k: usize) -> Result<(), BuildError> {
+    if traces.len() >= k {
+        return Ok(());
+    }
+    let c = traces.counts;
+    Err(BuildError::TooFewPoints {
+        city: code.to_string(),
+        points: traces.len(),
+        k,
+        read: c.read,
+        outside: c.outside,
+        invalid: c.invalid,
+    })
+}
+
 fn build_city(
     table: &CityTable,
     traces_dir: &Path,
     code: &str,
     opts: &BuildOptions,
 ) -> Result<CityClusters, BuildError> {
-    let entry = table.require(code, "given")?;
-    check_fetch_complete(traces_dir, code, opts.allow_incomplete)?;
-    let traces = read_city_with(traces_dir, entry, &opts.columns)?;
-    let c = traces.counts;
+    let (entry, traces) = read_city_traces(
+        table,
+        traces_dir,
+        code,
+        &opts.columns,
+        opts.allow_incomplete,
+    )?;
     // The fewest points the builder can make regions from.
     let need = match &opts.builder {
         Builder::KMeans => opts.k,
@@ -372,16 +405,7 @@ fn build_city(
         | Builder::AreaClasses(_)
         | Builder::SpeedLikelihood(_) => 1,
     };
-    if traces.len() < need {
-        return Err(BuildError::TooFewPoints {
-            city: code.to_string(),
-            points: traces.len(),
-            k: need,
-            read: c.read,
-            outside: c.outside,
-            invalid: c.invalid,
-        });
-    }
+    require_points(code, &traces, need)?;
     let projection = LocalProjection::new(entry.center);
     let cluster_err = |source| BuildError::Cluster {
         city: code.to_string(),
@@ -447,7 +471,7 @@ fn build_city(
             | Builder::SpeedLikelihood(_) => Features::Traffic,
             _ => opts.features,
         },
-        points: c,
+        points: traces.counts,
         inertia,
         regions: Vec::new(),
         retired: Vec::new(),

@@ -16,12 +16,11 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::build::{check_fetch_complete, select_cities, BuildError};
+use crate::build::{read_city_traces, select_cities, BuildError};
 use crate::city::CityTable;
 use crate::features::{
     projected_positions, speed_bin, speed_log_p, speeds_and_headings, SPEED_BINS,
 };
-use crate::ingest::read_city_with;
 use crate::lookup::RegionIndex;
 use crate::map::RegionMap;
 use crate::project::LocalProjection;
@@ -82,9 +81,13 @@ pub fn compare_maps(
     let per_city: Vec<Vec<MapScore>> = codes
         .par_iter()
         .map(|code| -> Result<Vec<MapScore>, BuildError> {
-            let entry = table.require(code, "given")?;
-            check_fetch_complete(traces_dir, code, opts.allow_incomplete)?;
-            let traces = read_city_with(traces_dir, entry, &opts.columns)?;
+            let (entry, traces) = read_city_traces(
+                table,
+                traces_dir,
+                code,
+                &opts.columns,
+                opts.allow_incomplete,
+            )?;
             let xy = projected_positions(&traces, &LocalProjection::new(entry.center)).map_err(
                 |source| BuildError::Cluster {
                     city: code.clone(),
@@ -107,28 +110,26 @@ pub fn compare_maps(
                 .iter()
                 .zip(&indexes)
                 .map(|((name, _), index)| {
-                    let Some(city) = index.city_index(code) else {
-                        return MapScore {
-                            map: name.clone(),
-                            city: code.clone(),
-                            regions: 0,
-                            points: 0,
-                            bits: None,
-                        };
+                    // A map without the city scores nothing there.
+                    let (regions, points, bits) = match index.city_index(code) {
+                        None => (0, 0, None),
+                        Some(city) => {
+                            let points: Vec<(usize, usize, usize)> = timed
+                                .iter()
+                                .filter_map(|&(bin, fold, lat, lon)| {
+                                    let hit = index.lookup_in_city(city, lat, lon)?;
+                                    Some((bin, fold, hit.region))
+                                })
+                                .collect();
+                            let (regions, bits) = speed_information(&points);
+                            (regions, points.len(), bits)
+                        }
                     };
-                    let points: Vec<(usize, usize, usize)> = timed
-                        .iter()
-                        .filter_map(|&(bin, fold, lat, lon)| {
-                            let hit = index.lookup_in_city(city, lat, lon)?;
-                            Some((bin, fold, hit.region))
-                        })
-                        .collect();
-                    let (regions, bits) = speed_information(&points);
                     MapScore {
                         map: name.clone(),
                         city: code.clone(),
                         regions,
-                        points: points.len(),
+                        points,
                         bits,
                     }
                 })
@@ -240,11 +241,18 @@ pub fn mean_bits(rows: &[MapScore]) -> Vec<(String, Option<f64>)> {
             maps.push(&r.map);
         }
     }
-    let unscored = |city: &str| rows.iter().any(|r| r.city == city && r.bits.is_none());
+    let unscored: Vec<&str> = rows
+        .iter()
+        .filter(|r| r.bits.is_none())
+        .map(|r| r.city.as_str())
+        .collect();
     maps.iter()
         .map(|&m| {
             let (mut bits, mut points) = (0.0, 0usize);
-            for r in rows.iter().filter(|r| r.map == m && !unscored(&r.city)) {
+            for r in rows
+                .iter()
+                .filter(|r| r.map == m && !unscored.contains(&r.city.as_str()))
+            {
                 bits += r.bits.unwrap_or(0.0) * r.points as f64;
                 points += r.points;
             }

@@ -6,11 +6,10 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::build::{check_fetch_complete, select_cities, BuildError};
+use crate::build::{read_city_traces, require_points, select_cities, BuildError};
 use crate::city::CityTable;
 use crate::cluster::{silhouette_sampled, Clusterer, GridKMeans};
 use crate::features::{feature_points, projected_positions};
-use crate::ingest::read_city_with;
 use crate::map::Features;
 use crate::project::LocalProjection;
 use anyd_io::ColumnMap;
@@ -89,21 +88,14 @@ pub fn sweep(
     let per_city: Vec<Vec<SweepRow>> = codes
         .par_iter()
         .map(|code| -> Result<Vec<SweepRow>, BuildError> {
-            let entry = table.require(code, "given")?;
-            check_fetch_complete(traces_dir, code, opts.allow_incomplete)?;
-            let traces = read_city_with(traces_dir, entry, &opts.columns)?;
-            let max_k = opts.ks.iter().copied().max().unwrap_or(1);
-            if traces.len() < max_k {
-                let c = traces.counts;
-                return Err(BuildError::TooFewPoints {
-                    city: code.clone(),
-                    points: traces.len(),
-                    k: max_k,
-                    read: c.read,
-                    outside: c.outside,
-                    invalid: c.invalid,
-                });
-            }
+            let (entry, traces) = read_city_traces(
+                table,
+                traces_dir,
+                code,
+                &opts.columns,
+                opts.allow_incomplete,
+            )?;
+            require_points(code, &traces, opts.ks.iter().copied().max().unwrap_or(1))?;
             let err = |source| BuildError::Cluster {
                 city: code.clone(),
                 source,
