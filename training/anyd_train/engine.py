@@ -210,6 +210,12 @@ def speed_of(args: argparse.Namespace) -> Speed:
     return Speed(bf16=args.bf16, channels_last=args.channels_last, compile=args.compile, eval_batch=args.eval_batch)
 
 
+FOREACH = True
+"""SGD's update and the per-group clipping as one multi-tensor kernel per operation rather than a
+Python loop over the parameters (PyTorch's default on GPUs only): the same arithmetic (bit-identical
+losses), a few Python calls fewer per step; no gain measurable alone (``results/history.md``)."""
+
+
 def warmup_steps(steps_per_epoch: int, total: int) -> int:
     """The linear warm-up: half an epoch, at most a tenth of the run, at least one step."""
     return max(1, min(steps_per_epoch // 2, total // 10))
@@ -317,7 +323,8 @@ class Engine:
         # transformer its gradient passes through the near-identity readout, so it is tiny at the start.
         self.groups, scale = param_groups(model, geo_lr_scale, embedding_lr_scale)
         self.opt = torch.optim.SGD([{"params": ps, "name": g, "scale": scale.get(g, 1.0)} for g, ps in self.groups.items()],
-                                   lr=lr, momentum=momentum, nesterov=True, weight_decay=weight_decay)
+                                   lr=lr, momentum=momentum, nesterov=True, weight_decay=weight_decay,
+                                   foreach=FOREACH)
         self.step_count = 0
 
     def train_step(self, parts: list[Part], sums: dict[str, float]) -> None:
@@ -349,7 +356,7 @@ class Engine:
             loss.backward()
         with phase(self.profile, "step"):
             for ps in self.groups.values():
-                torch.nn.utils.clip_grad_norm_(ps, self.clip)
+                torch.nn.utils.clip_grad_norm_(ps, self.clip, foreach=FOREACH)
             self.opt.step()
         self.step_count += 1
         for k, v in loss_parts.items():

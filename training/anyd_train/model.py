@@ -240,20 +240,25 @@ class GeoTransformer(nn.Module):
         e = self.embedding(region)
         z_g = self.tokens(self.fc_region(e))
         t, h, d = c + 1, self.heads, self.d
-        q = self.q(self.ln_region(z_g)).view(n, t, h, d).transpose(1, 2)  # [N,H,T,d]
-        kv = self.kv(self.ln_image(z_i)).view(n, t, 2, h, d).permute(2, 0, 3, 1, 4)  # [2,N,H,T,d]
-        k, v = kv[0], kv[1]
-        att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(d), -1)  # [N,H,T,T]
+        # Head-major [H,N,T,d] from the projections on: each head's output projection is then one
+        # [H, N·T, d] @ [H, d, d] product (as [N,H,T,d] @ [H,d,d] the broadcast copied W_out N times
+        # and its backward summed N copies of its gradient), and nothing is transposed back until
+        # the [H,N] head weights. The same values as the [N,H,T,d] order in 0.6× the module's
+        # training-step time (``results/history.md``, 2026-12-25).
+        q = self.q(self.ln_region(z_g)).view(n, t, h, d).permute(2, 0, 1, 3)  # [H,N,T,d]
+        k, v = self.kv(self.ln_image(z_i)).view(n, t, 2, h, d).permute(2, 3, 0, 1, 4).unbind(0)
+        att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(d), -1)  # [H,N,T,T]
+        heads_out = ((att @ v).view(h, n * t, d) @ self.out).view(h, n, t, d)
         base = z_g if self.residual == "region" else z_i
-        z = base.unsqueeze(1) + (att @ v) @ self.out  # per-head output projection, [N,H,T,d]
+        z = base.unsqueeze(0) + heads_out  # [H,N,T,d]
         z = z + self.mlp(self.ln_mlp(z))
-        s = self.readout(z).squeeze(-1)  # [N,H,C+1]
-        weights = torch.softmax(s[..., 0], -1)  # α̂ [N,H]
-        gate = (weights.unsqueeze(-1) * s[..., 1:]).sum(1)  # [N,C]
+        s = self.readout(z).squeeze(-1)  # [H,N,C+1]
+        weights = torch.softmax(s[..., 0], 0)  # α̂ [H,N]
+        gate = (weights.unsqueeze(-1) * s[..., 1:]).sum(0)  # [N,C]
         out = feats * gate.view(n, c, 1, 1)
         if self.shift is not None:
             out = out + self.shift(e).view(n, c, 1, 1)
-        return out, weights
+        return out, weights.t()
 
 
 class Planner(nn.Module):

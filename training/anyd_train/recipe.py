@@ -77,8 +77,12 @@ class Recipe:
     AnyD 4.857 / 4.871 / 4.850 against 4.857 / 4.871 / 4.850; a 3000-frame benchmark, 12 epochs: AnyD
     1.072 / 0.901 / 0.920 against 1.022 / 0.920 / 0.864, concat 1.024 / 0.985 against 1.044 / 0.944,
     the planner 1.074 / 1.018 against 1.079 / 1.024): within the seeds' spread, no sign either way"""
-    channels_last: bool = False
-    """0.94× alone, 0.57× with BF16 against BF16's 0.53×: within the rounds' noise, not adopted"""
+    channels_last: bool = True
+    """NHWC lets oneDNN's BF16 convolutions skip the layout copies of their backward pass. Measured
+    first (before the geo transformer's head-major layout) at 0.94× alone and 0.57× with BF16 against
+    BF16's 0.53×, within the rounds' noise; then, with it, by ``anyd_train.profile_epoch`` on the full
+    train split (AnyD, one thread, alternating invocations, ``results/history.md`` 2026-12-25): 12.36
+    and 11.08 s an epoch against 15.30 and 13.64 s without, 0.81×; adopted"""
     compile: bool = False
     """0.81–0.85× alone, but with BF16 0.47–0.56× against BF16's 0.51–0.53× (two rounds of rounds:
     nothing beyond the noise), after 23–88 s of compiling in every run's process (a warm or a cold
