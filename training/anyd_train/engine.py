@@ -106,16 +106,17 @@ the same up to float rounding."""
 
 
 @torch.no_grad()
-def predict(model: DrivingModel, split: Split, batch: int = EVAL_BATCH, channels_last: bool = False) -> np.ndarray:
-    """[N,3,5,2] waypoints for every frame of ``split`` (eval mode, FP32)."""
+def predict(model: DrivingModel, split: Split, batch: int = EVAL_BATCH, bf16: bool = False) -> np.ndarray:
+    """[N,3,5,2] waypoints for every frame of ``split`` (eval mode; FP32, or under BF16 autocast
+    with ``bf16``: ``Speed.bf16_eval``). The images go in as NCHW whatever the parameters' layout:
+    an NHWC model's first convolution reorders them (``Speed.channels_last``)."""
     model.eval()
     out = []
     for s in range(0, len(split), batch):
         idx = np.arange(s, min(s + batch, len(split)))
         image, speed, region, _, _ = batch_tensors(split, idx)
-        if channels_last:
-            image = image.contiguous(memory_format=torch.channels_last)
-        out.append(model(image, speed, region).waypoints.numpy())
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out.append(model(image, speed, region).waypoints.float().numpy())
     return np.concatenate(out)
 
 
@@ -184,12 +185,15 @@ class Speed:
     """How the engine computes, not what it trains (each switch A/B-measured by ``anyd_train.speed_ab``).
 
     ``bf16``: the training forward pass under ``torch.autocast("cpu", torch.bfloat16)`` (the loss, the
-    backward's accumulation, the optimiser and every evaluation stay FP32; the waypoint heads too,
-    ``model.Fp32Linear``); ``channels_last``: the model and its image batches in NHWC;
-    ``compile``: ``torch.compile`` of the training forward pass (inductor's C++ backend: g++, offline);
-    ``eval_batch``: ``predict``'s batch."""
+    backward's accumulation and the optimiser stay FP32; the waypoint heads too, ``model.Fp32Linear``);
+    ``bf16_eval``: the per-epoch validation too (what the stopping rule and the best epoch see; the
+    test evaluations, ``anyd_train.evaluate``, stay FP32); ``channels_last``: the model's parameters
+    in NHWC, so its convolutions run NHWC (the image batches stay NCHW: their normalisation is one
+    pass there, and the first convolution reorders them); ``compile``: ``torch.compile`` of the
+    training forward pass (inductor's C++ backend: g++, offline); ``eval_batch``: ``predict``'s batch."""
 
     bf16: bool = False
+    bf16_eval: bool = False
     channels_last: bool = False
     compile: bool = False
     eval_batch: int = EVAL_BATCH
@@ -198,22 +202,31 @@ class Speed:
 def add_speed_args(p: argparse.ArgumentParser, recipe) -> None:
     """``Speed``'s switches on a command line (``train``, ``finetune``), ``recipe``'s values by default."""
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=recipe.bf16,
-                   help="BF16 autocast of the training forward pass (AVX-512 BF16 cores); evaluation stays FP32")
+                   help="BF16 autocast of the training forward pass (AVX-512 BF16 cores)")
+    p.add_argument("--bf16-eval", action=argparse.BooleanOptionalAction, default=recipe.bf16_eval,
+                   help="BF16 autocast of the per-epoch validation too (test evaluations stay FP32)")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=recipe.channels_last,
-                   help="the model and its image batches in NHWC")
+                   help="the model's parameters in NHWC (its convolutions run NHWC)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=recipe.compile,
                    help="torch.compile the training forward pass (a minute or more of compiling first)")
     p.add_argument("--eval-batch", type=int, default=recipe.eval_batch, help="frames per forward pass of the validation")
 
 
 def speed_of(args: argparse.Namespace) -> Speed:
-    return Speed(bf16=args.bf16, channels_last=args.channels_last, compile=args.compile, eval_batch=args.eval_batch)
+    return Speed(bf16=args.bf16, bf16_eval=args.bf16_eval, channels_last=args.channels_last, compile=args.compile,
+                 eval_batch=args.eval_batch)
 
 
 FOREACH = True
-"""SGD's update and the per-group clipping as one multi-tensor kernel per operation rather than a
-Python loop over the parameters (PyTorch's default on GPUs only): the same arithmetic (bit-identical
-losses), a few Python calls fewer per step; no gain measurable alone (``results/history.md``)."""
+"""The per-group clipping as one multi-tensor kernel per operation rather than a Python loop over
+the parameters (PyTorch's default on GPUs only): the same arithmetic, a few Python calls fewer."""
+
+FUSED_SGD = True
+"""SGD's update (weight decay, momentum, Nesterov, the step) as PyTorch's fused CPU kernel, one pass
+over each parameter: 0.27 ms a step against the multi-tensor kernels' 0.80 ms and the Python loop's
+1.11 ms for AnyD's 653k parameters in 54 tensors, one thread. The same arithmetic up to rounding:
+over 30 BF16 training steps the losses are bit-identical to the multi-tensor update's and four of the
+54 tensors differ, by at most 7e-9 (``results/history.md``, 2026-12-25, the second entry)."""
 
 
 def warmup_steps(steps_per_epoch: int, total: int) -> int:
@@ -324,7 +337,7 @@ class Engine:
         self.groups, scale = param_groups(model, geo_lr_scale, embedding_lr_scale)
         self.opt = torch.optim.SGD([{"params": ps, "name": g, "scale": scale.get(g, 1.0)} for g, ps in self.groups.items()],
                                    lr=lr, momentum=momentum, nesterov=True, weight_decay=weight_decay,
-                                   foreach=FOREACH)
+                                   fused=FUSED_SGD)
         self.step_count = 0
 
     def train_step(self, parts: list[Part], sums: dict[str, float]) -> None:
@@ -343,8 +356,6 @@ class Engine:
             image = torch.cat(images)
             speed, region, command, truth = (torch.cat(t) for t in zip(*(p._tensors()[1:] for p in parts)))
             mask = None if parts[0].mask is None else torch.cat([p.mask for p in parts])
-        if self.speed.channels_last:
-            image = image.contiguous(memory_format=torch.channels_last)
         with phase(self.profile, "forward"), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.speed.bf16):
             out = self.forward(image, speed, region)
         with phase(self.profile, "loss"):  # FP32: the waypoints are FP32 (Fp32Linear), α̂ is cast back
@@ -377,7 +388,7 @@ class Engine:
         """``metrics.summary`` of the model on the validation split."""
         with phase(self.profile, "evaluate"):
             v = self.val_split
-            pred = predict(self.model, v, self.speed.eval_batch, self.speed.channels_last)
+            pred = predict(self.model, v, self.speed.eval_batch, self.speed.bf16_eval)
             return metrics.summary(pred, v.waypoints, v.command, v.cities)
 
     def fit(self, epochs: int, steps_per_epoch: int, batches: Batches, *, patience: int, out: Path, identity: dict,

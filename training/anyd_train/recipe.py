@@ -77,12 +77,22 @@ class Recipe:
     AnyD 4.857 / 4.871 / 4.850 against 4.857 / 4.871 / 4.850; a 3000-frame benchmark, 12 epochs: AnyD
     1.072 / 0.901 / 0.920 against 1.022 / 0.920 / 0.864, concat 1.024 / 0.985 against 1.044 / 0.944,
     the planner 1.074 / 1.018 against 1.079 / 1.024): within the seeds' spread, no sign either way"""
+    bf16_eval: bool = True
+    """BF16 autocast of the per-epoch validation as well (``engine.Speed.bf16_eval``; the test evaluations
+    stay FP32): 0.44× the validation's time (AnyD, the 3312 validation frames of the full benchmark,
+    1.66 → 0.73 s), ≈ 8 % of an epoch. On the same weights (a 6-epoch AnyD run, seed 0) validation
+    ADE 0.66466 against FP32's 0.66574 (−0.16 %; test 0.63609 against 0.63662), the waypoints 5 mm
+    apart on average (at most 0.21 m): a sixth of the 1 % that patience asks of an epoch, and the
+    same for every epoch of a run, so the stopping rule sees the same curve"""
     channels_last: bool = True
     """NHWC lets oneDNN's BF16 convolutions skip the layout copies of their backward pass. Measured
     first (before the geo transformer's head-major layout) at 0.94× alone and 0.57× with BF16 against
     BF16's 0.53×, within the rounds' noise; then, with it, by ``anyd_train.profile_epoch`` on the full
     train split (AnyD, one thread, alternating invocations, ``results/history.md`` 2026-12-25): 12.36
-    and 11.08 s an epoch against 15.30 and 13.64 s without, 0.81×; adopted"""
+    and 11.08 s an epoch against 15.30 and 13.64 s without, 0.81×; adopted. It holds the parameters
+    only: the image batches stay NCHW (the first convolution reorders them), because normalising an
+    NHWC batch against [1,3,1,1] statistics took 3.8 ms of a 48 ms step (``torch.profiler``) and the
+    NCHW batch 0.93–0.97× the step time of the NHWC one (8 interleaved rounds in one process, twice)"""
     compile: bool = False
     """0.81–0.85× alone, but with BF16 0.47–0.56× against BF16's 0.51–0.53× (two rounds of rounds:
     nothing beyond the noise), after 23–88 s of compiling in every run's process (a warm or a cold

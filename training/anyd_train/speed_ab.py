@@ -10,7 +10,7 @@ interleaved rounds do.
     python -m anyd_train.speed_ab --what eval --variant b256=eval_batch:256 --variant b64=eval_batch:64
     python -m anyd_train.speed_ab --what layout                     # two 1-thread runs vs one 2-thread run
 
-A variant is ``NAME=SWITCHES``: comma-separated ``bf16``, ``channels_last``, ``compile``,
+A variant is ``NAME=SWITCHES``: comma-separated ``bf16``, ``bf16_eval``, ``channels_last``, ``compile``,
 ``eval_batch:N``, ``threads:N`` (empty: the default ``Speed``). ``--what steps`` times ``--steps``
 training steps (``Engine.train_step``, the batches of ``anyd_train.train``), ``eval`` one
 validation pass (``Engine.validate``), ``layout`` the two ways of using two cores for two runs:
@@ -49,7 +49,7 @@ def parse_variant(spec: str) -> tuple[str, Speed, int | None]:
     """``NAME=SWITCHES`` → (name, Speed, threads or None).
 
     >>> parse_variant("b=bf16,eval_batch:128")
-    ('b', Speed(bf16=True, channels_last=False, compile=False, eval_batch=128), None)
+    ('b', Speed(bf16=True, bf16_eval=False, channels_last=False, compile=False, eval_batch=128), None)
     >>> parse_variant("t2=threads:2")[2]
     2
     """
@@ -59,7 +59,7 @@ def parse_variant(spec: str) -> tuple[str, Speed, int | None]:
     speed, threads = Speed(), None
     for sw in filter(None, rest.split(",")):
         key, _, val = sw.partition(":")
-        if key in ("bf16", "channels_last", "compile") and not val:
+        if key in ("bf16", "bf16_eval", "channels_last", "compile") and not val:
             speed = replace(speed, **{key: True})
         elif key == "eval_batch" and val.isdigit():
             speed = replace(speed, eval_batch=int(val))
