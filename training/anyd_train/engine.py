@@ -11,8 +11,9 @@ cap), and after every epoch the whole state written atomically to ``<out>/resume
 run started again continues there and ends with the same weights as an uninterrupted one.
 
 **Speed** (``Speed``; every switch measured side by side by ``anyd_train.speed_ab``): the
-evaluation batch, BF16 autocast of the training forward pass (the cores have AVX-512 BF16; the
-waypoint heads stay FP32, ``model.Fp32Linear``), ``channels_last`` and ``torch.compile``. The
+evaluation batch, BF16 autocast of the training forward pass and of the per-epoch validation (the
+cores have AVX-512 BF16; the waypoint heads stay FP32, ``model.Fp32Linear``), ``channels_last`` and
+``torch.compile``. The
 recipe (``anyd_train.recipe``) turns on the ones that kept a run's validation ADE within the
 seeds' noise.
 """
@@ -28,7 +29,7 @@ import random
 import sys
 import time
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -213,8 +214,12 @@ def add_speed_args(p: argparse.ArgumentParser, recipe) -> None:
 
 
 def speed_of(args: argparse.Namespace) -> Speed:
-    return Speed(bf16=args.bf16, bf16_eval=args.bf16_eval, channels_last=args.channels_last, compile=args.compile,
-                 eval_batch=args.eval_batch)
+    """``Speed`` from ``add_speed_args``' options (each field's option is its name with dashes)."""
+    return Speed(**{f.name: getattr(args, f.name) for f in fields(Speed)})
+
+
+SWITCHES = tuple(f.name for f in fields(Speed) if isinstance(f.default, bool))
+"""``Speed``'s on/off switches by name (``anyd_train.speed_ab``'s variants)."""
 
 
 FOREACH = True

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from .data import load_split
-from .engine import Engine, Part, Schedule, Speed, batch_tensors, seed_everything
+from .engine import SWITCHES, Engine, Part, Schedule, Speed, batch_tensors, seed_everything
 from .losses import LossConfig
 from .model import ModelConfig, build_model, city_mix_matrix
 from .profile_epoch import ROOT, benchmark
@@ -59,7 +59,7 @@ def parse_variant(spec: str) -> tuple[str, Speed, int | None]:
     speed, threads = Speed(), None
     for sw in filter(None, rest.split(",")):
         key, _, val = sw.partition(":")
-        if key in ("bf16", "bf16_eval", "channels_last", "compile") and not val:
+        if key in SWITCHES and not val:
             speed = replace(speed, **{key: True})
         elif key == "eval_batch" and val.isdigit():
             speed = replace(speed, eval_batch=int(val))
